@@ -1,0 +1,148 @@
+"""The small CasADi SX kernels that the crate calls in loops (see docs/architecture.md).
+
+Each kernel is one stage, one obstacle term, one pair term or one rate term with the derivative
+the solver needs. The same Functions build the whole OCP in :mod:`codegen.ocp`, so every formula
+exists once. Build-time settings (model, weights, bounds, radii, margins) are numeric constants
+inside the kernels; obstacles are inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from .layout import NO, NRATE, NU, NX
+from .model import euler_sx
+from .spec import ProblemSpec
+
+KERNEL_NAMES = ("stage_fwd", "stage_adj", "term", "obs", "pair", "rate")
+
+
+def pos(a) -> ca.SX:
+    """[a]_+ = max(0, a)."""
+    return ca.fmax(a, 0)
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """The kernel Functions of one problem, in generation order."""
+
+    stage_fwd: ca.Function
+    stage_adj: ca.Function
+    term: ca.Function
+    obs: ca.Function
+    pair: ca.Function
+    rate: ca.Function
+
+    def all(self) -> tuple[ca.Function, ...]:
+        return tuple(getattr(self, name) for name in KERNEL_NAMES)
+
+
+def planning_r_safety(spec: ProblemSpec) -> float:
+    """Separation radius used when planning: r_safety plus the safety margin."""
+    return spec.separation.r_safety + spec.separation.margin
+
+
+def _quad(v: ca.SX, weights) -> ca.SX:
+    return ca.sum1(ca.DM(list(weights)) * v * v)
+
+
+def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
+    """Cylinder constraint g <= 0 for position p and obstacle o = (ox, oy, oz, r, l).
+
+    g = [l/2 - (pz - oz)]_+ [l/2 + (pz - oz)]_+ (r^2 - (px - ox)^2 - (py - oy)^2), so
+    [g]_+ is problem.md's h exactly (the height factors are >= 0) and {g <= 0} = {h = 0};
+    unlike h, g is smooth across the cylinder wall, which the augmented Lagrangian needs.
+    """
+    ox, oy, oz, r, length = o[0], o[1], o[2], o[3], o[4]
+    r_eff = r + spec.obstacles.margin
+    dz = p[2] - oz
+    g = pos(length / 2 - dz) * pos(length / 2 + dz) * (
+        r_eff**2 - (p[0] - ox) ** 2 - (p[1] - oy) ** 2)
+    if spec.solver.scaling == "normalized":
+        # ~ penetration depth in metres near the wall: divide by (l/2)^2 * 2 r.
+        g = g / (ca.fmax((length / 2) ** 2, 1e-12) * 2 * ca.fmax(r_eff, 1e-12))
+    # An inactive obstacle (r = 0) is always satisfied, whatever the margin.
+    return ca.if_else(r > 0, g, -1.0)
+
+
+def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
+    """Agent-agent separation constraint g <= 0; [g]_+ is problem.md's h."""
+    big_l = spec.separation.half_height
+    rs = planning_r_safety(spec)
+    dz = pi[2] - pl[2]
+    g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2
+                                             - (pi[1] - pl[1]) ** 2)
+    if spec.solver.scaling == "normalized":
+        g = g / (big_l**2 * 2 * rs)
+    return g
+
+
+def rate_g(u: ca.SX, u_prev: ca.SX, spec: ProblemSpec) -> ca.SX:
+    """The four rate constraints g <= 0: prev - now - d, now - prev - d for phi_ref, theta_ref."""
+    d_phi, d_theta = spec.inputs.rate_max
+    return ca.vertcat(
+        u_prev[1] - u[1] - d_phi,
+        u[1] - u_prev[1] - d_phi,
+        u_prev[2] - u[2] - d_theta,
+        u[2] - u_prev[2] - d_theta,
+    )
+
+
+def penalty_share(g: ca.SX, y: ca.SX, c: ca.SX) -> ca.SX:
+    """psi's share of constraints g <= 0 with multipliers y >= 0 and penalty c > 0:
+    sum ([2 c g + y]_+^2 - y^2) / (4 c). With y = 0 it is c |[g]_+|^2 = c |h|^2, the paper's
+    quadratic penalty; its gradient w.r.t. g is [2 c g + y]_+, the updated multiplier."""
+    return ca.sum1(pos(2 * c * g + y) ** 2 - y**2) / (4 * c)
+
+
+def build_kernels(spec: ProblemSpec) -> Kernels:
+    """Create the six kernel Functions for `spec`."""
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    u_prev = ca.SX.sym("u_prev", NU)
+    x_ref = ca.SX.sym("x_ref", NX)
+    lam = ca.SX.sym("lam", NX)
+    w = spec.weights
+    u_ref = ca.DM(list(spec.inputs.resolved_reference(spec.model.g)))
+
+    x_next = euler_sx(x, u, spec.model, spec.horizon.ts)
+    stage_cost = _quad(x_ref - x, w.Qx) + _quad(u_ref - u, w.Qu) + _quad(u - u_prev, w.Qdu)
+    stage_fwd = ca.Function("stage_fwd", [x, u, u_prev, x_ref], [x_next, stage_cost],
+                            ["x", "u", "u_prev", "x_ref"], ["x_next", "l"])
+    lagr = stage_cost + ca.dot(lam, x_next)
+    stage_adj = ca.Function(
+        "stage_adj", [x, u, u_prev, x_ref, lam],
+        [ca.gradient(lagr, x), ca.gradient(lagr, u), ca.gradient(lagr, u_prev)],
+        ["x", "u", "u_prev", "x_ref", "lam"], ["lam_x", "g_u", "g_uprev"])
+
+    term_cost = _quad(x_ref - x, w.terminal)
+    term = ca.Function("term", [x, x_ref], [term_cost, ca.gradient(term_cost, x)],
+                       ["x", "x_ref"], ["l", "g_x"])
+
+    c = ca.SX.sym("c")
+    y1 = ca.SX.sym("y")
+    p = ca.SX.sym("pos", 3)
+    o = ca.SX.sym("obs", NO)
+    g_obs = obstacle_g(p, o, spec)
+    phi_obs = penalty_share(g_obs, y1, c)
+    obs = ca.Function("obs", [p, o, y1, c], [g_obs, phi_obs, ca.gradient(phi_obs, p)],
+                      ["pos", "obs", "y", "c"], ["g", "phi", "g_pos"])
+
+    pi = ca.SX.sym("pos_i", 3)
+    pl = ca.SX.sym("pos_l", 3)
+    g_pair = pair_g(pi, pl, spec)
+    phi_pair = penalty_share(g_pair, y1, c)
+    pair = ca.Function("pair", [pi, pl, y1, c],
+                       [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
+                       ["pos_i", "pos_l", "y", "c"], ["g", "phi", "g_i", "g_l"])
+
+    y4 = ca.SX.sym("y", NRATE)
+    g_rate = rate_g(u, u_prev, spec)
+    phi_rate = penalty_share(g_rate, y4, c)
+    rate = ca.Function("rate", [u, u_prev, y4, c],
+                       [g_rate, phi_rate, ca.gradient(phi_rate, u),
+                        ca.gradient(phi_rate, u_prev)],
+                       ["u", "u_prev", "y", "c"], ["g", "phi", "g_u", "g_uprev"])
+    return Kernels(stage_fwd, stage_adj, term, obs, pair, rate)

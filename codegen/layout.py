@@ -1,0 +1,164 @@
+"""The z / p / F layouts of problem.md: the one place that defines orders and offsets.
+
+Everything that packs or unpacks vectors (the OCP, the rendered Rust constants, the manifest,
+the clients, the simulator and the tests) derives its indices from :class:`Layout`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NX = 8  #: states per agent: px, py, pz, vx, vy, vz, phi, theta
+NU = 3  #: inputs per agent: T, phi_ref, theta_ref
+NO = 5  #: values per obstacle: ox, oy, oz, r, l
+NRATE = 4  #: rate terms per agent and step
+STATE_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta")
+INPUT_NAMES = ("T", "phi_ref", "theta_ref")
+OBSTACLE_FIELDS = ("ox", "oy", "oz", "r", "l")
+FAMILIES = ("obstacle", "separation", "rate")
+
+
+@dataclass(frozen=True)
+class Block:
+    """A named contiguous block of a flat vector."""
+
+    name: str
+    offset: int
+    length: int
+    shape: tuple[int, ...]
+
+    @property
+    def stop(self) -> int:
+        return self.offset + self.length
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "offset": self.offset, "length": self.length,
+                "shape": list(self.shape)}
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Dimensions and vector layouts for Na agents, horizon N and obstacle capacity M."""
+
+    agents: int
+    horizon: int
+    capacity: int
+
+    # -- dimensions -------------------------------------------------------------------------
+    @property
+    def n_z(self) -> int:
+        return NU * self.horizon * self.agents
+
+    @property
+    def n_pairs(self) -> int:
+        return self.agents * (self.agents - 1) // 2
+
+    @property
+    def n_f_obstacle(self) -> int:
+        return self.horizon * self.agents * self.capacity
+
+    @property
+    def n_f_separation(self) -> int:
+        return self.horizon * self.n_pairs
+
+    @property
+    def n_f_rate(self) -> int:
+        return self.horizon * self.agents * NRATE
+
+    @property
+    def n_f(self) -> int:
+        return self.n_f_obstacle + self.n_f_separation + self.n_f_rate
+
+    # -- blocks -----------------------------------------------------------------------------
+    @property
+    def p_blocks(self) -> tuple[Block, ...]:
+        na, m = self.agents, self.capacity
+        sizes = (("x0", (na, NX)), ("u_prev", (na, NU)), ("x_ref", (na, NX)),
+                 ("obstacles", (m, NO)))
+        blocks, off = [], 0
+        for name, shape in sizes:
+            length = int(np.prod(shape))
+            blocks.append(Block(name, off, length, shape))
+            off += length
+        return tuple(blocks)
+
+    @property
+    def n_p(self) -> int:
+        return self.p_blocks[-1].stop
+
+    def p_block(self, name: str) -> Block:
+        for b in self.p_blocks:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    @property
+    def f_blocks(self) -> tuple[Block, ...]:
+        n, na, m = self.horizon, self.agents, self.capacity
+        ob = Block("obstacle", 0, self.n_f_obstacle, (n, na, m))
+        sep = Block("separation", ob.stop, self.n_f_separation, (n, self.n_pairs))
+        rate = Block("rate", sep.stop, self.n_f_rate, (n, na, NRATE))
+        return (ob, sep, rate)
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """Agent pairs (i < l) in the order of the separation block."""
+        return [(i, k) for i in range(self.agents) for k in range(i + 1, self.agents)]
+
+    # -- z ----------------------------------------------------------------------------------
+    def z_index(self, step: int, agent: int, k: int) -> int:
+        """Index in z of input k of `agent` at prediction step `step` (time-major)."""
+        return (step * self.agents + agent) * NU + k
+
+    def z_to_inputs(self, z: np.ndarray) -> np.ndarray:
+        """z (3 N Na) -> array (N, Na, 3)."""
+        return np.asarray(z, dtype=float).reshape(self.horizon, self.agents, NU)
+
+    def inputs_to_z(self, u: np.ndarray) -> np.ndarray:
+        """array (N, Na, 3) -> z."""
+        return np.asarray(u, dtype=float).reshape(-1).copy()
+
+    # -- p ----------------------------------------------------------------------------------
+    def pack_p(self, x0, u_prev, x_ref, obstacles=None) -> np.ndarray:
+        """Assemble p from (Na,8), (Na,3), (Na,8) arrays and up to M obstacle rows.
+
+        Obstacle rows are (ox, oy, oz, r, l); missing rows are inactive (all zero).
+        Raises ValueError naming the argument on a shape mismatch.
+        """
+        p = np.zeros(self.n_p)
+        for name, value in (("x0", x0), ("u_prev", u_prev), ("x_ref", x_ref)):
+            b = self.p_block(name)
+            arr = np.asarray(value, dtype=float)
+            if arr.shape != b.shape:
+                raise ValueError(f"{name}: expected shape {b.shape}, got {arr.shape}")
+            p[b.offset:b.stop] = arr.reshape(-1)
+        ob = self.p_block("obstacles")
+        rows = np.zeros((0, NO)) if obstacles is None else np.asarray(obstacles, dtype=float)
+        if rows.size == 0:
+            rows = rows.reshape(0, NO)
+        if rows.ndim != 2 or rows.shape[1] != NO:
+            raise ValueError(f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
+                             f"got shape {rows.shape}")
+        if rows.shape[0] > self.capacity:
+            raise ValueError(f"obstacles: {rows.shape[0]} given, the capacity built is "
+                             f"{self.capacity}")
+        p[ob.offset:ob.offset + rows.size] = rows.reshape(-1)
+        return p
+
+    def unpack_p(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """Inverse of :meth:`pack_p`: block name -> array of the block's shape."""
+        p = np.asarray(p, dtype=float)
+        return {b.name: p[b.offset:b.stop].reshape(b.shape) for b in self.p_blocks}
+
+    def as_dict(self) -> dict:
+        """The layout section of the manifest."""
+        return {
+            "z": {"length": self.n_z, "order": "time-major",
+                  "index": "z[(j * agents + i) * 3 + k]", "inputs": list(INPUT_NAMES)},
+            "p": [b.as_dict() for b in self.p_blocks],
+            "f": [b.as_dict() for b in self.f_blocks],
+            "states": list(STATE_NAMES),
+            "obstacle_fields": list(OBSTACLE_FIELDS),
+            "pairs": [list(pr) for pr in self.pairs()],
+        }

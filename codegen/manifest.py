@@ -1,0 +1,92 @@
+"""manifest.json: what a built crate is, read by tools and clients instead of guessing."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+
+from . import __version__
+from .cgen import CSource
+from .layout import Layout
+from .spec import ProblemSpec
+
+MANIFEST_NAME = "manifest.json"
+#: Binaries of the crate (cargo [[bin]] names) that a complete build has.
+BINARIES = ("server", "solve-stdin")
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed manifest; `data` is the whole JSON object."""
+
+    data: dict
+
+    @property
+    def name(self) -> str:
+        return self.data["name"]
+
+    @property
+    def problem_hash(self) -> str:
+        return self.data["problem_hash"]
+
+    @property
+    def binaries(self) -> dict[str, str]:
+        return self.data["binaries"]
+
+    @property
+    def layout(self) -> Layout:
+        return Layout(self.data["agents"], self.data["horizon"], self.data["obstacle_capacity"])
+
+    def write(self, crate_dir: Path) -> None:
+        """Write atomically (temporary file + rename)."""
+        path = Path(crate_dir) / MANIFEST_NAME
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.data, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+
+
+def binary_path(crate_dir: Path, man: Manifest, name: str) -> Path:
+    """Absolute path of binary `name` of the crate in crate_dir."""
+    return (Path(crate_dir) / man.binaries[name]).resolve()
+
+
+def make_manifest(spec: ProblemSpec, problem_hash: str, csrc: CSource, crate: str,
+                  target: str | None, rustc: str, build_seconds: float) -> Manifest:
+    """The manifest of a crate built from `spec`."""
+    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    rel = Path("target") / (target or "") / "release"
+    data = {
+        "name": spec.name,
+        "crate": crate,
+        "agents": spec.agents,
+        "horizon": spec.horizon.N,
+        "ts": spec.horizon.ts,
+        "n_z": lay.n_z,
+        "n_p": lay.n_p,
+        "n_f": lay.n_f,
+        "obstacle_capacity": spec.obstacles.capacity,
+        "layout": lay.as_dict(),
+        "solver": spec.to_dict()["solver"],
+        "server": {**spec.to_dict()["server"], "binary": str(rel / "server")},
+        "binaries": {b: str(rel / b) for b in BINARIES},
+        "problem_hash": problem_hash,
+        "spec": spec.to_dict(),
+        "target": target,
+        "c_size_bytes": csrc.size_bytes,
+        "build_seconds": round(build_seconds, 3),
+        "versions": {"cnmpc-gen": __version__, "casadi": ca.__version__, "rustc": rustc},
+    }
+    return Manifest(data)
+
+
+def read_manifest(crate_dir: Path) -> Manifest:
+    """Read CRATE_DIR/manifest.json (OSError / ValueError when missing or broken)."""
+    data = json.loads((Path(crate_dir) / MANIFEST_NAME).read_text())
+    for key in ("name", "agents", "horizon", "n_z", "n_p", "problem_hash", "binaries"):
+        if key not in data:
+            raise ValueError(f"{crate_dir}/{MANIFEST_NAME}: missing key {key!r}")
+    return Manifest(data)

@@ -1,0 +1,163 @@
+"""Rendering: the Rust crate (and the Python client) from templates/, from a view model.
+
+Files ending in `.j2` are Jinja templates (rendered, suffix dropped); every other file is copied
+byte for byte. All values are computed here in Python; the templates only substitute them.
+Rendering is deterministic: the same spec gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from importlib import resources
+from pathlib import Path
+
+import jinja2
+
+from . import __version__
+from .cgen import CSource
+from .kernels import KERNEL_NAMES, planning_r_safety
+from .layout import Layout
+from .spec import ProblemSpec
+
+KERNEL_DOCS = {
+    "stage_fwd": "one Euler step and its stage cost.",
+    "stage_adj": "adjoint of one stage (co-state, input gradients).",
+    "term": "terminal cost and its gradient.",
+    "obs": "one cylinder term, its penalty share and gradient.",
+    "pair": "one agent-pair separation term, its penalty share and gradients.",
+    "rate": "the four input-rate terms of one agent and step, penalty share and gradients.",
+}
+
+
+def templates_root() -> Path:
+    """The installed templates folder (package data `cnmpc_gen_templates`)."""
+    return Path(str(resources.files("cnmpc_gen_templates")))
+
+
+def template_files(sub: str) -> list[Path]:
+    """Every file below templates/<sub>, sorted (caches and bytecode left out)."""
+    root = templates_root() / sub
+    return sorted(p for p in root.rglob("*")
+                  if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc")
+
+
+def templates_digest() -> str:
+    """Hash of all template bytes: a new generator version or template invalidates caches."""
+    h = hashlib.sha256()
+    root = templates_root()
+    for p in template_files(""):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def rust_float(v: float) -> str:
+    """A Rust f64 literal."""
+    text = repr(float(v))
+    return text if any(ch in text for ch in ".eE") else text + ".0"
+
+
+def rust_option_float(v: float | None) -> str:
+    return "None" if v is None else f"Some({rust_float(v)})"
+
+
+def rust_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def crate_name(spec: ProblemSpec) -> str:
+    """Cargo package name of the crate for `spec`."""
+    return f"cnmpc_{spec.name.lower()}_{spec.agents}"
+
+
+def symbol_prefix(spec: ProblemSpec, problem_hash: str) -> str:
+    """C symbol prefix, unique per problem so crates can be linked together."""
+    return f"cnmpc_{spec.name.lower()}_{problem_hash[:10]}"
+
+
+def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
+    """Every value the crate templates substitute."""
+    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    s, srv = spec.solver, spec.server
+    u_ref = spec.inputs.resolved_reference(spec.model.g)
+    return {
+        "name": spec.name,
+        "crate_name": crate_name(spec),
+        "problem_hash": problem_hash,
+        "generator_version": __version__,
+        "agents": spec.agents,
+        "horizon": spec.horizon.N,
+        "capacity": spec.obstacles.capacity,
+        "ts": rust_float(spec.horizon.ts),
+        "n_pairs": lay.n_pairs,
+        "n_z": lay.n_z,
+        "n_p": lay.n_p,
+        "n_f": lay.n_f,
+        "p_offsets": {b.name: b.offset for b in lay.p_blocks},
+        "f_offsets": {b.name: b.offset for b in lay.f_blocks},
+        "u_min": [rust_float(v) for v in spec.inputs.min],
+        "u_max": [rust_float(v) for v in spec.inputs.max],
+        "u_ref": [rust_float(v) for v in u_ref],
+        "r_pair": rust_float(planning_r_safety(spec)),
+        "half_height": rust_float(spec.separation.half_height),
+        "obs_margin": rust_float(spec.obstacles.margin),
+        "solver": {
+            "tolerance": rust_float(s.tolerance),
+            "initial_tolerance": rust_option_float(s.initial_tolerance),
+            "max_inner_iterations": s.max_inner_iterations,
+            "max_outer_iterations": s.max_outer_iterations,
+            "initial_penalty": rust_float(s.initial_penalty),
+            "penalty_update_factor": rust_float(s.penalty_update_factor),
+            "infeasibility_tolerance": rust_float(s.infeasibility_tolerance),
+            "lbfgs_memory": s.lbfgs_memory,
+            "max_time_ms": rust_option_float(s.max_time_ms),
+            "alm": "true" if s.method == "alm" else "false",
+        },
+        "server": {
+            "ip": srv.ip,
+            "port": srv.port,
+            "max_request_bytes": srv.max_request_bytes,
+            "read_timeout_ms": srv.read_timeout_ms,
+            "token": "None" if srv.token is None else f"Some({rust_str(srv.token)})",
+        },
+        "kernels": [{"name": k, "symbol": csrc.symbols[k], "const": k.upper(),
+                     "doc": KERNEL_DOCS[k]} for k in KERNEL_NAMES],
+    }
+
+
+def render_tree(sub: str, dest: Path, view: dict) -> list[Path]:
+    """Render templates/<sub> into `dest`; returns the written paths (relative)."""
+    root = templates_root() / sub
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(root)),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        autoescape=False,
+    )
+    written = []
+    for src in template_files(sub):
+        rel = src.relative_to(root)
+        if src.suffix == ".j2":
+            rel = rel.with_suffix("")
+            text = env.get_template(str(src.relative_to(root))).render(**view)
+            data = text.encode()
+        else:
+            data = src.read_bytes()
+        out = dest / rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(data)
+        written.append(rel)
+    return written
+
+
+def render_crate(spec: ProblemSpec, csrc: CSource, problem_hash: str, dest: Path) -> list[Path]:
+    """Write the whole crate (templates + generated C) into `dest`."""
+    written = render_tree("crate", dest, view_model(spec, csrc, problem_hash))
+    cdir = dest / "c"
+    cdir.mkdir(parents=True, exist_ok=True)
+    for fname, text in csrc.files.items():
+        (cdir / fname).write_text(text)
+        written.append(Path("c") / fname)
+    return written

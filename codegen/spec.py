@@ -1,0 +1,301 @@
+"""The validated problem specification: frozen dataclasses, one per problem-file section.
+
+Every default here is a default of ``shared/spec/problem.md``. These classes only *normalise*
+types (ints become floats where a float is declared, lists become tuples) so that ``to_dict()``
+and therefore the content hash do not depend on how a number was written. Value constraints
+(positivity, lengths, min < max, ...) live in the schema table of :mod:`codegen.problem_file`;
+build specs from user input with ``load_problem`` / ``spec_from_dict`` / ``validate_spec``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any
+
+Vec3 = tuple[float, float, float]
+Positions = tuple[Vec3, ...]  # one (x, y, z) per agent, agent order
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Normalise ``value`` to the annotated type ``hint``; raise TypeError if impossible."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in typing.get_args(hint):
+            return None
+        inner = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _coerce(value, inner[0], where)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{where}: expected a float, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{where}: expected an int, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise TypeError(f"{where}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (tuple, list)):
+            raise TypeError(f"{where}: expected a sequence, got {value!r}")
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise TypeError(f"{where}: expected {len(args)} values, got {len(value)}")
+        pairs = enumerate(zip(value, args, strict=True))
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in pairs)
+    if dataclasses.is_dataclass(hint) and not isinstance(value, hint):
+        raise TypeError(f"{where}: expected {hint.__name__}, got {value!r}")
+    return value
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _plain(obj: Any) -> Any:
+    """Recursively turn dataclasses/tuples into JSON-ready dicts/lists."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+class _Spec:
+    """Shared behaviour: type normalisation, ``to_dict`` and nested ``replace``."""
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            where = f"{type(self).__name__}.{f.name}"
+            object.__setattr__(self, f.name, _coerce(getattr(self, f.name), hints[f.name], where))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-serialisable dict (field order; tuples become lists)."""
+        return _plain(self)
+
+    def replace(self, **changes: Any):
+        """Copy with fields changed; ``a__b=v`` changes field ``b`` of nested section ``a``.
+
+        Not validated: pass the result through ``problem_file.validate_spec`` if the values
+        come from a user.
+        """
+        direct: dict[str, Any] = {}
+        nested: dict[str, dict[str, Any]] = {}
+        for key, value in changes.items():
+            head, sep, rest = key.partition("__")
+            if sep:
+                nested.setdefault(head, {})[rest] = value
+            else:
+                direct[key] = value
+        for head, sub in nested.items():
+            base = direct.get(head, getattr(self, head))
+            if not isinstance(base, _Spec):
+                raise TypeError(f"{type(self).__name__}.{head} is not a section")
+            direct[head] = base.replace(**sub)
+        return dataclasses.replace(self, **direct)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class ModelSpec(_Spec):
+    """MAV model parameters (problem.md, "Agents and model")."""
+
+    g: float = 9.82  # gravity, m/s^2
+    tau_phi: float = 0.5  # roll time constant, s
+    tau_theta: float = 0.5  # pitch time constant, s
+    K_phi: float = 1.0  # roll gain
+    K_theta: float = 1.0  # pitch gain
+    damping: Vec3 = (0.1, 0.1, 0.2)  # (Ax, Ay, Az), 1/s
+
+
+@dataclass(frozen=True)
+class HorizonSpec(_Spec):
+    """Prediction horizon: N steps of length ts (forward Euler)."""
+
+    N: int = 30
+    ts: float = 0.05
+
+
+@dataclass(frozen=True)
+class WeightsSpec(_Spec):
+    """Diagonal cost weights; ``Qn`` is the terminal state weight (None: same as Qx)."""
+
+    Qx: tuple[float, float, float, float, float, float, float, float] = (
+        5.0, 5.0, 20.0, 3.0, 3.0, 3.0, 8.0, 8.0)
+    Qu: Vec3 = (5.0, 10.0, 10.0)
+    Qdu: Vec3 = (10.0, 25.0, 25.0)
+    Qn: tuple[float, float, float, float, float, float, float, float] | None = None
+
+    @property
+    def terminal(self) -> tuple[float, ...]:
+        """The terminal state weight actually used (Qn, or Qx when Qn is None)."""
+        return self.Qx if self.Qn is None else self.Qn
+
+
+@dataclass(frozen=True)
+class InputsSpec(_Spec):
+    """Input box u = (T, phi_ref, theta_ref), rate limits and input reference u_ref."""
+
+    min: Vec3 = (5.0, -0.4, -0.4)
+    max: Vec3 = (13.5, 0.4, 0.4)
+    rate_max: tuple[float, float] = (0.07, 0.07)  # per step, for (phi_ref, theta_ref)
+    reference: Vec3 | None = None  # u_ref; None means hover (g, 0, 0)
+
+    def resolved_reference(self, g: float) -> Vec3:
+        """u_ref: the given reference, or hover (g, 0, 0)."""
+        return (float(g), 0.0, 0.0) if self.reference is None else self.reference
+
+
+@dataclass(frozen=True)
+class SeparationSpec(_Spec):
+    """Agent-agent separation cylinder (radius r_safety, vertical half-height L)."""
+
+    r_safety: float = 0.4
+    half_height: float = 1.0
+    margin: float = 0.0  # added to r_safety when planning, m
+
+    @property
+    def planning_radius(self) -> float:
+        """r_safety + margin: the radius the controller plans with."""
+        return self.r_safety + self.margin
+
+
+@dataclass(frozen=True)
+class ObstaclesSpec(_Spec):
+    """Obstacle slots in p (capacity M, fixed at build time) and the planning margin."""
+
+    capacity: int = 1
+    margin: float = 0.0  # added to every active obstacle radius when planning, m
+
+    def planning_radius(self, r: float) -> float:
+        """r + margin for an active obstacle (r > 0); an inactive one (r = 0) stays 0."""
+        return r + self.margin if r > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class SolverSpec(_Spec):
+    """Outer penalty (or ALM) loop around PANOC, and its limits."""
+
+    method: str = "penalty"  # "penalty" | "alm"
+    initial_penalty: float = 10.0
+    penalty_update_factor: float = 10.0
+    max_outer_iterations: int = 4
+    max_inner_iterations: int = 500
+    tolerance: float = 1e-4  # PANOC fixed-point residual
+    initial_tolerance: float | None = None  # first inner problem; None: same as tolerance
+    infeasibility_tolerance: float = 1e-3  # on ||F||_inf
+    lbfgs_memory: int = 10
+    max_time_ms: float | None = 50.0  # per solve; None: no limit
+    scaling: str = "none"  # "none" | "normalized"
+
+
+@dataclass(frozen=True)
+class ServerSpec(_Spec):
+    """TCP server settings."""
+
+    ip: str = "127.0.0.1"
+    port: int = 8333
+    max_request_bytes: int = 1048576
+    read_timeout_ms: int = 5000
+    token: str | None = None  # shared secret clients must send; None: none required
+
+
+@dataclass(frozen=True)
+class NoiseSpec(_Spec):
+    """Standard deviations of the IID Gaussian plant noise added at every step."""
+
+    position: float = 0.01  # m
+    velocity: float = 0.005  # m/s
+    attitude: float = 0.001  # rad
+
+
+@dataclass(frozen=True)
+class ReferenceChange(_Spec):
+    """From time ``at`` (s) on, agent i's position reference is ``positions[i]``."""
+
+    at: float
+    positions: Positions
+
+
+@dataclass(frozen=True)
+class Cylinder(_Spec):
+    """A vertical cylinder obstacle: centre (ox, oy, oz), radius r, height l."""
+
+    center: Vec3
+    radius: float
+    height: float
+
+    def as_param(self) -> tuple[float, float, float, float, float]:
+        """The 5 values of its slot in p: ox, oy, oz, r, l."""
+        return (*self.center, self.radius, self.height)
+
+
+@dataclass(frozen=True)
+class ScenarioSpec(_Spec):
+    """A closed-loop simulation: start, reference schedule, obstacles, noise."""
+
+    duration: float  # s
+    start: Positions  # agents start at rest (zero velocity and attitude)
+    references: tuple[ReferenceChange, ...]  # sorted by ``at``; the first is at 0
+    seed: int = 0
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    obstacles: tuple[Cylinder, ...] = ()  # at most obstacles.capacity
+    outer_iterations: int | None = None  # overrides solver.max_outer_iterations in this run
+
+    def num_steps(self, ts: float) -> int:
+        """Number of controller steps in ``duration``."""
+        return int(math.floor(self.duration / ts + 1e-9))
+
+    def reference_at(self, t: float) -> Positions:
+        """Position references in force at time t (changes apply from their ``at`` on)."""
+        current = self.references[0].positions
+        for change in self.references:
+            if change.at <= t + 1e-9:
+                current = change.positions
+        return current
+
+
+@dataclass(frozen=True)
+class ProblemSpec(_Spec):
+    """A whole problem file, validated."""
+
+    name: str
+    agents: int = 4
+    horizon: HorizonSpec = field(default_factory=HorizonSpec)
+    model: ModelSpec = field(default_factory=ModelSpec)
+    weights: WeightsSpec = field(default_factory=WeightsSpec)
+    inputs: InputsSpec = field(default_factory=InputsSpec)
+    separation: SeparationSpec = field(default_factory=SeparationSpec)
+    obstacles: ObstaclesSpec = field(default_factory=ObstaclesSpec)
+    solver: SolverSpec = field(default_factory=SolverSpec)
+    server: ServerSpec = field(default_factory=ServerSpec)
+    scenario: ScenarioSpec | None = None
+
+    @property
+    def u_ref(self) -> Vec3:
+        """The resolved input reference (hover (g, 0, 0) unless given)."""
+        return self.inputs.resolved_reference(self.model.g)
+
+    def canonical_json(self) -> str:
+        """``to_dict()`` as compact JSON with sorted keys (stable input for a content hash)."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
+                          allow_nan=False)
+
+
+def line_positions(center: Vec3, axis: Vec3, spacing: float, agents: int) -> Positions:
+    """p_i = center + axis * spacing * (i - (agents - 1) / 2), i = 0..agents-1."""
+    out = []
+    for i in range(agents):
+        s = spacing * (i - (agents - 1) / 2)
+        out.append(tuple(float(c + a * s) for c, a in zip(center, axis, strict=True)))
+    return tuple(out)  # type: ignore[return-value]

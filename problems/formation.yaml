@@ -1,0 +1,98 @@
+# Formation past a cylinder: the benchmark of Lindqvist et al. (IFAC 2020), scenario 1 of
+# shared/spec/problem.md.
+#
+# This file writes out EVERY key with its default value, so it doubles as a template: copy it,
+# change what you need, and delete the rest (a missing key takes the default shown here).
+# The full key reference is docs/problem-file.md. Any key can also be changed on the command line
+# without editing the file, e.g.  --set agents=9  --set solver.max_time_ms=null
+#
+# Units: metres, seconds, radians; thrust T is a mass-normalised acceleration (m/s^2).
+
+name: formation            # letters, digits, _; names the generated crate
+agents: 4                  # Na; the benchmark sweeps Na = 2..9 (--set agents=N)
+
+horizon:
+  N: 30                    # prediction steps (30 * 0.05 s = 1.5 s look-ahead)
+  ts: 0.05                 # sampling time = forward-Euler step = controller period, s
+
+# Per-agent model, state x = [px, py, pz, vx, vy, vz, phi, theta], input u = [T, phi_ref, theta_ref]:
+#   p' = v,  v' = R(phi, theta) [0, 0, T] - [0, 0, g] - diag(damping) v,
+#   phi' = (K_phi phi_ref - phi) / tau_phi,  theta' = (K_theta theta_ref - theta) / tau_theta
+model:
+  g: 9.82                  # gravity, m/s^2
+  tau_phi: 0.5             # roll time constant, s
+  tau_theta: 0.5           # pitch time constant, s
+  K_phi: 1.0               # roll gain
+  K_theta: 1.0             # pitch gain
+  damping: [0.1, 0.1, 0.2] # linear drag [Ax, Ay, Az], 1/s
+
+# Diagonal weights of the stage cost |x_ref - x|^2_Qx + |u_ref - u|^2_Qu + |u - u_prev|^2_Qdu.
+weights:
+  #    px py pz  vx vy vz phi theta
+  Qx: [5, 5, 20, 3, 3, 3, 8, 8]
+  #    T  phi_ref theta_ref
+  Qu: [5, 10, 10]
+  Qdu: [10, 25, 25]        # penalises input changes between steps (and against u_prev)
+  Qn: null                 # terminal weight at j = N; null = same as Qx
+
+inputs:
+  #     T     phi_ref  theta_ref
+  min: [5.0,  -0.4,    -0.4]   # hard box, enforced by projection
+  max: [13.5,  0.4,     0.4]
+  rate_max: [0.07, 0.07]       # largest change of phi_ref, theta_ref per step (penalised), rad
+  reference: null              # u_ref; null = hover [g, 0, 0]
+
+# Agents i and l must not come closer than r_safety horizontally while within half_height
+# vertically (a cylinder around each agent); penalised at every predicted state.
+separation:
+  r_safety: 0.4            # m
+  half_height: 1.0         # L, m
+  margin: 0.0              # extra back-off the controller plans with (r_safety + margin), m
+
+obstacles:
+  capacity: 1              # obstacle slots in the run-time parameter (fixed at build time)
+  margin: 0.0              # added to every active obstacle radius when planning, m
+
+# Outer penalty loop around PANOC (the paper's settings, plus the ones it leaves open).
+solver:
+  method: penalty          # penalty (the paper) | alm (augmented Lagrangian)
+  initial_penalty: 10.0    # c0
+  penalty_update_factor: 10.0
+  max_outer_iterations: 4
+  max_inner_iterations: 500    # PANOC iterations per inner problem
+  tolerance: 1.0e-4            # PANOC fixed-point residual
+  initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
+  infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
+  lbfgs_memory: 10
+  max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
+  scaling: none            # none | normalized (scale the constraint families alike)
+
+server:
+  ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces
+  port: 8333
+  max_request_bytes: 1048576
+  read_timeout_ms: 5000
+  token: null              # shared secret clients must send; null = none
+
+# Closed-loop simulation (problem.md scenario 1). Agent i = 0..Na-1 starts at rest at
+# (0, y_i, 0) with y_i = 0.5 (i - (Na - 1) / 2): a line centred on the y axis, so the same file
+# works for any --set agents=N.
+scenario:
+  duration: 15.0           # s
+  seed: 0                  # noise seed: runs are reproducible
+  noise:                   # standard deviations of the Gaussian plant noise per step
+    position: 0.01         # m
+    velocity: 0.005        # m/s
+    attitude: 0.001        # rad
+  start:
+    line: {center: [0, 0, 0], axis: [0, 1, 0], spacing: 0.5}
+  references:
+    - at: 0.0              # take off to 1 m
+      positions:
+        line: {center: [0, 0, 1], axis: [0, 1, 0], spacing: 0.5}
+    - at: 2.5              # fly 6 m along x, past the cylinder (from step k = 50 on)
+      positions:
+        line: {center: [6, 0, 1], axis: [0, 1, 0], spacing: 0.5}
+  obstacles:               # at most obstacles.capacity of them
+    - {center: [3, 0, 1], radius: 0.8, height: 10}
+  outer_iterations: null   # null = solver.max_outer_iterations

@@ -1,0 +1,23 @@
+# Obstacle course: six agents fly 16 m along x through four cylinders (problem.md scenario 3).
+# Only what differs from the defaults is written; formation.yaml lists every key and its default.
+
+name: obstacle_course
+agents: 6
+
+obstacles:
+  capacity: 4              # four cylinders in the run-time parameter
+
+scenario:
+  duration: 20.0           # s
+  # Agent i = 0..5 starts hovering at (0, 0.6 (i - 2.5), 1): a line across y, 0.6 m apart.
+  start:
+    line: {center: [0, 0, 1], axis: [0, 1, 0], spacing: 0.6}
+  references:
+    - at: 0.0              # the same line, 16 m further along x
+      positions:
+        line: {center: [16, 0, 1], axis: [0, 1, 0], spacing: 0.6}
+  obstacles:               # vertical cylinders, 10 m tall, centred at z = 1
+    - {center: [4, 0.5, 1], radius: 0.6, height: 10}
+    - {center: [7, -0.9, 1], radius: 0.7, height: 10}
+    - {center: [10, 0.4, 1], radius: 0.9, height: 10}
+    - {center: [13, -0.5, 1], radius: 0.5, height: 10}

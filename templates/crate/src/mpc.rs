@@ -1,0 +1,381 @@
+//! The MPC problem of problem.md as a [`Problem`] for the solver core.
+//!
+//! Single shooting: z -> predicted states by the Euler model (kernel `stage_fwd`), the cost, the
+//! penalised constraint map F and, for the gradient, one adjoint sweep (kernel `stage_adj`).
+//! Obstacle, pair and rate terms are evaluated by their kernels only where they can be nonzero:
+//! a pair farther apart horizontally than the separation radius (or vertically than the
+//! half-height), or a point outside an obstacle's radius or height, has a term that is exactly
+//! zero with a zero gradient, so skipping it is exact and the cost grows with the active pairs.
+
+use crate::dims::*;
+use crate::ffi;
+use crate::kernels::Workspace;
+use crate::solver::Problem;
+
+/// Workspace and parameter of the MPC problem; all memory is allocated in [`MpcProblem::new`].
+pub struct MpcProblem {
+    p: Vec<f64>,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+    /// Predicted states, (N + 1) x NA x NX, time-major.
+    xs: Vec<f64>,
+    /// Gradient of the penalty terms w.r.t. the predicted positions, (N + 1) x NA x 3.
+    pos_grad: Vec<f64>,
+    /// Co-state of every agent during the adjoint sweep, NA x NX.
+    lam: Vec<f64>,
+    /// Slots of the obstacles with r > 0.
+    active: Vec<usize>,
+    /// Zero multipliers for plain constraint evaluation.
+    zeros: Vec<f64>,
+    /// Scratch for the multiplier update.
+    y_scratch: Vec<f64>,
+    ws: Workspace,
+}
+
+impl Default for MpcProblem {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[inline]
+fn u_off(j: usize, i: usize) -> usize {
+    (j * NA + i) * NU
+}
+
+#[inline]
+fn x_off(j: usize, i: usize) -> usize {
+    (j * NA + i) * NX
+}
+
+impl MpcProblem {
+    /// Allocate every buffer for this problem's dimensions.
+    pub fn new() -> MpcProblem {
+        let mut lower = vec![0.0; NZ];
+        let mut upper = vec![0.0; NZ];
+        for k in 0..NZ {
+            lower[k] = U_MIN[k % NU];
+            upper[k] = U_MAX[k % NU];
+        }
+        MpcProblem {
+            p: vec![0.0; NP],
+            lower,
+            upper,
+            xs: vec![0.0; (N + 1) * NA * NX],
+            pos_grad: vec![0.0; (N + 1) * NA * 3],
+            lam: vec![0.0; NA * NX],
+            active: Vec::with_capacity(M),
+            zeros: vec![0.0; NF],
+            y_scratch: vec![0.0; NF],
+            ws: Workspace::new(&ffi::ALL),
+        }
+    }
+
+    /// Set the parameter (length NP, already validated by the caller).
+    pub fn set_parameter(&mut self, p: &[f64]) {
+        self.p.copy_from_slice(p);
+        self.active.clear();
+        for s in 0..M {
+            if self.p[P_OBS + s * NO + 3] > 0.0 {
+                self.active.push(s);
+            }
+        }
+    }
+
+    /// The parameter currently set.
+    pub fn parameter(&self) -> &[f64] {
+        &self.p
+    }
+
+    /// Predicted states of the last evaluation, (N + 1) x NA x NX.
+    pub fn predicted_states(&self) -> &[f64] {
+        &self.xs
+    }
+
+    /// Input `k`-block of agent `i` at step `j`, with u_{-1} = u_prev from p.
+    #[inline]
+    fn u_prev_of<'a>(p: &'a [f64], z: &'a [f64], j: usize, i: usize) -> &'a [f64] {
+        if j == 0 {
+            &p[P_UPREV + i * NU..P_UPREV + (i + 1) * NU]
+        } else {
+            &z[u_off(j - 1, i)..u_off(j - 1, i) + NU]
+        }
+    }
+
+    /// Roll the model out over the horizon; returns the stage costs (j = 0..N-1).
+    fn forward(&mut self, z: &[f64]) -> f64 {
+        self.xs[..NA * NX].copy_from_slice(&self.p[P_X0..P_X0 + NA * NX]);
+        let mut cost = 0.0;
+        let mut l = [0.0];
+        for j in 0..N {
+            let (done, rest) = self.xs.split_at_mut(x_off(j + 1, 0));
+            for i in 0..NA {
+                let x = &done[x_off(j, i)..x_off(j, i) + NX];
+                let xn = &mut rest[i * NX..(i + 1) * NX];
+                let u = &z[u_off(j, i)..u_off(j, i) + NU];
+                let up = Self::u_prev_of(&self.p, z, j, i);
+                let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+                self.ws.eval(ffi::STAGE_FWD.0, [x, u, up, xr], [xn, &mut l]);
+                cost += l[0];
+            }
+        }
+        cost
+    }
+
+    /// Terminal cost; with `grad`, also seeds the co-states with its gradient.
+    fn terminal(&mut self, seed: bool) -> f64 {
+        let mut cost = 0.0;
+        let mut l = [0.0];
+        let mut g = [0.0; NX];
+        for i in 0..NA {
+            let x = &self.xs[x_off(N, i)..x_off(N, i) + NX];
+            let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+            self.ws.eval(ffi::TERM.0, [x, xr], [&mut l, &mut g]);
+            cost += l[0];
+            if seed {
+                self.lam[i * NX..(i + 1) * NX].copy_from_slice(&g);
+            }
+        }
+        cost
+    }
+
+    /// Sum of the penalty shares phi over all constraints, after `forward` (see the kernels:
+    /// with y = 0 this is c |F|^2). The sinks are optional: `grad` receives the rate-term
+    /// gradients (and `pos_grad` the position gradients); `f` receives F = [g]_+; `y_new`
+    /// receives the updated multipliers [y + 2 c g]_+. A term is skipped when its multiplier
+    /// is zero and its geometry makes g <= 0 (then phi, its gradient, F and y_new are all 0).
+    fn penalty_terms(&mut self, z: &[f64], y: &[f64], c: f64, mut out: Sinks) -> f64 {
+        let want_grad = out.grad.is_some();
+        if want_grad {
+            self.pos_grad.iter_mut().for_each(|v| *v = 0.0);
+        }
+        if let Some(f) = out.f.as_deref_mut() {
+            f.iter_mut().for_each(|v| *v = 0.0);
+        }
+        if let Some(yn) = out.y_new.as_deref_mut() {
+            yn.iter_mut().for_each(|v| *v = 0.0);
+        }
+        let cc = [c];
+        let mut total = 0.0;
+        let (mut g, mut phi) = ([0.0], [0.0]);
+        let mut g1 = [0.0; 3];
+        let mut g2 = [0.0; 3];
+        let mut obs_row = [0.0; NO];
+        for j in 1..=N {
+            // Obstacles.
+            for &s in &self.active {
+                obs_row.copy_from_slice(&self.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
+                let r_eff = obs_row[3] + OBS_MARGIN;
+                let half = 0.5 * obs_row[4];
+                for i in 0..NA {
+                    let idx = F_OBS + ((j - 1) * NA + i) * M + s;
+                    let px = &self.xs[x_off(j, i)..x_off(j, i) + 3];
+                    let dx = px[0] - obs_row[0];
+                    let dy = px[1] - obs_row[1];
+                    if y[idx] == 0.0
+                        && (dx * dx + dy * dy >= r_eff * r_eff
+                            || (px[2] - obs_row[2]).abs() >= half)
+                    {
+                        continue;
+                    }
+                    let yy = [y[idx]];
+                    self.ws.eval(
+                        ffi::OBS.0,
+                        [px, &obs_row, &yy, &cc],
+                        [&mut g, &mut phi, &mut g1],
+                    );
+                    total += phi[0];
+                    out.record(idx, g[0], y[idx], c);
+                    if want_grad {
+                        let b = (j * NA + i) * 3;
+                        for k in 0..3 {
+                            self.pos_grad[b + k] += g1[k];
+                        }
+                    }
+                }
+            }
+            // Pairs.
+            let mut pair = 0;
+            for i in 0..NA {
+                for l in i + 1..NA {
+                    let idx = F_SEP + (j - 1) * NPAIRS + pair;
+                    pair += 1;
+                    let pi = &self.xs[x_off(j, i)..x_off(j, i) + 3];
+                    let pl = &self.xs[x_off(j, l)..x_off(j, l) + 3];
+                    let dx = pi[0] - pl[0];
+                    let dy = pi[1] - pl[1];
+                    if y[idx] == 0.0
+                        && (dx * dx + dy * dy >= R_PAIR * R_PAIR
+                            || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
+                    {
+                        continue;
+                    }
+                    let yy = [y[idx]];
+                    self.ws.eval(
+                        ffi::PAIR.0,
+                        [pi, pl, &yy, &cc],
+                        [&mut g, &mut phi, &mut g1, &mut g2],
+                    );
+                    total += phi[0];
+                    out.record(idx, g[0], y[idx], c);
+                    if want_grad {
+                        let bi = (j * NA + i) * 3;
+                        let bl = (j * NA + l) * 3;
+                        for k in 0..3 {
+                            self.pos_grad[bi + k] += g1[k];
+                            self.pos_grad[bl + k] += g2[k];
+                        }
+                    }
+                }
+            }
+        }
+        // Rate terms (on the inputs directly).
+        let mut g4 = [0.0; 4];
+        for j in 0..N {
+            for i in 0..NA {
+                let idx = F_RATE + (j * NA + i) * 4;
+                let u = &z[u_off(j, i)..u_off(j, i) + NU];
+                let up = Self::u_prev_of(&self.p, z, j, i);
+                self.ws.eval(
+                    ffi::RATE.0,
+                    [u, up, &y[idx..idx + 4], &cc],
+                    [&mut g4, &mut phi, &mut g1, &mut g2],
+                );
+                total += phi[0];
+                for k in 0..4 {
+                    out.record(idx + k, g4[k], y[idx + k], c);
+                }
+                if let Some(gr) = out.grad.as_deref_mut() {
+                    for k in 0..NU {
+                        gr[u_off(j, i) + k] += g1[k];
+                        if j > 0 {
+                            gr[u_off(j - 1, i) + k] += g2[k];
+                        }
+                    }
+                }
+            }
+        }
+        total
+    }
+
+    /// Adjoint sweep: adds the gradient of cost + position penalties w.r.t. z to `grad`.
+    fn backward(&mut self, z: &[f64], grad: &mut [f64]) {
+        for i in 0..NA {
+            for k in 0..3 {
+                self.lam[i * NX + k] += self.pos_grad[(N * NA + i) * 3 + k];
+            }
+        }
+        let mut lam_x = [0.0; NX];
+        let mut g_u = [0.0; NU];
+        let mut g_up = [0.0; NU];
+        for j in (0..N).rev() {
+            for i in 0..NA {
+                let x = &self.xs[x_off(j, i)..x_off(j, i) + NX];
+                let u = &z[u_off(j, i)..u_off(j, i) + NU];
+                let up = Self::u_prev_of(&self.p, z, j, i);
+                let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+                let lam = &self.lam[i * NX..(i + 1) * NX];
+                self.ws.eval(
+                    ffi::STAGE_ADJ.0,
+                    [x, u, up, xr, lam],
+                    [&mut lam_x, &mut g_u, &mut g_up],
+                );
+                for k in 0..NU {
+                    grad[u_off(j, i) + k] += g_u[k];
+                    if j > 0 {
+                        grad[u_off(j - 1, i) + k] += g_up[k];
+                    }
+                }
+                if j > 0 {
+                    for k in 0..3 {
+                        lam_x[k] += self.pos_grad[(j * NA + i) * 3 + k];
+                    }
+                }
+                self.lam[i * NX..(i + 1) * NX].copy_from_slice(&lam_x);
+            }
+        }
+    }
+
+    /// Cost l(z) (no penalty) and F(z) written into `f`, plus the largest term of each family
+    /// (obstacle, separation, rate).
+    pub fn evaluate(&mut self, z: &[f64], f: &mut [f64]) -> (f64, [f64; 3]) {
+        let l = self.forward(z) + self.terminal(false);
+        let zeros = std::mem::take(&mut self.zeros);
+        self.penalty_terms(z, &zeros, 1.0, Sinks { f: Some(f), ..Sinks::default() });
+        self.zeros = zeros;
+        (l, family_max(f))
+    }
+}
+
+/// Optional outputs of [`MpcProblem::penalty_terms`].
+#[derive(Default)]
+struct Sinks<'a> {
+    grad: Option<&'a mut [f64]>,
+    f: Option<&'a mut [f64]>,
+    y_new: Option<&'a mut [f64]>,
+}
+
+impl Sinks<'_> {
+    /// Record constraint `idx` with value g, multiplier y, penalty c.
+    #[inline]
+    fn record(&mut self, idx: usize, g: f64, y: f64, c: f64) {
+        if let Some(f) = self.f.as_deref_mut() {
+            f[idx] = g.max(0.0);
+        }
+        if let Some(yn) = self.y_new.as_deref_mut() {
+            yn[idx] = (y + 2.0 * c * g).max(0.0);
+        }
+    }
+}
+
+/// Largest value of each constraint family of F: obstacle, separation, rate.
+pub fn family_max(f: &[f64]) -> [f64; 3] {
+    let m = |s: &[f64]| s.iter().fold(0.0f64, |a, &b| a.max(b));
+    [m(&f[F_OBS..F_SEP]), m(&f[F_SEP..F_RATE]), m(&f[F_RATE..NF])]
+}
+
+impl Problem for MpcProblem {
+    fn dim(&self) -> usize {
+        NZ
+    }
+
+    fn dim_f(&self) -> usize {
+        NF
+    }
+
+    fn lower(&self) -> &[f64] {
+        &self.lower
+    }
+
+    fn upper(&self) -> &[f64] {
+        &self.upper
+    }
+
+    fn psi_grad(&mut self, z: &[f64], y: &[f64], c: f64, grad: &mut [f64]) -> f64 {
+        grad.iter_mut().for_each(|g| *g = 0.0);
+        let mut v = self.forward(z);
+        v += self.terminal(true);
+        v += self.penalty_terms(z, y, c, Sinks { grad: Some(&mut *grad), ..Sinks::default() });
+        self.backward(z, grad);
+        v
+    }
+
+    fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64 {
+        let mut v = self.forward(z);
+        v += self.terminal(false);
+        v + self.penalty_terms(z, y, c, Sinks::default())
+    }
+
+    fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
+        self.evaluate(z, f).0
+    }
+
+    /// y <- [y + 2 c g]_+ for the inequalities g <= 0 behind F = [g]_+.
+    fn update_multipliers(&mut self, z: &[f64], _f: &[f64], c: f64, y: &mut [f64]) {
+        self.forward(z);
+        let mut y_new = std::mem::take(&mut self.y_scratch);
+        self.penalty_terms(z, y, c, Sinks { y_new: Some(&mut y_new), ..Sinks::default() });
+        y.copy_from_slice(&y_new);
+        self.y_scratch = y_new;
+    }
+}

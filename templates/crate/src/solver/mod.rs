@@ -1,0 +1,50 @@
+//! Problem-agnostic solver core: L-BFGS, PANOC on a box, and the outer penalty /
+//! augmented-Lagrangian loop (Stella et al. 2017; Sathya et al. 2018).
+//!
+//! Everything here uses `std` only and allocates only in constructors, so a workspace built
+//! once can be reused every MPC step. Entry point: [`OuterSolver`].
+
+pub mod lbfgs;
+pub mod outer;
+pub mod panoc;
+pub mod status;
+#[cfg(test)]
+mod testutil;
+
+pub use outer::{Method, OuterSolver, Settings, SolveOptions, Workspace};
+pub use panoc::panoc_solve;
+pub use panoc::{PanocCache, PanocReport, PanocSettings};
+pub use status::{ExitStatus, Report, SolverError};
+
+/// The optimisation problem min_z l(z) s.t. z in Z (a box), F(z) = 0 with F(z) >= 0,
+/// handled as min_{z in Z} psi(z) = l(z) + y'F(z) + c ||F(z)||^2.
+pub trait Problem {
+    /// n: number of decision variables.
+    fn dim(&self) -> usize;
+    /// n_f: number of penalised constraints, F(z) >= 0, want F(z) = 0.
+    fn dim_f(&self) -> usize;
+    /// Lower bounds of the box Z, length n (may be -inf).
+    fn lower(&self) -> &[f64];
+    /// Upper bounds of the box Z, length n (may be +inf).
+    fn upper(&self) -> &[f64];
+    /// psi(z) = l(z) + the penalty terms of F with multipliers y and penalty c (for equality
+    /// constraints: sum_f y_f F_f(z) + c * sum_f F_f(z)^2); writes grad psi into `grad`.
+    fn psi_grad(&mut self, z: &[f64], y: &[f64], c: f64, grad: &mut [f64]) -> f64;
+    /// psi(z) only (cheaper; used by the line search).
+    fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64;
+    /// Writes F(z) into `f` (length n_f), returns l(z) (cost without penalty).
+    fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64;
+    /// Augmented-Lagrangian multiplier update after an inner solve ended at `z` with penalty
+    /// `c`; `f` holds F(z) as written by [`Problem::constraints`].
+    ///
+    /// The default, y <- y + 2 c F, is the update for equality constraints F(z) = 0. A problem
+    /// whose F is [g]_+ of inequalities g(z) <= 0, and whose psi uses the shifted form
+    /// c [g + y / (2c)]_+^2, overrides this with y <- [y + 2 c g]_+ (which may decrease y).
+    fn update_multipliers(&mut self, z: &[f64], f: &[f64], c: f64, y: &mut [f64]) {
+        let _ = z;
+        let two_c = 2.0 * c;
+        for (yi, &fi) in y.iter_mut().zip(f) {
+            *yi += two_c * fi;
+        }
+    }
+}

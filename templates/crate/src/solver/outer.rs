@@ -1,0 +1,721 @@
+//! Outer loop: quadratic penalty method (the paper's; Sathya et al. 2018) or an
+//! augmented-Lagrangian variant, each inner problem min_{z in Z} psi(z; y, c) solved by PANOC
+//! warm-started from the previous solution.
+//!
+//! Penalty method: y stays fixed (zeros unless the caller provides multipliers); after each
+//! inner problem, stop if ||F(z)||_inf <= infeasibility_tolerance (and the inner problem
+//! converged at the final tolerance), otherwise c <- c * penalty_update_factor.
+//!
+//! Augmented Lagrangian: after each inner problem y <- y + 2 c F(z) (the minimiser of
+//! l + y'F + c||F||^2 satisfies grad l + (y + 2cF)' grad F = 0, so y + 2cF estimates the
+//! multiplier). c is multiplied by the factor only when ||F||_inf > sufficient_decrease *
+//! (previous ||F||_inf); after the first inner problem c is kept (there is no previous value).
+//!
+//! Tolerance schedule (optional): inner tolerance starts at `initial_tolerance` and is
+//! multiplied by `tolerance_update_factor` per outer iteration, never below `tolerance`. When an
+//! inner problem is already feasible the next one uses `tolerance` directly and c is not
+//! increased. Converged requires inner convergence at `tolerance` *and* feasibility.
+
+use super::panoc::panoc_solve;
+use super::panoc::{PanocCache, PanocSettings};
+use super::status::{ExitStatus, Report, SolverError};
+use super::status::{WHAT_INITIAL_GUESS, WHAT_INITIAL_MULTIPLIERS};
+
+use super::Problem;
+use std::time::{Duration, Instant};
+
+/// How the outer loop updates (y, c).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Quadratic penalty (the paper's method): y fixed, c multiplied every outer iteration.
+    #[default]
+    Penalty,
+    /// Augmented Lagrangian: y <- y + 2 c F(z); c increased only on insufficient decrease.
+    AugmentedLagrangian,
+}
+
+/// Solver settings (defaults = problem.md's "paper's settings").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// Final inner tolerance on ||r||_inf (default 1e-4).
+    pub tolerance: f64,
+    /// PANOC iteration cap per inner problem (default 500).
+    pub max_inner_iterations: usize,
+    /// Number of inner problems at most (default 4, >= 1).
+    pub max_outer_iterations: usize,
+    /// Penalty c of the first inner problem (default 10, > 0).
+    pub initial_penalty: f64,
+    /// Factor applied to c between inner problems (default 10, >= 1).
+    pub penalty_update_factor: f64,
+    /// Stop when ||F(z)||_inf <= this (default 1e-3).
+    pub infeasibility_tolerance: f64,
+    /// L-BFGS memory (default 10; fixed when the workspace is built; 0 = projected gradient).
+    pub lbfgs_memory: usize,
+    /// Time limit per solve, measured from the start of `solve` (default None = no limit).
+    pub max_time: Option<Duration>,
+    /// Penalty or augmented Lagrangian (default Penalty).
+    pub method: Method,
+    /// Inner tolerance of the first inner problem (default None = always `tolerance`).
+    pub initial_tolerance: Option<f64>,
+    /// Factor in (0, 1] tightening the inner tolerance per outer iteration (default 0.1).
+    pub tolerance_update_factor: f64,
+    /// ALM: c is increased when ||F||_inf > this * previous ||F||_inf (default 0.25, in (0, 1]).
+    pub sufficient_decrease_coefficient: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            tolerance: 1e-4,
+            max_inner_iterations: 500,
+            max_outer_iterations: 4,
+            initial_penalty: 10.0,
+            penalty_update_factor: 10.0,
+            infeasibility_tolerance: 1e-3,
+            lbfgs_memory: 10,
+            max_time: None,
+            method: Method::Penalty,
+            initial_tolerance: None,
+            tolerance_update_factor: 0.1,
+            sufficient_decrease_coefficient: 0.25,
+        }
+    }
+}
+
+impl Settings {
+    /// Checks every field's range; errors name the offending field.
+    pub fn validate(&self) -> Result<(), SolverError> {
+        let bad = |what| Err(SolverError::InvalidSettings { what });
+        if !(self.tolerance.is_finite() && self.tolerance > 0.0) {
+            return bad("tolerance");
+        }
+        if self.max_outer_iterations == 0 {
+            return bad("max_outer_iterations");
+        }
+        if !(self.initial_penalty.is_finite() && self.initial_penalty > 0.0) {
+            return bad("initial_penalty");
+        }
+        if !(self.penalty_update_factor.is_finite() && self.penalty_update_factor >= 1.0) {
+            return bad("penalty_update_factor");
+        }
+        if !(self.infeasibility_tolerance.is_finite() && self.infeasibility_tolerance >= 0.0) {
+            return bad("infeasibility_tolerance");
+        }
+        if self
+            .initial_tolerance
+            .is_some_and(|t| !(t.is_finite() && t > 0.0))
+        {
+            return bad("initial_tolerance");
+        }
+        if !(self.tolerance_update_factor > 0.0 && self.tolerance_update_factor <= 1.0) {
+            return bad("tolerance_update_factor");
+        }
+        if !(self.sufficient_decrease_coefficient > 0.0
+            && self.sufficient_decrease_coefficient <= 1.0)
+        {
+            return bad("sufficient_decrease_coefficient");
+        }
+        Ok(())
+    }
+}
+
+/// Per-call options of [`OuterSolver::solve`]; `SolveOptions::default()` uses the settings.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SolveOptions<'a> {
+    /// Penalty of the first inner problem (overrides `Settings::initial_penalty`).
+    pub initial_penalty: Option<f64>,
+    /// Initial multipliers y, length n_f (default zeros). Kept fixed by the penalty method.
+    pub initial_multipliers: Option<&'a [f64]>,
+    /// Absolute deadline (overrides `Settings::max_time`).
+    pub deadline: Option<Instant>,
+}
+
+/// The complete solver workspace: PANOC cache, F and y buffers, settings.
+/// Built once with [`OuterSolver::new`]; `solve` allocates nothing.
+#[derive(Debug, Clone)]
+pub struct OuterSolver {
+    n: usize,
+    n_f: usize,
+    settings: Settings,
+    cache: PanocCache,
+    f: Vec<f64>,
+    y: Vec<f64>,
+    y_prev: Vec<f64>,
+}
+
+/// Alias: the solver *is* its workspace.
+pub type Workspace = OuterSolver;
+
+fn check_finite(v: &[f64], what: &'static str) -> Result<(), SolverError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(SolverError::NotFinite { what, index }),
+        None => Ok(()),
+    }
+}
+
+fn check_len(provided: usize, expected: usize, what: &'static str) -> Result<(), SolverError> {
+    if provided == expected {
+        Ok(())
+    } else {
+        Err(SolverError::WrongDimension {
+            what,
+            provided,
+            expected,
+        })
+    }
+}
+
+impl OuterSolver {
+    /// Workspace for n variables and n_f penalised constraints (validates `settings`).
+    pub fn new(n: usize, n_f: usize, settings: &Settings) -> Result<Self, SolverError> {
+        settings.validate()?;
+        Ok(OuterSolver {
+            n,
+            n_f,
+            settings: *settings,
+            cache: PanocCache::new(n, settings.lbfgs_memory),
+            f: vec![0.0; n_f],
+            y: vec![0.0; n_f],
+            y_prev: vec![0.0; n_f],
+        })
+    }
+
+    /// Number of decision variables n.
+    pub fn dim(&self) -> usize {
+        self.n
+    }
+
+    /// Number of penalised constraints n_f.
+    pub fn dim_f(&self) -> usize {
+        self.n_f
+    }
+
+    /// Current settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// Replaces the settings (validated; `lbfgs_memory` cannot change after construction).
+    pub fn set_settings(&mut self, settings: &Settings) -> Result<(), SolverError> {
+        settings.validate()?;
+        if settings.lbfgs_memory != self.settings.lbfgs_memory {
+            return Err(SolverError::InvalidSettings {
+                what: "lbfgs_memory (fixed at construction)",
+            });
+        }
+        self.settings = *settings;
+        Ok(())
+    }
+
+    /// Multipliers y after the last solve (ALM: updated; penalty: as given, default zeros).
+    pub fn multipliers(&self) -> &[f64] {
+        &self.y
+    }
+
+    /// F(z) at the z returned by the last solve.
+    pub fn constraint_values(&self) -> &[f64] {
+        &self.f
+    }
+
+    /// Solves min l(z) s.t. z in Z, F(z) = 0, warm-started from `z`; writes the solution
+    /// (always inside the box, finite) into `z`.
+    ///
+    /// Errors (before any computation, `z` untouched): wrong lengths of z (1600),
+    /// multipliers (1700), problem dimensions or bounds (2000); non-finite z or multipliers;
+    /// invalid bounds or options. Failures during the solve are reported in
+    /// `Report::exit_status`. Allocates nothing.
+    pub fn solve<P: Problem>(
+        &mut self,
+        problem: &mut P,
+        z: &mut [f64],
+        opts: &SolveOptions,
+    ) -> Result<Report, SolverError> {
+        let start = Instant::now();
+        self.validate_inputs(problem, z, opts)?;
+        let s = self.settings;
+        let deadline = opts
+            .deadline
+            .or_else(|| s.max_time.and_then(|d| start.checked_add(d)));
+        let mut c = opts.initial_penalty.unwrap_or(s.initial_penalty);
+        match opts.initial_multipliers {
+            Some(y0) => self.y.copy_from_slice(y0),
+            None => self.y.fill(0.0),
+        }
+        let mut tol = s
+            .initial_tolerance
+            .map_or(s.tolerance, |t| t.max(s.tolerance));
+
+        let mut report = Report {
+            exit_status: ExitStatus::NotConvergedIterations,
+            num_outer_iterations: 0,
+            num_inner_iterations: 0,
+            last_problem_norm_fpr: f64::INFINITY,
+            delta_y_norm_over_c: 0.0,
+            f2_norm: 0.0,
+            f_inf_norm: 0.0,
+            cost: f64::NAN,
+            penalty: c,
+            solve_time: Duration::ZERO,
+            num_psi_evaluations: 0,
+            num_grad_evaluations: 0,
+        };
+        let mut prev_f_inf = f64::INFINITY;
+        for k in 0..s.max_outer_iterations {
+            let inner = PanocSettings {
+                tolerance: tol,
+                max_iterations: s.max_inner_iterations,
+            };
+            let rep = panoc_solve(problem, &self.y, c, z, &mut self.cache, &inner, deadline)?;
+            report.num_outer_iterations += 1;
+            report.num_inner_iterations += rep.iterations;
+            report.num_psi_evaluations += rep.num_psi;
+            report.num_grad_evaluations += rep.num_grad;
+            report.last_problem_norm_fpr = rep.norm_fpr;
+            report.penalty = c;
+
+            report.cost = problem.constraints(z, &mut self.f);
+            let (mut f2, mut f_inf) = (0.0, 0.0f64);
+            for &fi in &self.f {
+                f2 += fi * fi;
+                f_inf = f_inf.max(fi.abs());
+            }
+            let f2 = f2.sqrt();
+            report.f2_norm = f2;
+            report.f_inf_norm = f_inf;
+            let finite = report.cost.is_finite() && f2.is_finite();
+
+            if !finite || rep.exit_status == ExitStatus::NotFiniteComputation {
+                report.exit_status = ExitStatus::NotFiniteComputation;
+                break;
+            }
+            if rep.exit_status == ExitStatus::NotConvergedOutOfTime {
+                report.exit_status = ExitStatus::NotConvergedOutOfTime;
+                break;
+            }
+            if s.method == Method::AugmentedLagrangian {
+                self.y_prev.copy_from_slice(&self.y);
+                problem.update_multipliers(z, &self.f, c, &mut self.y);
+                let dy2: f64 = self
+                    .y
+                    .iter()
+                    .zip(&self.y_prev)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+                report.delta_y_norm_over_c = dy2.sqrt() / c;
+            }
+            let feasible = f_inf <= s.infeasibility_tolerance;
+            let inner_ok = rep.exit_status == ExitStatus::Converged && tol <= s.tolerance;
+            if feasible && inner_ok {
+                report.exit_status = ExitStatus::Converged;
+                break;
+            }
+            if k + 1 == s.max_outer_iterations {
+                report.exit_status = ExitStatus::NotConvergedIterations;
+                break;
+            }
+            if deadline.is_some_and(|t| Instant::now() >= t) {
+                report.exit_status = ExitStatus::NotConvergedOutOfTime;
+                break;
+            }
+            if !feasible {
+                let increase = match s.method {
+                    Method::Penalty => true,
+                    Method::AugmentedLagrangian => {
+                        f_inf > s.sufficient_decrease_coefficient * prev_f_inf
+                    }
+                };
+                if increase {
+                    c *= s.penalty_update_factor;
+                }
+            }
+            prev_f_inf = f_inf;
+            tol = if feasible {
+                s.tolerance
+            } else {
+                (tol * s.tolerance_update_factor).max(s.tolerance)
+            };
+        }
+        report.solve_time = start.elapsed();
+        Ok(report)
+    }
+
+    fn validate_inputs<P: Problem>(
+        &self,
+        problem: &P,
+        z: &[f64],
+        opts: &SolveOptions,
+    ) -> Result<(), SolverError> {
+        check_len(problem.dim(), self.n, "problem dimension n")?;
+        check_len(problem.dim_f(), self.n_f, "problem constraint count n_f")?;
+        let (lo, hi) = (problem.lower(), problem.upper());
+        check_len(lo.len(), self.n, "lower bound")?;
+        check_len(hi.len(), self.n, "upper bound")?;
+        if let Some(index) = lo.iter().position(|x| x.is_nan() || *x == f64::INFINITY) {
+            return Err(SolverError::NotFinite {
+                what: "lower bound",
+                index,
+            });
+        }
+        if let Some(index) = hi
+            .iter()
+            .position(|x| x.is_nan() || *x == f64::NEG_INFINITY)
+        {
+            return Err(SolverError::NotFinite {
+                what: "upper bound",
+                index,
+            });
+        }
+        if lo.iter().zip(hi).any(|(l, h)| l > h) {
+            return Err(SolverError::InvalidSettings {
+                what: "box bounds (lower > upper)",
+            });
+        }
+        check_len(z.len(), self.n, WHAT_INITIAL_GUESS)?;
+        check_finite(z, WHAT_INITIAL_GUESS)?;
+        if let Some(y0) = opts.initial_multipliers {
+            check_len(y0.len(), self.n_f, WHAT_INITIAL_MULTIPLIERS)?;
+            check_finite(y0, WHAT_INITIAL_MULTIPLIERS)?;
+        }
+        if opts
+            .initial_penalty
+            .is_some_and(|c0| !(c0.is_finite() && c0 > 0.0))
+        {
+            return Err(SolverError::InvalidSettings {
+                what: "initial_penalty",
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testutil::in_box;
+    use super::super::testutil::{HalfPlane, Poisoned, Restless, Rosenbrock};
+    use super::*;
+
+    fn dist_to_opt(z: &[f64]) -> f64 {
+        ((z[0] - 1.0).powi(2) + z[1].powi(2)).sqrt()
+    }
+
+    #[test]
+    fn penalty_method_half_plane() {
+        let settings = Settings {
+            max_outer_iterations: 6,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut p = HalfPlane::new();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
+        assert!(rep.f_inf_norm <= settings.infeasibility_tolerance);
+        assert!((rep.f2_norm - rep.f_inf_norm).abs() < 1e-15);
+        // Quadratic penalty: violation 2 / (1 + 2c) at c = 1000, distance ~ sqrt(2) c t.
+        assert_eq!(rep.penalty, 1000.0);
+        assert_eq!(rep.num_outer_iterations, 3);
+        assert!(dist_to_opt(&z) < 2e-3, "{z:?}");
+        assert_eq!(rep.delta_y_norm_over_c, 0.0);
+        assert!(solver.multipliers().iter().all(|&y| y == 0.0));
+        assert!((rep.cost - ((z[0] - 2.0).powi(2) + (z[1] - 1.0).powi(2))).abs() < 1e-14);
+        assert!(rep.last_problem_norm_fpr <= settings.tolerance);
+        assert!(in_box(&z, &p.lo, &p.hi));
+    }
+
+    #[test]
+    fn augmented_lagrangian_half_plane() {
+        let settings = Settings {
+            method: Method::AugmentedLagrangian,
+            max_outer_iterations: 10,
+            tolerance: 1e-6,
+            infeasibility_tolerance: 1e-5,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut p = HalfPlane::new();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
+        assert!(rep.f_inf_norm <= 1e-5);
+        assert!(dist_to_opt(&z) < 1e-4, "{z:?}");
+        // The multiplier of F at the optimum is 2.
+        assert!(
+            (solver.multipliers()[0] - 2.0).abs() < 1e-3,
+            "{:?}",
+            solver.multipliers()
+        );
+        assert!(rep.delta_y_norm_over_c > 0.0);
+        assert!(rep.penalty <= 1000.0);
+        // Warm start with the multipliers: converges in one outer iteration.
+        let y = [solver.multipliers()[0]];
+        let opts = SolveOptions {
+            initial_multipliers: Some(&y),
+            initial_penalty: Some(rep.penalty),
+            ..SolveOptions::default()
+        };
+        let rep2 = solver.solve(&mut p, &mut z, &opts).unwrap();
+        assert_eq!(rep2.exit_status, ExitStatus::Converged);
+        assert_eq!(rep2.num_outer_iterations, 1);
+    }
+
+    #[test]
+    fn tolerance_schedule() {
+        let settings = Settings {
+            initial_tolerance: Some(1e-1),
+            tolerance_update_factor: 0.1,
+            tolerance: 1e-6,
+            max_outer_iterations: 8,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut p = HalfPlane::new();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
+        assert!(rep.last_problem_norm_fpr <= 1e-6);
+        assert!(rep.f_inf_norm <= 1e-3);
+        assert!(dist_to_opt(&z) < 2e-3);
+    }
+
+    #[test]
+    fn outer_iteration_cap() {
+        let settings = Settings {
+            max_outer_iterations: 2,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations);
+        assert_eq!(rep.num_outer_iterations, 2);
+        assert_eq!(rep.penalty, 100.0);
+        assert!(rep.f_inf_norm > 1e-3);
+    }
+
+    #[test]
+    fn time_limit() {
+        let settings = Settings {
+            max_inner_iterations: usize::MAX,
+            max_time: Some(Duration::from_millis(15)),
+            // The residual of Restless never reaches zero: only the deadline can stop it.
+            tolerance: 1e-300,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(1, 0, &settings).unwrap();
+        let mut p = Restless::new(Duration::from_micros(200));
+        let mut z = [0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedOutOfTime);
+        assert!(rep.solve_time < Duration::from_millis(15 + 200), "{rep:?}");
+        assert!(z[0].is_finite());
+        // Deadline override of "now".
+        let opts = SolveOptions {
+            deadline: Some(Instant::now()),
+            ..SolveOptions::default()
+        };
+        let mut p = Rosenbrock {
+            lo: [-5.0; 2],
+            hi: [5.0; 2],
+        };
+        let mut solver = OuterSolver::new(2, 0, &Settings::default()).unwrap();
+        let mut z = [-1.2, 1.0];
+        let rep = solver.solve(&mut p, &mut z, &opts).unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedOutOfTime);
+        assert_eq!(rep.num_inner_iterations, 0);
+        assert_eq!(rep.num_outer_iterations, 1);
+        assert!(in_box(&z, &p.lo, &p.hi));
+    }
+
+    #[test]
+    fn no_constraints_converges() {
+        let settings = Settings {
+            tolerance: 1e-10,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 0, &settings).unwrap();
+        let mut p = Rosenbrock {
+            lo: [-2.0, -2.0],
+            hi: [0.5, 2.0],
+        };
+        let mut z = [-1.2, 1.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged);
+        assert_eq!(rep.num_outer_iterations, 1);
+        assert!((z[0] - 0.5).abs() < 1e-12 && (z[1] - 0.25).abs() < 1e-4);
+        assert_eq!(rep.f_inf_norm, 0.0);
+    }
+
+    #[test]
+    fn non_finite_computation() {
+        let mut solver = OuterSolver::new(2, 1, &Settings::default()).unwrap();
+        let mut p = Poisoned {
+            inner: HalfPlane::new(),
+            poison: |z: &[f64]| z[0] > 0.5,
+        };
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert!(in_box(&z, &p.inner.lo, &p.inner.hi));
+        assert!(z[0] <= 0.5);
+        assert!(rep.last_problem_norm_fpr.is_finite());
+        let mut p = Poisoned {
+            inner: HalfPlane::new(),
+            poison: |_: &[f64]| true,
+        };
+        let mut z = [1.0, -9.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::NotFiniteComputation);
+        assert_eq!(rep.exit_status.as_str(), "NotConvergedNotFiniteComputation");
+        assert_eq!(z, [1.0, -5.0]);
+    }
+
+    #[test]
+    fn input_errors() {
+        let mut solver = OuterSolver::new(2, 1, &Settings::default()).unwrap();
+        let mut p = HalfPlane::new();
+        let none = SolveOptions::default();
+        let e = solver.solve(&mut p, &mut [0.0; 3], &none).unwrap_err();
+        assert_eq!(
+            e,
+            SolverError::WrongDimension {
+                what: WHAT_INITIAL_GUESS,
+                provided: 3,
+                expected: 2
+            }
+        );
+        assert_eq!(e.code(), 1600);
+        let mut z = [0.0, f64::NAN];
+        let e = solver.solve(&mut p, &mut z, &none).unwrap_err();
+        assert_eq!(e.code(), 1600);
+        assert!(matches!(e, SolverError::NotFinite { index: 1, .. }));
+        assert!(z[1].is_nan(), "z untouched on error");
+        let y = [1.0, 2.0];
+        let opts = SolveOptions {
+            initial_multipliers: Some(&y),
+            ..SolveOptions::default()
+        };
+        let e = solver.solve(&mut p, &mut [0.0; 2], &opts).unwrap_err();
+        assert_eq!(e.code(), 1700);
+        assert!(e.to_string().contains("provided 2, expected 1"));
+        let y = [f64::INFINITY];
+        let opts = SolveOptions {
+            initial_multipliers: Some(&y),
+            ..SolveOptions::default()
+        };
+        let e = solver.solve(&mut p, &mut [0.0; 2], &opts).unwrap_err();
+        assert_eq!(e.code(), 1700);
+        let opts = SolveOptions {
+            initial_penalty: Some(-1.0),
+            ..SolveOptions::default()
+        };
+        let e = solver.solve(&mut p, &mut [0.0; 2], &opts).unwrap_err();
+        assert_eq!(
+            e,
+            SolverError::InvalidSettings {
+                what: "initial_penalty"
+            }
+        );
+        // Problem/workspace mismatch.
+        let mut small = OuterSolver::new(3, 1, &Settings::default()).unwrap();
+        let e = small.solve(&mut p, &mut [0.0; 3], &none).unwrap_err();
+        assert_eq!(e.code(), 2000);
+        let mut bad_box = HalfPlane::new();
+        bad_box.lo[0] = 6.0;
+        let e = solver
+            .solve(&mut bad_box, &mut [0.0; 2], &none)
+            .unwrap_err();
+        assert!(matches!(e, SolverError::InvalidSettings { .. }));
+    }
+
+    #[test]
+    fn invalid_settings() {
+        let bad = [
+            Settings {
+                tolerance: 0.0,
+                ..Settings::default()
+            },
+            Settings {
+                max_outer_iterations: 0,
+                ..Settings::default()
+            },
+            Settings {
+                initial_penalty: f64::NAN,
+                ..Settings::default()
+            },
+            Settings {
+                penalty_update_factor: 0.5,
+                ..Settings::default()
+            },
+            Settings {
+                initial_tolerance: Some(-1.0),
+                ..Settings::default()
+            },
+            Settings {
+                tolerance_update_factor: 2.0,
+                ..Settings::default()
+            },
+        ];
+        for s in &bad {
+            assert!(matches!(
+                OuterSolver::new(2, 1, s),
+                Err(SolverError::InvalidSettings { .. })
+            ));
+        }
+        let mut solver = OuterSolver::new(2, 1, &Settings::default()).unwrap();
+        let s = Settings {
+            lbfgs_memory: 3,
+            ..Settings::default()
+        };
+        assert!(solver.set_settings(&s).is_err());
+        let s = Settings {
+            tolerance: 1e-6,
+            ..Settings::default()
+        };
+        solver.set_settings(&s).unwrap();
+        assert_eq!(solver.settings().tolerance, 1e-6);
+    }
+
+    #[test]
+    fn repeated_solves_are_deterministic() {
+        for method in [Method::Penalty, Method::AugmentedLagrangian] {
+            let settings = Settings {
+                method,
+                max_outer_iterations: 6,
+                ..Settings::default()
+            };
+            let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+            let mut p = HalfPlane::new();
+            let mut first: Option<([u64; 2], Report)> = None;
+            for _ in 0..3 {
+                let mut z = [-4.0, 3.0];
+                let mut rep = solver
+                    .solve(&mut p, &mut z, &SolveOptions::default())
+                    .unwrap();
+                rep.solve_time = Duration::ZERO;
+                let bits = z.map(f64::to_bits);
+                match &first {
+                    None => first = Some((bits, rep)),
+                    Some((b, r)) => {
+                        assert_eq!(*b, bits);
+                        assert_eq!(*r, rep);
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,131 @@
+//! Integration tests of the generated solver on its own problem: no allocation while solving,
+//! two solvers in one process on two threads, errors instead of panics.
+
+use cnmpc_solver::{cold_start, dims::*, params, shift_warm_start, Solver, SolverError};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    // Per thread, so the test harness's own threads do not interfere.
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn allocs() -> usize {
+    ALLOCS.with(|c| c.get())
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Agents on a line across y, 1 m before a cylinder at x = 3, flying at 1 m/s towards x = 6:
+/// obstacle, separation and rate terms all matter.
+fn demo_parameter(shift: f64) -> Vec<f64> {
+    let mut x0 = vec![0.0; NA * NX];
+    let mut xr = vec![0.0; NA * NX];
+    let mut up = vec![0.0; NA * NU];
+    for i in 0..NA {
+        let y = 0.5 * (i as f64 - (NA as f64 - 1.0) / 2.0) + shift;
+        x0[i * NX..i * NX + 4].copy_from_slice(&[1.2, y, 1.0, 1.0]);
+        xr[i * NX..i * NX + 3].copy_from_slice(&[6.0, y, 1.0]);
+        up[i * NU..(i + 1) * NU].copy_from_slice(&U_REF);
+    }
+    let obstacles: Vec<[f64; NO]> = if M > 0 {
+        vec![[3.0, 0.0, 1.0, 0.8, 10.0]]
+    } else {
+        Vec::new()
+    };
+    let mut p = vec![0.0; NP];
+    assert!(params::assemble(&mut p, &x0, &up, &xr, &obstacles));
+    p
+}
+
+#[test]
+fn solve_allocates_nothing() {
+    let mut solver = Solver::new();
+    let p = demo_parameter(0.15);
+    let mut z = vec![0.0; NZ];
+    cold_start(&mut z);
+    solver.solve(&p, &mut z).unwrap();
+    let before = allocs();
+    for _ in 0..3 {
+        shift_warm_start(&mut z);
+        let r = solver.solve(&p, &mut z).unwrap();
+        assert!(r.num_inner_iterations > 0);
+    }
+    assert_eq!(allocs(), before, "the solve path allocated");
+    assert!(z.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn two_solvers_on_two_threads_agree_with_one() {
+    let run = |shift: f64| {
+        let mut solver = Solver::new();
+        let mut s = *solver.settings();
+        s.max_time = None; // deterministic: the same iterations whatever the load
+        solver.set_settings(&s).unwrap();
+        let p = demo_parameter(shift);
+        let mut z = vec![0.0; NZ];
+        cold_start(&mut z);
+        solver.solve(&p, &mut z).unwrap();
+        z
+    };
+    let alone = (run(0.15), run(-0.1));
+    let a = std::thread::spawn(move || run(0.15));
+    let b = std::thread::spawn(move || run(-0.1));
+    let together = (a.join().unwrap(), b.join().unwrap());
+    assert_eq!(alone.0, together.0);
+    assert_eq!(alone.1, together.1);
+}
+
+#[test]
+fn wrong_lengths_and_non_finite_values_are_errors() {
+    let mut solver = Solver::new();
+    let mut z = vec![0.0; NZ];
+    cold_start(&mut z);
+    let p = demo_parameter(0.0);
+    let e = solver.solve(&p[1..], &mut z).unwrap_err();
+    assert_eq!(e.code(), 3003);
+    assert!(matches!(e, SolverError::WrongDimension { provided, expected, .. }
+        if provided == NP - 1 && expected == NP));
+    let mut bad = p.clone();
+    bad[0] = f64::NAN;
+    assert_eq!(solver.solve(&bad, &mut z).unwrap_err().code(), 3003);
+    let mut short = vec![0.0; NZ - 1];
+    assert_eq!(solver.solve(&p, &mut short).unwrap_err().code(), 1600);
+    let mut nan_z = z.clone();
+    nan_z[3] = f64::INFINITY;
+    assert_eq!(solver.solve(&p, &mut nan_z).unwrap_err().code(), 1600);
+    let y = vec![0.0; NF + 1];
+    let e = solver.solve_with(&p, &mut z, None, Some(&y)).unwrap_err();
+    assert_eq!(e.code(), 1700);
+    // The solver still works after the errors.
+    let r = solver.solve(&p, &mut z).unwrap();
+    assert!(r.cost.is_finite());
+}
+
+#[test]
+fn shift_repeats_the_last_step() {
+    let mut z: Vec<f64> = (0..NZ).map(|k| k as f64).collect();
+    shift_warm_start(&mut z);
+    let step = NA * NU;
+    if N >= 2 {
+        assert_eq!(z[0], step as f64);
+        assert_eq!(z[NZ - step..], z[NZ - 2 * step..NZ - step]);
+    }
+}
