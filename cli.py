@@ -90,7 +90,7 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
                    "state near the first obstacle.")
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
-    from codegen.oneshot import demo_parameter
+    from codegen.demo import demo_parameter
     from codegen.runner import StdinSolver
 
     spec = _load(problem, overrides)

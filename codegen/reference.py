@@ -111,7 +111,7 @@ def height_band_ok(spec: ProblemSpec, p: np.ndarray, states: np.ndarray) -> bool
     lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
     obs = lay.unpack_p(p)["obstacles"]
     pz = states[1:, :, 2]
-    for ox, oy, oz, r, length in obs:
+    for _ox, _oy, oz, r, length in obs:
         if r > 0 and np.any(np.abs(pz - oz) >= length / 2):
             return False
     return all(np.all(np.abs(pz[:, i] - pz[:, k]) < spec.separation.half_height)

@@ -1,0 +1,53 @@
+"""`cnmpc-gen serve`: run a built crate's TCP server in the foreground."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+from .client import server_command
+
+FORWARDED = (signal.SIGINT, signal.SIGTERM)
+
+
+def serve(crate_dir: str | os.PathLike, ip: str | None = None, port: int | None = None,
+          token: str | None = None, args: Sequence[str] = ()) -> int:
+    """Run CRATE_DIR's server binary until it exits; returns its exit status.
+
+    Never compiles: a missing build raises FileNotFoundError naming the build command.
+    None keeps the build's default (problem file `server:` section). The token is passed in
+    the environment (CNMPC_SERVER_TOKEN), not on the command line. SIGINT / SIGTERM received
+    here are forwarded to the server; a server stopped that way (or by a Kill request) gives
+    0, a server dying of another signal 128 + its number.
+    """
+    argv, env = server_command(Path(crate_dir), ip, port, token, args)
+    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL)
+    forwarded: list[int] = []
+
+    def forward(signum: int, _frame: object) -> None:
+        forwarded.append(signum)
+        if proc.poll() is None:
+            proc.send_signal(signum)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.signal(s, forward) for s in FORWARDED} if main_thread else {}
+    try:
+        while True:
+            try:
+                code = proc.wait()
+                break
+            except KeyboardInterrupt:  # a handler installed by someone else
+                forward(signal.SIGINT, None)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if code < 0:
+        return 0 if -code in forwarded else 128 - code
+    return code

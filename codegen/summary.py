@@ -1,0 +1,201 @@
+"""Summary of a closed-loop run, recomputed in NumPy from the log (never from solver reports
+of constraint values): tracking errors, separation, obstacle clearance, input limits, solve
+times. As a dict (:func:`summarize`), a terminal table (:func:`format_table`) and a Markdown
+file (:func:`write_summary`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import metrics
+from .sim import SimLog
+from .spec import ProblemSpec
+
+SUMMARY_MD = "summary.md"
+SUMMARY_JSON = "summary.json"
+#: Window at the end of the run over which the mean position error is taken, s.
+SETTLE_WINDOW_S = 2.0
+
+
+def _state_refs(log: SimLog) -> np.ndarray:
+    """Reference in force at every recorded state (K+1, Na, 8); the last one is repeated."""
+    if log.steps == 0:
+        return np.zeros_like(log.x)
+    return np.concatenate([log.x_ref, log.x_ref[-1:]])
+
+
+def pair_distances(log: SimLog, half_height: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Horizontal distance of every pair (K+1, n_pairs); inf where the pair is at least
+    ``half_height`` apart vertically (the separation constraint does not apply there)."""
+    pos = log.x[:, :, :3]
+    pairs = [(i, k) for i in range(log.agents) for k in range(i + 1, log.agents)]
+    out = np.full((pos.shape[0], len(pairs)), np.inf)
+    for c, (i, k) in enumerate(pairs):
+        d = pos[:, i] - pos[:, k]
+        rho = np.hypot(d[:, 0], d[:, 1])
+        out[:, c] = np.where(np.abs(d[:, 2]) < half_height, rho, np.inf)
+    return out, pairs
+
+
+def obstacle_clearance(log: SimLog) -> np.ndarray:
+    """Horizontal distance to the nominal cylinder surface (K+1, Na, n_obstacles), positive
+    outside; inf where the agent is above or below the cylinder."""
+    pos = log.x[:, :, :3]
+    out = np.full((*pos.shape[:2], len(log.obstacles)), np.inf)
+    for s, (ox, oy, oz, r, length) in enumerate(log.obstacles):
+        if r <= 0:
+            continue
+        rho = np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
+        out[..., s] = np.where(np.abs(pos[..., 2] - oz) < length / 2, rho - r, np.inf)
+    return out
+
+
+def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
+    """All figures of merit of a run as a JSON-ready dict (distances m, times s / ms)."""
+    spec = spec or log.spec()
+    ts = spec.horizon.ts
+    deadline_ms = ts * 1e3
+    pos = log.x[:, :, :3]
+    refs = _state_refs(log)[:, :, :3]
+    err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
+    window = log.t >= log.t[-1] - SETTLE_WINDOW_S - 1e-9
+    agents = [{"agent": i, "final_error_m": float(err[-1, i]),
+               "mean_error_last_2s_m": float(err[window, i].mean()),
+               "max_error_last_2s_m": float(err[window, i].max())}
+              for i in range(log.agents)]
+
+    r_s, half = spec.separation.r_safety, spec.separation.half_height
+    sep: dict[str, Any] = {"r_safety_m": r_s, "margin_m": spec.separation.margin,
+                           "min_distance_m": None, "pair": None, "time_s": None,
+                           "shortfall_m": 0.0}
+    if log.agents > 1:
+        dist, pairs = pair_distances(log, half)
+        k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        if np.isfinite(dist[k, c]):
+            sep.update(min_distance_m=float(dist[k, c]), pair=list(pairs[c]),
+                       time_s=float(log.t[k]))
+        sep["shortfall_m"] = metrics.separation_shortfall(pos, r_s, half)
+
+    obs: dict[str, Any] = {"count": int(np.sum(log.obstacles[:, 3] > 0)) if log.obstacles.size
+                           else 0, "margin_m": spec.obstacles.margin,
+                           "max_penetration_m": metrics.obstacle_penetration(pos, log.obstacles),
+                           "min_clearance_m": None, "agent": None, "obstacle": None,
+                           "time_s": None}
+    if obs["count"]:
+        clr = obstacle_clearance(log)
+        k, i, s = np.unravel_index(int(np.argmin(clr)), clr.shape)
+        if np.isfinite(clr[k, i, s]):
+            obs.update(min_clearance_m=float(clr[k, i, s]), agent=int(i), obstacle=int(s),
+                       time_s=float(log.t[k]))
+
+    inputs: dict[str, Any] = {"bounds_excess": 0.0, "rate_excess_rad": 0.0,
+                              "rate_steps_over_1e-3": 0}
+    if log.steps:
+        inputs["bounds_excess"] = metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max)
+        inputs["rate_excess_rad"] = metrics.rate_excess(log.u, log.u_prev0,
+                                                        spec.inputs.rate_max)
+        prev = np.concatenate([log.u_prev0[None], log.u[:-1]])
+        d = np.abs(log.u[..., 1:3] - prev[..., 1:3]) - np.asarray(spec.inputs.rate_max)
+        inputs["rate_steps_over_1e-3"] = int(np.sum(np.any(d > 1e-3, axis=(1, 2))))
+
+    st = log.solve_time_ms
+    solver: dict[str, Any] = {
+        "deadline_ms": deadline_ms,
+        "mean_ms": float(st.mean()) if st.size else 0.0,
+        "median_ms": float(np.median(st)) if st.size else 0.0,
+        "p99_ms": float(np.percentile(st, 99)) if st.size else 0.0,
+        "max_ms": float(st.max()) if st.size else 0.0,
+        "max_step": int(np.argmax(st)) if st.size else None,
+        "steps_over_deadline": int(np.sum(st > deadline_ms)),
+        "roundtrip_mean_ms": float(log.roundtrip_ms.mean()) if st.size else 0.0,
+        "roundtrip_max_ms": float(log.roundtrip_ms.max()) if st.size else 0.0,
+        "mean_outer_iterations": float(log.outer_iterations.mean()) if st.size else 0.0,
+        "max_outer_iterations": int(log.outer_iterations.max()) if st.size else 0,
+        "mean_inner_iterations": float(log.inner_iterations.mean()) if st.size else 0.0,
+        "max_f_inf": float(log.f_inf.max()) if st.size else 0.0,
+        "exit_status": dict(sorted(Counter(log.exit_status).items())),
+    }
+    return {
+        "problem": spec.name, "agents": log.agents, "steps": log.steps,
+        "duration_s": float(log.t[-1]), "seed": log.seed, "transport": log.transport,
+        "wall_time_s": log.wall_time_s,
+        "noise": log.scenario.get("noise", {}),
+        "tracking": agents, "separation": sep, "obstacles": obs, "inputs": inputs,
+        "solver": solver,
+    }
+
+
+def _f(v: Any, fmt: str = ".3f", unit: str = "") -> str:
+    return "-" if v is None else f"{v:{fmt}}{unit}"
+
+
+def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    sep, obs, inp, sol = s["separation"], s["obstacles"], s["inputs"], s["solver"]
+    rows = [("run", f"{s['problem']}, {s['agents']} agents, {s['steps']} steps "
+                    f"({s['duration_s']:.2f} s), seed {s['seed']}, {s['transport']}, "
+                    f"{s['wall_time_s']:.1f} s wall")]
+    for a in s["tracking"]:
+        rows.append((f"agent {a['agent']} position error",
+                     f"final {a['final_error_m']:.3f} m, mean over last 2 s "
+                     f"{a['mean_error_last_2s_m']:.3f} m"))
+    if sep["min_distance_m"] is not None:
+        rows.append(("min separation",
+                     f"{sep['min_distance_m']:.3f} m (pair {sep['pair'][0]}-{sep['pair'][1]} "
+                     f"at t = {sep['time_s']:.2f} s); r_safety {sep['r_safety_m']:g} m, "
+                     f"margin {sep['margin_m']:g} m, shortfall {sep['shortfall_m']:.3f} m"))
+    if obs["count"]:
+        rows.append(("obstacles", f"max penetration {obs['max_penetration_m']:.3f} m; min "
+                     f"clearance {_f(obs['min_clearance_m'])} m (agent {obs['agent']}, "
+                     f"obstacle {obs['obstacle']}, t = {_f(obs['time_s'], '.2f')} s); margin "
+                     f"{obs['margin_m']:g} m"))
+    rows.append(("inputs", f"bounds excess {inp['bounds_excess']:.2e}, rate excess "
+                 f"{inp['rate_excess_rad']:.2e} rad ({inp['rate_steps_over_1e-3']} steps "
+                 "> 1e-3)"))
+    rows.append(("solve time", f"mean {sol['mean_ms']:.2f}, median {sol['median_ms']:.2f}, "
+                 f"p99 {sol['p99_ms']:.2f}, max {sol['max_ms']:.2f} ms; "
+                 f"{sol['steps_over_deadline']} steps over {sol['deadline_ms']:g} ms"))
+    rows.append(("iterations", f"outer mean {sol['mean_outer_iterations']:.2f} (max "
+                 f"{sol['max_outer_iterations']}), inner mean "
+                 f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}"))
+    rows.append(("exit status", ", ".join(f"{k} {v}" for k, v in sol["exit_status"].items())))
+    return rows
+
+
+def format_table(s: dict[str, Any]) -> str:
+    """Plain-text two-column table for the terminal."""
+    rows = _rows(s)
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k.ljust(w)}  {v}" for k, v in rows)
+
+
+def to_markdown(s: dict[str, Any]) -> str:
+    """The summary as a Markdown page."""
+    lines = [f"# Closed-loop run: {s['problem']} ({s['agents']} agents)", "",
+             "Recomputed in NumPy from `log.json`; distances in metres, nominal radii.", "",
+             "| quantity | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in _rows(s)]
+    lines += ["", "## Per agent", "", "| agent | final error (m) | mean error last 2 s (m) | "
+              "max error last 2 s (m) |", "|---|---|---|---|"]
+    lines += [f"| {a['agent']} | {a['final_error_m']:.4f} | {a['mean_error_last_2s_m']:.4f} | "
+              f"{a['max_error_last_2s_m']:.4f} |" for a in s["tracking"]]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(s: dict[str, Any], out_dir: str | Path) -> Path:
+    """Write ``summary.md`` and ``summary.json`` into out_dir; returns the Markdown path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / SUMMARY_JSON).write_text(json.dumps(s, indent=2) + "\n")
+    md = out / SUMMARY_MD
+    md.write_text(to_markdown(s))
+    return md
+
+
+__all__ = ["SETTLE_WINDOW_S", "format_table", "obstacle_clearance", "pair_distances",
+           "summarize", "to_markdown", "write_summary"]

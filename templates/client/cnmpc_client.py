@@ -1,0 +1,771 @@
+"""Python client of a cnmpc-gen solver server (docs/client.md, protocol: docs/protocol.md).
+
+Standard library only; numpy is optional (inputs may be sequences or numpy arrays; results are
+numpy arrays when numpy can be imported, else lists). This one file is the whole client: it is
+copied verbatim into every generated crate as ``python/cnmpc_client.py`` (vendor it next to your
+controller) and is importable as ``codegen.client`` from cnmpc-gen.
+
+    with Solver.start("generated/formation_4") as s:      # runs the crate's server binary
+        sol = s.solve(x0=x0, u_prev=u_prev, x_ref=x_ref, obstacles=[(3, 0, 1, 0.8, 10)])
+        apply(sol.u0)                                      # (Na, 3): T, phi_ref, theta_ref
+
+Default transport: one persistent TCP connection (TCP_NODELAY), one JSON line per answer.
+``compat=True`` speaks OpEn's one-shot framing (connect, send, half-close, read to EOF) instead.
+Every call is bounded in time (``timeout``) and in response size (``max_response_bytes``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import math
+import os
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+import weakref
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:  # optional
+    import numpy as _np
+except ImportError:  # pragma: no cover - exercised in a subprocess test
+    _np = None
+
+__all__ = [
+    "DEFAULT_MAX_RESPONSE_BYTES",
+    "DEFAULT_TIMEOUT",
+    "Dimensions",
+    "ServerStartError",
+    "Solution",
+    "Solver",
+    "SolverConnectionError",
+    "SolverError",
+    "SolverTimeoutError",
+    "TOKEN_ENV",
+    "read_manifest",
+    "server_binary",
+    "server_command",
+]
+
+NX, NU, NO = 8, 3, 5  # states per agent, inputs per agent, values per obstacle row
+#: Seconds allowed for each call (connect + send + answer) unless told otherwise.
+DEFAULT_TIMEOUT = 10.0
+#: Largest answer accepted, in bytes (a solution of 9 agents is about 100 kB).
+DEFAULT_MAX_RESPONSE_BYTES = 16 << 20
+#: Environment variable the server reads its token from (keeps it out of the process list).
+TOKEN_ENV = "CNMPC_SERVER_TOKEN"
+BUILD_HINT = "build the crate first: cnmpc-gen build PROBLEM.yaml --out {crate}"
+OPEN_FIELDS = ("exit_status", "num_outer_iterations", "num_inner_iterations",
+               "last_problem_norm_fpr", "delta_y_norm_over_c", "solve_time_ms", "penalty",
+               "solution", "lagrange_multipliers")
+READY_PREFIX = "cnmpc-gen server "
+READY_MARK = " listening on "
+
+
+# -- errors -----------------------------------------------------------------------------------
+class SolverError(Exception):
+    """The server refused a request or the solver failed: OpEn-style `code` and `message`."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+
+
+class SolverConnectionError(ConnectionError):
+    """No connection, a broken connection, or an answer that is not the protocol's."""
+
+
+class SolverTimeoutError(SolverConnectionError, TimeoutError):
+    """No (complete) answer within the timeout."""
+
+
+class ServerStartError(RuntimeError):
+    """The server binary could not be started or did not answer in time (`stderr` attached)."""
+
+    def __init__(self, message: str, stderr: str = ""):
+        super().__init__(message + (f"\nserver stderr:\n{stderr.rstrip()}" if stderr else ""))
+        self.stderr = stderr
+
+
+# -- manifest ---------------------------------------------------------------------------------
+def read_manifest(crate_dir: str | os.PathLike) -> dict:
+    """CRATE_DIR/manifest.json as a dict; FileNotFoundError naming the build command."""
+    path = Path(crate_dir) / "manifest.json"
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} not found: {crate_dir} is not a built crate; "
+                                + BUILD_HINT.format(crate=crate_dir)) from None
+    data = json.loads(text)
+    if not isinstance(data, dict) or "agents" not in data:
+        raise ValueError(f"{path}: not a cnmpc-gen manifest")
+    return data
+
+
+def server_binary(crate_dir: str | os.PathLike, manifest: Mapping | None = None) -> Path:
+    """Absolute path of the crate's server binary; FileNotFoundError if it is not built."""
+    man = read_manifest(crate_dir) if manifest is None else manifest
+    rel = (man.get("server") or {}).get("binary") or man["binaries"]["server"]
+    exe = (Path(crate_dir) / rel).resolve()
+    if not exe.is_file():
+        raise FileNotFoundError(f"server binary {exe} is missing; "
+                                + BUILD_HINT.format(crate=crate_dir))
+    return exe
+
+
+def server_command(crate_dir: str | os.PathLike, ip: str | None = None,
+                   port: int | None = None, token: str | None = None,
+                   args: Sequence[str] = ()) -> tuple[list[str], dict[str, str]]:
+    """(argv, environment) that run the crate's server; None keeps the build's default.
+
+    The token goes into the environment (``CNMPC_SERVER_TOKEN``), not onto the command line.
+    """
+    argv = [str(server_binary(crate_dir))]
+    if ip is not None:
+        argv += ["--ip", str(ip)]
+    if port is not None:
+        argv += ["--port", str(int(port))]
+    argv += [str(a) for a in args]
+    env = dict(os.environ)
+    if token is not None:
+        if not token:
+            raise ValueError("token must not be empty")
+        env[TOKEN_ENV] = token
+    return argv, env
+
+
+@dataclass(frozen=True)
+class Dimensions:
+    """Sizes and parameter offsets of one build (from its manifest)."""
+
+    agents: int
+    horizon: int
+    capacity: int
+    n_z: int
+    n_p: int
+    n_f: int
+    p_offsets: Mapping[str, int]
+
+    @classmethod
+    def from_manifest(cls, man: Mapping) -> Dimensions:
+        blocks = {b["name"]: b["offset"] for b in man["layout"]["p"]}
+        return cls(man["agents"], man["horizon"], man["obstacle_capacity"], man["n_z"],
+                   man["n_p"], man["n_f"], blocks)
+
+
+# -- result -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Solution:
+    """One solve. Extension fields are None when the server is a plain OpEn server.
+
+    `solution` is z (time-major, docs/protocol.md); `u0` the inputs to apply now (Na, 3);
+    `inputs` all inputs (N, Na, 3); `round_trip_ms` the client's wall time for the call.
+    """
+
+    exit_status: str
+    num_outer_iterations: int
+    num_inner_iterations: int
+    last_problem_norm_fpr: float
+    delta_y_norm_over_c: float
+    f2_norm: float | None
+    f_inf_norm: float | None
+    solve_time_ms: float
+    penalty: float
+    cost: float | None
+    solution: Any = field(repr=False)
+    lagrange_multipliers: Any = field(repr=False)
+    violations: dict[str, float] | None
+    initial_guess_source: str | None
+    u0: Any = field(repr=False)
+    inputs: Any = field(repr=False)
+    round_trip_ms: float
+
+    @property
+    def converged(self) -> bool:
+        """True when the solver reports `Converged`."""
+        return self.exit_status == "Converged"
+
+
+def _vector(values: list[float]) -> Any:
+    return _np.array(values, dtype=float) if _np is not None else values
+
+
+def _reshape(values: list[float], shape: tuple[int, ...]) -> Any:
+    if _np is not None:
+        return _np.array(values, dtype=float).reshape(shape)
+    out: Any = values
+    for n in reversed(shape[1:]):
+        out = [out[i:i + n] for i in range(0, len(out), n)]
+    return out
+
+
+# -- input checks -----------------------------------------------------------------------------
+def _flatten(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
+    """(shape, row-major floats) of a number, nested sequence or numpy array."""
+    if _np is not None and isinstance(value, _np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise ValueError(f"{name}: expected numbers, got an array of dtype {value.dtype}")
+        return value.shape, value.astype(float).ravel().tolist()
+    if isinstance(value, list) and all(type(v) is float for v in value):
+        return (len(value),), value  # fast path: a flat list of floats
+    return _nested(name, value)
+
+
+def _nested(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError(f"{name}: expected numbers, found {type(value).__name__} {value!r}")
+    if isinstance(value, (int, float)):
+        return (), [float(value)]
+    if hasattr(value, "__float__") and not hasattr(value, "__len__"):
+        return (), [float(value)]
+    if _np is not None and isinstance(value, _np.ndarray):
+        return _flatten(name, value)
+    try:
+        items = list(value)
+    except TypeError:
+        raise ValueError(f"{name}: expected numbers, found {type(value).__name__}") from None
+    shapes, flat = set(), []
+    for item in items:
+        shp, sub = _nested(name, item)
+        shapes.add(shp)
+        flat.extend(sub)
+    if len(shapes) > 1:
+        raise ValueError(f"{name}: ragged nested sequence (rows of different lengths)")
+    return (len(items),) + (shapes.pop() if shapes else ()), flat
+
+
+def _index(shape: tuple[int, ...], k: int) -> str:
+    idx = []
+    for n in reversed(shape):
+        k, r = divmod(k, n)
+        idx.append(r)
+    return "[" + ", ".join(str(i) for i in reversed(idx)) + "]"
+
+
+def _check_finite(name: str, shape: tuple[int, ...], flat: list[float]) -> None:
+    if all(map(math.isfinite, flat)):
+        return
+    k = next(i for i, v in enumerate(flat) if not math.isfinite(v))
+    raise ValueError(f"{name}{_index(shape or (len(flat),), k)} = {flat[k]!r}: "
+                     "every value must be finite")
+
+
+def _array(name: str, value: Any, *shapes: tuple[int, ...]) -> tuple[tuple[int, ...], list]:
+    """Checked (shape, floats) of `value`, whose shape must be one of `shapes` (if given)."""
+    shp, flat = _flatten(name, value)
+    if shapes and shp not in shapes:
+        want = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name}: expected shape {want}, provided {shp}")
+    _check_finite(name, shp, flat)
+    return shp, flat
+
+
+def _check_penalty(initial_penalty: float | None) -> float | None:
+    if initial_penalty is None:
+        return None
+    c = float(initial_penalty)
+    if not (math.isfinite(c) and c > 0):
+        raise ValueError(f"initial_penalty: must be a finite number > 0, provided {c!r}")
+    return c
+
+
+# -- client -----------------------------------------------------------------------------------
+class _Stale(Exception):
+    """The connection closed before any byte of the answer arrived."""
+
+
+class Solver:
+    """A solver server, reached over TCP. Create with :meth:`start` or :meth:`connect`.
+
+    One request at a time per Solver (calls are serialised by a lock); use one Solver per
+    thread for parallel calls. The server keeps one warm start for all its clients.
+    """
+
+    def __init__(self, host: str, port: int, *, token: str | None = None, compat: bool = False,
+                 timeout: float = DEFAULT_TIMEOUT, manifest: Mapping | None = None,
+                 max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES):
+        self.host, self.port = host, int(port)
+        self.token, self.compat, self.timeout = token, bool(compat), float(timeout)
+        self.max_response_bytes = int(max_response_bytes)
+        self.manifest = dict(manifest) if manifest is not None else None
+        self.dims = Dimensions.from_manifest(manifest) if manifest is not None else None
+        self.process: subprocess.Popen | None = None
+        self._stderr = None
+        self._finalizer: weakref.finalize | None = None
+        self._sock: socket.socket | None = None
+        self._buf = bytearray()
+        self._lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._closed = False
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def connect(cls, host: str, port: int, token: str | None = None, compat: bool = False,
+                timeout: float = DEFAULT_TIMEOUT, *, manifest: Mapping | Any | None = None,
+                crate_dir: str | os.PathLike | None = None,
+                max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES) -> Solver:
+        """A running server. `manifest` (dict, or an object with `.data`) or `crate_dir` gives
+        the dimensions for the typed :meth:`solve`; without them only :meth:`solve_raw` works.
+        In persistent mode the connection is opened now (errors surface here)."""
+        if manifest is None and crate_dir is not None:
+            manifest = read_manifest(crate_dir)
+        if manifest is not None and not isinstance(manifest, Mapping):
+            manifest = manifest.data
+        s = cls(host, port, token=token, compat=compat, timeout=timeout, manifest=manifest,
+                max_response_bytes=max_response_bytes)
+        if not compat:
+            with s._lock:
+                s._sock = s._open(time.monotonic() + s.timeout)
+        return s
+
+    @classmethod
+    def start(cls, crate_dir: str | os.PathLike | None = None, ip: str = "127.0.0.1",
+              port: int | None = None, token: str | None = None,
+              startup_timeout: float = 10.0, *, compat: bool = False,
+              timeout: float = DEFAULT_TIMEOUT, server_args: Sequence[str] = (),
+              max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES) -> Solver:
+        """Run the crate's server binary (never builds) and connect to it.
+
+        `crate_dir` None: the crate this file was vendored into (``python/..``). `port` None:
+        a free port chosen by the server. Waits (at most `startup_timeout` s) until Ping
+        answers; :meth:`close` (or leaving the ``with`` block) stops the server. `server_args`
+        are extra options of the binary, e.g. ``["--read-timeout-ms", "1000"]``.
+        """
+        if crate_dir is None:
+            crate_dir = Path(__file__).resolve().parent.parent
+        man = read_manifest(crate_dir)
+        argv, env = server_command(crate_dir, ip, 0 if port is None else port, token,
+                                   server_args)
+        deadline = time.monotonic() + startup_timeout
+        stderr = tempfile.TemporaryFile()  # noqa: SIM115 (owned by the server's reaper)
+        try:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                    stderr=stderr, env=env)
+        except BaseException:
+            stderr.close()
+            raise
+        finalizer = weakref.finalize(proc, _reap, proc, stderr)
+        try:
+            host, bound = _wait_ready(proc, deadline, stderr)
+            s = cls(host, bound, token=token, compat=compat, timeout=timeout, manifest=man,
+                    max_response_bytes=max_response_bytes)
+            s.process, s._stderr = proc, stderr
+            s._finalizer = weakref.finalize(s, finalizer)
+            s._await_ping(deadline)
+        except BaseException:
+            finalizer()
+            raise
+        return s
+
+    def _await_ping(self, deadline: float) -> None:
+        last: Exception | None = None
+        while time.monotonic() < deadline and self.process.poll() is None:
+            try:
+                self.ping(timeout=max(0.05, deadline - time.monotonic()))
+                return
+            except (SolverConnectionError, SolverError) as e:
+                last = e
+                time.sleep(0.01)
+        if self.process.poll() is not None:
+            raise ServerStartError(f"server exited with status {self.process.returncode} "
+                                   "before answering Ping", _read_stderr(self._stderr))
+        raise ServerStartError(f"server at {self._where()} did not answer Ping in time "
+                               f"({last})", _read_stderr(self._stderr))
+
+    # -- lifetime -----------------------------------------------------------------------------
+    def __enter__(self) -> Solver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        mode = "one-shot" if self.compat else "persistent"
+        own = f", pid {self.process.pid}" if self.process is not None else ""
+        return f"<Solver {self.host}:{self.port} {mode}{own}>"
+
+    def close(self) -> None:
+        """Close the connection; a server started by :meth:`start` is stopped (Kill, then
+        terminate/kill) and reaped. Idempotent."""
+        if self._closed:
+            return
+        proc = self.process
+        if proc is not None and proc.poll() is None:
+            try:
+                self._request({"Kill": 0}, timeout=1.0, expect_answer=False)
+                proc.wait(timeout=2.0)
+            except (OSError, SolverError, ValueError, subprocess.TimeoutExpired):
+                pass  # _reap terminates it
+        with self._lock:
+            self._closed = True
+            self._drop()
+        if self._finalizer is not None:
+            self._finalizer()
+
+    # -- requests -----------------------------------------------------------------------------
+    def ping(self, timeout: float | None = None) -> float:
+        """Ping the server; returns the round-trip time in ms."""
+        n = next(self._ids)
+        t0 = time.perf_counter()
+        answer = self._request({"Ping": n}, timeout)
+        if answer.get("Pong") != n:
+            raise SolverConnectionError(f"unexpected answer to Ping {n}: {answer!r}")
+        return (time.perf_counter() - t0) * 1e3
+
+    def kill(self) -> None:
+        """Ask the server to exit (Kill). A server started by :meth:`start` is then reaped."""
+        self._request({"Kill": next(self._ids)}, expect_answer=False)
+        with self._lock:
+            self._drop()
+        if self.process is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(timeout=5.0)
+            if self._finalizer is not None:
+                self._finalizer()
+
+    def pack_parameter(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None) -> Any:
+        """p from x0 (Na, 8), u_prev (Na, 3), x_ref (Na, 8) or (Na, 3) and up to M obstacle
+        rows (ox, oy, oz, r, l); ValueError naming the argument on a bad shape or value."""
+        return _vector(self._pack(x0, u_prev, x_ref, obstacles))
+
+    def solve(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *,
+              initial_guess: Any = None, cold_start: bool = False,
+              initial_lagrange_multipliers: Any = None,
+              initial_penalty: float | None = None) -> Solution:
+        """Solve in the problem's terms (see :meth:`pack_parameter`).
+
+        x_ref rows of 3 values are positions: velocity and attitude references are then 0.
+        Missing obstacle rows are inactive (all zero). `initial_guess` (z, shape (N, Na, 3)
+        or (3 N Na,)) or None for the server's warm start; `cold_start` forgets it.
+        """
+        d = self._dims()
+        p = self._pack(x0, u_prev, x_ref, obstacles)
+        guess = None
+        if initial_guess is not None:
+            guess = _array("initial_guess", initial_guess, (d.horizon, d.agents, NU),
+                           (d.n_z,))[1]
+        return self._solve(p, guess, initial_lagrange_multipliers, initial_penalty, cold_start)
+
+    def solve_raw(self, p: Any, initial_guess: Any = None,
+                  initial_lagrange_multipliers: Any = None,
+                  initial_penalty: float | None = None, cold_start: bool = False) -> Solution:
+        """Solve with a flat parameter p (layout of docs/protocol.md), OpEn style."""
+        d = self.dims
+        shp, p = _array("p", p)
+        want = (d.n_p,) if d else (len(p),)
+        if shp != want:
+            raise ValueError(f"p: expected shape {want}, provided {shp}")
+        guess = None
+        if initial_guess is not None:
+            guess = _array("initial_guess", initial_guess, *([(d.n_z,)] if d else []))[1]
+        return self._solve(p, guess, initial_lagrange_multipliers, initial_penalty, cold_start)
+
+    # -- internals: packing -------------------------------------------------------------------
+    def _dims(self) -> Dimensions:
+        if self.dims is None:
+            raise RuntimeError("solve() needs the crate's dimensions: pass manifest= or "
+                               "crate_dir= to Solver.connect(), or use solve_raw(p)")
+        return self.dims
+
+    def _pack(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any) -> list[float]:
+        d = self._dims()
+        na, m = d.agents, d.capacity
+        extra = sorted(set(d.p_offsets) - {"x0", "u_prev", "x_ref", "obstacles"})
+        if extra:
+            raise RuntimeError(f"parameter blocks {extra} are unknown to this client: use "
+                               "solve_raw(p) or the client vendored with the crate")
+        x0 = _array("x0", x0, (na, NX))[1]
+        u_prev = _array("u_prev", u_prev, (na, NU))[1]
+        shp, ref = _array("x_ref", x_ref, (na, NX), (na, 3))
+        if shp == (na, 3):
+            ref = [v for i in range(na) for v in ref[3 * i:3 * i + 3] + [0.0] * (NX - 3)]
+        rows: list[float] = []
+        if obstacles is not None:
+            shp, rows = _flatten("obstacles", obstacles)
+            if shp in ((0,), (0, NO)):
+                shp, rows = (0, NO), []
+            if len(shp) != 2 or shp[1] != NO:
+                raise ValueError(f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
+                                 f"shape (k, {NO}) with k <= {m}, provided {shp}")
+            if shp[0] > m:
+                raise ValueError(f"obstacles: {shp[0]} rows provided, the build has room for "
+                                 f"{m} (obstacles.capacity)")
+            _check_finite("obstacles", shp, rows)
+            for k in range(shp[0]):
+                r, h = rows[NO * k + 3], rows[NO * k + 4]
+                if r < 0 or h < 0:
+                    raise ValueError(f"obstacles[{k}]: radius and height must be >= 0, "
+                                     f"provided r = {r!r}, l = {h!r}")
+        p = [0.0] * d.n_p
+        for name, vals in (("x0", x0), ("u_prev", u_prev), ("x_ref", ref), ("obstacles", rows)):
+            off = d.p_offsets[name]
+            p[off:off + len(vals)] = vals
+        return p
+
+    def _solve(self, p: list[float], guess: list[float] | None, multipliers: Any,
+               initial_penalty: float | None, cold_start: bool) -> Solution:
+        if cold_start and guess is not None:
+            raise ValueError("cold_start=True contradicts an initial_guess")
+        run: dict[str, Any] = {"parameter": p}
+        if guess is not None:
+            run["initial_guess"] = guess
+        if multipliers is not None:
+            d = self.dims
+            run["initial_lagrange_multipliers"] = _array(
+                "initial_lagrange_multipliers", multipliers, *([(d.n_f,)] if d else []))[1]
+        c = _check_penalty(initial_penalty)
+        if c is not None:
+            run["initial_penalty"] = c
+        if cold_start:
+            run["cold_start"] = True
+        t0 = time.perf_counter()
+        answer = self._request({"Run": run})
+        rtt = (time.perf_counter() - t0) * 1e3
+        return self._solution(answer, rtt)
+
+    def _solution(self, r: dict, round_trip_ms: float) -> Solution:
+        missing = [k for k in OPEN_FIELDS if k not in r]
+        if missing:
+            raise SolverConnectionError(f"invalid answer to Run: missing {missing}")
+        z = r["solution"]
+        u0 = inputs = None
+        if self.dims is not None:
+            d = self.dims
+            if len(z) != d.n_z:
+                raise SolverConnectionError(f"invalid answer to Run: {len(z)} values in "
+                                            f"solution, expected {d.n_z}")
+            u0 = _reshape(z[:NU * d.agents], (d.agents, NU))
+            inputs = _reshape(z, (d.horizon, d.agents, NU))
+        return Solution(
+            exit_status=r["exit_status"], num_outer_iterations=r["num_outer_iterations"],
+            num_inner_iterations=r["num_inner_iterations"],
+            last_problem_norm_fpr=r["last_problem_norm_fpr"],
+            delta_y_norm_over_c=r["delta_y_norm_over_c"], f2_norm=r.get("f2_norm"),
+            f_inf_norm=r.get("f_inf_norm"), solve_time_ms=r["solve_time_ms"],
+            penalty=r["penalty"], cost=r.get("cost"), solution=_vector(z),
+            lagrange_multipliers=_vector(r["lagrange_multipliers"]),
+            violations=r.get("violations"), initial_guess_source=r.get("initial_guess_source"),
+            u0=u0, inputs=inputs, round_trip_ms=round_trip_ms)
+
+    # -- internals: transport -----------------------------------------------------------------
+    def _request(self, request: dict, timeout: float | None = None,
+                 expect_answer: bool = True) -> dict:
+        """Send one request, return the decoded answer; SolverError on an error answer."""
+        if self.token is not None:
+            request["token"] = self.token
+        data = json.dumps(request, separators=(",", ":"), allow_nan=False).encode()
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        with self._lock:
+            if self._closed:
+                raise SolverConnectionError("this Solver is closed")
+            try:
+                if self.compat:
+                    text = self._one_shot(data, deadline, expect_answer)
+                else:
+                    text = self._persistent(data, deadline, expect_answer)
+            except SolverConnectionError as e:
+                raise self._explain(e) from e.__cause__
+        if not text and not expect_answer:
+            return {}
+        try:
+            answer = json.loads(text)
+        except ValueError as e:
+            raise SolverConnectionError(f"invalid answer from {self.host}:{self.port}: "
+                                        f"{e}: {text[:200]!r}") from None
+        if not isinstance(answer, dict):
+            raise SolverConnectionError(f"invalid answer from {self.host}:{self.port}: "
+                                        f"{text[:200]!r}")
+        if answer.get("type") == "Error":
+            raise SolverError(int(answer.get("code", 0)), str(answer.get("message", "")))
+        return answer
+
+    def _explain(self, e: SolverConnectionError) -> SolverConnectionError:
+        """Adds the exit status and stderr of an owned server that has died."""
+        if self.process is None or self.process.poll() is None:
+            return e
+        msg = f"{e} (the server process exited with status {self.process.returncode})"
+        err = _read_stderr(self._stderr)
+        if err:
+            msg += f"\nserver stderr:\n{err.rstrip()}"
+        return type(e)(msg)
+
+    def _where(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    def _open(self, deadline: float) -> socket.socket:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SolverTimeoutError(f"timed out before connecting to {self._where()}")
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=left)
+        except TimeoutError as e:
+            raise SolverTimeoutError(f"cannot connect to {self._where()}: timed out") from e
+        except OSError as e:
+            raise SolverConnectionError(
+                f"cannot connect to {self._where()}: {e.strerror or e} (is the server "
+                "running? start it with `cnmpc-gen serve CRATE_DIR`)") from e
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return sock
+
+    def _drop(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+        self._buf.clear()
+
+    def _persistent(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
+        for attempt in (0, 1):
+            fresh = self._sock is None
+            if fresh:
+                self._sock = self._open(deadline)
+            try:
+                try:
+                    self._sock.sendall(data)
+                except ConnectionError as e:
+                    raise _Stale(str(e)) from None
+                return self._read_line(deadline)
+            except _Stale as e:
+                # The server closed the connection (idle timeout, restart) before answering:
+                # the request was not executed, so a reused connection is reopened once.
+                self._drop()
+                if not expect_answer:
+                    return b""
+                if fresh or attempt:
+                    raise SolverConnectionError(f"connection to {self._where()} closed "
+                                                "without an answer" + (f" ({e})" if str(e) else
+                                                                       "")) from None
+            except SolverConnectionError:
+                self._drop()
+                raise
+            except OSError as e:
+                self._drop()
+                raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
+            except BaseException:
+                self._drop()  # interrupted: the stream state is unknown
+                raise
+        raise AssertionError("unreachable")
+
+    def _read_line(self, deadline: float) -> bytes:
+        buf, start = self._buf, 0
+        while True:
+            i = buf.find(b"\n", start)
+            if i >= 0:
+                line = bytes(buf[:i])
+                del buf[:i + 1]
+                return line
+            start = len(buf)
+            if not self._recv_into(self._sock, buf, deadline):
+                if not buf:
+                    raise _Stale()
+                raise SolverConnectionError(f"connection to {self._where()} closed in the "
+                                            "middle of an answer")
+
+    def _recv_into(self, sock: socket.socket, buf: bytearray, deadline: float) -> bool:
+        """One bounded recv appended to buf; False at EOF. Raises on timeout or size."""
+        if len(buf) > self.max_response_bytes:
+            raise SolverConnectionError(f"answer from {self._where()} is larger than "
+                                        f"max_response_bytes = {self.max_response_bytes}")
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SolverTimeoutError(f"no answer from {self._where()} within {self.timeout} s")
+        sock.settimeout(left)
+        try:
+            chunk = sock.recv(min(1 << 16, self.max_response_bytes + 1 - len(buf)))
+        except TimeoutError:
+            raise SolverTimeoutError(f"no answer from {self._where()} within "
+                                     f"{self.timeout} s") from None
+        except ConnectionError as e:
+            if not buf:
+                raise _Stale(str(e)) from None
+            raise SolverConnectionError(f"connection to {self._where()} broken in the middle "
+                                        f"of an answer: {e}") from None
+        buf += chunk
+        return bool(chunk)
+
+    def _one_shot(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
+        sock = self._open(deadline)
+        buf = bytearray()
+        try:
+            sock.sendall(data)
+            sock.shutdown(socket.SHUT_WR)
+            while self._recv_into(sock, buf, deadline):
+                pass
+        except _Stale as e:
+            if not expect_answer:
+                return b""
+            raise SolverConnectionError(f"{self._where()} closed the connection without an "
+                                        f"answer ({e})") from None
+        except SolverConnectionError:
+            raise
+        except OSError as e:
+            raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
+        finally:
+            sock.close()
+        if not buf and expect_answer:
+            raise SolverConnectionError(f"{self._where()} closed the connection without an "
+                                        "answer")
+        return bytes(buf).strip()
+
+
+# -- process helpers --------------------------------------------------------------------------
+def _wait_ready(proc: subprocess.Popen, deadline: float, stderr: Any) -> tuple[str, int]:
+    """Reads the server's ready line: (host, port) it listens on."""
+    lines: list[str] = []
+    done = threading.Event()
+
+    def pump() -> None:  # reads stdout to its end so the server never blocks on it
+        with proc.stdout:
+            for raw in proc.stdout:
+                if not done.is_set():
+                    lines.append(raw.decode(errors="replace"))
+                    if READY_MARK in lines[-1]:
+                        done.set()
+        done.set()
+
+    threading.Thread(target=pump, name="cnmpc-server-stdout", daemon=True).start()
+    while not done.wait(0.005):
+        if time.monotonic() > deadline:
+            raise ServerStartError("server did not report that it is listening in time",
+                                   _read_stderr(stderr))
+    ready = [ln for ln in lines if READY_MARK in ln]
+    if not ready:
+        proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        raise ServerStartError(f"server exited with status {proc.returncode} before listening",
+                               _read_stderr(stderr))
+    addr = ready[0].split(READY_MARK, 1)[1].strip()
+    host, _, port = addr.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def _read_stderr(f: Any) -> str:
+    """What the server wrote to stderr so far (at most 64 kB, without moving its offset)."""
+    if f is None or f.closed:
+        return ""
+    try:
+        return os.pread(f.fileno(), 1 << 16, 0).decode(errors="replace")
+    except (AttributeError, OSError):
+        return ""
+
+
+def _reap(proc: subprocess.Popen, stderr: Any) -> None:
+    """Stops `proc` (terminate, then kill) and waits for it; closes its stderr file."""
+    try:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    finally:
+        if stderr is not None:
+            stderr.close()

@@ -1,0 +1,44 @@
+"""The layouts of problem.md (the wire contract) and their use in manifest and crate."""
+
+import numpy as np
+import pytest
+
+from codegen.layout import NO, NU, NX, Layout
+
+
+def test_sizes_follow_problem_md():
+    lay = Layout(agents=4, horizon=30, capacity=2)
+    assert lay.n_z == 3 * 30 * 4
+    assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5
+    assert lay.n_f == 30 * 4 * 2 + 30 * 6 + 4 * 30 * 4
+    assert [b.name for b in lay.p_blocks] == ["x0", "u_prev", "x_ref", "obstacles"]
+    assert [b.offset for b in lay.p_blocks] == [0, 32, 44, 76]
+    assert lay.pairs()[:3] == [(0, 1), (0, 2), (0, 3)]
+
+
+def test_z_is_time_major():
+    lay = Layout(agents=3, horizon=5, capacity=0)
+    assert lay.z_index(0, 0, 0) == 0
+    assert lay.z_index(0, 2, 1) == 7
+    assert lay.z_index(1, 0, 0) == 9
+    z = np.arange(lay.n_z, dtype=float)
+    assert lay.z_to_inputs(z)[1, 0, 0] == 9
+    np.testing.assert_array_equal(lay.inputs_to_z(lay.z_to_inputs(z)), z)
+
+
+def test_pack_unpack_roundtrip_and_errors():
+    lay = Layout(agents=2, horizon=4, capacity=3)
+    rng = np.random.default_rng(1)
+    x0, up, xr = rng.normal(size=(2, NX)), rng.normal(size=(2, NU)), rng.normal(size=(2, NX))
+    obs = [[3, 0, 1, 0.8, 10]]
+    p = lay.pack_p(x0, up, xr, obs)
+    back = lay.unpack_p(p)
+    np.testing.assert_array_equal(back["x0"], x0)
+    np.testing.assert_array_equal(back["obstacles"][0], obs[0])
+    assert np.all(back["obstacles"][1:] == 0)  # unused slots are inactive (r = 0)
+    with pytest.raises(ValueError, match="x0"):
+        lay.pack_p(x0[:1], up, xr)
+    with pytest.raises(ValueError, match="capacity"):
+        lay.pack_p(x0, up, xr, np.zeros((4, NO)))
+    with pytest.raises(ValueError, match="obstacles"):
+        lay.pack_p(x0, up, xr, np.zeros((1, 4)))
