@@ -110,5 +110,21 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
         click.echo(f"    agent {i}: {u[0]:8.4f} {u[1]:8.4f} {u[2]:8.4f}")
 
 
+@main.command("serve")
+@click.argument("crate_dir", type=click.Path(file_okay=False))
+@click.option("--ip", default=None, help="Address to bind (default: the build's, 127.0.0.1).")
+@click.option("--port", type=int, default=None, help="Port; 0 = any free (default: the build's).")
+@click.option("--token", default=None, help="Require this token (or set CNMPC_SERVER_TOKEN).")
+def serve_cmd(crate_dir: str, ip: str | None, port: int | None, token: str | None) -> None:
+    """Run CRATE_DIR's TCP server in the foreground (Ctrl-C stops it)."""
+    from codegen.serve import serve
+
+    try:
+        sys.exit(serve(crate_dir, ip, port, token))
+    except FileNotFoundError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(EXIT_BAD_INPUT)
+
+
 if __name__ == "__main__":
     main()

@@ -98,6 +98,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "u_min": [rust_float(v) for v in spec.inputs.min],
         "u_max": [rust_float(v) for v in spec.inputs.max],
         "u_ref": [rust_float(v) for v in u_ref],
+        "rate_max": [rust_float(v) for v in spec.inputs.rate_max],
         "r_pair": rust_float(planning_r_safety(spec)),
         "half_height": rust_float(spec.separation.half_height),
         "obs_margin": rust_float(spec.obstacles.margin),
@@ -154,7 +155,10 @@ def render_tree(sub: str, dest: Path, view: dict) -> list[Path]:
 
 def render_crate(spec: ProblemSpec, csrc: CSource, problem_hash: str, dest: Path) -> list[Path]:
     """Write the whole crate (templates + generated C) into `dest`."""
-    written = render_tree("crate", dest, view_model(spec, csrc, problem_hash))
+    view = view_model(spec, csrc, problem_hash)
+    written = render_tree("crate", dest, view)
+    # The Python client, vendorable from the crate (one source: templates/client).
+    written += [Path("python") / p for p in render_tree("client", dest / "python", view)]
     cdir = dest / "c"
     cdir.mkdir(parents=True, exist_ok=True)
     for fname, text in csrc.files.items():

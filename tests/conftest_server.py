@@ -254,9 +254,17 @@ def parameter(layout: Layout, offset=(0.0, 0.0, 0.0), obstacle=None) -> list[flo
     return layout.pack_p(x0, hover_inputs(layout), ref, obs).tolist()
 
 
-def moving_parameter(layout: Layout, dx: float = 2.0) -> list[float]:
-    """A non-trivial p: reference dx ahead, the cylinder of the benchmark on the way."""
-    return parameter(layout, (dx, 0.0, 0.0), (dx / 2, 0.0, 1.0, 0.8, 10.0))
+def moving_parameter(layout: Layout, step: float = 1.0) -> list[float]:
+    """A non-trivial but quick p: reference (0.4, 0.2, 0.1) * step away, no obstacle.
+
+    Solves in a few ms, far below the build's 50 ms time limit, so results are deterministic
+    (same p and initial guess, same solution) even on a loaded machine."""
+    return parameter(layout, (0.4 * step, 0.2 * step, 0.1 * step))
+
+
+def obstacle_parameter(layout: Layout) -> list[float]:
+    """Reference 2 m ahead, the benchmark's cylinder on the way (quick too, ~2 ms)."""
+    return parameter(layout, (2.0, 0.0, 0.0), (1.0, 0.0, 1.0, 0.8, 10.0))
 
 
 def cold(manifest: Manifest) -> list[float]:

@@ -7,6 +7,7 @@ import subprocess
 import time
 
 import pytest
+from conftest import PROBLEMS
 
 from codegen.build import BuildError, build, problem_hash
 from codegen.cgen import generate_c
@@ -14,8 +15,6 @@ from codegen.kernels import build_kernels
 from codegen.manifest import read_manifest
 from codegen.problem_file import load_problem
 from codegen.render import render_crate
-
-from conftest import PROBLEMS
 
 
 def spec2(*extra):
@@ -28,7 +27,8 @@ def test_manifest_has_what_tools_read(crates):
     for key in ("name", "agents", "horizon", "ts", "n_z", "n_p", "obstacle_capacity", "n_f",
                 "layout", "solver", "server", "problem_hash", "versions"):
         assert key in m, key
-    assert (m["agents"], m["horizon"], m["n_z"], m["n_p"]) == (2, 30, 180, 2 * 8 + 2 * 3 + 2 * 8 + 5)
+    n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5
+    assert (m["agents"], m["horizon"], m["n_z"], m["n_p"]) == (2, 30, 180, n_p)
     assert m["n_f"] == 30 * 2 * 1 + 30 * 1 + 4 * 30 * 2
     assert [b["name"] for b in m["layout"]["p"]] == ["x0", "u_prev", "x_ref", "obstacles"]
     assert m["server"]["ip"] == "127.0.0.1" and m["server"]["port"] == 8333

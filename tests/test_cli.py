@@ -4,10 +4,9 @@ import subprocess
 import sys
 
 from click.testing import CliRunner
+from conftest import PROBLEMS
 
 from cli import main
-
-from conftest import PROBLEMS
 
 
 def test_build_prints_stages_and_crate(tmp_path):

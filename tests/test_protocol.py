@@ -18,6 +18,7 @@ from conftest_server import (  # noqa: E402
     encode,
     environ_with,
     moving_parameter,
+    obstacle_parameter,
     one_shot,
     parameter,
     run_request,
@@ -64,7 +65,7 @@ def test_kill_on_a_persistent_connection(server):
 
 
 def test_run_success_fields(server, layout4):
-    out = one_shot(server.addr, encode(run_request(moving_parameter(layout4))))
+    out = one_shot(server.addr, encode(run_request(obstacle_parameter(layout4))))
     assert out.endswith(b"\n") and out.count(b"\n") == 1
     assert b" " not in out  # compact
     r = json.loads(out)

@@ -165,8 +165,9 @@ class Dimensions:
 class Solution:
     """One solve. Extension fields are None when the server is a plain OpEn server.
 
-    `solution` is z (time-major, docs/protocol.md); `u0` the inputs to apply now (Na, 3);
-    `inputs` all inputs (N, Na, 3); `round_trip_ms` the client's wall time for the call.
+    `solution` is z (time-major, docs/protocol.md); `inputs` the same numbers as (N, Na, 3)
+    and `u0` = inputs[0], the inputs to apply now (Na, 3) (numpy views of `solution`; None
+    without the crate's dimensions); `round_trip_ms` the client's wall time for the call.
     """
 
     exit_status: str
@@ -198,8 +199,7 @@ def _vector(values: list[float]) -> Any:
 
 
 def _reshape(values: list[float], shape: tuple[int, ...]) -> Any:
-    if _np is not None:
-        return _np.array(values, dtype=float).reshape(shape)
+    """Nested lists of `shape` from a flat row-major list."""
     out: Any = values
     for n in reversed(shape[1:]):
         out = [out[i:i + n] for i in range(0, len(out), n)]
@@ -219,8 +219,9 @@ def _flatten(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
 
 
 def _nested(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
-    if isinstance(value, (bool, str, bytes)):
-        raise ValueError(f"{name}: expected numbers, found {type(value).__name__} {value!r}")
+    if isinstance(value, (bool, str, bytes, Mapping)):
+        raise ValueError(f"{name}: expected numbers, found {type(value).__name__} "
+                         f"{value!r:.60}")
     if isinstance(value, (int, float)):
         return (), [float(value)]
     if hasattr(value, "__float__") and not hasattr(value, "__len__"):
@@ -270,9 +271,13 @@ def _array(name: str, value: Any, *shapes: tuple[int, ...]) -> tuple[tuple[int, 
 def _check_penalty(initial_penalty: float | None) -> float | None:
     if initial_penalty is None:
         return None
-    c = float(initial_penalty)
+    try:
+        c = float(initial_penalty)
+    except (TypeError, ValueError):
+        c = math.nan
     if not (math.isfinite(c) and c > 0):
-        raise ValueError(f"initial_penalty: must be a finite number > 0, provided {c!r}")
+        raise ValueError("initial_penalty: must be a finite number > 0, provided "
+                         f"{initial_penalty!r}")
     return c
 
 
@@ -536,20 +541,22 @@ class Solver:
             raise SolverConnectionError(f"invalid answer to Run: missing {missing}")
         z = r["solution"]
         u0 = inputs = None
+        solution = _vector(z)
         if self.dims is not None:
             d = self.dims
             if len(z) != d.n_z:
                 raise SolverConnectionError(f"invalid answer to Run: {len(z)} values in "
                                             f"solution, expected {d.n_z}")
-            u0 = _reshape(z[:NU * d.agents], (d.agents, NU))
-            inputs = _reshape(z, (d.horizon, d.agents, NU))
+            shape = (d.horizon, d.agents, NU)
+            inputs = solution.reshape(shape) if _np is not None else _reshape(z, shape)
+            u0 = inputs[0]
         return Solution(
             exit_status=r["exit_status"], num_outer_iterations=r["num_outer_iterations"],
             num_inner_iterations=r["num_inner_iterations"],
             last_problem_norm_fpr=r["last_problem_norm_fpr"],
             delta_y_norm_over_c=r["delta_y_norm_over_c"], f2_norm=r.get("f2_norm"),
             f_inf_norm=r.get("f_inf_norm"), solve_time_ms=r["solve_time_ms"],
-            penalty=r["penalty"], cost=r.get("cost"), solution=_vector(z),
+            penalty=r["penalty"], cost=r.get("cost"), solution=solution,
             lagrange_multipliers=_vector(r["lagrange_multipliers"]),
             violations=r.get("violations"), initial_guess_source=r.get("initial_guess_source"),
             u0=u0, inputs=inputs, round_trip_ms=round_trip_ms)
@@ -637,9 +644,9 @@ class Solver:
                 # The server closed the connection (idle timeout, restart) before answering:
                 # the request was not executed, so a reused connection is reopened once.
                 self._drop()
-                if not expect_answer:
-                    return b""
                 if fresh or attempt:
+                    if not expect_answer:
+                        return b""  # e.g. Kill to a server that exits without answering
                     raise SolverConnectionError(f"connection to {self._where()} closed "
                                                 "without an answer" + (f" ({e})" if str(e) else
                                                                        "")) from None
@@ -743,7 +750,8 @@ def _wait_ready(proc: subprocess.Popen, deadline: float, stderr: Any) -> tuple[s
                                _read_stderr(stderr))
     addr = ready[0].split(READY_MARK, 1)[1].strip()
     host, _, port = addr.rpartition(":")
-    return host.strip("[]"), int(port)
+    host = host.strip("[]")
+    return {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host), int(port)
 
 
 def _read_stderr(f: Any) -> str:

@@ -2,7 +2,8 @@
 //!
 //! Single shooting: z -> predicted states by the Euler model (kernel `stage_fwd`), the cost, the
 //! penalised constraint map F and, for the gradient, one adjoint sweep (kernel `stage_adj`).
-//! Obstacle, pair and rate terms are evaluated by their kernels only where they can be nonzero:
+//! Obstacle, pair and rate terms are evaluated by their kernels only where they can be nonzero
+//! (a rate term within both limits is zero too):
 //! a pair farther apart horizontally than the separation radius (or vertically than the
 //! half-height), or a point outside an obstacle's radius or height, has a term that is exactly
 //! zero with a zero gradient, so skipping it is exact and the cost grows with the active pairs.
@@ -236,6 +237,13 @@ impl MpcProblem {
                 let idx = F_RATE + (j * NA + i) * 4;
                 let u = &z[u_off(j, i)..u_off(j, i) + NU];
                 let up = Self::u_prev_of(&self.p, z, j, i);
+                // Within both rate limits and no multiplier: every g <= 0, the term is zero.
+                if (u[1] - up[1]).abs() <= RATE_MAX[0]
+                    && (u[2] - up[2]).abs() <= RATE_MAX[1]
+                    && y[idx..idx + 4].iter().all(|&v| v == 0.0)
+                {
+                    continue;
+                }
                 self.ws.eval(
                     ffi::RATE.0,
                     [u, up, &y[idx..idx + 4], &cc],

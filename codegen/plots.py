@@ -1,0 +1,298 @@
+"""Figures of a closed-loop run, like the paper's (matplotlib, Agg backend, PNG).
+
+matplotlib is an optional extra (``pip install cnmpc-gen[plots]``); it is imported lazily, so
+the rest of cnmpc-gen works without it. :func:`plot_all` writes every figure and returns the
+paths. Distances are in metres, angles in radians, times in seconds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .sim import SimLog
+from .spec import ProblemSpec
+from .summary import obstacle_clearance, pair_distances
+
+DPI = 120
+
+
+def _plt() -> Any:
+    try:
+        import matplotlib
+    except ImportError as e:
+        raise ImportError("plotting needs matplotlib: pip install 'cnmpc-gen[plots]' "
+                          "(or pip install matplotlib), or pass --no-plots") from e
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colors(n: int) -> list:
+    plt = _plt()
+    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    _plt().close(fig)
+    return path
+
+
+def _title(log: SimLog, what: str) -> str:
+    return f"{log.problem['name']} ({log.agents} agents, seed {log.seed}): {what}"
+
+
+def _closest_pair(log: SimLog, spec: ProblemSpec) -> tuple[int, tuple[int, int], float] | None:
+    if log.agents < 2:
+        return None
+    dist, pairs = pair_distances(log, spec.separation.half_height)
+    k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    return int(k), pairs[c], float(dist[k, c])
+
+
+def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """3D paths with the cylinders drawn to scale (equal axes), start and goal marked."""
+    plt = _plt()
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_subplot(projection="3d")
+    pos = log.x[:, :, :3]
+    cols = _colors(log.agents)
+    goals = log.x_ref[-1, :, :3] if log.steps else pos[-1]
+    lo = np.minimum(pos.reshape(-1, 3).min(0), goals.min(0)) - 0.3
+    hi = np.maximum(pos.reshape(-1, 3).max(0), goals.max(0)) + 0.3
+    for ox, oy, _oz, r, _length in log.obstacles:
+        if r <= 0:
+            continue
+        lo[:2] = np.minimum(lo[:2], [ox - r, oy - r])
+        hi[:2] = np.maximum(hi[:2], [ox + r, oy + r])
+    zlo, zhi = min(lo[2], 0.0), max(hi[2], 1.5)
+    for ox, oy, oz, r, length in log.obstacles:
+        if r <= 0:
+            continue
+        z0, z1 = max(oz - length / 2, zlo), min(oz + length / 2, zhi)
+        th, zz = np.meshgrid(np.linspace(0, 2 * np.pi, 48), np.linspace(z0, z1, 2))
+        ax.plot_surface(ox + r * np.cos(th), oy + r * np.sin(th), zz, color="0.55", alpha=0.35,
+                        linewidth=0, shade=True)
+    for i in range(log.agents):
+        ax.plot(*pos[:, i].T, color=cols[i], lw=1.6, label=f"agent {i}")
+        ax.scatter(*pos[0, i], color=cols[i], marker="o", s=25)
+        ax.scatter(*goals[i], color=cols[i], marker="x", s=40)
+    span = hi - lo
+    span[2] = zhi - zlo
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(zlo, zhi)
+    ax.set_box_aspect(tuple(np.maximum(span, 1e-3)))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(_title(log, "3D paths (o start, x goal; grey: cylinders)"))
+    ax.legend(loc="upper left", fontsize=8, ncols=2)
+    return _save(fig, path)
+
+
+def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """Top view: paths, cylinders (nominal and planning radius) and r_safety/2 circles around
+    every agent at the closest approach (and at a few other instants, faint)."""
+    plt = _plt()
+    from matplotlib.patches import Circle
+
+    fig, ax = plt.subplots(figsize=(10, 7))
+    pos = log.x[:, :, :3]
+    cols = _colors(log.agents)
+    for s, (ox, oy, _oz, r, _l) in enumerate(log.obstacles):
+        if r <= 0:
+            continue
+        ax.add_patch(Circle((ox, oy), r, color="0.6", alpha=0.6, lw=0,
+                            label="obstacle (nominal r)" if s == 0 else None))
+        if spec.obstacles.margin > 0:
+            ax.add_patch(Circle((ox, oy), r + spec.obstacles.margin, fill=False, ls="--",
+                                color="0.35", lw=1,
+                                label="obstacle + margin (planned)" if s == 0 else None))
+    for i in range(log.agents):
+        ax.plot(pos[:, i, 0], pos[:, i, 1], color=cols[i], lw=1.4, label=f"agent {i}")
+        ax.plot(*pos[0, i, :2], "o", color=cols[i], ms=5)
+        if log.steps:
+            ax.plot(*log.x_ref[-1, i, :2], "x", color=cols[i], ms=8, mew=2)
+    half = spec.separation.r_safety / 2
+    close = _closest_pair(log, spec)
+    instants = np.linspace(0, len(log.t) - 1, 5).astype(int)[1:-1]
+    for k in instants:
+        for i in range(log.agents):
+            ax.add_patch(Circle(pos[k, i, :2], half, fill=False, color=cols[i], lw=0.6,
+                                alpha=0.4))
+    if close is not None:
+        k, (a, b), d = close
+        for i in range(log.agents):
+            ax.add_patch(Circle(pos[k, i, :2], half, fill=False, color=cols[i], lw=1.6,
+                                ls="-" if i in (a, b) else ":"))
+        mid = (pos[k, a, :2] + pos[k, b, :2]) / 2
+        ax.annotate(f"closest: agents {a}-{b}\n{d:.3f} m at t = {log.t[k]:.2f} s", mid,
+                    xytext=(15, 25), textcoords="offset points", fontsize=9,
+                    arrowprops={"arrowstyle": "->", "color": "k"})
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.set_title(_title(log, f"top view; circles r_safety/2 = {half:g} m around agents "
+                             "(bold: closest approach)"), fontsize=10)
+    ax.legend(loc="best", fontsize=8, ncols=2)
+    return _save(fig, path)
+
+
+def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """Pairwise horizontal distances over time with r_safety (and the planning radius); below,
+    each agent's clearance to the nearest cylinder."""
+    plt = _plt()
+    has_obs = bool(np.any(log.obstacles[:, 3] > 0)) if log.obstacles.size else False
+    fig, axes = plt.subplots(2 if has_obs else 1, 1, figsize=(10, 7 if has_obs else 4.5),
+                             sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    r_s, margin = spec.separation.r_safety, spec.separation.margin
+    if log.agents > 1:
+        dist, pairs = pair_distances(log, spec.separation.half_height)
+        for c, (i, k) in enumerate(pairs):
+            ax.plot(log.t, dist[:, c], lw=0.9, alpha=0.7,
+                    label=f"{i}-{k}" if len(pairs) <= 10 else None)
+        ax.plot(log.t, dist.min(axis=1), color="k", lw=1.8, label="min over pairs")
+    ax.axhline(r_s, color="r", lw=1.5, label=f"r_safety = {r_s:g} m")
+    if margin > 0:
+        ax.axhline(r_s + margin, color="r", ls="--", lw=1, label=f"planned {r_s + margin:g} m")
+    ax.set_ylim(0, max(2.0, 3 * r_s))
+    ax.set_ylabel("horizontal distance (m)")
+    ax.set_title(_title(log, "pairwise distances"))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, ncols=3)
+    if has_obs:
+        ax = axes[1, 0]
+        clr = obstacle_clearance(log).min(axis=2)
+        cols = _colors(log.agents)
+        for i in range(log.agents):
+            ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=f"agent {i}")
+        ax.axhline(0, color="r", lw=1.5, label="cylinder surface")
+        if spec.obstacles.margin > 0:
+            ax.axhline(spec.obstacles.margin, color="r", ls="--", lw=1,
+                       label=f"margin {spec.obstacles.margin:g} m")
+        ax.set_ylim(-0.1, 1.5)
+        ax.set_ylabel("clearance to nearest\ncylinder (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8, ncols=4)
+    axes[-1, 0].set_xlabel("time (s)")
+    return _save(fig, path)
+
+
+def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """Solve time per step with the deadline, outer iterations and ||F||_inf."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True,
+                             gridspec_kw={"height_ratios": [2.2, 1, 1]})
+    t = log.t[:-1]
+    deadline = spec.horizon.ts * 1e3
+    ax = axes[0]
+    ax.plot(t, log.solve_time_ms, lw=0.9, color="C0", label="solve time")
+    ax.axhline(deadline, color="r", lw=1.2, label=f"deadline Ts = {deadline:g} ms")
+    st = log.solve_time_ms
+    if st.size:
+        ax.axhline(st.mean(), color="C1", ls="--", lw=1, label=f"mean {st.mean():.2f} ms")
+        ax.text(0.01, 0.95, f"median {np.median(st):.2f} ms, p99 {np.percentile(st, 99):.2f} "
+                f"ms, max {st.max():.2f} ms, {int(np.sum(st > deadline))} over deadline",
+                transform=ax.transAxes, va="top", fontsize=9,
+                bbox={"fc": "white", "alpha": 0.8, "ec": "0.7"})
+    if st.size and st.max() > 0 and st.max() / max(np.median(st), 1e-3) > 30:
+        ax.set_yscale("log")
+    ax.set_ylabel("solve time (ms)")
+    ax.set_title(_title(log, f"solver ({log.transport} transport)"))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[1]
+    ax.step(t, log.outer_iterations, where="post", lw=0.9, color="C2")
+    ax.axhline(log.crate.get("solver", {}).get("max_outer_iterations",
+                                               spec.solver.max_outer_iterations),
+               color="0.5", ls=":", lw=1, label="max")
+    ax.set_ylabel("outer\niterations")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[2]
+    ax.semilogy(t, np.maximum(log.f_inf, 1e-12), lw=0.9, color="C3")
+    ax.axhline(spec.solver.infeasibility_tolerance, color="0.5", ls=":", lw=1,
+               label=f"tolerance {spec.solver.infeasibility_tolerance:g}")
+    ax.set_ylim(bottom=1e-9)
+    ax.set_ylabel("||F(z)||_inf")
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """Inputs T, phi_ref, theta_ref of every agent with their bounds."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    cols = _colors(log.agents)
+    names = ("thrust T (m/s²)", "roll ref. φ_ref (rad)", "pitch ref. θ_ref (rad)")
+    t = log.t[:-1]
+    for k, ax in enumerate(axes):
+        for i in range(log.agents):
+            ax.step(t, log.u[:, i, k], where="post", color=cols[i], lw=0.9,
+                    label=f"agent {i}")
+        lo, hi = spec.inputs.min[k], spec.inputs.max[k]
+        ax.axhline(lo, color="r", ls="--", lw=1, label="bounds")
+        ax.axhline(hi, color="r", ls="--", lw=1)
+        pad = 0.08 * (hi - lo)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_ylabel(names[k])
+        ax.grid(alpha=0.3)
+    axes[0].set_title(_title(log, "inputs (rate limit "
+                                  f"{spec.inputs.rate_max[0]:g} rad per step on φ_ref, θ_ref)"))
+    handles, labels = axes[0].get_legend_handles_labels()
+    axes[0].legend(handles[:log.agents + 1], labels[:log.agents + 1], loc="upper right",
+                   fontsize=8, ncols=min(log.agents + 1, 6))
+    axes[-1].set_xlabel("time (s)")
+    return _save(fig, path)
+
+
+def plot_tracking(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
+    """Positions x, y, z of every agent against their references."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
+    cols = _colors(log.agents)
+    refs = np.concatenate([log.x_ref, log.x_ref[-1:]]) if log.steps else log.x
+    for k, ax in enumerate(axes):
+        for i in range(log.agents):
+            ax.plot(log.t, log.x[:, i, k], color=cols[i], lw=1.1, label=f"agent {i}")
+            ax.step(log.t, refs[:, i, k], where="post", color=cols[i], lw=0.8, ls="--")
+        ax.set_ylabel(f"{'xyz'[k]} (m)")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(_title(log, "positions (solid) and references (dashed)"))
+    axes[0].legend(loc="best", fontsize=8, ncols=min(log.agents, 6))
+    axes[-1].set_xlabel("time (s)")
+    return _save(fig, path)
+
+
+FIGURES = {
+    "paths_3d": plot_paths_3d,
+    "top_view": plot_top_view,
+    "distances": plot_distances,
+    "solver": plot_solver,
+    "inputs": plot_inputs,
+    "tracking": plot_tracking,
+}
+
+
+def plot_all(log: SimLog, spec: ProblemSpec | None, out_dir: str | Path) -> list[Path]:
+    """Write every figure as out_dir/<name>.png; returns the paths in FIGURES order."""
+    _plt()
+    spec = spec or log.spec()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [fn(log, spec, out / f"{name}.png") for name, fn in FIGURES.items()]
+
+
+__all__ = ["FIGURES", "plot_all", "plot_distances", "plot_inputs", "plot_paths_3d",
+           "plot_solver", "plot_top_view", "plot_tracking"]

@@ -1,0 +1,803 @@
+//! C ABI of the solver (declared in the rendered header `include/<problem name>.h`).
+//!
+//! * An opaque handle ([`CnmpcSolver`]) from [`cnmpc_solver_new`], freed with
+//!   [`cnmpc_solver_free`]. Each handle owns one [`Solver`] (all memory allocated at creation;
+//!   solving allocates nothing), so handles on different threads run in parallel. One handle
+//!   must not be used by two threads at once: a call that finds its handle busy returns
+//!   [`CNMPC_ERR_BUSY`] instead of racing.
+//! * [`cnmpc_solve`] / [`cnmpc_solve_with`] take p and z (in: initial guess, out: solution)
+//!   with explicit lengths and fill a plain [`CnmpcReport`].
+//! * Every function returns an error code (OpEn's: [`CNMPC_ERR_PARAMETER`] 3003,
+//!   [`CNMPC_ERR_INITIAL_GUESS`] 1600, [`CNMPC_ERR_MULTIPLIERS`] 1700, [`CNMPC_ERR_SOLVER`] 2000,
+//!   plus [`CNMPC_ERR_INVALID_ARGUMENT`], [`CNMPC_ERR_NULL_POINTER`],
+//!   [`CNMPC_ERR_INVALID_HANDLE`], [`CNMPC_ERR_BUSY`]); the handle's message says more
+//!   ([`cnmpc_last_error`]).
+//! * No Rust panic crosses the boundary: every body runs under `catch_unwind` (this needs the
+//!   crate's default `panic = "unwind"`; with `panic = "abort"` a panic aborts the process).
+//!   After a panic inside a solve the handle's solver is recreated and the call returns
+//!   [`CNMPC_ERR_SOLVER`].
+
+use crate::dims::{M, N, NA, NF, NO, NP, NU, NX, NZ};
+use crate::solver::status::{WHAT_INITIAL_GUESS, WHAT_INITIAL_MULTIPLIERS};
+use crate::{ExitStatus, Report, Solver, SolverError, WHAT_PARAMETER};
+use std::cell::UnsafeCell;
+use std::ffi::{c_char, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+/// Version of this C ABI (bumped on any incompatible change).
+pub const CNMPC_ABI_VERSION: u32 = 1;
+
+/// Success.
+pub const CNMPC_OK: i32 = 0;
+/// An argument is out of range (e.g. a negative initial penalty, overlapping buffers).
+pub const CNMPC_ERR_INVALID_ARGUMENT: i32 = 1000;
+/// The initial guess z has the wrong length or a non-finite value.
+pub const CNMPC_ERR_INITIAL_GUESS: i32 = 1600;
+/// The initial multipliers have the wrong length or a non-finite value.
+pub const CNMPC_ERR_MULTIPLIERS: i32 = 1700;
+/// The solver failed (including an internal panic, after which the solver is recreated).
+pub const CNMPC_ERR_SOLVER: i32 = 2000;
+/// The parameter p has the wrong length or a non-finite value.
+pub const CNMPC_ERR_PARAMETER: i32 = 3003;
+/// A required pointer is NULL.
+pub const CNMPC_ERR_NULL_POINTER: i32 = 5001;
+/// The handle is NULL, freed, or not made by [`cnmpc_solver_new`] (checked best effort).
+pub const CNMPC_ERR_INVALID_HANDLE: i32 = 5002;
+/// Another thread is using this handle right now.
+pub const CNMPC_ERR_BUSY: i32 = 5003;
+
+/// [`CnmpcReport::exit_status`]: converged.
+pub const CNMPC_STATUS_CONVERGED: i32 = 0;
+/// [`CnmpcReport::exit_status`]: an iteration limit was reached.
+pub const CNMPC_STATUS_NOT_CONVERGED_ITERATIONS: i32 = 1;
+/// [`CnmpcReport::exit_status`]: the time limit was reached.
+pub const CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME: i32 = 2;
+/// [`CnmpcReport::exit_status`]: a computation became NaN or infinite.
+pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE: i32 = 3;
+
+/// A static NUL-terminated C string.
+macro_rules! cstr {
+    ($s:expr) => {
+        concat!($s, "\0").as_ptr().cast::<c_char>()
+    };
+}
+
+const MAGIC_LIVE: u64 = 0x636e_6d70_635f_6f6b; // "cnmpc_ok"
+const MAGIC_DEAD: u64 = 0x636e_6d70_635f_6666; // "cnmpc_ff"
+
+/// Summary of one solve (field names and meaning as in [`Report`] and the TCP protocol).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CnmpcReport {
+    /// One of the `CNMPC_STATUS_*` constants.
+    pub exit_status: i32,
+    /// Always 0 (explicit padding).
+    pub reserved: i32,
+    /// Number of inner (PANOC) problems solved.
+    pub num_outer_iterations: u64,
+    /// PANOC iterations summed over all inner problems.
+    pub num_inner_iterations: u64,
+    /// Fixed-point residual (infinity norm) of the last inner problem.
+    pub last_problem_norm_fpr: f64,
+    /// ||y_new - y_old||_2 / c of the last multiplier update.
+    pub delta_y_norm_over_c: f64,
+    /// ||F(z)||_2 at the solution.
+    pub f2_norm: f64,
+    /// ||F(z)||_inf at the solution.
+    pub f_inf_norm: f64,
+    /// Cost l(z) without penalty.
+    pub cost: f64,
+    /// Penalty parameter of the last inner problem.
+    pub penalty: f64,
+    /// Wall-clock time of the solve in milliseconds.
+    pub solve_time_ms: f64,
+    /// Largest constraint term per family: obstacle, separation, rate.
+    pub violations: [f64; 3],
+}
+
+impl CnmpcReport {
+    fn new(r: &Report, violations: [f64; 3]) -> Self {
+        CnmpcReport {
+            exit_status: status_code(r.exit_status),
+            reserved: 0,
+            num_outer_iterations: r.num_outer_iterations as u64,
+            num_inner_iterations: r.num_inner_iterations as u64,
+            last_problem_norm_fpr: r.last_problem_norm_fpr,
+            delta_y_norm_over_c: r.delta_y_norm_over_c,
+            f2_norm: r.f2_norm,
+            f_inf_norm: r.f_inf_norm,
+            cost: r.cost,
+            penalty: r.penalty,
+            solve_time_ms: r.solve_time.as_secs_f64() * 1e3,
+            violations,
+        }
+    }
+}
+
+fn status_code(s: ExitStatus) -> i32 {
+    match s {
+        ExitStatus::Converged => CNMPC_STATUS_CONVERGED,
+        ExitStatus::NotConvergedIterations => CNMPC_STATUS_NOT_CONVERGED_ITERATIONS,
+        ExitStatus::NotConvergedOutOfTime => CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME,
+        ExitStatus::NotFiniteComputation => CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE,
+    }
+}
+
+/// Opaque solver handle (`cnmpc_solver` in C).
+pub struct CnmpcSolver {
+    magic: AtomicU64,
+    busy: AtomicBool,
+    inner: UnsafeCell<Inner>,
+}
+
+struct Inner {
+    solver: Solver,
+    message: CString,
+}
+
+/// A call's outcome: a code and, for errors, the message stored in the handle.
+type Outcome = Result<(), (i32, String)>;
+
+/// Exclusive access to a handle; released on drop (also during unwinding).
+struct Guard<'a>(&'a CnmpcSolver);
+
+impl Drop for Guard<'_> {
+    fn drop(&mut self) {
+        self.0.busy.store(false, Ordering::Release);
+    }
+}
+
+/// Checks the handle and takes it; the error code otherwise.
+///
+/// # Safety
+/// `handle` is NULL or was returned by [`cnmpc_solver_new`] (a freed handle is detected only
+/// while its memory has not been reused).
+unsafe fn acquire<'a>(handle: *const CnmpcSolver) -> Result<Guard<'a>, i32> {
+    if handle.is_null() || handle as usize & (std::mem::align_of::<CnmpcSolver>() - 1) != 0 {
+        return Err(CNMPC_ERR_INVALID_HANDLE);
+    }
+    // SAFETY: non-null and aligned; validity is the caller's contract.
+    let h = unsafe { &*handle };
+    if h.magic.load(Ordering::Acquire) != MAGIC_LIVE {
+        return Err(CNMPC_ERR_INVALID_HANDLE);
+    }
+    if h.busy
+        .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
+        .is_err()
+    {
+        return Err(CNMPC_ERR_BUSY);
+    }
+    Ok(Guard(h))
+}
+
+impl Guard<'_> {
+    fn inner(&mut self) -> &mut Inner {
+        // SAFETY: the busy flag gives this guard exclusive access to the cell.
+        unsafe { &mut *self.0.inner.get() }
+    }
+
+    /// Stores the outcome's message in the handle and returns its code.
+    fn finish(&mut self, outcome: Outcome) -> i32 {
+        let inner = self.inner();
+        match outcome {
+            Ok(()) => {
+                if !inner.message.as_bytes().is_empty() {
+                    inner.message = CString::default();
+                }
+                CNMPC_OK
+            }
+            Err((code, msg)) => {
+                inner.message = CString::new(msg.replace('\0', " ")).unwrap_or_default();
+                code
+            }
+        }
+    }
+}
+
+/// Runs `body` on the handle under `catch_unwind`; a panic becomes [`CNMPC_ERR_SOLVER`].
+///
+/// # Safety
+/// As [`acquire`].
+unsafe fn with_handle(handle: *const CnmpcSolver, body: impl FnOnce(&mut Inner) -> Outcome) -> i32 {
+    let result = catch_unwind(AssertUnwindSafe(|| {
+        // SAFETY: forwarded contract.
+        let mut guard = match unsafe { acquire(handle) } {
+            Ok(g) => g,
+            Err(code) => return code,
+        };
+        let outcome = match catch_unwind(AssertUnwindSafe(|| body(guard.inner()))) {
+            Ok(outcome) => outcome,
+            Err(_) => {
+                // The solver's state is unknown after a panic: start afresh (as the server).
+                let inner = guard.inner();
+                if let Ok(fresh) = catch_unwind(Solver::new) {
+                    inner.solver = fresh;
+                }
+                Err((
+                    CNMPC_ERR_SOLVER,
+                    "problem solution failed: internal error (solver panicked)".to_string(),
+                ))
+            }
+        };
+        guard.finish(outcome)
+    }));
+    result.unwrap_or(CNMPC_ERR_SOLVER)
+}
+
+fn solver_error(e: SolverError) -> (i32, String) {
+    (e.code(), format!("problem solution failed: {e}"))
+}
+
+fn wrong_length(what: &'static str, provided: usize, expected: usize) -> (i32, String) {
+    solver_error(SolverError::WrongDimension {
+        what,
+        provided,
+        expected,
+    })
+}
+
+fn null(what: &str) -> (i32, String) {
+    (CNMPC_ERR_NULL_POINTER, format!("null pointer: {what}"))
+}
+
+fn overlaps(a: *const f64, a_len: usize, b: *const f64, b_len: usize) -> bool {
+    let (a0, b0) = (a as usize, b as usize);
+    let (a1, b1) = (a0 + a_len * 8, b0 + b_len * 8);
+    a_len > 0 && b_len > 0 && a0 < b1 && b0 < a1
+}
+
+/// ABI version of the library ([`CNMPC_ABI_VERSION`]); compare with the header's.
+#[no_mangle]
+pub extern "C" fn cnmpc_abi_version() -> u32 {
+    CNMPC_ABI_VERSION
+}
+
+/// `sizeof(cnmpc_report)` as the library sees it (for bindings to check their layout).
+#[no_mangle]
+pub extern "C" fn cnmpc_report_size() -> usize {
+    std::mem::size_of::<CnmpcReport>()
+}
+
+fn static_strings() -> &'static [CString; 3] {
+    static STRINGS: OnceLock<[CString; 3]> = OnceLock::new();
+    STRINGS.get_or_init(|| {
+        let c = |s: &str| CString::new(s).unwrap_or_default();
+        [
+            c(crate::dims::NAME),
+            c(crate::dims::PROBLEM_HASH),
+            c(crate::dims::GENERATOR_VERSION),
+        ]
+    })
+}
+
+/// Problem name (NUL-terminated, static).
+#[no_mangle]
+pub extern "C" fn cnmpc_problem_name() -> *const c_char {
+    catch_unwind(|| static_strings()[0].as_ptr()).unwrap_or(cstr!(""))
+}
+
+/// Problem hash of this build (NUL-terminated, static; `problem_hash` of manifest.json).
+#[no_mangle]
+pub extern "C" fn cnmpc_problem_hash() -> *const c_char {
+    catch_unwind(|| static_strings()[1].as_ptr()).unwrap_or(cstr!(""))
+}
+
+/// Version of cnmpc-gen that generated this crate (NUL-terminated, static).
+#[no_mangle]
+pub extern "C" fn cnmpc_generator_version() -> *const c_char {
+    catch_unwind(|| static_strings()[2].as_ptr()).unwrap_or(cstr!(""))
+}
+
+/// Number of agents Na.
+#[no_mangle]
+pub extern "C" fn cnmpc_agents() -> usize {
+    NA
+}
+
+/// Horizon N (steps).
+#[no_mangle]
+pub extern "C" fn cnmpc_horizon() -> usize {
+    N
+}
+
+/// Obstacle capacity M (rows of 5 values in p).
+#[no_mangle]
+pub extern "C" fn cnmpc_capacity() -> usize {
+    M
+}
+
+/// Length of z, 3 N Na.
+#[no_mangle]
+pub extern "C" fn cnmpc_nz() -> usize {
+    NZ
+}
+
+/// Length of p.
+#[no_mangle]
+pub extern "C" fn cnmpc_np() -> usize {
+    NP
+}
+
+/// Number of penalised constraints (length of the multipliers).
+#[no_mangle]
+pub extern "C" fn cnmpc_nf() -> usize {
+    NF
+}
+
+/// Static English description of an error code ("unknown error code" for others).
+#[no_mangle]
+pub extern "C" fn cnmpc_error_name(code: i32) -> *const c_char {
+    match code {
+        CNMPC_OK => cstr!("success"),
+        CNMPC_ERR_INVALID_ARGUMENT => cstr!("invalid argument"),
+        CNMPC_ERR_INITIAL_GUESS => cstr!("wrong length or non-finite value in the initial guess"),
+        CNMPC_ERR_MULTIPLIERS => {
+            cstr!("wrong length or non-finite value in the initial multipliers")
+        }
+        CNMPC_ERR_SOLVER => cstr!("problem solution failed"),
+        CNMPC_ERR_PARAMETER => cstr!("wrong length or non-finite value in the parameter"),
+        CNMPC_ERR_NULL_POINTER => cstr!("null pointer"),
+        CNMPC_ERR_INVALID_HANDLE => cstr!("invalid solver handle"),
+        CNMPC_ERR_BUSY => cstr!("solver handle in use by another thread"),
+        _ => cstr!("unknown error code"),
+    }
+}
+
+/// OpEn's name of an exit status ("Converged", ...; "" for an unknown value), static.
+#[no_mangle]
+pub extern "C" fn cnmpc_exit_status_name(status: i32) -> *const c_char {
+    match status {
+        CNMPC_STATUS_CONVERGED => cstr!("Converged"),
+        CNMPC_STATUS_NOT_CONVERGED_ITERATIONS => cstr!("NotConvergedIterations"),
+        CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME => cstr!("NotConvergedOutOfTime"),
+        CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE => cstr!("NotConvergedNotFiniteComputation"),
+        _ => cstr!(""),
+    }
+}
+
+/// A new solver with the generated settings (all its memory is allocated here), or NULL if it
+/// could not be created. Free it with [`cnmpc_solver_free`].
+#[no_mangle]
+pub extern "C" fn cnmpc_solver_new() -> *mut CnmpcSolver {
+    catch_unwind(|| {
+        Box::into_raw(Box::new(CnmpcSolver {
+            magic: AtomicU64::new(MAGIC_LIVE),
+            busy: AtomicBool::new(false),
+            inner: UnsafeCell::new(Inner {
+                solver: Solver::new(),
+                message: CString::default(),
+            }),
+        }))
+    })
+    .unwrap_or(std::ptr::null_mut())
+}
+
+/// Frees a solver. NULL is ignored; a busy, freed or foreign handle is left alone (best
+/// effort) and reported by the return code.
+///
+/// # Safety
+/// `handle` is NULL or a handle from [`cnmpc_solver_new`] that no other thread is using and
+/// that is not used again afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_solver_free(handle: *mut CnmpcSolver) -> i32 {
+    if handle.is_null() {
+        return CNMPC_OK;
+    }
+    catch_unwind(AssertUnwindSafe(|| {
+        // SAFETY: the caller's contract.
+        let guard = match unsafe { acquire(handle) } {
+            Ok(g) => g,
+            Err(code) => return code,
+        };
+        guard.0.magic.store(MAGIC_DEAD, Ordering::Release);
+        drop(guard);
+        // SAFETY: made by Box::into_raw in cnmpc_solver_new and marked dead above.
+        drop(unsafe { Box::from_raw(handle) });
+        CNMPC_OK
+    }))
+    .unwrap_or(CNMPC_ERR_SOLVER)
+}
+
+/// Message of the last failed call on this handle ("" after a successful call), valid until the
+/// next call on the handle; a static description for an invalid or busy handle.
+///
+/// # Safety
+/// As [`cnmpc_solver_free`], except that the handle stays usable.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_last_error(handle: *const CnmpcSolver) -> *const c_char {
+    catch_unwind(AssertUnwindSafe(|| {
+        // SAFETY: the caller's contract.
+        match unsafe { acquire(handle) } {
+            Ok(mut guard) => guard.inner().message.as_ptr(),
+            Err(code) => cnmpc_error_name(code),
+        }
+    }))
+    .unwrap_or(cstr!(""))
+}
+
+/// [`cnmpc_solve_with`] without initial penalty and multipliers.
+///
+/// # Safety
+/// As [`cnmpc_solve_with`].
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_solve(
+    handle: *mut CnmpcSolver,
+    p: *const f64,
+    p_len: usize,
+    z: *mut f64,
+    z_len: usize,
+    report: *mut CnmpcReport,
+) -> i32 {
+    // SAFETY: forwarded contract.
+    unsafe { cnmpc_solve_with(handle, p, p_len, z, z_len, 0.0, std::ptr::null(), 0, report) }
+}
+
+/// Solves for parameter `p` (length NP), warm-started from `z` (length NZ), and writes the
+/// solution into `z`. `initial_penalty` 0 uses the settings' c0, any other value must be
+/// finite and positive; `y0` (length NF) are initial multipliers, NULL for none. `report` (may be NULL)
+/// receives the statistics. On error `z` and `report` are unchanged.
+///
+/// # Safety
+/// `handle` as [`cnmpc_solver_free`] (usable afterwards); `p`, `y0` point to `p_len`,
+/// `y0_len` readable doubles, `z` to `z_len` writable doubles, `report` to a writable
+/// [`CnmpcReport`]; `z` overlaps neither `p` nor `y0` (checked).
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn cnmpc_solve_with(
+    handle: *mut CnmpcSolver,
+    p: *const f64,
+    p_len: usize,
+    z: *mut f64,
+    z_len: usize,
+    initial_penalty: f64,
+    y0: *const f64,
+    y0_len: usize,
+    report: *mut CnmpcReport,
+) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        if p.is_null() {
+            return Err(null("p"));
+        }
+        if z.is_null() {
+            return Err(null("z"));
+        }
+        if p_len != NP {
+            return Err(wrong_length(WHAT_PARAMETER, p_len, NP));
+        }
+        if z_len != NZ {
+            return Err(wrong_length(WHAT_INITIAL_GUESS, z_len, NZ));
+        }
+        if !y0.is_null() && y0_len != NF {
+            return Err(wrong_length(WHAT_INITIAL_MULTIPLIERS, y0_len, NF));
+        }
+        if overlaps(p, NP, z, NZ) || (!y0.is_null() && overlaps(y0, NF, z, NZ)) {
+            return Err((
+                CNMPC_ERR_INVALID_ARGUMENT,
+                "z must not overlap p or y0".to_string(),
+            ));
+        }
+        let c = if initial_penalty == 0.0 {
+            None
+        } else if initial_penalty.is_finite() && initial_penalty > 0.0 {
+            Some(initial_penalty)
+        } else {
+            return Err((
+                CNMPC_ERR_INVALID_ARGUMENT,
+                format!("initial_penalty must be finite and > 0 (or 0 for the default), got {initial_penalty}"),
+            ));
+        };
+        // SAFETY: non-null, lengths checked against the dimensions, z does not overlap the
+        // inputs; validity and alignment are the caller's contract.
+        let (p, z, y) = unsafe {
+            (
+                std::slice::from_raw_parts(p, NP),
+                std::slice::from_raw_parts_mut(z, NZ),
+                (!y0.is_null()).then(|| std::slice::from_raw_parts(y0, NF)),
+            )
+        };
+        let r = inner.solver.solve_with(p, z, c, y).map_err(solver_error)?;
+        if !report.is_null() {
+            let out = CnmpcReport::new(&r, inner.solver.family_violations());
+            // SAFETY: non-null, writable by contract.
+            unsafe { report.write(out) };
+        }
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Copies the multipliers of the last solve (length NF; zeros for the penalty method) into `y`.
+///
+/// # Safety
+/// `handle` as [`cnmpc_last_error`]; `y` points to `y_len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_multipliers(
+    handle: *const CnmpcSolver,
+    y: *mut f64,
+    y_len: usize,
+) -> i32 {
+    // SAFETY: forwarded contract.
+    unsafe {
+        copy_out(handle, y, y_len, NF, WHAT_INITIAL_MULTIPLIERS, |s| {
+            s.multipliers()
+        })
+    }
+}
+
+/// Copies the predicted states of the last solution, (N + 1) x NA x NX time-major, into `x`.
+///
+/// # Safety
+/// `handle` as [`cnmpc_last_error`]; `x` points to `x_len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_predicted_states(
+    handle: *const CnmpcSolver,
+    x: *mut f64,
+    x_len: usize,
+) -> i32 {
+    let n = (N + 1) * NA * NX;
+    // SAFETY: forwarded contract.
+    unsafe {
+        copy_out(handle, x, x_len, n, "predicted states", |s| {
+            s.predicted_states()
+        })
+    }
+}
+
+/// # Safety
+/// `handle` valid or NULL; `out` points to `len` writable doubles.
+unsafe fn copy_out(
+    handle: *const CnmpcSolver,
+    out: *mut f64,
+    len: usize,
+    expected: usize,
+    what: &'static str,
+    src: impl FnOnce(&Solver) -> &[f64],
+) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        if out.is_null() {
+            return Err(null("output buffer"));
+        }
+        if len != expected {
+            return Err((
+                CNMPC_ERR_INVALID_ARGUMENT,
+                format!("wrong dimension of {what}: provided {len}, expected {expected}"),
+            ));
+        }
+        let data = src(&inner.solver);
+        // SAFETY: non-null, length checked, writable by contract; `data` belongs to the
+        // solver, not to the caller's buffer.
+        unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), out, expected) };
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Sets the time limit per solve: `max_time_ms` > 0 (finite) limits it, 0 removes the limit.
+///
+/// # Safety
+/// As [`cnmpc_last_error`].
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_set_max_time_ms(handle: *mut CnmpcSolver, max_time_ms: f64) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        let mut s = *inner.solver.settings();
+        s.max_time = if max_time_ms == 0.0 {
+            None
+        } else if max_time_ms.is_finite() && max_time_ms > 0.0 {
+            Some(Duration::from_secs_f64(max_time_ms / 1e3))
+        } else {
+            return Err((
+                CNMPC_ERR_INVALID_ARGUMENT,
+                format!("max_time_ms must be finite and >= 0, got {max_time_ms}"),
+            ));
+        };
+        inner.solver.set_settings(&s).map_err(solver_error)
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Writes the cold-start guess (hover input, clamped into the bounds) into `z` (length NZ).
+///
+/// # Safety
+/// `z` points to `z_len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_cold_start(z: *mut f64, z_len: usize) -> i32 {
+    if z.is_null() {
+        return CNMPC_ERR_NULL_POINTER;
+    }
+    if z_len != NZ {
+        return CNMPC_ERR_INITIAL_GUESS;
+    }
+    // SAFETY: non-null, length checked, writable by contract.
+    let z = unsafe { std::slice::from_raw_parts_mut(z, NZ) };
+    catch_unwind(AssertUnwindSafe(|| crate::cold_start(z))).map_or(CNMPC_ERR_SOLVER, |_| CNMPC_OK)
+}
+
+/// Shifts a solution `z` (length NZ) by one step for the next warm start (drops the first
+/// step, repeats the last).
+///
+/// # Safety
+/// `z` points to `z_len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_shift_warm_start(z: *mut f64, z_len: usize) -> i32 {
+    if z.is_null() {
+        return CNMPC_ERR_NULL_POINTER;
+    }
+    if z_len != NZ {
+        return CNMPC_ERR_INITIAL_GUESS;
+    }
+    // SAFETY: non-null, length checked, writable by contract.
+    let z = unsafe { std::slice::from_raw_parts_mut(z, NZ) };
+    catch_unwind(AssertUnwindSafe(|| crate::shift_warm_start(z)))
+        .map_or(CNMPC_ERR_SOLVER, |_| CNMPC_OK)
+}
+
+/// Assembles p (length NP) from x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX) and
+/// `n_obstacles` <= M obstacle rows of 5 values (ox, oy, oz, r, l; missing rows inactive;
+/// `obstacles` may be NULL when `n_obstacles` is 0).
+///
+/// # Safety
+/// `p` points to `p_len` writable doubles, the inputs to their readable sizes above.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_assemble_parameter(
+    p: *mut f64,
+    p_len: usize,
+    x0: *const f64,
+    u_prev: *const f64,
+    x_ref: *const f64,
+    obstacles: *const f64,
+    n_obstacles: usize,
+) -> i32 {
+    if p.is_null() || x0.is_null() || u_prev.is_null() || x_ref.is_null() {
+        return CNMPC_ERR_NULL_POINTER;
+    }
+    if obstacles.is_null() && n_obstacles > 0 {
+        return CNMPC_ERR_NULL_POINTER;
+    }
+    if p_len != NP {
+        return CNMPC_ERR_PARAMETER;
+    }
+    if n_obstacles > M {
+        return CNMPC_ERR_INVALID_ARGUMENT;
+    }
+    let body = || {
+        let mut rows = [[0.0; NO]; M];
+        // SAFETY: non-null and sized by contract; copied before p is written.
+        let (x0, up, xr) = unsafe {
+            if n_obstacles > 0 {
+                let flat = std::slice::from_raw_parts(obstacles, n_obstacles * NO);
+                for (row, src) in rows.iter_mut().zip(flat.chunks_exact(NO)) {
+                    row.copy_from_slice(src);
+                }
+            }
+            (
+                std::slice::from_raw_parts(x0, NA * NX).to_vec(),
+                std::slice::from_raw_parts(u_prev, NA * NU).to_vec(),
+                std::slice::from_raw_parts(x_ref, NA * NX).to_vec(),
+            )
+        };
+        // SAFETY: non-null, length checked, writable by contract.
+        let p = unsafe { std::slice::from_raw_parts_mut(p, NP) };
+        if crate::params::assemble(p, &x0, &up, &xr, &rows[..n_obstacles]) {
+            CNMPC_OK
+        } else {
+            CNMPC_ERR_INVALID_ARGUMENT
+        }
+    };
+    catch_unwind(body).unwrap_or(CNMPC_ERR_SOLVER)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::ffi::CStr;
+
+    fn parameter() -> Vec<f64> {
+        let mut x0 = vec![0.0; NA * NX];
+        let mut xr = vec![0.0; NA * NX];
+        let mut up = [0.0; NA * NU];
+        for i in 0..NA {
+            let y = 0.5 * i as f64;
+            x0[i * NX..i * NX + 3].copy_from_slice(&[0.0, y, 1.0]);
+            xr[i * NX..i * NX + 3].copy_from_slice(&[1.0, y, 1.0]);
+            up[i * NU..(i + 1) * NU].copy_from_slice(&crate::dims::U_REF);
+        }
+        let mut p = vec![0.0; NP];
+        // SAFETY: buffers of the right sizes.
+        let code = unsafe {
+            cnmpc_assemble_parameter(
+                p.as_mut_ptr(),
+                NP,
+                x0.as_ptr(),
+                up.as_ptr(),
+                xr.as_ptr(),
+                std::ptr::null(),
+                0,
+            )
+        };
+        assert_eq!(code, CNMPC_OK);
+        p
+    }
+
+    fn message(h: *const CnmpcSolver) -> String {
+        // SAFETY: a live handle; the string is read before the next call.
+        unsafe { CStr::from_ptr(cnmpc_last_error(h)) }
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    #[test]
+    fn solve_matches_the_rust_api_and_errors_are_codes() {
+        let p = parameter();
+        let mut z_rust = vec![0.0; NZ];
+        crate::cold_start(&mut z_rust);
+        let mut z = z_rust.clone();
+        let r = Solver::new().solve(&p, &mut z_rust).unwrap();
+        let h = cnmpc_solver_new();
+        assert!(!h.is_null());
+        let mut report = CnmpcReport::default();
+        // SAFETY: valid buffers and handle throughout.
+        unsafe {
+            assert_eq!(cnmpc_set_max_time_ms(h, 0.0), CNMPC_OK);
+            let code = cnmpc_solve(h, p.as_ptr(), NP, z.as_mut_ptr(), NZ, &mut report);
+            assert_eq!(code, CNMPC_OK, "{}", message(h));
+            assert_eq!(report.num_inner_iterations, r.num_inner_iterations as u64);
+            assert_eq!(report.cost, r.cost);
+            assert_eq!(z, z_rust);
+            let code = cnmpc_solve(h, p.as_ptr(), NP - 1, z.as_mut_ptr(), NZ, &mut report);
+            assert_eq!(code, CNMPC_ERR_PARAMETER);
+            assert!(message(h).contains("provided"), "{}", message(h));
+            let code = cnmpc_solve(h, p.as_ptr(), NP, z.as_mut_ptr(), NZ + 1, &mut report);
+            assert_eq!(code, CNMPC_ERR_INITIAL_GUESS);
+            let y = vec![0.0; NF + 1];
+            let code = cnmpc_solve_with(
+                h,
+                p.as_ptr(),
+                NP,
+                z.as_mut_ptr(),
+                NZ,
+                0.0,
+                y.as_ptr(),
+                NF + 1,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_ERR_MULTIPLIERS);
+            let code = cnmpc_solve_with(
+                h,
+                p.as_ptr(),
+                NP,
+                z.as_mut_ptr(),
+                NZ,
+                -1.0,
+                std::ptr::null(),
+                0,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_ERR_INVALID_ARGUMENT);
+            let code = cnmpc_solve(h, std::ptr::null(), NP, z.as_mut_ptr(), NZ, &mut report);
+            assert_eq!(code, CNMPC_ERR_NULL_POINTER);
+            let mut bad = p.clone();
+            bad[0] = f64::NAN;
+            let code = cnmpc_solve(h, bad.as_ptr(), NP, z.as_mut_ptr(), NZ, &mut report);
+            assert_eq!(code, CNMPC_ERR_PARAMETER);
+            let mut y = vec![1.0; NF];
+            assert_eq!(cnmpc_multipliers(h, y.as_mut_ptr(), NF), CNMPC_OK);
+            assert_eq!(cnmpc_solver_free(h), CNMPC_OK);
+            let code = cnmpc_solve(
+                std::ptr::null_mut(),
+                p.as_ptr(),
+                NP,
+                z.as_mut_ptr(),
+                NZ,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_ERR_INVALID_HANDLE);
+        }
+        assert_eq!(cnmpc_report_size(), std::mem::size_of::<CnmpcReport>());
+    }
+}

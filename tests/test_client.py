@@ -1,0 +1,563 @@
+"""The Python client (templates/client/cnmpc_client.py, as codegen.client) and codegen.serve."""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import json
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+pytest.register_assert_rewrite("conftest_server")
+from conftest_server import (  # noqa: E402
+    HOST,
+    build_formation,
+    call,
+    cold,
+    free_port,
+    hover_inputs,
+    hover_state,
+    obstacle_parameter,
+    one_shot,
+    parameter,
+)
+
+from codegen import client as C  # noqa: E402
+from codegen.manifest import read_manifest  # noqa: E402
+from codegen.serve import serve  # noqa: E402
+
+pytest_plugins = ["conftest_server"]
+
+TOKEN = "tok-123"
+
+
+@pytest.fixture
+def solver(crate4):
+    """A started server and its client (persistent connection)."""
+    with C.Solver.start(crate4) as s:
+        yield s
+
+
+def scene(layout):
+    """x0, u_prev, x_ref (positions) and one obstacle row of a non-trivial problem."""
+    x0 = hover_state(layout)
+    x0[:, 3] = 0.3  # moving along x
+    u_prev = hover_inputs(layout)
+    u_prev[:, 1] = 0.01
+    ref = x0[:, :3] + [2.0, 0.1, 0.0]
+    return x0, u_prev, ref, [(1.0, 0.0, 1.0, 0.8, 10.0)]
+
+
+def expand(ref3):
+    ref = np.zeros((ref3.shape[0], 8))
+    ref[:, :3] = ref3
+    return ref
+
+
+# -- typed API --------------------------------------------------------------------------------
+def test_pack_parameter_matches_layout(solver, layout4):
+    rng = np.random.default_rng(0)
+    x0, u_prev, x_ref = rng.normal(size=(4, 8)), rng.normal(size=(4, 3)), rng.normal(size=(4, 8))
+    obs = [[1.0, 2.0, 3.0, 0.5, 4.0]]
+    p = solver.pack_parameter(x0, u_prev, x_ref, obs)
+    assert isinstance(p, np.ndarray)
+    np.testing.assert_array_equal(p, layout4.pack_p(x0, u_prev, x_ref, obs))
+    # Nested lists give the same p; positions-only references are zero-padded; no obstacles.
+    np.testing.assert_array_equal(
+        solver.pack_parameter(x0.tolist(), u_prev.tolist(), x_ref[:, :3].tolist(), []),
+        layout4.pack_p(x0, u_prev, expand(x_ref[:, :3]), None))
+    np.testing.assert_array_equal(solver.pack_parameter(x0, u_prev, x_ref),
+                                  layout4.pack_p(x0, u_prev, x_ref))
+
+
+def test_typed_solve_matches_solve_raw(solver, layout4, manifest4):
+    x0, u_prev, ref3, obs = scene(layout4)
+    guess = np.asarray(cold(manifest4))
+    typed = solver.solve(x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs,
+                         initial_guess=guess.reshape(30, 4, 3))
+    raw = solver.solve_raw(layout4.pack_p(x0, u_prev, expand(ref3), obs), initial_guess=guess)
+    assert typed.initial_guess_source == raw.initial_guess_source == "client"
+    np.testing.assert_array_equal(typed.solution, raw.solution)
+    assert typed.num_inner_iterations == raw.num_inner_iterations > 0
+    # The obstacle matters: without it the solution differs.
+    free = solver.solve(x0, u_prev, ref3, None, initial_guess=guess)
+    assert not np.array_equal(free.solution, typed.solution)
+
+
+def test_solution_fields(solver, layout4):
+    x0, u_prev, ref3, obs = scene(layout4)
+    sol = solver.solve(x0, u_prev, ref3, obs, cold_start=True)
+    assert sol.initial_guess_source == "cold"
+    assert sol.solution.shape == (layout4.n_z,)
+    assert sol.lagrange_multipliers.shape == (layout4.n_f,)
+    assert sol.u0.shape == (4, 3) and sol.inputs.shape == (30, 4, 3)
+    np.testing.assert_array_equal(sol.u0, sol.solution[:12].reshape(4, 3))
+    np.testing.assert_array_equal(sol.inputs, layout4.z_to_inputs(sol.solution))
+    assert set(sol.violations) == {"obstacle", "separation", "rate"}
+    assert sol.round_trip_ms >= sol.solve_time_ms > 0
+    assert sol.converged == (sol.exit_status == "Converged")
+    assert sol.f_inf_norm is not None and sol.cost is not None
+    assert "solution=" not in repr(sol)  # big arrays stay out of the repr
+    warm = solver.solve(x0, u_prev, ref3, obs)
+    assert warm.initial_guess_source == "warm"
+    assert solver.ping() > 0
+
+
+BAD_TYPED = [
+    (dict(x0=np.zeros((4, 7))), ["x0", "(4, 8)", "(4, 7)"]),
+    (dict(x0=np.zeros(8)), ["x0", "(4, 8)", "(8,)"]),
+    (dict(u_prev=np.zeros((4, 8))), ["u_prev", "(4, 3)", "(4, 8)"]),
+    (dict(x_ref=np.zeros((4, 5))), ["x_ref", "(4, 8) or (4, 3)", "(4, 5)"]),
+    (dict(obstacles=np.zeros((2, 5))), ["obstacles", "2 rows", "room for 1"]),
+    (dict(obstacles=[[1, 2, 3, 4]]), ["obstacles", "rows of 5", "(1, 4)"]),
+    (dict(obstacles=[[1, 2, 3, -0.5, 4]]), ["obstacles[0]", "radius"]),
+    (dict(x0=[[0.0] * 8] * 3 + [[0.0] * 7]), ["x0", "ragged"]),
+    (dict(x0=[["a"] * 8] * 4), ["x0", "expected numbers", "str"]),
+    (dict(x0=np.array([["a"] * 8] * 4)), ["x0", "dtype"]),
+    (dict(u_prev=[[True, 0, 0]] * 4), ["u_prev", "bool"]),
+    (dict(x0=np.where(np.eye(4, 8, 1) > 0, np.nan, 0.0)), ["x0[0, 1]", "nan", "finite"]),
+    (dict(u_prev=[[9.8, 0, 0]] * 3 + [[float("inf"), 0, 0]]), ["u_prev[3, 0]", "inf"]),
+    (dict(x_ref=[[0, float("nan"), 1]] * 4), ["x_ref[0, 1]", "finite"]),
+    (dict(obstacles=[[1, 2, float("-inf"), 1, 1]]), ["obstacles[0, 2]", "finite"]),
+    (dict(initial_guess=np.zeros(5)), ["initial_guess", "(30, 4, 3) or (360,)", "(5,)"]),
+    (dict(initial_guess=np.where(np.arange(360) == 17, np.nan, 9.8)), ["initial_guess[17]"]),
+    (dict(initial_guess=np.full(360, 9.8), cold_start=True), ["cold_start", "initial_guess"]),
+    (dict(initial_penalty=0.0), ["initial_penalty", "> 0"]),
+    (dict(initial_penalty=float("nan")), ["initial_penalty"]),
+    (dict(initial_lagrange_multipliers=[0.0] * 3), ["initial_lagrange_multipliers", "(780,)"]),
+    (dict(initial_lagrange_multipliers=[float("nan")] * 780),
+     ["initial_lagrange_multipliers[0]", "finite"]),
+]
+
+
+@pytest.mark.parametrize("bad,fragments", BAD_TYPED, ids=[str(i) for i in range(len(BAD_TYPED))])
+def test_typed_input_errors(manifest4, layout4, bad, fragments):
+    """Refused before anything is sent: the client points at a dead port and still gets the
+    ValueError, not a connection error."""
+    s = C.Solver.connect(HOST, free_port(), compat=True, manifest=manifest4)
+    x0, u_prev, ref3, obs = scene(layout4)
+    args = dict(x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs) | bad
+    with pytest.raises(ValueError) as exc:
+        s.solve(**args)
+    for f in fragments:
+        assert f in str(exc.value), (f, str(exc.value))
+    with pytest.raises(C.SolverConnectionError):  # the same call with good inputs is sent
+        s.solve(x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs)
+
+
+@pytest.mark.parametrize("p,fragments", [
+    (np.zeros(80), ["p", "(81,)", "(80,)"]),
+    (np.zeros((9, 9)), ["p", "(81,)", "(9, 9)"]),
+    ([0.0] * 3 + [float("nan")] + [0.0] * 77, ["p[3]", "nan"]),
+    ("abc", ["p", "expected numbers"]),
+])
+def test_raw_input_errors(manifest4, p, fragments):
+    s = C.Solver.connect(HOST, free_port(), compat=True, manifest=manifest4)
+    with pytest.raises(ValueError) as exc:
+        s.solve_raw(p)
+    for f in fragments:
+        assert f in str(exc.value)
+
+
+def test_server_errors_raise_solver_error(server, layout4):
+    with C.Solver.connect(*server.addr) as s:  # no manifest: lengths are the server's job
+        p = parameter(layout4)
+        for kwargs, code, text in [
+            (dict(p=p[:5]), 3003, "provided 5, expected 81"),
+            (dict(p=p, initial_guess=[9.8] * 7), 1600, "initial_guess"),
+            (dict(p=p, initial_lagrange_multipliers=[0.0]), 1700, "multipliers"),
+            (dict(p=[1e300] + p[1:]), 2000, "failed"),
+        ]:
+            with pytest.raises(C.SolverError) as exc:
+                s.solve_raw(**kwargs)
+            assert exc.value.code == code and text in exc.value.message
+            assert f"[{code}]" in str(exc.value)
+        sol = s.solve_raw(p)  # the connection survives errors
+        assert sol.u0 is None and sol.inputs is None  # no dimensions known
+        with pytest.raises(RuntimeError, match="solve_raw"):
+            s.solve(hover_state(layout4), hover_inputs(layout4), hover_state(layout4))
+
+
+# -- lifetime ---------------------------------------------------------------------------------
+def children_named(name: str) -> list[psutil.Process]:
+    return [c for c in psutil.Process().children(recursive=True)
+            if c.is_running() and c.status() != psutil.STATUS_ZOMBIE and name in c.name()]
+
+
+def test_start_stop_leaves_no_process(crate4):
+    with C.Solver.start(crate4) as s:
+        pid = s.process.pid
+        assert psutil.pid_exists(pid) and s.ping() > 0
+    assert s.process.returncode == 0  # stopped by the Kill request
+    assert not psutil.pid_exists(pid)
+    s.close()  # idempotent
+    with pytest.raises(C.SolverConnectionError, match="closed"):
+        s.ping()
+    # An exception inside the block stops it too.
+    with pytest.raises(KeyError), C.Solver.start(crate4) as s2:
+        pid2 = s2.process.pid
+        raise KeyError("boom")
+    assert not psutil.pid_exists(pid2)
+    # A forgotten Solver is stopped when it is garbage-collected.
+    s3 = C.Solver.start(crate4)
+    proc = s3.process
+    del s3
+    gc.collect()
+    assert proc.poll() is not None
+
+
+def test_kill_stops_a_started_server(crate4):
+    s = C.Solver.start(crate4)
+    s.kill()
+    assert s.process.returncode == 0
+    with pytest.raises(C.SolverConnectionError, match="cannot connect"):
+        s.ping()
+    s.close()
+
+
+def test_start_missing_build(tmp_path, crate4):
+    with pytest.raises(FileNotFoundError, match="cnmpc-gen build"):
+        C.Solver.start(tmp_path)
+    shutil.copy(crate4 / "manifest.json", tmp_path / "manifest.json")
+    with pytest.raises(FileNotFoundError) as exc:
+        C.Solver.start(tmp_path)
+    assert "server" in str(exc.value) and "cnmpc-gen build" in str(exc.value)
+
+
+def fake_crate(tmp_path, crate4, script: str):
+    """A crate whose server binary is a shell script."""
+    man = json.loads((crate4 / "manifest.json").read_text())
+    exe = tmp_path / "fake-server"
+    exe.write_text("#!/bin/sh\n" + script + "\n")
+    exe.chmod(0o755)
+    man["server"]["binary"] = man["binaries"]["server"] = "fake-server"
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    return tmp_path
+
+
+def test_start_failure_reports_stderr(tmp_path, crate4):
+    crate = fake_crate(tmp_path, crate4, 'echo "error: cannot listen: no way" >&2; exit 3')
+    with pytest.raises(C.ServerStartError) as exc:
+        C.Solver.start(crate)
+    assert "status 3" in str(exc.value) and "cannot listen: no way" in str(exc.value)
+
+
+def test_start_timeout_is_bounded_and_cleans_up(tmp_path, crate4):
+    crate = fake_crate(tmp_path, crate4, 'echo "still thinking" >&2; exec sleep 60')
+    t0 = time.monotonic()
+    with pytest.raises(C.ServerStartError) as exc:
+        C.Solver.start(crate, startup_timeout=0.5)
+    assert time.monotonic() - t0 < 4
+    assert "in time" in str(exc.value) and "still thinking" in str(exc.value)
+    assert children_named("sleep") == []
+
+
+def test_start_ready_but_not_answering(tmp_path, crate4):
+    port = free_port()
+    crate = fake_crate(tmp_path, crate4,
+                       f'echo "cnmpc-gen server x listening on 127.0.0.1:{port}"; exec sleep 60')
+    with pytest.raises(C.ServerStartError, match="did not answer Ping"):
+        C.Solver.start(crate, startup_timeout=0.5)
+    assert children_named("sleep") == []
+
+
+def test_start_with_port_and_token(crate4):
+    port = free_port()
+    with C.Solver.start(crate4, port=port, token=TOKEN) as s:
+        assert s.port == port
+        assert TOKEN not in " ".join(psutil.Process(s.process.pid).cmdline())
+        assert call((HOST, port), {"Ping": 1})["code"] == 4001
+        assert s.ping() > 0
+        x0 = hover_state(s.dims)
+        assert s.solve(x0, hover_inputs(s.dims), x0).converged
+
+
+def test_connect_to_a_dead_port():
+    port = free_port()
+    with pytest.raises(C.SolverConnectionError) as exc:
+        C.Solver.connect(HOST, port, timeout=2)
+    assert f"127.0.0.1:{port}" in str(exc.value) and "cannot connect" in str(exc.value)
+    lazy = C.Solver.connect(HOST, port, compat=True)  # one-shot: connects per call
+    with pytest.raises(C.SolverConnectionError, match="cannot connect"):
+        lazy.ping()
+
+
+# -- transports -------------------------------------------------------------------------------
+def test_compat_mode_gives_the_same_solution(server, crate4, manifest4):
+    p = obstacle_parameter(manifest4.layout)
+    guess = cold(manifest4)
+    with C.Solver.connect(*server.addr, crate_dir=crate4) as persistent, \
+            C.Solver.connect(*server.addr, compat=True, crate_dir=crate4) as oneshot:
+        a = persistent.solve_raw(p, initial_guess=guess)
+        b = oneshot.solve_raw(p, initial_guess=guess)
+        np.testing.assert_array_equal(a.solution, b.solution)
+        assert oneshot.ping() > 0
+        oneshot.kill()
+    assert server.wait(5) == 0
+
+
+def test_reconnects_after_the_server_drops_an_idle_connection(crate4):
+    with C.Solver.start(crate4, server_args=["--read-timeout-ms", "200"]) as s:
+        x0 = hover_state(s.dims)
+        first = s.solve(x0, hover_inputs(s.dims), x0)
+        for _ in range(2):
+            time.sleep(0.45)  # the server closes the idle connection meanwhile
+            again = s.solve(x0, hover_inputs(s.dims), x0)
+            assert again.initial_guess_source == "warm"
+        np.testing.assert_array_equal(first.solution, again.solution)
+        time.sleep(0.45)
+    assert s.process.returncode == 0  # the Kill of close() got through on a new connection
+
+
+class FakeServer:
+    """Scripted TCP peer: handlers[k] serves the k-th connection (the last one repeats)."""
+
+    def __init__(self, *handlers):
+        self.handlers = handlers
+        self.listener = socket.create_server((HOST, 0))
+        self.port = self.listener.getsockname()[1]
+        self.stop = threading.Event()
+        self.accepted = 0
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        while not self.stop.is_set():
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:
+                return
+            h = self.handlers[min(self.accepted, len(self.handlers) - 1)]
+            self.accepted += 1
+            threading.Thread(target=self._serve, args=(h, conn), daemon=True).start()
+
+    def _serve(self, handler, conn):
+        with conn:
+            conn.settimeout(10)
+            with contextlib.suppress(OSError):
+                handler(self, conn)
+
+    def requests(self, conn):
+        """Yields the JSON requests of a connection (compact JSON, no separators)."""
+        buf, dec = "", json.JSONDecoder()
+        while True:
+            data = conn.recv(65536)
+            if not data:
+                return
+            buf += data.decode()
+            while buf.strip():
+                try:
+                    obj, end = dec.raw_decode(buf.lstrip())
+                except ValueError:
+                    break
+                buf = buf.lstrip()[end:]
+                yield obj
+
+    def close(self):
+        self.stop.set()
+        self.listener.close()
+
+
+def silent(fake, conn):
+    while not fake.stop.wait(0.05):
+        pass
+
+
+def pong(fake, conn):
+    for req in fake.requests(conn):
+        conn.sendall(json.dumps({"Pong": req["Ping"]}).encode() + b"\n")
+
+
+def test_timeout_then_transparent_reconnect():
+    fake = FakeServer(silent, pong)
+    try:
+        s = C.Solver.connect(HOST, fake.port, timeout=0.3)
+        t0 = time.monotonic()
+        with pytest.raises(C.SolverTimeoutError, match="within 0.3 s"):
+            s.ping()
+        assert time.monotonic() - t0 < 2
+        assert isinstance(C.SolverTimeoutError("x"), TimeoutError)
+        assert s.ping() > 0  # a new connection, to the second handler
+        assert fake.accepted == 2
+    finally:
+        fake.close()
+
+
+def test_answer_size_limit_and_bad_answers():
+    def endless(fake, conn):
+        conn.recv(100)
+        while not fake.stop.is_set():
+            conn.sendall(b"x" * 65536)
+
+    def partial(fake, conn):
+        conn.recv(100)
+        conn.sendall(b'{"Pong"')
+
+    def garbage(fake, conn):
+        conn.recv(100)
+        conn.sendall(b"hello\n")
+
+    for handler, cls, text in [(endless, C.SolverConnectionError, "max_response_bytes"),
+                               (partial, C.SolverConnectionError, "middle of an answer"),
+                               (garbage, C.SolverConnectionError, "invalid answer")]:
+        fake = FakeServer(handler)
+        try:
+            s = C.Solver.connect(HOST, fake.port, timeout=5, max_response_bytes=100_000)
+            t0 = time.monotonic()
+            with pytest.raises(cls, match=text):
+                s.ping()
+            assert time.monotonic() - t0 < 3
+        finally:
+            fake.close()
+
+
+def test_talks_to_an_open_server_in_compat_mode():
+    """A plain OpEn server (one-shot, no extension fields) works with solve_raw."""
+    open_answer = {"exit_status": "Converged", "num_outer_iterations": 2,
+                   "num_inner_iterations": 7, "last_problem_norm_fpr": 1e-6,
+                   "delta_y_norm_over_c": 0.0, "f2_norm": 0.0, "solve_time_ms": 1.2,
+                   "penalty": 10.0, "solution": [0.1, 0.2], "lagrange_multipliers": [],
+                   "cost": 0.5}
+    seen = []
+
+    def open_like(fake, conn):
+        data = b""
+        while chunk := conn.recv(65536):  # OpEn reads to EOF
+            data += chunk
+        seen.append(json.loads(data))
+        conn.sendall(json.dumps(open_answer, indent=2).encode())  # no newline at the end
+
+    fake = FakeServer(open_like)
+    try:
+        s = C.Solver.connect(HOST, fake.port, compat=True)
+        sol = s.solve_raw([1.0, 10.0], initial_penalty=5.0)
+        assert seen[-1] == {"Run": {"parameter": [1.0, 10.0], "initial_penalty": 5.0}}
+        assert sol.converged and list(sol.solution) == [0.1, 0.2]
+        assert sol.violations is None and sol.initial_guess_source is None
+        assert sol.f_inf_norm is None
+    finally:
+        fake.close()
+
+
+# -- vendored copy ----------------------------------------------------------------------------
+def test_crate_carries_the_client(crate4):
+    vendored = crate4 / "python" / "cnmpc_client.py"
+    assert vendored.read_bytes() == C.CLIENT_SOURCE.read_bytes()
+
+
+VENDORED_SCRIPT = r"""
+import importlib.util, json, sys
+sys.modules["numpy"] = None  # importing numpy now fails: the client must do without
+spec = importlib.util.spec_from_file_location("cnmpc_client", sys.argv[1])
+m = importlib.util.module_from_spec(spec)
+sys.modules["cnmpc_client"] = m
+spec.loader.exec_module(m)
+assert m._np is None
+with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
+    na = s.dims.agents
+    x0 = [[0.0, 0.5 * (i - (na - 1) / 2), 1.0, 0.3, 0, 0, 0, 0] for i in range(na)]
+    sol = s.solve(x0, [[9.82, 0.01, 0]] * na, [[2.0, r[1] + 0.1, 1.0] for r in x0],
+                  [(1.0, 0.0, 1.0, 0.8, 10.0)], cold_start=True)
+    assert type(sol.solution) is list and type(sol.u0[0]) is list
+    print(json.dumps({"z": sol.solution, "u0": sol.u0, "inputs_shape":
+                      [len(sol.inputs), len(sol.inputs[0]), len(sol.inputs[0][0])]}))
+"""
+
+
+def test_vendored_client_runs_without_numpy(crate4, layout4):
+    vendored = crate4 / "python" / "cnmpc_client.py"
+    out = subprocess.run([sys.executable, "-c", VENDORED_SCRIPT, str(vendored)],
+                         capture_output=True, text=True, timeout=60, cwd="/")
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert got["inputs_shape"] == [30, 4, 3]
+    with C.Solver.start(crate4) as s:
+        x0, u_prev, ref3, obs = scene(layout4)
+        ref = s.solve(x0, u_prev, ref3, obs, cold_start=True)
+    assert got["z"] == ref.solution.tolist()
+    assert got["u0"] == ref.u0.tolist()
+
+
+# -- serve ------------------------------------------------------------------------------------
+SERVE_SCRIPT = ("import sys; from codegen.serve import serve; "
+                "sys.exit(serve(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, sys.argv[3:]))")
+
+
+def start_serve(crate, token="", *args):
+    proc = subprocess.Popen([sys.executable, "-c", SERVE_SCRIPT, str(crate), token, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    assert "listening on" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
+    return proc, (HOST, int(line.rsplit(":", 1)[1]))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_serve_forwards_signals(crate4, sig):
+    proc, addr = start_serve(crate4, TOKEN)
+    try:
+        assert call(addr, {"Ping": 1, "token": TOKEN}) == {"Pong": 1}
+        assert call(addr, {"Ping": 1})["code"] == 4001
+        children = psutil.Process(proc.pid).children()
+        assert len(children) == 1
+        assert TOKEN not in " ".join(children[0].cmdline())
+        proc.send_signal(sig)
+        assert proc.wait(10) == 0
+        assert not children[0].is_running() or children[0].status() == psutil.STATUS_ZOMBIE
+        with pytest.raises(OSError):
+            one_shot(addr, b'{"Ping": 1}', timeout=2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_serve_returns_the_exit_status(crate4, tmp_path):
+    proc, addr = start_serve(crate4)
+    assert one_shot(addr, b'{"Kill": 1}') == b'{"Killed":1}\n'
+    assert proc.wait(10) == 0
+    bad = subprocess.run([sys.executable, "-c", SERVE_SCRIPT, str(crate4), "", "--bogus"],
+                         capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "--bogus" in bad.stderr
+    with pytest.raises(FileNotFoundError, match="cnmpc-gen build"):
+        serve(tmp_path)
+
+
+# -- figures ----------------------------------------------------------------------------------
+def overhead(s, p, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        sol = s.solve_raw(p)
+        out.append(sol.round_trip_ms - sol.solve_time_ms)
+    return out
+
+
+def summary(xs: list[float]) -> str:
+    xs = sorted(xs)
+    p99 = xs[min(len(xs) - 1, int(0.99 * len(xs)))]
+    return f"median {statistics.median(xs) * 1e3:6.0f} us, p99 {p99 * 1e3:6.0f} us"
+
+
+@pytest.mark.parametrize("agents", [4, pytest.param(9, marks=pytest.mark.slow)])
+def test_round_trip_overhead_figures(crates_root, agents):
+    """Prints client wall time minus server solve time (not a timed assertion)."""
+    crate = build_formation(crates_root, agents)
+    with C.Solver.start(crate) as s, \
+            C.Solver.connect(s.host, s.port, compat=True, crate_dir=crate) as one:
+        p = parameter(read_manifest(crate).layout)  # hovering at the reference: ~0.1 ms solve
+        overhead(s, p, 200)
+        persistent = overhead(s, p, 2000)
+        oneshot = overhead(one, p, 500)
+        pings = [s.ping() for _ in range(500)]
+        size = len(json.dumps(one._request({"Run": {"parameter": list(p)}})))
+    print(f"\nNa = {agents} (answer {size / 1024:.1f} kB): persistent {summary(persistent)}; "
+          f"one-shot {summary(oneshot)}; ping {summary(pings)}")
+    assert min(persistent) > 0 and min(oneshot) > 0
