@@ -77,9 +77,9 @@ def _linker_key(target: str) -> str:
     return f"CARGO_TARGET_{target.upper().replace('-', '_').replace('.', '_')}_LINKER"
 
 
-def _found(command: str) -> bool:
-    prog = command.split()[0] if command.split() else ""
-    return bool(prog) and shutil.which(prog) is not None
+def _found(command: str, env: Mapping[str, str]) -> bool:
+    words = command.split()
+    return bool(words) and shutil.which(words[0], path=env.get("PATH")) is not None
 
 
 def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
@@ -89,7 +89,7 @@ def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
     for key in keys:
         value = env.get(key, "").strip()
         if value:
-            if not _found(value):
+            if not _found(value, env):
                 raise CrossTargetError(f"{key}={value!r} is set, but {value.split()[0]!r} is "
                                        f"not found on PATH: install it or fix {key}")
             return {key: value}
@@ -98,7 +98,7 @@ def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
         raise CrossTargetError(
             f"no known {what} for target {target}: set {us} (and AR_{target.replace('-', '_')}"
             f", {_linker_key(target)}) to your cross toolchain, e.g. {us}=<prefix>-gcc")
-    if not _found(default):
+    if not _found(default, env):
         install = [f"apt-get install {package}"] if package else []
         how = f"install it (Debian/Ubuntu: `{install[0]}`)" if install else "install it"
         raise CrossTargetError(f"{what} {default!r} for target {target} not found: {how}, "
@@ -135,7 +135,7 @@ def check_target(target: str, env: Mapping[str, str] | None = None) -> dict[str,
                  package and package.replace("gcc-", "binutils-", 1), "archiver")
     linker = _linker_key(target)
     if env.get(linker, "").strip():
-        if not _found(env[linker]):
+        if not _found(env[linker], env):
             raise CrossTargetError(f"{linker}={env[linker]!r} is set, but it is not found")
         out[linker] = env[linker]
     else:

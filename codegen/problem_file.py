@@ -382,6 +382,20 @@ class IPAddress(_Type):
             return _BAD
 
 
+class Bool(_Type):
+    """true or false (not 0/1, not a string)."""
+
+    name = "bool"
+
+    def parse(self, node: _Node, path: str, ctx: _Ctx) -> Any:
+        if node.kind == "bad":
+            return _BAD
+        if not (node.kind == "scalar" and node.tag == "bool"):
+            ctx.add(node, path, f"expected true or false, got {_describe(node)}")
+            return _BAD
+        return bool(node.value)
+
+
 class Nullable(_Type):
     """``null`` or a value of the inner type."""
 
@@ -565,6 +579,8 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
                                                 "(benchmarks)."),
     "solver.scaling": Leaf(Choice("none", "normalized"), "`normalized`: scale the constraint "
                                                          "families alike (same sets)."),
+    "solver.warm_start_duals": Leaf(Bool(), "Start each solve from the previous solve's "
+                                            "multipliers (shifted) and penalty."),
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),

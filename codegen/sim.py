@@ -13,6 +13,7 @@ The loop is transport-agnostic (:class:`Transport`): adapters run the crate's TC
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import sys
@@ -32,7 +33,7 @@ from .model import euler_np
 from .spec import ProblemSpec
 
 LOG_NAME = "log.json"
-TRANSPORTS = ("tcp", "stdin")
+TRANSPORTS = ("tcp", "stdin", "inproc")
 
 #: progress(step, steps, sim_time_s, last_solve_ms), called after every step.
 Progress = Callable[[int, int, float, float], None]
@@ -78,8 +79,12 @@ def to_step_result(r: Any) -> StepResult:
         solve_time_ms=float(_first(r, "solve_time_ms")),
         outer_iterations=int(_first(r, "num_outer_iterations", "outer_iterations")),
         inner_iterations=int(_first(r, "num_inner_iterations", "inner_iterations")),
-        f_inf=float(_first(r, "f_inf_norm", "f_inf")),
+        f_inf=_float_or_nan(_first(r, "f_inf_norm", "f_inf")),
     )
+
+
+def _float_or_nan(v: Any) -> float:
+    return math.nan if v is None else float(v)
 
 
 class StdinTransport:
@@ -100,27 +105,40 @@ class StdinTransport:
 
 
 class TcpTransport:
-    """The crate's TCP server, started and driven by ``codegen.client.Solver`` (deployment)."""
+    """The crate's TCP server, started and driven by ``codegen.client.Solver`` (deployment):
+    one persistent connection, the server's own warm start."""
 
     name = "tcp"
 
     def __init__(self, crate_dir: Path):
         try:
-            from .client import Solver  # lazy: written separately, optional at import time
+            from .client import Solver  # lazy: optional at import time
         except ImportError as e:
             raise TransportUnavailable(
                 "the TCP transport needs the client module codegen.client, which could not be "
                 f"imported ({e}); use the stdin transport (--transport stdin) instead") from e
-        self._ctx = Solver.start(Path(crate_dir))
-        self._client = self._ctx.__enter__()
+        self._client: Any = Solver.start(Path(crate_dir))
 
     def solve(self, p: np.ndarray) -> StepResult:
         return to_step_result(self._client.solve_raw(np.asarray(p, float)))
 
     def close(self) -> None:
-        ctx, self._ctx = self._ctx, None
-        if ctx is not None:
-            ctx.__exit__(None, None, None)
+        client, self._client = self._client, None
+        if client is not None:
+            client.close()
+
+
+class InprocTransport(TcpTransport):
+    """The crate's C ABI in this process (``codegen.inproc.InProcessSolver``); no server."""
+
+    name = "inproc"
+
+    def __init__(self, crate_dir: Path):
+        try:
+            from .inproc import InProcessSolver
+        except ImportError as e:
+            raise TransportUnavailable(f"the inproc transport is not available ({e})") from e
+        self._client = InProcessSolver(Path(crate_dir))
 
 
 class TransportUnavailable(RuntimeError):
@@ -128,11 +146,14 @@ class TransportUnavailable(RuntimeError):
 
 
 def open_transport(name: str, crate_dir: Path) -> Transport:
-    """A new transport by name: ``tcp`` (server + client) or ``stdin`` (solve-stdin)."""
+    """A new transport by name: ``tcp`` (server + client), ``stdin`` (solve-stdin) or
+    ``inproc`` (C ABI through ctypes)."""
     if name == "tcp":
         return TcpTransport(crate_dir)
     if name == "stdin":
         return StdinTransport(crate_dir)
+    if name == "inproc":
+        return InprocTransport(crate_dir)
     raise ValueError(f"unknown transport {name!r} (one of: {', '.join(TRANSPORTS)})")
 
 
@@ -202,7 +223,7 @@ class SimLog:
         d: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            d[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
+            d[f.name] = _json_ready(v.tolist()) if isinstance(v, np.ndarray) else v
         return d
 
     @classmethod
@@ -240,6 +261,15 @@ class SimLog:
         if p.is_dir():
             p = p / LOG_NAME
         return cls.from_dict(json.loads(p.read_text()))
+
+
+def _json_ready(v: Any) -> Any:
+    """Nested lists with non-finite floats replaced by None (strict JSON)."""
+    if isinstance(v, list):
+        return [_json_ready(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
 
 
 def load(path: str | Path) -> SimLog:
@@ -472,7 +502,7 @@ def simulate_command(problem: str | Path, overrides: Sequence[str] = (),
     return 0
 
 
-__all__ = ["LOG_NAME", "TRANSPORTS", "ProgressBar", "SimLog", "StdinTransport", "StepResult",
-           "TcpTransport", "Transport", "TransportUnavailable", "default_out_dir",
-           "effective_spec", "load", "noise_std", "open_transport", "plant_step",
-           "resolve_scenario", "simulate", "simulate_command", "to_step_result"]
+__all__ = ["LOG_NAME", "TRANSPORTS", "InprocTransport", "ProgressBar", "SimLog",
+           "StdinTransport", "StepResult", "TcpTransport", "Transport", "TransportUnavailable",
+           "default_out_dir", "effective_spec", "load", "noise_std", "open_transport",
+           "plant_step", "resolve_scenario", "simulate", "simulate_command", "to_step_result"]

@@ -197,6 +197,7 @@ class SolverSpec(_Spec):
     lbfgs_memory: int = 10
     max_time_ms: float | None = 50.0  # per solve; None: no limit
     scaling: str = "none"  # "none" | "normalized"
+    warm_start_duals: bool = False  # carry multipliers and penalty to the next solve
 
 
 @dataclass(frozen=True)

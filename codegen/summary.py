@@ -65,9 +65,11 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
     refs = _state_refs(log)[:, :, :3]
     err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
     window = log.t >= log.t[-1] - SETTLE_WINDOW_S - 1e-9
+    offset = np.linalg.norm((pos - refs)[window].mean(axis=0), axis=-1)  # (Na,)
     agents = [{"agent": i, "final_error_m": float(err[-1, i]),
                "mean_error_last_2s_m": float(err[window, i].mean()),
-               "max_error_last_2s_m": float(err[window, i].max())}
+               "max_error_last_2s_m": float(err[window, i].max()),
+               "offset_last_2s_m": float(offset[i])}
               for i in range(log.agents)]
 
     r_s, half = spec.separation.r_safety, spec.separation.half_height
@@ -142,8 +144,9 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                     f"{s['wall_time_s']:.1f} s wall")]
     for a in s["tracking"]:
         rows.append((f"agent {a['agent']} position error",
-                     f"final {a['final_error_m']:.3f} m, mean over last 2 s "
-                     f"{a['mean_error_last_2s_m']:.3f} m"))
+                     f"final {a['final_error_m']:.3f} m; last 2 s: mean "
+                     f"{a['mean_error_last_2s_m']:.3f} m, offset of the mean position "
+                     f"{a['offset_last_2s_m']:.3f} m"))
     if sep["min_distance_m"] is not None:
         rows.append(("min separation",
                      f"{sep['min_distance_m']:.3f} m (pair {sep['pair'][0]}-{sep['pair'][1]} "
@@ -180,10 +183,13 @@ def to_markdown(s: dict[str, Any]) -> str:
              "Recomputed in NumPy from `log.json`; distances in metres, nominal radii.", "",
              "| quantity | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in _rows(s)]
-    lines += ["", "## Per agent", "", "| agent | final error (m) | mean error last 2 s (m) | "
-              "max error last 2 s (m) |", "|---|---|---|---|"]
+    lines += ["", "## Per agent", "", "Position error = distance to the reference; the offset "
+              "is the distance of the mean position over the last 2 s to the reference.", "",
+              "| agent | final error (m) | mean error last 2 s (m) | max error last 2 s (m) | "
+              "offset last 2 s (m) |", "|---|---|---|---|---|"]
     lines += [f"| {a['agent']} | {a['final_error_m']:.4f} | {a['mean_error_last_2s_m']:.4f} | "
-              f"{a['max_error_last_2s_m']:.4f} |" for a in s["tracking"]]
+              f"{a['max_error_last_2s_m']:.4f} | {a['offset_last_2s_m']:.4f} |"
+              for a in s["tracking"]]
     return "\n".join(lines) + "\n"
 
 

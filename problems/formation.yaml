@@ -66,6 +66,7 @@ solver:
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
   scaling: none            # none | normalized (scale the constraint families alike)
+  warm_start_duals: false  # true: start each solve from the previous multipliers and penalty
 
 server:
   ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces

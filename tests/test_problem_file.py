@@ -222,7 +222,8 @@ def test_unknown_keys_did_you_mean():
         "p.yaml:5: solver.N: unknown key 'N' here; did you mean 'horizon.N'?",
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
         "penalty_update_factor, max_outer_iterations, max_inner_iterations, tolerance, "
-        "initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, scaling)",
+        "initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, scaling, "
+        "warm_start_duals)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
     ]
 

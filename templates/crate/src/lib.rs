@@ -61,6 +61,10 @@ pub struct Solver {
     outer: OuterSolver,
     f: Vec<f64>,
     violations: [f64; 3],
+    /// Multipliers and penalty carried to the next solve (when [`WARM_START_DUALS`]).
+    y_warm: Vec<f64>,
+    c_warm: f64,
+    have_warm: bool,
 }
 
 impl Default for Solver {
@@ -85,6 +89,9 @@ impl Solver {
             outer: OuterSolver::new(NZ, NF, &settings)?,
             f: vec![0.0; NF],
             violations: [0.0; 3],
+            y_warm: vec![0.0; NF],
+            c_warm: settings.initial_penalty,
+            have_warm: false,
         })
     }
 
@@ -105,6 +112,11 @@ impl Solver {
     }
 
     /// [`Solver::solve`] with an initial penalty and initial multipliers (length [`NF`]).
+    ///
+    /// When the crate was generated with `solver.warm_start_duals` and none are given, the
+    /// multipliers of the previous solve (shifted by one step, like the inputs) and its penalty
+    /// (divided once by the update factor, never below the initial penalty) are used, so an
+    /// MPC step starts from the previous step's dual estimate.
     pub fn solve_with(
         &mut self,
         p: &[f64],
@@ -114,15 +126,29 @@ impl Solver {
     ) -> Result<Report, SolverError> {
         check_parameter(p)?;
         self.problem.set_parameter(p);
+        let warm = WARM_START_DUALS && self.have_warm;
         let opts = SolveOptions {
-            initial_penalty,
-            initial_multipliers,
+            initial_penalty: initial_penalty.or(warm.then_some(self.c_warm)),
+            initial_multipliers: initial_multipliers.or(warm.then_some(&self.y_warm[..])),
             deadline: None,
         };
         let report = self.outer.solve(&mut self.problem, z, &opts)?;
         let (_, fam) = self.problem.evaluate(z, &mut self.f);
         self.violations = fam;
+        if WARM_START_DUALS && report.exit_status != ExitStatus::NotFiniteComputation {
+            self.y_warm.copy_from_slice(self.outer.multipliers());
+            shift_multipliers(&mut self.y_warm);
+            let s = self.outer.settings();
+            self.c_warm = (report.penalty / s.penalty_update_factor).max(s.initial_penalty);
+            self.have_warm = true;
+        }
         Ok(report)
+    }
+
+    /// Forget the dual warm start (multipliers and penalty): the next solve starts from the
+    /// settings, as after a cold start.
+    pub fn reset_warm_start(&mut self) {
+        self.have_warm = false;
     }
 
     /// Multipliers after the last solve (length [`NF`]; zeros for the penalty method).
@@ -174,6 +200,27 @@ pub fn shift_warm_start(z: &mut [f64]) {
     let step = NA * NU;
     z.copy_within(step.., 0);
     z.copy_within(NZ - 2 * step..NZ - step, NZ - step);
+}
+
+/// Shift multipliers (layout of F) by one step, repeating the last: each family is stored
+/// step-major (obstacles NA * M per state, pairs NPAIRS per state, rates NA * 4 per step).
+pub fn shift_multipliers(y: &mut [f64]) {
+    if y.len() != NF || N < 2 {
+        return;
+    }
+    for (start, stop, step) in [
+        (F_OBS, F_SEP, NA * M),
+        (F_SEP, F_RATE, NPAIRS),
+        (F_RATE, NF, NA * 4),
+    ] {
+        if step == 0 {
+            continue;
+        }
+        let block = &mut y[start..stop];
+        let len = block.len();
+        block.copy_within(step.., 0);
+        block.copy_within(len - 2 * step..len - step, len - step);
+    }
 }
 
 /// A cold-start guess: hover input (clamped into the bounds) for every agent and step.

@@ -195,30 +195,33 @@ impl MpcProblem {
                     }
                 }
             }
-            // Pairs.
+            // Pairs: screen on the stage's positions first (cheap), call the kernel rarely.
+            let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
+            let yj = &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS];
             let mut pair = 0;
             for i in 0..NA {
+                let pi = &xj[i * NX..i * NX + 3];
                 for l in i + 1..NA {
-                    let idx = F_SEP + (j - 1) * NPAIRS + pair;
+                    let this = pair;
                     pair += 1;
-                    let pi = &self.xs[x_off(j, i)..x_off(j, i) + 3];
-                    let pl = &self.xs[x_off(j, l)..x_off(j, l) + 3];
+                    let pl = &xj[l * NX..l * NX + 3];
                     let dx = pi[0] - pl[0];
                     let dy = pi[1] - pl[1];
-                    if y[idx] == 0.0
+                    if yj[this] == 0.0
                         && (dx * dx + dy * dy >= R_PAIR * R_PAIR
                             || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
                     {
                         continue;
                     }
-                    let yy = [y[idx]];
+                    let idx = F_SEP + (j - 1) * NPAIRS + this;
+                    let yy = [yj[this]];
                     self.ws.eval(
                         ffi::PAIR.0,
                         [pi, pl, &yy, &cc],
                         [&mut g, &mut phi, &mut g1, &mut g2],
                     );
                     total += phi[0];
-                    out.record(idx, g[0], y[idx], c);
+                    out.record(idx, g[0], yy[0], c);
                     if want_grad {
                         let bi = (j * NA + i) * 3;
                         let bl = (j * NA + l) * 3;

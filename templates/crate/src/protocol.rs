@@ -539,6 +539,7 @@ impl SolverState {
             GuessSource::Warm
         } else {
             crate::cold_start(&mut self.z);
+            self.solver.reset_warm_start();
             GuessSource::Cold
         }
     }

@@ -129,3 +129,22 @@ fn shift_repeats_the_last_step() {
         assert_eq!(z[NZ - step..], z[NZ - 2 * step..NZ - step]);
     }
 }
+
+#[test]
+fn multipliers_shift_per_family() {
+    let mut y: Vec<f64> = (0..NF).map(|k| k as f64).collect();
+    cnmpc_solver::shift_multipliers(&mut y);
+    if N >= 2 {
+        for (start, stop, step) in [
+            (F_OBS, F_SEP, NA * M),
+            (F_SEP, F_RATE, NPAIRS),
+            (F_RATE, NF, NA * 4),
+        ] {
+            if step == 0 {
+                continue;
+            }
+            assert_eq!(y[start], (start + step) as f64);
+            assert_eq!(y[stop - step..stop], y[stop - 2 * step..stop - step]);
+        }
+    }
+}

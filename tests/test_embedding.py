@@ -1,0 +1,253 @@
+"""Embedding the generated crate (docs/embedding.md): Rust examples, the C ABI (static library
+and a plain `cc`), the in-process Python binding, cross-target errors and the API docs.
+
+One formation crate (Na = 4, no time limit, so every solve is deterministic) is built per
+session; results are compared with solve-stdin for the same p and the same initial guess.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import subprocess
+import threading
+
+import numpy as np
+import pytest
+
+from codegen.build import BuildError, build
+from codegen.client import Solver as TcpSolver
+from codegen.client import SolverConnectionError, SolverError
+from codegen.cross import CrossTargetError, check_target, host_triple, rust_target_installed
+from codegen.inproc import InProcessSolver
+from codegen.runner import StdinSolver, cold_guess
+
+pytestmark = pytest.mark.slow
+OVERRIDES = ("agents=4", "solver.max_time_ms=null")
+NA = 4
+
+
+@pytest.fixture(scope="session")
+def crate(crates):
+    spec, res = crates("formation.yaml", OVERRIDES)
+    return spec, res.crate_dir, res.manifest
+
+
+def states(man, count: int = 3) -> list[np.ndarray]:
+    """Parameters p: the formation 1 m before the cylinder, then a little closer each time."""
+    offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
+    out = []
+    for k in range(count):
+        p = np.zeros(man.data["n_p"])
+        for i in range(NA):
+            y = 0.5 * (i - (NA - 1) / 2) + 0.15
+            p[offs["x0"] + 8 * i:offs["x0"] + 8 * i + 4] = [1.2 + 0.2 * k, y, 1.0, 1.0]
+            p[offs["u_prev"] + 3 * i:offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
+            p[offs["x_ref"] + 8 * i:offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
+        p[offs["obstacles"]:offs["obstacles"] + 5] = [3.0, 0.0, 1.0, 0.8, 10.0]
+        out.append(p)
+    return out
+
+
+def reference(crate_dir, man, ps, z0) -> list:
+    with StdinSolver(crate_dir, no_time_limit=True) as s:
+        return [s.solve(p, z0=z0) for p in ps]
+
+
+def run(cmd, cwd, timeout=300, env=None) -> str:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env=env)
+    assert proc.returncode == 0, f"{cmd}: {proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    return proc.stdout
+
+
+# -- Rust -------------------------------------------------------------------------------------
+def test_rust_examples_run(crate):
+    _, crate_dir, _ = crate
+    cargo = ["cargo", "run", "--release", "--offline", "--quiet", "--example"]
+    out = run(cargo + ["solve_once"], crate_dir)
+    assert sum(line.startswith("agent ") for line in out.splitlines()) == NA, out
+    out = run(cargo + ["mpc_loop", "8"], crate_dir)
+    assert "8 steps, slowest solve" in out, out
+    out = run(cargo + ["footprint"], crate_dir)
+    facts = dict(line.split(" = ", 1) for line in out.splitlines() if " = " in line)
+    assert int(facts["heap_bytes_solver_new"]) > 10_000
+    assert facts["allocations_in_5_solves"].startswith("0 "), out
+    assert 0 < int(facts["stack_bytes_solve"].split()[0]) < 1 << 20, out
+
+
+def test_cargo_doc_without_warnings(crate):
+    _, crate_dir, _ = crate
+    env = dict(os.environ, RUSTDOCFLAGS="-D warnings")
+    run(["cargo", "doc", "--no-deps", "--offline", "--quiet"], crate_dir, env=env)
+    assert (crate_dir / "target" / "doc" / "cnmpc_solver" / "capi" / "index.html").is_file()
+
+
+# -- C ----------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def c_example(crate):
+    spec, crate_dir, _ = crate
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    exe = crate_dir / "target" / "release" / "c_example"
+    # The documented command (docs/embedding.md), with warnings as errors.
+    run(["cc", "-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-Iinclude",
+         "examples/c/main.c", "target/release/libcnmpc_solver.a", "-lm", "-lpthread", "-ldl",
+         "-o", str(exe)], crate_dir)
+    assert (crate_dir / "include" / f"{spec.name}.h").is_file()
+    return exe
+
+
+def test_c_example_demo_and_two_threads(crate, c_example):
+    out = run([str(c_example)], crate[1])
+    assert sum(line.startswith("agent ") for line in out.splitlines()) == NA, out
+    assert "short p: [3003]" in out
+    assert "two handles on two threads: identical to one thread" in out
+
+
+def test_c_example_matches_solve_stdin(crate, c_example):
+    _, crate_dir, man = crate
+    ps = states(man)
+    z0 = cold_guess(man)
+    text = "".join(" ".join(repr(float(v)) for v in [*p, *z0]) + "\n" for p in ps)
+    text += " ".join("1.0" for _ in range(5)) + "\n"  # wrong length
+    proc = subprocess.run([str(c_example), "--stdin"], input=text, capture_output=True,
+                          text=True, timeout=120, check=True)
+    lines = proc.stdout.splitlines()
+    assert len(lines) == len(ps) + 1 and lines[-1].startswith("ERR 3003"), proc.stdout
+    for line, ref in zip(lines, reference(crate_dir, man, ps, z0), strict=False):
+        tok = line.split()
+        assert tok[0] == "OK" and tok[1] == ref.exit_status
+        assert (int(tok[2]), int(tok[3])) == (ref.outer_iterations, ref.inner_iterations)
+        z = np.array([float(t) for t in tok[6:]])
+        # Same code, same inputs, no time limit: bit-identical.
+        np.testing.assert_array_equal(z, ref.z)
+
+
+# -- in-process Python ------------------------------------------------------------------------
+def test_inprocess_matches_solve_stdin(crate):
+    _, crate_dir, man = crate
+    ps = states(man)
+    z0 = cold_guess(man)
+    with InProcessSolver(crate_dir) as s:
+        sols = [s.solve_raw(p, initial_guess=z0) for p in ps]
+        assert all(sol.initial_guess_source == "client" for sol in sols)
+        typed = s.solve(x0=ps[0][:32].reshape(NA, 8), u_prev=[[9.82, 0, 0]] * NA,
+                        x_ref=ps[0][44:76].reshape(NA, 8), obstacles=[(3, 0, 1, 0.8, 10)],
+                        initial_guess=z0)
+    for sol, ref in zip(sols, reference(crate_dir, man, ps, z0), strict=True):
+        assert sol.exit_status == ref.exit_status
+        assert sol.num_inner_iterations == ref.inner_iterations
+        np.testing.assert_array_equal(sol.solution, ref.z)
+        assert sol.cost == pytest.approx(ref.cost, rel=1e-12)
+        assert sol.u0.shape == (NA, 3) and sol.inputs.shape == (man.data["horizon"], NA, 3)
+    np.testing.assert_array_equal(typed.solution, sols[0].solution)
+
+
+def test_inprocess_warm_start_and_errors_as_the_client(crate):
+    _, crate_dir, man = crate
+    p = states(man)[0]
+    with InProcessSolver(crate_dir) as s, StdinSolver(crate_dir, no_time_limit=True) as ref:
+        first, second = s.solve_raw(p), s.solve_raw(p)
+        assert (first.initial_guess_source, second.initial_guess_source) == ("cold", "warm")
+        r1, r2 = ref.solve(p), ref.solve(p)  # solve-stdin: cold, then the shifted solution
+        np.testing.assert_array_equal(first.solution, r1.z)
+        np.testing.assert_array_equal(second.solution, r2.z)
+        assert s.solve_raw(p, cold_start=True).initial_guess_source == "cold"
+        # Argument checks are the TCP client's own (same messages).
+        tcp = TcpSolver("127.0.0.1", 1, manifest=man.data)
+        for bad in (p[:-1], np.where(np.arange(p.size) == 3, np.nan, p)):
+            messages = []
+            for client in (s, tcp):
+                with pytest.raises(ValueError) as e:
+                    client.solve_raw(bad)
+                messages.append(str(e.value))
+            assert messages[0] == messages[1]
+        # Errors from the library map to the client's SolverError with OpEn's codes (the
+        # checks above stop bad input first, so call the C function directly).
+        z = cold_guess(man)
+        code = s._lib.cnmpc_solve_with(s._handle, _ptr(p), p.size - 1, _ptr(z), z.size, 0.0,
+                                       None, 0, None)
+        with pytest.raises(SolverError) as e:
+            s._check(code)
+        assert e.value.code == 3003 and "provided 80, expected 81" in e.value.message
+        assert s.ping() >= 0
+    with pytest.raises(SolverConnectionError):
+        s.solve_raw(p)
+
+
+def _ptr(a: np.ndarray):
+    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def test_inprocess_two_solvers_on_two_threads(crate):
+    _, crate_dir, man = crate
+    ps = states(man, 2)
+    z0 = cold_guess(man)
+    alone = []
+    for p in ps:
+        with InProcessSolver(crate_dir) as s:
+            alone.append(s.solve_raw(p, initial_guess=z0).solution)
+    together: list = [None, None]
+
+    def work(k: int) -> None:
+        with InProcessSolver(crate_dir) as s:
+            together[k] = s.solve_raw(ps[k], initial_guess=z0).solution
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# -- cross-builds -----------------------------------------------------------------------------
+def _uninstalled_target() -> str:
+    for t in ("aarch64-unknown-linux-gnu", "armv7-unknown-linux-gnueabihf",
+              "riscv64gc-unknown-linux-gnu"):
+        if t != host_triple() and not rust_target_installed(t):
+            return t
+    pytest.skip("every candidate cross target is installed")
+
+
+def test_cross_target_missing_rust_std_is_a_clear_error(crate, tmp_path):
+    target = _uninstalled_target()
+    with pytest.raises(CrossTargetError, match=f"rustup target add {target}") as e:
+        check_target(target)
+    assert e.value.install == [f"rustup target add {target}"]
+    with pytest.raises(CrossTargetError, match="unknown Rust target"):
+        check_target("no-such-target")
+    assert check_target(host_triple()) == {}
+    # The build stops with the same message before any work (and leaves nothing behind).
+    spec, _, _ = crate
+    with pytest.raises(BuildError, match=f"rustup target add {target}"):
+        build(spec, tmp_path / "cross", target=target)
+    assert not (tmp_path / "cross").exists()
+
+
+def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
+    import codegen.cross as cross
+
+    monkeypatch.setattr(cross, "rust_target_installed", lambda t: True)
+    target = "aarch64-unknown-linux-gnu"
+    with pytest.raises(CrossTargetError, match="apt-get install gcc-aarch64-linux-gnu") as e:
+        check_target(target, {"PATH": str(tmp_path)})  # nothing on PATH
+    assert e.value.install == ["apt-get install gcc-aarch64-linux-gnu"]
+    with pytest.raises(CrossTargetError, match="CC_aarch64_unknown_linux_gnu='nope-gcc'"):
+        check_target(target, {"CC_aarch64_unknown_linux_gnu": "nope-gcc"})
+    # User-set values win (here the host's cc / ar stand in for a cross toolchain).
+    env = check_target(target, {"CC_aarch64_unknown_linux_gnu": "cc -O2",
+                                "AR_aarch64_unknown_linux_gnu": "ar"})
+    assert env == {"CC_aarch64_unknown_linux_gnu": "cc -O2",
+                   "AR_aarch64_unknown_linux_gnu": "ar",
+                   "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc"}
+    if shutil.which("aarch64-linux-gnu-gcc") and shutil.which("aarch64-linux-gnu-ar"):
+        assert check_target(target, {}) == {
+            "CC_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-gcc",
+            "AR_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-ar",
+            "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "aarch64-linux-gnu-gcc"}
+    with pytest.raises(CrossTargetError, match="set CC_x86_64_unknown_freebsd"):
+        check_target("x86_64-unknown-freebsd", {})
