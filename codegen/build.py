@@ -93,13 +93,15 @@ def is_cached(crate_dir: Path, digest: str) -> Manifest | None:
     return man if bins and all(b.is_file() for b in bins) else None
 
 
-def cargo_build(crate_dir: Path, target: str | None = None) -> None:
+def cargo_build(crate_dir: Path, target: str | None = None,
+                extra_env: dict[str, str] | None = None) -> None:
     """`cargo build --release --offline` in crate_dir; BuildError with cargo's full output."""
     cmd = ["cargo", "build", "--release", "--offline", "--quiet"]
     if target:
         cmd += ["--target", target]
     env = dict(os.environ)
     env["CARGO_TARGET_DIR"] = str(crate_dir / "target")
+    env.update(extra_env or {})
     try:
         proc = subprocess.run(cmd, cwd=crate_dir, capture_output=True, text=True, env=env)
     except OSError as e:
@@ -130,6 +132,9 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
             stage("cached", t)
             return BuildResult(crate_dir, man, True, stages)
     t_start = t
+    from .cross import check_target  # cross imports BuildError from here
+
+    cross_env = check_target(target) if target else {}
     kernels = build_kernels(spec)
     t = stage("casadi", t)
     csrc = generate_c(kernels, symbol_prefix(spec, digest))
@@ -140,7 +145,7 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
     try:
         render_crate(spec, csrc, digest, tmp)
         t = stage("render", t)
-        cargo_build(tmp, target)
+        cargo_build(tmp, target, cross_env)
         t = stage("cargo", t)
         man = make_manifest(spec, digest, csrc, crate_name(spec), target,
                             rustc_version(), time.perf_counter() - t_start)

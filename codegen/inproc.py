@@ -73,6 +73,7 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
                                    c_size_t, POINTER(_Report)]),
     "cnmpc_multipliers": (c_int32, [c_void_p, _DP, c_size_t]),
     "cnmpc_set_max_time_ms": (c_int32, [c_void_p, c_double]),
+    "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_shift_warm_start": (c_int32, [_DP, c_size_t]),
 }
@@ -179,9 +180,12 @@ class InProcessSolver(_ClientSolver):
             self._check(self._lib.cnmpc_set_max_time_ms(self._handle, ms))
 
     def reset_warm_start(self) -> None:
-        """Forget the previous solution: the next call without a guess starts cold."""
+        """Forget the previous solution (and carried multipliers): the next call without a
+        guess starts cold."""
         with self._lock:
+            self._check_open()
             self._has_last = False
+            self._check(self._lib.cnmpc_reset_warm_start(self._handle))
 
     # -- the transport: a function call -------------------------------------------------------
     def _check_open(self) -> None:
@@ -216,6 +220,7 @@ class InProcessSolver(_ClientSolver):
             source = "warm"
         else:
             lib.cnmpc_cold_start(_ptr(self._z), d.n_z)
+            self._check(lib.cnmpc_reset_warm_start(self._handle))  # as the server
             source = "cold"
         y0 = run.get("initial_lagrange_multipliers")
         if y0 is not None:

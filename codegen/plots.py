@@ -55,6 +55,15 @@ def _closest_pair(log: SimLog, spec: ProblemSpec) -> tuple[int, tuple[int, int],
     return int(k), pairs[c], float(dist[k, c])
 
 
+def _moving_instants(log: SimLog, count: int) -> np.ndarray:
+    """`count` time indices spread over the part of the run where the agents move."""
+    speed = np.linalg.norm(log.x[:, :, 3:5], axis=-1).mean(axis=1)
+    moving = np.nonzero(speed > 0.2 * max(speed.max(), 1e-9))[0]
+    if moving.size < 2:
+        moving = np.arange(len(log.t))
+    return np.linspace(moving[0], moving[-1], count + 2).astype(int)[1:-1]
+
+
 def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """3D paths with the cylinders drawn to scale (equal axes), start and goal marked."""
     plt = _plt()
@@ -87,11 +96,14 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(zlo, zhi)
-    ax.set_box_aspect(tuple(np.maximum(span, 1e-3)))
+    # x and y to scale (cylinders are round); z stretched when it would be a thin slab.
+    stretch = max(1.0, 0.3 * max(span[0], span[1]) / max(span[2], 1e-3))
+    ax.set_box_aspect((span[0], span[1], span[2] * stretch))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title(_title(log, "3D paths (o start, x goal; grey: cylinders)"))
+    note = f"; z stretched x{stretch:.1f}" if stretch > 1.05 else ""
+    ax.set_title(_title(log, f"3D paths (o start, x goal; grey: cylinders{note})"))
     ax.legend(loc="upper left", fontsize=8, ncols=2)
     return _save(fig, path)
 
@@ -121,11 +133,13 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             ax.plot(*log.x_ref[-1, i, :2], "x", color=cols[i], ms=8, mew=2)
     half = spec.separation.r_safety / 2
     close = _closest_pair(log, spec)
-    instants = np.linspace(0, len(log.t) - 1, 5).astype(int)[1:-1]
+    instants = _moving_instants(log, 3)
     for k in instants:
         for i in range(log.agents):
             ax.add_patch(Circle(pos[k, i, :2], half, fill=False, color=cols[i], lw=0.6,
                                 alpha=0.4))
+    times = ", ".join(f"{log.t[k]:.1f}" for k in instants)
+    ax.plot([], [], color="0.4", lw=0.8, alpha=0.6, label=f"r_safety/2 at t = {times} s")
     if close is not None:
         k, (a, b), d = close
         for i in range(log.agents):
@@ -133,7 +147,8 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
                                 ls="-" if i in (a, b) else ":"))
         mid = (pos[k, a, :2] + pos[k, b, :2]) / 2
         ax.annotate(f"closest: agents {a}-{b}\n{d:.3f} m at t = {log.t[k]:.2f} s", mid,
-                    xytext=(15, 25), textcoords="offset points", fontsize=9,
+                    xytext=(45, -60), textcoords="offset points", fontsize=9,
+                    bbox={"fc": "white", "alpha": 0.85, "ec": "0.6"},
                     arrowprops={"arrowstyle": "->", "color": "k"})
     ax.set_aspect("equal")
     ax.autoscale_view()
@@ -198,18 +213,21 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.plot(t, log.solve_time_ms, lw=0.9, color="C0", label="solve time")
     ax.axhline(deadline, color="r", lw=1.2, label=f"deadline Ts = {deadline:g} ms")
     st = log.solve_time_ms
+    stats = ""
     if st.size:
         ax.axhline(st.mean(), color="C1", ls="--", lw=1, label=f"mean {st.mean():.2f} ms")
-        ax.text(0.01, 0.95, f"median {np.median(st):.2f} ms, p99 {np.percentile(st, 99):.2f} "
-                f"ms, max {st.max():.2f} ms, {int(np.sum(st > deadline))} over deadline",
-                transform=ax.transAxes, va="top", fontsize=9,
-                bbox={"fc": "white", "alpha": 0.8, "ec": "0.7"})
+        stats = (f"median {np.median(st):.2f}, p99 {np.percentile(st, 99):.2f}, max "
+                 f"{st.max():.2f} ms; {int(np.sum(st > deadline))} over deadline")
     if st.size and st.max() > 0 and st.max() / max(np.median(st), 1e-3) > 30:
         ax.set_yscale("log")
+        ax.set_ylim(top=max(st.max(), deadline) * 3)
+    else:
+        ax.set_ylim(0, max(st.max() if st.size else 0.0, deadline) * 1.15)
     ax.set_ylabel("solve time (ms)")
     ax.set_title(_title(log, f"solver ({log.transport} transport)"))
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8, title=stats if st.size else None,
+              title_fontsize=8)
     ax = axes[1]
     ax.step(t, log.outer_iterations, where="post", lw=0.9, color="C2")
     ax.axhline(log.crate.get("solver", {}).get("max_outer_iterations",

@@ -158,6 +158,10 @@ def render_crate(spec: ProblemSpec, csrc: CSource, problem_hash: str, dest: Path
     """Write the whole crate (templates + generated C) into `dest`."""
     view = view_model(spec, csrc, problem_hash)
     written = render_tree("crate", dest, view)
+    # The C header is named after the problem: include/<name>.h.
+    header = Path("include") / f"{spec.name}.h"
+    (dest / "include" / "problem.h").rename(dest / header)
+    written = [header if w == Path("include") / "problem.h" else w for w in written]
     # The Python client, vendorable from the crate (one source: templates/client).
     written += [Path("python") / p for p in render_tree("client", dest / "python", view)]
     cdir = dest / "c"

@@ -23,7 +23,6 @@ from codegen.cross import CrossTargetError, check_target, host_triple, rust_targ
 from codegen.inproc import InProcessSolver
 from codegen.runner import StdinSolver, cold_guess
 
-pytestmark = pytest.mark.slow
 OVERRIDES = ("agents=4", "solver.max_time_ms=null")
 NA = 4
 
@@ -50,7 +49,7 @@ def states(man, count: int = 3) -> list[np.ndarray]:
     return out
 
 
-def reference(crate_dir, man, ps, z0) -> list:
+def reference(crate_dir, ps, z0) -> list:
     with StdinSolver(crate_dir, no_time_limit=True) as s:
         return [s.solve(p, z0=z0) for p in ps]
 
@@ -116,7 +115,7 @@ def test_c_example_matches_solve_stdin(crate, c_example):
                           text=True, timeout=120, check=True)
     lines = proc.stdout.splitlines()
     assert len(lines) == len(ps) + 1 and lines[-1].startswith("ERR 3003"), proc.stdout
-    for line, ref in zip(lines, reference(crate_dir, man, ps, z0), strict=False):
+    for line, ref in zip(lines, reference(crate_dir, ps, z0), strict=False):
         tok = line.split()
         assert tok[0] == "OK" and tok[1] == ref.exit_status
         assert (int(tok[2]), int(tok[3])) == (ref.outer_iterations, ref.inner_iterations)
@@ -133,10 +132,11 @@ def test_inprocess_matches_solve_stdin(crate):
     with InProcessSolver(crate_dir) as s:
         sols = [s.solve_raw(p, initial_guess=z0) for p in ps]
         assert all(sol.initial_guess_source == "client" for sol in sols)
-        typed = s.solve(x0=ps[0][:32].reshape(NA, 8), u_prev=[[9.82, 0, 0]] * NA,
-                        x_ref=ps[0][44:76].reshape(NA, 8), obstacles=[(3, 0, 1, 0.8, 10)],
-                        initial_guess=z0)
-    for sol, ref in zip(sols, reference(crate_dir, man, ps, z0), strict=True):
+        offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
+        block = lambda name: ps[0][offs[name]:offs[name] + 8 * NA].reshape(NA, 8)  # noqa: E731
+        typed = s.solve(x0=block("x0"), u_prev=[[9.82, 0, 0]] * NA, x_ref=block("x_ref"),
+                        obstacles=[(3, 0, 1, 0.8, 10)], initial_guess=z0)
+    for sol, ref in zip(sols, reference(crate_dir, ps, z0), strict=True):
         assert sol.exit_status == ref.exit_status
         assert sol.num_inner_iterations == ref.inner_iterations
         np.testing.assert_array_equal(sol.solution, ref.z)
@@ -175,6 +175,20 @@ def test_inprocess_warm_start_and_errors_as_the_client(crate):
         assert s.ping() >= 0
     with pytest.raises(SolverConnectionError):
         s.solve_raw(p)
+
+
+def test_inprocess_warm_starts_as_the_tcp_server(crate):
+    _, crate_dir, man = crate
+    ps = states(man, 3)
+    calls = [dict(p=ps[0]), dict(p=ps[1]), dict(p=ps[2], cold_start=True), dict(p=ps[2])]
+    with InProcessSolver(crate_dir) as ours, TcpSolver.start(crate_dir) as server:
+        for kw in calls:
+            a, b = ours.solve_raw(**kw), server.solve_raw(**kw)
+            assert a.initial_guess_source == b.initial_guess_source
+            assert (a.exit_status, a.num_inner_iterations) == (b.exit_status,
+                                                               b.num_inner_iterations)
+            np.testing.assert_array_equal(a.solution, b.solution)
+            np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
 
 
 def _ptr(a: np.ndarray):

@@ -59,7 +59,10 @@ fn run(cmd: &mut Command, what: &str, hint: &str) {
             exit(1);
         }
         Err(e) => {
-            eprintln!("error: could not run {what} `{:?}`: {e}\n{hint}", cmd.get_program());
+            eprintln!(
+                "error: could not run {what} `{:?}`: {e}\n{hint}",
+                cmd.get_program()
+            );
             exit(1);
         }
     }
@@ -69,8 +72,16 @@ fn main() {
     let target = env::var("TARGET").unwrap_or_default();
     let host = env::var("HOST").unwrap_or_default();
     let out = PathBuf::from(env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
-    let default_cc = if target == host { "cc".to_string() } else { format!("{target}-gcc") };
-    let default_ar = if target == host { "ar".to_string() } else { format!("{target}-ar") };
+    let default_cc = if target == host {
+        "cc".to_string()
+    } else {
+        format!("{target}-gcc")
+    };
+    let default_ar = if target == host {
+        "ar".to_string()
+    } else {
+        format!("{target}-ar")
+    };
     let (cc, cc_args) = tool("CC", &target, &default_cc);
     let (ar, ar_args) = tool("AR", &target, &default_ar);
     let hint = format!(

@@ -601,6 +601,21 @@ pub unsafe extern "C" fn cnmpc_set_max_time_ms(handle: *mut CnmpcSolver, max_tim
     unsafe { with_handle(handle, body) }
 }
 
+/// Forgets the dual warm start (multipliers and penalty carried between solves when the
+/// crate was generated with `solver.warm_start_duals`); call it together with a cold start.
+///
+/// # Safety
+/// As [`cnmpc_last_error`].
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_reset_warm_start(handle: *mut CnmpcSolver) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        inner.solver.reset_warm_start();
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
 /// Writes the cold-start guess (hover input, clamped into the bounds) into `z` (length NZ).
 ///
 /// # Safety

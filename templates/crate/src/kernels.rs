@@ -2,11 +2,20 @@
 
 /// A CasADi-generated evaluation function (`int f(const double**, double**, casadi_int*,
 /// double*, int)`).
-pub type CasadiFn =
-    unsafe extern "C" fn(arg: *mut *const f64, res: *mut *mut f64, iw: *mut i64, w: *mut f64, mem: i32) -> i32;
+pub type CasadiFn = unsafe extern "C" fn(
+    arg: *mut *const f64,
+    res: *mut *mut f64,
+    iw: *mut i64,
+    w: *mut f64,
+    mem: i32,
+) -> i32;
 /// The matching `_work` function reporting the work-array sizes.
-pub type WorkFn =
-    unsafe extern "C" fn(sz_arg: *mut i64, sz_res: *mut i64, sz_iw: *mut i64, sz_w: *mut i64) -> i32;
+pub type WorkFn = unsafe extern "C" fn(
+    sz_arg: *mut i64,
+    sz_res: *mut i64,
+    sz_iw: *mut i64,
+    sz_w: *mut i64,
+) -> i32;
 
 /// Work arrays large enough for every kernel in a set; allocated once.
 pub struct Workspace {

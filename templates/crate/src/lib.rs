@@ -15,6 +15,7 @@
 //! println!("{} after {} inner iterations", report.exit_status, report.num_inner_iterations);
 //! ```
 
+pub mod capi;
 pub mod dims;
 mod ffi;
 pub mod json;

@@ -142,8 +142,8 @@ impl MpcProblem {
 
     /// Sum of the penalty shares phi over all constraints, after `forward` (see the kernels:
     /// with y = 0 this is c |F|^2). The sinks are optional: `grad` receives the rate-term
-    /// gradients (and `pos_grad` the position gradients); `f` receives F = [g]_+; `y_new`
-    /// receives the updated multipliers [y + 2 c g]_+. A term is skipped when its multiplier
+    /// gradients (and `pos_grad` the position gradients); `f` receives F = \[g\]_+; `y_new`
+    /// receives the updated multipliers \[y + 2 c g\]_+. A term is skipped when its multiplier
     /// is zero and its geometry makes g <= 0 (then phi, its gradient, F and y_new are all 0).
     fn penalty_terms(&mut self, z: &[f64], y: &[f64], c: f64, mut out: Sinks) -> f64 {
         let want_grad = out.grad.is_some();
@@ -189,8 +189,8 @@ impl MpcProblem {
                     out.record(idx, g[0], y[idx], c);
                     if want_grad {
                         let b = (j * NA + i) * 3;
-                        for k in 0..3 {
-                            self.pos_grad[b + k] += g1[k];
+                        for (pg, gk) in self.pos_grad[b..b + 3].iter_mut().zip(g1) {
+                            *pg += gk;
                         }
                     }
                 }
@@ -298,8 +298,9 @@ impl MpcProblem {
                     }
                 }
                 if j > 0 {
-                    for k in 0..3 {
-                        lam_x[k] += self.pos_grad[(j * NA + i) * 3 + k];
+                    let b = (j * NA + i) * 3;
+                    for (lk, pg) in lam_x.iter_mut().zip(&self.pos_grad[b..b + 3]) {
+                        *lk += pg;
                     }
                 }
                 self.lam[i * NX..(i + 1) * NX].copy_from_slice(&lam_x);
@@ -312,7 +313,15 @@ impl MpcProblem {
     pub fn evaluate(&mut self, z: &[f64], f: &mut [f64]) -> (f64, [f64; 3]) {
         let l = self.forward(z) + self.terminal(false);
         let zeros = std::mem::take(&mut self.zeros);
-        self.penalty_terms(z, &zeros, 1.0, Sinks { f: Some(f), ..Sinks::default() });
+        self.penalty_terms(
+            z,
+            &zeros,
+            1.0,
+            Sinks {
+                f: Some(f),
+                ..Sinks::default()
+            },
+        );
         self.zeros = zeros;
         (l, family_max(f))
     }
@@ -366,7 +375,15 @@ impl Problem for MpcProblem {
         grad.iter_mut().for_each(|g| *g = 0.0);
         let mut v = self.forward(z);
         v += self.terminal(true);
-        v += self.penalty_terms(z, y, c, Sinks { grad: Some(&mut *grad), ..Sinks::default() });
+        v += self.penalty_terms(
+            z,
+            y,
+            c,
+            Sinks {
+                grad: Some(&mut *grad),
+                ..Sinks::default()
+            },
+        );
         self.backward(z, grad);
         v
     }
@@ -381,11 +398,19 @@ impl Problem for MpcProblem {
         self.evaluate(z, f).0
     }
 
-    /// y <- [y + 2 c g]_+ for the inequalities g <= 0 behind F = [g]_+.
+    /// y <- \[y + 2 c g\]_+ for the inequalities g <= 0 behind F = \[g\]_+.
     fn update_multipliers(&mut self, z: &[f64], _f: &[f64], c: f64, y: &mut [f64]) {
         self.forward(z);
         let mut y_new = std::mem::take(&mut self.y_scratch);
-        self.penalty_terms(z, y, c, Sinks { y_new: Some(&mut y_new), ..Sinks::default() });
+        self.penalty_terms(
+            z,
+            y,
+            c,
+            Sinks {
+                y_new: Some(&mut y_new),
+                ..Sinks::default()
+            },
+        );
         y.copy_from_slice(&y_new);
         self.y_scratch = y_new;
     }

@@ -101,8 +101,10 @@ fn wrong_lengths_and_non_finite_values_are_errors() {
     let p = demo_parameter(0.0);
     let e = solver.solve(&p[1..], &mut z).unwrap_err();
     assert_eq!(e.code(), 3003);
-    assert!(matches!(e, SolverError::WrongDimension { provided, expected, .. }
-        if provided == NP - 1 && expected == NP));
+    assert!(
+        matches!(e, SolverError::WrongDimension { provided, expected, .. }
+        if provided == NP - 1 && expected == NP)
+    );
     let mut bad = p.clone();
     bad[0] = f64::NAN;
     assert_eq!(solver.solve(&bad, &mut z).unwrap_err().code(), 3003);

@@ -38,8 +38,8 @@ pub trait Problem {
     /// `c`; `f` holds F(z) as written by [`Problem::constraints`].
     ///
     /// The default, y <- y + 2 c F, is the update for equality constraints F(z) = 0. A problem
-    /// whose F is [g]_+ of inequalities g(z) <= 0, and whose psi uses the shifted form
-    /// c [g + y / (2c)]_+^2, overrides this with y <- [y + 2 c g]_+ (which may decrease y).
+    /// whose F is \[g\]_+ of inequalities g(z) <= 0, and whose psi uses the shifted form
+    /// c \[g + y / (2c)\]_+^2, overrides this with y <- \[y + 2 c g\]_+ (which may decrease y).
     fn update_multipliers(&mut self, z: &[f64], f: &[f64], c: f64, y: &mut [f64]) {
         let _ = z;
         let two_c = 2.0 * c;

@@ -1,0 +1,265 @@
+"""`cnmpc-gen bench`: the paper's timing experiment (formation scenario, Na agents), reproduced.
+
+For every configuration (`paper`: the paper's solver settings; `default`: the shipped problem
+file's settings) and every Na, the crate is built (cached), the formation scenario is flown in
+closed loop over TCP without a time limit (so maxima are honest; steps over Ts are counted), and
+solve times, iterations and violations (recomputed in NumPy from the log) are tabulated.
+`--baseline ipopt` solves the same OCP at the same states with IPOPT (warm-started from its own
+shifted previous solution) and reports the time ratio.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .build import build
+from .layout import Layout
+from .problem_file import load_problem
+from .reference import IpoptReference
+from .sim import SimLog, simulate
+from .summary import summarize
+
+PROBLEM = Path(__file__).resolve().parent.parent / "problems" / "formation.yaml"
+
+#: The paper's table (its hardware): Na -> (mean ms, max ms).
+PAPER_TABLE = {2: (1.19, 11.4), 3: (2.02, 18.8), 4: (2.86, 26.7), 5: (4.43, 29.8),
+               6: (5.61, 40.5), 7: (7.08, 50.0), 8: (8.49, 51.1), 9: (9.93, 61.3)}
+
+#: Overrides per configuration, on top of the problem file.
+CONFIGS: dict[str, tuple[str, ...]] = {
+    "paper": ("solver.method=penalty", "solver.scaling=none", "solver.max_outer_iterations=4",
+              "solver.initial_penalty=10", "solver.penalty_update_factor=10",
+              "solver.initial_tolerance=null", "solver.warm_start_duals=false",
+              "separation.margin=0", "obstacles.margin=0"),
+    "default": (),
+}
+DEADLINE_MS = 50.0
+
+
+@dataclass(frozen=True)
+class BenchCase:
+    """One (configuration, Na) cell of the benchmark."""
+
+    config: str
+    agents: int
+
+
+def parse_agents(text: str) -> list[int]:
+    """`2-9` or `2,4,6,9` (or a mix: `2-4,9`) -> sorted agent counts; ValueError otherwise."""
+    out: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                out.update(range(lo, hi + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise ValueError(f"--agents: cannot read {part!r} (use 2-9 or 2,4,6,9)") from None
+    if not out or min(out) < 2:
+        raise ValueError("--agents: at least 2 agents per case")
+    return sorted(out)
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    v = np.asarray(values, float)
+    return {"mean": float(v.mean()), "median": float(np.median(v)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
+    """The parameter p the controller sent at every step of a closed-loop log."""
+    ps = []
+    for k in range(log.steps):
+        u_prev = log.u_prev0 if k == 0 else log.u[k - 1]
+        ps.append(layout.pack_p(log.x[k], u_prev, log.x_ref[k], log.obstacles))
+    return ps
+
+
+def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
+    """IPOPT on the first `steps` states of the log, warm-started from its own shifted
+    previous solution (as an MPC controller would run it)."""
+    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    ref = IpoptReference(spec, tol=1e-6)
+    ps = parameters_from_log(log, lay)[:steps]
+    z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), lay.n_z // 3)
+    times, ok = [], 0
+    for p in ps:
+        r = ref.solve(p, z)
+        times.append(r.solve_time_ms)
+        ok += r.success
+        z = np.concatenate([r.z[3 * spec.agents:], r.z[-3 * spec.agents:]])
+    return {**{f"{k}_ms": v for k, v in _stats(np.array(times)).items()},
+            "steps": len(ps), "success": ok}
+
+
+def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
+             baseline_steps: int, progress: Callable | None = None) -> dict:
+    """Build and fly one case; returns its row of figures."""
+    overrides = [f"agents={case.agents}", "solver.max_time_ms=null", *CONFIGS[case.config]]
+    spec = load_problem(PROBLEM, overrides)
+    t0 = time.perf_counter()
+    res = build(spec, crate_root / f"{case.config}_{case.agents}")
+    build_s = time.perf_counter() - t0
+    log = simulate(spec, res.crate_dir, "tcp", steps=steps, seed=seed, progress=progress)
+    s = summarize(log, spec)
+    times = np.asarray(log.solve_time_ms, float)
+    row = {
+        "config": case.config,
+        "agents": case.agents,
+        "steps": log.steps,
+        "solve_ms": _stats(times),
+        "over_deadline": int(np.sum(times > DEADLINE_MS)),
+        "outer": {"mean": float(np.mean(log.outer_iterations)),
+                  "max": int(np.max(log.outer_iterations))},
+        "inner": {"mean": float(np.mean(log.inner_iterations)),
+                  "max": int(np.max(log.inner_iterations))},
+        "separation_violation_m": s["separation"]["shortfall_m"],
+        "obstacle_penetration_m": s["obstacles"]["max_penetration_m"],
+        "final_error_m": max(a["mean_error_last_2s_m"] for a in s["tracking"]),
+        "build_s": build_s if not res.cached else res.manifest.data["build_seconds"],
+        "c_size_bytes": res.manifest.data["c_size_bytes"],
+        "exit_status": s["solver"]["exit_status"],
+    }
+    if case.agents in PAPER_TABLE:
+        row["paper_ms"] = dict(zip(("mean", "max"), PAPER_TABLE[case.agents], strict=True))
+    if baseline_steps:
+        row["ipopt"] = ipopt_baseline(spec, log, baseline_steps)
+        row["ipopt"]["ratio_mean"] = row["ipopt"]["mean_ms"] / max(
+            float(np.mean(times[: row["ipopt"]["steps"]])), 1e-9)
+    return row
+
+
+def to_markdown(rows: Sequence[dict], meta: dict) -> str:
+    """The benchmark table(s) as Markdown."""
+    lines = [f"# cnmpc-gen bench ({meta['date']})", "",
+             f"Machine: {meta['machine']}. Formation scenario, {meta['seed_text']}; solve times "
+             "server-side, no time limit; violations recomputed in NumPy from the log. The "
+             "paper's numbers were measured on other hardware.", ""]
+    for config in dict.fromkeys(r["config"] for r in rows):
+        lines += [f"## `{config}`", "",
+                  "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
+                  "mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | paper mean/max ms "
+                  "| IPOPT mean ms (ratio) | build s | C kB |",
+                  "|" + "---|" * 15]
+        for r in (r for r in rows if r["config"] == config):
+            t = r["solve_ms"]
+            paper = (f"{r['paper_ms']['mean']:.2f} / {r['paper_ms']['max']:.1f}"
+                     if "paper_ms" in r else "-")
+            ip = (f"{r['ipopt']['mean_ms']:.1f} ({r['ipopt']['ratio_mean']:.0f}x)"
+                  if "ipopt" in r else "-")
+            lines.append(
+                f"| {r['agents']} | {t['mean']:.2f} | {t['median']:.2f} | {t['p99']:.2f} | "
+                f"{t['max']:.2f} | {r['over_deadline']} | {r['outer']['mean']:.2f} / "
+                f"{r['outer']['max']} | {r['inner']['mean']:.1f} / {r['inner']['max']} | "
+                f"{r['separation_violation_m']:.4f} | {r['obstacle_penetration_m']:.4f} | "
+                f"{r['final_error_m']:.3f} | {paper} | {ip} | {r['build_s']:.1f} | "
+                f"{r['c_size_bytes'] / 1024:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
+    """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
+    from .plots import _plt
+
+    plt = _plt()
+    paths = []
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"),
+                             strict=False):
+        rs = [r for r in rows if r["config"] == config]
+        na = [r["agents"] for r in rs]
+        for key, marker in (("mean", "o"), ("p99", "s"), ("max", "^")):
+            ax.plot(na, [r["solve_ms"][key] for r in rs], style, marker=marker,
+                    label=f"{config}: {key}")
+    pn = sorted(PAPER_TABLE)
+    ax.plot(pn, [PAPER_TABLE[n][0] for n in pn], ":", color="gray", marker="o",
+            label="paper: mean (other hardware)")
+    ax.plot(pn, [PAPER_TABLE[n][1] for n in pn], ":", color="black", marker="^",
+            label="paper: max (other hardware)")
+    ax.axhline(DEADLINE_MS, color="red", lw=0.8, label="Ts = 50 ms")
+    ax.set_yscale("log")
+    ax.set_xlabel("number of agents Na")
+    ax.set_ylabel("solve time per MPC step [ms]")
+    ax.set_title("Solver time vs number of agents (formation scenario)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(True, which="both", alpha=0.3)
+    paths.append(out / "bench_time.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"),
+                             strict=False):
+        rs = [r for r in rows if r["config"] == config]
+        na = [r["agents"] for r in rs]
+        ax.plot(na, [r["separation_violation_m"] for r in rs], style, marker="o",
+                label=f"{config}: separation")
+        ax.plot(na, [r["obstacle_penetration_m"] for r in rs], style, marker="s",
+                label=f"{config}: obstacle")
+    ax.axhline(0.01, color="red", lw=0.8, label="target 0.01 m")
+    ax.set_xlabel("number of agents Na")
+    ax.set_ylabel("max violation [m]")
+    ax.set_title("Constraint violation vs number of agents (closed loop, plant noise)")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    paths.append(out / "bench_violation.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def run_bench(agents: Sequence[int], steps: int | None, seed: int, baseline: str | None,
+              out: Path, configs: Sequence[str] = ("paper", "default"),
+              baseline_steps: int = 60, crate_root: Path = Path("generated") / "bench",
+              plots: bool = True, echo: Callable[[str], None] = print,
+              progress_factory: Callable[[str], Callable] | None = None) -> list[dict]:
+    """Run every (config, Na) case; write bench.json, bench.md and plots into `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for config in configs:
+        if config not in CONFIGS:
+            raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
+        for na in agents:
+            prog = progress_factory(f"{config} Na={na}") if progress_factory else None
+            row = run_case(BenchCase(config, na), steps, seed, crate_root,
+                           baseline_steps if baseline == "ipopt" else 0, prog)
+            t = row["solve_ms"]
+            echo(f"{config:8s} Na={na:2d}: mean {t['mean']:.2f} ms, p99 {t['p99']:.2f}, max "
+                 f"{t['max']:.2f}, sep. viol. {row['separation_violation_m']:.4f} m, obst. "
+                 f"{row['obstacle_penetration_m']:.4f} m")
+            rows.append(row)
+    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seed": seed,
+            "seed_text": f"seed {seed}", "steps": steps,
+            "machine": _machine()}
+    (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    (out / "bench.md").write_text(to_markdown(rows, meta) + "\n")
+    if plots:
+        plot_bench(rows, out)
+    return rows
+
+
+def _machine() -> str:
+    """CPU model, core count and Python version of this machine."""
+    import os
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count() or 1} cores, Python {platform.python_version()}"

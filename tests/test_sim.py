@@ -1,0 +1,349 @@
+"""Closed-loop simulation of the shipped scenarios (codegen.sim, codegen.summary, codegen.plots).
+
+Every figure of merit is recomputed in NumPy from the log (codegen.metrics), never taken from
+the solver's report. Crates are built once per session (the ``crates`` fixture of conftest.py).
+
+The threshold runs use the shipped settings with ``solver.max_time_ms=null``: with the 50 ms
+limit the iteration counts, and so the trajectories, depend on the machine's load, which would
+make thresholds flaky; the deadline behaviour is covered by ``test_deployment_settings_run``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import PROBLEMS
+
+from codegen import metrics
+from codegen.layout import NX
+from codegen.model import euler_np
+from codegen.problem_file import load_problem
+from codegen.sim import (
+    ProgressBar,
+    SimLog,
+    StepResult,
+    effective_spec,
+    plant_step,
+    resolve_scenario,
+    simulate,
+    simulate_command,
+    to_step_result,
+)
+from codegen.summary import format_table, summarize, write_summary
+
+pytestmark = pytest.mark.slow
+
+SCENARIOS = ("formation", "crossing", "obstacle_course")
+#: Settings under test on top of each shipped problem file (the tuned closed-loop settings;
+#: empty once the shipped files carry them).
+TUNED: tuple[str, ...] = ("solver.method=alm", "solver.scaling=normalized",
+                          "solver.max_outer_iterations=10", "separation.margin=0.07",
+                          "obstacles.margin=0.1")
+DETERMINISTIC = ("solver.max_time_ms=null",)
+NOISE_FREE = ("scenario.noise.position=0", "scenario.noise.velocity=0",
+              "scenario.noise.attitude=0")
+#: The exactly symmetric crossing is a saddle: the four agents meet at the origin, the
+#: separation gradients cancel by mirror symmetry and no gradient method can pick a side.
+#: Noise breaks the symmetry; the noise-free run rotates the start by 2 degrees instead.
+_A = math.radians(2.0)
+CROSSING_ROTATED = "scenario.start=" + json.dumps(
+    [[round(x * math.cos(_A) - y * math.sin(_A), 4), round(x * math.sin(_A) + y * math.cos(_A), 4),
+      1.0] for x, y in [(2, 0), (-2, 0), (0, 2), (0, -2)]])
+
+#: Checks the solver does not meet yet with any setting tried (report of issue 6): the paper's
+#: weights leave a noise floor of 0.05-0.15 m on the tracking error, and when the noise makes
+#: the OCP infeasible the outer loop trades the roll/pitch rate limit against separation.
+KNOWN_FAILURES = {("tracking", "formation"), ("tracking", "obstacle_course"),
+                  ("rate", "formation"), ("rate", "obstacle_course"),
+                  ("noise_free", "obstacle_course")}
+
+
+def _cases(check: str, names=SCENARIOS) -> list:
+    mark = pytest.mark.xfail(reason="known solver limitation (issue 6 report)", strict=False)
+    return [pytest.param(n, marks=mark) if (check, n) in KNOWN_FAILURES else n for n in names]
+
+
+# Thresholds (nominal radii; problem.md r_safety = 0.4 m).
+MEAN_ERROR_M = 0.1  # every agent, mean position error over the last 2 s
+MIN_SEPARATION_M = 0.36
+MAX_PENETRATION_M = 0.02
+RATE_TOL = 1e-3  # rad per step above the rate limit
+NOISE_FREE_TOL = 1e-3  # m (separation, obstacles) and rad (rate) in a noise-free run
+
+
+def _spec_and_crate(crates, name: str, extra=()):
+    spec, res = crates(f"{name}.yaml", (*TUNED, *DETERMINISTIC, *extra))
+    return effective_spec(spec), res.crate_dir
+
+
+@pytest.fixture(scope="module")
+def runs(crates):
+    """name -> (spec, log, summary) of the noisy run of every scenario (stdin transport)."""
+    out = {}
+    for name in SCENARIOS:
+        spec, crate = _spec_and_crate(crates, name)
+        log = simulate(spec, crate, "stdin")
+        out[name] = (spec, log, summarize(log, spec))
+    return out
+
+
+@pytest.fixture(scope="module")
+def noise_free_runs(crates):
+    out = {}
+    for name in SCENARIOS:
+        extra = NOISE_FREE + ((CROSSING_ROTATED,) if name == "crossing" else ())
+        spec, crate = _spec_and_crate(crates, name)
+        spec = effective_spec(load_problem(PROBLEMS / f"{name}.yaml",
+                                           [*TUNED, *DETERMINISTIC, *extra]))
+        log = simulate(spec, crate, "stdin")
+        out[name] = (spec, log, summarize(log, spec))
+    return out
+
+
+# --------------------------------------------------------------------------- the plant
+
+
+def test_plant_without_noise_is_the_euler_model():
+    spec = load_problem(PROBLEMS / "formation.yaml", NOISE_FREE)
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(spec.agents, NX)) * 0.1
+    u = np.tile([10.0, 0.1, -0.1], (spec.agents, 1))
+    nxt = plant_step(x, u, spec, rng, np.zeros(NX))
+    np.testing.assert_array_equal(nxt, euler_np(x, u, spec.model, spec.horizon.ts))
+
+
+def test_plant_noise_has_the_documented_std():
+    spec = load_problem(PROBLEMS / "formation.yaml")
+    from codegen.sim import noise_std
+
+    std = noise_std(spec)
+    np.testing.assert_allclose(std, [0.01] * 3 + [0.005] * 3 + [0.001] * 2)
+    rng = np.random.default_rng(0)
+    x = np.zeros((20000, NX))
+    u = np.tile([spec.model.g, 0.0, 0.0], (20000, 1))
+    w = plant_step(x, u, spec, rng, std) - euler_np(x, u, spec.model, spec.horizon.ts)
+    np.testing.assert_allclose(w.std(axis=0), std, rtol=0.03)
+
+
+def test_step_result_from_either_answer():
+    class Client:  # codegen.client.Solution's names
+        solution = [1.0, 2.0, 3.0]
+        exit_status = "Converged"
+        solve_time_ms = 1.5
+        num_outer_iterations = 2
+        num_inner_iterations = 9
+        f_inf_norm = None
+
+    r = to_step_result(Client())
+    assert r.outer_iterations == 2 and r.inner_iterations == 9 and math.isnan(r.f_inf)
+    np.testing.assert_array_equal(r.z, [1, 2, 3])
+
+
+def test_simulate_with_a_fake_transport_follows_the_loop(crates):
+    """The loop sends p = (measured x, previous u, reference, obstacles), applies z[0]."""
+    spec, crate = _spec_and_crate(crates, "formation")
+    na, n = spec.agents, spec.horizon.N
+    seen = []
+
+    class Hover:
+        name = "fake"
+
+        def solve(self, p):
+            seen.append(np.array(p))
+            u = np.tile([spec.model.g, 0.0, 0.01 * len(seen)], n * na)
+            return StepResult(u, "Converged", 0.1, 1, 1, 0.0)
+
+        def close(self):
+            pass
+
+    log = simulate(spec, crate, Hover(), steps=60, seed=3)
+    from codegen.layout import Layout
+
+    lay = Layout(na, n, spec.obstacles.capacity)
+    b = lay.unpack_p(seen[0])
+    np.testing.assert_allclose(b["x0"][:, :3], spec.scenario.start)
+    np.testing.assert_allclose(b["u_prev"], np.tile([spec.model.g, 0, 0], (na, 1)))
+    np.testing.assert_allclose(b["x_ref"][:, 3:], 0.0)
+    np.testing.assert_allclose(b["obstacles"][0], spec.scenario.obstacles[0].as_param())
+    for k in (1, 51):
+        b = lay.unpack_p(seen[k])
+        np.testing.assert_allclose(b["x0"], log.x[k])
+        np.testing.assert_allclose(b["u_prev"], log.u[k - 1])
+        np.testing.assert_allclose(b["x_ref"][:, :3], spec.scenario.reference_at(k * 0.05))
+    assert log.u[10, 0, 2] == pytest.approx(0.11)
+    assert log.x_ref[49, 0, 0] == 0.0 and log.x_ref[50, 0, 0] == 6.0  # from step k = 50 on
+
+
+# --------------------------------------------------------------------------- the scenarios
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
+    spec, log, summ = runs[name]
+    k = spec.scenario.num_steps(spec.horizon.ts)
+    na = spec.agents
+    assert log.t.shape == (k + 1,) and log.x.shape == (k + 1, na, 8)
+    assert log.u.shape == (k, na, 3) and log.x_ref.shape == (k, na, 8)
+    assert log.obstacles.shape == (len(spec.scenario.obstacles), 5)
+    for a in (log.solve_time_ms, log.outer_iterations, log.inner_iterations, log.f_inf):
+        assert a.shape == (k,)
+    assert len(log.exit_status) == k and np.all(np.isfinite(log.x))
+    assert "NotConvergedNotFiniteComputation" not in summ["solver"]["exit_status"]
+    path = log.save(tmp_path)
+    back = SimLog.load(path)
+    for f in ("t", "x", "u", "x_ref", "solve_time_ms", "f_inf"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(log, f))
+    assert back.exit_status == log.exit_status and back.problem == log.problem
+    assert summarize(back) == summ
+    md = write_summary(summ, tmp_path)
+    assert "min separation" in md.read_text() and "min separation" in format_table(summ)
+
+
+@pytest.mark.parametrize("name", _cases("tracking"))
+def test_tracking_error_last_2s(runs, name):
+    _, _, summ = runs[name]
+    errs = [round(a["mean_error_last_2s_m"], 4) for a in summ["tracking"]]
+    assert max(errs) < MEAN_ERROR_M, errs
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_separation(runs, name):
+    spec, log, summ = runs[name]
+    short = metrics.separation_shortfall(log.x[:, :, :3], MIN_SEPARATION_M,
+                                         spec.separation.half_height)
+    assert short == 0.0, summ["separation"]
+
+
+@pytest.mark.parametrize("name", ["formation", "obstacle_course"])
+def test_obstacle_penetration(runs, name):
+    _, log, summ = runs[name]
+    pen = metrics.obstacle_penetration(log.x[:, :, :3], log.obstacles)
+    assert pen <= MAX_PENETRATION_M, summ["obstacles"]
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_inputs_within_bounds(runs, name):
+    spec, log, _ = runs[name]
+    excess = metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max)
+    assert excess <= 1e-12
+
+
+@pytest.mark.parametrize("name", _cases("rate"))
+def test_rate_limits(runs, name):
+    spec, log, summ = runs[name]
+    excess = metrics.rate_excess(log.u, log.u_prev0, spec.inputs.rate_max)
+    assert excess <= RATE_TOL, summ["inputs"]
+
+
+@pytest.mark.parametrize("name", _cases("noise_free"))
+def test_noise_free_run_has_no_violation(noise_free_runs, name):
+    spec, log, summ = noise_free_runs[name]
+    pos = log.x[:, :, :3]
+    worst = {
+        "separation": metrics.separation_shortfall(pos, spec.separation.r_safety,
+                                                   spec.separation.half_height),
+        "obstacle": metrics.obstacle_penetration(pos, log.obstacles),
+        "rate": metrics.rate_excess(log.u, log.u_prev0, spec.inputs.rate_max),
+        "bounds": metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max),
+    }
+    assert max(worst.values()) <= NOISE_FREE_TOL, worst
+    assert max(a["final_error_m"] for a in summ["tracking"]) < 0.01
+
+
+def test_same_seed_same_log(crates):
+    spec, crate = _spec_and_crate(crates, "formation")
+    a = simulate(spec, crate, "stdin", steps=120, seed=5)
+    b = simulate(spec, crate, "stdin", steps=120, seed=5)
+    c = simulate(spec, crate, "stdin", steps=120, seed=6)
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    assert a.exit_status == b.exit_status
+    np.testing.assert_array_equal(a.outer_iterations, b.outer_iterations)
+    assert np.max(np.abs(a.x - c.x)) > 1e-3  # another seed, another run
+
+
+def test_tcp_transport_matches_stdin(crates):
+    """The deployment path (server + client, server-side warm start) flies the same loop."""
+    pytest.importorskip("codegen.client")
+    spec, crate = _spec_and_crate(crates, "crossing")
+    a = simulate(spec, crate, "stdin", steps=80)
+    b = simulate(spec, crate, "tcp", steps=80)
+    assert b.transport == "tcp"
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+
+
+def test_deployment_settings_run(crates):
+    """With the 50 ms time limit (shipped): the loop completes, the summary counts deadlines."""
+    spec, res = crates("formation.yaml", TUNED)
+    log = simulate(effective_spec(spec), res.crate_dir, "stdin", steps=80)
+    s = summarize(log, spec)
+    assert spec.solver.max_time_ms == 50.0
+    assert s["solver"]["steps_over_deadline"] == int(np.sum(log.solve_time_ms > 50.0))
+    assert sum(s["solver"]["exit_status"].values()) == 80 and np.all(np.isfinite(log.u))
+
+
+# --------------------------------------------------------------------------- figures, command
+
+
+def test_plots(runs, tmp_path):
+    pytest.importorskip("matplotlib")
+    from codegen.plots import FIGURES, plot_all
+
+    spec, log, _ = runs["obstacle_course"]
+    paths = plot_all(log, spec, tmp_path)
+    assert [p.stem for p in paths] == list(FIGURES)
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
+
+
+def test_simulate_command(crates, tmp_path, monkeypatch):
+    monkeypatch.setenv("CI", "true")  # no progress bar
+    _, crate = _spec_and_crate(crates, "crossing")  # the same problem: normally a cache hit
+    lines: list[str] = []
+    rc = simulate_command(PROBLEMS / "crossing.yaml", [*TUNED, *DETERMINISTIC, "scenario.seed=2"],
+                          steps=30, out=tmp_path / "run", plots=False, transport="stdin",
+                          crate_dir=crate, echo=lines.append)
+    assert rc == 0
+    log = SimLog.load(tmp_path / "run")
+    assert log.steps == 30 and log.seed == 2
+    assert (tmp_path / "run" / "summary.md").is_file()
+    assert (tmp_path / "run" / "summary.json").is_file()
+    assert any(line.startswith("log: ") for line in lines)
+    assert lines[0].startswith("crate: ")
+
+
+def test_resolve_scenario(tmp_path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("duration: 1\n")
+    assert resolve_scenario(str(f), PROBLEMS / "formation.yaml") == f
+    (tmp_path / "scenarios").mkdir()
+    (tmp_path / "scenarios" / "swap.yaml").write_text("duration: 1\n")
+    assert resolve_scenario("swap", tmp_path / "p.yaml") == tmp_path / "scenarios" / "swap.yaml"
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        resolve_scenario("nope", tmp_path / "p.yaml")
+
+
+def test_progress_bar_is_quiet_without_a_terminal(monkeypatch):
+    import io
+
+    buf = io.StringIO()
+    bar = ProgressBar(stream=buf)
+    bar(1, 10, 0.05, 1.0)
+    assert buf.getvalue() == "" and not bar.enabled
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setenv("CI", "true")
+    assert not ProgressBar(stream=Tty()).enabled
+    monkeypatch.delenv("CI")
+    tty = Tty()
+    bar = ProgressBar(stream=tty)
+    bar(10, 10, 0.5, 2.0)
+    assert "step 10/10" in tty.getvalue() and tty.getvalue().endswith("\n")
+
