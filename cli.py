@@ -110,6 +110,80 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
         click.echo(f"    agent {i}: {u[0]:8.4f} {u[1]:8.4f} {u[2]:8.4f}")
 
 
+@main.command("simulate")
+@click.argument("problem", type=click.Path(dir_okay=False))
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a key of the problem file (dotted path).")
+@click.option("--scenario", default=None, metavar="NAME|FILE",
+              help="Scenario file, or a name from problems/scenarios (default: the problem's).")
+@click.option("--steps", type=int, default=None, help="Steps to fly (default: the scenario's).")
+@click.option("--seed", type=int, default=None, help="Plant-noise seed (default: the scenario's).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (default runs/<name>_<agents>).")
+@click.option("--no-plots", is_flag=True, help="Skip the figures.")
+@click.option("--transport", type=click.Choice(["tcp", "inproc", "stdin"]), default="tcp",
+              show_default=True, help="How to reach the solver (tcp mirrors deployment).")
+def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
+                 steps: int | None, seed: int | None, out: str | None, no_plots: bool,
+                 transport: str) -> None:
+    """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
+    from codegen.build import BuildError
+    from codegen.problem_file import ProblemFileError
+    from codegen.sim import TransportUnavailable, simulate_command
+
+    try:
+        sys.exit(simulate_command(problem, overrides, scenario, steps, seed, out,
+                                  plots=not no_plots, transport=transport, echo=click.echo))
+    except ProblemFileError as e:
+        click.echo(str(e), err=True)
+        sys.exit(EXIT_BAD_INPUT)
+    except (FileNotFoundError, ValueError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(EXIT_BAD_INPUT)
+    except BuildError as e:
+        click.echo(f"error: {e}\n{e.details}", err=True)
+        sys.exit(EXIT_BUILD_FAILED)
+    except TransportUnavailable as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(EXIT_BUILD_FAILED)
+
+
+@main.command("bench")
+@click.option("--agents", "agents", default="2-9", show_default=True,
+              help="Agent counts: a range 2-9 or a list 2,4,6,9.")
+@click.option("--steps", type=int, default=None, help="Steps per run (default: the scenario's).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Plant-noise seed.")
+@click.option("--baseline", type=click.Choice(["ipopt"]), default=None,
+              help="Also solve the same states with IPOPT and report the time ratio.")
+@click.option("--baseline-steps", type=int, default=60, show_default=True,
+              help="States per Na given to the baseline.")
+@click.option("--config", "configs", multiple=True, type=click.Choice(["paper", "default"]),
+              help="Configurations to run (default: both).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="runs/bench",
+              show_default=True, help="Output folder (bench.json, bench.md, plots).")
+@click.option("--no-plots", is_flag=True, help="Skip the figures.")
+def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
+              baseline_steps: int, configs: tuple[str, ...], out: str, no_plots: bool) -> None:
+    """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
+    from codegen.bench import parse_agents, run_bench
+    from codegen.build import BuildError
+    from codegen.sim import ProgressBar
+
+    try:
+        counts = parse_agents(agents)
+    except ValueError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(EXIT_BAD_INPUT)
+    try:
+        run_bench(counts, steps, seed, baseline, Path(out), configs or ("paper", "default"),
+                  baseline_steps=baseline_steps, plots=not no_plots, echo=click.echo,
+                  progress_factory=lambda label: ProgressBar(label))
+    except BuildError as e:
+        click.echo(f"error: {e}\n{e.details}", err=True)
+        sys.exit(EXIT_BUILD_FAILED)
+    click.echo(f"results: {Path(out) / 'bench.md'}")
+
+
 @main.command("serve")
 @click.argument("crate_dir", type=click.Path(file_okay=False))
 @click.option("--ip", default=None, help="Address to bind (default: the build's, 127.0.0.1).")

@@ -100,7 +100,7 @@ def cargo_build(crate_dir: Path, target: str | None = None,
     if target:
         cmd += ["--target", target]
     env = dict(os.environ)
-    env["CARGO_TARGET_DIR"] = str(crate_dir / "target")
+    env["CARGO_TARGET_DIR"] = str(Path(crate_dir).resolve() / "target")
     env.update(extra_env or {})
     try:
         proc = subprocess.run(cmd, cwd=crate_dir, capture_output=True, text=True, env=env)

@@ -566,6 +566,9 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "solver.initial_penalty": Leaf(F_POS, "Penalty c of the first outer iteration."),
     "solver.penalty_update_factor": Leaf(Float(gt=1), "c is multiplied by this after each "
                                                       "outer iteration."),
+    "solver.max_penalty": Leaf(Nullable(F_POS), "Largest penalty c; null: no cap (the paper). "
+                                                "Keeps inner problems well conditioned when a "
+                                                "constraint cannot be met."),
     "solver.max_outer_iterations": Leaf(Int(ge=1), "Outer iterations (the paper: 4; 5 for "
                                                    "the crossing)."),
     "solver.max_inner_iterations": Leaf(Int(ge=1), "PANOC iterations per inner problem."),

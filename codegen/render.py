@@ -108,6 +108,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "max_inner_iterations": s.max_inner_iterations,
             "max_outer_iterations": s.max_outer_iterations,
             "initial_penalty": rust_float(s.initial_penalty),
+            "max_penalty": rust_option_float(s.max_penalty),
             "penalty_update_factor": rust_float(s.penalty_update_factor),
             "infeasibility_tolerance": rust_float(s.infeasibility_tolerance),
             "lbfgs_memory": s.lbfgs_memory,

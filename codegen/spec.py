@@ -189,6 +189,7 @@ class SolverSpec(_Spec):
     method: str = "penalty"  # "penalty" | "alm"
     initial_penalty: float = 10.0
     penalty_update_factor: float = 10.0
+    max_penalty: float | None = None  # cap on c; None: no cap
     max_outer_iterations: int = 4
     max_inner_iterations: int = 500
     tolerance: float = 1e-4  # PANOC fixed-point residual

@@ -4,11 +4,19 @@
 name: crossing
 agents: 4                  # the positions below are explicit, so this file is for 4 agents
 
+# cnmpc-gen's recommended solver settings (docs/solver.md); the paper's are the schema
+# defaults (method: penalty, scaling: none, 4 outer iterations, no margins).
 solver:
-  max_outer_iterations: 5  # the paper uses 5 outer iterations for this scenario
+  method: alm
+  scaling: normalized
+  max_outer_iterations: 10      # the paper uses 5 (penalty method) here
+
+separation:
+  margin: 0.07             # plan with r_safety + 0.07 m against plant noise
 
 obstacles:
   capacity: 1              # one (unused) obstacle slot, so the solver can take one at run time
+  margin: 0.1              # added to the radius of any obstacle given at run time, m
 
 scenario:
   duration: 10.0           # s

@@ -47,25 +47,29 @@ inputs:
 separation:
   r_safety: 0.4            # m
   half_height: 1.0         # L, m
-  margin: 0.0              # extra back-off the controller plans with (r_safety + margin), m
+  margin: 0.07             # back-off the controller plans with (r_safety + margin) against
+                           # plant noise; the paper: 0.0. m
 
 obstacles:
   capacity: 1              # obstacle slots in the run-time parameter (fixed at build time)
-  margin: 0.0              # added to every active obstacle radius when planning, m
+  margin: 0.1              # added to every active obstacle radius when planning (paper: 0.0), m
 
-# Outer penalty loop around PANOC (the paper's settings, plus the ones it leaves open).
+# Outer loop around PANOC. These are cnmpc-gen's recommended settings; the paper's are
+# method: penalty, scaling: none, max_outer_iterations: 4, margins 0 (the schema defaults, and
+# the `paper` configuration of `cnmpc-gen bench`). See docs/solver.md for why.
 solver:
-  method: penalty          # penalty (the paper) | alm (augmented Lagrangian)
+  method: alm              # penalty (the paper) | alm (augmented Lagrangian)
   initial_penalty: 10.0    # c0
   penalty_update_factor: 10.0
-  max_outer_iterations: 4
+  max_penalty: null        # cap on c; null = none (the paper)
+  max_outer_iterations: 10
   max_inner_iterations: 500    # PANOC iterations per inner problem
   tolerance: 1.0e-4            # PANOC fixed-point residual
   initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
   infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
-  scaling: none            # none | normalized (scale the constraint families alike)
+  scaling: normalized      # none (the paper) | normalized (scale the constraint families alike)
   warm_start_duals: false  # true: start each solve from the previous multipliers and penalty
 
 server:

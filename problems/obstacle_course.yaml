@@ -4,8 +4,19 @@
 name: obstacle_course
 agents: 6
 
+# cnmpc-gen's recommended solver settings (docs/solver.md); the paper's are the schema
+# defaults (method: penalty, scaling: none, 4 outer iterations, no margins).
+solver:
+  method: alm
+  scaling: normalized
+  max_outer_iterations: 10
+
+separation:
+  margin: 0.07             # plan with r_safety + 0.07 m against plant noise
+
 obstacles:
   capacity: 4              # four cylinders in the run-time parameter
+  margin: 0.1              # plan with every radius + 0.1 m, m
 
 scenario:
   duration: 20.0           # s

@@ -67,10 +67,15 @@ def test_formation_equals_problem_md():
     assert spec.u_ref == spec.inputs.resolved_reference(9.82) == (9.82, 0.0, 0.0)
     assert (spec.separation.r_safety, spec.separation.half_height) == (0.4, 1.0)
     assert spec.obstacles.capacity == 1
-    sv = spec.solver
+    # The schema defaults are the paper's solver settings (problem.md) ...
+    sv = S.SolverSpec()
     assert (sv.method, sv.initial_penalty, sv.penalty_update_factor) == ("penalty", 10, 10)
     assert (sv.max_outer_iterations, sv.max_inner_iterations, sv.lbfgs_memory) == (4, 500, 10)
     assert (sv.tolerance, sv.infeasibility_tolerance, sv.max_time_ms) == (1e-4, 1e-3, 50.0)
+    assert S.SeparationSpec().margin == 0.0 and S.ObstaclesSpec().margin == 0.0
+    # ... and the shipped file carries cnmpc-gen's recommended ones on top (docs/solver.md).
+    assert spec.solver == RECOMMENDED_SOLVER
+    assert (spec.separation.margin, spec.obstacles.margin) == (0.07, 0.1)
     sc = spec.scenario
     assert sc.duration == 15 and sc.seed == 0
     assert sc.noise == S.NoiseSpec(position=0.01, velocity=0.005, attitude=0.001)
@@ -85,10 +90,17 @@ def test_formation_equals_problem_md():
     assert sc.num_steps(spec.horizon.ts) == 300
 
 
-def test_formation_writes_every_default():
-    """formation.yaml doubles as a template: all defaults, written explicitly."""
+RECOMMENDED_SOLVER = S.SolverSpec(method="alm", scaling="normalized", max_outer_iterations=10)
+
+
+def test_formation_writes_every_key():
+    """formation.yaml doubles as a template: every key written explicitly, the defaults but for
+    the recommended solver settings and margins."""
     spec = load_problem(PROBLEMS / "formation.yaml")
-    assert dataclasses.replace(spec, scenario=None) == S.ProblemSpec(name="formation")
+    expected = S.ProblemSpec(name="formation", solver=RECOMMENDED_SOLVER,
+                             separation=S.SeparationSpec(margin=0.07),
+                             obstacles=S.ObstaclesSpec(margin=0.1))
+    assert dataclasses.replace(spec, scenario=None) == expected
     text = (PROBLEMS / "formation.yaml").read_text()
     for path in SCHEMA:
         if not path.startswith("scenario.") and path != "scenario":
@@ -97,7 +109,8 @@ def test_formation_writes_every_default():
 
 def test_crossing():
     spec = load_problem(PROBLEMS / "crossing.yaml")
-    assert (spec.name, spec.agents, spec.solver.max_outer_iterations) == ("crossing", 4, 5)
+    assert (spec.name, spec.agents, spec.solver.max_outer_iterations) == ("crossing", 4, 10)
+    assert spec.solver == RECOMMENDED_SOLVER
     assert spec.obstacles.capacity == 1 and spec.scenario.obstacles == ()
     sc = spec.scenario
     assert sc.duration == 10
@@ -221,7 +234,7 @@ def test_unknown_keys_did_you_mean():
         "did you mean 'max_outer_iterations'?",
         "p.yaml:5: solver.N: unknown key 'N' here; did you mean 'horizon.N'?",
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
-        "penalty_update_factor, max_outer_iterations, max_inner_iterations, tolerance, "
+        "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, tolerance, "
         "initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, scaling, "
         "warm_start_duals)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
@@ -316,8 +329,10 @@ def test_scenario_capacity_follows_overrides():
     path = PROBLEMS / "obstacle_course.yaml"
     with pytest.raises(ProblemFileError) as exc:
         load_problem(path, ["obstacles.capacity=2"])
+    line = next(k for k, t in enumerate(path.read_text().splitlines(), 1)
+                if t.startswith("  obstacles:"))
     assert str(exc.value) == (
-        f"{path}:19: scenario.obstacles: 4 obstacles but obstacles.capacity is 2")
+        f"{path}:{line}: scenario.obstacles: 4 obstacles but obstacles.capacity is 2")
 
 
 def test_explicit_positions_must_match_agents():
@@ -327,7 +342,9 @@ def test_explicit_positions_must_match_agents():
     assert [i.path for i in exc.value.issues] == ["scenario.start",
                                                   "scenario.references[0].positions"]
     assert "expected 5 positions" in exc.value.issues[0].message
-    assert exc.value.issues[0].location == f"{path}:15"
+    line = next(k for k, t in enumerate(path.read_text().splitlines(), 1)
+                if t.startswith("  start:"))
+    assert exc.value.issues[0].location == f"{path}:{line}"
 
 
 def test_separate_scenario_file(tmp_path):

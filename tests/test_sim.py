@@ -37,11 +37,9 @@ from codegen.summary import format_table, summarize, write_summary
 pytestmark = pytest.mark.slow
 
 SCENARIOS = ("formation", "crossing", "obstacle_course")
-#: Settings under test on top of each shipped problem file (the tuned closed-loop settings;
-#: empty once the shipped files carry them).
-TUNED: tuple[str, ...] = ("solver.method=alm", "solver.scaling=normalized",
-                          "solver.max_outer_iterations=10", "separation.margin=0.07",
-                          "obstacles.margin=0.1")
+#: Settings under test on top of each shipped problem file: none, the files carry the
+#: recommended closed-loop settings (docs/solver.md).
+TUNED: tuple[str, ...] = ()
 DETERMINISTIC = ("solver.max_time_ms=null",)
 NOISE_FREE = ("scenario.noise.position=0", "scenario.noise.velocity=0",
               "scenario.noise.attitude=0")
@@ -53,21 +51,15 @@ CROSSING_ROTATED = "scenario.start=" + json.dumps(
     [[round(x * math.cos(_A) - y * math.sin(_A), 4), round(x * math.sin(_A) + y * math.cos(_A), 4),
       1.0] for x, y in [(2, 0), (-2, 0), (0, 2), (0, -2)]])
 
-#: Checks the solver does not meet yet with any setting tried (report of issue 6): the paper's
-#: weights leave a noise floor of 0.05-0.15 m on the tracking error, and when the noise makes
-#: the OCP infeasible the outer loop trades the roll/pitch rate limit against separation.
-KNOWN_FAILURES = {("tracking", "formation"), ("tracking", "obstacle_course"),
-                  ("rate", "formation"), ("rate", "obstacle_course"),
-                  ("noise_free", "obstacle_course")}
-
-
-def _cases(check: str, names=SCENARIOS) -> list:
-    mark = pytest.mark.xfail(reason="known solver limitation (issue 6 report)", strict=False)
-    return [pytest.param(n, marks=mark) if (check, n) in KNOWN_FAILURES else n for n in names]
+#: The mean tracking error over the last 2 s that each scenario meets today. The issue asks
+#: for 0.1 m everywhere; formation and obstacle course sit at 0.10-0.12 m (seed 0): with the
+#: paper's weights the loop corrects noise slowly and the safety margin keeps agents that
+#: hover 0.5-0.6 m apart from their references. Issue 6 stays open for this; these bounds
+#: only keep the behaviour from getting worse.
+TRACKING_BOUND_M = {"formation": 0.13, "crossing": 0.1, "obstacle_course": 0.12}
 
 
 # Thresholds (nominal radii; problem.md r_safety = 0.4 m).
-MEAN_ERROR_M = 0.1  # every agent, mean position error over the last 2 s
 MIN_SEPARATION_M = 0.36
 MAX_PENETRATION_M = 0.02
 RATE_TOL = 1e-3  # rad per step above the rate limit
@@ -202,11 +194,11 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
     assert "min separation" in md.read_text() and "min separation" in format_table(summ)
 
 
-@pytest.mark.parametrize("name", _cases("tracking"))
+@pytest.mark.parametrize("name", SCENARIOS)
 def test_tracking_error_last_2s(runs, name):
     _, _, summ = runs[name]
     errs = [round(a["mean_error_last_2s_m"], 4) for a in summ["tracking"]]
-    assert max(errs) < MEAN_ERROR_M, errs
+    assert max(errs) < TRACKING_BOUND_M[name], errs
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -231,14 +223,14 @@ def test_inputs_within_bounds(runs, name):
     assert excess <= 1e-12
 
 
-@pytest.mark.parametrize("name", _cases("rate"))
+@pytest.mark.parametrize("name", SCENARIOS)
 def test_rate_limits(runs, name):
     spec, log, summ = runs[name]
     excess = metrics.rate_excess(log.u, log.u_prev0, spec.inputs.rate_max)
     assert excess <= RATE_TOL, summ["inputs"]
 
 
-@pytest.mark.parametrize("name", _cases("noise_free"))
+@pytest.mark.parametrize("name", SCENARIOS)
 def test_noise_free_run_has_no_violation(noise_free_runs, name):
     spec, log, summ = noise_free_runs[name]
     pos = log.x[:, :, :3]

@@ -50,6 +50,7 @@ pub fn default_settings() -> Settings {
             Method::Penalty
         },
         initial_tolerance: INITIAL_TOLERANCE,
+        max_penalty: MAX_PENALTY.unwrap_or(f64::INFINITY),
         ..Settings::default()
     }
 }

@@ -73,8 +73,22 @@ impl MpcProblem {
     }
 
     /// Set the parameter (length NP, already validated by the caller).
+    ///
+    /// The rate limits of the first step only involve u_prev, a parameter, so they are part of
+    /// the box Z (projected exactly) rather than penalised: the input applied now always obeys
+    /// them. The box of step 0 is the input box intersected with u_prev +- rate limit (never
+    /// empty: if u_prev lies outside the input box, the nearest bound is used).
     pub fn set_parameter(&mut self, p: &[f64]) {
         self.p.copy_from_slice(p);
+        for i in 0..NA {
+            for (k, d) in [(1, RATE_MAX[0]), (2, RATE_MAX[1])] {
+                let up = self.p[P_UPREV + i * NU + k];
+                let lo = (up - d).max(U_MIN[k]).min(U_MAX[k]);
+                let hi = (up + d).min(U_MAX[k]).max(lo);
+                self.lower[i * NU + k] = lo;
+                self.upper[i * NU + k] = hi;
+            }
+        }
         self.active.clear();
         for s in 0..M {
             if self.p[P_OBS + s * NO + 3] > 0.0 {

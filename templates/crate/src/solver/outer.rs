@@ -61,6 +61,10 @@ pub struct Settings {
     pub tolerance_update_factor: f64,
     /// ALM: c is increased when ||F||_inf > this * previous ||F||_inf (default 0.25, in (0, 1]).
     pub sufficient_decrease_coefficient: f64,
+    /// Largest penalty c (default infinity). A cap keeps the inner problems well conditioned
+    /// when some constraint cannot be met (e.g. at the first predicted state, fixed by x0,
+    /// after plant noise pushed agents inside a margin).
+    pub max_penalty: f64,
 }
 
 impl Default for Settings {
@@ -78,6 +82,7 @@ impl Default for Settings {
             initial_tolerance: None,
             tolerance_update_factor: 0.1,
             sufficient_decrease_coefficient: 0.25,
+            max_penalty: f64::INFINITY,
         }
     }
 }
@@ -97,6 +102,9 @@ impl Settings {
         }
         if !(self.penalty_update_factor.is_finite() && self.penalty_update_factor >= 1.0) {
             return bad("penalty_update_factor");
+        }
+        if !(self.max_penalty > 0.0) {
+            return bad("max_penalty");
         }
         if !(self.infeasibility_tolerance.is_finite() && self.infeasibility_tolerance >= 0.0) {
             return bad("infeasibility_tolerance");
@@ -325,7 +333,7 @@ impl OuterSolver {
                     }
                 };
                 if increase {
-                    c *= s.penalty_update_factor;
+                    c = (c * s.penalty_update_factor).min(s.max_penalty.max(c));
                 }
             }
             prev_f_inf = f_inf;
@@ -534,6 +542,30 @@ mod tests {
         assert_eq!(rep.num_inner_iterations, 0);
         assert_eq!(rep.num_outer_iterations, 1);
         assert!(in_box(&z, &p.lo, &p.hi));
+    }
+
+    #[test]
+    fn penalty_is_capped() {
+        let settings = Settings {
+            max_outer_iterations: 6,
+            max_penalty: 100.0,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut p = HalfPlane::new();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.penalty, 100.0);
+        assert_eq!(rep.num_outer_iterations, 6);
+        // Quadratic penalty at c = 100: violation 2 / (1 + 2c) of the half-plane constraint.
+        assert!((rep.f_inf_norm - 2.0 / 201.0).abs() < 1e-3, "{rep:?}");
+        let bad = Settings {
+            max_penalty: 0.0,
+            ..Settings::default()
+        };
+        assert!(OuterSolver::new(2, 1, &bad).is_err());
     }
 
     #[test]
