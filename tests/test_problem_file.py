@@ -234,9 +234,9 @@ def test_unknown_keys_did_you_mean():
         "did you mean 'max_outer_iterations'?",
         "p.yaml:5: solver.N: unknown key 'N' here; did you mean 'horizon.N'?",
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
-        "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, tolerance, "
-        "initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, scaling, "
-        "warm_start_duals)",
+        "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, "
+        "tolerance, initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, "
+        "scaling, warm_start_duals)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
     ]
 
