@@ -12,8 +12,10 @@ from codegen.problem_file import load_problem
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
 #: Settings that solve the OCP to IPOPT's accuracy: augmented Lagrangian on the normalized
-#: constraint families, enough outer iterations, no time limit (deterministic).
-ACCURATE = ("solver.method=alm", "solver.scaling=normalized",
+#: constraint families, enough outer iterations, no time limit (deterministic), nominal radii
+#: (the comparison states put agents 0.42 m apart: feasible without a margin).
+ACCURATE = ("separation.margin=0", "obstacles.margin=0",
+            "solver.method=alm", "solver.scaling=normalized",
             "solver.max_outer_iterations=12", "solver.infeasibility_tolerance=2e-4",
             "solver.tolerance=1e-5",
             "solver.max_time_ms=null")

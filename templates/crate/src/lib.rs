@@ -204,17 +204,20 @@ pub fn shift_warm_start(z: &mut [f64]) {
     z.copy_within(NZ - 2 * step..NZ - step, NZ - step);
 }
 
-/// Shift multipliers (layout of F) by one step, repeating the last: each family is stored
-/// step-major (obstacles NA * M per state, pairs NPAIRS per state, rates NA * 4 per step).
+/// The families of F as (start, stop, values per step): obstacles (NA * M per predicted
+/// state), pairs (NPAIRS per state), rates (NA * 4 per step); each family is step-major.
+pub const F_FAMILIES: [(usize, usize, usize); 3] = [
+    (F_OBS, F_SEP, NA * M),
+    (F_SEP, F_RATE, NPAIRS),
+    (F_RATE, NF, NA * 4),
+];
+
+/// Shift multipliers (layout of F) by one step, repeating the last, family by family.
 pub fn shift_multipliers(y: &mut [f64]) {
     if y.len() != NF || N < 2 {
         return;
     }
-    for (start, stop, step) in [
-        (F_OBS, F_SEP, NA * M),
-        (F_SEP, F_RATE, NPAIRS),
-        (F_RATE, NF, NA * 4),
-    ] {
+    for (start, stop, step) in F_FAMILIES {
         if step == 0 {
             continue;
         }

@@ -137,11 +137,7 @@ fn multipliers_shift_per_family() {
     let mut y: Vec<f64> = (0..NF).map(|k| k as f64).collect();
     cnmpc_solver::shift_multipliers(&mut y);
     if N >= 2 {
-        for (start, stop, step) in [
-            (F_OBS, F_SEP, NA * M),
-            (F_SEP, F_RATE, NPAIRS),
-            (F_RATE, NF, NA * 4),
-        ] {
+        for (start, stop, step) in cnmpc_solver::F_FAMILIES {
             if step == 0 {
                 continue;
             }

@@ -63,7 +63,8 @@ pub struct Settings {
     pub sufficient_decrease_coefficient: f64,
     /// Largest penalty c (default infinity). A cap keeps the inner problems well conditioned
     /// when some constraint cannot be met (e.g. at the first predicted state, fixed by x0,
-    /// after plant noise pushed agents inside a margin).
+    /// after plant noise pushed agents inside a margin); once c is at the cap and ||F||_inf
+    /// stops decreasing, the outer loop ends (NotConvergedIterations).
     pub max_penalty: f64,
 }
 
@@ -317,7 +318,11 @@ impl OuterSolver {
                 report.exit_status = ExitStatus::Converged;
                 break;
             }
-            if k + 1 == s.max_outer_iterations {
+            // At the penalty cap without progress, more outer iterations cannot help (some
+            // constraint cannot be met): stop early.
+            let stalled =
+                c >= s.max_penalty && f_inf > s.sufficient_decrease_coefficient * prev_f_inf;
+            if k + 1 == s.max_outer_iterations || stalled {
                 report.exit_status = ExitStatus::NotConvergedIterations;
                 break;
             }
@@ -558,7 +563,9 @@ mod tests {
             .solve(&mut p, &mut z, &SolveOptions::default())
             .unwrap();
         assert_eq!(rep.penalty, 100.0);
-        assert_eq!(rep.num_outer_iterations, 6);
+        // c = 10, 100, then one more inner problem at the cap shows no progress: stop.
+        assert_eq!(rep.num_outer_iterations, 3);
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations);
         // Quadratic penalty at c = 100: violation 2 / (1 + 2c) of the half-plane constraint.
         assert!((rep.f_inf_norm - 2.0 / 201.0).abs() < 1e-3, "{rep:?}");
         let bad = Settings {
