@@ -1,0 +1,36 @@
+"""`cnmpc-gen bench` on a short run: every figure is produced and consistent with the log."""
+
+import json
+
+import pytest
+
+from codegen.bench import CONFIGS, PAPER_TABLE, parse_agents, run_bench
+
+
+def test_parse_agents():
+    assert parse_agents("2-5") == [2, 3, 4, 5]
+    assert parse_agents("2,4,6,9") == [2, 4, 6, 9]
+    assert parse_agents("2-3,9") == [2, 3, 9]
+    for bad in ("x", "1", "3-", ""):
+        with pytest.raises(ValueError, match="--agents"):
+            parse_agents(bad)
+
+
+def test_short_bench_writes_table_json_and_plots(tmp_path):
+    out = tmp_path / "bench"
+    rows = run_bench([2], steps=20, seed=3, baseline="ipopt", out=out, baseline_steps=3,
+                     crate_root=tmp_path / "crates", echo=lambda s: None)
+    assert [r["config"] for r in rows] == list(CONFIGS)
+    for r in rows:
+        t = r["solve_ms"]
+        assert 0 < t["median"] <= t["p99"] <= t["max"] and t["mean"] <= t["max"]
+        assert r["steps"] == 20 and sum(r["exit_status"].values()) == 20
+        assert r["ipopt"]["steps"] == 3 and r["ipopt"]["ratio_mean"] > 1
+        assert r["paper_ms"] == {"mean": PAPER_TABLE[2][0], "max": PAPER_TABLE[2][1]}
+        assert r["c_size_bytes"] > 0 and r["build_s"] > 0
+    data = json.loads((out / "bench.json").read_text())
+    assert data["rows"] == rows and "cores" in data["meta"]["machine"]
+    md = (out / "bench.md").read_text()
+    assert "## `paper`" in md and "## `default`" in md and "other hardware" in md
+    assert (out / "bench_time.png").stat().st_size > 10_000
+    assert (out / "bench_violation.png").stat().st_size > 10_000
