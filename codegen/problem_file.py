@@ -13,6 +13,7 @@ resolved spec as JSON; ``--write-docs docs/problem-file.md`` regenerates the key
 
 from __future__ import annotations
 
+import abc
 import argparse
 import dataclasses
 import difflib
@@ -236,13 +237,14 @@ def _unknown_key(key: str, valid: Sequence[str], elsewhere: Sequence[str] = ()) 
 # --------------------------------------------------------------------------- value types
 
 
-class _Type:
+class _Type(abc.ABC):
     """A leaf value type: ``name`` documents it, ``parse`` validates and converts a node."""
 
     name = "value"
 
+    @abc.abstractmethod
     def parse(self, node: _Node, path: str, ctx: _Ctx) -> Any:
-        raise NotImplementedError
+        """The converted value, or _BAD after reporting the issue in ctx."""
 
 
 def _bounds_text(gt: Any, ge: Any, lt: Any, le: Any) -> str:

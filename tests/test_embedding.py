@@ -87,8 +87,7 @@ def test_cargo_doc_without_warnings(crate):
 @pytest.fixture(scope="session")
 def c_example(crate):
     spec, crate_dir, _ = crate
-    if shutil.which("cc") is None:
-        pytest.skip("no C compiler")
+    assert shutil.which("cc"), "a C compiler (cc) is a requirement of cnmpc-gen"
     exe = crate_dir / "target" / "release" / "c_example"
     # The documented command (docs/embedding.md), with warnings as errors.
     run(["cc", "-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-Iinclude",
@@ -224,7 +223,7 @@ def _uninstalled_target() -> str:
               "riscv64gc-unknown-linux-gnu"):
         if t != host_triple() and not rust_target_installed(t):
             return t
-    pytest.skip("every candidate cross target is installed")
+    raise AssertionError("every candidate cross target is installed: add an uninstalled one")
 
 
 def test_cross_target_missing_rust_std_is_a_clear_error(crate, tmp_path):

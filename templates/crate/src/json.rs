@@ -397,7 +397,8 @@ impl Parser<'_> {
         Ok(c)
     }
 
-    /// Parses the XXXX of `\uXXXX` (and a following low surrogate escape if needed).
+    /// Parses the four hex digits of a `\u` escape (and a following low surrogate escape if
+    /// needed).
     fn unicode_escape(&mut self, start: usize) -> Result<char, ParseError> {
         let hi = self.hex4()?;
         let code = match hi {
