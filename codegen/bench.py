@@ -37,6 +37,7 @@ CONFIGS: dict[str, tuple[str, ...]] = {
     "paper": ("solver.method=penalty", "solver.scaling=none", "solver.max_outer_iterations=4",
               "solver.initial_penalty=10", "solver.penalty_update_factor=10",
               "solver.initial_tolerance=null", "solver.warm_start_duals=false",
+              "solver.unreachable_ratio=null", "solver.max_inner_iterations=500",
               "separation.margin=0", "obstacles.margin=0"),
     "default": (),
 }
@@ -138,6 +139,13 @@ def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
     return row
 
 
+def _status_counts(counts: dict[str, int]) -> str:
+    """Steps ending Converged / ConvergedUnreachable / anything else."""
+    c = counts.get("Converged", 0)
+    u = counts.get("ConvergedUnreachable", 0)
+    return f"{c} / {u} / {sum(counts.values()) - c - u}"
+
+
 def to_markdown(rows: Sequence[dict], meta: dict) -> str:
     """The benchmark table(s) as Markdown."""
     lines = [f"# cnmpc-gen bench ({meta['date']})", "",
@@ -148,8 +156,8 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
         lines += [f"## `{config}`", "",
                   "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
                   "mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | paper mean/max ms "
-                  "| IPOPT mean ms (ratio) | build s | C kB |",
-                  "|" + "---|" * 15]
+                  "| IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
+                  "|" + "---|" * 16]
         for r in (r for r in rows if r["config"] == config):
             t = r["solve_ms"]
             paper = (f"{r['paper_ms']['mean']:.2f} / {r['paper_ms']['max']:.1f}"
@@ -162,7 +170,7 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
                 f"{r['outer']['max']} | {r['inner']['mean']:.1f} / {r['inner']['max']} | "
                 f"{r['separation_violation_m']:.4f} | {r['obstacle_penetration_m']:.4f} | "
                 f"{r['final_error_m']:.3f} | {paper} | {ip} | {r['build_s']:.1f} | "
-                f"{r['c_size_bytes'] / 1024:.0f} |")
+                f"{r['c_size_bytes'] / 1024:.0f} | {_status_counts(r['exit_status'])} |")
         lines.append("")
     return "\n".join(lines)
 

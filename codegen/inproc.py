@@ -36,9 +36,9 @@ __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "Solution", "Solv
            "library_path"]
 
 #: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header).
-ABI_VERSION = 1
+ABI_VERSION = 2
 STATUS_NAMES = ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime",
-                "NotConvergedNotFiniteComputation")
+                "NotConvergedNotFiniteComputation", "ConvergedUnreachable")
 NOT_FINITE = 3
 ERR_SOLVER = 2000
 
@@ -50,7 +50,7 @@ class InProcessError(RuntimeError):
 class _Report(ctypes.Structure):
     """`cnmpc_report` of the header."""
 
-    _fields_ = [("exit_status", c_int32), ("reserved", c_int32),
+    _fields_ = [("exit_status", c_int32), ("num_unreachable", c_uint32),
                 ("num_outer_iterations", c_uint64), ("num_inner_iterations", c_uint64),
                 ("last_problem_norm_fpr", c_double), ("delta_y_norm_over_c", c_double),
                 ("f2_norm", c_double), ("f_inf_norm", c_double), ("cost", c_double),
@@ -101,9 +101,31 @@ def library_path(crate_dir: str | os.PathLike, manifest: dict | None = None) -> 
     return path
 
 
-def _load(path: Path, man: dict) -> ctypes.CDLL:
+#: Libraries loaded by this process: path -> problem hash. The dynamic loader hands back the
+#: library already loaded from a path even after a rebuild replaced the file there, so a
+#: rebuilt crate is loaded from a private copy instead.
+_LOADED: dict[str, str] = {}
+
+
+def _dlopen_fresh(path: Path) -> ctypes.CDLL:
+    """Load the file at `path` itself, not an earlier library loaded from the same path."""
+    import shutil
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix="cnmpc_solver_", suffix=path.suffix)
+    os.close(fd)
     try:
-        lib = ctypes.CDLL(str(path))
+        shutil.copyfile(path, tmp)
+        return ctypes.CDLL(tmp)
+    finally:
+        os.unlink(tmp)  # the mapping stays valid after the file is gone
+
+
+def _load(path: Path, man: dict) -> ctypes.CDLL:
+    key = str(path)
+    try:
+        stale = key in _LOADED and _LOADED[key] != man.get("problem_hash")
+        lib = _dlopen_fresh(path) if stale else ctypes.CDLL(key)
     except OSError as e:
         target = man.get("target")
         hint = f" (the crate was built for {target}, not this machine)" if target else ""
@@ -122,6 +144,7 @@ def _load(path: Path, man: dict) -> ctypes.CDLL:
         if have != want:
             raise InProcessError(f"{path} does not match its manifest: {what} is {have!r}, "
                                  f"expected {want!r} (rebuild the crate)")
+    _LOADED.setdefault(key, man["problem_hash"])
     return lib
 
 
@@ -213,6 +236,7 @@ class InProcessSolver(_ClientSolver):
         guess = run.get("initial_guess")
         if guess is not None:
             self._z[:] = guess
+            self._check(lib.cnmpc_reset_warm_start(self._handle))  # as the server
             source = "client"
         elif self._has_last and not run.get("cold_start", False):
             self._z[:] = self._last
@@ -248,6 +272,7 @@ class InProcessSolver(_ClientSolver):
             "f_inf_norm": r.f_inf_norm,
             "solve_time_ms": r.solve_time_ms,
             "penalty": r.penalty,
+            "num_unreachable": r.num_unreachable,
             "solution": self._z.copy(),
             "lagrange_multipliers": self._y.copy(),
             "cost": r.cost,

@@ -586,6 +586,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
                                                          "families alike (same sets)."),
     "solver.warm_start_duals": Leaf(Bool(), "Start each solve from the previous solve's "
                                             "multipliers (shifted) and penalty."),
+    "solver.unreachable_ratio": Leaf(Nullable(Float(gt=0, lt=1)),
+                                     "A term still violated after a penalty increase shrank it "
+                                     "by less than this ratio is unreachable (e.g. fixed by x0): "
+                                     "it stays penalised but stops counting for convergence; "
+                                     "null: never (the paper)."),
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),

@@ -115,6 +115,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "max_time_ms": rust_option_float(s.max_time_ms),
             "alm": "true" if s.method == "alm" else "false",
             "warm_start_duals": "true" if s.warm_start_duals else "false",
+            "unreachable_ratio": rust_option_float(s.unreachable_ratio),
         },
         "server": {
             "ip": srv.ip,

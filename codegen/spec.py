@@ -199,6 +199,9 @@ class SolverSpec(_Spec):
     max_time_ms: float | None = 50.0  # per solve; None: no limit
     scaling: str = "none"  # "none" | "normalized"
     warm_start_duals: bool = False  # carry multipliers and penalty to the next solve
+    # Declare a penalised term unreachable when a penalty increase shrank it by less than this
+    # ratio (docs/solver.md); None: never (the paper's method).
+    unreachable_ratio: float | None = None
 
 
 @dataclass(frozen=True)

@@ -5,14 +5,19 @@ name: crossing
 agents: 4                  # the positions below are explicit, so this file is for 4 agents
 
 # cnmpc-gen's recommended solver settings (docs/solver.md); the paper's are the schema
-# defaults (method: penalty, scaling: none, 4 outer iterations, no margins).
+# defaults (method: penalty, scaling: none, c0 = 10, 4 outer iterations, no margins).
 solver:
   method: alm
   scaling: normalized
+  initial_penalty: 1000.0
+  max_penalty: 1.0e6
   max_outer_iterations: 10      # the paper uses 5 (penalty method) here
+  max_inner_iterations: 150
+  warm_start_duals: true
+  unreachable_ratio: 0.9
 
 separation:
-  margin: 0.07             # plan with r_safety + 0.07 m against plant noise
+  margin: 0.1              # plan with r_safety + 0.1 m against plant noise
 
 obstacles:
   capacity: 1              # one (unused) obstacle slot, so the solver can take one at run time

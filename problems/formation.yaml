@@ -47,7 +47,7 @@ inputs:
 separation:
   r_safety: 0.4            # m
   half_height: 1.0         # L, m
-  margin: 0.07             # back-off the controller plans with (r_safety + margin) against
+  margin: 0.1              # back-off the controller plans with (r_safety + margin) against
                            # plant noise; the paper: 0.0. m
 
 obstacles:
@@ -55,22 +55,25 @@ obstacles:
   margin: 0.1              # added to every active obstacle radius when planning (paper: 0.0), m
 
 # Outer loop around PANOC. These are cnmpc-gen's recommended settings; the paper's are
-# method: penalty, scaling: none, max_outer_iterations: 4, margins 0 (the schema defaults, and
-# the `paper` configuration of `cnmpc-gen bench`). See docs/solver.md for why.
+# method: penalty, scaling: none, initial_penalty: 10, max_outer_iterations: 4,
+# max_inner_iterations: 500, no dual warm start, unreachable_ratio: null, margins 0 (the schema
+# defaults, and the `paper` configuration of `cnmpc-gen bench`). See docs/solver.md for why.
 solver:
   method: alm              # penalty (the paper) | alm (augmented Lagrangian)
-  initial_penalty: 10.0    # c0
+  initial_penalty: 1000.0  # c0 (the paper: 10)
   penalty_update_factor: 10.0
-  max_penalty: null        # cap on c; null = none (the paper)
+  max_penalty: 1.0e6       # cap on c; null = none (the paper)
   max_outer_iterations: 10
-  max_inner_iterations: 500    # PANOC iterations per inner problem
+  max_inner_iterations: 150    # PANOC iterations per inner problem (the paper: 500)
   tolerance: 1.0e-4            # PANOC fixed-point residual
   initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
   infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
   scaling: normalized      # none (the paper) | normalized (scale the constraint families alike)
-  warm_start_duals: false  # true: start each solve from the previous multipliers and penalty
+  warm_start_duals: true   # start each solve from the previous multipliers and penalty
+  unreachable_ratio: 0.9   # a violated term a penalty increase shrank by less than 10 % is
+                           # unreachable (fixed by x0): it stops counting; null = never
 
 server:
   ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces

@@ -13,11 +13,13 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
 #: Settings that solve the OCP to IPOPT's accuracy: augmented Lagrangian on the normalized
 #: constraint families, enough outer iterations, no time limit (deterministic), nominal radii
-#: (the comparison states put agents 0.42 m apart: feasible without a margin).
+#: (the comparison states put agents 0.42 m apart: feasible without a margin), and no
+#: unreachable-term detection (a closed-loop device: these problems are all feasible).
 ACCURATE = ("separation.margin=0", "obstacles.margin=0",
             "solver.method=alm", "solver.scaling=normalized",
             "solver.max_outer_iterations=12", "solver.infeasibility_tolerance=2e-4",
-            "solver.tolerance=1e-5",
+            "solver.tolerance=1e-5", "solver.max_inner_iterations=500",
+            "solver.unreachable_ratio=null",
             "solver.max_time_ms=null")
 
 

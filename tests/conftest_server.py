@@ -32,14 +32,16 @@ OPEN_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
                "penalty", "solution", "lagrange_multipliers", "cost"]
 SUCCESS_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
                   "last_problem_norm_fpr", "delta_y_norm_over_c", "f2_norm", "f_inf_norm",
-                  "solve_time_ms", "penalty", "solution", "lagrange_multipliers", "cost",
-                  "violations", "initial_guess_source"]
+                  "solve_time_ms", "penalty", "num_unreachable", "solution",
+                  "lagrange_multipliers", "cost", "violations", "initial_guess_source"]
 
 
 # -- crates -----------------------------------------------------------------------------------
 def build_formation(root: Path, agents: int) -> Path:
-    """Build (or reuse) problems/formation.yaml with `agents` into root/formation_<agents>."""
-    spec = load_problem(FORMATION, [f"agents={agents}"])
+    """Build (or reuse) problems/formation.yaml with `agents` into root/formation_<agents>,
+    without the dual warm start, so a warm start is exactly the shifted previous solution (the
+    protocol tests compare it with a client guess; test_unreachable covers the shipped one)."""
+    spec = load_problem(FORMATION, [f"agents={agents}", "solver.warm_start_duals=false"])
     return build(spec, root / f"formation_{agents}").crate_dir
 
 

@@ -36,11 +36,11 @@ def crate(crates):
 def states(man, count: int = 3) -> list[np.ndarray]:
     """Parameters p: the formation 1 m before the cylinder, then a little closer each time."""
     offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
-    out = []
+    out, na = [], man.data["agents"]
     for k in range(count):
         p = np.zeros(man.data["n_p"])
-        for i in range(NA):
-            y = 0.5 * (i - (NA - 1) / 2) + 0.15
+        for i in range(na):
+            y = 0.5 * (i - (na - 1) / 2) + 0.15
             p[offs["x0"] + 8 * i:offs["x0"] + 8 * i + 4] = [1.2 + 0.2 * k, y, 1.0, 1.0]
             p[offs["u_prev"] + 3 * i:offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
             p[offs["x_ref"] + 8 * i:offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
@@ -264,3 +264,35 @@ def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
             "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "aarch64-linux-gnu-gcc"}
     with pytest.raises(CrossTargetError, match="set CC_x86_64_unknown_freebsd"):
         check_target("x86_64-unknown-freebsd", {})
+
+
+def test_inprocess_loads_a_rebuilt_crate_from_the_same_path(crate, crates, tmp_path):
+    """The dynamic loader returns the library already loaded from a path even after a rebuild
+    replaced the file; InProcessSolver must load the new one (not fail, not use the old)."""
+    from codegen.inproc import library_path
+
+    def install(src_dir, dest):
+        shutil.rmtree(dest, ignore_errors=True)
+        lib = library_path(src_dir)
+        rel = lib.relative_to(src_dir.resolve())
+        (dest / rel.parent).mkdir(parents=True)
+        shutil.copyfile(src_dir / "manifest.json", dest / "manifest.json")
+        shutil.copyfile(lib, dest / rel)
+
+    _, four_dir, four = crate
+    _, two = crates("formation.yaml", ("agents=2",))
+    dest = tmp_path / "crate"
+    install(four_dir, dest)
+    p4 = states(four)[0]
+    with InProcessSolver(dest) as s:
+        assert s.dims.agents == 4
+        assert s.solve_raw(p4).solution.size == four.data["n_z"]
+    install(two.crate_dir, dest)  # "rebuilt" in place: another problem at the same path
+    with InProcessSolver(dest) as s:
+        assert s.dims.agents == 2
+        assert s._lib.cnmpc_problem_hash().decode() == two.manifest.problem_hash
+        sol = s.solve_raw(states(two.manifest)[0])
+        assert sol.solution.size == two.manifest.data["n_z"]
+    install(four_dir, dest)  # and back
+    with InProcessSolver(dest) as s:
+        assert s.dims.agents == 4 and s.solve_raw(p4).solution.size == four.data["n_z"]

@@ -75,7 +75,7 @@ def test_formation_equals_problem_md():
     assert S.SeparationSpec().margin == 0.0 and S.ObstaclesSpec().margin == 0.0
     # ... and the shipped file carries cnmpc-gen's recommended ones on top (docs/solver.md).
     assert spec.solver == RECOMMENDED_SOLVER
-    assert (spec.separation.margin, spec.obstacles.margin) == (0.07, 0.1)
+    assert (spec.separation.margin, spec.obstacles.margin) == (0.1, 0.1)
     sc = spec.scenario
     assert sc.duration == 15 and sc.seed == 0
     assert sc.noise == S.NoiseSpec(position=0.01, velocity=0.005, attitude=0.001)
@@ -90,7 +90,10 @@ def test_formation_equals_problem_md():
     assert sc.num_steps(spec.horizon.ts) == 300
 
 
-RECOMMENDED_SOLVER = S.SolverSpec(method="alm", scaling="normalized", max_outer_iterations=10)
+RECOMMENDED_SOLVER = S.SolverSpec(method="alm", scaling="normalized", initial_penalty=1000.0,
+                                  max_penalty=1e6, max_outer_iterations=10,
+                                  max_inner_iterations=150, warm_start_duals=True,
+                                  unreachable_ratio=0.9)
 
 
 def test_formation_writes_every_key():
@@ -98,7 +101,7 @@ def test_formation_writes_every_key():
     the recommended solver settings and margins."""
     spec = load_problem(PROBLEMS / "formation.yaml")
     expected = S.ProblemSpec(name="formation", solver=RECOMMENDED_SOLVER,
-                             separation=S.SeparationSpec(margin=0.07),
+                             separation=S.SeparationSpec(margin=0.1),
                              obstacles=S.ObstaclesSpec(margin=0.1))
     assert dataclasses.replace(spec, scenario=None) == expected
     text = (PROBLEMS / "formation.yaml").read_text()
@@ -236,7 +239,7 @@ def test_unknown_keys_did_you_mean():
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
         "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, "
         "tolerance, initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, "
-        "scaling, warm_start_duals)",
+        "scaling, warm_start_duals, unreachable_ratio)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
     ]
 
@@ -493,3 +496,14 @@ def test_docs_up_to_date():
     assert schema_markdown() in doc
     for path in SCHEMA:
         assert f"| `{path}` |" in doc
+
+
+def test_unreachable_ratio_is_checked():
+    assert S.SolverSpec().unreachable_ratio is None  # the paper: never
+    for bad, why in (("1.0", "must be < 1"), ("0", "must be > 0"), ("yes", "expected")):
+        lines = issues_of(f"""\
+            name: x
+            solver: {{unreachable_ratio: {bad}}}
+            """)
+        assert len(lines) == 1 and lines[0].startswith("p.yaml:2: solver.unreachable_ratio:")
+        assert why in lines[0], lines

@@ -71,7 +71,8 @@ def test_run_success_fields(server, layout4):
     r = json.loads(out)
     assert list(r) == SUCCESS_FIELDS
     assert [k for k in r if k in OPEN_FIELDS] == OPEN_FIELDS  # OpEn's members, OpEn's order
-    assert r["exit_status"] in ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime")
+    assert r["exit_status"] in ("Converged", "ConvergedUnreachable", "NotConvergedIterations",
+                                "NotConvergedOutOfTime")
     assert isinstance(r["num_outer_iterations"], int) and r["num_outer_iterations"] >= 1
     assert isinstance(r["num_inner_iterations"], int) and r["num_inner_iterations"] > 0
     assert len(r["solution"]) == layout4.n_z

@@ -184,6 +184,7 @@ class Solution:
     lagrange_multipliers: Any = field(repr=False)
     violations: dict[str, float] | None
     initial_guess_source: str | None
+    num_unreachable: int | None
     u0: Any = field(repr=False)
     inputs: Any = field(repr=False)
     round_trip_ms: float
@@ -192,6 +193,13 @@ class Solution:
     def converged(self) -> bool:
         """True when the solver reports `Converged`."""
         return self.exit_status == "Converged"
+
+    @property
+    def usable(self) -> bool:
+        """True for `Converged` and `ConvergedUnreachable` (converged on every term the inputs
+        can still influence; `num_unreachable` others, e.g. fixed by the measured state, stay
+        violated)."""
+        return self.exit_status in ("Converged", "ConvergedUnreachable")
 
 
 def _vector(values: list[float]) -> Any:
@@ -559,7 +567,8 @@ class Solver:
             penalty=r["penalty"], cost=r.get("cost"), solution=solution,
             lagrange_multipliers=_vector(r["lagrange_multipliers"]),
             violations=r.get("violations"), initial_guess_source=r.get("initial_guess_source"),
-            u0=u0, inputs=inputs, round_trip_ms=round_trip_ms)
+            num_unreachable=r.get("num_unreachable"), u0=u0, inputs=inputs,
+            round_trip_ms=round_trip_ms)
 
     # -- internals: transport -----------------------------------------------------------------
     def _request(self, request: dict, timeout: float | None = None,

@@ -28,7 +28,7 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 /// Version of this C ABI (bumped on any incompatible change).
-pub const CNMPC_ABI_VERSION: u32 = 1;
+pub const CNMPC_ABI_VERSION: u32 = 2;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;
@@ -57,6 +57,9 @@ pub const CNMPC_STATUS_NOT_CONVERGED_ITERATIONS: i32 = 1;
 pub const CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME: i32 = 2;
 /// [`CnmpcReport::exit_status`]: a computation became NaN or infinite.
 pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE: i32 = 3;
+/// [`CnmpcReport::exit_status`]: converged except for terms found unreachable
+/// ([`CnmpcReport::num_unreachable`]).
+pub const CNMPC_STATUS_CONVERGED_UNREACHABLE: i32 = 4;
 
 /// A static NUL-terminated C string.
 macro_rules! cstr {
@@ -74,8 +77,8 @@ const MAGIC_DEAD: u64 = 0x636e_6d70_635f_6666; // "cnmpc_ff"
 pub struct CnmpcReport {
     /// One of the `CNMPC_STATUS_*` constants.
     pub exit_status: i32,
-    /// Always 0 (explicit padding).
-    pub reserved: i32,
+    /// Penalised terms found unreachable and left violated (see `ConvergedUnreachable`).
+    pub num_unreachable: u32,
     /// Number of inner (PANOC) problems solved.
     pub num_outer_iterations: u64,
     /// PANOC iterations summed over all inner problems.
@@ -102,7 +105,7 @@ impl CnmpcReport {
     fn new(r: &Report, violations: [f64; 3]) -> Self {
         CnmpcReport {
             exit_status: status_code(r.exit_status),
-            reserved: 0,
+            num_unreachable: u32::try_from(r.num_unreachable).unwrap_or(u32::MAX),
             num_outer_iterations: r.num_outer_iterations as u64,
             num_inner_iterations: r.num_inner_iterations as u64,
             last_problem_norm_fpr: r.last_problem_norm_fpr,
@@ -120,6 +123,7 @@ impl CnmpcReport {
 fn status_code(s: ExitStatus) -> i32 {
     match s {
         ExitStatus::Converged => CNMPC_STATUS_CONVERGED,
+        ExitStatus::ConvergedUnreachable => CNMPC_STATUS_CONVERGED_UNREACHABLE,
         ExitStatus::NotConvergedIterations => CNMPC_STATUS_NOT_CONVERGED_ITERATIONS,
         ExitStatus::NotConvergedOutOfTime => CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME,
         ExitStatus::NotFiniteComputation => CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE,
@@ -354,6 +358,7 @@ pub extern "C" fn cnmpc_exit_status_name(status: i32) -> *const c_char {
         CNMPC_STATUS_NOT_CONVERGED_ITERATIONS => cstr!("NotConvergedIterations"),
         CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME => cstr!("NotConvergedOutOfTime"),
         CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE => cstr!("NotConvergedNotFiniteComputation"),
+        CNMPC_STATUS_CONVERGED_UNREACHABLE => cstr!("ConvergedUnreachable"),
         _ => cstr!(""),
     }
 }

@@ -51,6 +51,7 @@ pub fn default_settings() -> Settings {
         },
         initial_tolerance: INITIAL_TOLERANCE,
         max_penalty: MAX_PENALTY.unwrap_or(f64::INFINITY),
+        unreachable_ratio: UNREACHABLE_RATIO,
         ..Settings::default()
     }
 }
@@ -138,7 +139,13 @@ impl Solver {
         let (_, fam) = self.problem.evaluate(z, &mut self.f);
         self.violations = fam;
         if WARM_START_DUALS && report.exit_status != ExitStatus::NotFiniteComputation {
+            // Multipliers of unreachable terms are not estimates of anything: drop them.
             self.y_warm.copy_from_slice(self.outer.multipliers());
+            for (y, &u) in self.y_warm.iter_mut().zip(self.outer.unreachable()) {
+                if u {
+                    *y = 0.0;
+                }
+            }
             shift_multipliers(&mut self.y_warm);
             let s = self.outer.settings();
             self.c_warm = (report.penalty / s.penalty_update_factor).max(s.initial_penalty);

@@ -30,6 +30,8 @@ pub struct MpcProblem {
     zeros: Vec<f64>,
     /// Scratch for the multiplier update.
     y_scratch: Vec<f64>,
+    /// Held penalty per term (0: use c); see `Problem::hold_penalties`.
+    c_held: Vec<f64>,
     ws: Workspace,
 }
 
@@ -68,6 +70,7 @@ impl MpcProblem {
             active: Vec::with_capacity(M),
             zeros: vec![0.0; NF],
             y_scratch: vec![0.0; NF],
+            c_held: vec![0.0; NF],
             ws: Workspace::new(&ffi::ALL),
         }
     }
@@ -194,13 +197,14 @@ impl MpcProblem {
                         continue;
                     }
                     let yy = [y[idx]];
+                    let ci = held_or(self.c_held[idx], c);
                     self.ws.eval(
                         ffi::OBS.0,
-                        [px, &obs_row, &yy, &cc],
+                        [px, &obs_row, &yy, &[ci]],
                         [&mut g, &mut phi, &mut g1],
                     );
                     total += phi[0];
-                    out.record(idx, g[0], y[idx], c);
+                    out.record(idx, g[0], y[idx], ci);
                     if want_grad {
                         let b = (j * NA + i) * 3;
                         for (pg, gk) in self.pos_grad[b..b + 3].iter_mut().zip(g1) {
@@ -229,13 +233,14 @@ impl MpcProblem {
                     }
                     let idx = F_SEP + (j - 1) * NPAIRS + this;
                     let yy = [yj[this]];
+                    let ci = held_or(self.c_held[idx], c);
                     self.ws.eval(
                         ffi::PAIR.0,
-                        [pi, pl, &yy, &cc],
+                        [pi, pl, &yy, &[ci]],
                         [&mut g, &mut phi, &mut g1, &mut g2],
                     );
                     total += phi[0];
-                    out.record(idx, g[0], yy[0], c);
+                    out.record(idx, g[0], yy[0], ci);
                     if want_grad {
                         let bi = (j * NA + i) * 3;
                         let bl = (j * NA + l) * 3;
@@ -362,6 +367,16 @@ impl Sinks<'_> {
     }
 }
 
+/// The held penalty of a term if it has one, else c.
+#[inline]
+fn held_or(held: f64, c: f64) -> f64 {
+    if held > 0.0 {
+        held
+    } else {
+        c
+    }
+}
+
 /// Largest value of each constraint family of F: obstacle, separation, rate.
 pub fn family_max(f: &[f64]) -> [f64; 3] {
     let m = |s: &[f64]| s.iter().fold(0.0f64, |a, &b| a.max(b));
@@ -410,6 +425,12 @@ impl Problem for MpcProblem {
 
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
         self.evaluate(z, f).0
+    }
+
+    /// Obstacle and separation terms use their held penalty; rate terms (one kernel call for
+    /// four terms, always reachable) keep c.
+    fn hold_penalties(&mut self, c_held: &[f64]) {
+        self.c_held.copy_from_slice(c_held);
     }
 
     /// y <- \[y + 2 c g\]_+ for the inequalities g <= 0 behind F = \[g\]_+.

@@ -433,6 +433,7 @@ pub fn encode_solution(out: &mut String, s: &SolveOutput<'_>) -> Result<(), json
     w.f64("f_inf_norm", r.f_inf_norm)?;
     w.f64("solve_time_ms", r.solve_time.as_secs_f64() * 1e3)?;
     w.f64("penalty", r.penalty)?;
+    w.usize("num_unreachable", r.num_unreachable);
     w.f64_array("solution", s.solution)?;
     w.f64_array("lagrange_multipliers", s.multipliers)?;
     w.f64("cost", r.cost)?;
@@ -528,10 +529,13 @@ impl SolverState {
         }
     }
 
-    /// Fills `self.z` with the initial guess: client's, warm (shifted) or cold.
+    /// Fills `self.z` with the initial guess: client's, warm (shifted) or cold. Only the warm
+    /// start carries the previous multipliers and penalty (`solver.warm_start_duals`): with
+    /// its own guess a client sends its own multipliers, if any.
     fn prepare_guess(&mut self, req: &RunRequest) -> GuessSource {
         if let Some(guess) = req.initial_guess() {
             self.z.copy_from_slice(guess);
+            self.solver.reset_warm_start();
             GuessSource::Client
         } else if self.has_last && !req.cold_start() {
             self.z.copy_from_slice(&self.last);
@@ -830,6 +834,7 @@ pub(crate) mod tests {
                 "f_inf_norm",
                 "solve_time_ms",
                 "penalty",
+                "num_unreachable",
                 "solution",
                 "lagrange_multipliers",
                 "cost",

@@ -73,13 +73,17 @@ fn main() {
                 values.len()
             )
         } else {
+            // As the server: only the shifted previous solution carries the previous
+            // multipliers and penalty (solver.warm_start_duals).
             if values.len() == dims::NP + dims::NZ {
                 trial.copy_from_slice(&values[dims::NP..]);
+                solver.reset_warm_start();
             } else if have_previous && !always_cold {
                 trial.copy_from_slice(&z);
                 shift_warm_start(&mut trial);
             } else {
                 cold_start(&mut trial);
+                solver.reset_warm_start();
             }
             match solver.solve(&values[..dims::NP], &mut trial) {
                 Ok(r) => {

@@ -34,6 +34,13 @@ pub trait Problem {
     fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64;
     /// Writes F(z) into `f` (length n_f), returns l(z) (cost without penalty).
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64;
+    /// Penalty per term for the terms the outer loop declared unreachable: `c_held[i] > 0`
+    /// replaces c for term i in psi, its gradient and the multiplier update (0: use c), so an
+    /// unreachable term keeps the pull it had instead of one that grows with c. The default
+    /// ignores it (every term uses c).
+    fn hold_penalties(&mut self, c_held: &[f64]) {
+        let _ = c_held;
+    }
     /// Augmented-Lagrangian multiplier update after an inner solve ended at `z` with penalty
     /// `c`; `f` holds F(z) as written by [`Problem::constraints`].
     ///

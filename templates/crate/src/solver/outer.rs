@@ -9,7 +9,16 @@
 //! Augmented Lagrangian: after each inner problem y <- y + 2 c F(z) (the minimiser of
 //! l + y'F + c||F||^2 satisfies grad l + (y + 2cF)' grad F = 0, so y + 2cF estimates the
 //! multiplier). c is multiplied by the factor only when ||F||_inf > sufficient_decrease *
-//! (previous ||F||_inf); after the first inner problem c is kept (there is no previous value).
+//! (previous ||F||_inf; for the first inner problem, ||F||_inf at the initial guess).
+//!
+//! Unreachable terms (optional, `unreachable_ratio`): after an inner problem that followed a
+//! penalty increase, a term violated by more than 10 x the infeasibility tolerance before and
+//! after it, whose value shrank by less than this ratio, is declared unreachable: the inputs cannot move it (in MPC: a constraint on
+//! a predicted position that the measured state fixes, after plant noise pushed agents inside
+//! the planning margin). It stays in psi, but its multiplier is held and it no longer counts
+//! in the feasibility test or the penalty update, so one such term cannot drive c to
+//! 1e10 and make every inner problem ill-conditioned. The solve then ends
+//! `ConvergedUnreachable` when everything else converged.
 //!
 //! Tolerance schedule (optional): inner tolerance starts at `initial_tolerance` and is
 //! multiplied by `tolerance_update_factor` per outer iteration, never below `tolerance`. When an
@@ -66,6 +75,9 @@ pub struct Settings {
     /// after plant noise pushed agents inside a margin); once c is at the cap and ||F||_inf
     /// stops decreasing, the outer loop ends (NotConvergedIterations).
     pub max_penalty: f64,
+    /// Declare a term unreachable when a penalty increase shrank it by less than this ratio
+    /// (in (0, 1); default None = never, the paper's method). See the module docs.
+    pub unreachable_ratio: Option<f64>,
 }
 
 impl Default for Settings {
@@ -84,6 +96,7 @@ impl Default for Settings {
             tolerance_update_factor: 0.1,
             sufficient_decrease_coefficient: 0.25,
             max_penalty: f64::INFINITY,
+            unreachable_ratio: None,
         }
     }
 }
@@ -116,6 +129,12 @@ impl Settings {
         {
             return bad("initial_tolerance");
         }
+        if self
+            .unreachable_ratio
+            .is_some_and(|r| !(r > 0.0 && r < 1.0))
+        {
+            return bad("unreachable_ratio");
+        }
         if !(self.tolerance_update_factor > 0.0 && self.tolerance_update_factor <= 1.0) {
             return bad("tolerance_update_factor");
         }
@@ -139,7 +158,7 @@ pub struct SolveOptions<'a> {
     pub deadline: Option<Instant>,
 }
 
-/// The complete solver workspace: PANOC cache, F and y buffers, settings.
+/// The complete solver workspace: PANOC cache, F, y and bookkeeping buffers, settings.
 /// Built once with [`OuterSolver::new`]; `solve` allocates nothing.
 #[derive(Debug, Clone)]
 pub struct OuterSolver {
@@ -148,8 +167,11 @@ pub struct OuterSolver {
     settings: Settings,
     cache: PanocCache,
     f: Vec<f64>,
+    f_prev: Vec<f64>,
     y: Vec<f64>,
     y_prev: Vec<f64>,
+    unreachable: Vec<bool>,
+    c_held: Vec<f64>,
 }
 
 /// Alias: the solver *is* its workspace.
@@ -184,8 +206,11 @@ impl OuterSolver {
             settings: *settings,
             cache: PanocCache::new(n, settings.lbfgs_memory),
             f: vec![0.0; n_f],
+            f_prev: vec![0.0; n_f],
             y: vec![0.0; n_f],
             y_prev: vec![0.0; n_f],
+            unreachable: vec![false; n_f],
+            c_held: vec![0.0; n_f],
         })
     }
 
@@ -219,6 +244,12 @@ impl OuterSolver {
     /// Multipliers y after the last solve (ALM: updated; penalty: as given, default zeros).
     pub fn multipliers(&self) -> &[f64] {
         &self.y
+    }
+
+    /// Per penalised term: declared unreachable by the last solve (all false unless
+    /// `Settings::unreachable_ratio` is set).
+    pub fn unreachable(&self) -> &[bool] {
+        &self.unreachable
     }
 
     /// F(z) at the z returned by the last solve.
@@ -262,13 +293,28 @@ impl OuterSolver {
             delta_y_norm_over_c: 0.0,
             f2_norm: 0.0,
             f_inf_norm: 0.0,
+            num_unreachable: 0,
             cost: f64::NAN,
             penalty: c,
             solve_time: Duration::ZERO,
             num_psi_evaluations: 0,
             num_grad_evaluations: 0,
         };
+        self.unreachable.fill(false);
+        if self.settings.unreachable_ratio.is_some() {
+            self.c_held.fill(0.0);
+            problem.hold_penalties(&self.c_held);
+        }
+        // The feasibility measure: ||F||_inf over the terms not declared unreachable. The
+        // augmented Lagrangian compares the first inner problem with the initial guess, so a
+        // violation the first inner problem did not reduce raises c at once.
         let mut prev_f_inf = f64::INFINITY;
+        if s.method == Method::AugmentedLagrangian {
+            problem.constraints(z, &mut self.f_prev);
+            prev_f_inf = self.f_prev.iter().fold(0.0f64, |a, &b| a.max(b.abs()));
+        }
+        // Whether c was increased before the current inner problem.
+        let mut raised = false;
         for k in 0..s.max_outer_iterations {
             let inner = PanocSettings {
                 tolerance: tol,
@@ -283,14 +329,14 @@ impl OuterSolver {
             report.penalty = c;
 
             report.cost = problem.constraints(z, &mut self.f);
-            let (mut f2, mut f_inf) = (0.0, 0.0f64);
+            let (mut f2, mut f_all) = (0.0, 0.0f64);
             for &fi in &self.f {
                 f2 += fi * fi;
-                f_inf = f_inf.max(fi.abs());
+                f_all = f_all.max(fi.abs());
             }
             let f2 = f2.sqrt();
             report.f2_norm = f2;
-            report.f_inf_norm = f_inf;
+            report.f_inf_norm = f_all;
             let finite = report.cost.is_finite() && f2.is_finite();
 
             if !finite || rep.exit_status == ExitStatus::NotFiniteComputation {
@@ -301,21 +347,30 @@ impl OuterSolver {
                 report.exit_status = ExitStatus::NotConvergedOutOfTime;
                 break;
             }
+            let (f_inf, newly) = self.feasibility(raised, c, &mut report, &mut prev_f_inf);
+            if newly {
+                problem.hold_penalties(&self.c_held);
+            }
             if s.method == Method::AugmentedLagrangian {
                 self.y_prev.copy_from_slice(&self.y);
                 problem.update_multipliers(z, &self.f, c, &mut self.y);
-                let dy2: f64 = self
-                    .y
-                    .iter()
-                    .zip(&self.y_prev)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum();
+                let mut dy2 = 0.0;
+                for ((y, &yp), &u) in self.y.iter_mut().zip(&self.y_prev).zip(&self.unreachable) {
+                    if u {
+                        *y = yp;
+                    }
+                    dy2 += (*y - yp) * (*y - yp);
+                }
                 report.delta_y_norm_over_c = dy2.sqrt() / c;
             }
             let feasible = f_inf <= s.infeasibility_tolerance;
             let inner_ok = rep.exit_status == ExitStatus::Converged && tol <= s.tolerance;
             if feasible && inner_ok {
-                report.exit_status = ExitStatus::Converged;
+                report.exit_status = if report.num_unreachable == 0 {
+                    ExitStatus::Converged
+                } else {
+                    ExitStatus::ConvergedUnreachable
+                };
                 break;
             }
             // At the penalty cap without progress, more outer iterations cannot help (some
@@ -330,6 +385,7 @@ impl OuterSolver {
                 report.exit_status = ExitStatus::NotConvergedOutOfTime;
                 break;
             }
+            raised = false;
             if !feasible {
                 let increase = match s.method {
                     Method::Penalty => true,
@@ -337,8 +393,9 @@ impl OuterSolver {
                         f_inf > s.sufficient_decrease_coefficient * prev_f_inf
                     }
                 };
-                if increase {
-                    c = (c * s.penalty_update_factor).min(s.max_penalty.max(c));
+                if increase && c < s.max_penalty {
+                    c = (c * s.penalty_update_factor).min(s.max_penalty);
+                    raised = true;
                 }
             }
             prev_f_inf = f_inf;
@@ -350,6 +407,47 @@ impl OuterSolver {
         }
         report.solve_time = start.elapsed();
         Ok(report)
+    }
+
+    /// After an inner problem (F in `self.f`, the previous one in `self.f_prev`): declares
+    /// terms unreachable when the penalty was just raised and they did not shrink enough,
+    /// then returns ||F||_inf over the remaining terms and sets `prev` to the previous value
+    /// over the same terms (so the penalty update compares like with like). A term declared
+    /// unreachable keeps the penalty c it has now (`c_held`). Also returns whether any term
+    /// was newly declared.
+    fn feasibility(&mut self, raised: bool, c: f64, report: &mut Report, prev: &mut f64)
+        -> (f64, bool) {
+        let tol = self.settings.infeasibility_tolerance;
+        let ratio = self.settings.unreachable_ratio;
+        let mut now = 0.0f64;
+        let mut before = 0.0f64;
+        let mut count = 0;
+        let mut newly = false;
+        let held = self.c_held.iter_mut();
+        for (((u, &fi), &fp), ch) in self.unreachable.iter_mut().zip(&self.f).zip(&self.f_prev).zip(held) {
+            // Only a term clearly violated (10 x the tolerance) before and after the increase:
+            // a term that has just become active has not been pushed on yet, and near the
+            // tolerance an inner problem at a large c may stop before it moves a term.
+            if let (Some(r), true, false) = (ratio, raised, *u) {
+                if fp > 10.0 * tol && fi > 10.0 * tol && fi > r * fp {
+                    *u = true;
+                    *ch = c;
+                    newly = true;
+                }
+            }
+            if *u {
+                count += usize::from(fi > tol);
+            } else {
+                now = now.max(fi.abs());
+                before = before.max(fp.abs());
+            }
+        }
+        if prev.is_finite() {
+            *prev = before;
+        }
+        report.num_unreachable = count;
+        self.f_prev.copy_from_slice(&self.f);
+        (now, newly)
     }
 
     fn validate_inputs<P: Problem>(
@@ -404,7 +502,7 @@ impl OuterSolver {
 #[cfg(test)]
 mod tests {
     use super::super::testutil::in_box;
-    use super::super::testutil::{HalfPlane, Poisoned, Restless, Rosenbrock};
+    use super::super::testutil::{HalfPlane, HalfPlaneStuck, Poisoned, Restless, Rosenbrock};
     use super::*;
 
     fn dist_to_opt(z: &[f64]) -> f64 {
@@ -473,6 +571,61 @@ mod tests {
         let rep2 = solver.solve(&mut p, &mut z, &opts).unwrap();
         assert_eq!(rep2.exit_status, ExitStatus::Converged);
         assert_eq!(rep2.num_outer_iterations, 1);
+    }
+
+    #[test]
+    fn unreachable_terms_are_set_aside() {
+        for method in [Method::AugmentedLagrangian, Method::Penalty] {
+            let base = Settings {
+                method,
+                max_outer_iterations: 10,
+                ..Settings::default()
+            };
+            // Without the option the stuck term keeps the loop going and c growing.
+            let mut plain = OuterSolver::new(2, 2, &base).unwrap();
+            let mut p = HalfPlaneStuck {
+                inner: HalfPlane::new(),
+            };
+            let mut z = [0.0, 0.0];
+            let rep = plain.solve(&mut p, &mut z, &SolveOptions::default()).unwrap();
+            assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations, "{rep:?}");
+            assert_eq!(rep.num_outer_iterations, 10);
+            assert_eq!(rep.num_unreachable, 0);
+            assert!(rep.penalty >= 1e6, "{rep:?}");
+            assert!(plain.unreachable().iter().all(|&u| !u));
+
+            let settings = Settings {
+                unreachable_ratio: Some(0.5),
+                ..base
+            };
+            let mut solver = OuterSolver::new(2, 2, &settings).unwrap();
+            let mut z = [0.0, 0.0];
+            let rep = solver.solve(&mut p, &mut z, &SolveOptions::default()).unwrap();
+            assert_eq!(rep.exit_status, ExitStatus::ConvergedUnreachable, "{rep:?}");
+            assert_eq!(rep.num_unreachable, 1);
+            assert_eq!(solver.unreachable(), &[false, true]);
+            let f = solver.constraint_values();
+            assert!(f[0] <= settings.infeasibility_tolerance, "{f:?}");
+            assert!((f[1] - 0.5).abs() < 1e-3, "{f:?}");
+            // The true ||F||_inf is reported, unreachable term included.
+            assert_eq!(rep.f_inf_norm, f[1]);
+            assert!(rep.num_outer_iterations <= 5, "{rep:?}");
+            assert!(rep.penalty <= 1e4, "{rep:?}");
+            // The reachable part is solved about as if the stuck term were absent.
+            assert!(dist_to_opt(&z) < 0.05, "{z:?}");
+            if method == Method::AugmentedLagrangian {
+                assert!((solver.multipliers()[0] - 2.0).abs() < 0.1);
+                // The unreachable term's multiplier is held, not driven up: two updates at
+                // c = 10 (ALM keeps c after the first inner problem), then frozen.
+                let y = solver.multipliers();
+                assert!(y[1] <= 2.0 * (2.0 * 10.0 * 0.5005), "{y:?}");
+            }
+        }
+        let bad = Settings {
+            unreachable_ratio: Some(1.0),
+            ..Settings::default()
+        };
+        assert!(OuterSolver::new(2, 2, &bad).is_err());
     }
 
     #[test]

@@ -12,6 +12,12 @@ pub enum ExitStatus {
     /// Inner problem converged (fixed-point residual below tolerance) and ||F||_inf below the
     /// infeasibility tolerance.
     Converged,
+    /// Inner problem converged and every penalised term the decision variables can still
+    /// influence is below the infeasibility tolerance; the others (`Report::num_unreachable`:
+    /// terms a penalty increase did not reduce, such as constraints on predicted positions
+    /// fixed by the measured state) remain violated, as little as the penalty could make them.
+    /// Only with `Settings::unreachable_ratio`.
+    ConvergedUnreachable,
     /// An iteration cap (inner or outer) was reached before convergence.
     NotConvergedIterations,
     /// The deadline passed before convergence; the best iterate so far is returned.
@@ -25,6 +31,7 @@ impl ExitStatus {
     pub fn as_str(&self) -> &'static str {
         match self {
             ExitStatus::Converged => "Converged",
+            ExitStatus::ConvergedUnreachable => "ConvergedUnreachable",
             ExitStatus::NotConvergedIterations => "NotConvergedIterations",
             ExitStatus::NotConvergedOutOfTime => "NotConvergedOutOfTime",
             ExitStatus::NotFiniteComputation => "NotConvergedNotFiniteComputation",
@@ -63,6 +70,9 @@ pub struct Report {
     pub f_inf_norm: f64,
     /// l(z) at the returned z (cost without penalty, as returned by `Problem::constraints`).
     pub cost: f64,
+    /// Penalised terms found unreachable and left violated (see
+    /// [`ExitStatus::ConvergedUnreachable`]; 0 unless `Settings::unreachable_ratio` is set).
+    pub num_unreachable: usize,
     /// Penalty parameter c of the last inner problem.
     pub penalty: f64,
     /// Wall-clock time of the solve.
@@ -174,6 +184,11 @@ mod tests {
             "NotConvergedNotFiniteComputation"
         );
         assert_eq!(ExitStatus::Converged.to_string(), "Converged");
+        assert_eq!(
+            ExitStatus::ConvergedUnreachable.as_str(),
+            "ConvergedUnreachable"
+        );
+        assert!(!ExitStatus::ConvergedUnreachable.is_converged());
     }
 
     #[test]

@@ -238,3 +238,46 @@ pub fn in_box(z: &[f64], lo: &[f64], hi: &[f64]) -> bool {
         .zip(lo.iter().zip(hi))
         .all(|(v, (l, h))| v.is_finite() && *v >= *l && *v <= *h)
 }
+
+/// [`HalfPlane`] plus a second penalised term F_2 = 0.5 + 1e-4 z1 that the decision variables
+/// can hardly move (like a constraint on a predicted position the measured state fixes): it
+/// stays in [0.4995, 0.5005] on the box, so the problem is infeasible.
+pub struct HalfPlaneStuck {
+    pub inner: HalfPlane,
+}
+
+impl HalfPlaneStuck {
+    pub const SLOPE: f64 = 1e-4;
+    fn stuck(z: &[f64]) -> f64 {
+        0.5 + Self::SLOPE * z[0]
+    }
+}
+
+impl Problem for HalfPlaneStuck {
+    fn dim(&self) -> usize {
+        2
+    }
+    fn dim_f(&self) -> usize {
+        2
+    }
+    fn lower(&self) -> &[f64] {
+        &self.inner.lo
+    }
+    fn upper(&self) -> &[f64] {
+        &self.inner.hi
+    }
+    fn psi_grad(&mut self, z: &[f64], y: &[f64], c: f64, g: &mut [f64]) -> f64 {
+        let v = self.inner.psi_grad(z, &y[..1], c, g);
+        let s = Self::stuck(z);
+        g[0] += (y[1] + 2.0 * c * s) * Self::SLOPE;
+        v + y[1] * s + c * s * s
+    }
+    fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64 {
+        let s = Self::stuck(z);
+        self.inner.psi(z, &y[..1], c) + y[1] * s + c * s * s
+    }
+    fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
+        f[1] = Self::stuck(z);
+        self.inner.constraints(z, &mut f[..1])
+    }
+}
