@@ -415,8 +415,13 @@ impl OuterSolver {
     /// over the same terms (so the penalty update compares like with like). A term declared
     /// unreachable keeps the penalty c it has now (`c_held`). Also returns whether any term
     /// was newly declared.
-    fn feasibility(&mut self, raised: bool, c: f64, report: &mut Report, prev: &mut f64)
-        -> (f64, bool) {
+    fn feasibility(
+        &mut self,
+        raised: bool,
+        c: f64,
+        report: &mut Report,
+        prev: &mut f64,
+    ) -> (f64, bool) {
         let tol = self.settings.infeasibility_tolerance;
         let ratio = self.settings.unreachable_ratio;
         let mut now = 0.0f64;
@@ -424,7 +429,13 @@ impl OuterSolver {
         let mut count = 0;
         let mut newly = false;
         let held = self.c_held.iter_mut();
-        for (((u, &fi), &fp), ch) in self.unreachable.iter_mut().zip(&self.f).zip(&self.f_prev).zip(held) {
+        for (((u, &fi), &fp), ch) in self
+            .unreachable
+            .iter_mut()
+            .zip(&self.f)
+            .zip(&self.f_prev)
+            .zip(held)
+        {
             // Only a term clearly violated (10 x the tolerance) before and after the increase:
             // a term that has just become active has not been pushed on yet, and near the
             // tolerance an inner problem at a large c may stop before it moves a term.
@@ -587,8 +598,14 @@ mod tests {
                 inner: HalfPlane::new(),
             };
             let mut z = [0.0, 0.0];
-            let rep = plain.solve(&mut p, &mut z, &SolveOptions::default()).unwrap();
-            assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations, "{rep:?}");
+            let rep = plain
+                .solve(&mut p, &mut z, &SolveOptions::default())
+                .unwrap();
+            assert_eq!(
+                rep.exit_status,
+                ExitStatus::NotConvergedIterations,
+                "{rep:?}"
+            );
             assert_eq!(rep.num_outer_iterations, 10);
             assert_eq!(rep.num_unreachable, 0);
             assert!(rep.penalty >= 1e6, "{rep:?}");
@@ -600,7 +617,9 @@ mod tests {
             };
             let mut solver = OuterSolver::new(2, 2, &settings).unwrap();
             let mut z = [0.0, 0.0];
-            let rep = solver.solve(&mut p, &mut z, &SolveOptions::default()).unwrap();
+            let rep = solver
+                .solve(&mut p, &mut z, &SolveOptions::default())
+                .unwrap();
             assert_eq!(rep.exit_status, ExitStatus::ConvergedUnreachable, "{rep:?}");
             assert_eq!(rep.num_unreachable, 1);
             assert_eq!(solver.unreachable(), &[false, true]);
