@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import ctypes
 import os
+import shutil
 import sys
+import tempfile
 import weakref
 from ctypes import POINTER, c_char_p, c_double, c_int32, c_size_t, c_uint32, c_uint64, c_void_p
 from pathlib import Path
@@ -109,9 +111,6 @@ _LOADED: dict[str, str] = {}
 
 def _dlopen_fresh(path: Path) -> ctypes.CDLL:
     """Load the file at `path` itself, not an earlier library loaded from the same path."""
-    import shutil
-    import tempfile
-
     fd, tmp = tempfile.mkstemp(prefix="cnmpc_solver_", suffix=path.suffix)
     os.close(fd)
     try:

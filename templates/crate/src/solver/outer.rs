@@ -13,12 +13,13 @@
 //!
 //! Unreachable terms (optional, `unreachable_ratio`): after an inner problem that followed a
 //! penalty increase, a term violated by more than 10 x the infeasibility tolerance before and
-//! after it, whose value shrank by less than this ratio, is declared unreachable: the inputs cannot move it (in MPC: a constraint on
-//! a predicted position that the measured state fixes, after plant noise pushed agents inside
-//! the planning margin). It stays in psi, but its multiplier is held and it no longer counts
-//! in the feasibility test or the penalty update, so one such term cannot drive c to
-//! 1e10 and make every inner problem ill-conditioned. The solve then ends
-//! `ConvergedUnreachable` when everything else converged.
+//! after it, whose value shrank by less than this ratio, is declared unreachable: the inputs
+//! cannot move it (in MPC: a constraint on a predicted position that the measured state fixes,
+//! after plant noise pushed agents inside the planning margin). It stays in psi, but its
+//! multiplier and its penalty are held (`Problem::hold_penalties`) and it no longer counts in
+//! the feasibility test or the penalty update, so one such term cannot drive c to 1e10 and
+//! make every inner problem ill-conditioned. The solve then ends `ConvergedUnreachable` when
+//! everything else converged.
 //!
 //! Tolerance schedule (optional): inner tolerance starts at `initial_tolerance` and is
 //! multiplied by `tolerance_update_factor` per outer iteration, never below `tolerance`. When an
