@@ -118,7 +118,8 @@ impl Settings {
         if !(self.penalty_update_factor.is_finite() && self.penalty_update_factor >= 1.0) {
             return bad("penalty_update_factor");
         }
-        if !(self.max_penalty > 0.0) {
+        // Infinity is allowed (no cap); NaN and non-positive values are not.
+        if self.max_penalty.is_nan() || self.max_penalty <= 0.0 {
             return bad("max_penalty");
         }
         if !(self.infeasibility_tolerance.is_finite() && self.infeasibility_tolerance >= 0.0) {

@@ -42,6 +42,16 @@ const FD_MIN_DELTA: f64 = 1e-6;
 const L_MIN: f64 = 1e-8;
 /// Fallback estimate when the finite difference is unusable.
 const L_FALLBACK: f64 = 1.0;
+/// Stall test: a run whose line search rejected every trial in STALL_FAILURES consecutive
+/// iterations, with ||r||_inf already within STALL_BAND x tolerance, stops
+/// (NotConvergedIterations). Near the tolerance at a large penalty the L-BFGS direction can
+/// fail every trial for good and the projected-gradient fallback creeps (measured: 1.20e-4 to
+/// 1.19e-4 in 60 iterations of 7 gradient evaluations each); the outer loop does better with
+/// the point. (The best ||r||_inf is no stall signal: healthy runs often go 10 iterations
+/// without improving it and then converge.)
+const STALL_FAILURES: usize = 5;
+/// See [`STALL_FAILURES`].
+const STALL_BAND: f64 = 10.0;
 
 /// Settings of one PANOC run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -109,6 +119,8 @@ pub struct PanocCache {
     // Counters.
     num_psi: usize,
     num_grad: usize,
+    // Consecutive iterations whose line search rejected every trial.
+    failed_searches: usize,
 }
 
 impl PanocCache {
@@ -143,6 +155,7 @@ impl PanocCache {
             has_best: false,
             num_psi: 0,
             num_grad: 0,
+            failed_searches: 0,
         }
     }
 
@@ -271,6 +284,12 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
         self.cache.r_inf
     }
 
+    /// Consecutive iterations, up to the last one, whose line search rejected every trial
+    /// (the projected-gradient step was taken instead of the L-BFGS direction).
+    pub fn failed_line_searches(&self) -> usize {
+        self.cache.failed_searches
+    }
+
     /// Current step size gamma.
     pub fn gamma(&self) -> f64 {
         self.cache.gamma
@@ -311,6 +330,7 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
         cache.best_psi = f64::NAN;
         cache.num_psi = 0;
         cache.num_grad = 0;
+        cache.failed_searches = 0;
         cache.z.copy_from_slice(z0);
         project(&mut cache.z, &cache.lower, &cache.upper);
         cache.best.copy_from_slice(&cache.z);
@@ -402,6 +422,12 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
                 }
                 tau *= 0.5;
             }
+        }
+        // A search with no memory (after a reset) tried nothing: it neither fails nor succeeds.
+        if accepted || cache.lbfgs.is_empty() {
+            cache.failed_searches = 0;
+        } else {
+            cache.failed_searches += 1;
         }
         if !accepted {
             // tau = 0: z+ = zbar, accepted by construction.
@@ -530,8 +556,9 @@ fn record_best(cache: &mut PanocCache) {
 }
 
 /// Runs PANOC on min psi(z; y, c) over the problem's box, warm-started from `z` (projected),
-/// until ||r||_inf <= tolerance, the iteration cap, or the deadline (checked once per
-/// iteration). Writes the best projected iterate into `z` (always in the box and finite when
+/// until ||r||_inf <= tolerance, the iteration cap, a stall near the tolerance (5 consecutive
+/// line searches rejecting every trial with ||r||_inf within 10 x tolerance), or the deadline
+/// (checked once per iteration). Writes the best projected iterate into `z` (always in the box and finite when
 /// the bounds or z are finite).
 ///
 /// Errors only on inconsistent lengths (z, y, bounds vs. `cache.dim()`); allocates nothing.
@@ -560,6 +587,11 @@ pub fn panoc_solve<P: Problem>(
             if deadline.is_some_and(|t| Instant::now() >= t) {
                 break ExitStatus::NotConvergedOutOfTime;
             }
+            if engine.failed_line_searches() >= STALL_FAILURES
+                && engine.norm_fpr() <= STALL_BAND * settings.tolerance
+            {
+                break ExitStatus::NotConvergedIterations;
+            }
             iterations += 1;
             if engine.step().is_err() {
                 break ExitStatus::NotFiniteComputation;
@@ -582,7 +614,7 @@ pub fn panoc_solve<P: Problem>(
 #[cfg(test)]
 mod tests {
     use super::super::testutil::in_box;
-    use super::super::testutil::{HalfPlane, Poisoned, Qp, Restless, Rosenbrock};
+    use super::super::testutil::{Drifting, HalfPlane, Poisoned, Qp, Restless, Rosenbrock};
     use super::*;
     use std::time::Duration;
 
@@ -778,6 +810,38 @@ mod tests {
         assert_eq!(rep.exit_status, ExitStatus::NotConvergedOutOfTime);
         assert_eq!(rep.iterations, 0);
         assert!(in_box(&z, &p.lo, &p.hi));
+    }
+
+    /// Drifting rejects every line-search trial; from z = (1, 0) its ||r||_inf starts at
+    /// about 1.3e-4 and creeps down by about 1e-4 relative per iteration.
+    #[test]
+    fn a_stall_near_the_tolerance_stops_after_a_few_failed_searches() {
+        let run = |tol: f64, cap: usize| {
+            let mut p = Drifting::new();
+            let mut cache = PanocCache::new(2, 5);
+            let mut z = [1.0, 0.0];
+            let rep = panoc_solve(
+                &mut p,
+                &[],
+                0.0,
+                &mut z,
+                &mut cache,
+                &settings(tol, cap),
+                None,
+            )
+            .unwrap();
+            assert!(z[0] > 0.9 && z[0] <= 1.0, "{z:?}");
+            rep
+        };
+        // Within 10 x tolerance: stops once STALL_FAILURES searches in a row have failed (the
+        // first iteration has no L-BFGS memory yet, so it does not count).
+        let rep = run(5e-5, 1000);
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations);
+        assert_eq!(rep.iterations, STALL_FAILURES + 1, "{rep:?}");
+        // Farther from the tolerance than the band: no stall stop, the cap ends the run.
+        let rep = run(1e-6, 200);
+        assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations);
+        assert_eq!(rep.iterations, 200);
     }
 
     #[test]

@@ -232,6 +232,57 @@ impl Problem for Restless {
     }
 }
 
+/// 0.5 (z1^2 + 1e4 z2^2), unconstrained, except that the value `psi_grad` returns grows by
+/// 1e3 per call (`psi` has no drift, so every Lipschitz check passes): every line-search trial
+/// looks worse than the current point, so PANOC only ever takes projected-gradient steps.
+/// From z = (1, 0), gamma = 0.95 / L with the finite-difference L ~ 7.1e3 (along (1, 1)), so
+/// ||r||_inf = gamma z1 ~ 1.3e-4, shrinking by that fraction per iteration.
+pub struct Drifting {
+    pub calls: usize,
+    pub lo: [f64; 2],
+    pub hi: [f64; 2],
+}
+
+impl Drifting {
+    pub fn new() -> Self {
+        Drifting {
+            calls: 0,
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [f64::INFINITY; 2],
+        }
+    }
+    fn f(z: &[f64]) -> f64 {
+        0.5 * (z[0] * z[0] + 1e4 * z[1] * z[1])
+    }
+}
+
+impl Problem for Drifting {
+    fn dim(&self) -> usize {
+        2
+    }
+    fn dim_f(&self) -> usize {
+        0
+    }
+    fn lower(&self) -> &[f64] {
+        &self.lo
+    }
+    fn upper(&self) -> &[f64] {
+        &self.hi
+    }
+    fn psi_grad(&mut self, z: &[f64], _y: &[f64], _c: f64, g: &mut [f64]) -> f64 {
+        self.calls += 1;
+        g[0] = z[0];
+        g[1] = 1e4 * z[1];
+        Self::f(z) + 1e3 * self.calls as f64
+    }
+    fn psi(&mut self, z: &[f64], _y: &[f64], _c: f64) -> f64 {
+        Self::f(z)
+    }
+    fn constraints(&mut self, z: &[f64], _f: &mut [f64]) -> f64 {
+        Self::f(z)
+    }
+}
+
 /// True when every entry of z lies in [lo, hi] and is finite.
 pub fn in_box(z: &[f64], lo: &[f64], hi: &[f64]) -> bool {
     z.iter()
