@@ -16,7 +16,7 @@ EXIT_BUILD_FAILED = 3
 
 def _load(problem: str, overrides: tuple[str, ...]):
     """Validated spec, or exit 2 with `file:line: key.path: message` lines."""
-    from codegen.problem_file import ProblemFileError, load_problem
+    from codegen.spec.loader import ProblemFileError, load_problem
 
     try:
         return load_problem(problem, overrides)
@@ -30,7 +30,7 @@ def _load(problem: str, overrides: tuple[str, ...]):
 
 def _build(spec, out: str | None, force: bool, target: str | None = None, quiet: bool = False):
     """Build (or reuse) the crate, printing each stage; exit 3 with cargo's output on failure."""
-    from codegen.build import BuildError, build
+    from codegen.backend.build import BuildError, build
 
     labels = {"casadi": "CasADi functions", "cgen": "C generation", "render": "render crate",
               "cargo": "cargo build --release", "cached": "up to date (cached)"}
@@ -90,8 +90,8 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
                    "state near the first obstacle.")
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
-    from codegen.demo import demo_parameter
-    from codegen.runner import StdinSolver
+    from codegen.runtime.stdin import StdinSolver
+    from codegen.sim.snapshot import demo_parameter
 
     spec = _load(problem, overrides)
     res = _build(spec, out, force=False)
@@ -127,9 +127,9 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
                  steps: int | None, seed: int | None, out: str | None, no_plots: bool,
                  transport: str) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
-    from codegen.build import BuildError
-    from codegen.problem_file import ProblemFileError
-    from codegen.sim import TransportUnavailable, simulate_command
+    from codegen.backend.build import BuildError
+    from codegen.sim.loop import TransportUnavailable, simulate_command
+    from codegen.spec.loader import ProblemFileError
 
     try:
         sys.exit(simulate_command(problem, overrides, scenario, steps, seed, out,
@@ -165,9 +165,9 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
 def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
               baseline_steps: int, configs: tuple[str, ...], out: str, no_plots: bool) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
-    from codegen.bench import parse_agents, run_bench
-    from codegen.build import BuildError
-    from codegen.sim import ProgressBar
+    from codegen.backend.build import BuildError
+    from codegen.sim.bench import parse_agents, run_bench
+    from codegen.sim.loop import ProgressBar
 
     try:
         counts = parse_agents(agents)
@@ -191,7 +191,7 @@ def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
 @click.option("--token", default=None, help="Require this token (or set CNMPC_SERVER_TOKEN).")
 def serve_cmd(crate_dir: str, ip: str | None, port: int | None, token: str | None) -> None:
     """Run CRATE_DIR's TCP server in the foreground (Ctrl-C stops it)."""
-    from codegen.serve import serve
+    from codegen.runtime.serve import serve
 
     try:
         sys.exit(serve(crate_dir, ip, port, token))

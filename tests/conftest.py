@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from codegen.build import build
-from codegen.problem_file import load_problem
+from codegen.backend.build import build
+from codegen.spec.loader import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"

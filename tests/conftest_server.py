@@ -17,11 +17,11 @@ from pathlib import Path
 
 import pytest
 
-from codegen.build import build
-from codegen.layout import Layout
-from codegen.manifest import Manifest, binary_path, read_manifest
-from codegen.problem_file import load_problem
-from codegen.runner import cold_guess
+from codegen.backend.build import build
+from codegen.backend.manifest import Manifest, binary_path, read_manifest
+from codegen.runtime.stdin import cold_guess
+from codegen.spec.layout import Layout
+from codegen.spec.loader import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 FORMATION = ROOT / "problems" / "formation.yaml"

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from codegen.bench import CONFIGS, PAPER_TABLE, parse_agents, run_bench
+from codegen.sim.bench import CONFIGS, PAPER_TABLE, parse_agents, run_bench
 
 
 def test_parse_agents():

@@ -9,12 +9,12 @@ import time
 import pytest
 from conftest import PROBLEMS
 
-from codegen.build import BuildError, build, problem_hash
-from codegen.cgen import generate_c
-from codegen.kernels import build_kernels
-from codegen.manifest import read_manifest
-from codegen.problem_file import load_problem
-from codegen.render import render_crate
+from codegen.backend.build import BuildError, build, problem_hash
+from codegen.backend.c_code import generate_c
+from codegen.backend.manifest import read_manifest
+from codegen.backend.render import render_crate
+from codegen.spec.loader import load_problem
+from codegen.symbolic.kernels import build_kernels
 
 
 def spec2(*extra):

@@ -1,4 +1,5 @@
-"""The Python client (templates/client/cnmpc_client.py, as codegen.client) and codegen.serve."""
+"""The Python client (templates/client/cnmpc_client.py, as codegen.runtime.client) and
+codegen.runtime.serve."""
 
 from __future__ import annotations
 
@@ -32,9 +33,9 @@ from conftest_server import (  # noqa: E402
     parameter,
 )
 
-from codegen import client as C  # noqa: E402
-from codegen.manifest import read_manifest  # noqa: E402
-from codegen.serve import serve  # noqa: E402
+from codegen.runtime import client as C  # noqa: E402
+from codegen.backend.manifest import read_manifest  # noqa: E402
+from codegen.runtime.serve import serve  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 
@@ -488,7 +489,7 @@ def test_vendored_client_runs_without_numpy(crate4, layout4):
 
 
 # -- serve ------------------------------------------------------------------------------------
-SERVE_SCRIPT = ("import sys; from codegen.serve import serve; "
+SERVE_SCRIPT = ("import sys; from codegen.runtime.serve import serve; "
                 "sys.exit(serve(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, sys.argv[3:]))")
 
 

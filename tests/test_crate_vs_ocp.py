@@ -5,9 +5,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from codegen.layout import Layout
-from codegen.manifest import binary_path
-from codegen.ocp import build_ocp
+from codegen.backend.manifest import binary_path
+from codegen.spec.layout import Layout
+from codegen.symbolic.ocp import build_ocp
 
 
 def crate_eval(res, p, z, c):

@@ -16,12 +16,17 @@ import threading
 import numpy as np
 import pytest
 
-from codegen.build import BuildError, build
-from codegen.client import Solver as TcpSolver
-from codegen.client import SolverConnectionError, SolverError
-from codegen.cross import CrossTargetError, check_target, host_triple, rust_target_installed
-from codegen.inproc import InProcessSolver
-from codegen.runner import StdinSolver, cold_guess
+from codegen.backend.build import BuildError, build
+from codegen.backend.toolchain import (
+    CrossTargetError,
+    check_target,
+    host_triple,
+    rust_target_installed,
+)
+from codegen.runtime.client import Solver as TcpSolver
+from codegen.runtime.client import SolverConnectionError, SolverError
+from codegen.runtime.inproc import InProcessSolver
+from codegen.runtime.stdin import StdinSolver, cold_guess
 
 OVERRIDES = ("agents=4", "solver.max_time_ms=null")
 NA = 4
@@ -242,7 +247,7 @@ def test_cross_target_missing_rust_std_is_a_clear_error(crate, tmp_path):
 
 
 def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
-    import codegen.cross as cross
+    import codegen.backend.toolchain as cross
 
     monkeypatch.setattr(cross, "rust_target_installed", lambda t: True)
     target = "aarch64-unknown-linux-gnu"
@@ -269,7 +274,7 @@ def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
 def test_inprocess_loads_a_rebuilt_crate_from_the_same_path(crate, crates, tmp_path):
     """The dynamic loader returns the library already loaded from a path even after a rebuild
     replaced the file; InProcessSolver must load the new one (not fail, not use the old)."""
-    from codegen.inproc import library_path
+    from codegen.runtime.inproc import library_path
 
     def install(src_dir, dest):
         shutil.rmtree(dest, ignore_errors=True)

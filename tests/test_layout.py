@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from codegen.layout import NO, NU, NX, Layout
+from codegen.spec.layout import NO, NU, NX, Layout
 
 
 def test_sizes_follow_problem_md():

@@ -30,7 +30,8 @@ def test_non_editable_install_builds_a_crate(tmp_path):
                          capture_output=True, text=True)
     assert pip.returncode == 0, pip.stdout + pip.stderr
     probe = subprocess.run([str(vpy), "-c",
-                            "import codegen.render as r, casadi; print(r.templates_root())"],
+                            "import codegen.backend.render as r, casadi; "
+                            "print(r.templates_root())"],
                            cwd=tmp_path, capture_output=True, text=True)
     assert probe.returncode == 0, probe.stderr
     assert str(venv) in probe.stdout  # the installed copy, not the source tree

@@ -1,4 +1,4 @@
-"""Tests of the problem-file layer: codegen.spec and codegen.problem_file."""
+"""Tests of the problem-file layer: codegen.spec.models and codegen.spec.loader."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from codegen import spec as S
-from codegen.problem_file import (
+from codegen.spec import models as S
+from codegen.spec.loader import (
     SCHEMA,
     Items,
     ProblemFileError,
@@ -491,7 +491,7 @@ def test_schema_matches_dataclasses():
 
 def test_docs_up_to_date():
     doc = (ROOT / "docs" / "problem-file.md").read_text()
-    assert update_docs(doc) == doc, "run: python -m codegen.problem_file --write-docs " \
+    assert update_docs(doc) == doc, "run: python -m codegen.spec.loader --write-docs " \
                                     "docs/problem-file.md"
     assert schema_markdown() in doc
     for path in SCHEMA:

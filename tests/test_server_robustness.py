@@ -26,7 +26,7 @@ from conftest_server import (  # noqa: E402
     run_request,
 )
 
-from codegen.client import Solver, SolverError  # noqa: E402
+from codegen.runtime.client import Solver, SolverError  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 

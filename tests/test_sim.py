@@ -1,6 +1,6 @@
-"""Closed-loop simulation of the shipped scenarios (codegen.sim, codegen.summary, codegen.plots).
+"""Closed-loop simulation of the shipped scenarios (codegen.sim.loop, .summary, .plots).
 
-Every figure of merit is recomputed in NumPy from the log (codegen.metrics), never taken from
+Every figure of merit is recomputed in NumPy from the log (codegen.verify.metrics), never taken from
 the solver's report. Crates are built once per session (the ``crates`` fixture of conftest.py).
 
 The threshold runs use the shipped settings with ``solver.max_time_ms=null``: with the 50 ms
@@ -17,11 +17,7 @@ import numpy as np
 import pytest
 from conftest import PROBLEMS
 
-from codegen import metrics
-from codegen.layout import NX
-from codegen.model import euler_np
-from codegen.problem_file import load_problem
-from codegen.sim import (
+from codegen.sim.loop import (
     ProgressBar,
     SimLog,
     StepResult,
@@ -32,7 +28,11 @@ from codegen.sim import (
     simulate_command,
     to_step_result,
 )
-from codegen.summary import format_table, summarize, write_summary
+from codegen.sim.summary import format_table, summarize, write_summary
+from codegen.spec.layout import NX
+from codegen.spec.loader import load_problem
+from codegen.symbolic.dynamics import euler_np
+from codegen.verify import metrics
 
 pytestmark = pytest.mark.slow
 
@@ -112,7 +112,7 @@ def test_plant_without_noise_is_the_euler_model():
 
 def test_plant_noise_has_the_documented_std():
     spec = load_problem(PROBLEMS / "formation.yaml")
-    from codegen.sim import noise_std
+    from codegen.sim.loop import noise_std
 
     std = noise_std(spec)
     np.testing.assert_allclose(std, [0.01] * 3 + [0.005] * 3 + [0.001] * 2)
@@ -124,7 +124,7 @@ def test_plant_noise_has_the_documented_std():
 
 
 def test_step_result_from_either_answer():
-    class Client:  # codegen.client.Solution's names
+    class Client:  # codegen.runtime.client.Solution's names
         solution = [1.0, 2.0, 3.0]
         exit_status = "Converged"
         solve_time_ms = 1.5
@@ -155,7 +155,7 @@ def test_simulate_with_a_fake_transport_follows_the_loop(crates):
             pass
 
     log = simulate(spec, crate, Hover(), steps=60, seed=3)
-    from codegen.layout import Layout
+    from codegen.spec.layout import Layout
 
     lay = Layout(na, n, spec.obstacles.capacity)
     b = lay.unpack_p(seen[0])
@@ -262,7 +262,7 @@ def test_same_seed_same_log(crates):
 
 def test_tcp_transport_matches_stdin(crates):
     """The deployment path (server + client, server-side warm start) flies the same loop."""
-    pytest.importorskip("codegen.client")
+    pytest.importorskip("codegen.runtime.client")
     spec, crate = _spec_and_crate(crates, "crossing")
     a = simulate(spec, crate, "stdin", steps=80)
     b = simulate(spec, crate, "tcp", steps=80)
@@ -286,7 +286,7 @@ def test_deployment_settings_run(crates):
 
 def test_plots(runs, tmp_path):
     pytest.importorskip("matplotlib")
-    from codegen.plots import FIGURES, plot_all
+    from codegen.sim.plots import FIGURES, plot_all
 
     spec, log, _ = runs["obstacle_course"]
     paths = plot_all(log, spec, tmp_path)

@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from codegen.client import Solver as TcpSolver
-from codegen.inproc import InProcessSolver
-from codegen.layout import Layout
-from codegen.metrics import predicted_states
+from codegen.runtime.client import Solver as TcpSolver
+from codegen.runtime.inproc import InProcessSolver
+from codegen.spec.layout import Layout
+from codegen.verify.metrics import predicted_states
 
 BASE = ("agents=2", "solver.max_time_ms=null")
 GAP = 0.45  # m between the agents: above r_safety (0.4), inside the planning radius (0.5)

@@ -1,17 +1,17 @@
 """The crate against IPOPT (CasADi nlpsol) on the same OCP with true inequality constraints.
 
-Costs and violations are recomputed in NumPy from the returned inputs (codegen.metrics), never
-taken from either solver's report. The states are chosen so that, at IPOPT's optimum, obstacle,
-separation and rate constraints are active.
+Costs and violations are recomputed in NumPy from the returned inputs
+(codegen.verify.metrics), never taken from either solver's report. The states are chosen so
+that, at IPOPT's optimum, obstacle, separation and rate constraints are active.
 """
 
 import numpy as np
 import pytest
 
-from codegen import metrics
-from codegen.layout import Layout
-from codegen.reference import IpoptReference, height_band_ok
-from codegen.runner import StdinSolver, cold_guess
+from codegen.runtime.stdin import StdinSolver, cold_guess
+from codegen.spec.layout import Layout
+from codegen.verify import metrics
+from codegen.verify.ipopt import IpoptReference, height_band_ok
 
 
 def formation_states(na):

@@ -3,7 +3,7 @@
 Standard library only; numpy is optional (inputs may be sequences or numpy arrays; results are
 numpy arrays when numpy can be imported, else lists). This one file is the whole client: it is
 copied verbatim into every generated crate as ``python/cnmpc_client.py`` (vendor it next to your
-controller) and is importable as ``codegen.client`` from cnmpc-gen.
+controller) and is importable as ``codegen.runtime.client`` from cnmpc-gen.
 
     with Solver.start("generated/formation_4") as s:      # runs the crate's server binary
         sol = s.solve(x0=x0, u_prev=u_prev, x_ref=x_ref, obstacles=[(3, 0, 1, 0.8, 10)])

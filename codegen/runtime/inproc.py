@@ -2,10 +2,11 @@
 
 :class:`InProcessSolver` has the TCP client's API (``solve``, ``solve_raw``,
 ``pack_parameter``, ``ping``, ``close``, context manager) and returns the client's
-:class:`~codegen.client.Solution`; it *is* a :class:`codegen.client.Solver` whose transport is
-a function call instead of a socket, so argument checks, errors (``ValueError`` for bad
-arguments, :class:`~codegen.client.SolverError` with OpEn's codes from the solver) and the
-result type are the client's own.
+:class:`~codegen.runtime.client.Solution`; it *is* a
+:class:`codegen.runtime.client.Solver` whose transport is a function call instead of a
+socket, so argument checks, errors (``ValueError`` for bad arguments,
+:class:`~codegen.runtime.client.SolverError` with OpEn's codes from the solver) and the result
+type are the client's own.
 
     with InProcessSolver("generated/formation_4") as s:
         sol = s.solve(x0=x0, u_prev=u_prev, x_ref=x_ref, obstacles=[(3, 0, 1, 0.8, 10)])
@@ -31,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from .client import Solution, SolverConnectionError, SolverError, read_manifest
-from .client import Solver as _ClientSolver
+from codegen.runtime.client import Solution, SolverConnectionError, SolverError, read_manifest
+from codegen.runtime.client import Solver as _ClientSolver
 
 __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "Solution", "SolverError",
            "library_path"]

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from .sim import SimLog
-from .spec import ProblemSpec
-from .summary import obstacle_clearance, pair_distances
+from codegen.sim.loop import SimLog
+from codegen.sim.summary import obstacle_clearance, pair_distances
+from codegen.spec.models import ProblemSpec
 
 DPI = 120
 

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import jinja2
 
-from . import __version__
-from .cgen import CSource
-from .kernels import KERNEL_NAMES, planning_r_safety
-from .layout import Layout
-from .spec import ProblemSpec
+from codegen import __version__
+from codegen.backend.c_code import CSource
+from codegen.spec.layout import Layout
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.kernels import KERNEL_NAMES, planning_r_safety
 
 KERNEL_DOCS = {
     "stage_fwd": "one Euler step and its stage cost.",

@@ -21,12 +21,18 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import __version__
-from .cgen import generate_c
-from .kernels import build_kernels
-from .manifest import MANIFEST_NAME, Manifest, binary_path, make_manifest, read_manifest
-from .render import crate_name, render_crate, symbol_prefix, templates_digest
-from .spec import ProblemSpec
+from codegen import __version__
+from codegen.backend.c_code import generate_c
+from codegen.backend.manifest import (
+    MANIFEST_NAME,
+    Manifest,
+    binary_path,
+    make_manifest,
+    read_manifest,
+)
+from codegen.backend.render import crate_name, render_crate, symbol_prefix, templates_digest
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.kernels import build_kernels
 
 Progress = Callable[[str, float], None]
 DEFAULT_ROOT = Path("generated")
@@ -132,7 +138,7 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
             stage("cached", t)
             return BuildResult(crate_dir, man, True, stages)
     t_start = t
-    from .cross import check_target  # cross imports BuildError from here
+    from codegen.backend.toolchain import check_target  # cross imports BuildError from here
 
     cross_env = check_target(target) if target else {}
     kernels = build_kernels(spec)

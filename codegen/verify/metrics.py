@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .layout import Layout
-from .model import rollout_np
-from .spec import ProblemSpec
+from codegen.spec.layout import Layout
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.dynamics import rollout_np
 
 
 @dataclass(frozen=True)

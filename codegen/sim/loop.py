@@ -1,13 +1,14 @@
 """Closed-loop simulation of a problem's scenario, exactly as a controller would run it.
 
 Every Ts the loop sends the measured state, the previous input, the references and the
-obstacles (one parameter p, :meth:`codegen.layout.Layout.pack_p`) to the solver, applies the
+obstacles (one parameter p, :meth:`codegen.spec.layout.Layout.pack_p`) to the solver, applies the
 first input of the answer to the plant and records everything. The plant is the forward-Euler
-model of :func:`codegen.model.euler_np` plus seeded IID Gaussian noise (problem.md, "Closed-loop
-simulation"). The solver keeps its own warm start (the previous solution shifted by one step).
+model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian noise
+(problem.md, "Closed-loop simulation"). The solver keeps its own warm start (the previous
+solution shifted by one step).
 
 The loop is transport-agnostic (:class:`Transport`): adapters run the crate's TCP server through
-``codegen.client.Solver`` (the deployment path, default) or its ``solve-stdin`` binary.
+``codegen.runtime.client.Solver`` (the deployment path, default) or its ``solve-stdin`` binary.
 """
 
 from __future__ import annotations
@@ -26,11 +27,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from . import __version__
-from .layout import NU, NX, Layout
-from .manifest import read_manifest
-from .model import euler_np
-from .spec import ProblemSpec
+from codegen import __version__
+from codegen.backend.manifest import read_manifest
+from codegen.spec.layout import NU, NX, Layout
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.dynamics import euler_np
 
 LOG_NAME = "log.json"
 TRANSPORTS = ("tcp", "stdin", "inproc")
@@ -88,12 +89,12 @@ def _float_or_nan(v: Any) -> float:
 
 
 class StdinTransport:
-    """The crate's ``solve-stdin`` binary (:class:`codegen.runner.StdinSolver`); no network."""
+    """The crate's ``solve-stdin`` binary (:class:`codegen.runtime.stdin.StdinSolver`)."""
 
     name = "stdin"
 
     def __init__(self, crate_dir: Path, no_time_limit: bool = False):
-        from .runner import StdinSolver
+        from codegen.runtime.stdin import StdinSolver
 
         self._solver = StdinSolver(Path(crate_dir), no_time_limit=no_time_limit)
 
@@ -105,18 +106,18 @@ class StdinTransport:
 
 
 class TcpTransport:
-    """The crate's TCP server, started and driven by ``codegen.client.Solver`` (deployment):
+    """The crate's TCP server, started and driven by ``codegen.runtime.client.Solver`` (deployment):
     one persistent connection, the server's own warm start."""
 
     name = "tcp"
 
     def __init__(self, crate_dir: Path):
         try:
-            from .client import Solver  # lazy: optional at import time
+            from codegen.runtime.client import Solver  # lazy: optional at import time
         except ImportError as e:
             raise TransportUnavailable(
-                "the TCP transport needs the client module codegen.client, which could not be "
-                f"imported ({e}); use the stdin transport (--transport stdin) instead") from e
+                "the TCP transport needs the client module codegen.runtime.client, which could "
+                f"not be imported ({e}); use the stdin transport (--transport stdin)") from e
         self._client: Any = Solver.start(Path(crate_dir))
 
     def solve(self, p: np.ndarray) -> StepResult:
@@ -129,13 +130,13 @@ class TcpTransport:
 
 
 class InprocTransport(TcpTransport):
-    """The crate's C ABI in this process (``codegen.inproc.InProcessSolver``); no server."""
+    """The crate's C ABI in this process (``codegen.runtime.inproc.InProcessSolver``); no server."""
 
     name = "inproc"
 
     def __init__(self, crate_dir: Path):
         try:
-            from .inproc import InProcessSolver
+            from codegen.runtime.inproc import InProcessSolver
         except ImportError as e:
             raise TransportUnavailable(f"the inproc transport is not available ({e})") from e
         self._client = InProcessSolver(Path(crate_dir))
@@ -215,7 +216,7 @@ class SimLog:
 
     def spec(self) -> ProblemSpec:
         """The problem that ran, validated again from the stored dict."""
-        from .problem_file import spec_from_dict
+        from codegen.spec.loader import spec_from_dict
 
         return spec_from_dict(self.problem, "<log>")
 
@@ -459,9 +460,9 @@ def simulate_command(problem: str | Path, overrides: Sequence[str] = (),
     Returns the process exit status (0). Raises ProblemFileError / BuildError / ValueError /
     FileNotFoundError / TransportUnavailable for the CLI to report.
     """
-    from .build import build, default_crate_dir
-    from .problem_file import load_problem
-    from .summary import format_table, summarize, write_summary
+    from codegen.backend.build import build, default_crate_dir
+    from codegen.sim.summary import format_table, summarize, write_summary
+    from codegen.spec.loader import load_problem
 
     scen_file = resolve_scenario(scenario, problem) if scenario else None
     spec = effective_spec(load_problem(problem, list(overrides), scen_file))
@@ -495,7 +496,7 @@ def simulate_command(problem: str | Path, overrides: Sequence[str] = (),
     echo(f"log: {log_path}")
     echo(f"summary: {md}")
     if plots:
-        from .plots import plot_all
+        from codegen.sim.plots import plot_all
 
         for path in plot_all(log, spec, out_dir):
             echo(f"figure: {path}")

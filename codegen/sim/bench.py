@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import build
-from .layout import Layout
-from .problem_file import load_problem
-from .reference import IpoptReference
-from .sim import SimLog, simulate
-from .summary import summarize
+from codegen.backend.build import build
+from codegen.sim.loop import SimLog, simulate
+from codegen.sim.summary import summarize
+from codegen.spec.layout import Layout
+from codegen.spec.loader import load_problem
+from codegen.verify.ipopt import IpoptReference
 
 PROBLEM = Path(__file__).resolve().parent.parent / "problems" / "formation.yaml"
 
@@ -177,7 +177,7 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
 
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
-    from .plots import _plt
+    from codegen.sim.plots import _plt
 
     plt = _plt()
     paths = []

@@ -9,7 +9,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .spec import ModelSpec
+from codegen.spec.models import ModelSpec
 
 
 def continuous_sx(x: ca.SX, u: ca.SX, m: ModelSpec) -> ca.SX:

@@ -1,4 +1,4 @@
-"""The Python client of the generated server, importable as `codegen.client`.
+"""The Python client of the generated server, importable as `codegen.runtime.client`.
 
 The code lives in one file, templates/client/cnmpc_client.py (package data
 `cnmpc_gen_templates`), which is also copied verbatim into every crate as
@@ -48,4 +48,4 @@ server_binary = impl.server_binary
 server_command = impl.server_command
 
 __all__ = list(impl.__all__) + ["CLIENT_SOURCE", "impl"]
-assert set(impl.__all__) <= set(globals()), "codegen.client is missing a public name"
+assert set(impl.__all__) <= set(globals()), "codegen.runtime.client is missing a public name"

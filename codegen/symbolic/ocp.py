@@ -1,8 +1,8 @@
 """The whole OCP of problem.md, assembled symbolically from the kernels.
 
 Single shooting over the Euler model: z -> predicted states -> cost l(z, p) and constraint map
-F(z, p) in the order of :class:`codegen.layout.Layout`. The crate evaluates the same thing with
-loops over the generated kernels; tests compare the two, and :mod:`codegen.reference` solves this
+F(z, p) in the order of :class:`codegen.spec.layout.Layout`. The crate evaluates the same thing with
+loops over the generated kernels; tests compare the two, and :mod:`codegen.verify.ipopt` solves this
 OCP with IPOPT.
 """
 
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from .kernels import Kernels, build_kernels, pos
-from .layout import NO, NU, NX, Layout
-from .spec import ProblemSpec
+from codegen.spec.layout import NO, NU, NX, Layout
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.kernels import Kernels, build_kernels, pos
 
 
 @dataclass(frozen=True)

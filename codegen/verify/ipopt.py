@@ -1,7 +1,7 @@
 """Independent reference: the same OCP solved by IPOPT with true inequality constraints.
 
 The crate solves min l(z) s.t. F(z) = 0 by penalties; here IPOPT (CasADi `nlpsol`) gets the
-cost l(z, p) of :mod:`codegen.ocp` and smooth inequalities instead of the [.]_+ products:
+cost l(z, p) of :mod:`codegen.symbolic.ocp` and smooth inequalities instead of the [.]_+ products:
   - obstacle: (px - ox)^2 + (py - oy)^2 >= r_eff^2 for every agent, predicted state, active slot;
   - separation: (px_i - px_l)^2 + (py_i - py_l)^2 >= r_s^2 for every pair and predicted state;
   - rate: |phi_ref_j - phi_ref_{j-1}| <= d_phi, same for theta;
@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .kernels import planning_r_safety
-from .layout import NO, Layout
-from .ocp import Ocp, build_ocp
-from .spec import ProblemSpec
+from codegen.spec.layout import NO, Layout
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.kernels import planning_r_safety
+from codegen.symbolic.ocp import Ocp, build_ocp
 
 
 @dataclass(frozen=True)

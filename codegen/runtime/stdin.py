@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .manifest import Manifest, binary_path, read_manifest
+from codegen.backend.manifest import Manifest, binary_path, read_manifest
 
 
 class SolveFailed(RuntimeError):

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import __version__
-from .cgen import CSource
-from .layout import Layout
-from .spec import ProblemSpec
+from codegen import __version__
+from codegen.backend.c_code import CSource
+from codegen.spec.layout import Layout
+from codegen.spec.models import ProblemSpec
 
 MANIFEST_NAME = "manifest.json"
 #: Binaries of the crate (cargo [[bin]] names) that a complete build has.

@@ -1,13 +1,13 @@
-"""Problem files: YAML -> validated :class:`codegen.spec.ProblemSpec`.
+"""Problem files: YAML -> validated :class:`codegen.spec.models.ProblemSpec`.
 
 One schema table (:data:`SCHEMA`, key path -> entry) drives validation, ``--set`` overrides and
 the key reference in ``docs/problem-file.md`` (:func:`schema_markdown`). Defaults are not
-repeated here: they are read from the dataclasses in :mod:`codegen.spec`.
+repeated here: they are read from the dataclasses in :mod:`codegen.spec.models`.
 
 Every problem is reported, not only the first, as ``file:line: key.path: what is wrong`` (or
 ``--set key=value: key.path: ...`` for an override), collected in a :class:`ProblemFileError`.
 
-Command line: ``python -m codegen.problem_file FILE [--set K=V ...] [--scenario F]`` prints the
+Command line: ``python -m codegen.spec.loader FILE [--set K=V ...] [--scenario F]`` prints the
 resolved spec as JSON; ``--write-docs docs/problem-file.md`` regenerates the key table.
 """
 
@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from .spec import (
+from codegen.spec.models import (
     Cylinder,
     HorizonSpec,
     InputsSpec,
@@ -1082,8 +1082,8 @@ def schema_markdown() -> str:
     return "\n".join(rows) + "\n"
 
 
-DOCS_BEGIN = ("<!-- BEGIN KEY TABLE: generated from codegen/problem_file.py SCHEMA by "
-              "`python -m codegen.problem_file --write-docs docs/problem-file.md`; "
+DOCS_BEGIN = ("<!-- BEGIN KEY TABLE: generated from codegen/spec/loader.py SCHEMA by "
+              "`python -m codegen.spec.loader --write-docs docs/problem-file.md`; "
               "do not edit by hand -->")
 DOCS_END = "<!-- END KEY TABLE -->"
 
@@ -1095,7 +1095,7 @@ def update_docs(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m codegen.problem_file",
+    ap = argparse.ArgumentParser(prog="python -m codegen.spec.loader",
                                  description="Validate a problem file and print the resolved "
                                              "spec as JSON; or regenerate the docs key table.")
     ap.add_argument("file", nargs="?", help="problem file (YAML)")

@@ -1,9 +1,9 @@
 """The small CasADi SX kernels that the crate calls in loops (see docs/architecture.md).
 
 Each kernel is one stage, one obstacle term, one pair term or one rate term with the derivative
-the solver needs. The same Functions build the whole OCP in :mod:`codegen.ocp`, so every formula
-exists once. Build-time settings (model, weights, bounds, radii, margins) are numeric constants
-inside the kernels; obstacles are inputs.
+the solver needs. The same Functions build the whole OCP in :mod:`codegen.symbolic.ocp`, so
+every formula exists once. Build-time settings (model, weights, bounds, radii, margins) are
+numeric constants inside the kernels; obstacles are inputs.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from .layout import NO, NRATE, NU, NX
-from .model import euler_sx
-from .spec import ProblemSpec
+from codegen.spec.layout import NO, NRATE, NU, NX
+from codegen.spec.models import ProblemSpec
+from codegen.symbolic.dynamics import euler_sx
 
 KERNEL_NAMES = ("stage_fwd", "stage_adj", "term", "obs", "pair", "rate")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from .kernels import Kernels
+from codegen.symbolic.kernels import Kernels
 
 C_BASENAME = "kernels"
 

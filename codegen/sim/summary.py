@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from . import metrics
-from .sim import SimLog
-from .spec import ProblemSpec
+from codegen.sim.loop import SimLog
+from codegen.spec.models import ProblemSpec
+from codegen.verify import metrics
 
 SUMMARY_MD = "summary.md"
 SUMMARY_JSON = "summary.json"

@@ -3,7 +3,7 @@
 Every default here is a default of ``shared/spec/problem.md``. These classes only *normalise*
 types (ints become floats where a float is declared, lists become tuples) so that ``to_dict()``
 and therefore the content hash do not depend on how a number was written. Value constraints
-(positivity, lengths, min < max, ...) live in the schema table of :mod:`codegen.problem_file`;
+(positivity, lengths, min < max, ...) live in the schema table of :mod:`codegen.spec.loader`;
 build specs from user input with ``load_problem`` / ``spec_from_dict`` / ``validate_spec``.
 """
 

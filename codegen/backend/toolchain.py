@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
 
-from .build import BuildError
+from codegen.backend.build import BuildError
 
 #: Rust triple -> (GNU tool prefix, Debian/Ubuntu package of the C cross compiler).
 KNOWN_TARGETS: dict[str, tuple[str, str]] = {
@@ -30,7 +30,7 @@ KNOWN_TARGETS: dict[str, tuple[str, str]] = {
 class CrossTargetError(BuildError):
     """A cross-build cannot work; `install` lists the commands that fix it.
 
-    A BuildError, so the CLI reports it as one. (codegen.build imports this module lazily.)
+    A BuildError, so the CLI reports it as one. (codegen.backend.build imports this module lazily.)
     """
 
     def __init__(self, message: str, install: list[str] | None = None):

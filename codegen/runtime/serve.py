@@ -9,7 +9,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from .client import server_command
+from codegen.runtime.client import server_command
 
 FORWARDED = (signal.SIGINT, signal.SIGTERM)
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .layout import NU, NX, Layout
-from .spec import ProblemSpec
+from codegen.spec.layout import NU, NX, Layout
+from codegen.spec.models import ProblemSpec
 
 
 def _state(positions, velocity) -> np.ndarray:
