@@ -1,36 +1,106 @@
-"""The `cnmpc-gen` command line (click)."""
+"""The `cnmpc-gen` command line (click): the whole user interface of cnmpc-gen.
+
+Every message, progress bar and exit code lives here; the library (codegen/) returns values and
+raises the typed errors of :mod:`codegen.errors`, which :class:`Cli` maps to exit codes in one
+place: bad input (problem file, override, argument, missing file) -> 2, a failed build -> 3.
+"""
 
 from __future__ import annotations
 
-import sys
+import contextlib
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import IO, Any
 
 import click
 
 from codegen import __version__
+from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
 
 EXIT_BAD_INPUT = 2
 EXIT_BUILD_FAILED = 3
 
 
-def _load(problem: str, overrides: tuple[str, ...]):
-    """Validated spec, or exit 2 with `file:line: key.path: message` lines."""
-    from codegen.spec.loader import ProblemFileError, load_problem
+# --------------------------------------------------------------------------- errors
+
+
+class CliError(click.ClickException):
+    """A failure reported as ``error: message`` (plus details) with this class's exit code."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, details: str = ""):
+        super().__init__(message)
+        self.details = details
+
+    def show(self, file: IO[Any] | None = None) -> None:
+        click.echo(f"error: {self.format_message()}", err=True)
+        if self.details:
+            click.echo(self.details.rstrip(), err=True)
+
+
+class BadInput(CliError):
+    """Something the user gave is wrong: exit 2."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class InvalidProblem(BadInput):
+    """A problem file with issues: one ``file:line: key.path: message`` line each."""
+
+    def show(self, file: IO[Any] | None = None) -> None:
+        click.echo(self.format_message(), err=True)
+
+
+class BuildFailed(CliError):
+    """The build (or the solver it produced) cannot be used: exit 3."""
+
+    exit_code = EXIT_BUILD_FAILED
+
+
+class Cli(click.Group):
+    """The command group; maps the library's errors to :class:`CliError` exit codes."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except ProblemFileError as e:
+            raise InvalidProblem(str(e)) from e
+        except BuildError as e:
+            install = getattr(e, "install", None)
+            details = "\n".join(filter(None, [e.details, *(install or [])]))
+            raise BuildFailed(str(e), details) from e
+        except TransportUnavailable as e:
+            raise BuildFailed(str(e)) from e
+        except FileNotFoundError as e:
+            raise BadInput(str(e)) from e
+        except ValueError as e:
+            raise BadInput(str(e)) from e
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _load(problem: str, overrides: tuple[str, ...], scenario: str | None = None):
+    """The validated spec (with ``--scenario`` applied when given)."""
+    from codegen.spec.loader import load_problem
 
     try:
-        return load_problem(problem, overrides)
-    except ProblemFileError as e:
-        click.echo(str(e), err=True)
-        sys.exit(EXIT_BAD_INPUT)
+        spec = load_problem(problem, overrides)
     except OSError as e:
-        click.echo(f"{problem}: cannot read the problem file: {e.strerror or e}", err=True)
-        sys.exit(EXIT_BAD_INPUT)
+        raise BadInput(f"{problem}: cannot read the problem file: {e.strerror or e}") from e
+    if scenario:
+        from codegen.spec.scenarios import resolve_scenario
+
+        spec = resolve_scenario(scenario, spec, problem, overrides=list(overrides))
+    return spec
 
 
-def _build(spec, out: str | None, force: bool, target: str | None = None, quiet: bool = False):
-    """Build (or reuse) the crate, printing each stage; exit 3 with cargo's output on failure."""
-    from codegen.backend.build import BuildError, build
+def _build(spec, out: str | None, force: bool = False, target: str | None = None,
+           quiet: bool = False):
+    """Build (or reuse) the crate, printing each stage."""
+    from codegen.backend.build import build
 
     labels = {"casadi": "CasADi functions", "cgen": "C generation", "render": "render crate",
               "cargo": "cargo build --release", "cached": "up to date (cached)"}
@@ -39,28 +109,40 @@ def _build(spec, out: str | None, force: bool, target: str | None = None, quiet:
         if not quiet:
             click.echo(f"  {labels.get(stage, stage):<24} {secs:7.2f} s")
 
-    try:
-        return build(spec, Path(out) if out else None, force=force, target=target,
-                     progress=progress)
-    except BuildError as e:
-        click.echo(f"error: {e}", err=True)
-        if e.details:
-            click.echo(e.details, err=True)
-        sys.exit(EXIT_BUILD_FAILED)
+    return build(spec, Path(out) if out else None, force=force, target=target,
+                 progress=progress)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@contextlib.contextmanager
+def _step_bar(label: str, steps: int) -> Iterator[Callable[[int, int, float, float], None]]:
+    """A click progress bar over closed-loop steps, as the loop's ``progress`` callback."""
+    with click.progressbar(length=steps, label=label, file=click.get_text_stream("stderr"),
+                           show_pos=True) as bar:
+        def advance(step: int, total: int, sim_t: float, solve_ms: float) -> None:
+            bar.update(1)
+
+        yield advance
+
+
+OVERRIDES = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                         help="Override a key of the problem file (dotted path), e.g. "
+                              "--set agents=9.")
+
+
+@click.group(cls=Cli, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cnmpc-gen")
 def main() -> None:
     """cnmpc-gen: fast centralized NMPC for several MAVs, from a YAML problem to a Rust solver."""
+
+
+# --------------------------------------------------------------------------- build
 
 
 @main.command("build")
 @click.argument("problem", type=click.Path(dir_okay=False))
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Crate folder (default generated/<name>_<agents>).")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a key of the problem file (dotted path), e.g. --set agents=9.")
+@OVERRIDES
 @click.option("--force", is_flag=True, help="Rebuild even when the crate is up to date.")
 @click.option("--target", default=None, metavar="TRIPLE",
               help="Rust target triple for a cross-build (e.g. aarch64-unknown-linux-gnu).")
@@ -79,10 +161,46 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
         click.echo(f"  {name}: {res.crate_dir / rel}")
 
 
+# --------------------------------------------------------------------------- validate
+
+
+@main.command("validate")
+@click.argument("problem", type=click.Path(dir_okay=False))
+@OVERRIDES
+@click.option("--scenario", default=None, metavar="NAME|FILE|FAMILY:SEED",
+              help="Scenario replacing the problem's (as for simulate).")
+def validate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None) -> None:
+    """Validate PROBLEM and print the resolved spec (every default filled in) as JSON."""
+    import json
+
+    click.echo(json.dumps(_load(problem, overrides, scenario).to_dict(), indent=2))
+
+
+@main.command("keys")
+@click.option("--write-docs", "write_docs", type=click.Path(dir_okay=False), default=None,
+              metavar="MD", help="Rewrite the generated key table inside MD (its markers).")
+def keys_cmd(write_docs: str | None) -> None:
+    """Print the problem-file key table (Markdown), generated from the one schema."""
+    from codegen.spec.loader import schema_markdown, update_docs
+
+    if write_docs is None:
+        click.echo(schema_markdown())
+        return
+    p = Path(write_docs)
+    try:
+        text = p.read_text(encoding="utf-8")
+        p.write_text(update_docs(text), encoding="utf-8")
+    except OSError as e:
+        raise BadInput(f"{write_docs}: {e.strerror or e}") from e
+    click.echo(f"rewrote the key table in {p}")
+
+
+# --------------------------------------------------------------------------- solve
+
+
 @main.command("solve")
 @click.argument("problem", type=click.Path(dir_okay=False))
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a key of the problem file (dotted path).")
+@OVERRIDES
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Crate folder (default generated/<name>_<agents>).")
 @click.option("--at", "at", type=float, default=None,
@@ -90,62 +208,81 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
                    "state near the first obstacle.")
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
-    from codegen.runtime.stdin import StdinSolver
-    from codegen.sim.snapshot import demo_parameter
+    from codegen.runtime import open_solver
+    from codegen.sim.snapshot import snapshot_parameter
 
     spec = _load(problem, overrides)
-    res = _build(spec, out, force=False)
-    p, where = demo_parameter(spec, at)
-    with StdinSolver(res.crate_dir) as s:
-        cold = s.solve(p, cold=True)
-        warm = s.solve(p)
+    res = _build(spec, out)
+    p, where = snapshot_parameter(spec, at)
+    with open_solver("stdin", res.crate_dir) as s:
+        cold = s.solve_raw(p, cold_start=True)
+        warm = s.solve_raw(p)
     click.echo(f"solved at {where}")
     for label, r in (("cold", cold), ("warm", warm)):
-        click.echo(f"  {label}: {r.exit_status}, outer {r.outer_iterations}, inner "
-                   f"{r.inner_iterations}, {r.solve_time_ms:.3f} ms, cost {r.cost:.4f}, "
-                   f"||F||_inf {r.f_inf:.2e}")
-    u0 = cold.first_inputs()
+        click.echo(f"  {label}: {r.exit_status}, outer {r.num_outer_iterations}, inner "
+                   f"{r.num_inner_iterations}, {r.solve_time_ms:.3f} ms, cost {r.cost:.4f}, "
+                   f"||F||_inf {r.f_inf_norm:.2e}")
     click.echo("  first inputs (T, phi_ref, theta_ref) per agent:")
-    for i, u in enumerate(u0):
+    for i, u in enumerate(cold.u0):
         click.echo(f"    agent {i}: {u[0]:8.4f} {u[1]:8.4f} {u[2]:8.4f}")
+
+
+# --------------------------------------------------------------------------- simulate
 
 
 @main.command("simulate")
 @click.argument("problem", type=click.Path(dir_okay=False))
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a key of the problem file (dotted path).")
-@click.option("--scenario", default=None, metavar="NAME|FILE",
-              help="Scenario file, or a name from problems/scenarios (default: the problem's).")
+@OVERRIDES
+@click.option("--scenario", default=None, metavar="NAME|FILE|FAMILY:SEED",
+              help="A scenario file, a name from problems/scenarios, or a generated layout "
+                   "(random:SEED, swap:SEED); default: the problem's own scenario.")
 @click.option("--steps", type=int, default=None, help="Steps to fly (default: the scenario's).")
 @click.option("--seed", type=int, default=None, help="Plant-noise seed (default: the scenario's).")
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
-              help="Output folder (default runs/<name>_<agents>).")
+              help="Output folder (default runs/<name>_<agents>[_<scenario>][_s<seed>]"
+                   "[_<controller>]).")
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
 @click.option("--transport", type=click.Choice(["tcp", "inproc", "stdin"]), default="tcp",
-              show_default=True, help="How to reach the solver (tcp mirrors deployment).")
+              show_default=True, help="How to reach the built solver (tcp mirrors deployment).")
+@click.option("--crate-dir", type=click.Path(file_okay=False), default=None,
+              help="Crate folder to build into / use (default generated/<name>_<agents>).")
 def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
                  steps: int | None, seed: int | None, out: str | None, no_plots: bool,
-                 transport: str) -> None:
+                 transport: str, crate_dir: str | None) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
-    from codegen.backend.build import BuildError
-    from codegen.sim.loop import TransportUnavailable, simulate_command
-    from codegen.spec.loader import ProblemFileError
+    from codegen.runtime import open_solver
+    from codegen.sim.log import run_dir
+    from codegen.sim.loop import effective_spec, simulate
+    from codegen.sim.summary import format_table, summarize, write_summary
 
-    try:
-        sys.exit(simulate_command(problem, overrides, scenario, steps, seed, out,
-                                  plots=not no_plots, transport=transport, echo=click.echo))
-    except ProblemFileError as e:
-        click.echo(str(e), err=True)
-        sys.exit(EXIT_BAD_INPUT)
-    except (FileNotFoundError, ValueError) as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(EXIT_BAD_INPUT)
-    except BuildError as e:
-        click.echo(f"error: {e}\n{e.details}", err=True)
-        sys.exit(EXIT_BUILD_FAILED)
-    except TransportUnavailable as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(EXIT_BUILD_FAILED)
+    spec = effective_spec(_load(problem, overrides, scenario))
+    if spec.scenario is None:
+        raise BadInput(f"{problem}: no scenario section (add one or pass --scenario)")
+    t0 = time.perf_counter()
+    res = _build(spec, crate_dir, quiet=True)
+    click.echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
+               f"{time.perf_counter() - t0:.1f} s)")
+    k = spec.scenario.num_steps(spec.horizon.ts) if steps is None else steps
+    with open_solver(transport, res.crate_dir) as solver, \
+            _step_bar(f"{spec.name} ({transport})", k) as bar:
+        log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar)
+    out_dir = Path(out) if out else run_dir(spec, scenario, seed, "crate")
+    log_path = log.save(out_dir)
+    summ = summarize(log, spec)
+    md = write_summary(summ, out_dir)
+    click.echo(format_table(summ))
+    click.echo(f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s "
+               f"wall time, transport {log.transport}")
+    click.echo(f"log: {log_path}")
+    click.echo(f"summary: {md}")
+    if not no_plots:
+        from codegen.sim.plots import plot_all
+
+        for path in plot_all(log, spec, out_dir):
+            click.echo(f"figure: {path}")
+
+
+# --------------------------------------------------------------------------- bench
 
 
 @main.command("bench")
@@ -165,23 +302,26 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
 def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
               baseline_steps: int, configs: tuple[str, ...], out: str, no_plots: bool) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
-    from codegen.backend.build import BuildError
-    from codegen.sim.bench import parse_agents, run_bench
-    from codegen.sim.loop import ProgressBar
+    from codegen.sim.bench import bench_cases, case_steps, parse_agents, run_case, write_bench
 
-    try:
-        counts = parse_agents(agents)
-    except ValueError as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(EXIT_BAD_INPUT)
-    try:
-        run_bench(counts, steps, seed, baseline, Path(out), configs or ("paper", "default"),
-                  baseline_steps=baseline_steps, plots=not no_plots, echo=click.echo,
-                  progress_factory=lambda label: ProgressBar(label))
-    except BuildError as e:
-        click.echo(f"error: {e}\n{e.details}", err=True)
-        sys.exit(EXIT_BUILD_FAILED)
+    cases = bench_cases(configs or ("paper", "default"), parse_agents(agents))
+    rows = []
+    for case in cases:
+        label = f"{case.config} Na={case.agents}"
+        with _step_bar(label, case_steps(case, steps)) as bar:
+            row = run_case(case, steps, seed, Path("generated") / "bench",
+                           baseline_steps if baseline == "ipopt" else 0, bar)
+        t = row["solve_ms"]
+        click.echo(f"{case.config:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
+                   f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
+                   f"{row['separation_violation_m']:.4f} m, obst. "
+                   f"{row['obstacle_penetration_m']:.4f} m")
+        rows.append(row)
+    write_bench(rows, Path(out), seed, steps, plots=not no_plots)
     click.echo(f"results: {Path(out) / 'bench.md'}")
+
+
+# --------------------------------------------------------------------------- serve
 
 
 @main.command("serve")
@@ -193,11 +333,7 @@ def serve_cmd(crate_dir: str, ip: str | None, port: int | None, token: str | Non
     """Run CRATE_DIR's TCP server in the foreground (Ctrl-C stops it)."""
     from codegen.runtime.serve import serve
 
-    try:
-        sys.exit(serve(crate_dir, ip, port, token))
-    except FileNotFoundError as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(EXIT_BAD_INPUT)
+    raise SystemExit(serve(crate_dir, ip, port, token))
 
 
 if __name__ == "__main__":

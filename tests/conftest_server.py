@@ -19,7 +19,7 @@ import pytest
 
 from codegen.backend.build import build
 from codegen.backend.manifest import Manifest, binary_path, read_manifest
-from codegen.runtime.stdin import cold_guess
+from codegen.runtime import cold_guess
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
 

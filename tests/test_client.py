@@ -33,8 +33,8 @@ from conftest_server import (  # noqa: E402
     parameter,
 )
 
-from codegen.runtime import client as C  # noqa: E402
 from codegen.backend.manifest import read_manifest  # noqa: E402
+from codegen.runtime import client as C  # noqa: E402
 from codegen.runtime.serve import serve  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
@@ -197,21 +197,21 @@ def children_named(name: str) -> list[psutil.Process]:
 
 def test_start_stop_leaves_no_process(crate4):
     with C.Solver.start(crate4) as s:
-        pid = s.process.pid
+        pid = s.transport.process.pid
         assert psutil.pid_exists(pid) and s.ping() > 0
-    assert s.process.returncode == 0  # stopped by the Kill request
+    assert s.transport.process.returncode == 0  # stopped by the Kill request
     assert not psutil.pid_exists(pid)
     s.close()  # idempotent
     with pytest.raises(C.SolverConnectionError, match="closed"):
         s.ping()
     # An exception inside the block stops it too.
     with pytest.raises(KeyError), C.Solver.start(crate4) as s2:
-        pid2 = s2.process.pid
+        pid2 = s2.transport.process.pid
         raise KeyError("boom")
     assert not psutil.pid_exists(pid2)
     # A forgotten Solver is stopped when it is garbage-collected.
     s3 = C.Solver.start(crate4)
-    proc = s3.process
+    proc = s3.transport.process
     del s3
     gc.collect()
     assert proc.poll() is not None
@@ -220,7 +220,7 @@ def test_start_stop_leaves_no_process(crate4):
 def test_kill_stops_a_started_server(crate4):
     s = C.Solver.start(crate4)
     s.kill()
-    assert s.process.returncode == 0
+    assert s.transport.process.returncode == 0
     with pytest.raises(C.SolverConnectionError, match="cannot connect"):
         s.ping()
     s.close()
@@ -275,8 +275,8 @@ def test_start_ready_but_not_answering(tmp_path, crate4):
 def test_start_with_port_and_token(crate4):
     port = free_port()
     with C.Solver.start(crate4, port=port, token=TOKEN) as s:
-        assert s.port == port
-        assert TOKEN not in " ".join(psutil.Process(s.process.pid).cmdline())
+        assert s.transport.port == port
+        assert TOKEN not in " ".join(psutil.Process(s.transport.process.pid).cmdline())
         assert call((HOST, port), {"Ping": 1})["code"] == 4001
         assert s.ping() > 0
         x0 = hover_state(s.dims)
@@ -317,7 +317,7 @@ def test_reconnects_after_the_server_drops_an_idle_connection(crate4):
             assert again.initial_guess_source == "warm"
         np.testing.assert_array_equal(first.solution, again.solution)
         time.sleep(0.45)
-    assert s.process.returncode == 0  # the Kill of close() got through on a new connection
+    assert s.transport.process.returncode == 0  # close()'s Kill went over a new connection
 
 
 class FakeServer:
@@ -449,6 +449,95 @@ def test_talks_to_an_open_server_in_compat_mode():
         fake.close()
 
 
+# -- the transport seam -----------------------------------------------------------------------
+OPEN_ANSWER = {"exit_status": "Converged", "num_outer_iterations": 2, "num_inner_iterations": 7,
+               "last_problem_norm_fpr": 1e-6, "delta_y_norm_over_c": 0.0, "f2_norm": 0.0,
+               "solve_time_ms": 1.2, "penalty": 10.0, "solution": [0.1, 0.2],
+               "lagrange_multipliers": [], "cost": 0.5}
+
+
+class Recorder:
+    """A test double of the Transport protocol: records requests, answers from a script."""
+
+    name = "recorder"
+
+    def __init__(self, *answers):
+        self.answers, self.seen, self.closed = list(answers), [], 0
+
+    def request(self, request, timeout=None, expect_answer=True):
+        self.seen.append((request, timeout, expect_answer))
+        answer = self.answers.pop(0)
+        return answer(request) if callable(answer) else answer
+
+    def close(self):
+        self.closed += 1
+
+
+def test_a_custom_transport_plugs_into_solver():
+    t = Recorder(lambda r: {"Pong": r["Ping"]}, OPEN_ANSWER, {}, {"Pong": 999})
+    with C.Solver(t) as s:
+        assert s.ping(timeout=0.5) >= 0
+        sol = s.solve_raw([1.0, 10.0], initial_guess=[9.8, 0.0], initial_penalty=5.0)
+        s.kill()
+        with pytest.raises(C.SolverConnectionError, match="unexpected answer to Ping"):
+            s.ping()  # answered with the Pong of another number
+    assert t.closed == 1
+    assert t.seen[0] == ({"Ping": 1}, 0.5, True)
+    assert t.seen[1] == ({"Run": {"parameter": [1.0, 10.0], "initial_guess": [9.8, 0.0],
+                                  "initial_penalty": 5.0}}, None, True)
+    assert t.seen[2] == ({"Kill": 2}, None, False)
+    assert isinstance(sol, C.Solution) and sol.converged and sol.num_inner_iterations == 7
+    assert list(sol.solution) == [0.1, 0.2] and sol.u0 is None and sol.f_inf_norm is None
+    assert "recorder" in repr(s) or "Recorder" in repr(s)
+
+
+def test_custom_transport_with_manifest_checks_before_sending(manifest4, layout4):
+    t = Recorder()
+    s = C.Solver(t, manifest=manifest4)
+    with pytest.raises(ValueError, match=r"p: expected shape \(81,\)"):
+        s.solve_raw([0.0] * 80)
+    assert t.seen == []  # refused before the transport saw anything
+    bad = Recorder(dict(OPEN_ANSWER))  # two values in solution, the build has 360
+    with pytest.raises(C.SolverConnectionError, match="360"):
+        C.Solver(bad, manifest=manifest4).solve_raw(parameter(layout4))
+    missing = {k: v for k, v in OPEN_ANSWER.items() if k != "penalty"}
+    with pytest.raises(C.SolverConnectionError, match="missing"):
+        C.Solver(Recorder(missing)).solve_raw([1.0])
+    with pytest.raises(C.SolverConnectionError, match="invalid answer"):
+        C.Solver(Recorder([1, 2])).ping()
+
+
+@pytest.mark.parametrize("kind", ["Ping", "Run", "Kill"])
+def test_error_answers_become_solver_error_in_one_place(kind):
+    """Transports return an Error answer as a dict; the Solver raises SolverError for it, for
+    every request kind."""
+    err = {"type": "Error", "code": 4001, "message": "unauthorized"}
+    s = C.Solver(Recorder(err))
+    call_ = {"Ping": s.ping, "Run": lambda: s.solve_raw([1.0]), "Kill": s.kill}[kind]
+    with pytest.raises(C.SolverError) as exc:
+        call_()
+    assert exc.value.code == 4001 and exc.value.message == "unauthorized"
+
+
+def test_tcp_transport_returns_error_answers_as_dicts():
+    def refuse(fake, conn):
+        for _ in fake.requests(conn):
+            conn.sendall(b'{"type":"Error","code":3003,"message":"wrong length"}\n')
+
+    fake = FakeServer(refuse)
+    try:
+        for kind in (C.TcpTransport, C.OneShotTcpTransport):
+            t = kind(HOST, fake.port, timeout=5)
+            answer = t.request({"Run": {"parameter": [1.0]}})
+            assert answer == {"type": "Error", "code": 3003, "message": "wrong length"}
+            with C.Solver(t) as s, pytest.raises(C.SolverError, match=r"\[3003\] wrong length"):
+                s.solve_raw([1.0])
+            with pytest.raises(C.SolverConnectionError, match="closed"):
+                t.request({"Ping": 1})
+    finally:
+        fake.close()
+
+
 # -- vendored copy ----------------------------------------------------------------------------
 def test_crate_carries_the_client(crate4):
     vendored = crate4 / "python" / "cnmpc_client.py"
@@ -552,13 +641,14 @@ def test_round_trip_overhead_figures(crates_root, agents):
     """Prints client wall time minus server solve time (not a timed assertion)."""
     crate = build_formation(crates_root, agents)
     with C.Solver.start(crate) as s, \
-            C.Solver.connect(s.host, s.port, compat=True, crate_dir=crate) as one:
+            C.Solver.connect(s.transport.host, s.transport.port, compat=True,
+                             crate_dir=crate) as one:
         p = parameter(read_manifest(crate).layout)  # hovering at the reference: ~0.1 ms solve
         overhead(s, p, 200)
         persistent = overhead(s, p, 2000)
         oneshot = overhead(one, p, 500)
         pings = [s.ping() for _ in range(500)]
-        size = len(json.dumps(one._request({"Run": {"parameter": list(p)}})))
+        size = len(json.dumps(one.transport.request({"Run": {"parameter": list(p)}})))
     print(f"\nNa = {agents} (answer {size / 1024:.1f} kB): persistent {summary(persistent)}; "
           f"one-shot {summary(oneshot)}; ping {summary(pings)}")
     assert min(persistent) > 0 and min(oneshot) > 0

@@ -23,10 +23,10 @@ from codegen.backend.toolchain import (
     host_triple,
     rust_target_installed,
 )
+from codegen.runtime import TRANSPORTS, cold_guess, open_solver
 from codegen.runtime.client import Solver as TcpSolver
 from codegen.runtime.client import SolverConnectionError, SolverError
-from codegen.runtime.inproc import InProcessSolver
-from codegen.runtime.stdin import StdinSolver, cold_guess
+from codegen.runtime.inproc import InProcessSolver, InProcessTransport
 
 OVERRIDES = ("agents=4", "solver.max_time_ms=null")
 NA = 4
@@ -55,8 +55,8 @@ def states(man, count: int = 3) -> list[np.ndarray]:
 
 
 def reference(crate_dir, ps, z0) -> list:
-    with StdinSolver(crate_dir, no_time_limit=True) as s:
-        return [s.solve(p, z0=z0) for p in ps]
+    with open_solver("stdin", crate_dir, no_time_limit=True) as s:
+        return [s.solve_raw(p, initial_guess=z0) for p in ps]
 
 
 def run(cmd, cwd, timeout=300, env=None) -> str:
@@ -85,7 +85,7 @@ def test_cargo_doc_without_warnings(crate):
     _, crate_dir, _ = crate
     env = dict(os.environ, RUSTDOCFLAGS="-D warnings")
     run(["cargo", "doc", "--no-deps", "--offline", "--quiet"], crate_dir, env=env)
-    assert (crate_dir / "target" / "doc" / "cnmpc_solver" / "capi" / "index.html").is_file()
+    assert (crate_dir / "target" / "doc" / "cnmpc_solver" / "ffi" / "capi" / "index.html").is_file()
 
 
 # -- C ----------------------------------------------------------------------------------------
@@ -122,10 +122,11 @@ def test_c_example_matches_solve_stdin(crate, c_example):
     for line, ref in zip(lines, reference(crate_dir, ps, z0), strict=False):
         tok = line.split()
         assert tok[0] == "OK" and tok[1] == ref.exit_status
-        assert (int(tok[2]), int(tok[3])) == (ref.outer_iterations, ref.inner_iterations)
+        assert (int(tok[2]), int(tok[3])) == (ref.num_outer_iterations,
+                                              ref.num_inner_iterations)
         z = np.array([float(t) for t in tok[6:]])
         # Same code, same inputs, no time limit: bit-identical.
-        np.testing.assert_array_equal(z, ref.z)
+        np.testing.assert_array_equal(z, ref.solution)
 
 
 # -- in-process Python ------------------------------------------------------------------------
@@ -138,12 +139,13 @@ def test_inprocess_matches_solve_stdin(crate):
         assert all(sol.initial_guess_source == "client" for sol in sols)
         offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
         block = lambda name: ps[0][offs[name]:offs[name] + 8 * NA].reshape(NA, 8)  # noqa: E731
+        s.transport.reset_warm_start()  # a guess keeps carried multipliers: forget them
         typed = s.solve(x0=block("x0"), u_prev=[[9.82, 0, 0]] * NA, x_ref=block("x_ref"),
                         obstacles=[(3, 0, 1, 0.8, 10)], initial_guess=z0)
     for sol, ref in zip(sols, reference(crate_dir, ps, z0), strict=True):
         assert sol.exit_status == ref.exit_status
-        assert sol.num_inner_iterations == ref.inner_iterations
-        np.testing.assert_array_equal(sol.solution, ref.z)
+        assert sol.num_inner_iterations == ref.num_inner_iterations
+        np.testing.assert_array_equal(sol.solution, ref.solution)
         assert sol.cost == pytest.approx(ref.cost, rel=1e-12)
         assert sol.u0.shape == (NA, 3) and sol.inputs.shape == (man.data["horizon"], NA, 3)
     np.testing.assert_array_equal(typed.solution, sols[0].solution)
@@ -152,15 +154,16 @@ def test_inprocess_matches_solve_stdin(crate):
 def test_inprocess_warm_start_and_errors_as_the_client(crate):
     _, crate_dir, man = crate
     p = states(man)[0]
-    with InProcessSolver(crate_dir) as s, StdinSolver(crate_dir, no_time_limit=True) as ref:
+    with InProcessSolver(crate_dir) as s, open_solver("stdin", crate_dir,
+                                                      no_time_limit=True) as ref:
         first, second = s.solve_raw(p), s.solve_raw(p)
         assert (first.initial_guess_source, second.initial_guess_source) == ("cold", "warm")
-        r1, r2 = ref.solve(p), ref.solve(p)  # solve-stdin: cold, then the shifted solution
-        np.testing.assert_array_equal(first.solution, r1.z)
-        np.testing.assert_array_equal(second.solution, r2.z)
+        r1, r2 = ref.solve_raw(p), ref.solve_raw(p)  # solve-stdin: cold, then shifted
+        np.testing.assert_array_equal(first.solution, r1.solution)
+        np.testing.assert_array_equal(second.solution, r2.solution)
         assert s.solve_raw(p, cold_start=True).initial_guess_source == "cold"
         # Argument checks are the TCP client's own (same messages).
-        tcp = TcpSolver("127.0.0.1", 1, manifest=man.data)
+        tcp = TcpSolver.connect("127.0.0.1", 1, compat=True, manifest=man.data)
         for bad in (p[:-1], np.where(np.arange(p.size) == 3, np.nan, p)):
             messages = []
             for client in (s, tcp):
@@ -168,14 +171,15 @@ def test_inprocess_warm_start_and_errors_as_the_client(crate):
                     client.solve_raw(bad)
                 messages.append(str(e.value))
             assert messages[0] == messages[1]
-        # Errors from the library map to the client's SolverError with OpEn's codes (the
-        # checks above stop bad input first, so call the C function directly).
-        z = cold_guess(man)
-        code = s._lib.cnmpc_solve_with(s._handle, _ptr(p), p.size - 1, _ptr(z), z.size, 0.0,
-                                       None, 0, None)
-        with pytest.raises(SolverError) as e:
-            s._check(code)
-        assert e.value.code == 3003 and "provided 80, expected 81" in e.value.message
+        # The transport answers errors as the server does (a dict; the Solver raises).
+        answer = s.transport.request({"Run": {"parameter": list(p[:-1])}})
+        assert answer["type"] == "Error" and answer["code"] == 3003, answer
+        assert "provided 80, expected 81" in answer["message"]
+        # An error of the library itself (past the client's checks) comes back the same way.
+        answer = s.transport.request({"Run": {"parameter": list(p), "initial_penalty": -1.0}})
+        assert answer["type"] == "Error" and answer["code"] != 0, answer
+        assert "penalty" in answer["message"], answer
+        assert s.solve_raw(p).initial_guess_source == "warm"  # a refused Run changes nothing
         assert s.ping() >= 0
     with pytest.raises(SolverConnectionError):
         s.solve_raw(p)
@@ -193,6 +197,60 @@ def test_inprocess_warm_starts_as_the_tcp_server(crate):
                                                                b.num_inner_iterations)
             np.testing.assert_array_equal(a.solution, b.solution)
             np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
+
+
+RUNS = [{}, {}, {"cold_start": True}, {}, {"guess": True}, {}]
+
+
+@pytest.mark.parametrize("kind", [k for k in TRANSPORTS if k != "inproc"])
+def test_every_transport_answers_as_inproc(crate, kind):
+    """The same Runs (cold, warm, warm, cold_start, client guess, warm) through tcp,
+    tcp-oneshot and stdin give the in-process answers: identical z, iteration counts, status,
+    guess source and cost (no time limit, so every solve is deterministic)."""
+    _, crate_dir, man = crate
+    ps = states(man, len(RUNS))
+    z0 = cold_guess(man) * 1.001
+    answers = {}
+    for k in ("inproc", kind):
+        with open_solver(k, crate_dir) as s:
+            assert s.transport.name == k
+            answers[k] = [s.solve_raw(p, initial_guess=z0 if run.get("guess") else None,
+                                      cold_start=run.get("cold_start", False))
+                          for p, run in zip(ps, RUNS, strict=True)]
+    for a, b in zip(answers["inproc"], answers[kind], strict=True):
+        assert (a.exit_status, a.num_outer_iterations, a.num_inner_iterations,
+                a.initial_guess_source) == (b.exit_status, b.num_outer_iterations,
+                                            b.num_inner_iterations, b.initial_guess_source)
+        np.testing.assert_array_equal(a.solution, b.solution)
+        assert a.cost == pytest.approx(b.cost, rel=1e-12)
+        assert a.f_inf_norm == pytest.approx(b.f_inf_norm, rel=1e-12, abs=1e-300)
+    sources = [a.initial_guess_source for a in answers[kind]]
+    assert sources == ["cold", "warm", "cold", "warm", "client", "warm"]
+
+
+def test_stdin_transport_refuses_what_solve_stdin_cannot_take(crate):
+    _, crate_dir, man = crate
+    p = states(man, 1)[0]
+    with open_solver("stdin", crate_dir) as s:
+        with pytest.raises(SolverError, match="initial_penalty") as e:
+            s.solve_raw(p, initial_penalty=5.0)
+        assert e.value.code == 1000
+        answer = s.transport.request({"Run": {"parameter": [1.0] * 5}})  # solve-stdin's ERR
+        assert answer["type"] == "Error" and answer["code"] == 3003, answer
+        assert s.ping() >= 0
+        s.kill()
+        with pytest.raises(SolverConnectionError, match="closed"):
+            s.ping()
+
+
+def test_cold_guess_is_the_crates_cold_start(crate):
+    _, crate_dir, man = crate
+    t = InProcessTransport(crate_dir)
+    z = np.zeros(man.data["n_z"])
+    assert t._lib.cnmpc_cold_start(_ptr(z), z.size) == 0
+    np.testing.assert_array_equal(cold_guess(man), z)
+    np.testing.assert_array_equal(cold_guess(man.data), z)
+    t.close()
 
 
 def _ptr(a: np.ndarray):
@@ -295,7 +353,7 @@ def test_inprocess_loads_a_rebuilt_crate_from_the_same_path(crate, crates, tmp_p
     install(two.crate_dir, dest)  # "rebuilt" in place: another problem at the same path
     with InProcessSolver(dest) as s:
         assert s.dims.agents == 2
-        assert s._lib.cnmpc_problem_hash().decode() == two.manifest.problem_hash
+        assert s.transport._lib.cnmpc_problem_hash().decode() == two.manifest.problem_hash
         sol = s.solve_raw(states(two.manifest)[0])
         assert sol.solution.size == two.manifest.data["n_z"]
     install(four_dir, dest)  # and back

@@ -491,7 +491,7 @@ def test_schema_matches_dataclasses():
 
 def test_docs_up_to_date():
     doc = (ROOT / "docs" / "problem-file.md").read_text()
-    assert update_docs(doc) == doc, "run: python -m codegen.spec.loader --write-docs " \
+    assert update_docs(doc) == doc, "run: cnmpc-gen keys --write-docs " \
                                     "docs/problem-file.md"
     assert schema_markdown() in doc
     for path in SCHEMA:

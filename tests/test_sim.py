@@ -17,16 +17,15 @@ import numpy as np
 import pytest
 from conftest import PROBLEMS
 
+from codegen.runtime.client import Solver, read_manifest
 from codegen.sim.loop import (
     ProgressBar,
     SimLog,
-    StepResult,
     effective_spec,
     plant_step,
     resolve_scenario,
     simulate,
     simulate_command,
-    to_step_result,
 )
 from codegen.sim.summary import format_table, summarize, write_summary
 from codegen.spec.layout import NX
@@ -123,38 +122,28 @@ def test_plant_noise_has_the_documented_std():
     np.testing.assert_allclose(w.std(axis=0), std, rtol=0.03)
 
 
-def test_step_result_from_either_answer():
-    class Client:  # codegen.runtime.client.Solution's names
-        solution = [1.0, 2.0, 3.0]
-        exit_status = "Converged"
-        solve_time_ms = 1.5
-        num_outer_iterations = 2
-        num_inner_iterations = 9
-        f_inf_norm = None
-
-    r = to_step_result(Client())
-    assert r.outer_iterations == 2 and r.inner_iterations == 9 and math.isnan(r.f_inf)
-    np.testing.assert_array_equal(r.z, [1, 2, 3])
-
-
 def test_simulate_with_a_fake_transport_follows_the_loop(crates):
     """The loop sends p = (measured x, previous u, reference, obstacles), applies z[0]."""
     spec, crate = _spec_and_crate(crates, "formation")
     na, n = spec.agents, spec.horizon.N
     seen = []
 
-    class Hover:
+    class Hover:  # a Transport: answers Run requests as the server would
         name = "fake"
 
-        def solve(self, p):
-            seen.append(np.array(p))
+        def request(self, request, timeout=None, expect_answer=True):
+            seen.append(np.array(request["Run"]["parameter"]))
             u = np.tile([spec.model.g, 0.0, 0.01 * len(seen)], n * na)
-            return StepResult(u, "Converged", 0.1, 1, 1, 0.0)
+            return {"exit_status": "Converged", "num_outer_iterations": 1,
+                    "num_inner_iterations": 1, "last_problem_norm_fpr": 0.0,
+                    "delta_y_norm_over_c": 0.0, "solve_time_ms": 0.1, "penalty": 1.0,
+                    "solution": u.tolist(), "lagrange_multipliers": [], "f_inf_norm": None}
 
         def close(self):
             pass
 
-    log = simulate(spec, crate, Hover(), steps=60, seed=3)
+    log = simulate(spec, crate, Solver(Hover(), manifest=read_manifest(crate)), steps=60, seed=3)
+    assert log.transport == "fake" and np.isnan(log.f_inf).all()
     from codegen.spec.layout import Layout
 
     lay = Layout(na, n, spec.obstacles.capacity)

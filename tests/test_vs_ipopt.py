@@ -1,4 +1,5 @@
-"""The crate against IPOPT (CasADi nlpsol) on the same OCP with true inequality constraints.
+"""The crate against IPOPT (CasADi nlpsol) on the same OCP with exact inequality constraints
+(finite cylinders and the separation half-height, codegen.verify.ipopt).
 
 Costs and violations are recomputed in NumPy from the returned inputs
 (codegen.verify.metrics), never taken from either solver's report. The states are chosen so
@@ -8,10 +9,10 @@ that, at IPOPT's optimum, obstacle, separation and rate constraints are active.
 import numpy as np
 import pytest
 
-from codegen.runtime.stdin import StdinSolver, cold_guess
+from codegen.runtime import cold_guess, open_solver
 from codegen.spec.layout import Layout
 from codegen.verify import metrics
-from codegen.verify.ipopt import IpoptReference, height_band_ok
+from codegen.verify.ipopt import IpoptReference
 
 
 def formation_states(na):
@@ -56,18 +57,18 @@ def test_matches_ipopt_cost_and_constraints(crates, accurate, na):
     ref = IpoptReference(spec)
     active = np.zeros(3, dtype=bool)
     up = np.tile(spec.u_ref, (na, 1))
-    with StdinSolver(res.crate_dir) as solver:
+    with open_solver("stdin", res.crate_dir) as solver:
         for x0, xr, obs in formation_states(na):
             p = lay.pack_p(x0, up, xr, obs)
-            ours = solver.solve(p, cold=True)
-            theirs = ref.solve(p, cold_guess(solver.manifest))
+            ours = solver.solve_raw(p, cold_start=True)
+            z_ours = np.asarray(ours.solution, dtype=float)
+            theirs = ref.solve(p, cold_guess(res.manifest))
             assert theirs.success, theirs.status
             assert ours.exit_status == "Converged"
-            for z in (ours.z, theirs.z):
-                assert height_band_ok(spec, p, metrics.predicted_states(spec, p, z))
-            c_ours, c_ipopt = metrics.cost(spec, p, ours.z), metrics.cost(spec, p, theirs.z)
+            assert theirs.max_slack < 1e-6, theirs  # feasible: the exact penalty is idle
+            c_ours, c_ipopt = metrics.cost(spec, p, z_ours), metrics.cost(spec, p, theirs.z)
             assert abs(c_ours - c_ipopt) <= 0.01 * c_ipopt, (c_ours, c_ipopt)
-            v = metrics.violations(spec, p, ours.z)
+            v = metrics.violations(spec, p, z_ours)
             assert v.obstacle < 1e-3 and v.separation < 1e-3, v
             assert v.rate < 1e-3 and v.bounds == 0.0, v
             active |= np.array(activity(spec, p, theirs.z)) < 1e-6

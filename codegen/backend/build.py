@@ -31,19 +31,13 @@ from codegen.backend.manifest import (
     read_manifest,
 )
 from codegen.backend.render import crate_name, render_crate, symbol_prefix, templates_digest
+from codegen.backend.toolchain import check_target
+from codegen.errors import BuildError
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import build_kernels
 
 Progress = Callable[[str, float], None]
 DEFAULT_ROOT = Path("generated")
-
-
-class BuildError(RuntimeError):
-    """A build step failed; `details` holds the tool's full output."""
-
-    def __init__(self, message: str, details: str = ""):
-        super().__init__(message)
-        self.details = details
 
 
 @dataclass
@@ -138,8 +132,6 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
             stage("cached", t)
             return BuildResult(crate_dir, man, True, stages)
     t_start = t
-    from codegen.backend.toolchain import check_target  # cross imports BuildError from here
-
     cross_env = check_target(target) if target else {}
     kernels = build_kernels(spec)
     t = stage("casadi", t)

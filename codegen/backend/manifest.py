@@ -57,7 +57,7 @@ def binary_path(crate_dir: Path, man: Manifest, name: str) -> Path:
 def make_manifest(spec: ProblemSpec, problem_hash: str, csrc: CSource, crate: str,
                   target: str | None, rustc: str, build_seconds: float) -> Manifest:
     """The manifest of a crate built from `spec`."""
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    lay = Layout.from_spec(spec)
     rel = Path("target") / (target or "") / "release"
     data = {
         "name": spec.name,

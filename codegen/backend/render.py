@@ -17,7 +17,7 @@ from codegen import __version__
 from codegen.backend.c_code import CSource
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.kernels import KERNEL_NAMES, planning_r_safety
+from codegen.symbolic.kernels import KERNEL_NAMES
 
 KERNEL_DOCS = {
     "stage_fwd": "one Euler step and its stage cost.",
@@ -77,7 +77,7 @@ def symbol_prefix(spec: ProblemSpec, problem_hash: str) -> str:
 
 def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
     """Every value the crate templates substitute."""
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    lay = Layout.from_spec(spec)
     s, srv = spec.solver, spec.server
     u_ref = spec.inputs.resolved_reference(spec.model.g)
     return {
@@ -99,8 +99,8 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "u_max": [rust_float(v) for v in spec.inputs.max],
         "u_ref": [rust_float(v) for v in u_ref],
         "rate_max": [rust_float(v) for v in spec.inputs.rate_max],
-        "r_pair": rust_float(planning_r_safety(spec)),
-        "half_height": rust_float(spec.separation.half_height),
+        "r_pair": rust_float(spec.separation.planning_radius),
+        "half_height": rust_float(spec.separation.planning_half_height),
         "obs_margin": rust_float(spec.obstacles.margin),
         "solver": {
             "tolerance": rust_float(s.tolerance),

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
 
-from codegen.backend.build import BuildError
+from codegen.errors import CrossTargetError
 
 #: Rust triple -> (GNU tool prefix, Debian/Ubuntu package of the C cross compiler).
 KNOWN_TARGETS: dict[str, tuple[str, str]] = {
@@ -25,17 +25,6 @@ KNOWN_TARGETS: dict[str, tuple[str, str]] = {
     "i686-unknown-linux-gnu": ("i686-linux-gnu", "gcc-i686-linux-gnu"),
     "riscv64gc-unknown-linux-gnu": ("riscv64-linux-gnu", "gcc-riscv64-linux-gnu"),
 }
-
-
-class CrossTargetError(BuildError):
-    """A cross-build cannot work; `install` lists the commands that fix it.
-
-    A BuildError, so the CLI reports it as one. (codegen.backend.build imports this module lazily.)
-    """
-
-    def __init__(self, message: str, install: list[str] | None = None):
-        super().__init__(message)
-        self.install = install or []
 
 
 def _run(args: list[str]) -> str:

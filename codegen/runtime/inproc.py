@@ -1,21 +1,20 @@
-"""In-process solver: the crate's C ABI (``libcnmpc_solver.so``) through ctypes.
+"""In-process transport: the crate's C ABI (``libcnmpc_solver.so``) through ctypes.
 
-:class:`InProcessSolver` has the TCP client's API (``solve``, ``solve_raw``,
-``pack_parameter``, ``ping``, ``close``, context manager) and returns the client's
-:class:`~codegen.runtime.client.Solution`; it *is* a
-:class:`codegen.runtime.client.Solver` whose transport is a function call instead of a
-socket, so argument checks, errors (``ValueError`` for bad arguments,
-:class:`~codegen.runtime.client.SolverError` with OpEn's codes from the solver) and the result
-type are the client's own.
+:class:`InProcessTransport` answers the request dicts of docs/protocol.md (Ping / Run / Kill)
+with a function call instead of a socket; plug it into the client's
+:class:`~codegen.runtime.client.Solver`, which does the argument checks (``ValueError``), turns
+error answers into :class:`~codegen.runtime.client.SolverError` (OpEn's codes) and returns its
+:class:`~codegen.runtime.client.Solution`:
 
-    with InProcessSolver("generated/formation_4") as s:
+    with Solver(InProcessTransport("generated/formation_4"), manifest=...) as s:
+    with open_solver("inproc", "generated/formation_4") as s:      # the same
         sol = s.solve(x0=x0, u_prev=u_prev, x_ref=x_ref, obstacles=[(3, 0, 1, 0.8, 10)])
 
-Warm start as the server: a call without ``initial_guess`` starts from the previous solution
-shifted by one step (``cold_start=True`` forgets it), but per object, not per process.
+Warm start as the server: a Run without ``initial_guess`` starts from the previous solution
+shifted by one step (``cold_start`` forgets it), but per transport, not per process.
 
-Threads: each object owns one solver handle and serialises its calls with a lock; the GIL is
-released during a solve, so several objects on several threads solve in parallel.
+Threads: each transport owns one solver handle and serialises its calls with a lock; the GIL
+is released during a solve, so several transports on several threads solve in parallel.
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 import weakref
 from ctypes import POINTER, c_char_p, c_double, c_int32, c_size_t, c_uint32, c_uint64, c_void_p
 from pathlib import Path
@@ -32,26 +32,28 @@ from typing import Any
 
 import numpy as np
 
-from codegen.runtime.client import Solution, SolverConnectionError, SolverError, read_manifest
-from codegen.runtime.client import Solver as _ClientSolver
+from codegen.runtime import TransportUnavailable
+from codegen.runtime.client import Solver, SolverConnectionError, SolverError, read_manifest
 
-__all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "Solution", "SolverError",
+__all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport",
            "library_path"]
 
-#: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header).
-ABI_VERSION = 2
+#: The C ABI versions this binding speaks (CNMPC_ABI_VERSION of the header); the newest first.
+ABI_VERSIONS = (3, 2)
+ABI_VERSION = ABI_VERSIONS[0]
 STATUS_NAMES = ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime",
                 "NotConvergedNotFiniteComputation", "ConvergedUnreachable")
 NOT_FINITE = 3
+SOURCE_NAMES = ("client", "warm", "cold")  # CNMPC_SOURCE_*
 ERR_SOLVER = 2000
 
 
-class InProcessError(RuntimeError):
+class InProcessError(TransportUnavailable):
     """The crate's shared library is missing, cannot be loaded or does not match its manifest."""
 
 
-class _Report(ctypes.Structure):
-    """`cnmpc_report` of the header."""
+class _Report2(ctypes.Structure):
+    """`cnmpc_report` of ABI version 2."""
 
     _fields_ = [("exit_status", c_int32), ("num_unreachable", c_uint32),
                 ("num_outer_iterations", c_uint64), ("num_inner_iterations", c_uint64),
@@ -59,6 +61,15 @@ class _Report(ctypes.Structure):
                 ("f2_norm", c_double), ("f_inf_norm", c_double), ("cost", c_double),
                 ("penalty", c_double), ("solve_time_ms", c_double),
                 ("violations", c_double * 3)]
+
+
+class _Report(ctypes.Structure):
+    """`cnmpc_report` of the header (ABI version 3: version 2 plus the guess source)."""
+
+    _fields_ = [*_Report2._fields_, ("initial_guess_source", c_int32)]
+
+
+_REPORTS = {3: _Report, 2: _Report2}
 
 
 _DP = POINTER(c_double)
@@ -73,12 +84,17 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_solver_free": (c_int32, [c_void_p]),
     "cnmpc_last_error": (c_char_p, [c_void_p]),
     "cnmpc_solve_with": (c_int32, [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP,
-                                   c_size_t, POINTER(_Report)]),
+                                   c_size_t, c_void_p]),
     "cnmpc_multipliers": (c_int32, [c_void_p, _DP, c_size_t]),
     "cnmpc_set_max_time_ms": (c_int32, [c_void_p, c_double]),
     "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_shift_warm_start": (c_int32, [_DP, c_size_t]),
+}
+#: Functions of ABI version 3 on.
+_SIGNATURES_3: dict[str, tuple[Any, list]] = {
+    "cnmpc_solve_next": (c_int32, [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP,
+                                   c_size_t, c_int32, _DP, c_size_t, c_void_p]),
 }
 
 
@@ -130,13 +146,16 @@ def _load(path: Path, man: dict) -> ctypes.CDLL:
         target = man.get("target")
         hint = f" (the crate was built for {target}, not this machine)" if target else ""
         raise InProcessError(f"cannot load {path}: {e}{hint}") from e
-    for name, (restype, argtypes) in _SIGNATURES.items():
+    abi = lib.cnmpc_abi_version()
+    if abi not in _REPORTS:
+        raise InProcessError(f"{path} speaks C ABI version {abi}, this cnmpc-gen "
+                             f"{ABI_VERSIONS} (rebuild the crate with this cnmpc-gen)")
+    for name, (restype, argtypes) in {**_SIGNATURES, **(_SIGNATURES_3 if abi >= 3 else {})}.items():
         fn = getattr(lib, name, None)
         if fn is None:
             raise InProcessError(f"{path} has no function {name}: rebuild the crate")
         fn.restype, fn.argtypes = restype, argtypes
-    facts = {"ABI version": (lib.cnmpc_abi_version(), ABI_VERSION),
-             "sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_Report)),
+    facts = {"sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_REPORTS[abi])),
              "n_z": (lib.cnmpc_nz(), man["n_z"]), "n_p": (lib.cnmpc_np(), man["n_p"]),
              "n_f": (lib.cnmpc_nf(), man["n_f"]),
              "problem hash": (lib.cnmpc_problem_hash().decode(), man["problem_hash"])}
@@ -152,18 +171,25 @@ def _ptr(a: np.ndarray) -> Any:
     return a.ctypes.data_as(_DP)
 
 
-class InProcessSolver(_ClientSolver):
+
+def _error(code: int, message: str) -> dict:
+    return {"type": "Error", "code": int(code), "message": message}
+
+
+class InProcessTransport:
     """The solver of a built crate, loaded into this process (see the module docstring).
 
     `max_time_ms`: per-solve time limit; "build" keeps the problem file's, None removes it.
-    A call cannot be interrupted (the client's `timeout` does not apply); the solver's own time
+    A call cannot be interrupted (the request `timeout` does not apply); the solver's own time
     limit bounds it.
     """
 
+    name = "inproc"
+
     def __init__(self, crate_dir: str | os.PathLike, *, max_time_ms: float | None | str = "build"):
         man = read_manifest(crate_dir)
-        super().__init__("in-process", 0, manifest=man)
         self.crate_dir = Path(crate_dir)
+        self.manifest = man
         self.library = library_path(crate_dir, man)
         self._lib = _load(self.library, man)
         handle = self._lib.cnmpc_solver_new()
@@ -171,27 +197,24 @@ class InProcessSolver(_ClientSolver):
             raise InProcessError("cnmpc_solver_new failed")
         self._handle = handle
         self._finalizer = weakref.finalize(self, self._lib.cnmpc_solver_free, handle)
-        d = self.dims
-        self._p = np.zeros(d.n_p)
-        self._z = np.zeros(d.n_z)
-        self._y0 = np.zeros(d.n_f)
-        self._y = np.zeros(d.n_f)
-        self._last = np.zeros(d.n_z)
+        self._n = {"parameter": man["n_p"], "initial_guess": man["n_z"],
+                   "initial_lagrange_multipliers": man["n_f"]}
+        self._p = np.zeros(man["n_p"])
+        self._z = np.zeros(man["n_z"])
+        self._y0 = np.zeros(man["n_f"])
+        self._y = np.zeros(man["n_f"])
+        self._last = np.zeros(man["n_z"])
         self._has_last = False
-        self._report = _Report()
+        self._abi = self._lib.cnmpc_abi_version()
+        self._report = _REPORTS[self._abi]()
+        self._guess = np.zeros(man["n_z"])
+        self._lock = threading.Lock()
+        self._closed = False
         if max_time_ms != "build":
             self.set_max_time(max_time_ms)
 
-    @classmethod
-    def connect(cls, *args: Any, **kwargs: Any) -> InProcessSolver:
-        raise TypeError("InProcessSolver loads the library itself: use InProcessSolver(crate_dir)")
-
-    @classmethod
-    def start(cls, *args: Any, **kwargs: Any) -> InProcessSolver:
-        raise TypeError("InProcessSolver loads the library itself: use InProcessSolver(crate_dir)")
-
     def __repr__(self) -> str:
-        return f"<InProcessSolver {self.library}{' closed' if self._closed else ''}>"
+        return f"<InProcessTransport {self.library}{' closed' if self._closed else ''}>"
 
     def set_max_time(self, max_time_ms: float | None) -> None:
         """Time limit per solve in ms (> 0), or None for no limit."""
@@ -200,67 +223,63 @@ class InProcessSolver(_ClientSolver):
             raise ValueError(f"max_time_ms: must be > 0 or None, provided {max_time_ms!r}")
         with self._lock:
             self._check_open()
-            self._check(self._lib.cnmpc_set_max_time_ms(self._handle, ms))
+            self._raise(self._lib.cnmpc_set_max_time_ms(self._handle, ms))
 
     def reset_warm_start(self) -> None:
-        """Forget the previous solution (and carried multipliers): the next call without a
+        """Forget the previous solution (and carried multipliers): the next Run without a
         guess starts cold."""
         with self._lock:
             self._check_open()
             self._has_last = False
-            self._check(self._lib.cnmpc_reset_warm_start(self._handle))
+            self._raise(self._lib.cnmpc_reset_warm_start(self._handle))
 
-    # -- the transport: a function call -------------------------------------------------------
-    def _check_open(self) -> None:
-        if self._closed:
-            raise SolverConnectionError("this InProcessSolver is closed")
+    def close(self) -> None:
+        """Free the solver handle. Idempotent."""
+        with self._lock:
+            self._closed = True
+        self._finalizer()
 
-    def _check(self, code: int) -> None:
-        if code != 0:
-            raise SolverError(code, self._lib.cnmpc_last_error(self._handle).decode(
-                errors="replace"))
-
-    def _request(self, request: dict, timeout: float | None = None,
-                 expect_answer: bool = True) -> dict:
+    def request(self, request: dict, timeout: float | None = None,
+                expect_answer: bool = True) -> dict:
         with self._lock:
             self._check_open()
             if "Ping" in request:
                 return {"Pong": request["Ping"]}
             if "Kill" in request:
-                return {}
-            return self._run(request["Run"])
+                return {"Killed": request["Kill"]}
+            if "Run" in request:
+                return self._run(request["Run"])
+            return _error(1000, f"unknown request kind: {sorted(request)}")
+
+    # -- internals ----------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise SolverConnectionError(f"{self!r}: this in-process solver is closed")
+
+    def _message(self) -> str:
+        return self._lib.cnmpc_last_error(self._handle).decode(errors="replace")
+
+    def _raise(self, code: int) -> None:
+        """For the transport's own calls (not requests): SolverError on a non-zero code."""
+        if code != 0:
+            raise SolverError(code, self._message())
 
     def _run(self, run: dict) -> dict:
-        lib, d = self._lib, self.dims
+        for key, n in self._n.items():
+            v = run.get(key)
+            if v is not None and len(v) != n:
+                code = {"parameter": 3003, "initial_guess": 1600}.get(key, 1700)
+                return _error(code, f'wrong length of "{key}": provided {len(v)}, expected {n}')
         self._p[:] = run["parameter"]
-        guess = run.get("initial_guess")
-        if guess is not None:
-            self._z[:] = guess
-            self._check(lib.cnmpc_reset_warm_start(self._handle))  # as the server
-            source = "client"
-        elif self._has_last and not run.get("cold_start", False):
-            self._z[:] = self._last
-            lib.cnmpc_shift_warm_start(_ptr(self._z), d.n_z)
-            source = "warm"
-        else:
-            lib.cnmpc_cold_start(_ptr(self._z), d.n_z)
-            self._check(lib.cnmpc_reset_warm_start(self._handle))  # as the server
-            source = "cold"
         y0 = run.get("initial_lagrange_multipliers")
         if y0 is not None:
             self._y0[:] = y0
+        code, source = self._solve_next(run, y0 is not None)
+        if code == 0:
+            code = self._lib.cnmpc_multipliers(self._handle, _ptr(self._y), self._y.size)
+        if code != 0:
+            return _error(code, self._message())
         r = self._report
-        code = lib.cnmpc_solve_with(self._handle, _ptr(self._p), d.n_p, _ptr(self._z), d.n_z,
-                                    run.get("initial_penalty") or 0.0,
-                                    None if y0 is None else _ptr(self._y0), d.n_f,
-                                    ctypes.byref(r))
-        if code == ERR_SOLVER:
-            self._has_last = False  # as the server: a failed solver starts afresh
-        self._check(code)
-        self._check(lib.cnmpc_multipliers(self._handle, _ptr(self._y), d.n_f))
-        if r.exit_status != NOT_FINITE:
-            self._last[:] = self._z
-            self._has_last = True
         obstacle, separation, rate = r.violations
         return {
             "exit_status": STATUS_NAMES[r.exit_status],
@@ -280,3 +299,57 @@ class InProcessSolver(_ClientSolver):
             "initial_guess_source": source,
         }
 
+    def _solve_next(self, run: dict, with_multipliers: bool) -> tuple[int, str]:
+        """One MPC step with the server's warm-start policy (docs/protocol.md, "Warm start"):
+        initial z from the client's guess, the shifted previous solution or the cold start;
+        solve into self._z / self._report; keep what the next Run starts from. Returns (code,
+        initial_guess_source). ABI 3: the crate's own cnmpc_solve_next."""
+        lib, z = self._lib, self._z
+        if self._abi >= 3:
+            guess = run.get("initial_guess")
+            if guess is not None:
+                self._guess[:] = guess
+            code = lib.cnmpc_solve_next(
+                self._handle, _ptr(self._p), self._p.size,
+                None if guess is None else _ptr(self._guess), z.size,
+                run.get("initial_penalty") or 0.0,
+                _ptr(self._y0) if with_multipliers else None, self._y0.size,
+                1 if run.get("cold_start") else 0, _ptr(z), z.size,
+                ctypes.byref(self._report))
+            return code, SOURCE_NAMES[self._report.initial_guess_source] if code == 0 else ""
+        return self._python_policy(run, with_multipliers)
+
+    def _python_policy(self, run: dict, with_multipliers: bool) -> tuple[int, str]:
+        """ABI 2 libraries (no cnmpc_solve_next): the same policy, copied in Python."""
+        # replaced by cnmpc_solve_next: the crate applies this policy itself (ABI 3); this
+        # Python copy goes when ABI 2 crates need not load any more (one policy, in the crate).
+        lib, z = self._lib, self._z
+        guess = run.get("initial_guess")
+        if guess is not None:
+            z[:] = guess
+            code, source = lib.cnmpc_reset_warm_start(self._handle), "client"
+        elif self._has_last and not run.get("cold_start", False):
+            z[:] = self._last
+            code, source = lib.cnmpc_shift_warm_start(_ptr(z), z.size), "warm"
+        else:
+            lib.cnmpc_cold_start(_ptr(z), z.size)
+            code, source = lib.cnmpc_reset_warm_start(self._handle), "cold"
+        if code != 0:
+            return code, source
+        code = lib.cnmpc_solve_with(self._handle, _ptr(self._p), self._p.size, _ptr(z), z.size,
+                                    run.get("initial_penalty") or 0.0,
+                                    _ptr(self._y0) if with_multipliers else None,
+                                    self._y0.size, ctypes.byref(self._report))
+        if code == ERR_SOLVER:
+            self._has_last = False  # as the server: a failed solver starts afresh
+        elif code == 0 and self._report.exit_status != NOT_FINITE:
+            self._last[:] = z
+            self._has_last = True
+        return code, source
+
+
+def InProcessSolver(crate_dir: str | os.PathLike, *,  # noqa: N802 (reads as a class)
+                    max_time_ms: float | None | str = "build") -> Solver:
+    """``Solver(InProcessTransport(crate_dir, max_time_ms=...), manifest=...)``."""
+    transport = InProcessTransport(crate_dir, max_time_ms=max_time_ms)
+    return Solver(transport, manifest=transport.manifest)

@@ -1,109 +1,180 @@
-"""A minimal driver: the crate's `solve-stdin` binary behind a Python object.
+"""A transport over the crate's `solve-stdin` binary (no network, no C ABI).
 
-Used by tests and `cnmpc-gen solve` (the TCP client is the deployment path). One process is
-started per StdinSolver and kept for many solves, so warm starts carry over as in a controller.
+:class:`StdinTransport` answers the request dicts of docs/protocol.md (Ping / Run / Kill) by
+writing one line per Run to one long-lived `solve-stdin` process, so warm starts carry over as
+in a controller. Plug it into the client's ``Solver`` (or ``open_solver("stdin", crate_dir)``),
+which checks arguments, raises ``SolverError`` for error answers and returns ``Solution``.
+
+The line format is documented at the top of templates/crate/src/bin/solve_stdin.rs. The answer
+has the server's fields, except: `lagrange_multipliers` is ``[]`` and `delta_y_norm_over_c` is
+``0.0`` (solve-stdin does not print them), `num_unreachable` is absent (the Solution gets None);
+`initial_guess_source` is derived here the way the binary chooses its guess; `cold_start` restarts
+the process (solve-stdin has no per-line cold start). A Run with
+`initial_lagrange_multipliers` or `initial_penalty` is refused (error 1000): the binary cannot
+take them. The request `timeout` does not apply (the solver's time limit bounds a solve).
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
-from dataclasses import dataclass
+import tempfile
+import threading
+import weakref
 from pathlib import Path
+from typing import Any
 
-import numpy as np
+from codegen.backend.manifest import binary_path, read_manifest
+from codegen.runtime.client import SolverConnectionError
 
-from codegen.backend.manifest import Manifest, binary_path, read_manifest
+__all__ = ["StdinTransport"]
 
-
-class SolveFailed(RuntimeError):
-    """The solver refused a request; `code` is the OpEn-style error code."""
-
-    def __init__(self, code: int, message: str):
-        super().__init__(f"[{code}] {message}")
-        self.code = code
-        self.message = message
+RUN_MEMBERS = {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty",
+               "cold_start"}
 
 
-@dataclass(frozen=True)
-class StdinResult:
-    """One solve: status, statistics and the solution z."""
-
-    exit_status: str
-    outer_iterations: int
-    inner_iterations: int
-    norm_fpr: float
-    f_inf: float
-    f2: float
-    cost: float
-    penalty: float
-    solve_time_ms: float
-    violations: dict[str, float]
-    z: np.ndarray
-    agents: int
-
-    def first_inputs(self) -> np.ndarray:
-        """Inputs to apply now, (Na, 3)."""
-        return self.z[: 3 * self.agents].reshape(self.agents, 3)
+def _error(code: int, message: str) -> dict:
+    return {"type": "Error", "code": int(code), "message": message}
 
 
-def cold_guess(man: Manifest) -> np.ndarray:
-    """Hover input, clamped into the bounds, for every agent and step."""
-    inputs = man.data["spec"]["inputs"]
-    g = man.data["spec"]["model"]["g"]
-    ref = inputs["reference"] or [g, 0.0, 0.0]
-    u = np.clip(np.asarray(ref, float), inputs["min"], inputs["max"])
-    return np.tile(u, man.data["n_z"] // 3)
+def _stop(proc: subprocess.Popen, stderr: Any) -> None:
+    """Close stdin (solve-stdin exits at EOF), wait, kill if needed; close its stderr file."""
+    try:
+        if proc.poll() is None:
+            try:
+                proc.stdin.close()
+                proc.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                proc.kill()
+                proc.wait()
+    finally:
+        if proc.stdout is not None:
+            proc.stdout.close()
+        stderr.close()
 
 
-class StdinSolver:
-    """Run `solve-stdin` of a built crate; use as a context manager."""
+class StdinTransport:
+    """`solve-stdin` of a built crate behind the Transport protocol (see the module docstring).
 
-    def __init__(self, crate_dir: Path, no_time_limit: bool = False):
+    `no_time_limit`: run the binary with ``--no-time-limit``.
+    """
+
+    name = "stdin"
+
+    def __init__(self, crate_dir: str | os.PathLike, no_time_limit: bool = False):
         self.crate_dir = Path(crate_dir)
         self.manifest = read_manifest(self.crate_dir)
         exe = binary_path(self.crate_dir, self.manifest, "solve-stdin")
         if not exe.is_file():
-            raise FileNotFoundError(f"{exe} is missing: build the crate first (cnmpc-gen build)")
-        args = [str(exe)] + (["--no-time-limit"] if no_time_limit else [])
-        self._proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      text=True, bufsize=1)
+            raise FileNotFoundError(f"{exe} is missing: build the crate first (cnmpc-gen build "
+                                    f"PROBLEM.yaml --out {crate_dir})")
+        self._args = [str(exe)] + (["--no-time-limit"] if no_time_limit else [])
+        self._n_z = self.manifest.data["n_z"]
+        self._lock = threading.Lock()
+        self._closed = False
+        self._spawn()
 
-    def __enter__(self) -> StdinSolver:
-        return self
+    def _spawn(self) -> None:
+        """A fresh solve-stdin process: no previous solution, no carried multipliers."""
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 (closed by _stop)
+        try:
+            self.process = subprocess.Popen(self._args, stdin=subprocess.PIPE,
+                                            stdout=subprocess.PIPE, stderr=self._stderr,
+                                            text=True, bufsize=1)
+        except BaseException:
+            self._stderr.close()
+            raise
+        self._finalizer = weakref.finalize(self, _stop, self.process, self._stderr)
+        self._has_previous = False  # as the binary: set by the first successful solve
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __repr__(self) -> str:
+        return f"<StdinTransport {self.crate_dir} pid {self.process.pid}>"
+
+    def request(self, request: dict, timeout: float | None = None,
+                expect_answer: bool = True) -> dict:
+        with self._lock:
+            if self._closed:
+                raise SolverConnectionError(f"{self!r} is closed")
+            if "Kill" in request:
+                self._closed = True
+                self._finalizer()
+                return {"Killed": request["Kill"]}
+            if self.process.poll() is not None:
+                raise self._died()
+            if "Ping" in request:
+                return {"Pong": request["Ping"]}
+            if "Run" in request:
+                return self._run(request["Run"])
+            return _error(1000, f"unknown request kind: {sorted(request)}")
 
     def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.stdin.close()
-            try:
-                self._proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
+        """Stop the process (EOF on its stdin, then kill). Idempotent."""
+        with self._lock:
+            self._closed = True
+        self._finalizer()
 
-    def solve(self, p, z0=None, cold: bool = False) -> StdinResult:
-        """Solve at p; z0 = initial guess (None: shifted previous solution, or cold)."""
-        man = self.manifest.data
-        p = np.asarray(p, dtype=float).reshape(-1)
-        if z0 is None and cold:
-            z0 = cold_guess(self.manifest)
-        vals = list(p) if z0 is None else list(p) + list(np.asarray(z0, float).reshape(-1))
-        self._proc.stdin.write(" ".join(repr(float(v)) for v in vals) + "\n")
-        self._proc.stdin.flush()
-        line = self._proc.stdout.readline()
+    # -- internals ----------------------------------------------------------------------------
+    def _died(self) -> SolverConnectionError:
+        self.process.poll()
+        msg = f"solve-stdin exited (status {self.process.returncode})"
+        try:
+            err = os.pread(self._stderr.fileno(), 1 << 16, 0).decode(errors="replace")
+        except (OSError, ValueError):
+            err = ""
+        return SolverConnectionError(msg + (f"\nstderr:\n{err.rstrip()}" if err else ""))
+
+    def _run(self, run: dict) -> dict:
+        unknown = sorted(set(run) - RUN_MEMBERS)
+        if unknown:
+            return _error(1000, f"unknown member {unknown[0]!r} of Run")
+        for key in ("initial_lagrange_multipliers", "initial_penalty"):
+            if run.get(key) is not None:
+                return _error(1000, f"the stdin transport cannot send {key} (solve-stdin takes "
+                                    "p and an initial guess only)")
+        guess, cold = run.get("initial_guess"), bool(run.get("cold_start"))
+        if guess is not None and cold:
+            return _error(1000, "cold_start together with an initial_guess is contradictory")
+        if cold:
+            # No per-line cold start in solve-stdin: a fresh process starts cold (hover guess,
+            # zero multipliers), exactly as the server's cold_start.
+            self._finalizer()
+            self._spawn()
+        if guess is not None:
+            source = "client"
+        elif not self._has_previous:
+            source = "cold"
+        else:
+            source = "warm"
+        values = list(run["parameter"]) + ([] if guess is None else list(guess))
+        try:
+            self.process.stdin.write(" ".join(repr(float(v)) for v in values) + "\n")
+            self.process.stdin.flush()
+            line = self.process.stdout.readline()
+        except OSError as e:
+            raise self._died() from e
         if not line:
-            raise RuntimeError("solve-stdin exited unexpectedly")
+            raise self._died()
         tok = line.split()
         if tok[0] == "ERR":
-            raise SolveFailed(int(tok[1]), " ".join(tok[2:]))
-        num = [float(t) for t in tok[2:]]
-        z = np.asarray(num[11:])
-        if z.size != man["n_z"]:
-            raise RuntimeError(f"solve-stdin returned {z.size} values, expected {man['n_z']}")
-        return StdinResult(
-            exit_status=tok[1], outer_iterations=int(num[0]), inner_iterations=int(num[1]),
-            norm_fpr=num[2], f_inf=num[3], f2=num[4], cost=num[5], penalty=num[6],
-            solve_time_ms=num[7] * 1e3,
-            violations={"obstacle": num[8], "separation": num[9], "rate": num[10]},
-            z=z, agents=man["agents"])
+            return _error(int(tok[1]), " ".join(tok[2:]))
+        num = [float(t) for t in tok[4:]]
+        z = num[9:]
+        if tok[0] != "OK" or len(z) != self._n_z:
+            raise SolverConnectionError(f"invalid answer from solve-stdin: {line[:200]!r}")
+        self._has_previous = True
+        return {
+            "exit_status": tok[1],
+            "num_outer_iterations": int(tok[2]),
+            "num_inner_iterations": int(tok[3]),
+            "last_problem_norm_fpr": num[0],
+            "delta_y_norm_over_c": 0.0,  # not printed by solve-stdin
+            "f2_norm": num[2],
+            "f_inf_norm": num[1],
+            "solve_time_ms": num[5] * 1e3,
+            "penalty": num[4],
+            "solution": z,
+            "lagrange_multipliers": [],  # not printed by solve-stdin
+            "cost": num[3],
+            "violations": {"obstacle": num[6], "separation": num[7], "rate": num[8]},
+            "initial_guess_source": source,
+        }

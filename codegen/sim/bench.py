@@ -20,13 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from codegen.backend.build import build
-from codegen.sim.loop import SimLog, simulate
+from codegen.sim.log import SimLog
+from codegen.sim.loop import simulate
 from codegen.sim.summary import summarize
+from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
 from codegen.verify.ipopt import IpoptReference
 
-PROBLEM = Path(__file__).resolve().parent.parent / "problems" / "formation.yaml"
+PROBLEM = SHIPPED_PROBLEMS / "formation.yaml"
 
 #: The paper's table (its hardware): Na -> (mean ms, max ms).
 PAPER_TABLE = {2: (1.19, 11.4), 3: (2.02, 18.8), 4: (2.86, 26.7), 5: (4.43, 29.8),
@@ -88,7 +90,7 @@ def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
 def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
     """IPOPT on the first `steps` states of the log, warm-started from its own shifted
     previous solution (as an MPC controller would run it)."""
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    lay = Layout.from_spec(spec)
     ref = IpoptReference(spec, tol=1e-6)
     ps = parameters_from_log(log, lay)[:steps]
     z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), lay.n_z // 3)
@@ -102,11 +104,24 @@ def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
             "steps": len(ps), "success": ok}
 
 
+def case_spec(case: BenchCase):
+    """The problem one case flies: the formation at Na agents with the case's settings."""
+    overrides = [f"agents={case.agents}", "solver.max_time_ms=null", *CONFIGS[case.config]]
+    return load_problem(PROBLEM, overrides)
+
+
+def case_steps(case: BenchCase, steps: int | None) -> int:
+    """How many closed-loop steps the case flies (``steps``, else the scenario's)."""
+    if steps is not None:
+        return int(steps)
+    spec = case_spec(case)
+    return spec.scenario.num_steps(spec.horizon.ts)
+
+
 def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
              baseline_steps: int, progress: Callable | None = None) -> dict:
     """Build and fly one case; returns its row of figures."""
-    overrides = [f"agents={case.agents}", "solver.max_time_ms=null", *CONFIGS[case.config]]
-    spec = load_problem(PROBLEM, overrides)
+    spec = case_spec(case)
     t0 = time.perf_counter()
     res = build(spec, crate_root / f"{case.config}_{case.agents}")
     build_s = time.perf_counter() - t0
@@ -177,9 +192,9 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
 
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
-    from codegen.sim.plots import _plt
+    from codegen.sim.plots import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     paths = []
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"),
@@ -228,33 +243,38 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     return paths
 
 
-def run_bench(agents: Sequence[int], steps: int | None, seed: int, baseline: str | None,
-              out: Path, configs: Sequence[str] = ("paper", "default"),
-              baseline_steps: int = 60, crate_root: Path = Path("generated") / "bench",
-              plots: bool = True, echo: Callable[[str], None] = print,
-              progress_factory: Callable[[str], Callable] | None = None) -> list[dict]:
-    """Run every (config, Na) case; write bench.json, bench.md and plots into `out`."""
-    out.mkdir(parents=True, exist_ok=True)
-    rows = []
+def bench_cases(configs: Sequence[str], agents: Sequence[int]) -> list[BenchCase]:
+    """Every (configuration, Na) cell in run order; ValueError on an unknown configuration."""
     for config in configs:
         if config not in CONFIGS:
             raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
-        for na in agents:
-            prog = progress_factory(f"{config} Na={na}") if progress_factory else None
-            row = run_case(BenchCase(config, na), steps, seed, crate_root,
-                           baseline_steps if baseline == "ipopt" else 0, prog)
-            t = row["solve_ms"]
-            echo(f"{config:8s} Na={na:2d}: mean {t['mean']:.2f} ms, p99 {t['p99']:.2f}, max "
-                 f"{t['max']:.2f}, sep. viol. {row['separation_violation_m']:.4f} m, obst. "
-                 f"{row['obstacle_penetration_m']:.4f} m")
-            rows.append(row)
+    return [BenchCase(config, na) for config in configs for na in agents]
+
+
+def write_bench(rows: Sequence[dict], out: Path, seed: int, steps: int | None,
+                plots: bool = True) -> list[Path]:
+    """bench.json, bench.md and (optionally) the figures in `out`; returns the paths."""
+    out.mkdir(parents=True, exist_ok=True)
     meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seed": seed,
-            "seed_text": f"seed {seed}", "steps": steps,
-            "machine": _machine()}
-    (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    (out / "bench.md").write_text(to_markdown(rows, meta) + "\n")
+            "seed_text": f"seed {seed}", "steps": steps, "machine": _machine()}
+    paths = [out / "bench.json", out / "bench.md"]
+    paths[0].write_text(json.dumps({"meta": meta, "rows": list(rows)}, indent=2) + "\n")
+    paths[1].write_text(to_markdown(rows, meta) + "\n")
     if plots:
-        plot_bench(rows, out)
+        paths += plot_bench(rows, out)
+    return paths
+
+
+def run_bench(agents: Sequence[int], steps: int | None, seed: int, baseline: str | None,
+              out: Path, configs: Sequence[str] = ("paper", "default"),
+              baseline_steps: int = 60, crate_root: Path = Path("generated") / "bench",
+              plots: bool = True) -> list[dict]:
+    """Run every (config, Na) case and write the results into `out` (no output of its own:
+    the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
+    rows = [run_case(case, steps, seed, crate_root,
+                     baseline_steps if baseline == "ipopt" else 0)
+            for case in bench_cases(configs, agents)]
+    write_bench(rows, out, seed, steps, plots)
     return rows
 
 

@@ -12,14 +12,14 @@ from typing import Any
 
 import numpy as np
 
-from codegen.sim.loop import SimLog
-from codegen.sim.summary import obstacle_clearance, pair_distances
+from codegen.sim.log import SimLog
 from codegen.spec.models import ProblemSpec
+from codegen.verify.metrics import obstacle_clearance, pair_distances
 
 DPI = 120
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
     try:
         import matplotlib
     except ImportError as e:
@@ -32,14 +32,14 @@ def _plt() -> Any:
 
 
 def _colors(n: int) -> list:
-    plt = _plt()
+    plt = pyplot()
     cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
     return [cmap(i % cmap.N) for i in range(n)]
 
 
 def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -50,7 +50,7 @@ def _title(log: SimLog, what: str) -> str:
 def _closest_pair(log: SimLog, spec: ProblemSpec) -> tuple[int, tuple[int, int], float] | None:
     if log.agents < 2:
         return None
-    dist, pairs = pair_distances(log, spec.separation.half_height)
+    dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
     k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
     return int(k), pairs[c], float(dist[k, c])
 
@@ -66,7 +66,7 @@ def _moving_instants(log: SimLog, count: int) -> np.ndarray:
 
 def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """3D paths with the cylinders drawn to scale (equal axes), start and goal marked."""
-    plt = _plt()
+    plt = pyplot()
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_subplot(projection="3d")
     pos = log.x[:, :, :3]
@@ -111,7 +111,7 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Top view: paths, cylinders (nominal and planning radius) and r_safety/2 circles around
     every agent at the closest approach (and at a few other instants, faint)."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.patches import Circle
 
     fig, ax = plt.subplots(figsize=(10, 7))
@@ -164,14 +164,14 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Pairwise horizontal distances over time with r_safety (and the planning radius); below,
     each agent's clearance to the nearest cylinder."""
-    plt = _plt()
+    plt = pyplot()
     has_obs = bool(np.any(log.obstacles[:, 3] > 0)) if log.obstacles.size else False
     fig, axes = plt.subplots(2 if has_obs else 1, 1, figsize=(10, 7 if has_obs else 4.5),
                              sharex=True, squeeze=False)
     ax = axes[0, 0]
     r_s, margin = spec.separation.r_safety, spec.separation.margin
     if log.agents > 1:
-        dist, pairs = pair_distances(log, spec.separation.half_height)
+        dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
         for c, (i, k) in enumerate(pairs):
             ax.plot(log.t, dist[:, c], lw=0.9, alpha=0.7,
                     label=f"{i}-{k}" if len(pairs) <= 10 else None)
@@ -186,7 +186,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.legend(loc="upper right", fontsize=8, ncols=3)
     if has_obs:
         ax = axes[1, 0]
-        clr = obstacle_clearance(log).min(axis=2)
+        clr = obstacle_clearance(log.x[:, :, :3], log.obstacles).min(axis=2)
         cols = _colors(log.agents)
         for i in range(log.agents):
             ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=f"agent {i}")
@@ -204,7 +204,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 
 def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Solve time per step with the deadline, outer iterations and ||F||_inf."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True,
                              gridspec_kw={"height_ratios": [2.2, 1, 1]})
     t = log.t[:-1]
@@ -250,7 +250,7 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 
 def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Inputs T, phi_ref, theta_ref of every agent with their bounds."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
     cols = _colors(log.agents)
     names = ("thrust T (m/s²)", "roll ref. φ_ref (rad)", "pitch ref. θ_ref (rad)")
@@ -277,7 +277,7 @@ def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 
 def plot_tracking(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Positions x, y, z of every agent against their references."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     cols = _colors(log.agents)
     refs = np.concatenate([log.x_ref, log.x_ref[-1:]]) if log.steps else log.x
@@ -305,7 +305,7 @@ FIGURES = {
 
 def plot_all(log: SimLog, spec: ProblemSpec | None, out_dir: str | Path) -> list[Path]:
     """Write every figure as out_dir/<name>.png; returns the paths in FIGURES order."""
-    _plt()
+    pyplot()
     spec = spec or log.spec()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

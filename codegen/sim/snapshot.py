@@ -19,11 +19,11 @@ def _state(positions, velocity) -> np.ndarray:
     return x
 
 
-def demo_parameter(spec: ProblemSpec, at: float | None = None) -> tuple[np.ndarray, str]:
+def snapshot_parameter(spec: ProblemSpec, at: float | None = None) -> tuple[np.ndarray, str]:
     """(p, description). With `at`: the scenario's start at rest with the reference in force at
     time `at`. Without: the start line moved to 1 m before the first obstacle, flying at 1 m/s
     towards the final reference (obstacle and separation terms active)."""
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    lay = Layout.from_spec(spec)
     sc = spec.scenario
     if sc is None:
         raise ValueError(f"problem {spec.name!r} has no scenario section to take a state from")

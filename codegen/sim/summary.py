@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.sim.loop import SimLog
+from codegen.sim.log import SimLog
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 
@@ -28,32 +28,6 @@ def _state_refs(log: SimLog) -> np.ndarray:
     if log.steps == 0:
         return np.zeros_like(log.x)
     return np.concatenate([log.x_ref, log.x_ref[-1:]])
-
-
-def pair_distances(log: SimLog, half_height: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
-    """Horizontal distance of every pair (K+1, n_pairs); inf where the pair is at least
-    ``half_height`` apart vertically (the separation constraint does not apply there)."""
-    pos = log.x[:, :, :3]
-    pairs = [(i, k) for i in range(log.agents) for k in range(i + 1, log.agents)]
-    out = np.full((pos.shape[0], len(pairs)), np.inf)
-    for c, (i, k) in enumerate(pairs):
-        d = pos[:, i] - pos[:, k]
-        rho = np.hypot(d[:, 0], d[:, 1])
-        out[:, c] = np.where(np.abs(d[:, 2]) < half_height, rho, np.inf)
-    return out, pairs
-
-
-def obstacle_clearance(log: SimLog) -> np.ndarray:
-    """Horizontal distance to the nominal cylinder surface (K+1, Na, n_obstacles), positive
-    outside; inf where the agent is above or below the cylinder."""
-    pos = log.x[:, :, :3]
-    out = np.full((*pos.shape[:2], len(log.obstacles)), np.inf)
-    for s, (ox, oy, oz, r, length) in enumerate(log.obstacles):
-        if r <= 0:
-            continue
-        rho = np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
-        out[..., s] = np.where(np.abs(pos[..., 2] - oz) < length / 2, rho - r, np.inf)
-    return out
 
 
 def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
@@ -77,7 +51,7 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
                            "min_distance_m": None, "pair": None, "time_s": None,
                            "shortfall_m": 0.0}
     if log.agents > 1:
-        dist, pairs = pair_distances(log, half)
+        dist, pairs = metrics.pair_distances(pos, half)
         k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
         if np.isfinite(dist[k, c]):
             sep.update(min_distance_m=float(dist[k, c]), pair=list(pairs[c]),
@@ -90,7 +64,7 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
                            "min_clearance_m": None, "agent": None, "obstacle": None,
                            "time_s": None}
     if obs["count"]:
-        clr = obstacle_clearance(log)
+        clr = metrics.obstacle_clearance(pos, log.obstacles)
         k, i, s = np.unravel_index(int(np.argmin(clr)), clr.shape)
         if np.isfinite(clr[k, i, s]):
             obs.update(min_clearance_m=float(clr[k, i, s]), agent=int(i), obstacle=int(s),
@@ -203,5 +177,5 @@ def write_summary(s: dict[str, Any], out_dir: str | Path) -> Path:
     return md
 
 
-__all__ = ["SETTLE_WINDOW_S", "format_table", "obstacle_clearance", "pair_distances",
+__all__ = ["SETTLE_WINDOW_S", "format_table",
            "summarize", "to_markdown", "write_summary"]

@@ -7,8 +7,12 @@ the clients, the simulator and the tests) derives its indices from :class:`Layou
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from codegen.spec.models import ProblemSpec
 
 NX = 8  #: states per agent: px, py, pz, vx, vy, vz, phi, theta
 NU = 3  #: inputs per agent: T, phi_ref, theta_ref
@@ -45,6 +49,11 @@ class Layout:
     agents: int
     horizon: int
     capacity: int
+
+    @classmethod
+    def from_spec(cls, spec: ProblemSpec) -> Layout:
+        """The layout of a problem: its agents, horizon N and obstacle capacity."""
+        return cls(spec.agents, spec.horizon.N, spec.obstacles.capacity)
 
     # -- dimensions -------------------------------------------------------------------------
     @property

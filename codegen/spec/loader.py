@@ -4,6 +4,9 @@ One schema table (:data:`SCHEMA`, key path -> entry) drives validation, ``--set`
 the key reference in ``docs/problem-file.md`` (:func:`schema_markdown`). Defaults are not
 repeated here: they are read from the dataclasses in :mod:`codegen.spec.models`.
 
+A scenario naming a family (``scenario.generator.family``) is generated during validation
+(:mod:`codegen.spec.scenarios`), after the overrides, so a loaded spec is always concrete.
+
 Every problem is reported, not only the first, as ``file:line: key.path: what is wrong`` (or
 ``--set key=value: key.path: ...`` for an override), collected in a :class:`ProblemFileError`.
 
@@ -14,14 +17,11 @@ resolved spec as JSON; ``--write-docs docs/problem-file.md`` regenerates the key
 from __future__ import annotations
 
 import abc
-import argparse
 import dataclasses
 import difflib
 import ipaddress
-import json
 import math
 import re
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,27 +29,32 @@ from typing import Any
 
 import yaml
 
+from codegen.errors import Issue, ProblemFileError
+from codegen.spec import scenarios as _families
 from codegen.spec.models import (
     Cylinder,
+    GeneratorSpec,
     HorizonSpec,
     InputsSpec,
     ModelSpec,
     NoiseSpec,
     ObstaclesSpec,
     ProblemSpec,
+    RandomFamilySpec,
     ReferenceChange,
     ScenarioSpec,
     SeparationSpec,
     ServerSpec,
     SolverSpec,
+    SwapFamilySpec,
     WeightsSpec,
     line_positions,
 )
 
 __all__ = [
     "SCHEMA", "Issue", "ProblemFileError", "apply_overrides", "load_problem",
-    "load_problem_text", "load_scenario", "load_scenario_text", "schema_markdown",
-    "spec_from_dict", "update_docs", "validate_spec",
+    "load_problem_text", "load_scenario", "load_scenario_text", "scenario_from_dict",
+    "schema_markdown", "spec_from_dict", "update_docs", "validate_spec",
 ]
 
 NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"
@@ -58,26 +63,7 @@ NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"
 # --------------------------------------------------------------------------- issues
 
 
-@dataclass(frozen=True)
-class Issue:
-    """One thing wrong with a problem file."""
-
-    location: str  # "file:line", or "--set key=value" for an override
-    path: str  # dotted key path, e.g. "weights.Qx[3]"; "" for whole-file problems
-    message: str
-
-    def __str__(self) -> str:
-        if self.path:
-            return f"{self.location}: {self.path}: {self.message}"
-        return f"{self.location}: {self.message}"
-
-
-class ProblemFileError(ValueError):
-    """All issues found in a problem file; ``str()`` gives one line per issue."""
-
-    def __init__(self, issues: Sequence[Issue]):
-        self.issues = list(issues)
-        super().__init__("\n".join(str(i) for i in self.issues))
+# Issue and ProblemFileError live in codegen.errors (re-exported here).
 
 
 # --------------------------------------------------------------------------- located tree
@@ -103,9 +89,13 @@ _YAML_TAG = "tag:yaml.org,2002:"
 class _Ctx:
     """Issue collector plus the values other sections depend on."""
 
-    def __init__(self, agents: int | None = None, capacity: int | None = None):
+    def __init__(self, agents: int | None = None, capacity: int | None = None,
+                 separation: SeparationSpec | None = None,
+                 obstacles: ObstaclesSpec | None = None):
         self.agents = agents
         self.capacity = capacity
+        self.separation = separation  # scenario families need these two
+        self.obstacles = obstacles
         self._issues: list[tuple[tuple[int, int], int, Issue]] = []
 
     def add(self, where: _Node | tuple[str, tuple[int, int]], path: str, message: str) -> None:
@@ -524,6 +514,8 @@ class Items:
 
 F_POS, F_NONNEG = Float(gt=0), Float(ge=0)
 _POSITIONS = PositionsType()
+_RANGE, _BAND, _SIZES = Vec(2, Float()), Vec(2, F_NONNEG), Vec(2, F_POS)  # [min, max]
+_COUNTS, _FRACTIONS = Vec(2, Int(ge=0)), Vec(2, Float(ge=0, le=1))
 
 #: The one table: key path -> entry, in dataclass field order.
 SCHEMA: dict[str, Leaf | Section | Items] = {
@@ -558,6 +550,8 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "separation.r_safety": Leaf(F_POS, "Horizontal safety distance between agents, m."),
     "separation.half_height": Leaf(F_POS, "Vertical half-height L of the separation cylinder, m."),
     "separation.margin": Leaf(F_NONNEG, "Back-off added to r_safety when planning, m."),
+    "separation.vertical_margin": Leaf(F_NONNEG, "Back-off added to the half-height L when "
+                                       "planning (the cylinder's vertical edge), m."),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(Int(ge=0), "Obstacle slots M in p (fixed at build time); an "
                                           "unused slot has r = 0."),
@@ -617,6 +611,67 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario.obstacles[].height": Leaf(F_POS, "Height l, m (extends l/2 above and below oz)."),
     "scenario.outer_iterations": Leaf(Nullable(Int(ge=1)), "Overrides "
                                       "solver.max_outer_iterations in this run; null: no."),
+    "scenario.generator": Section(GeneratorSpec, "A scenario family that generates `start`, "
+                                  "`references`, `obstacles` and `duration` "
+                                  "(docs/simulation.md#scenario-families); null or absent: none."),
+    "scenario.generator.family": Leaf(Nullable(Choice(*_families.FAMILIES)),
+                                      "`random` or `swap`: generate the scenario (then leave "
+                                      "start, references, obstacles and duration out); null: "
+                                      "the knobs below only serve `--scenario FAMILY:SEED`."),
+    "scenario.generator.seed": Leaf(Int(ge=0), "Layout seed: picks the layout only (the noise "
+                                               "has `scenario.seed`)."),
+    "scenario.generator.random": Section(RandomFamilySpec, "Knobs of `random:SEED`: random "
+                                         "starts, targets and cylinders in an area."),
+    "scenario.generator.random.x": Leaf(_RANGE, "x range [min, max] of starts, targets and "
+                                                "cylinder centres, m."),
+    "scenario.generator.random.y": Leaf(_RANGE, "y range [min, max], m."),
+    "scenario.generator.random.altitude": Leaf(_BAND, "Altitude band [min, max] of starts and "
+                                                      "targets, m."),
+    "scenario.generator.random.cylinders": Leaf(_COUNTS, "Number of cylinders [min, max], "
+                                                         "clipped to obstacles.capacity."),
+    "scenario.generator.random.cylinder_radius": Leaf(_SIZES, "Cylinder radius range, m."),
+    "scenario.generator.random.cylinder_height": Leaf(_SIZES, "Cylinder height range, m; "
+                                                      "centred on the middle of the band."),
+    "scenario.generator.random.spacing": Leaf(F_POS, "Least horizontal distance between two "
+                                                     "starts, and between two targets (at least "
+                                                     "the separation planning radius); also "
+                                                     "between cylinder surfaces, m."),
+    "scenario.generator.random.clearance": Leaf(F_NONNEG, "Least horizontal distance of a "
+                                                          "start or target from a cylinder "
+                                                          "surface (at least obstacles.margin), "
+                                                          "m."),
+    "scenario.generator.random.duration": Leaf(Nullable(F_POS), "Simulated time, s; null: 6 s "
+                                                                "+ 1 s per metre of the longest"
+                                                                " start-target leg."),
+    "scenario.generator.swap": Section(SwapFamilySpec, "Knobs of `swap:SEED`: antipodal swaps "
+                                       "through the centre of a circle on two flight levels."),
+    "scenario.generator.swap.radius": Leaf(_SIZES, "Circle radius range, m; its min is raised "
+                                                   "to fit the agents `spacing` apart."),
+    "scenario.generator.swap.altitude": Leaf(_BAND, "Band [min, max] both flight levels lie "
+                                                    "in, m."),
+    "scenario.generator.swap.level_gap": Leaf(Nullable(F_NONNEG), "Nominal height between the "
+                                                                  "two levels, m; null: "
+                                                                  "separation.half_height."),
+    "scenario.generator.swap.level_jitter": Leaf(F_NONNEG, "The gap is drawn uniformly from "
+                                                           "level_gap +- this, m."),
+    "scenario.generator.swap.spacing": Leaf(F_POS, "Least horizontal distance between "
+                                                   "neighbours on the circle (at least the "
+                                                   "separation planning radius), m."),
+    "scenario.generator.swap.cylinders": Leaf(_COUNTS, "Number of cylinders [min, max], "
+                                                       "clipped to obstacles.capacity."),
+    "scenario.generator.swap.cylinder_radius": Leaf(_SIZES, "Cylinder radius range, m."),
+    "scenario.generator.swap.cylinder_height": Leaf(_SIZES, "Cylinder height range, m."),
+    "scenario.generator.swap.cylinder_offset": Leaf(_FRACTIONS, "Distance of a cylinder axis "
+                                                                "from the centre, as a fraction"
+                                                                " of the circle radius."),
+    "scenario.generator.swap.clearance": Leaf(F_NONNEG, "Least horizontal distance of the "
+                                                        "centre, every start and every target "
+                                                        "from a cylinder surface (at least "
+                                                        "obstacles.margin), m."),
+    "scenario.generator.swap.duration": Leaf(Nullable(F_POS), "Simulated time, s; null: 6 s + "
+                                                              "1 s per metre of the diameter."),
+    "scenario.description": Leaf(Nullable(Str()), "One line for logs and reports; null: none, "
+                                                  "or the generator's."),
 }
 
 
@@ -723,14 +778,75 @@ def _check_scenario(values: dict[str, Any], entries: dict[str, _Node], path: str
                         f"agents {seen[p]} and {i} start at the same position {list(p)}")
                 ok = False
             seen.setdefault(p, i)
+    if _names_generator(entries):
+        ok = _generate(values, entries, path, ctx) and ok
     return ok
+
+
+_GENERATED = ("duration", "start", "references", "obstacles")  # what a scenario family fills
+
+
+def _names_generator(entries: dict[str, _Node]) -> bool:
+    """Whether a scenario mapping's ``generator.family`` is given and not null."""
+    gen = entries.get("generator")
+    fam = gen.value.get("family") if gen is not None and gen.kind == "map" else None
+    return fam is not None and not _is_null(fam)
+
+
+def _node_at(node: _Node, keys: Sequence[str]) -> _Node:
+    """The deepest node along ``keys`` below ``node`` (to blame a generator knob's line)."""
+    for key in keys:
+        if node.kind != "map" or key not in node.value:
+            break
+        node = node.value[key]
+    return node
+
+
+def _generate(values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx) -> bool:
+    """Fill the generated keys of a scenario from its family; given ones must match them."""
+    gen = values.get("generator")
+    needed = (ctx.agents, ctx.separation, ctx.obstacles)
+    if not isinstance(gen, GeneratorSpec) or gen.family is None or None in needed:
+        return False  # the reason has been reported where the value is
+    try:
+        lay = _families.layout(gen, *needed)  # type: ignore[arg-type]
+    except _families.ScenarioError as e:
+        keys = e.key.split(".")
+        ctx.add(_node_at(entries["generator"], keys[1:]), f"{path}.{e.key}", e.message)
+        return False
+    made = {"duration": lay.duration, "start": lay.start,
+            "references": (ReferenceChange(0.0, lay.targets),), "obstacles": lay.cylinders}
+    ok = True
+    for key, value in made.items():
+        if key not in entries:
+            values[key] = value
+        elif key in values and values[key] != value:
+            ctx.add(entries[key], f"{path}.{key}", f"is generated by scenario.generator "
+                    f"({gen.name}); leave it out, or set scenario.generator.family: null to "
+                    "give it explicitly")
+            ok = False
+    if values.get("description") is None:
+        values["description"] = lay.description
+    return ok
+
+
+def _check_family(values: dict[str, Any], entries: dict[str, _Node], path: str,
+                  ctx: _Ctx) -> bool:
+    """A family's knobs alone: every [min, max] range ordered."""
+    issues = _families.knob_issues(_last(path), values)
+    for key, message in issues:
+        ctx.add(entries[key], f"{path}.{key}", message)
+    return not issues
 
 
 _CHECKS: dict[str, Callable[[dict[str, Any], dict[str, _Node], str, _Ctx], bool]] = {
     "inputs": _check_inputs,
     "scenario": _check_scenario,
+    "scenario.generator.random": _check_family,
+    "scenario.generator.swap": _check_family,
 }
-_CONTEXT_KEYS = {"agents": "agents", "obstacles.capacity": "capacity"}
+_CONTEXT_KEYS = {"agents": "agents", "obstacles.capacity": "capacity",
+                 "separation": "separation", "obstacles": "obstacles"}
 
 
 # --------------------------------------------------------------------------- building
@@ -750,6 +866,7 @@ def _build(schema_path: str, path: str, node: _Node | None, where: _Node | tuple
     else:
         entries = node.value
     children = _CHILDREN[schema_path]
+    generated = schema_path == "scenario" and _names_generator(entries)
     for key, child in entries.items():
         if key not in children:
             elsewhere = [p for p in SCHEMA if _last(p) == key]
@@ -761,7 +878,9 @@ def _build(schema_path: str, path: str, node: _Node | None, where: _Node | tuple
         child = entries.get(name)
         if child is None:
             default = _field_default(cls, name)
-            if default is dataclasses.MISSING:
+            if generated and name in _GENERATED:
+                pass  # filled by the scenario family (_generate)
+            elif default is dataclasses.MISSING:
                 ctx.add(where, cpath, "required key is missing")
                 ok = False
             else:
@@ -983,22 +1102,41 @@ def load_problem(path: str | Path, overrides: Sequence[str] = (),
     return _load(text, str(path), overrides, scen, ctx)
 
 
+def _problem_ctx(problem: ProblemSpec) -> _Ctx:
+    """Issue collector knowing what a scenario is checked and generated against."""
+    return _Ctx(agents=problem.agents, capacity=problem.obstacles.capacity,
+                separation=problem.separation, obstacles=problem.obstacles)
+
+
 def load_scenario_text(text: str, filename: str, problem: ProblemSpec,
                        overrides: Sequence[str] = ()) -> ScenarioSpec:
     """Validate a scenario mapping against ``problem`` (its agents and obstacle capacity)."""
-    ctx = _Ctx(agents=problem.agents, capacity=problem.obstacles.capacity)
+    ctx = _problem_ctx(problem)
     snode = _unwrap_scenario(_compose(text, filename, 0, ctx, path="scenario"))
     if snode is None:
         ctx.add((f"{filename}:1", (0, 1)), "scenario", "the scenario file is empty")
+    return _scenario_of(snode, f"{filename}:1", overrides, ctx)
+
+
+def scenario_from_dict(data: dict[str, Any], problem: ProblemSpec, source: str = "<dict>",
+                       overrides: Sequence[str] = ()) -> ScenarioSpec:
+    """Validate a scenario mapping given as plain data (``source`` names it in issues);
+    a ``generator.family`` in it is generated for ``problem``."""
+    ctx = _problem_ctx(problem)
+    return _scenario_of(_from_python(data, source, (0, 0)), source, overrides, ctx)
+
+
+def _scenario_of(snode: Any, loc: str, overrides: Sequence[str], ctx: _Ctx) -> Any:
+    """Build a located scenario mapping (``loc`` blames the mapping itself)."""
     if isinstance(snode, _Node):
-        snode.loc, snode.order = f"{filename}:1", (0, 1)
-    root = _Node("map", {"scenario": snode}, f"{filename}:1", (0, 1)) \
+        snode.loc, snode.order = loc, (0, 1)
+    root = _Node("map", {"scenario": snode}, loc, (0, 1)) \
         if isinstance(snode, _Node) else _BAD
     root = _apply_overrides(root, overrides, ctx, only_prefix="scenario")
     scen = _BAD
     if isinstance(root, _Node):
         node = root.value.get("scenario")
-        scen = _build("scenario", "scenario", node, (f"{filename}:1", (0, 1)), ctx)
+        scen = _build("scenario", "scenario", node, (loc, (0, 1)), ctx)
     ctx.raise_if_any()
     return scen
 
@@ -1083,7 +1221,7 @@ def schema_markdown() -> str:
 
 
 DOCS_BEGIN = ("<!-- BEGIN KEY TABLE: generated from codegen/spec/loader.py SCHEMA by "
-              "`python -m codegen.spec.loader --write-docs docs/problem-file.md`; "
+              "`cnmpc-gen keys --write-docs docs/problem-file.md`; "
               "do not edit by hand -->")
 DOCS_END = "<!-- END KEY TABLE -->"
 
@@ -1092,33 +1230,3 @@ def update_docs(text: str) -> str:
     """``text`` with the block between the key-table markers replaced by schema_markdown()."""
     start, end = text.index(DOCS_BEGIN), text.index(DOCS_END)
     return text[:start] + DOCS_BEGIN + "\n\n" + schema_markdown() + "\n" + text[end:]
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m codegen.spec.loader",
-                                 description="Validate a problem file and print the resolved "
-                                             "spec as JSON; or regenerate the docs key table.")
-    ap.add_argument("file", nargs="?", help="problem file (YAML)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[],
-                    metavar="KEY=VALUE", help="override a key (VALUE is YAML)")
-    ap.add_argument("--scenario", metavar="FILE", help="scenario file replacing `scenario`")
-    ap.add_argument("--write-docs", metavar="MD", help="rewrite the key table in MD")
-    args = ap.parse_args(argv)
-    if args.write_docs:
-        p = Path(args.write_docs)
-        p.write_text(update_docs(p.read_text(encoding="utf-8")), encoding="utf-8")
-    if args.file:
-        try:
-            spec = load_problem(args.file, args.overrides, args.scenario)
-        except ProblemFileError as e:
-            print(e, file=sys.stderr)
-            return 1
-        print(json.dumps(spec.to_dict(), indent=2))
-    elif not args.write_docs:
-        ap.print_usage(sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

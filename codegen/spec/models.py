@@ -163,11 +163,18 @@ class SeparationSpec(_Spec):
     r_safety: float = 0.4
     half_height: float = 1.0
     margin: float = 0.0  # added to r_safety when planning, m
+    vertical_margin: float = 0.0  # added to the half-height L when planning, m
 
     @property
     def planning_radius(self) -> float:
         """r_safety + margin: the radius the controller plans with."""
         return self.r_safety + self.margin
+
+    @property
+    def planning_half_height(self) -> float:
+        """L + vertical_margin: the half-height the controller plans with (the back-off of the
+        cylinder's vertical edge, where the product form of h is flat)."""
+        return self.half_height + self.vertical_margin
 
 
 @dataclass(frozen=True)
@@ -245,9 +252,63 @@ class Cylinder(_Spec):
         return (*self.center, self.radius, self.height)
 
 
+Range = tuple[float, float]  # [min, max]
+
+
+@dataclass(frozen=True)
+class RandomFamilySpec(_Spec):
+    """Knobs of the ``random:SEED`` family: random starts, targets and cylinders in an area."""
+
+    x: Range = (-4.0, 4.0)  # area of starts, targets and cylinder centres, m
+    y: Range = (-4.0, 4.0)
+    altitude: Range = (0.5, 2.0)  # band of start and target altitudes, m
+    cylinders: tuple[int, int] = (1, 3)  # count range, clipped to obstacles.capacity
+    cylinder_radius: Range = (0.3, 0.8)  # m
+    cylinder_height: Range = (4.0, 10.0)  # m, centred on the middle of the altitude band
+    spacing: float = 1.0  # least horizontal distance between starts (and between targets), m
+    clearance: float = 0.5  # least horizontal distance of a start/target from a cylinder, m
+    duration: float | None = None  # s; None: 6 s + 1 s per metre of the longest leg
+
+
+@dataclass(frozen=True)
+class SwapFamilySpec(_Spec):
+    """Knobs of the ``swap:SEED`` family: antipodal swaps across a circle on two levels."""
+
+    radius: Range = (2.0, 3.0)  # circle radius range, m (raised to fit the spacing)
+    altitude: Range = (0.5, 2.0)  # band the two flight levels are drawn from, m
+    level_gap: float | None = None  # nominal dz between the levels, m; None: half_height
+    level_jitter: float = 0.1  # the gap is drawn from level_gap +- this, m
+    spacing: float = 1.0  # least horizontal distance between neighbours on the circle, m
+    cylinders: tuple[int, int] = (0, 1)  # count range, clipped to obstacles.capacity
+    cylinder_radius: Range = (0.2, 0.5)  # m
+    cylinder_height: Range = (4.0, 10.0)  # m
+    cylinder_offset: Range = (0.3, 0.6)  # axis distance from the centre / circle radius
+    clearance: float = 0.5  # least horizontal distance of the centre, a start or a target
+    duration: float | None = None  # s; None: 6 s + 1 s per metre of the diameter
+
+
+@dataclass(frozen=True)
+class GeneratorSpec(_Spec):
+    """A scenario family and its layout seed (not the noise seed), with every family's knobs."""
+
+    family: str | None = None  # "random" | "swap"; None: knobs only (for --scenario FAMILY:SEED)
+    seed: int = 0  # layout seed
+    random: RandomFamilySpec = field(default_factory=RandomFamilySpec)
+    swap: SwapFamilySpec = field(default_factory=SwapFamilySpec)
+
+    @property
+    def name(self) -> str | None:
+        """``family:seed`` (as ``--scenario`` takes it), or None without a family."""
+        return None if self.family is None else f"{self.family}:{self.seed}"
+
+
 @dataclass(frozen=True)
 class ScenarioSpec(_Spec):
-    """A closed-loop simulation: start, reference schedule, obstacles, noise."""
+    """A closed-loop simulation: start, reference schedule, obstacles, noise.
+
+    With ``generator.family`` set, start, references, obstacles and duration were generated
+    by :mod:`codegen.spec.scenarios` (the loader does it); ``description`` says what they are.
+    """
 
     duration: float  # s
     start: Positions  # agents start at rest (zero velocity and attitude)
@@ -256,6 +317,8 @@ class ScenarioSpec(_Spec):
     noise: NoiseSpec = field(default_factory=NoiseSpec)
     obstacles: tuple[Cylinder, ...] = ()  # at most obstacles.capacity
     outer_iterations: int | None = None  # overrides solver.max_outer_iterations in this run
+    generator: GeneratorSpec | None = None  # the family that generated this scenario, if any
+    description: str | None = None  # one line for logs and reports
 
     def num_steps(self, ts: float) -> int:
         """Number of controller steps in ``duration``."""

@@ -39,11 +39,6 @@ class Kernels:
         return tuple(getattr(self, name) for name in KERNEL_NAMES)
 
 
-def planning_r_safety(spec: ProblemSpec) -> float:
-    """Separation radius used when planning: r_safety plus the safety margin."""
-    return spec.separation.r_safety + spec.separation.margin
-
-
 def _quad(v: ca.SX, weights) -> ca.SX:
     return ca.sum1(ca.DM(list(weights)) * v * v)
 
@@ -69,8 +64,8 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
 
 def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     """Agent-agent separation constraint g <= 0; [g]_+ is problem.md's h."""
-    big_l = spec.separation.half_height
-    rs = planning_r_safety(spec)
+    big_l = spec.separation.planning_half_height
+    rs = spec.separation.planning_radius
     dz = pi[2] - pl[2]
     g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2
                                              - (pi[1] - pl[1]) ** 2)

@@ -46,7 +46,7 @@ class Ocp:
 def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
     """Assemble l(z, p) and F(z, p) for `spec` from its kernels."""
     k = kernels or build_kernels(spec)
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    lay = Layout.from_spec(spec)
     na, n, m = lay.agents, lay.horizon, lay.capacity
     z = ca.SX.sym("z", lay.n_z)
     p = ca.SX.sym("p", lay.n_p)

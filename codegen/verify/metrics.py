@@ -29,7 +29,7 @@ class Violations:
 
 
 def _layout(spec: ProblemSpec) -> Layout:
-    return Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    return Layout.from_spec(spec)
 
 
 def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -53,49 +53,51 @@ def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
                  + np.sum(np.asarray(w.Qdu) * (u - prev) ** 2))
 
 
+def obstacle_clearance(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
+                       ) -> np.ndarray:
+    """Horizontal distance of positions (..., Na, 3) to every cylinder surface (radius grown by
+    `margin`), shape (..., Na, n_obstacles): positive outside, inf where the point is above or
+    below the cylinder or the obstacle is inactive (r = 0)."""
+    pos = np.asarray(positions, float)
+    rows = np.asarray(obstacles, float).reshape(-1, 5)
+    out = np.full((*pos.shape[:-1], len(rows)), np.inf)
+    for s, (ox, oy, oz, r, length) in enumerate(rows):
+        if r <= 0:
+            continue
+        rho = np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
+        out[..., s] = np.where(np.abs(pos[..., 2] - oz) < length / 2, rho - (r + margin), np.inf)
+    return out
+
+
 def obstacle_penetration(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
                          ) -> float:
     """Deepest penetration of positions (..., 3) into active cylinders (rows ox oy oz r l),
-    with radii grown by `margin`."""
-    pos = np.asarray(positions, float).reshape(-1, 3)
-    worst = 0.0
-    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, 5):
-        if r <= 0:
-            continue
-        rho = np.hypot(pos[:, 0] - ox, pos[:, 1] - oy)
-        inside = np.abs(pos[:, 2] - oz) < length / 2
-        if np.any(inside):
-            worst = max(worst, float(np.max(np.where(inside, r + margin - rho, 0.0))))
-    return max(worst, 0.0)
+    with radii grown by `margin`; 0 when none is entered."""
+    clr = obstacle_clearance(np.asarray(positions, float).reshape(-1, 1, 3), obstacles, margin)
+    return max(float(-clr.min()), 0.0) if clr.size else 0.0
+
+
+def pair_distances(positions: np.ndarray, half_height: float
+                   ) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Horizontal distance of every pair i < k over positions (T, Na, 3): shape (T, n_pairs),
+    inf where the pair is at least `half_height` apart vertically (the separation constraint
+    does not apply there); and the pairs in that column order."""
+    pos = np.asarray(positions, float)
+    na = pos.shape[1]
+    pairs = [(i, k) for i in range(na) for k in range(i + 1, na)]
+    out = np.full((pos.shape[0], len(pairs)), np.inf)
+    for c, (i, k) in enumerate(pairs):
+        d = pos[:, i] - pos[:, k]
+        rho = np.hypot(d[:, 0], d[:, 1])
+        out[:, c] = np.where(np.abs(d[:, 2]) < half_height, rho, np.inf)
+    return out, pairs
 
 
 def separation_shortfall(positions: np.ndarray, r_safety: float, half_height: float) -> float:
     """Largest r_safety - horizontal distance over pairs closer than half_height vertically;
-    positions (T, Na, 3)."""
-    pos = np.asarray(positions, float)
-    na = pos.shape[1]
-    worst = 0.0
-    for i in range(na):
-        for k in range(i + 1, na):
-            d = pos[:, i] - pos[:, k]
-            rho = np.hypot(d[:, 0], d[:, 1])
-            close = np.abs(d[:, 2]) < half_height
-            if np.any(close):
-                worst = max(worst, float(np.max(np.where(close, r_safety - rho, 0.0))))
-    return max(worst, 0.0)
-
-
-def min_separation(positions: np.ndarray) -> tuple[float, tuple[int, int], int]:
-    """Smallest horizontal pair distance over (T, Na, 3): (distance, pair, time index)."""
-    pos = np.asarray(positions, float)
-    best = (np.inf, (-1, -1), -1)
-    for i in range(pos.shape[1]):
-        for k in range(i + 1, pos.shape[1]):
-            rho = np.hypot(*(pos[:, i, :2] - pos[:, k, :2]).T)
-            t = int(np.argmin(rho))
-            if rho[t] < best[0]:
-                best = (float(rho[t]), (i, k), t)
-    return best
+    positions (T, Na, 3); 0 when no pair is inside the separation cylinder."""
+    dist, _ = pair_distances(positions, half_height)
+    return max(float(r_safety - dist.min()), 0.0) if dist.size else 0.0
 
 
 def rate_excess(inputs: np.ndarray, u_prev: np.ndarray, rate_max) -> float:

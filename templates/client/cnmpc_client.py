@@ -9,9 +9,11 @@ controller) and is importable as ``codegen.runtime.client`` from cnmpc-gen.
         sol = s.solve(x0=x0, u_prev=u_prev, x_ref=x_ref, obstacles=[(3, 0, 1, 0.8, 10)])
         apply(sol.u0)                                      # (Na, 3): T, phi_ref, theta_ref
 
-Default transport: one persistent TCP connection (TCP_NODELAY), one JSON line per answer.
-``compat=True`` speaks OpEn's one-shot framing (connect, send, half-close, read to EOF) instead.
-Every call is bounded in time (``timeout``) and in response size (``max_response_bytes``).
+A :class:`Solver` talks through a :class:`Transport` (request dict in, answer dict out).
+:meth:`Solver.start` / :meth:`Solver.connect` use :class:`TcpTransport` (one persistent TCP
+connection, TCP_NODELAY, one JSON line per answer) or, with ``compat=True``,
+:class:`OneShotTcpTransport` (OpEn's framing: connect, send, half-close, read to EOF). Every TCP
+call is bounded in time (``timeout``) and in response size (``max_response_bytes``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 try:  # optional
     import numpy as _np
@@ -41,6 +43,8 @@ __all__ = [
     "DEFAULT_MAX_RESPONSE_BYTES",
     "DEFAULT_TIMEOUT",
     "Dimensions",
+    "OneShotTcpTransport",
+    "ServerProcess",
     "ServerStartError",
     "Solution",
     "Solver",
@@ -48,6 +52,8 @@ __all__ = [
     "SolverError",
     "SolverTimeoutError",
     "TOKEN_ENV",
+    "TcpTransport",
+    "Transport",
     "read_manifest",
     "server_binary",
     "server_command",
@@ -289,34 +295,327 @@ def _check_penalty(initial_penalty: float | None) -> float | None:
     return c
 
 
-# -- client -----------------------------------------------------------------------------------
+# -- transports -------------------------------------------------------------------------------
+class Transport(Protocol):
+    """How a :class:`Solver` reaches a solver: one request of docs/protocol.md in, its answer out.
+
+    `request` sends e.g. ``{"Ping": n}``, ``{"Run": {...}}`` or ``{"Kill": n}`` and returns the
+    decoded answer. An error answer is returned as it is (``{"type": "Error", "code": ..,
+    "message": ..}``): the Solver turns it into :class:`SolverError`. A transport that cannot
+    deliver raises :class:`SolverConnectionError` (or :class:`SolverTimeoutError`).
+    `expect_answer=False`: the peer may go away without answering (Kill); then ``{}``.
+    """
+
+    name: str
+
+    def request(self, request: dict, timeout: float | None = None,
+                expect_answer: bool = True) -> dict: ...
+
+    def close(self) -> None: ...
+
+
+class ServerProcess:
+    """A server binary run by :meth:`Solver.start`: its `process` (Popen), the address it
+    listens on and its stderr. Reaped by :meth:`stop`, at garbage collection or at exit."""
+
+    def __init__(self, process: subprocess.Popen, stderr: Any, host: str, port: int):
+        self.process, self.host, self.port = process, host, port
+        self._stderr = stderr
+        self._finalizer = weakref.finalize(self, _reap, process, stderr)
+
+    @classmethod
+    def launch(cls, crate_dir: str | os.PathLike, ip: str | None, port: int | None,
+               token: str | None, server_args: Sequence[str], deadline: float) -> ServerProcess:
+        """Runs the crate's server (port None: a free one) and waits for its ready line."""
+        argv, env = server_command(crate_dir, ip, 0 if port is None else port, token,
+                                   server_args)
+        stderr = tempfile.TemporaryFile()  # noqa: SIM115 (owned by the reaper)
+        try:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                    stderr=stderr, env=env)
+        except BaseException:
+            stderr.close()
+            raise
+        try:
+            host, bound = _wait_ready(proc, deadline, stderr)
+        except BaseException:
+            _reap(proc, stderr)
+            raise
+        return cls(proc, stderr, host, bound)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stderr(self) -> str:
+        """What the server wrote to stderr so far (at most 64 kB)."""
+        return _read_stderr(self._stderr)
+
+    def explain(self, e: SolverConnectionError) -> SolverConnectionError:
+        """`e` with the exit status and stderr added when the server has died."""
+        if self.alive():
+            return e
+        msg = f"{e} (the server process exited with status {self.process.returncode})"
+        err = self.stderr()
+        if err:
+            msg += f"\nserver stderr:\n{err.rstrip()}"
+        return type(e)(msg)
+
+    def wait(self, timeout: float) -> None:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=timeout)
+
+    def stop(self) -> None:
+        """Terminate (then kill) the server if it still runs, reap it. Idempotent."""
+        self._finalizer()
+
+
 class _Stale(Exception):
     """The connection closed before any byte of the answer arrived."""
 
 
-class Solver:
-    """A solver server, reached over TCP. Create with :meth:`start` or :meth:`connect`.
+class TcpTransport:
+    """One persistent TCP connection (TCP_NODELAY), one JSON line per answer.
 
-    One request at a time per Solver (calls are serialised by a lock); use one Solver per
-    thread for parallel calls. The server keeps one warm start for all its clients.
+    After a timeout, an interrupt or a broken connection the socket is dropped and the next
+    request opens a new one; a reused connection the server closed before answering (idle
+    timeout) is reopened and the request resent once. `server`: a :class:`ServerProcess` this
+    transport owns (Kill and reaped on :meth:`close`; its stderr goes into errors). Requests
+    are serialised by a lock.
     """
 
-    def __init__(self, host: str, port: int, *, token: str | None = None, compat: bool = False,
-                 timeout: float = DEFAULT_TIMEOUT, manifest: Mapping | None = None,
-                 max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES):
+    name = "tcp"
+    mode = "persistent"
+
+    def __init__(self, host: str, port: int, *, token: str | None = None,
+                 timeout: float = DEFAULT_TIMEOUT,
+                 max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+                 server: ServerProcess | None = None):
         self.host, self.port = host, int(port)
-        self.token, self.compat, self.timeout = token, bool(compat), float(timeout)
+        self.token, self.timeout = token, float(timeout)
         self.max_response_bytes = int(max_response_bytes)
-        self.manifest = dict(manifest) if manifest is not None else None
-        self.dims = Dimensions.from_manifest(manifest) if manifest is not None else None
-        self.process: subprocess.Popen | None = None
-        self._stderr = None
-        self._finalizer: weakref.finalize | None = None
+        self.server = server
         self._sock: socket.socket | None = None
         self._buf = bytearray()
         self._lock = threading.Lock()
-        self._ids = itertools.count(1)
         self._closed = False
+
+    @property
+    def process(self) -> subprocess.Popen | None:
+        """The owned server's Popen (None for a server started elsewhere)."""
+        return self.server.process if self.server is not None else None
+
+    def __repr__(self) -> str:
+        own = f", pid {self.server.process.pid}" if self.server is not None else ""
+        return f"<{type(self).__name__} {self._where()} {self.mode}{own}>"
+
+    def open(self) -> None:
+        """Connect now (errors surface here rather than at the first request)."""
+        with self._lock:
+            if self._sock is None and not self._closed:
+                self._sock = self._open(time.monotonic() + self.timeout)
+
+    def request(self, request: dict, timeout: float | None = None,
+                expect_answer: bool = True) -> dict:
+        if self.token is not None:
+            request = {**request, "token": self.token}
+        data = json.dumps(request, separators=(",", ":"), allow_nan=False).encode()
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        kill = "Kill" in request
+        with self._lock:
+            if self._closed:
+                raise SolverConnectionError(f"the connection to {self._where()} is closed")
+            try:
+                text = self._exchange(data, deadline, expect_answer)
+            except SolverConnectionError as e:
+                raise self._explain(e) from e.__cause__
+            if kill:
+                self._drop()
+        if kill and self.server is not None:
+            self.server.wait(5.0)
+            self.server.stop()
+        if not text and not expect_answer:
+            return {}
+        try:
+            answer = json.loads(text)
+        except ValueError as e:
+            raise SolverConnectionError(f"invalid answer from {self._where()}: "
+                                        f"{e}: {text[:200]!r}") from None
+        if not isinstance(answer, dict):
+            raise SolverConnectionError(f"invalid answer from {self._where()}: "
+                                        f"{text[:200]!r}")
+        return answer
+
+    def close(self) -> None:
+        """Close the connection; an owned server is stopped (Kill, then terminate / kill) and
+        reaped. Idempotent."""
+        if self._closed:
+            return
+        if self.server is not None and self.server.alive():
+            with contextlib.suppress(OSError, ValueError):
+                self.request({"Kill": 0}, timeout=1.0, expect_answer=False)
+        with self._lock:
+            self._closed = True
+            self._drop()
+        if self.server is not None:
+            self.server.stop()
+
+    # -- internals ----------------------------------------------------------------------------
+    def _exchange(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
+        return self._persistent(data, deadline, expect_answer)
+
+    def _explain(self, e: SolverConnectionError) -> SolverConnectionError:
+        return e if self.server is None else self.server.explain(e)
+
+    def _where(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    def _open(self, deadline: float) -> socket.socket:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SolverTimeoutError(f"timed out before connecting to {self._where()}")
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=left)
+        except TimeoutError as e:
+            raise SolverTimeoutError(f"cannot connect to {self._where()}: timed out") from e
+        except OSError as e:
+            raise SolverConnectionError(
+                f"cannot connect to {self._where()}: {e.strerror or e} (is the server "
+                "running? start it with `cnmpc-gen serve CRATE_DIR`)") from e
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return sock
+
+    def _drop(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+        self._buf.clear()
+
+    def _persistent(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
+        for attempt in (0, 1):
+            fresh = self._sock is None
+            if fresh:
+                self._sock = self._open(deadline)
+            try:
+                try:
+                    self._sock.sendall(data)
+                except ConnectionError as e:
+                    raise _Stale(str(e)) from None
+                return self._read_line(deadline)
+            except _Stale as e:
+                # The server closed the connection (idle timeout, restart) before answering:
+                # the request was not executed, so a reused connection is reopened once.
+                self._drop()
+                if fresh or attempt:
+                    if not expect_answer:
+                        return b""  # e.g. Kill to a server that exits without answering
+                    raise SolverConnectionError(f"connection to {self._where()} closed "
+                                                "without an answer" + (f" ({e})" if str(e) else
+                                                                       "")) from None
+            except SolverConnectionError:
+                self._drop()
+                raise
+            except OSError as e:
+                self._drop()
+                raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
+            except BaseException:
+                self._drop()  # interrupted: the stream state is unknown
+                raise
+        raise AssertionError("unreachable")
+
+    def _read_line(self, deadline: float) -> bytes:
+        buf, start = self._buf, 0
+        while True:
+            i = buf.find(b"\n", start)
+            if i >= 0:
+                line = bytes(buf[:i])
+                del buf[:i + 1]
+                return line
+            start = len(buf)
+            if not self._recv_into(self._sock, buf, deadline):
+                if not buf:
+                    raise _Stale()
+                raise SolverConnectionError(f"connection to {self._where()} closed in the "
+                                            "middle of an answer")
+
+    def _recv_into(self, sock: socket.socket, buf: bytearray, deadline: float) -> bool:
+        """One bounded recv appended to buf; False at EOF. Raises on timeout or size."""
+        if len(buf) > self.max_response_bytes:
+            raise SolverConnectionError(f"answer from {self._where()} is larger than "
+                                        f"max_response_bytes = {self.max_response_bytes}")
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SolverTimeoutError(f"no answer from {self._where()} within {self.timeout} s")
+        sock.settimeout(left)
+        try:
+            chunk = sock.recv(min(1 << 16, self.max_response_bytes + 1 - len(buf)))
+        except TimeoutError:
+            raise SolverTimeoutError(f"no answer from {self._where()} within "
+                                     f"{self.timeout} s") from None
+        except ConnectionError as e:
+            if not buf:
+                raise _Stale(str(e)) from None
+            raise SolverConnectionError(f"connection to {self._where()} broken in the middle "
+                                        f"of an answer: {e}") from None
+        buf += chunk
+        return bool(chunk)
+
+
+class OneShotTcpTransport(TcpTransport):
+    """OpEn's framing: connect, send, half-close, read to EOF, for every request (works with
+    OpEn servers; answers without a trailing newline are fine)."""
+
+    name = "tcp-oneshot"
+    mode = "one-shot"
+
+    def open(self) -> None:
+        """Nothing to do: every request connects."""
+
+    def _exchange(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
+        sock = self._open(deadline)
+        buf = bytearray()
+        try:
+            sock.sendall(data)
+            sock.shutdown(socket.SHUT_WR)
+            while self._recv_into(sock, buf, deadline):
+                pass
+        except _Stale as e:
+            if not expect_answer:
+                return b""
+            raise SolverConnectionError(f"{self._where()} closed the connection without an "
+                                        f"answer ({e})") from None
+        except SolverConnectionError:
+            raise
+        except OSError as e:
+            raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
+        finally:
+            sock.close()
+        if not buf and expect_answer:
+            raise SolverConnectionError(f"{self._where()} closed the connection without an "
+                                        "answer")
+        return bytes(buf).strip()
+
+
+# -- client -----------------------------------------------------------------------------------
+class Solver:
+    """A solver reached through a :class:`Transport`: argument checks, packing of p, and one
+    result type, :class:`Solution`. :meth:`start` and :meth:`connect` build a TCP transport;
+    other transports (in-process, solve-stdin, your own) plug in as ``Solver(transport)``.
+
+    `manifest` (dict, or an object with `.data`) gives the dimensions for the typed
+    :meth:`solve`; without it only :meth:`solve_raw` works. One request at a time per
+    transport; use one Solver per thread for parallel calls. A TCP server keeps one warm start
+    for all its clients.
+    """
+
+    def __init__(self, transport: Transport, *, manifest: Mapping | Any | None = None):
+        if manifest is not None and not isinstance(manifest, Mapping):
+            manifest = manifest.data
+        self.transport = transport
+        self.manifest = dict(manifest) if manifest is not None else None
+        self.dims = Dimensions.from_manifest(manifest) if manifest is not None else None
+        self._ids = itertools.count(1)
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -324,19 +623,16 @@ class Solver:
                 timeout: float = DEFAULT_TIMEOUT, *, manifest: Mapping | Any | None = None,
                 crate_dir: str | os.PathLike | None = None,
                 max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES) -> Solver:
-        """A running server. `manifest` (dict, or an object with `.data`) or `crate_dir` gives
-        the dimensions for the typed :meth:`solve`; without them only :meth:`solve_raw` works.
-        In persistent mode the connection is opened now (errors surface here)."""
+        """A running server. `manifest` or `crate_dir` gives the dimensions (see the class).
+        In persistent mode the connection is opened now (errors surface here); `compat=True`
+        speaks OpEn's one-shot framing (:class:`OneShotTcpTransport`)."""
         if manifest is None and crate_dir is not None:
             manifest = read_manifest(crate_dir)
-        if manifest is not None and not isinstance(manifest, Mapping):
-            manifest = manifest.data
-        s = cls(host, port, token=token, compat=compat, timeout=timeout, manifest=manifest,
-                max_response_bytes=max_response_bytes)
-        if not compat:
-            with s._lock:
-                s._sock = s._open(time.monotonic() + s.timeout)
-        return s
+        kind = OneShotTcpTransport if compat else TcpTransport
+        transport = kind(host, port, token=token, timeout=timeout,
+                         max_response_bytes=max_response_bytes)
+        transport.open()
+        return cls(transport, manifest=manifest)
 
     @classmethod
     def start(cls, crate_dir: str | os.PathLike | None = None, ip: str = "127.0.0.1",
@@ -354,43 +650,32 @@ class Solver:
         if crate_dir is None:
             crate_dir = Path(__file__).resolve().parent.parent
         man = read_manifest(crate_dir)
-        argv, env = server_command(crate_dir, ip, 0 if port is None else port, token,
-                                   server_args)
         deadline = time.monotonic() + startup_timeout
-        stderr = tempfile.TemporaryFile()  # noqa: SIM115 (owned by the server's reaper)
+        server = ServerProcess.launch(crate_dir, ip, port, token, server_args, deadline)
         try:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                    stderr=stderr, env=env)
+            kind = OneShotTcpTransport if compat else TcpTransport
+            s = cls(kind(server.host, server.port, token=token, timeout=timeout,
+                         max_response_bytes=max_response_bytes, server=server), manifest=man)
+            s._await_ping(server, deadline)
         except BaseException:
-            stderr.close()
-            raise
-        finalizer = weakref.finalize(proc, _reap, proc, stderr)
-        try:
-            host, bound = _wait_ready(proc, deadline, stderr)
-            s = cls(host, bound, token=token, compat=compat, timeout=timeout, manifest=man,
-                    max_response_bytes=max_response_bytes)
-            s.process, s._stderr = proc, stderr
-            s._finalizer = weakref.finalize(s, finalizer)
-            s._await_ping(deadline)
-        except BaseException:
-            finalizer()
+            server.stop()
             raise
         return s
 
-    def _await_ping(self, deadline: float) -> None:
+    def _await_ping(self, server: ServerProcess, deadline: float) -> None:
         last: Exception | None = None
-        while time.monotonic() < deadline and self.process.poll() is None:
+        while time.monotonic() < deadline and server.alive():
             try:
                 self.ping(timeout=max(0.05, deadline - time.monotonic()))
                 return
             except (SolverConnectionError, SolverError) as e:
                 last = e
                 time.sleep(0.01)
-        if self.process.poll() is not None:
-            raise ServerStartError(f"server exited with status {self.process.returncode} "
-                                   "before answering Ping", _read_stderr(self._stderr))
-        raise ServerStartError(f"server at {self._where()} did not answer Ping in time "
-                               f"({last})", _read_stderr(self._stderr))
+        if not server.alive():
+            raise ServerStartError(f"server exited with status {server.process.returncode} "
+                                   "before answering Ping", server.stderr())
+        raise ServerStartError(f"server at {server.host}:{server.port} did not answer Ping in "
+                               f"time ({last})", server.stderr())
 
     # -- lifetime -----------------------------------------------------------------------------
     def __enter__(self) -> Solver:
@@ -400,48 +685,26 @@ class Solver:
         self.close()
 
     def __repr__(self) -> str:
-        mode = "one-shot" if self.compat else "persistent"
-        own = f", pid {self.process.pid}" if self.process is not None else ""
-        return f"<Solver {self.host}:{self.port} {mode}{own}>"
+        return f"<Solver {self.transport!r}>"
 
     def close(self) -> None:
-        """Close the connection; a server started by :meth:`start` is stopped (Kill, then
-        terminate/kill) and reaped. Idempotent."""
-        if self._closed:
-            return
-        proc = self.process
-        if proc is not None and proc.poll() is None:
-            try:
-                self._request({"Kill": 0}, timeout=1.0, expect_answer=False)
-                proc.wait(timeout=2.0)
-            except (OSError, SolverError, ValueError, subprocess.TimeoutExpired):
-                pass  # _reap terminates it
-        with self._lock:
-            self._closed = True
-            self._drop()
-        if self._finalizer is not None:
-            self._finalizer()
+        """Close the transport (a server started by :meth:`start` is stopped and reaped).
+        Idempotent."""
+        self.transport.close()
 
     # -- requests -----------------------------------------------------------------------------
     def ping(self, timeout: float | None = None) -> float:
-        """Ping the server; returns the round-trip time in ms."""
+        """Ping the solver; returns the round-trip time in ms."""
         n = next(self._ids)
         t0 = time.perf_counter()
-        answer = self._request({"Ping": n}, timeout)
+        answer = self._call({"Ping": n}, timeout)
         if answer.get("Pong") != n:
             raise SolverConnectionError(f"unexpected answer to Ping {n}: {answer!r}")
         return (time.perf_counter() - t0) * 1e3
 
     def kill(self) -> None:
         """Ask the server to exit (Kill). A server started by :meth:`start` is then reaped."""
-        self._request({"Kill": next(self._ids)}, expect_answer=False)
-        with self._lock:
-            self._drop()
-        if self.process is not None:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.process.wait(timeout=5.0)
-            if self._finalizer is not None:
-                self._finalizer()
+        self._call({"Kill": next(self._ids)}, expect_answer=False)
 
     def pack_parameter(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None) -> Any:
         """p from x0 (Na, 8), u_prev (Na, 3), x_ref (Na, 8) or (Na, 3) and up to M obstacle
@@ -539,7 +802,7 @@ class Solver:
         if cold_start:
             run["cold_start"] = True
         t0 = time.perf_counter()
-        answer = self._request({"Run": run})
+        answer = self._call({"Run": run})
         rtt = (time.perf_counter() - t0) * 1e3
         return self._solution(answer, rtt)
 
@@ -570,166 +833,18 @@ class Solver:
             num_unreachable=r.get("num_unreachable"), u0=u0, inputs=inputs,
             round_trip_ms=round_trip_ms)
 
-    # -- internals: transport -----------------------------------------------------------------
-    def _request(self, request: dict, timeout: float | None = None,
-                 expect_answer: bool = True) -> dict:
-        """Send one request, return the decoded answer; SolverError on an error answer."""
-        if self.token is not None:
-            request["token"] = self.token
-        data = json.dumps(request, separators=(",", ":"), allow_nan=False).encode()
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        with self._lock:
-            if self._closed:
-                raise SolverConnectionError("this Solver is closed")
-            try:
-                if self.compat:
-                    text = self._one_shot(data, deadline, expect_answer)
-                else:
-                    text = self._persistent(data, deadline, expect_answer)
-            except SolverConnectionError as e:
-                raise self._explain(e) from e.__cause__
-        if not text and not expect_answer:
-            return {}
-        try:
-            answer = json.loads(text)
-        except ValueError as e:
-            raise SolverConnectionError(f"invalid answer from {self.host}:{self.port}: "
-                                        f"{e}: {text[:200]!r}") from None
+    # -- internals: the transport -------------------------------------------------------------
+    def _call(self, request: dict, timeout: float | None = None,
+              expect_answer: bool = True) -> dict:
+        """One request through the transport. The one place where an answer of type Error
+        becomes :class:`SolverError`, whatever the transport."""
+        answer = self.transport.request(request, timeout, expect_answer)
         if not isinstance(answer, dict):
-            raise SolverConnectionError(f"invalid answer from {self.host}:{self.port}: "
-                                        f"{text[:200]!r}")
+            raise SolverConnectionError(f"invalid answer from the {self.transport.name} "
+                                        f"transport: {answer!r:.200}")
         if answer.get("type") == "Error":
             raise SolverError(int(answer.get("code", 0)), str(answer.get("message", "")))
         return answer
-
-    def _explain(self, e: SolverConnectionError) -> SolverConnectionError:
-        """Adds the exit status and stderr of an owned server that has died."""
-        if self.process is None or self.process.poll() is None:
-            return e
-        msg = f"{e} (the server process exited with status {self.process.returncode})"
-        err = _read_stderr(self._stderr)
-        if err:
-            msg += f"\nserver stderr:\n{err.rstrip()}"
-        return type(e)(msg)
-
-    def _where(self) -> str:
-        return f"{self.host}:{self.port}"
-
-    def _open(self, deadline: float) -> socket.socket:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise SolverTimeoutError(f"timed out before connecting to {self._where()}")
-        try:
-            sock = socket.create_connection((self.host, self.port), timeout=left)
-        except TimeoutError as e:
-            raise SolverTimeoutError(f"cannot connect to {self._where()}: timed out") from e
-        except OSError as e:
-            raise SolverConnectionError(
-                f"cannot connect to {self._where()}: {e.strerror or e} (is the server "
-                "running? start it with `cnmpc-gen serve CRATE_DIR`)") from e
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return sock
-
-    def _drop(self) -> None:
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            finally:
-                self._sock = None
-        self._buf.clear()
-
-    def _persistent(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
-        for attempt in (0, 1):
-            fresh = self._sock is None
-            if fresh:
-                self._sock = self._open(deadline)
-            try:
-                try:
-                    self._sock.sendall(data)
-                except ConnectionError as e:
-                    raise _Stale(str(e)) from None
-                return self._read_line(deadline)
-            except _Stale as e:
-                # The server closed the connection (idle timeout, restart) before answering:
-                # the request was not executed, so a reused connection is reopened once.
-                self._drop()
-                if fresh or attempt:
-                    if not expect_answer:
-                        return b""  # e.g. Kill to a server that exits without answering
-                    raise SolverConnectionError(f"connection to {self._where()} closed "
-                                                "without an answer" + (f" ({e})" if str(e) else
-                                                                       "")) from None
-            except SolverConnectionError:
-                self._drop()
-                raise
-            except OSError as e:
-                self._drop()
-                raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
-            except BaseException:
-                self._drop()  # interrupted: the stream state is unknown
-                raise
-        raise AssertionError("unreachable")
-
-    def _read_line(self, deadline: float) -> bytes:
-        buf, start = self._buf, 0
-        while True:
-            i = buf.find(b"\n", start)
-            if i >= 0:
-                line = bytes(buf[:i])
-                del buf[:i + 1]
-                return line
-            start = len(buf)
-            if not self._recv_into(self._sock, buf, deadline):
-                if not buf:
-                    raise _Stale()
-                raise SolverConnectionError(f"connection to {self._where()} closed in the "
-                                            "middle of an answer")
-
-    def _recv_into(self, sock: socket.socket, buf: bytearray, deadline: float) -> bool:
-        """One bounded recv appended to buf; False at EOF. Raises on timeout or size."""
-        if len(buf) > self.max_response_bytes:
-            raise SolverConnectionError(f"answer from {self._where()} is larger than "
-                                        f"max_response_bytes = {self.max_response_bytes}")
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise SolverTimeoutError(f"no answer from {self._where()} within {self.timeout} s")
-        sock.settimeout(left)
-        try:
-            chunk = sock.recv(min(1 << 16, self.max_response_bytes + 1 - len(buf)))
-        except TimeoutError:
-            raise SolverTimeoutError(f"no answer from {self._where()} within "
-                                     f"{self.timeout} s") from None
-        except ConnectionError as e:
-            if not buf:
-                raise _Stale(str(e)) from None
-            raise SolverConnectionError(f"connection to {self._where()} broken in the middle "
-                                        f"of an answer: {e}") from None
-        buf += chunk
-        return bool(chunk)
-
-    def _one_shot(self, data: bytes, deadline: float, expect_answer: bool) -> bytes:
-        sock = self._open(deadline)
-        buf = bytearray()
-        try:
-            sock.sendall(data)
-            sock.shutdown(socket.SHUT_WR)
-            while self._recv_into(sock, buf, deadline):
-                pass
-        except _Stale as e:
-            if not expect_answer:
-                return b""
-            raise SolverConnectionError(f"{self._where()} closed the connection without an "
-                                        f"answer ({e})") from None
-        except SolverConnectionError:
-            raise
-        except OSError as e:
-            raise SolverConnectionError(f"connection to {self._where()} failed: {e}") from e
-        finally:
-            sock.close()
-        if not buf and expect_answer:
-            raise SolverConnectionError(f"{self._where()} closed the connection without an "
-                                        "answer")
-        return bytes(buf).strip()
 
 
 # -- process helpers --------------------------------------------------------------------------

@@ -14,19 +14,37 @@
 //! let report = solver.solve(&p, &mut z).expect("valid sizes");
 //! println!("{} after {} inner iterations", report.exit_status, report.num_inner_iterations);
 //! ```
+//!
+//! An MPC loop that wants the server's warm-start policy (shifted previous solution, carried
+//! multipliers and penalty) uses a [`Session`] instead:
+//!
+//! ```no_run
+//! use cnmpc_solver::{dims, NextStart, Session};
+//! let mut session = Session::new();
+//! let p = vec![0.0; dims::NP];
+//! let step = session.solve_next(&p, &NextStart::default()).expect("valid sizes");
+//! let u_now = &session.solution()[..dims::NA * dims::NU];
+//! # let _ = (step, u_now);
+//! ```
+//!
+//! Modules: [`solver`] (the problem-agnostic PANOC + penalty/ALM core), [`mpc`] (this
+//! problem), [`session`] (the warm-start policy), [`net`] (TCP server, protocol, JSON),
+//! [`ffi`] (the C ABI).
 
-pub mod capi;
+#![deny(missing_docs)]
+
 pub mod dims;
-mod ffi;
-pub mod json;
+pub mod ffi;
 mod kernels;
 pub mod mpc;
-pub mod protocol;
-pub mod server;
+pub mod net;
+pub mod session;
 pub mod solver;
 
 use dims::*;
-pub use solver::{ExitStatus, Method, Report, Settings, SolverError};
+pub use session::{GuessSource, NextStart, Session, Step};
+use solver::status::{check_finite, check_len};
+pub use solver::{ErrorCode, ExitStatus, Method, Report, Settings, SolverError};
 use solver::{OuterSolver, SolveOptions};
 use std::time::Duration;
 
@@ -127,9 +145,25 @@ impl Solver {
         initial_penalty: Option<f64>,
         initial_multipliers: Option<&[f64]>,
     ) -> Result<Report, SolverError> {
+        self.solve_from(p, z, initial_penalty, initial_multipliers, true)
+    }
+
+    /// [`Solver::solve_with`], with the carried dual warm start used only if `carry_duals`.
+    /// Without it (or on the first solve) missing multipliers are zeros and a missing penalty
+    /// is the settings' initial penalty, and a solve that passes validation forgets the
+    /// carried duals (a solve whose status is not `NotFiniteComputation` then carries its
+    /// own, as always). Nothing changes when an error is returned.
+    pub fn solve_from(
+        &mut self,
+        p: &[f64],
+        z: &mut [f64],
+        initial_penalty: Option<f64>,
+        initial_multipliers: Option<&[f64]>,
+        carry_duals: bool,
+    ) -> Result<Report, SolverError> {
         check_parameter(p)?;
         self.problem.set_parameter(p);
-        let warm = WARM_START_DUALS && self.have_warm;
+        let warm = WARM_START_DUALS && self.have_warm && carry_duals;
         let opts = SolveOptions {
             initial_penalty: initial_penalty.or(warm.then_some(self.c_warm)),
             initial_multipliers: initial_multipliers.or(warm.then_some(&self.y_warm[..])),
@@ -138,20 +172,34 @@ impl Solver {
         let report = self.outer.solve(&mut self.problem, z, &opts)?;
         let (_, fam) = self.problem.evaluate(z, &mut self.f);
         self.violations = fam;
+        if !carry_duals {
+            self.have_warm = false;
+        }
         if WARM_START_DUALS && report.exit_status != ExitStatus::NotFiniteComputation {
-            // Multipliers of unreachable terms are not estimates of anything: drop them.
-            self.y_warm.copy_from_slice(self.outer.multipliers());
-            for (y, &u) in self.y_warm.iter_mut().zip(self.outer.unreachable()) {
-                if u {
-                    *y = 0.0;
-                }
-            }
-            shift_multipliers(&mut self.y_warm);
-            let s = self.outer.settings();
-            self.c_warm = (report.penalty / s.penalty_update_factor).max(s.initial_penalty);
-            self.have_warm = true;
+            self.carry_duals(&report);
         }
         Ok(report)
+    }
+
+    /// Keeps the multipliers (shifted by one step) and the penalty of `report`'s solve for the
+    /// next one.
+    fn carry_duals(&mut self, report: &Report) {
+        // Multipliers of unreachable terms are not estimates of anything: drop them.
+        self.y_warm.copy_from_slice(self.outer.multipliers());
+        for (y, &u) in self.y_warm.iter_mut().zip(self.outer.unreachable()) {
+            if u {
+                *y = 0.0;
+            }
+        }
+        shift_multipliers(&mut self.y_warm);
+        let s = self.outer.settings();
+        self.c_warm = (report.penalty / s.penalty_update_factor).max(s.initial_penalty);
+        self.have_warm = true;
+    }
+
+    /// Whether the next [`Solver::solve`] would start from carried multipliers and penalty.
+    pub fn has_dual_warm_start(&self) -> bool {
+        WARM_START_DUALS && self.have_warm
     }
 
     /// Forget the dual warm start (multipliers and penalty): the next solve starts from the
@@ -184,20 +232,8 @@ impl Solver {
 
 /// Checks the length and finiteness of a parameter vector.
 pub fn check_parameter(p: &[f64]) -> Result<(), SolverError> {
-    if p.len() != NP {
-        return Err(SolverError::WrongDimension {
-            what: WHAT_PARAMETER,
-            provided: p.len(),
-            expected: NP,
-        });
-    }
-    if let Some(index) = p.iter().position(|v| !v.is_finite()) {
-        return Err(SolverError::NotFinite {
-            what: WHAT_PARAMETER,
-            index,
-        });
-    }
-    Ok(())
+    check_len(p.len(), NP, WHAT_PARAMETER)?;
+    check_finite(p, WHAT_PARAMETER)
 }
 
 /// Shift a solution by one step for the next warm start: drops the first step and repeats
@@ -235,7 +271,9 @@ pub fn shift_multipliers(y: &mut [f64]) {
     }
 }
 
-/// A cold-start guess: hover input (clamped into the bounds) for every agent and step.
+/// The cold-start guess (the one definition, used by [`Session`], the C ABI and the binaries):
+/// hover input (clamped into the bounds) for every agent and step. Writes every entry of `z`
+/// (meant for length [`NZ`]).
 pub fn cold_start(z: &mut [f64]) {
     for (k, v) in z.iter_mut().enumerate() {
         *v = U_REF[k % NU].clamp(U_MIN[k % NU], U_MAX[k % NU]);

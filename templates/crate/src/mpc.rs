@@ -9,7 +9,7 @@
 //! zero with a zero gradient, so skipping it is exact and the cost grows with the active pairs.
 
 use crate::dims::*;
-use crate::ffi;
+use crate::ffi::casadi as ffi;
 use crate::kernels::Workspace;
 use crate::solver::Problem;
 
@@ -163,8 +163,7 @@ impl MpcProblem {
     /// receives the updated multipliers \[y + 2 c g\]_+. A term is skipped when its multiplier
     /// is zero and its geometry makes g <= 0 (then phi, its gradient, F and y_new are all 0).
     fn penalty_terms(&mut self, z: &[f64], y: &[f64], c: f64, mut out: Sinks) -> f64 {
-        let want_grad = out.grad.is_some();
-        if want_grad {
+        if out.grad.is_some() {
             self.pos_grad.iter_mut().for_each(|v| *v = 0.0);
         }
         if let Some(f) = out.f.as_deref_mut() {
@@ -173,87 +172,110 @@ impl MpcProblem {
         if let Some(yn) = out.y_new.as_deref_mut() {
             yn.iter_mut().for_each(|v| *v = 0.0);
         }
-        let cc = [c];
+        // One running sum, in a fixed order (per state: obstacles, then pairs; then the rate
+        // terms), so every caller adds the shares up identically.
         let mut total = 0.0;
-        let (mut g, mut phi) = ([0.0], [0.0]);
-        let mut g1 = [0.0; 3];
-        let mut g2 = [0.0; 3];
-        let mut obs_row = [0.0; NO];
         for j in 1..=N {
-            // Obstacles.
-            for &s in &self.active {
-                obs_row.copy_from_slice(&self.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
-                let r_eff = obs_row[3] + OBS_MARGIN;
-                let half = 0.5 * obs_row[4];
-                for i in 0..NA {
-                    let idx = F_OBS + ((j - 1) * NA + i) * M + s;
-                    let px = &self.xs[x_off(j, i)..x_off(j, i) + 3];
-                    let dx = px[0] - obs_row[0];
-                    let dy = px[1] - obs_row[1];
-                    if y[idx] == 0.0
-                        && (dx * dx + dy * dy >= r_eff * r_eff
-                            || (px[2] - obs_row[2]).abs() >= half)
-                    {
-                        continue;
-                    }
-                    let yy = [y[idx]];
-                    let ci = held_or(self.c_held[idx], c);
-                    self.ws.eval(
-                        ffi::OBS.0,
-                        [px, &obs_row, &yy, &[ci]],
-                        [&mut g, &mut phi, &mut g1],
-                    );
-                    total += phi[0];
-                    out.record(idx, g[0], y[idx], ci);
-                    if want_grad {
-                        let b = (j * NA + i) * 3;
-                        for (pg, gk) in self.pos_grad[b..b + 3].iter_mut().zip(g1) {
-                            *pg += gk;
-                        }
-                    }
-                }
-            }
-            // Pairs: screen on the stage's positions first (cheap), call the kernel rarely.
-            let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
-            let yj = &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS];
-            let mut pair = 0;
+            self.obstacle_terms(j, y, c, &mut out, &mut total);
+            self.pair_terms(j, y, c, &mut out, &mut total);
+        }
+        self.rate_terms(z, y, c, &mut out, &mut total);
+        total
+    }
+
+    /// The obstacle terms of predicted state `j` (all active obstacles, all agents), added to
+    /// `total`; position gradients go to `pos_grad` when `out` wants the gradient.
+    fn obstacle_terms(&mut self, j: usize, y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
+        let want_grad = out.grad.is_some();
+        let (mut g, mut phi) = ([0.0], [0.0]);
+        let mut g_pos = [0.0; 3];
+        let mut obs_row = [0.0; NO];
+        for &s in &self.active {
+            obs_row.copy_from_slice(&self.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
+            let r_eff = obs_row[3] + OBS_MARGIN;
+            let half = 0.5 * obs_row[4];
             for i in 0..NA {
-                let pi = &xj[i * NX..i * NX + 3];
-                for l in i + 1..NA {
-                    let this = pair;
-                    pair += 1;
-                    let pl = &xj[l * NX..l * NX + 3];
-                    let dx = pi[0] - pl[0];
-                    let dy = pi[1] - pl[1];
-                    if yj[this] == 0.0
-                        && (dx * dx + dy * dy >= R_PAIR * R_PAIR
-                            || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
-                    {
-                        continue;
-                    }
-                    let idx = F_SEP + (j - 1) * NPAIRS + this;
-                    let yy = [yj[this]];
-                    let ci = held_or(self.c_held[idx], c);
-                    self.ws.eval(
-                        ffi::PAIR.0,
-                        [pi, pl, &yy, &[ci]],
-                        [&mut g, &mut phi, &mut g1, &mut g2],
-                    );
-                    total += phi[0];
-                    out.record(idx, g[0], yy[0], ci);
-                    if want_grad {
-                        let bi = (j * NA + i) * 3;
-                        let bl = (j * NA + l) * 3;
-                        for k in 0..3 {
-                            self.pos_grad[bi + k] += g1[k];
-                            self.pos_grad[bl + k] += g2[k];
-                        }
+                let idx = F_OBS + ((j - 1) * NA + i) * M + s;
+                let px = &self.xs[x_off(j, i)..x_off(j, i) + 3];
+                let dx = px[0] - obs_row[0];
+                let dy = px[1] - obs_row[1];
+                if y[idx] == 0.0
+                    && (dx * dx + dy * dy >= r_eff * r_eff || (px[2] - obs_row[2]).abs() >= half)
+                {
+                    continue;
+                }
+                let yy = [y[idx]];
+                let ci = held_or(self.c_held[idx], c);
+                self.ws.eval(
+                    ffi::OBS.0,
+                    [px, &obs_row, &yy, &[ci]],
+                    [&mut g, &mut phi, &mut g_pos],
+                );
+                *total += phi[0];
+                out.record(idx, g[0], y[idx], ci);
+                if want_grad {
+                    let b = (j * NA + i) * 3;
+                    for (pg, gk) in self.pos_grad[b..b + 3].iter_mut().zip(g_pos) {
+                        *pg += gk;
                     }
                 }
             }
         }
-        // Rate terms (on the inputs directly).
+    }
+
+    /// The separation terms of predicted state `j` (pairs i < l in lexicographic order),
+    /// added to `total`. Screens on the state's positions first (cheap) and calls the kernel
+    /// only for pairs that can be nonzero.
+    fn pair_terms(&mut self, j: usize, y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
+        let want_grad = out.grad.is_some();
+        let (mut g, mut phi) = ([0.0], [0.0]);
+        let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
+        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
+        let yj = &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS];
+        let mut pair = 0;
+        for i in 0..NA {
+            let pi = &xj[i * NX..i * NX + 3];
+            for l in i + 1..NA {
+                let this = pair;
+                pair += 1;
+                let pl = &xj[l * NX..l * NX + 3];
+                let dx = pi[0] - pl[0];
+                let dy = pi[1] - pl[1];
+                if yj[this] == 0.0
+                    && (dx * dx + dy * dy >= R_PAIR * R_PAIR
+                        || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
+                {
+                    continue;
+                }
+                let idx = F_SEP + (j - 1) * NPAIRS + this;
+                let yy = [yj[this]];
+                let ci = held_or(self.c_held[idx], c);
+                self.ws.eval(
+                    ffi::PAIR.0,
+                    [pi, pl, &yy, &[ci]],
+                    [&mut g, &mut phi, &mut g_i, &mut g_l],
+                );
+                *total += phi[0];
+                out.record(idx, g[0], yy[0], ci);
+                if want_grad {
+                    let bi = (j * NA + i) * 3;
+                    let bl = (j * NA + l) * 3;
+                    for k in 0..3 {
+                        self.pos_grad[bi + k] += g_i[k];
+                        self.pos_grad[bl + k] += g_l[k];
+                    }
+                }
+            }
+        }
+    }
+
+    /// The rate terms of every step and agent (on the inputs directly), added to `total`;
+    /// their gradients go straight into `out.grad`. Rate terms always use c (never held).
+    fn rate_terms(&mut self, z: &[f64], y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
+        let cc = [c];
+        let mut phi = [0.0];
         let mut g4 = [0.0; 4];
+        let (mut g_u, mut g_up) = ([0.0; NU], [0.0; NU]);
         for j in 0..N {
             for i in 0..NA {
                 let idx = F_RATE + (j * NA + i) * 4;
@@ -269,23 +291,22 @@ impl MpcProblem {
                 self.ws.eval(
                     ffi::RATE.0,
                     [u, up, &y[idx..idx + 4], &cc],
-                    [&mut g4, &mut phi, &mut g1, &mut g2],
+                    [&mut g4, &mut phi, &mut g_u, &mut g_up],
                 );
-                total += phi[0];
+                *total += phi[0];
                 for k in 0..4 {
                     out.record(idx + k, g4[k], y[idx + k], c);
                 }
                 if let Some(gr) = out.grad.as_deref_mut() {
                     for k in 0..NU {
-                        gr[u_off(j, i) + k] += g1[k];
+                        gr[u_off(j, i) + k] += g_u[k];
                         if j > 0 {
-                            gr[u_off(j - 1, i) + k] += g2[k];
+                            gr[u_off(j - 1, i) + k] += g_up[k];
                         }
                     }
                 }
             }
         }
-        total
     }
 
     /// Adjoint sweep: adds the gradient of cost + position penalties w.r.t. z to `grad`.

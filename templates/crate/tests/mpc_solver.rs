@@ -1,7 +1,10 @@
-//! Integration tests of the generated solver on its own problem: no allocation while solving,
-//! two solvers in one process on two threads, errors instead of panics.
+//! Integration tests of the generated solver on its own problem: no allocation while solving
+//! (raw solves, session steps, the C ABI), two solvers in one process on two threads, errors
+//! instead of panics.
 
+use cnmpc_solver::ffi::capi;
 use cnmpc_solver::{cold_start, dims::*, params, shift_warm_start, Solver, SolverError};
+use cnmpc_solver::{GuessSource, NextStart, Session};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -70,6 +73,87 @@ fn solve_allocates_nothing() {
     }
     assert_eq!(allocs(), before, "the solve path allocated");
     assert!(z.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn solve_next_allocates_nothing() {
+    let mut session = Session::new();
+    let p = demo_parameter(0.15);
+    session.solve_next(&p, &NextStart::default()).unwrap();
+    let guess = session.solution().to_vec();
+    let y0 = vec![0.0; NF];
+    let starts = [
+        NextStart::default(),
+        NextStart {
+            initial_guess: Some(&guess),
+            ..NextStart::default()
+        },
+        NextStart {
+            initial_multipliers: Some(&y0),
+            initial_penalty: Some(100.0),
+            ..NextStart::default()
+        },
+        NextStart {
+            cold_start: true,
+            ..NextStart::default()
+        },
+    ];
+    let before = allocs();
+    let mut sources = [GuessSource::Cold; 4];
+    for (k, start) in starts.iter().enumerate() {
+        let step = session.solve_next(&p, start).unwrap();
+        assert!(step.report.num_inner_iterations > 0);
+        sources[k] = step.source;
+    }
+    // An error does not allocate either (its message is formatted only when displayed).
+    assert!(session.solve_next(&p[1..], &NextStart::default()).is_err());
+    assert_eq!(allocs(), before, "solve_next allocated");
+    assert_eq!(
+        sources,
+        [
+            GuessSource::Warm,
+            GuessSource::Client,
+            GuessSource::Warm,
+            GuessSource::Cold
+        ]
+    );
+}
+
+#[test]
+fn c_abi_solve_next_allocates_nothing() {
+    let h = capi::cnmpc_solver_new();
+    assert!(!h.is_null());
+    let p = demo_parameter(-0.1);
+    let mut z = vec![0.0; NZ];
+    let mut report = capi::CnmpcReport::default();
+    let none = std::ptr::null::<f64>();
+    // SAFETY: a live handle and buffers of the declared lengths.
+    let step = |z: &mut [f64], report: &mut capi::CnmpcReport, guess: bool| unsafe {
+        let g = if guess { z.as_ptr() } else { none };
+        capi::cnmpc_solve_next(
+            h,
+            p.as_ptr(),
+            NP,
+            g,
+            NZ,
+            0.0,
+            none,
+            0,
+            0,
+            z.as_mut_ptr(),
+            NZ,
+            report,
+        )
+    };
+    assert_eq!(step(&mut z, &mut report, false), capi::CNMPC_OK);
+    let before = allocs();
+    for k in 0..3 {
+        assert_eq!(step(&mut z, &mut report, k == 1), capi::CNMPC_OK);
+        assert!(report.num_inner_iterations > 0);
+    }
+    assert_eq!(allocs(), before, "cnmpc_solve_next allocated");
+    // SAFETY: the handle is not used afterwards.
+    assert_eq!(unsafe { capi::cnmpc_solver_free(h) }, capi::CNMPC_OK);
 }
 
 #[test]

@@ -4,7 +4,7 @@
 //! acknowledged, then the process exits with status 0; Ctrl-C / SIGTERM kill it.
 
 use cnmpc_solver::dims;
-use cnmpc_solver::server::{log, Config, Server, DEFAULT_MAX_CONNECTIONS};
+use cnmpc_solver::net::server::{log, Config, Server, DEFAULT_MAX_CONNECTIONS};
 use std::io::Write;
 use std::process::ExitCode;
 use std::time::Duration;

@@ -1,8 +1,11 @@
 //! solve-stdin: a minimal in-process driver for tests and scripts (no network).
 //!
 //! Reads one request per line from stdin: NP numbers (the parameter p), optionally followed by
-//! NZ numbers (the initial guess). Without a guess the previous solution shifted by one step is
-//! used (a cold start for the first line, or always with `--cold`). Writes one line per request:
+//! NZ numbers (the initial guess). Each line is one `Session::solve_next`, the policy of the TCP
+//! server: without a guess the previous solution shifted by one step is used (a cold start for
+//! the first line); a guess keeps the carried multipliers and penalty. `--cold` makes every line
+//! a cold start (`cold_start`: the cold-start guess or the line's guess, zero multipliers).
+//! Writes one line per request:
 //! `OK status outer inner norm_fpr f_inf f2 cost penalty solve_time_s v_obs v_sep v_rate z...`
 //! or `ERR code message`. `--no-time-limit` disables the time limit of the settings.
 //!
@@ -12,7 +15,7 @@
 
 use cnmpc_solver::mpc::MpcProblem;
 use cnmpc_solver::solver::Problem;
-use cnmpc_solver::{cold_start, dims, shift_warm_start, Solver};
+use cnmpc_solver::{dims, NextStart, Session, Solver};
 use std::io::{self, BufRead, BufWriter, Write};
 
 fn main() {
@@ -40,9 +43,7 @@ fn main() {
             std::process::exit(2);
         }
     }
-    let mut z = vec![0.0; dims::NZ];
-    let mut trial = vec![0.0; dims::NZ];
-    let mut have_previous = false;
+    let mut session = Session::with_solver(solver);
     let mut values: Vec<f64> = Vec::with_capacity(dims::NP + dims::NZ);
     let stdout = io::stdout();
     let mut out = BufWriter::new(stdout.lock());
@@ -73,23 +74,16 @@ fn main() {
                 values.len()
             )
         } else {
-            // As the server: only the shifted previous solution carries the previous
-            // multipliers and penalty (solver.warm_start_duals).
-            if values.len() == dims::NP + dims::NZ {
-                trial.copy_from_slice(&values[dims::NP..]);
-                solver.reset_warm_start();
-            } else if have_previous && !always_cold {
-                trial.copy_from_slice(&z);
-                shift_warm_start(&mut trial);
-            } else {
-                cold_start(&mut trial);
-                solver.reset_warm_start();
-            }
-            match solver.solve(&values[..dims::NP], &mut trial) {
-                Ok(r) => {
-                    z.copy_from_slice(&trial);
-                    have_previous = true;
-                    let v = solver.family_violations();
+            let (p, guess) = values.split_at(dims::NP);
+            let start = NextStart {
+                initial_guess: (!guess.is_empty()).then_some(guess),
+                cold_start: always_cold,
+                ..NextStart::default()
+            };
+            match session.solve_next(p, &start) {
+                Ok(step) => {
+                    let r = step.report;
+                    let v = session.solver().family_violations();
                     let mut s = format!(
                         "OK {} {} {} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e}",
                         r.exit_status.as_str(),
@@ -105,7 +99,7 @@ fn main() {
                         v[1],
                         v[2]
                     );
-                    for x in &z {
+                    for x in session.solution() {
                         s.push(' ');
                         s.push_str(&format!("{x:e}"));
                     }

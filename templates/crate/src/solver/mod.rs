@@ -14,7 +14,7 @@ mod testutil;
 pub use outer::{Method, OuterSolver, Settings, SolveOptions, Workspace};
 pub use panoc::panoc_solve;
 pub use panoc::{PanocCache, PanocReport, PanocSettings};
-pub use status::{ExitStatus, Report, SolverError};
+pub use status::{ErrorCode, ExitStatus, Report, SolverError};
 
 /// The optimisation problem min_z l(z) s.t. z in Z (a box), F(z) = 0 with F(z) >= 0,
 /// handled as min_{z in Z} psi(z) = l(z) + y'F(z) + c ||F(z)||^2.

@@ -27,8 +27,8 @@
 //! increased. Converged requires inner convergence at `tolerance` *and* feasibility.
 
 use super::panoc::panoc_solve;
-use super::panoc::{PanocCache, PanocSettings};
-use super::status::{ExitStatus, Report, SolverError};
+use super::panoc::{PanocCache, PanocReport, PanocSettings};
+use super::status::{check_finite, check_len, ExitStatus, Report, SolverError};
 use super::status::{WHAT_INITIAL_GUESS, WHAT_INITIAL_MULTIPLIERS};
 
 use super::Problem;
@@ -179,25 +179,6 @@ pub struct OuterSolver {
 /// Alias: the solver *is* its workspace.
 pub type Workspace = OuterSolver;
 
-fn check_finite(v: &[f64], what: &'static str) -> Result<(), SolverError> {
-    match v.iter().position(|x| !x.is_finite()) {
-        Some(index) => Err(SolverError::NotFinite { what, index }),
-        None => Ok(()),
-    }
-}
-
-fn check_len(provided: usize, expected: usize, what: &'static str) -> Result<(), SolverError> {
-    if provided == expected {
-        Ok(())
-    } else {
-        Err(SolverError::WrongDimension {
-            what,
-            provided,
-            expected,
-        })
-    }
-}
-
 impl OuterSolver {
     /// Workspace for n variables and n_f penalised constraints (validates `settings`).
     pub fn new(n: usize, n_f: usize, settings: &Settings) -> Result<Self, SolverError> {
@@ -286,35 +267,9 @@ impl OuterSolver {
         let mut tol = s
             .initial_tolerance
             .map_or(s.tolerance, |t| t.max(s.tolerance));
-
-        let mut report = Report {
-            exit_status: ExitStatus::NotConvergedIterations,
-            num_outer_iterations: 0,
-            num_inner_iterations: 0,
-            last_problem_norm_fpr: f64::INFINITY,
-            delta_y_norm_over_c: 0.0,
-            f2_norm: 0.0,
-            f_inf_norm: 0.0,
-            num_unreachable: 0,
-            cost: f64::NAN,
-            penalty: c,
-            solve_time: Duration::ZERO,
-            num_psi_evaluations: 0,
-            num_grad_evaluations: 0,
-        };
-        self.unreachable.fill(false);
-        if self.settings.unreachable_ratio.is_some() {
-            self.c_held.fill(0.0);
-            problem.hold_penalties(&self.c_held);
-        }
-        // The feasibility measure: ||F||_inf over the terms not declared unreachable. The
-        // augmented Lagrangian compares the first inner problem with the initial guess, so a
-        // violation the first inner problem did not reduce raises c at once.
-        let mut prev_f_inf = f64::INFINITY;
-        if s.method == Method::AugmentedLagrangian {
-            problem.constraints(z, &mut self.f_prev);
-            prev_f_inf = self.f_prev.iter().fold(0.0f64, |a, &b| a.max(b.abs()));
-        }
+        let mut report = initial_report(c);
+        self.reset_unreachable(problem);
+        let mut prev_f_inf = self.initial_violation(problem, z);
         // Whether c was increased before the current inner problem.
         let mut raised = false;
         for k in 0..s.max_outer_iterations {
@@ -323,24 +278,7 @@ impl OuterSolver {
                 max_iterations: s.max_inner_iterations,
             };
             let rep = panoc_solve(problem, &self.y, c, z, &mut self.cache, &inner, deadline)?;
-            report.num_outer_iterations += 1;
-            report.num_inner_iterations += rep.iterations;
-            report.num_psi_evaluations += rep.num_psi;
-            report.num_grad_evaluations += rep.num_grad;
-            report.last_problem_norm_fpr = rep.norm_fpr;
-            report.penalty = c;
-
-            report.cost = problem.constraints(z, &mut self.f);
-            let (mut f2, mut f_all) = (0.0, 0.0f64);
-            for &fi in &self.f {
-                f2 += fi * fi;
-                f_all = f_all.max(fi.abs());
-            }
-            let f2 = f2.sqrt();
-            report.f2_norm = f2;
-            report.f_inf_norm = f_all;
-            let finite = report.cost.is_finite() && f2.is_finite();
-
+            let finite = self.record_inner(problem, z, &rep, c, &mut report);
             if !finite || rep.exit_status == ExitStatus::NotFiniteComputation {
                 report.exit_status = ExitStatus::NotFiniteComputation;
                 break;
@@ -354,52 +292,23 @@ impl OuterSolver {
                 problem.hold_penalties(&self.c_held);
             }
             if s.method == Method::AugmentedLagrangian {
-                self.y_prev.copy_from_slice(&self.y);
-                problem.update_multipliers(z, &self.f, c, &mut self.y);
-                let mut dy2 = 0.0;
-                for ((y, &yp), &u) in self.y.iter_mut().zip(&self.y_prev).zip(&self.unreachable) {
-                    if u {
-                        *y = yp;
-                    }
-                    dy2 += (*y - yp) * (*y - yp);
-                }
-                report.delta_y_norm_over_c = dy2.sqrt() / c;
+                report.delta_y_norm_over_c = self.update_multipliers(problem, z, c);
             }
             let feasible = f_inf <= s.infeasibility_tolerance;
-            let inner_ok = rep.exit_status == ExitStatus::Converged && tol <= s.tolerance;
-            if feasible && inner_ok {
-                report.exit_status = if report.num_unreachable == 0 {
-                    ExitStatus::Converged
-                } else {
-                    ExitStatus::ConvergedUnreachable
-                };
+            let last = k + 1 == s.max_outer_iterations;
+            let progress = Progress {
+                rep: &rep,
+                tol,
+                c,
+                f_inf,
+                prev_f_inf,
+                last,
+            };
+            if let Some(status) = stop_status(&s, &progress, &report, deadline) {
+                report.exit_status = status;
                 break;
             }
-            // At the penalty cap without progress, more outer iterations cannot help (some
-            // constraint cannot be met): stop early.
-            let stalled =
-                c >= s.max_penalty && f_inf > s.sufficient_decrease_coefficient * prev_f_inf;
-            if k + 1 == s.max_outer_iterations || stalled {
-                report.exit_status = ExitStatus::NotConvergedIterations;
-                break;
-            }
-            if deadline.is_some_and(|t| Instant::now() >= t) {
-                report.exit_status = ExitStatus::NotConvergedOutOfTime;
-                break;
-            }
-            raised = false;
-            if !feasible {
-                let increase = match s.method {
-                    Method::Penalty => true,
-                    Method::AugmentedLagrangian => {
-                        f_inf > s.sufficient_decrease_coefficient * prev_f_inf
-                    }
-                };
-                if increase && c < s.max_penalty {
-                    c = (c * s.penalty_update_factor).min(s.max_penalty);
-                    raised = true;
-                }
-            }
+            (c, raised) = next_penalty(&s, c, feasible, f_inf, prev_f_inf);
             prev_f_inf = f_inf;
             tol = if feasible {
                 s.tolerance
@@ -409,6 +318,70 @@ impl OuterSolver {
         }
         report.solve_time = start.elapsed();
         Ok(report)
+    }
+
+    /// Clears the unreachable marks (and the held penalties) of the previous solve.
+    fn reset_unreachable<P: Problem>(&mut self, problem: &mut P) {
+        self.unreachable.fill(false);
+        if self.settings.unreachable_ratio.is_some() {
+            self.c_held.fill(0.0);
+            problem.hold_penalties(&self.c_held);
+        }
+    }
+
+    /// The feasibility measure before the first inner problem: ||F||_inf at the initial
+    /// guess for the augmented Lagrangian (which compares the first inner problem with it, so
+    /// a violation the first inner problem did not reduce raises c at once), else infinity.
+    fn initial_violation<P: Problem>(&mut self, problem: &mut P, z: &[f64]) -> f64 {
+        if self.settings.method != Method::AugmentedLagrangian {
+            return f64::INFINITY;
+        }
+        problem.constraints(z, &mut self.f_prev);
+        self.f_prev.iter().fold(0.0f64, |a, &b| a.max(b.abs()))
+    }
+
+    /// Adds an inner problem's counts to `report`, evaluates F at its solution into `self.f`
+    /// with the cost and the norms of F; returns whether cost and ||F||_2 are finite.
+    fn record_inner<P: Problem>(
+        &mut self,
+        problem: &mut P,
+        z: &[f64],
+        rep: &PanocReport,
+        c: f64,
+        report: &mut Report,
+    ) -> bool {
+        report.num_outer_iterations += 1;
+        report.num_inner_iterations += rep.iterations;
+        report.num_psi_evaluations += rep.num_psi;
+        report.num_grad_evaluations += rep.num_grad;
+        report.last_problem_norm_fpr = rep.norm_fpr;
+        report.penalty = c;
+
+        report.cost = problem.constraints(z, &mut self.f);
+        let (mut f2, mut f_all) = (0.0, 0.0f64);
+        for &fi in &self.f {
+            f2 += fi * fi;
+            f_all = f_all.max(fi.abs());
+        }
+        let f2 = f2.sqrt();
+        report.f2_norm = f2;
+        report.f_inf_norm = f_all;
+        report.cost.is_finite() && f2.is_finite()
+    }
+
+    /// The augmented-Lagrangian multiplier update (unreachable terms keep their multiplier);
+    /// returns ||y_new - y_old||_2 / c.
+    fn update_multipliers<P: Problem>(&mut self, problem: &mut P, z: &[f64], c: f64) -> f64 {
+        self.y_prev.copy_from_slice(&self.y);
+        problem.update_multipliers(z, &self.f, c, &mut self.y);
+        let mut dy2 = 0.0;
+        for ((y, &yp), &u) in self.y.iter_mut().zip(&self.y_prev).zip(&self.unreachable) {
+            if u {
+                *y = yp;
+            }
+            dy2 += (*y - yp) * (*y - yp);
+        }
+        dy2.sqrt() / c
     }
 
     /// After an inner problem (F in `self.f`, the previous one in `self.f_prev`): declares
@@ -509,6 +482,85 @@ impl OuterSolver {
             });
         }
         Ok(())
+    }
+}
+
+/// The report before the first inner problem.
+fn initial_report(c: f64) -> Report {
+    Report {
+        exit_status: ExitStatus::NotConvergedIterations,
+        num_outer_iterations: 0,
+        num_inner_iterations: 0,
+        last_problem_norm_fpr: f64::INFINITY,
+        delta_y_norm_over_c: 0.0,
+        f2_norm: 0.0,
+        f_inf_norm: 0.0,
+        num_unreachable: 0,
+        cost: f64::NAN,
+        penalty: c,
+        solve_time: Duration::ZERO,
+        num_psi_evaluations: 0,
+        num_grad_evaluations: 0,
+    }
+}
+
+/// Where the outer loop stands after an inner problem (for [`stop_status`]).
+struct Progress<'a> {
+    rep: &'a PanocReport,
+    /// Inner tolerance of this inner problem.
+    tol: f64,
+    c: f64,
+    /// ||F||_inf over the reachable terms now, and before this inner problem.
+    f_inf: f64,
+    prev_f_inf: f64,
+    /// Whether this was the last allowed inner problem.
+    last: bool,
+}
+
+/// Whether the outer loop stops after this inner problem, and with which status.
+fn stop_status(
+    s: &Settings,
+    p: &Progress<'_>,
+    report: &Report,
+    deadline: Option<Instant>,
+) -> Option<ExitStatus> {
+    let feasible = p.f_inf <= s.infeasibility_tolerance;
+    let inner_ok = p.rep.exit_status == ExitStatus::Converged && p.tol <= s.tolerance;
+    if feasible && inner_ok {
+        return Some(if report.num_unreachable == 0 {
+            ExitStatus::Converged
+        } else {
+            ExitStatus::ConvergedUnreachable
+        });
+    }
+    // At the penalty cap without progress, more outer iterations cannot help (some
+    // constraint cannot be met): stop early.
+    let stalled =
+        p.c >= s.max_penalty && p.f_inf > s.sufficient_decrease_coefficient * p.prev_f_inf;
+    if p.last || stalled {
+        return Some(ExitStatus::NotConvergedIterations);
+    }
+    if deadline.is_some_and(|t| Instant::now() >= t) {
+        return Some(ExitStatus::NotConvergedOutOfTime);
+    }
+    None
+}
+
+/// The penalty of the next inner problem and whether it was raised: the penalty method
+/// raises c while infeasible, the augmented Lagrangian only on insufficient decrease of
+/// ||F||_inf; never above `max_penalty`.
+fn next_penalty(s: &Settings, c: f64, feasible: bool, f_inf: f64, prev_f_inf: f64) -> (f64, bool) {
+    if feasible {
+        return (c, false);
+    }
+    let increase = match s.method {
+        Method::Penalty => true,
+        Method::AugmentedLagrangian => f_inf > s.sufficient_decrease_coefficient * prev_f_inf,
+    };
+    if increase && c < s.max_penalty {
+        ((c * s.penalty_update_factor).min(s.max_penalty), true)
+    } else {
+        (c, false)
     }
 }
 

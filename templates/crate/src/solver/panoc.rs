@@ -19,7 +19,7 @@
 //! ||r||_inf seen so far, so it is always inside the box and finite.
 
 use super::lbfgs::Lbfgs;
-use super::status::{ExitStatus, SolverError, WHAT_INITIAL_GUESS};
+use super::status::{check_len, ExitStatus, SolverError, WHAT_INITIAL_GUESS};
 
 use super::Problem;
 use std::time::Instant;
@@ -232,18 +232,6 @@ pub enum StepError {
     NotFinite,
     /// The initial point passed to `init` does not have length n.
     WrongDimension,
-}
-
-fn check_len(provided: usize, expected: usize, what: &'static str) -> Result<(), SolverError> {
-    if provided == expected {
-        Ok(())
-    } else {
-        Err(SolverError::WrongDimension {
-            what,
-            provided,
-            expected,
-        })
-    }
 }
 
 /// One PANOC run on a fixed (problem, y, c): `init` then repeated `step`.

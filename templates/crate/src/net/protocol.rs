@@ -1,35 +1,21 @@
 //! The request/response protocol of the TCP server (OpEn-compatible; see docs/protocol.md).
 //!
+//! Parsing and serialising only; requests are executed by a [`Session`] (the transport,
+//! [`crate::net::server`], holds it).
+//!
 //! * [`parse_request`] turns one framed message into a [`Request`], validating the *whole*
 //!   request (JSON, token, kind, field types, lengths, values) before anything is executed.
-//! * [`SolverState`] owns the solver and the server-wide warm start and executes `Run`
-//!   requests, writing the response JSON.
+//! * [`RunRequest::start`] is how a `Run` starts a [`Session::solve_next`];
+//!   [`encode_run_result`] writes its answer (solution or error).
 //! * `encode_*` write the other responses. Responses are compact JSON without the trailing
 //!   newline (the transport adds it).
+//!
+//! Error codes are [`ErrorCode`]s (the crate's one table).
 
 use crate::dims;
-use crate::json::{self, ObjectWriter, Value};
-use crate::{Report, Solver};
-use std::panic::{self, AssertUnwindSafe};
-
-/// Error codes of `{"type": "Error", "code": c, "message": "..."}` responses.
-pub mod codes {
-    /// Invalid request: bad JSON or UTF-8, wrong types, unknown kind or field, missing field,
-    /// non-finite or out-of-range values, request too large.
-    pub const INVALID_REQUEST: i32 = 1000;
-    /// `initial_guess` has the wrong length.
-    pub const INITIAL_GUESS_LENGTH: i32 = 1600;
-    /// `initial_lagrange_multipliers` has the wrong length.
-    pub const MULTIPLIERS_LENGTH: i32 = 1700;
-    /// The solver failed (the message gives the reason).
-    pub const SOLVER_FAILURE: i32 = 2000;
-    /// `parameter` has the wrong length.
-    pub const PARAMETER_LENGTH: i32 = 3003;
-    /// A token is configured and the request's `token` is missing or wrong.
-    pub const UNAUTHORIZED: i32 = 4001;
-    /// Too many simultaneous connections.
-    pub const BUSY: i32 = 4002;
-}
+use crate::net::json::{self, ObjectWriter, Value};
+use crate::session::{GuessSource, NextStart, Session, Step};
+use crate::{ErrorCode, Report, SolverError};
 
 /// Fields allowed inside `Run`.
 const RUN_FIELDS: &str =
@@ -38,25 +24,25 @@ const RUN_FIELDS: &str =
 /// Largest magnitude accepted for the integer of `Ping`/`Kill` (exact in an f64).
 const MAX_SAFE_INTEGER: f64 = 9_007_199_254_740_992.0;
 
-/// A request rejected before execution: an error code (see [`codes`]) and a message.
+/// A request rejected before execution: an error code and a message.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ProtocolError {
-    /// One of [`codes`].
+    /// The error code (an [`ErrorCode`]'s number).
     pub code: i32,
     /// Human-readable message naming the field and the sizes involved.
     pub message: String,
 }
 
 impl ProtocolError {
-    fn new(code: i32, message: impl Into<String>) -> Self {
+    fn new(code: ErrorCode, message: impl Into<String>) -> Self {
         ProtocolError {
-            code,
+            code: code.code(),
             message: message.into(),
         }
     }
 
     fn invalid(message: impl Into<String>) -> Self {
-        ProtocolError::new(codes::INVALID_REQUEST, message)
+        ProtocolError::new(ErrorCode::InvalidArgument, message)
     }
 }
 
@@ -96,6 +82,16 @@ impl RunRequest {
     /// Whether the client asked for a cold start (ignore the server's warm start).
     pub fn cold_start(&self) -> bool {
         self.cold_start
+    }
+
+    /// The start of the session's next solve this request asks for.
+    pub fn start(&self) -> NextStart<'_> {
+        NextStart {
+            initial_guess: self.initial_guess(),
+            initial_multipliers: self.initial_lagrange_multipliers(),
+            initial_penalty: self.initial_penalty,
+            cold_start: self.cold_start,
+        }
     }
 
     fn reset(&mut self) {
@@ -161,7 +157,7 @@ fn check_token(given: Option<&Value>, expected: &str) -> Result<(), ProtocolErro
         Ok(())
     } else {
         Err(ProtocolError::new(
-            codes::UNAUTHORIZED,
+            ErrorCode::Unauthorized,
             "unauthorized: missing or wrong \"token\"",
         ))
     }
@@ -259,14 +255,14 @@ fn parse_run(payload: &Value, run: &mut RunRequest) -> Result<(), ProtocolError>
 /// The length checks, in OpEn's code order of precedence: parameter, guess, multipliers.
 fn check_lengths(run: &RunRequest) -> Result<(), ProtocolError> {
     check_length(
-        codes::PARAMETER_LENGTH,
+        ErrorCode::Parameter,
         "parameter",
         run.parameter.len(),
         dims::NP,
     )?;
     if run.has_initial_guess {
         check_length(
-            codes::INITIAL_GUESS_LENGTH,
+            ErrorCode::InitialGuess,
             "initial_guess",
             run.initial_guess.len(),
             dims::NZ,
@@ -274,7 +270,7 @@ fn check_lengths(run: &RunRequest) -> Result<(), ProtocolError> {
     }
     if run.has_multipliers {
         check_length(
-            codes::MULTIPLIERS_LENGTH,
+            ErrorCode::Multipliers,
             "initial_lagrange_multipliers",
             run.multipliers.len(),
             dims::NF,
@@ -284,7 +280,7 @@ fn check_lengths(run: &RunRequest) -> Result<(), ProtocolError> {
 }
 
 fn check_length(
-    code: i32,
+    code: ErrorCode,
     field: &str,
     provided: usize,
     expected: usize,
@@ -383,28 +379,6 @@ pub fn encode_killed(out: &mut String, n: i64) {
     w.finish();
 }
 
-/// Where the initial guess of a solve came from (reported as `initial_guess_source`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GuessSource {
-    /// The request's `initial_guess`.
-    Client,
-    /// The previous successful solution, shifted by one step.
-    Warm,
-    /// `cold_start()` (first request, `"cold_start": true`, or after a failure reset).
-    Cold,
-}
-
-impl GuessSource {
-    /// The wire name: "client", "warm" or "cold".
-    pub fn as_str(self) -> &'static str {
-        match self {
-            GuessSource::Client => "client",
-            GuessSource::Warm => "warm",
-            GuessSource::Cold => "cold",
-        }
-    }
-}
-
 /// Everything a successful solve reports.
 pub struct SolveOutput<'a> {
     /// The solver's report.
@@ -449,103 +423,35 @@ pub fn encode_solution(out: &mut String, s: &SolveOutput<'_>) -> Result<(), json
     Ok(())
 }
 
-/// The solver and the server-wide warm start (the previous successful solution).
-pub struct SolverState {
-    solver: Solver,
-    z: Vec<f64>,
-    last: Vec<f64>,
-    has_last: bool,
+impl<'a> SolveOutput<'a> {
+    /// The output of `step`, the last successful solve of `session`.
+    pub fn new(session: &'a Session, step: &'a Step) -> Self {
+        SolveOutput {
+            report: &step.report,
+            solution: session.solution(),
+            multipliers: session.solver().multipliers(),
+            violations: session.solver().family_violations(),
+            source: step.source,
+        }
+    }
 }
 
-impl Default for SolverState {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl SolverState {
-    /// Creates the solver (allocates all its memory) with no warm start.
-    pub fn new() -> Self {
-        SolverState {
-            solver: Solver::new(),
-            z: vec![0.0; dims::NZ],
-            last: vec![0.0; dims::NZ],
-            has_last: false,
+/// Writes the answer of a `Run` executed by `session`: the solution, or error 2000 (or the
+/// solver error's code) with "problem solution failed: ..." (also when the solution cannot be
+/// encoded because of a non-finite value; such a solve never becomes the warm start).
+pub fn encode_run_result(out: &mut String, session: &Session, result: &Result<Step, SolverError>) {
+    let step = match result {
+        Ok(step) => step,
+        Err(e) => {
+            let msg = format!("problem solution failed: {e}");
+            return encode_error(out, e.code(), &msg);
         }
-    }
-
-    /// Forgets the warm start: the next request without `initial_guess` starts cold.
-    pub fn reset_warm_start(&mut self) {
-        self.has_last = false;
-    }
-
-    /// The stored (unshifted) previous solution, if any.
-    pub fn warm_start(&self) -> Option<&[f64]> {
-        self.has_last.then_some(&self.last[..])
-    }
-
-    /// Executes a validated `Run` and appends the response (success or error) to `out`.
-    /// The warm start is updated only by a successful solve with a finite solution.
-    pub fn run(&mut self, req: &RunRequest, out: &mut String) {
-        let source = self.prepare_guess(req);
-        let start = out.len();
-        let result = panic::catch_unwind(AssertUnwindSafe(|| {
-            self.solver.solve_with(
-                req.parameter(),
-                &mut self.z,
-                req.initial_penalty(),
-                req.initial_lagrange_multipliers(),
-            )
-        }));
-        let report = match result {
-            Ok(Ok(report)) => report,
-            Ok(Err(e)) => {
-                let msg = format!("problem solution failed: {e}");
-                return encode_error(out, e.code(), &msg);
-            }
-            Err(_) => {
-                // The solver's internal state is unknown after a panic: start afresh.
-                self.solver = Solver::new();
-                self.has_last = false;
-                let msg = "problem solution failed: internal error (solver panicked)";
-                return encode_error(out, codes::SOLVER_FAILURE, msg);
-            }
-        };
-        let output = SolveOutput {
-            report: &report,
-            solution: &self.z,
-            multipliers: self.solver.multipliers(),
-            violations: self.solver.family_violations(),
-            source,
-        };
-        if let Err(e) = encode_solution(out, &output) {
-            out.truncate(start);
-            let msg = format!("problem solution failed: internal error: {e}");
-            return encode_error(out, codes::SOLVER_FAILURE, &msg);
-        }
-        if report.exit_status.as_str() != "NotConvergedNotFiniteComputation" {
-            self.last.copy_from_slice(&self.z);
-            self.has_last = true;
-        }
-    }
-
-    /// Fills `self.z` with the initial guess: client's, warm (shifted) or cold. Only the warm
-    /// start carries the previous multipliers and penalty (`solver.warm_start_duals`): with
-    /// its own guess a client sends its own multipliers, if any.
-    fn prepare_guess(&mut self, req: &RunRequest) -> GuessSource {
-        if let Some(guess) = req.initial_guess() {
-            self.z.copy_from_slice(guess);
-            self.solver.reset_warm_start();
-            GuessSource::Client
-        } else if self.has_last && !req.cold_start() {
-            self.z.copy_from_slice(&self.last);
-            crate::shift_warm_start(&mut self.z);
-            GuessSource::Warm
-        } else {
-            crate::cold_start(&mut self.z);
-            self.solver.reset_warm_start();
-            GuessSource::Cold
-        }
+    };
+    let start = out.len();
+    if let Err(e) = encode_solution(out, &SolveOutput::new(session, step)) {
+        out.truncate(start);
+        let msg = format!("problem solution failed: internal error: {e}");
+        encode_error(out, ErrorCode::Solver.code(), &msg);
     }
 }
 
@@ -623,7 +529,7 @@ pub(crate) mod tests {
             r#"{"Ping": 1e300}"#,
         ] {
             let e = parse_err(bad.as_bytes(), None);
-            assert_eq!(e.code, codes::INVALID_REQUEST);
+            assert_eq!(e.code, ErrorCode::InvalidArgument.code());
             assert!(e.message.contains("integer"), "{}", e.message);
         }
         let mut out = String::new();
@@ -735,7 +641,7 @@ pub(crate) mod tests {
         ];
         for (text, needle) in cases {
             let e = parse_err(text.as_bytes(), None);
-            assert_eq!(e.code, codes::INVALID_REQUEST, "{text}");
+            assert_eq!(e.code, ErrorCode::InvalidArgument.code(), "{text}");
             assert!(e.message.contains(needle), "{text}: {}", e.message);
         }
         let e = parse_err(b"{\"Ping\": \"\xff\"}", None);
@@ -745,7 +651,7 @@ pub(crate) mod tests {
     #[test]
     fn length_errors_name_field_and_sizes() {
         let e = parse_err(br#"{"Run": {"parameter": [1, 2]}}"#, None);
-        assert_eq!(e.code, codes::PARAMETER_LENGTH);
+        assert_eq!(e.code, ErrorCode::Parameter.code());
         let want = format!(
             "wrong length of \"parameter\": provided 2, expected {}",
             dims::NP
@@ -754,7 +660,7 @@ pub(crate) mod tests {
 
         let text = run_json(r#", "initial_guess": [1]"#);
         let e = parse_err(text.as_bytes(), None);
-        assert_eq!(e.code, codes::INITIAL_GUESS_LENGTH);
+        assert_eq!(e.code, ErrorCode::InitialGuess.code());
         assert!(e.message.contains(&format!(
             "\"initial_guess\": provided 1, expected {}",
             dims::NZ
@@ -762,7 +668,7 @@ pub(crate) mod tests {
 
         let text = run_json(r#", "initial_lagrange_multipliers": []"#);
         let e = parse_err(text.as_bytes(), None);
-        assert_eq!(e.code, codes::MULTIPLIERS_LENGTH);
+        assert_eq!(e.code, ErrorCode::Multipliers.code());
         let want = format!(
             "\"initial_lagrange_multipliers\": provided 0, expected {}",
             dims::NF
@@ -773,11 +679,11 @@ pub(crate) mod tests {
     #[test]
     fn token_checks() {
         let e = parse_err(br#"{"Ping": 1}"#, Some("s3cret"));
-        assert_eq!(e.code, codes::UNAUTHORIZED);
+        assert_eq!(e.code, ErrorCode::Unauthorized.code());
         let e = parse_err(br#"{"Ping": 1, "token": "s3creT"}"#, Some("s3cret"));
-        assert_eq!(e.code, codes::UNAUTHORIZED);
+        assert_eq!(e.code, ErrorCode::Unauthorized.code());
         let e = parse_err(br#"{"Ping": 1, "token": 5}"#, Some("s3cret"));
-        assert_eq!(e.code, codes::UNAUTHORIZED);
+        assert_eq!(e.code, ErrorCode::Unauthorized.code());
         let mut run = RunRequest::default();
         let r = parse_request(
             br#"{"token": "s3cret", "Ping": 2}"#,
@@ -802,19 +708,20 @@ pub(crate) mod tests {
         );
     }
 
-    fn solve(state: &mut SolverState, text: &str) -> Value {
+    fn solve(state: &mut Session, text: &str) -> Value {
         let mut run = RunRequest::default();
         let Request::Run(req) = parse_ok(text, &mut run) else {
             panic!("not a Run")
         };
         let mut out = String::new();
-        state.run(req, &mut out);
+        let result = state.solve_next(req.parameter(), &req.start());
+        encode_run_result(&mut out, state, &result);
         json::parse(out.as_bytes()).unwrap()
     }
 
     #[test]
     fn run_response_fields_and_warm_start() {
-        let mut state = SolverState::new();
+        let mut state = Session::new();
         let v = solve(&mut state, &run_json(""));
         let keys: Vec<&str> = v
             .as_object()

@@ -1,25 +1,32 @@
 //! C ABI of the solver (declared in the rendered header `include/<problem name>.h`).
 //!
 //! * An opaque handle ([`CnmpcSolver`]) from [`cnmpc_solver_new`], freed with
-//!   [`cnmpc_solver_free`]. Each handle owns one [`Solver`] (all memory allocated at creation;
-//!   solving allocates nothing), so handles on different threads run in parallel. One handle
-//!   must not be used by two threads at once: a call that finds its handle busy returns
-//!   [`CNMPC_ERR_BUSY`] instead of racing.
-//! * [`cnmpc_solve`] / [`cnmpc_solve_with`] take p and z (in: initial guess, out: solution)
-//!   with explicit lengths and fill a plain [`CnmpcReport`].
-//! * Every function returns an error code (OpEn's: [`CNMPC_ERR_PARAMETER`] 3003,
-//!   [`CNMPC_ERR_INITIAL_GUESS`] 1600, [`CNMPC_ERR_MULTIPLIERS`] 1700, [`CNMPC_ERR_SOLVER`] 2000,
-//!   plus [`CNMPC_ERR_INVALID_ARGUMENT`], [`CNMPC_ERR_NULL_POINTER`],
-//!   [`CNMPC_ERR_INVALID_HANDLE`], [`CNMPC_ERR_BUSY`]); the handle's message says more
-//!   ([`cnmpc_last_error`]).
+//!   [`cnmpc_solver_free`]. Each handle owns one [`Session`] (a [`Solver`] with the warm-start
+//!   policy; all memory allocated at creation, solving allocates nothing), so handles on
+//!   different threads run in parallel. One handle must not be used by two threads at once: a
+//!   call that finds its handle busy returns [`CNMPC_ERR_BUSY`] instead of racing.
+//! * [`cnmpc_solve_next`] is the MPC step with the server's warm-start policy
+//!   ([`crate::session`]): the caller's guess, else the shifted previous solution, else the
+//!   cold start; carried multipliers and penalty unless the caller sends multipliers or asks
+//!   for a cold start.
+//! * [`cnmpc_solve`] / [`cnmpc_solve_with`] are the raw solves: they take p and z (in: initial
+//!   guess, out: solution) with explicit lengths and fill a plain [`CnmpcReport`].
+//! * Every function returns an error code of the crate's one table ([`ErrorCode`]): OpEn's
+//!   [`CNMPC_ERR_PARAMETER`] 3003, [`CNMPC_ERR_INITIAL_GUESS`] 1600, [`CNMPC_ERR_MULTIPLIERS`]
+//!   1700, [`CNMPC_ERR_SOLVER`] 2000, plus [`CNMPC_ERR_INVALID_ARGUMENT`],
+//!   [`CNMPC_ERR_NULL_POINTER`], [`CNMPC_ERR_INVALID_HANDLE`], [`CNMPC_ERR_BUSY`]; the handle's
+//!   message says more ([`cnmpc_last_error`]). Names and descriptions of codes, exit statuses
+//!   and guess sources come from the library ([`cnmpc_error_symbol`], [`cnmpc_error_name`],
+//!   [`cnmpc_exit_status_name`], [`cnmpc_guess_source_name`]), so bindings need not repeat them.
 //! * No Rust panic crosses the boundary: every body runs under `catch_unwind` (this needs the
 //!   crate's default `panic = "unwind"`; with `panic = "abort"` a panic aborts the process).
 //!   After a panic inside a solve the handle's solver is recreated and the call returns
 //!   [`CNMPC_ERR_SOLVER`].
 
 use crate::dims::{M, N, NA, NF, NO, NP, NU, NX, NZ};
+use crate::session::{GuessSource, NextStart, Session};
 use crate::solver::status::{WHAT_INITIAL_GUESS, WHAT_INITIAL_MULTIPLIERS};
-use crate::{ExitStatus, Report, Solver, SolverError, WHAT_PARAMETER};
+use crate::{ErrorCode, ExitStatus, Report, Solver, SolverError, WHAT_PARAMETER};
 use std::cell::UnsafeCell;
 use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -27,39 +34,47 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::OnceLock;
 use std::time::Duration;
 
-/// Version of this C ABI (bumped on any incompatible change).
-pub const CNMPC_ABI_VERSION: u32 = 2;
+/// Version of this C ABI (bumped on any incompatible change). 3: `cnmpc_solve_next`,
+/// `cnmpc_report.initial_guess_source`, `cnmpc_error_symbol`, `cnmpc_guess_source_name`.
+pub const CNMPC_ABI_VERSION: u32 = 3;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;
 /// An argument is out of range (e.g. a negative initial penalty, overlapping buffers).
-pub const CNMPC_ERR_INVALID_ARGUMENT: i32 = 1000;
+pub const CNMPC_ERR_INVALID_ARGUMENT: i32 = ErrorCode::InvalidArgument as i32;
 /// The initial guess z has the wrong length or a non-finite value.
-pub const CNMPC_ERR_INITIAL_GUESS: i32 = 1600;
+pub const CNMPC_ERR_INITIAL_GUESS: i32 = ErrorCode::InitialGuess as i32;
 /// The initial multipliers have the wrong length or a non-finite value.
-pub const CNMPC_ERR_MULTIPLIERS: i32 = 1700;
+pub const CNMPC_ERR_MULTIPLIERS: i32 = ErrorCode::Multipliers as i32;
 /// The solver failed (including an internal panic, after which the solver is recreated).
-pub const CNMPC_ERR_SOLVER: i32 = 2000;
+pub const CNMPC_ERR_SOLVER: i32 = ErrorCode::Solver as i32;
 /// The parameter p has the wrong length or a non-finite value.
-pub const CNMPC_ERR_PARAMETER: i32 = 3003;
+pub const CNMPC_ERR_PARAMETER: i32 = ErrorCode::Parameter as i32;
 /// A required pointer is NULL.
-pub const CNMPC_ERR_NULL_POINTER: i32 = 5001;
+pub const CNMPC_ERR_NULL_POINTER: i32 = ErrorCode::NullPointer as i32;
 /// The handle is NULL, freed, or not made by [`cnmpc_solver_new`] (checked best effort).
-pub const CNMPC_ERR_INVALID_HANDLE: i32 = 5002;
+pub const CNMPC_ERR_INVALID_HANDLE: i32 = ErrorCode::InvalidHandle as i32;
 /// Another thread is using this handle right now.
-pub const CNMPC_ERR_BUSY: i32 = 5003;
+pub const CNMPC_ERR_BUSY: i32 = ErrorCode::Busy as i32;
 
 /// [`CnmpcReport::exit_status`]: converged.
-pub const CNMPC_STATUS_CONVERGED: i32 = 0;
+pub const CNMPC_STATUS_CONVERGED: i32 = ExitStatus::Converged as i32;
 /// [`CnmpcReport::exit_status`]: an iteration limit was reached.
-pub const CNMPC_STATUS_NOT_CONVERGED_ITERATIONS: i32 = 1;
+pub const CNMPC_STATUS_NOT_CONVERGED_ITERATIONS: i32 = ExitStatus::NotConvergedIterations as i32;
 /// [`CnmpcReport::exit_status`]: the time limit was reached.
-pub const CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME: i32 = 2;
+pub const CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME: i32 = ExitStatus::NotConvergedOutOfTime as i32;
 /// [`CnmpcReport::exit_status`]: a computation became NaN or infinite.
-pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE: i32 = 3;
+pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE: i32 = ExitStatus::NotFiniteComputation as i32;
 /// [`CnmpcReport::exit_status`]: converged except for terms found unreachable
 /// ([`CnmpcReport::num_unreachable`]).
-pub const CNMPC_STATUS_CONVERGED_UNREACHABLE: i32 = 4;
+pub const CNMPC_STATUS_CONVERGED_UNREACHABLE: i32 = ExitStatus::ConvergedUnreachable as i32;
+
+/// [`CnmpcReport::initial_guess_source`]: the caller's guess (always for `cnmpc_solve[_with]`).
+pub const CNMPC_SOURCE_CLIENT: i32 = GuessSource::Client as i32;
+/// [`CnmpcReport::initial_guess_source`]: the previous solution, shifted by one step.
+pub const CNMPC_SOURCE_WARM: i32 = GuessSource::Warm as i32;
+/// [`CnmpcReport::initial_guess_source`]: the cold-start guess.
+pub const CNMPC_SOURCE_COLD: i32 = GuessSource::Cold as i32;
 
 /// A static NUL-terminated C string.
 macro_rules! cstr {
@@ -99,12 +114,14 @@ pub struct CnmpcReport {
     pub solve_time_ms: f64,
     /// Largest constraint term per family: obstacle, separation, rate.
     pub violations: [f64; 3],
+    /// One of the `CNMPC_SOURCE_*` constants: where the initial guess came from.
+    pub initial_guess_source: i32,
 }
 
 impl CnmpcReport {
-    fn new(r: &Report, violations: [f64; 3]) -> Self {
+    fn new(r: &Report, violations: [f64; 3], source: GuessSource) -> Self {
         CnmpcReport {
-            exit_status: status_code(r.exit_status),
+            exit_status: r.exit_status.code(),
             num_unreachable: u32::try_from(r.num_unreachable).unwrap_or(u32::MAX),
             num_outer_iterations: r.num_outer_iterations as u64,
             num_inner_iterations: r.num_inner_iterations as u64,
@@ -116,17 +133,8 @@ impl CnmpcReport {
             penalty: r.penalty,
             solve_time_ms: r.solve_time.as_secs_f64() * 1e3,
             violations,
+            initial_guess_source: source.code(),
         }
-    }
-}
-
-fn status_code(s: ExitStatus) -> i32 {
-    match s {
-        ExitStatus::Converged => CNMPC_STATUS_CONVERGED,
-        ExitStatus::ConvergedUnreachable => CNMPC_STATUS_CONVERGED_UNREACHABLE,
-        ExitStatus::NotConvergedIterations => CNMPC_STATUS_NOT_CONVERGED_ITERATIONS,
-        ExitStatus::NotConvergedOutOfTime => CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME,
-        ExitStatus::NotFiniteComputation => CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE,
     }
 }
 
@@ -138,7 +146,7 @@ pub struct CnmpcSolver {
 }
 
 struct Inner {
-    solver: Solver,
+    session: Session,
     message: CString,
 }
 
@@ -217,13 +225,12 @@ unsafe fn with_handle(handle: *const CnmpcSolver, body: impl FnOnce(&mut Inner) 
             Err(_) => {
                 // The solver's state is unknown after a panic: start afresh (as the server).
                 let inner = guard.inner();
-                if let Ok(fresh) = catch_unwind(Solver::new) {
-                    inner.solver = fresh;
+                if let Ok(fresh) = catch_unwind(Session::new) {
+                    inner.session = fresh;
                 }
-                Err((
-                    CNMPC_ERR_SOLVER,
-                    "problem solution failed: internal error (solver panicked)".to_string(),
-                ))
+                Err(solver_error(SolverError::Internal {
+                    what: "solver panicked",
+                }))
             }
         };
         guard.finish(outcome)
@@ -245,6 +252,23 @@ fn wrong_length(what: &'static str, provided: usize, expected: usize) -> (i32, S
 
 fn null(what: &str) -> (i32, String) {
     (CNMPC_ERR_NULL_POINTER, format!("null pointer: {what}"))
+}
+
+fn invalid(message: String) -> (i32, String) {
+    (CNMPC_ERR_INVALID_ARGUMENT, message)
+}
+
+/// `initial_penalty` of the solve functions: 0 means the default (None).
+fn penalty_arg(initial_penalty: f64) -> Result<Option<f64>, (i32, String)> {
+    if initial_penalty == 0.0 {
+        Ok(None)
+    } else if initial_penalty.is_finite() && initial_penalty > 0.0 {
+        Ok(Some(initial_penalty))
+    } else {
+        Err(invalid(format!(
+            "initial_penalty must be finite and > 0 (or 0 for the default), got {initial_penalty}"
+        )))
+    }
 }
 
 fn overlaps(a: *const f64, a_len: usize, b: *const f64, b_len: usize) -> bool {
@@ -331,36 +355,38 @@ pub extern "C" fn cnmpc_nf() -> usize {
     NF
 }
 
-/// Static English description of an error code ("unknown error code" for others).
+/// Static English description of an error code ("success" for 0, "unknown error code" for
+/// others), from the crate's error table.
 #[no_mangle]
 pub extern "C" fn cnmpc_error_name(code: i32) -> *const c_char {
-    match code {
-        CNMPC_OK => cstr!("success"),
-        CNMPC_ERR_INVALID_ARGUMENT => cstr!("invalid argument"),
-        CNMPC_ERR_INITIAL_GUESS => cstr!("wrong length or non-finite value in the initial guess"),
-        CNMPC_ERR_MULTIPLIERS => {
-            cstr!("wrong length or non-finite value in the initial multipliers")
-        }
-        CNMPC_ERR_SOLVER => cstr!("problem solution failed"),
-        CNMPC_ERR_PARAMETER => cstr!("wrong length or non-finite value in the parameter"),
-        CNMPC_ERR_NULL_POINTER => cstr!("null pointer"),
-        CNMPC_ERR_INVALID_HANDLE => cstr!("invalid solver handle"),
-        CNMPC_ERR_BUSY => cstr!("solver handle in use by another thread"),
-        _ => cstr!("unknown error code"),
+    match ErrorCode::from_code(code) {
+        Some(e) => e.message_c_str().as_ptr(),
+        None if code == CNMPC_OK => cstr!("success"),
+        None => cstr!("unknown error code"),
+    }
+}
+
+/// Static name of an error code: the suffix of its header constant (`"PARAMETER"` for 3003,
+/// i.e. `CNMPC_ERR_PARAMETER`; `"OK"` for 0, `""` for an unknown code).
+#[no_mangle]
+pub extern "C" fn cnmpc_error_symbol(code: i32) -> *const c_char {
+    match ErrorCode::from_code(code) {
+        Some(e) => e.name_c_str().as_ptr(),
+        None if code == CNMPC_OK => cstr!("OK"),
+        None => cstr!(""),
     }
 }
 
 /// OpEn's name of an exit status ("Converged", ...; "" for an unknown value), static.
 #[no_mangle]
 pub extern "C" fn cnmpc_exit_status_name(status: i32) -> *const c_char {
-    match status {
-        CNMPC_STATUS_CONVERGED => cstr!("Converged"),
-        CNMPC_STATUS_NOT_CONVERGED_ITERATIONS => cstr!("NotConvergedIterations"),
-        CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME => cstr!("NotConvergedOutOfTime"),
-        CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE => cstr!("NotConvergedNotFiniteComputation"),
-        CNMPC_STATUS_CONVERGED_UNREACHABLE => cstr!("ConvergedUnreachable"),
-        _ => cstr!(""),
-    }
+    ExitStatus::from_code(status).map_or(cstr!(""), |s| s.as_c_str().as_ptr())
+}
+
+/// Name of an initial-guess source ("client", "warm", "cold"; "" for an unknown value), static.
+#[no_mangle]
+pub extern "C" fn cnmpc_guess_source_name(source: i32) -> *const c_char {
+    GuessSource::from_code(source).map_or(cstr!(""), |s| s.as_c_str().as_ptr())
 }
 
 /// A new solver with the generated settings (all its memory is allocated here), or NULL if it
@@ -372,7 +398,7 @@ pub extern "C" fn cnmpc_solver_new() -> *mut CnmpcSolver {
             magic: AtomicU64::new(MAGIC_LIVE),
             busy: AtomicBool::new(false),
             inner: UnsafeCell::new(Inner {
-                solver: Solver::new(),
+                session: Session::new(),
                 message: CString::default(),
             }),
         }))
@@ -441,9 +467,11 @@ pub unsafe extern "C" fn cnmpc_solve(
 }
 
 /// Solves for parameter `p` (length NP), warm-started from `z` (length NZ), and writes the
-/// solution into `z`. `initial_penalty` 0 uses the settings' c0, any other value must be
-/// finite and positive; `y0` (length NF) are initial multipliers, NULL for none. `report` (may be NULL)
-/// receives the statistics. On error `z` and `report` are unchanged.
+/// solution into `z`. `initial_penalty` 0 uses the settings' c0 (or the carried penalty), any
+/// other value must be finite and positive; `y0` (length NF) are initial multipliers, NULL for
+/// none (the carried ones when the crate carries duals, else zeros). `report` (may be NULL)
+/// receives the statistics. On error `z` and `report` are unchanged. The previous solution
+/// used by [`cnmpc_solve_next`] is not changed.
 ///
 /// # Safety
 /// `handle` as [`cnmpc_solver_free`] (usable afterwards); `p`, `y0` point to `p_len`,
@@ -479,21 +507,9 @@ pub unsafe extern "C" fn cnmpc_solve_with(
             return Err(wrong_length(WHAT_INITIAL_MULTIPLIERS, y0_len, NF));
         }
         if overlaps(p, NP, z, NZ) || (!y0.is_null() && overlaps(y0, NF, z, NZ)) {
-            return Err((
-                CNMPC_ERR_INVALID_ARGUMENT,
-                "z must not overlap p or y0".to_string(),
-            ));
+            return Err(invalid("z must not overlap p or y0".to_string()));
         }
-        let c = if initial_penalty == 0.0 {
-            None
-        } else if initial_penalty.is_finite() && initial_penalty > 0.0 {
-            Some(initial_penalty)
-        } else {
-            return Err((
-                CNMPC_ERR_INVALID_ARGUMENT,
-                format!("initial_penalty must be finite and > 0 (or 0 for the default), got {initial_penalty}"),
-            ));
-        };
+        let c = penalty_arg(initial_penalty)?;
         // SAFETY: non-null, lengths checked against the dimensions, z does not overlap the
         // inputs; validity and alignment are the caller's contract.
         let (p, z, y) = unsafe {
@@ -503,9 +519,110 @@ pub unsafe extern "C" fn cnmpc_solve_with(
                 (!y0.is_null()).then(|| std::slice::from_raw_parts(y0, NF)),
             )
         };
-        let r = inner.solver.solve_with(p, z, c, y).map_err(solver_error)?;
+        let solver = inner.session.solver_mut();
+        let r = solver.solve_with(p, z, c, y).map_err(solver_error)?;
         if !report.is_null() {
-            let out = CnmpcReport::new(&r, inner.solver.family_violations());
+            let out = CnmpcReport::new(&r, solver.family_violations(), GuessSource::Client);
+            // SAFETY: non-null, writable by contract.
+            unsafe { report.write(out) };
+        }
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// One MPC step with the warm-start policy of the TCP server ([`crate::session`]): solves for
+/// `p` (length NP) and writes the solution into `z` (length NZ).
+///
+/// * `initial_guess` (length `guess_len` = NZ) is the primal start; NULL: the previous
+///   solution of this handle shifted by one step, or the cold-start guess when there is none
+///   or `cold_start` is nonzero.
+/// * Multipliers and penalty (with `solver.warm_start_duals`): those carried from the previous
+///   solve, unless `y0` (length `y0_len` = NF) is given (then `y0`) or `cold_start` is
+///   nonzero (then zeros). A guess alone keeps the carried ones. `initial_penalty` 0: the
+///   carried penalty if the carried multipliers are used, else the settings'; any other value
+///   must be finite and > 0 and is used as it is.
+/// * `cold_start` nonzero also allows a guess: then the guess with zero multipliers.
+/// * `report` (may be NULL) receives the statistics and `initial_guess_source`
+///   (`CNMPC_SOURCE_*`).
+/// * A solve whose status is not `CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE` (and whose results are
+///   finite) becomes the previous solution. On error nothing changes: not `z`, not `report`,
+///   not the warm start (after a caught panic the solver is recreated and the warm start
+///   forgotten, error 2000).
+///
+/// `z` may be the same buffer as `initial_guess` (it is read before `z` is written) and may
+/// overlap any input.
+///
+/// # Safety
+/// `handle` as [`cnmpc_solver_free`] (usable afterwards); `p`, `initial_guess`, `y0` point to
+/// `p_len`, `guess_len`, `y0_len` readable doubles (or are NULL where allowed), `z` to `z_len`
+/// writable doubles, `report` to a writable [`CnmpcReport`] or is NULL.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn cnmpc_solve_next(
+    handle: *mut CnmpcSolver,
+    p: *const f64,
+    p_len: usize,
+    initial_guess: *const f64,
+    guess_len: usize,
+    initial_penalty: f64,
+    y0: *const f64,
+    y0_len: usize,
+    cold_start: i32,
+    z: *mut f64,
+    z_len: usize,
+    report: *mut CnmpcReport,
+) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        if p.is_null() {
+            return Err(null("p"));
+        }
+        if z.is_null() {
+            return Err(null("z"));
+        }
+        if p_len != NP {
+            return Err(wrong_length(WHAT_PARAMETER, p_len, NP));
+        }
+        if !initial_guess.is_null() && guess_len != NZ {
+            return Err(wrong_length(WHAT_INITIAL_GUESS, guess_len, NZ));
+        }
+        if !y0.is_null() && y0_len != NF {
+            return Err(wrong_length(WHAT_INITIAL_MULTIPLIERS, y0_len, NF));
+        }
+        if z_len != NZ {
+            return Err(invalid(format!(
+                "wrong dimension of z (output): provided {z_len}, expected {NZ}"
+            )));
+        }
+        let c = penalty_arg(initial_penalty)?;
+        let step = {
+            // SAFETY: non-null where dereferenced, lengths checked against the dimensions;
+            // validity and alignment are the caller's contract. These shared slices end
+            // before `z` is written.
+            let (p, guess, y) = unsafe {
+                (
+                    std::slice::from_raw_parts(p, NP),
+                    (!initial_guess.is_null())
+                        .then(|| std::slice::from_raw_parts(initial_guess, NZ)),
+                    (!y0.is_null()).then(|| std::slice::from_raw_parts(y0, NF)),
+                )
+            };
+            let start = NextStart {
+                initial_guess: guess,
+                initial_multipliers: y,
+                initial_penalty: c,
+                cold_start: cold_start != 0,
+            };
+            inner.session.solve_next(p, &start).map_err(solver_error)?
+        };
+        let solution = inner.session.solution();
+        // SAFETY: non-null, length checked, writable by contract; the source belongs to the
+        // session, and no slice of the caller's inputs is alive any more.
+        unsafe { std::ptr::copy_nonoverlapping(solution.as_ptr(), z, NZ) };
+        if !report.is_null() {
+            let violations = inner.session.solver().family_violations();
+            let out = CnmpcReport::new(&step.report, violations, step.source);
             // SAFETY: non-null, writable by contract.
             unsafe { report.write(out) };
         }
@@ -567,12 +684,11 @@ unsafe fn copy_out(
             return Err(null("output buffer"));
         }
         if len != expected {
-            return Err((
-                CNMPC_ERR_INVALID_ARGUMENT,
-                format!("wrong dimension of {what}: provided {len}, expected {expected}"),
-            ));
+            return Err(invalid(format!(
+                "wrong dimension of {what}: provided {len}, expected {expected}"
+            )));
         }
-        let data = src(&inner.solver);
+        let data = src(inner.session.solver());
         // SAFETY: non-null, length checked, writable by contract; `data` belongs to the
         // solver, not to the caller's buffer.
         unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), out, expected) };
@@ -589,32 +705,36 @@ unsafe fn copy_out(
 #[no_mangle]
 pub unsafe extern "C" fn cnmpc_set_max_time_ms(handle: *mut CnmpcSolver, max_time_ms: f64) -> i32 {
     let body = |inner: &mut Inner| -> Outcome {
-        let mut s = *inner.solver.settings();
+        let mut s = *inner.session.solver().settings();
         s.max_time = if max_time_ms == 0.0 {
             None
         } else if max_time_ms.is_finite() && max_time_ms > 0.0 {
             Some(Duration::from_secs_f64(max_time_ms / 1e3))
         } else {
-            return Err((
-                CNMPC_ERR_INVALID_ARGUMENT,
-                format!("max_time_ms must be finite and >= 0, got {max_time_ms}"),
-            ));
+            return Err(invalid(format!(
+                "max_time_ms must be finite and >= 0, got {max_time_ms}"
+            )));
         };
-        inner.solver.set_settings(&s).map_err(solver_error)
+        inner
+            .session
+            .solver_mut()
+            .set_settings(&s)
+            .map_err(solver_error)
     };
     // SAFETY: forwarded contract.
     unsafe { with_handle(handle, body) }
 }
 
-/// Forgets the dual warm start (multipliers and penalty carried between solves when the
-/// crate was generated with `solver.warm_start_duals`); call it together with a cold start.
+/// Forgets the warm start: the previous solution [`cnmpc_solve_next`] would shift, and the
+/// multipliers and penalty carried between solves (`solver.warm_start_duals`). For the raw
+/// [`cnmpc_solve`], call it together with a cold start.
 ///
 /// # Safety
 /// As [`cnmpc_last_error`].
 #[no_mangle]
 pub unsafe extern "C" fn cnmpc_reset_warm_start(handle: *mut CnmpcSolver) -> i32 {
     let body = |inner: &mut Inner| -> Outcome {
-        inner.solver.reset_warm_start();
+        inner.session.reset_warm_start();
         Ok(())
     };
     // SAFETY: forwarded contract.
@@ -819,5 +939,248 @@ mod tests {
             assert_eq!(code, CNMPC_ERR_INVALID_HANDLE);
         }
         assert_eq!(cnmpc_report_size(), std::mem::size_of::<CnmpcReport>());
+    }
+
+    fn text(p: *const c_char) -> String {
+        // SAFETY: the library's static strings are NUL-terminated.
+        unsafe { CStr::from_ptr(p) }.to_string_lossy().into_owned()
+    }
+
+    #[test]
+    fn names_come_from_the_tables() {
+        for e in ErrorCode::ALL {
+            assert_eq!(text(cnmpc_error_name(e.code())), e.message());
+            assert_eq!(text(cnmpc_error_symbol(e.code())), e.name());
+        }
+        assert_eq!(text(cnmpc_error_name(CNMPC_OK)), "success");
+        assert_eq!(text(cnmpc_error_symbol(CNMPC_OK)), "OK");
+        assert_eq!(text(cnmpc_error_name(42)), "unknown error code");
+        assert_eq!(text(cnmpc_error_symbol(42)), "");
+        for s in ExitStatus::ALL {
+            assert_eq!(text(cnmpc_exit_status_name(s.code())), s.as_str());
+        }
+        assert_eq!(text(cnmpc_exit_status_name(-1)), "");
+        for g in GuessSource::ALL {
+            assert_eq!(text(cnmpc_guess_source_name(g.code())), g.as_str());
+        }
+        assert_eq!(text(cnmpc_guess_source_name(7)), "");
+        assert_eq!(text(cnmpc_error_symbol(CNMPC_ERR_BUSY)), "BUSY");
+    }
+
+    /// `cnmpc_solve_next` on a handle against a [`Session`] driven through the Rust API.
+    #[test]
+    fn solve_next_is_the_session_policy() {
+        let p = parameter();
+        let mut session = Session::new();
+        let mut s = *session.solver().settings();
+        s.max_time = None;
+        session.solver_mut().set_settings(&s).unwrap();
+        let h = cnmpc_solver_new();
+        let mut report = CnmpcReport::default();
+        let mut z = vec![0.0; NZ];
+        let mut guess = vec![0.0; NZ];
+        crate::cold_start(&mut guess);
+        guess[0] -= 0.1;
+        let y0 = vec![0.0; NF];
+        let none = std::ptr::null::<f64>();
+        // (guess, y0, cold_start, expected source)
+        let steps: [(bool, bool, i32, i32); 6] = [
+            (false, false, 0, CNMPC_SOURCE_COLD),
+            (false, false, 0, CNMPC_SOURCE_WARM),
+            (true, false, 0, CNMPC_SOURCE_CLIENT),
+            (true, true, 0, CNMPC_SOURCE_CLIENT),
+            (false, false, 1, CNMPC_SOURCE_COLD),
+            (true, false, 1, CNMPC_SOURCE_CLIENT),
+        ];
+        // SAFETY: valid buffers and handle throughout.
+        unsafe {
+            assert_eq!(cnmpc_set_max_time_ms(h, 0.0), CNMPC_OK);
+            for (k, &(g, y, cold, source)) in steps.iter().enumerate() {
+                let start = NextStart {
+                    initial_guess: g.then_some(&guess[..]),
+                    initial_multipliers: y.then_some(&y0[..]),
+                    initial_penalty: None,
+                    cold_start: cold != 0,
+                };
+                let step = session.solve_next(&p, &start).unwrap();
+                let code = cnmpc_solve_next(
+                    h,
+                    p.as_ptr(),
+                    NP,
+                    if g { guess.as_ptr() } else { none },
+                    if g { NZ } else { 0 },
+                    0.0,
+                    if y { y0.as_ptr() } else { none },
+                    if y { NF } else { 0 },
+                    cold,
+                    z.as_mut_ptr(),
+                    NZ,
+                    &mut report,
+                );
+                assert_eq!(code, CNMPC_OK, "step {k}: {}", message(h));
+                assert_eq!(report.initial_guess_source, source, "step {k}");
+                assert_eq!(step.source.code(), source);
+                assert_eq!(
+                    report.num_inner_iterations,
+                    step.report.num_inner_iterations as u64
+                );
+                assert_eq!(report.penalty.to_bits(), step.report.penalty.to_bits());
+                assert_eq!(z, session.solution(), "step {k}");
+            }
+            // The guess buffer may be the output buffer.
+            let mut zz = guess.clone();
+            let code = cnmpc_solve_next(
+                h,
+                p.as_ptr(),
+                NP,
+                zz.as_ptr(),
+                NZ,
+                0.0,
+                none,
+                0,
+                0,
+                zz.as_mut_ptr(),
+                NZ,
+                std::ptr::null_mut(),
+            );
+            assert_eq!(code, CNMPC_OK, "{}", message(h));
+            let start = NextStart {
+                initial_guess: Some(&guess),
+                ..NextStart::default()
+            };
+            session.solve_next(&p, &start).unwrap();
+            assert_eq!(zz, session.solution());
+            // Errors: codes, nothing written.
+            let before = z.clone();
+            let bad = [
+                (NP - 1, NZ, NF, 0.0, CNMPC_ERR_PARAMETER),
+                (NP, NZ - 1, NF, 0.0, CNMPC_ERR_INITIAL_GUESS),
+                (NP, NZ, NF + 1, 0.0, CNMPC_ERR_MULTIPLIERS),
+                (NP, NZ, NF, -2.0, CNMPC_ERR_INVALID_ARGUMENT),
+            ];
+            for (p_len, g_len, y_len, c, want) in bad {
+                report = CnmpcReport::default();
+                let code = cnmpc_solve_next(
+                    h,
+                    p.as_ptr(),
+                    p_len,
+                    guess.as_ptr(),
+                    g_len,
+                    c,
+                    y0.as_ptr(),
+                    y_len,
+                    0,
+                    z.as_mut_ptr(),
+                    NZ,
+                    &mut report,
+                );
+                assert_eq!(code, want, "{}", message(h));
+                assert_eq!(z, before);
+                assert_eq!(report, CnmpcReport::default());
+            }
+            let code = cnmpc_solve_next(
+                h,
+                std::ptr::null(),
+                NP,
+                none,
+                0,
+                0.0,
+                none,
+                0,
+                0,
+                z.as_mut_ptr(),
+                NZ,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_ERR_NULL_POINTER);
+            // Still usable, still warm; reset makes it cold.
+            let code = cnmpc_solve_next(
+                h,
+                p.as_ptr(),
+                NP,
+                none,
+                0,
+                0.0,
+                none,
+                0,
+                0,
+                z.as_mut_ptr(),
+                NZ,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_OK);
+            assert_eq!(report.initial_guess_source, CNMPC_SOURCE_WARM);
+            assert_eq!(cnmpc_reset_warm_start(h), CNMPC_OK);
+            let code = cnmpc_solve_next(
+                h,
+                p.as_ptr(),
+                NP,
+                none,
+                0,
+                0.0,
+                none,
+                0,
+                0,
+                z.as_mut_ptr(),
+                NZ,
+                &mut report,
+            );
+            assert_eq!(code, CNMPC_OK);
+            assert_eq!(report.initial_guess_source, CNMPC_SOURCE_COLD);
+            assert_eq!(cnmpc_solver_free(h), CNMPC_OK);
+        }
+    }
+
+    /// The header's `#define`s agree with the Rust tables (the header is rendered from a
+    /// template that repeats the numbers C needs).
+    #[test]
+    fn header_constants_match_the_tables() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("include");
+        let Some(header) = std::fs::read_dir(&dir).ok().and_then(|entries| {
+            entries
+                .filter_map(Result::ok)
+                .map(|e| e.path())
+                .find(|p| p.extension().is_some_and(|x| x == "h"))
+        }) else {
+            panic!("no header in {}", dir.display());
+        };
+        let text = std::fs::read_to_string(&header).unwrap();
+        let define = |name: &str| -> i64 {
+            let prefix = format!("#define {name} ");
+            let line = text
+                .lines()
+                .find(|l| l.starts_with(&prefix))
+                .unwrap_or_else(|| panic!("{name} missing in {}", header.display()));
+            let value = line[prefix.len()..].split_whitespace().next().unwrap();
+            value.trim_end_matches('u').parse().unwrap()
+        };
+        for e in ErrorCode::ALL {
+            assert_eq!(
+                define(&format!("CNMPC_ERR_{}", e.name())),
+                i64::from(e.code())
+            );
+        }
+        let status = [
+            ("CONVERGED", ExitStatus::Converged),
+            (
+                "NOT_CONVERGED_ITERATIONS",
+                ExitStatus::NotConvergedIterations,
+            ),
+            (
+                "NOT_CONVERGED_OUT_OF_TIME",
+                ExitStatus::NotConvergedOutOfTime,
+            ),
+            ("NOT_CONVERGED_NOT_FINITE", ExitStatus::NotFiniteComputation),
+            ("CONVERGED_UNREACHABLE", ExitStatus::ConvergedUnreachable),
+        ];
+        for (name, s) in status {
+            assert_eq!(define(&format!("CNMPC_STATUS_{name}")), i64::from(s.code()));
+        }
+        for g in GuessSource::ALL {
+            let name = format!("CNMPC_SOURCE_{}", g.as_str().to_uppercase());
+            assert_eq!(define(&name), i64::from(g.code()));
+        }
+        assert_eq!(define("CNMPC_OK"), i64::from(CNMPC_OK));
+        assert_eq!(define("CNMPC_ABI_VERSION"), i64::from(CNMPC_ABI_VERSION));
     }
 }

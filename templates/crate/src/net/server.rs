@@ -10,9 +10,12 @@
 //! * Limits: request size (error 1000, then close), read deadline per request (drop), write
 //!   timeout. A panic in a connection is caught; a poisoned solver lock is recovered.
 //! * `Ping` never takes the solver lock, so it is answered during a long solve.
+//! * One [`Session`] per server executes every `Run` (one warm start shared by all clients).
 
 use crate::dims;
-use crate::protocol::{self, codes, Request, RunRequest, SolverState};
+use crate::net::protocol::{self, Request, RunRequest};
+use crate::session::Session;
+use crate::ErrorCode;
 use std::io::{self, ErrorKind, Read, Write};
 use std::net::{Ipv4Addr, Ipv6Addr, Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::panic::{self, AssertUnwindSafe};
@@ -78,7 +81,7 @@ impl Default for Config {
 /// State shared by the accept loop and the connection threads.
 struct Shared {
     config: Config,
-    solver: Mutex<SolverState>,
+    session: Mutex<Session>,
     active: AtomicUsize,
     rejecting: AtomicUsize,
     stopping: AtomicBool,
@@ -105,7 +108,7 @@ impl Server {
         let (tx, rx) = mpsc::channel();
         let shared = Arc::new(Shared {
             config,
-            solver: Mutex::new(SolverState::new()),
+            session: Mutex::new(Session::new()),
             active: AtomicUsize::new(0),
             rejecting: AtomicUsize::new(0),
             stopping: AtomicBool::new(false),
@@ -282,7 +285,7 @@ fn reject_busy(mut stream: TcpStream, shared: &Shared) {
         "server busy: {} connections already open, try again later",
         shared.config.max_connections
     );
-    protocol::encode_error(&mut out, codes::BUSY, &msg);
+    protocol::encode_error(&mut out, ErrorCode::ServerBusy.code(), &msg);
     out.push('\n');
     let _ = stream.write_all(out.as_bytes());
     close_gracefully(&mut stream);
@@ -309,14 +312,14 @@ fn close_gracefully(stream: &mut TcpStream) {
     }
 }
 
-/// Locks the solver, recovering from a poisoned lock (the warm start is then dropped).
-fn lock_solver(shared: &Shared) -> MutexGuard<'_, SolverState> {
-    match shared.solver.lock() {
+/// Locks the session, recovering from a poisoned lock (the warm start is then dropped).
+fn lock_session(shared: &Shared) -> MutexGuard<'_, Session> {
+    match shared.session.lock() {
         Ok(guard) => guard,
         Err(poisoned) => {
             let mut guard = poisoned.into_inner();
             guard.reset_warm_start();
-            shared.solver.clear_poison();
+            shared.session.clear_poison();
             log(format_args!("recovered the solver lock after a panic"));
             guard
         }
@@ -468,7 +471,8 @@ impl Connection<'_> {
                 Frame::Closed => return,
                 Frame::Fatal(message) => {
                     self.out.clear();
-                    protocol::encode_error(&mut self.out, codes::INVALID_REQUEST, &message);
+                    let code = ErrorCode::InvalidArgument.code();
+                    protocol::encode_error(&mut self.out, code, &message);
                     if self.send() {
                         close_gracefully(&mut self.stream);
                     }
@@ -502,7 +506,7 @@ impl Connection<'_> {
         match protocol::parse_request(&self.buf[..len], token, &mut self.run) {
             Err(e) => {
                 protocol::encode_error(&mut self.out, e.code, &e.message);
-                if e.code == codes::UNAUTHORIZED {
+                if e.code == ErrorCode::Unauthorized.code() {
                     After::Close
                 } else {
                     After::Continue
@@ -517,7 +521,9 @@ impl Connection<'_> {
                 After::Kill
             }
             Ok(Request::Run(req)) => {
-                lock_solver(self.shared).run(req, &mut self.out);
+                let mut session = lock_session(self.shared);
+                let result = session.solve_next(req.parameter(), &req.start());
+                protocol::encode_run_result(&mut self.out, &session, &result);
                 After::Continue
             }
         }
@@ -616,8 +622,8 @@ fn invalid_start(b: u8) -> Frame {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::json::{self, Value};
-    use crate::protocol::tests::{numbers, run_json, test_parameter};
+    use crate::net::json::{self, Value};
+    use crate::net::protocol::tests::{numbers, run_json, test_parameter};
     use std::io::BufRead;
 
     fn scan_all(s: &[u8]) -> Scan {
@@ -853,19 +859,23 @@ mod tests {
         let Ok(Request::Run(req)) = protocol::parse_request(text.as_bytes(), None, &mut run) else {
             panic!("not a Run")
         };
-        lock_solver(&shared).run(req, &mut out);
-        assert!(lock_solver(&shared).warm_start().is_some());
+        {
+            let mut session = lock_session(&shared);
+            let result = session.solve_next(req.parameter(), &req.start());
+            protocol::encode_run_result(&mut out, &session, &result);
+        }
+        assert!(lock_session(&shared).warm_start().is_some());
         let s2 = Arc::clone(&shared);
         let poisoner = thread::spawn(move || {
-            let _guard = s2.solver.lock();
+            let _guard = s2.session.lock();
             panic!("poison the lock (expected panic message)");
         });
         assert!(poisoner.join().is_err());
-        assert!(shared.solver.is_poisoned());
-        let state = lock_solver(&shared);
+        assert!(shared.session.is_poisoned());
+        let state = lock_session(&shared);
         assert!(state.warm_start().is_none());
         drop(state);
-        assert!(!shared.solver.is_poisoned());
+        assert!(!shared.session.is_poisoned());
     }
 
     #[test]

@@ -1,0 +1,54 @@
+"""Every error type the library raises on purpose, in one module (no stage imports another's).
+
+The command line maps them to exit codes (cli.py): problem-file and input errors -> 2,
+build failures -> 3. Errors of the solver itself (``SolverError`` with the crate's error code,
+connection errors) belong to the stdlib-only client, templates/client/cnmpc_client.py, which is
+vendored into crates and cannot import this package; ``codegen.runtime.client`` re-exports them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Issue:
+    """One thing wrong with a problem file."""
+
+    location: str  # "file:line", or "--set key=value" for an override
+    path: str  # dotted key path, e.g. "weights.Qx[3]"; "" for whole-file problems
+    message: str
+
+    def __str__(self) -> str:
+        if self.path:
+            return f"{self.location}: {self.path}: {self.message}"
+        return f"{self.location}: {self.message}"
+
+
+class ProblemFileError(ValueError):
+    """All issues found in a problem file; ``str()`` gives one line per issue."""
+
+    def __init__(self, issues: Sequence[Issue]):
+        self.issues = list(issues)
+        super().__init__("\n".join(str(i) for i in self.issues))
+
+
+class BuildError(RuntimeError):
+    """A build step failed; `details` holds the tool's full output."""
+
+    def __init__(self, message: str, details: str = ""):
+        super().__init__(message)
+        self.details = details
+
+
+class CrossTargetError(BuildError):
+    """A cross-build cannot work; `install` lists the commands that fix it."""
+
+    def __init__(self, message: str, install: list[str] | None = None):
+        super().__init__(message)
+        self.install = install or []
+
+
+class TransportUnavailable(RuntimeError):
+    """The requested way of reaching a solver cannot be used here (e.g. a missing library)."""

@@ -1,0 +1,142 @@
+"""The record of one closed-loop flight (:class:`SimLog`) and its file, ``log.json``.
+
+Everything a summary, a figure or a replay needs; written atomically, read back exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.spec.layout import NU, NX
+from codegen.spec.models import ProblemSpec
+
+LOG_NAME = "log.json"
+
+
+_ARRAYS = ("t", "x", "u", "x_ref", "u_prev0", "obstacles", "solve_time_ms", "roundtrip_ms",
+           "outer_iterations", "inner_iterations", "f_inf")
+
+
+@dataclass
+class SimLog:
+    """Everything a closed-loop run produced; K steps, Na agents.
+
+    States are the plant's (measured) states; ``u[k]`` was applied from ``t[k]`` to ``t[k+1]``
+    and computed with reference ``x_ref[k]``. ``obstacles`` are the nominal rows
+    (ox, oy, oz, r, l) sent to the solver (it adds its planning margin itself).
+    """
+
+    t: np.ndarray  # (K+1,) s
+    x: np.ndarray  # (K+1, Na, 8)
+    u: np.ndarray  # (K, Na, 3)
+    x_ref: np.ndarray  # (K, Na, 8)
+    u_prev0: np.ndarray  # (Na, 3): u_prev before the first step (hover)
+    obstacles: np.ndarray  # (n_obstacles, 5)
+    solve_time_ms: np.ndarray  # (K,) as reported by the solver
+    roundtrip_ms: np.ndarray  # (K,) wall time of the request, transport included
+    outer_iterations: np.ndarray  # (K,)
+    inner_iterations: np.ndarray  # (K,)
+    f_inf: np.ndarray  # (K,) ||F(z)||_inf at the solution
+    exit_status: list[str]  # (K,)
+    problem: dict  # ProblemSpec.to_dict() of the spec that ran (scenario included)
+    scenario: dict
+    seed: int
+    transport: str
+    versions: dict = field(default_factory=dict)
+    crate: dict = field(default_factory=dict)  # crate_dir, problem_hash, solver settings
+    wall_time_s: float = 0.0
+
+    @property
+    def steps(self) -> int:
+        return int(self.u.shape[0])
+
+    @property
+    def agents(self) -> int:
+        return int(self.x.shape[1])
+
+    def spec(self) -> ProblemSpec:
+        """The problem that ran, validated again from the stored dict."""
+        from codegen.spec.loader import spec_from_dict
+
+        return spec_from_dict(self.problem, "<log>")
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = _json_ready(v.tolist()) if isinstance(v, np.ndarray) else v
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SimLog:
+        kw = dict(d)
+        k = len(kw["exit_status"])
+        shapes = {"obstacles": (-1, 5), "u_prev0": (-1, NU)}
+        for name in _ARRAYS:
+            arr = np.asarray(kw[name], dtype=float)
+            if name in shapes:
+                arr = arr.reshape(shapes[name])
+            if name in ("outer_iterations", "inner_iterations"):
+                arr = arr.astype(int)
+            kw[name] = arr
+        if k == 0:
+            na = kw["u_prev0"].shape[0]
+            kw["u"] = kw["u"].reshape(0, na, NU)
+            kw["x_ref"] = kw["x_ref"].reshape(0, na, NX)
+        return cls(**kw)
+
+    def save(self, out_dir: str | Path) -> Path:
+        """Write ``out_dir/log.json`` (created if needed); returns its path."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / LOG_NAME
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.to_dict(), allow_nan=False) + "\n")
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> SimLog:
+        """Read a log written by :meth:`save` (a log.json file or the folder holding it)."""
+        p = Path(path)
+        if p.is_dir():
+            p = p / LOG_NAME
+        return cls.from_dict(json.loads(p.read_text()))
+
+
+def run_dir(spec: ProblemSpec, scenario: str | None = None, seed: int | None = None,
+            controller: str = "crate", root: Path = Path("runs")) -> Path:
+    """The default folder of a run: ``runs/<name>_<agents>`` with ``_<scenario>`` when a
+    scenario was chosen, ``_s<seed>`` when a noise seed was, and ``_<controller>`` for any
+    controller but the built solver, so that runs of different kinds never overwrite each
+    other while the plain ``cnmpc-gen simulate problem.yaml`` keeps its short name."""
+    name = f"{spec.name}_{spec.agents}"
+    if scenario:
+        name += "_" + "".join(ch if ch.isalnum() or ch in "-_" else "-"
+                              for ch in Path(scenario).stem)
+    if seed is not None:
+        name += f"_s{seed}"
+    if controller != "crate":
+        name += f"_{controller}"
+    return root / name
+
+
+def _json_ready(v: Any) -> Any:
+    """Nested lists with non-finite floats replaced by None (strict JSON)."""
+    if isinstance(v, list):
+        return [_json_ready(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def load(path: str | Path) -> SimLog:
+    """:meth:`SimLog.load`."""
+    return SimLog.load(path)

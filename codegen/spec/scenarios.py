@@ -1,0 +1,423 @@
+"""Scenario families: deterministic generated scenarios, and ``--scenario NAME|FILE|FAMILY:SEED``.
+
+Two families, each a function of its layout seed and its knobs (``scenario.generator`` in the
+problem file, docs/simulation.md#scenario-families):
+
+- ``random:SEED``: starts and targets drawn in an area at altitudes in a band, with a few
+  vertical cylinders; every start and target at least ``spacing`` from the others (horizontally)
+  and ``clearance`` from every cylinder.
+- ``swap:SEED``: agents evenly spaced on a circle, each flying to its antipode through the
+  centre, on two flight levels about ``separation.half_height`` apart: agents on one level meet
+  head-on, agents on different levels pass one above the other at the edge of the separation
+  cylinder; optionally a cylinder off the centre.
+
+The layout seed only picks the layout; the plant noise keeps its own seed (``scenario.seed``).
+The generators use :class:`random.Random` (whose stream Python keeps stable across versions)
+and round every coordinate to the millimetre *before* checking the constraints, so the same
+seed gives the same bytes everywhere and the rounded values meet the constraints exactly.
+
+The loader calls :func:`layout` whenever ``scenario.generator.family`` is set, so a loaded
+spec always holds a concrete scenario that ``codegen.sim.loop`` flies unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from codegen.spec import SHIPPED_PROBLEMS
+from codegen.spec.models import (
+    Cylinder,
+    GeneratorSpec,
+    ObstaclesSpec,
+    Positions,
+    ProblemSpec,
+    RandomFamilySpec,
+    ReferenceChange,
+    ScenarioSpec,
+    SeparationSpec,
+    SwapFamilySpec,
+    Vec3,
+)
+
+__all__ = ["FAMILIES", "SHIPPED_SCENARIOS", "Layout", "ScenarioError", "generate",
+           "knob_issues", "layout", "parse_family", "resolve_scenario", "scenario_names"]
+
+FAMILIES = ("random", "swap")
+#: The shipped scenario files (``--scenario NAME``).
+SHIPPED_SCENARIOS = SHIPPED_PROBLEMS / "scenarios"
+
+_TRIES = 400  # draws per point or cylinder before a layout attempt is abandoned
+_RESTARTS = 25  # layout attempts before giving up
+_SETTLE_S, _S_PER_M = 6.0, 1.0  # automatic duration: 6 s + 1 s per metre of the longest leg
+_RANGES = {  # the [min, max] knobs of each family
+    "random": ("x", "y", "altitude", "cylinders", "cylinder_radius", "cylinder_height"),
+    "swap": ("radius", "altitude", "cylinders", "cylinder_radius", "cylinder_height",
+             "cylinder_offset"),
+}
+
+
+class ScenarioError(ValueError):
+    """A scenario cannot be generated; ``key`` is the path below ``scenario`` to blame."""
+
+    def __init__(self, key: str, message: str):
+        self.key, self.message = key, message
+        super().__init__(f"scenario.{key}: {message}")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What a family generates: the rest of the scenario comes from the problem."""
+
+    start: Positions
+    targets: Positions  # the one reference, from t = 0
+    cylinders: tuple[Cylinder, ...]
+    duration: float
+    description: str
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class _Rng:
+    """Uniform draws from random.Random's stable ``random()`` only (no version-dependent calls)."""
+
+    def __init__(self, family: str, seed: int):
+        self._r = random.Random(f"cnmpc-gen/{family}:{seed}")
+
+    def uniform(self, lo: float, hi: float) -> float:
+        return lo + (hi - lo) * self._r.random()
+
+    def integer(self, lo: int, hi: int) -> int:
+        """Uniform in lo..hi inclusive."""
+        return min(hi, lo + int(self._r.random() * (hi - lo + 1)))
+
+    def coin(self) -> bool:
+        return self.integer(0, 1) == 1
+
+    def shuffled(self, items: Sequence[Any]) -> list[Any]:
+        out = list(items)
+        for i in range(len(out) - 1, 0, -1):  # Fisher-Yates
+            j = self.integer(0, i)
+            out[i], out[j] = out[j], out[i]
+        return out
+
+
+def _mm(v: float) -> float:
+    """Rounded to the millimetre (and -0.0 made 0.0)."""
+    return round(v, 3) + 0.0
+
+
+def _g(v: float) -> str:
+    return f"{v:g}"
+
+
+def _auto_duration(knob: float | None, leg: float) -> float:
+    if knob is not None:
+        return float(knob)
+    return math.ceil((_SETTLE_S + _S_PER_M * leg) * 2.0) / 2.0
+
+
+def _clear_of(p: Sequence[float], cylinders: Sequence[Cylinder], clearance: float) -> bool:
+    return all(math.hypot(p[0] - c.center[0], p[1] - c.center[1]) >= c.radius + clearance
+               for c in cylinders)
+
+
+def _apart(p: Sequence[float], others: Sequence[Sequence[float]], spacing: float) -> bool:
+    return all(math.hypot(p[0] - q[0], p[1] - q[1]) >= spacing for q in others)
+
+
+def _cylinder_count(rng: _Rng, counts: Sequence[int], capacity: int) -> int:
+    lo, hi = min(counts[0], capacity), min(counts[1], capacity)
+    return rng.integer(lo, hi)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _radii_text(cylinders: Sequence[Cylinder]) -> str:
+    if not cylinders:
+        return "no cylinders"
+    radii = ", ".join(_g(c.radius) for c in cylinders)
+    return f"{_plural(len(cylinders), 'cylinder')} (r {radii} m)"
+
+
+def knob_issues(family: str, knobs: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """Problems of a family's knobs alone, as (knob name, message): every [min, max] ordered."""
+    out = []
+    for key in _RANGES[family]:
+        v = knobs.get(key)
+        if v is not None and v[0] > v[1]:
+            out.append((key, f"must be [min, max] with min <= max, got [{_g(v[0])}, "
+                             f"{_g(v[1])}]"))
+    return out
+
+
+def _check(family: str, knobs: RandomFamilySpec | SwapFamilySpec, sep: SeparationSpec,
+           obs: ObstaclesSpec) -> None:
+    """Raise ScenarioError for knobs that cannot work with this problem."""
+    where = f"generator.{family}"
+    for key, msg in knob_issues(family, knobs.to_dict()):
+        raise ScenarioError(f"{where}.{key}", msg)
+    if knobs.spacing < sep.planning_radius:
+        raise ScenarioError(f"{where}.spacing", f"{_g(knobs.spacing)} m is below the separation "
+                            f"planning radius {_g(sep.planning_radius)} m (separation.r_safety "
+                            "+ separation.margin): agents would start in violation")
+    if knobs.clearance < obs.margin:
+        raise ScenarioError(f"{where}.clearance", f"{_g(knobs.clearance)} m is below "
+                            f"obstacles.margin {_g(obs.margin)} m: agents would start inside "
+                            "a planned cylinder")
+
+
+# --------------------------------------------------------------------------- random
+
+
+def _random_layout(seed: int, k: RandomFamilySpec, agents: int, sep: SeparationSpec,
+                   obs: ObstaclesSpec) -> Layout:
+    _check("random", k, sep, obs)
+    rng = _Rng("random", seed)
+    (x0, x1), (y0, y1), (a0, a1) = k.x, k.y, k.altitude
+    width, depth, s = x1 - x0, y1 - y0, k.spacing
+    # Discs of radius s/2 around the points are disjoint and lie in the area grown by s/2:
+    # hexagonal packing bounds how many fit.
+    most = math.floor((width + s) * (depth + s) / (s * s * math.sqrt(3) / 2))
+    area = f"x [{_g(x0)}, {_g(x1)}] m, y [{_g(y0)}, {_g(y1)}] m"
+    if agents > most:
+        raise ScenarioError("generator.random", f"{agents} agents at least {_g(s)} m apart "
+                            f"(spacing) do not fit in {area}: it holds at most {most}; enlarge "
+                            "x / y or lower spacing")
+    z_mid = _mm((a0 + a1) / 2)
+
+    def point(placed: list[Vec3], cyls: list[Cylinder]) -> Vec3 | None:
+        for _ in range(_TRIES):
+            p = (_mm(rng.uniform(x0, x1)), _mm(rng.uniform(y0, y1)), _mm(rng.uniform(a0, a1)))
+            if _apart(p, placed, s) and _clear_of(p, cyls, k.clearance):
+                return p
+        return None
+
+    def cylinder(cyls: list[Cylinder]) -> Cylinder | None:
+        for _ in range(_TRIES):
+            r = _mm(rng.uniform(*k.cylinder_radius))
+            c = Cylinder((_mm(rng.uniform(x0, x1)), _mm(rng.uniform(y0, y1)), z_mid), r,
+                         _mm(rng.uniform(*k.cylinder_height)))
+            if all(math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
+                   >= c.radius + o.radius + s for o in cyls):
+                return c
+        return None
+
+    for _ in range(_RESTARTS):
+        n_cyl = _cylinder_count(rng, k.cylinders, obs.capacity)
+        cyls: list[Cylinder] = []
+        while len(cyls) < n_cyl and (c := cylinder(cyls)) is not None:
+            cyls.append(c)
+        if len(cyls) < n_cyl:
+            continue
+        sets: list[list[Vec3]] = []
+        for _set in ("start", "target"):
+            placed: list[Vec3] = []
+            while len(placed) < agents and (p := point(placed, cyls)) is not None:
+                placed.append(p)
+            if len(placed) < agents:
+                break
+            sets.append(placed)
+        if len(sets) == 2:
+            start, targets = tuple(sets[0]), tuple(sets[1])
+            leg = max(math.dist(a, b) for a, b in zip(start, targets, strict=True))
+            duration = _auto_duration(k.duration, leg)
+            text = (f"random:{seed}: {_plural(agents, 'agent')} between random points in "
+                    f"{area}, z [{_g(a0)}, {_g(a1)}] m, at least {_g(s)} m apart; "
+                    f"{_radii_text(cyls)}; longest leg {leg:.1f} m; {_g(duration)} s")
+            return Layout(start, targets, tuple(cyls), duration, text)
+    raise ScenarioError("generator.random", f"could not place {_plural(agents, 'agent')} at "
+                        f"least {_g(s)} m apart and {_g(k.clearance)} m clear of "
+                        f"{_plural(n_cyl, 'cylinder')} in {area} (layout seed {seed}); enlarge "
+                        "x / y or lower spacing, clearance or cylinders")
+
+
+# --------------------------------------------------------------------------- swap
+
+
+def _swap_layout(seed: int, k: SwapFamilySpec, agents: int, sep: SeparationSpec,
+                 obs: ObstaclesSpec) -> Layout:
+    _check("swap", k, sep, obs)
+    rng = _Rng("swap", seed)
+    gap = sep.half_height if k.level_gap is None else k.level_gap
+    a0, a1 = k.altitude
+    if a1 - a0 < gap + k.level_jitter:
+        raise ScenarioError("generator.swap.altitude", f"the band [{_g(a0)}, {_g(a1)}] m is "
+                            f"narrower than level_gap + level_jitter = {_g(gap + k.level_jitter)}"
+                            " m, so the two levels do not fit in it")
+    need = k.spacing / (2 * math.sin(math.pi / agents)) if agents > 1 else 0.0
+    r_lo, r_hi = max(k.radius[0], need), k.radius[1]
+    if r_lo > r_hi:
+        raise ScenarioError("generator.swap.radius", f"{agents} agents at least {_g(k.spacing)} "
+                            f"m apart (spacing) need a circle radius of at least {need:.3f} m, "
+                            f"got at most {_g(r_hi)} m")
+    step = 2 * math.pi / agents
+    for _ in range(_TRIES):
+        radius = _mm(rng.uniform(r_lo, r_hi))
+        theta0 = rng.uniform(0.0, step)
+        ring = [(_mm(radius * math.cos(theta0 + i * step)),
+                 _mm(radius * math.sin(theta0 + i * step))) for i in range(agents)]
+        if all(_apart(p, ring[:i], k.spacing) for i, p in enumerate(ring)):
+            break
+    else:
+        raise ScenarioError("generator.swap.radius", f"could not space {agents} agents "
+                            f"{_g(k.spacing)} m apart on a circle of radius {_g(r_lo)} to "
+                            f"{_g(r_hi)} m; widen radius")
+    dz = _mm(gap + rng.uniform(-k.level_jitter, k.level_jitter))
+    low = _mm(rng.uniform(a0, a1 - dz))
+    high = _mm(low + dz)
+    n_high = agents // 2 + (agents % 2 if rng.coin() else 0)
+    levels = rng.shuffled([high] * n_high + [low] * (agents - n_high))
+    start = tuple((x, y, z) for (x, y), z in zip(ring, levels, strict=True))
+    targets = tuple((_mm(-x), _mm(-y), z) for x, y, z in start)
+    points = start + targets
+    n_cyl = _cylinder_count(rng, k.cylinders, obs.capacity)
+    cyls: list[Cylinder] = []
+    z_mid = _mm((a0 + a1) / 2)
+    for _ in range(_TRIES * max(n_cyl, 1)):
+        if len(cyls) == n_cyl:
+            break
+        r = _mm(rng.uniform(*k.cylinder_radius))
+        dist, angle = rng.uniform(*k.cylinder_offset) * radius, rng.uniform(0.0, 2 * math.pi)
+        c = Cylinder((_mm(dist * math.cos(angle)), _mm(dist * math.sin(angle)), z_mid), r,
+                     _mm(rng.uniform(*k.cylinder_height)))
+        if (_clear_of((0.0, 0.0), [c], k.clearance)
+                and all(_clear_of(p, [c], k.clearance) for p in points)
+                and all(math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
+                        >= r + o.radius + k.spacing for o in cyls)):
+            cyls.append(c)
+    if len(cyls) < n_cyl:
+        raise ScenarioError("generator.swap.cylinders", f"could not fit "
+                            f"{_plural(n_cyl, 'cylinder')} (radius {_g(k.cylinder_radius[0])} to"
+                            f" {_g(k.cylinder_radius[1])} m) between the centre and the circle "
+                            f"(radius {_g(radius)} m) {_g(k.clearance)} m clear of both (layout "
+                            f"seed {seed}); lower cylinder_radius or clearance, or widen "
+                            "cylinder_offset or radius")
+    duration = _auto_duration(k.duration, 2 * radius)
+    text = (f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
+            f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
+            f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s")
+    return Layout(start, targets, tuple(cyls), duration, text)
+
+
+_LAYOUTS = {"random": _random_layout, "swap": _swap_layout}
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def layout(gen: GeneratorSpec, agents: int, separation: SeparationSpec,
+           obstacles: ObstaclesSpec) -> Layout:
+    """The layout of ``gen.family`` with ``gen.seed`` and its knobs (raises ScenarioError)."""
+    if gen.family not in _LAYOUTS:
+        raise ScenarioError("generator.family", f"unknown family {gen.family!r} (known "
+                            f"families: {', '.join(FAMILIES)})")
+    if agents < 1:
+        raise ScenarioError("generator", f"needs at least one agent, got {agents}")
+    knobs = gen.random if gen.family == "random" else gen.swap
+    return _LAYOUTS[gen.family](gen.seed, knobs, agents, separation, obstacles)
+
+
+def generate(family: str, seed: int, spec: ProblemSpec) -> ScenarioSpec:
+    """The ``family:seed`` scenario for ``spec``: its agents, obstacle capacity and separation,
+    the knobs of ``spec.scenario.generator`` (defaults if none), and the noise, noise seed and
+    outer iterations of ``spec.scenario``. Raises ScenarioError naming the knob to change."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError("generator.seed", f"the layout seed must be an integer >= 0, got "
+                            f"{seed!r}")
+    base = spec.scenario
+    knobs = base.generator if base is not None and base.generator is not None \
+        else GeneratorSpec()
+    gen = GeneratorSpec(family, seed, knobs.random, knobs.swap)
+    lay = layout(gen, spec.agents, spec.separation, spec.obstacles)
+    kept: dict[str, Any] = {} if base is None else {
+        "seed": base.seed, "noise": base.noise, "outer_iterations": base.outer_iterations}
+    return ScenarioSpec(duration=lay.duration, start=lay.start,
+                        references=(ReferenceChange(0.0, lay.targets),),
+                        obstacles=lay.cylinders, generator=gen, description=lay.description,
+                        **kept)
+
+
+def parse_family(name: str) -> tuple[str, int] | None:
+    """``"random:17"`` -> ("random", 17); None when ``name`` is not FAMILY:SEED-shaped.
+
+    Raises ScenarioError for an unknown family or a bad seed."""
+    m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_-]*):(.*)", name.strip())
+    if m is None:
+        return None
+    family, seed = m[1], m[2].strip()
+    if family not in FAMILIES:
+        import difflib
+
+        close = difflib.get_close_matches(family, FAMILIES, n=1, cutoff=0.5)
+        hint = f"; did you mean '{close[0]}:{seed}'?" if close else ""
+        raise ScenarioError("generator.family", f"unknown scenario family '{family}'{hint} "
+                            f"(known families: {', '.join(f + ':SEED' for f in FAMILIES)})")
+    if not re.fullmatch(r"\d+", seed):
+        raise ScenarioError("generator.seed", f"the layout seed of '{name}' must be an integer"
+                            f" >= 0, got '{seed}' (e.g. {family}:0)")
+    return family, int(seed)
+
+
+def scenario_names(problem_file: str | Path | None = None) -> list[str]:
+    """Names ``--scenario NAME`` finds: ``scenarios/*.yaml`` next to the problem, shipped ones."""
+    dirs = [SHIPPED_SCENARIOS]
+    if problem_file is not None:
+        dirs.insert(0, Path(problem_file).parent / "scenarios")
+    return sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.yaml")})
+
+
+def _scenario_file(name: str, problem_file: str | Path | None) -> Path | None:
+    p = Path(name)
+    if p.is_file():
+        return p
+    stem = name if name.endswith((".yaml", ".yml")) else f"{name}.yaml"
+    dirs = ([Path(problem_file).parent / "scenarios"] if problem_file is not None else []) \
+        + [SHIPPED_SCENARIOS]
+    return next((d / stem for d in dirs if (d / stem).is_file()), None)
+
+
+def resolve_scenario(name_or_file: str, spec: ProblemSpec,
+                     problem_file: str | Path | None = None,
+                     overrides: Sequence[str] = ()) -> ProblemSpec:
+    """``spec`` with the scenario ``--scenario NAME_OR_FILE`` names, concrete and validated.
+
+    ``name_or_file``: a scenario file; ``FAMILY:SEED`` (``random:17``, ``swap:3``: generated
+    for ``spec`` with its ``scenario.generator`` knobs, keeping its noise and noise seed); or a
+    NAME looked up as ``scenarios/NAME.yaml`` next to ``problem_file``, then in the shipped
+    ``problems/scenarios/``. ``overrides``: the ``--set`` list; its ``scenario.*`` entries are
+    applied on top of the new scenario (the others are already in ``spec``). Raises
+    ProblemFileError (location ``--scenario NAME``) for an unknown name, family or seed, or a
+    layout that cannot be generated.
+    """
+    from codegen.spec.loader import Issue, ProblemFileError, load_scenario, scenario_from_dict
+
+    where = f"--scenario {name_or_file}"
+    scen_overrides = [o for o in overrides if o.strip().startswith("scenario.")]
+    path = _scenario_file(name_or_file, problem_file)
+    if path is not None:
+        return spec.replace(scenario=load_scenario(path, spec, scen_overrides))
+    try:
+        fam = parse_family(name_or_file)
+    except ScenarioError as e:
+        raise ProblemFileError([Issue(where, "", e.message)]) from None
+    if fam is None:
+        known = ", ".join(scenario_names(problem_file)) or "none"
+        hint = (f"; for the generated family use {name_or_file}:SEED (e.g. {name_or_file}:0)"
+                if name_or_file in FAMILIES else "")
+        raise ProblemFileError([Issue(where, "", f"no scenario file or name "
+                                      f"'{name_or_file}'{hint} (names: {known}; families: "
+                                      f"{', '.join(f + ':SEED' for f in FAMILIES)})")])
+    family, seed = fam
+    base = spec.scenario.to_dict() if spec.scenario is not None else {}
+    data = {k: base[k] for k in ("seed", "noise", "outer_iterations") if k in base}
+    data["generator"] = {**(base.get("generator") or {}), "family": family, "seed": seed}
+    return spec.replace(scenario=scenario_from_dict(data, spec, where, scen_overrides))
