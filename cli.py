@@ -91,7 +91,7 @@ def _load(problem: str, overrides: tuple[str, ...], scenario: str | None = None)
     except OSError as e:
         raise BadInput(f"{problem}: cannot read the problem file: {e.strerror or e}") from e
     if scenario:
-        from codegen.spec.scenarios import resolve_scenario
+        from codegen.spec.scenario_lookup import resolve_scenario
 
         spec = resolve_scenario(scenario, spec, problem, overrides=list(overrides))
     return spec

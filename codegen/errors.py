@@ -50,5 +50,17 @@ class CrossTargetError(BuildError):
         self.install = install or []
 
 
+class ScenarioError(ValueError):
+    """A scenario cannot be generated; ``key`` is the path below ``scenario`` to blame."""
+
+    def __init__(self, key: str, message: str):
+        self.key, self.message = key, message
+        super().__init__(f"scenario.{key}: {message}")
+
+
 class TransportUnavailable(RuntimeError):
     """The requested way of reaching a solver cannot be used here (e.g. a missing library)."""
+
+
+class InProcessError(TransportUnavailable):
+    """The crate's shared library is missing, cannot be loaded or does not match its manifest."""

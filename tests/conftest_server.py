@@ -17,14 +17,13 @@ from pathlib import Path
 
 import pytest
 
-from codegen.backend.build import build
+from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides
+
 from codegen.backend.manifest import Manifest, binary_path, read_manifest
 from codegen.runtime import cold_guess
 from codegen.spec.layout import Layout
-from codegen.spec.loader import load_problem
 
-ROOT = Path(__file__).resolve().parents[1]
-FORMATION = ROOT / "problems" / "formation.yaml"
+FORMATION = PROBLEMS / "formation.yaml"
 HOST = "127.0.0.1"
 IO_TIMEOUT = 20.0
 OPEN_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
@@ -38,22 +37,22 @@ SUCCESS_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
 
 # -- crates -----------------------------------------------------------------------------------
 def build_formation(root: Path, agents: int) -> Path:
-    """Build (or reuse) problems/formation.yaml with `agents` into root/formation_<agents>,
+    """The crate of problems/formation.yaml with `agents`, from the session cache at root,
     without the dual warm start, so a warm start is exactly the shifted previous solution (the
     protocol tests compare it with a client guess; test_unreachable covers the shipped one)."""
-    spec = load_problem(FORMATION, [f"agents={agents}", "solver.warm_start_duals=false"])
-    return build(spec, root / f"formation_{agents}").crate_dir
+    return cache_for(root).get(FORMATION.name, formation_overrides(agents))[1].crate_dir
 
 
 @pytest.fixture(scope="session")
-def crates_root(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("crates")
+def crates_root(crate_cache) -> Path:
+    """The root of the session's crate cache (tests/conftest.py `crate_cache`)."""
+    return crate_cache.root
 
 
 @pytest.fixture(scope="session")
-def crate4(crates_root) -> Path:
+def crate4(crates) -> Path:
     """The formation crate with 4 agents, built once per session."""
-    return build_formation(crates_root, 4)
+    return crates(FORMATION.name, formation_overrides(4))[1].crate_dir
 
 
 @pytest.fixture(scope="session")

@@ -25,12 +25,11 @@ from codegen.spec.loader import (
     load_scenario,
     spec_from_dict,
 )
+from codegen.spec.scenario_lookup import resolve_scenario, scenario_names
 from codegen.spec.scenarios import (
     FAMILIES,
     ScenarioError,
     generate,
-    resolve_scenario,
-    scenario_names,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

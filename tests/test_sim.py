@@ -12,21 +12,17 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from conftest import PROBLEMS
 
+from cli import main
 from codegen.runtime.client import Solver, read_manifest
-from codegen.sim.loop import (
-    ProgressBar,
-    SimLog,
-    effective_spec,
-    plant_step,
-    resolve_scenario,
-    simulate,
-    simulate_command,
-)
+from codegen.sim.log import SimLog, run_dir
+from codegen.sim.loop import effective_spec, plant_step, simulate
 from codegen.sim.summary import format_table, summarize, write_summary
 from codegen.spec.layout import NX
 from codegen.spec.loader import load_problem
@@ -284,50 +280,36 @@ def test_plots(runs, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
 
 
-def test_simulate_command(crates, tmp_path, monkeypatch):
-    monkeypatch.setenv("CI", "true")  # no progress bar
+def test_simulate_command(crates, tmp_path):
+    """`cnmpc-gen simulate` (the CLI owns the orchestration): log, summary, table, exit 0."""
     _, crate = _spec_and_crate(crates, "crossing")  # the same problem: normally a cache hit
-    lines: list[str] = []
-    rc = simulate_command(PROBLEMS / "crossing.yaml", [*TUNED, *DETERMINISTIC, "scenario.seed=2"],
-                          steps=30, out=tmp_path / "run", plots=False, transport="stdin",
-                          crate_dir=crate, echo=lines.append)
-    assert rc == 0
+    args = ["simulate", str(PROBLEMS / "crossing.yaml"), "--steps", "30", "--no-plots",
+            "--transport", "stdin", "--crate-dir", str(crate), "--out", str(tmp_path / "run")]
+    for o in (*TUNED, *DETERMINISTIC, "scenario.seed=2"):
+        args += ["--set", o]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
     log = SimLog.load(tmp_path / "run")
-    assert log.steps == 30 and log.seed == 2
+    assert log.steps == 30 and log.seed == 2 and log.transport == "stdin"
     assert (tmp_path / "run" / "summary.md").is_file()
     assert (tmp_path / "run" / "summary.json").is_file()
+    lines = res.output.splitlines()
     assert any(line.startswith("log: ") for line in lines)
-    assert lines[0].startswith("crate: ")
+    assert any(line.startswith("crate: ") for line in lines)
 
 
-def test_resolve_scenario(tmp_path):
-    f = tmp_path / "mine.yaml"
-    f.write_text("duration: 1\n")
-    assert resolve_scenario(str(f), PROBLEMS / "formation.yaml") == f
-    (tmp_path / "scenarios").mkdir()
-    (tmp_path / "scenarios" / "swap.yaml").write_text("duration: 1\n")
-    assert resolve_scenario("swap", tmp_path / "p.yaml") == tmp_path / "scenarios" / "swap.yaml"
-    with pytest.raises(FileNotFoundError, match="no such file"):
-        resolve_scenario("nope", tmp_path / "p.yaml")
+def test_simulate_bad_scenario_exit_2(tmp_path):
+    res = CliRunner().invoke(main, ["simulate", str(PROBLEMS / "crossing.yaml"), "--scenario",
+                                    "swop:3", "--out", str(tmp_path / "never")])
+    assert res.exit_code == 2 and "swap:3" in res.output
+    assert not (tmp_path / "never").exists()
 
 
-def test_progress_bar_is_quiet_without_a_terminal(monkeypatch):
-    import io
-
-    buf = io.StringIO()
-    bar = ProgressBar(stream=buf)
-    bar(1, 10, 0.05, 1.0)
-    assert buf.getvalue() == "" and not bar.enabled
-
-    class Tty(io.StringIO):
-        def isatty(self):
-            return True
-
-    monkeypatch.setenv("CI", "true")
-    assert not ProgressBar(stream=Tty()).enabled
-    monkeypatch.delenv("CI")
-    tty = Tty()
-    bar = ProgressBar(stream=tty)
-    bar(10, 10, 0.5, 2.0)
-    assert "step 10/10" in tty.getvalue() and tty.getvalue().endswith("\n")
-
+def test_run_dir_names_do_not_collide():
+    spec = load_problem(PROBLEMS / "crossing.yaml")
+    names = {run_dir(spec), run_dir(spec, "swap:3"), run_dir(spec, "swap:3", 1),
+             run_dir(spec, "swap:3", 1, "ipopt"), run_dir(spec, None, 1),
+             run_dir(spec, "problems/scenarios/crossing.yaml")}
+    assert len(names) == 6
+    assert run_dir(spec) == Path("runs") / "crossing_4"
+    assert run_dir(spec, "swap:3", 1, "ipopt") == Path("runs") / "crossing_4_swap-3_s1_ipopt"

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.runtime import TransportUnavailable
+from codegen.errors import InProcessError
 from codegen.runtime.client import Solver, SolverConnectionError, SolverError, read_manifest
 
 __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport",
@@ -46,10 +46,6 @@ STATUS_NAMES = ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime",
 NOT_FINITE = 3
 SOURCE_NAMES = ("client", "warm", "cold")  # CNMPC_SOURCE_*
 ERR_SOLVER = 2000
-
-
-class InProcessError(TransportUnavailable):
-    """The crate's shared library is missing, cannot be loaded or does not match its manifest."""
 
 
 class _Report2(ctypes.Structure):

@@ -15,11 +15,9 @@ ABI in process, or its ``solve-stdin`` binary; every answer is a ``Solution``.
 from __future__ import annotations
 
 import math
-import os
 import platform
-import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -28,10 +26,9 @@ import numpy as np
 
 from codegen import __version__
 from codegen.backend.manifest import read_manifest
-from codegen.runtime import TRANSPORTS, TransportUnavailable, open_solver
+from codegen.runtime import open_solver
 from codegen.runtime.client import Solver
-from codegen.sim.log import LOG_NAME, SimLog, load
-from codegen.spec import SHIPPED_PROBLEMS
+from codegen.sim.log import SimLog
 from codegen.spec.layout import NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import euler_np
@@ -176,110 +173,4 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path, solver: Solver | str = "t
     )
 
 
-# --------------------------------------------------------------------------- command
-
-
-class ProgressBar:
-    """One self-overwriting stderr line: step, simulated time, last solve time.
-
-    Quiet when stderr is not a terminal or the environment variable CI is ``true``.
-    """
-
-    def __init__(self, label: str = "simulate", stream: Any = None, enabled: bool | None = None):
-        self.stream = stream or sys.stderr
-        if enabled is None:
-            ci = os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
-            enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not ci
-        self.enabled = enabled
-        self.label = label
-        self._last = 0.0
-
-    def __call__(self, step: int, steps: int, t: float, solve_ms: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if step < steps and now - self._last < 0.1:
-            return
-        self._last = now
-        width = 30
-        done = int(width * step / max(steps, 1))
-        bar = "#" * done + "-" * (width - done)
-        self.stream.write(f"\r{self.label} [{bar}] step {step}/{steps}  t = {t:6.2f} s  "
-                          f"solve {solve_ms:6.2f} ms ")
-        if step >= steps:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
-def resolve_scenario(name_or_file: str, problem_file: str | Path) -> Path:
-    """``--scenario NAME|FILE``: an existing file, else ``scenarios/NAME.yaml`` next to the
-    problem file, else the shipped ``problems/scenarios/NAME.yaml``."""
-    p = Path(name_or_file)
-    if p.is_file():
-        return p
-    stem = name_or_file if name_or_file.endswith((".yaml", ".yml")) else f"{name_or_file}.yaml"
-    candidates = [Path(problem_file).parent / "scenarios" / stem,
-                  SHIPPED_PROBLEMS / "scenarios" / stem]
-    for c in candidates:
-        if c.is_file():
-            return c
-    tried = ", ".join(str(c) for c in candidates)
-    raise FileNotFoundError(f"scenario {name_or_file!r}: no such file (tried {name_or_file}, "
-                            f"{tried})")
-
-
-def default_out_dir(spec: ProblemSpec) -> Path:
-    """runs/<name>_<agents>."""
-    return Path("runs") / f"{spec.name}_{spec.agents}"
-
-
-def simulate_command(problem: str | Path, overrides: Sequence[str] = (),
-                     scenario: str | None = None, steps: int | None = None,
-                     seed: int | None = None, out: str | Path | None = None,
-                     plots: bool = True, transport: str = "tcp",
-                     crate_dir: str | Path | None = None,
-                     echo: Callable[[str], None] = print) -> int:
-    """``cnmpc-gen simulate``: build (cached), fly the scenario, write log, summary, figures.
-
-    Returns the process exit status (0). Raises ProblemFileError / BuildError / ValueError /
-    FileNotFoundError / TransportUnavailable for the CLI to report.
-    """
-    from codegen.backend.build import build, default_crate_dir
-    from codegen.sim.summary import format_table, summarize, write_summary
-    from codegen.spec.loader import load_problem
-
-    scen_file = resolve_scenario(scenario, problem) if scenario else None
-    spec = effective_spec(load_problem(problem, list(overrides), scen_file))
-    if spec.scenario is None:
-        raise ValueError(f"{problem}: no scenario section (add one or pass --scenario)")
-    cdir = Path(crate_dir) if crate_dir else default_crate_dir(spec)
-    t0 = time.perf_counter()
-    res = build(spec, cdir)
-    echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
-         f"{time.perf_counter() - t0:.1f} s)")
-    sv = open_solver(transport, res.crate_dir)
-    bar = ProgressBar(f"{spec.name} ({sv.transport.name})")
-    try:
-        log = simulate(spec, res.crate_dir, sv, steps=steps, seed=seed, progress=bar)
-    finally:
-        sv.close()
-    out_dir = Path(out) if out else default_out_dir(spec)
-    log_path = log.save(out_dir)
-    summ = summarize(log, spec)
-    md = write_summary(summ, out_dir)
-    echo(format_table(summ))
-    echo(f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s wall "
-         f"time, transport {log.transport}")
-    echo(f"log: {log_path}")
-    echo(f"summary: {md}")
-    if plots:
-        from codegen.sim.plots import plot_all
-
-        for path in plot_all(log, spec, out_dir):
-            echo(f"figure: {path}")
-    return 0
-
-
-__all__ = ["LOG_NAME", "TRANSPORTS", "ProgressBar", "SimLog", "TransportUnavailable",
-           "default_out_dir", "effective_spec", "load", "noise_std", "plant_step",
-           "resolve_scenario", "simulate", "simulate_command"]
+__all__ = ["SimLog", "effective_spec", "noise_std", "plant_step", "simulate"]

@@ -27,9 +27,9 @@ import random
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
+from codegen.errors import ScenarioError
 from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.models import (
     Cylinder,
@@ -46,7 +46,7 @@ from codegen.spec.models import (
 )
 
 __all__ = ["FAMILIES", "SHIPPED_SCENARIOS", "Layout", "ScenarioError", "generate",
-           "knob_issues", "layout", "parse_family", "resolve_scenario", "scenario_names"]
+           "knob_issues", "layout", "parse_family"]
 
 FAMILIES = ("random", "swap")
 #: The shipped scenario files (``--scenario NAME``).
@@ -60,14 +60,6 @@ _RANGES = {  # the [min, max] knobs of each family
     "swap": ("radius", "altitude", "cylinders", "cylinder_radius", "cylinder_height",
              "cylinder_offset"),
 }
-
-
-class ScenarioError(ValueError):
-    """A scenario cannot be generated; ``key`` is the path below ``scenario`` to blame."""
-
-    def __init__(self, key: str, message: str):
-        self.key, self.message = key, message
-        super().__init__(f"scenario.{key}: {message}")
 
 
 @dataclass(frozen=True)
@@ -365,59 +357,3 @@ def parse_family(name: str) -> tuple[str, int] | None:
         raise ScenarioError("generator.seed", f"the layout seed of '{name}' must be an integer"
                             f" >= 0, got '{seed}' (e.g. {family}:0)")
     return family, int(seed)
-
-
-def scenario_names(problem_file: str | Path | None = None) -> list[str]:
-    """Names ``--scenario NAME`` finds: ``scenarios/*.yaml`` next to the problem, shipped ones."""
-    dirs = [SHIPPED_SCENARIOS]
-    if problem_file is not None:
-        dirs.insert(0, Path(problem_file).parent / "scenarios")
-    return sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.yaml")})
-
-
-def _scenario_file(name: str, problem_file: str | Path | None) -> Path | None:
-    p = Path(name)
-    if p.is_file():
-        return p
-    stem = name if name.endswith((".yaml", ".yml")) else f"{name}.yaml"
-    dirs = ([Path(problem_file).parent / "scenarios"] if problem_file is not None else []) \
-        + [SHIPPED_SCENARIOS]
-    return next((d / stem for d in dirs if (d / stem).is_file()), None)
-
-
-def resolve_scenario(name_or_file: str, spec: ProblemSpec,
-                     problem_file: str | Path | None = None,
-                     overrides: Sequence[str] = ()) -> ProblemSpec:
-    """``spec`` with the scenario ``--scenario NAME_OR_FILE`` names, concrete and validated.
-
-    ``name_or_file``: a scenario file; ``FAMILY:SEED`` (``random:17``, ``swap:3``: generated
-    for ``spec`` with its ``scenario.generator`` knobs, keeping its noise and noise seed); or a
-    NAME looked up as ``scenarios/NAME.yaml`` next to ``problem_file``, then in the shipped
-    ``problems/scenarios/``. ``overrides``: the ``--set`` list; its ``scenario.*`` entries are
-    applied on top of the new scenario (the others are already in ``spec``). Raises
-    ProblemFileError (location ``--scenario NAME``) for an unknown name, family or seed, or a
-    layout that cannot be generated.
-    """
-    from codegen.spec.loader import Issue, ProblemFileError, load_scenario, scenario_from_dict
-
-    where = f"--scenario {name_or_file}"
-    scen_overrides = [o for o in overrides if o.strip().startswith("scenario.")]
-    path = _scenario_file(name_or_file, problem_file)
-    if path is not None:
-        return spec.replace(scenario=load_scenario(path, spec, scen_overrides))
-    try:
-        fam = parse_family(name_or_file)
-    except ScenarioError as e:
-        raise ProblemFileError([Issue(where, "", e.message)]) from None
-    if fam is None:
-        known = ", ".join(scenario_names(problem_file)) or "none"
-        hint = (f"; for the generated family use {name_or_file}:SEED (e.g. {name_or_file}:0)"
-                if name_or_file in FAMILIES else "")
-        raise ProblemFileError([Issue(where, "", f"no scenario file or name "
-                                      f"'{name_or_file}'{hint} (names: {known}; families: "
-                                      f"{', '.join(f + ':SEED' for f in FAMILIES)})")])
-    family, seed = fam
-    base = spec.scenario.to_dict() if spec.scenario is not None else {}
-    data = {k: base[k] for k in ("seed", "noise", "outer_iterations") if k in base}
-    data["generator"] = {**(base.get("generator") or {}), "family": family, "seed": seed}
-    return spec.replace(scenario=scenario_from_dict(data, spec, where, scen_overrides))

@@ -1,0 +1,1 @@
+"""Test-only helpers shared by the conftest files (not a test module)."""
