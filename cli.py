@@ -8,6 +8,7 @@ place: bad input (problem file, override, argument, missing file) -> 2, a failed
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -116,8 +117,7 @@ def _build(spec, out: str | None, force: bool = False, target: str | None = None
 @contextlib.contextmanager
 def _step_bar(label: str, steps: int) -> Iterator[Callable[[int, int, float, float], None]]:
     """A click progress bar over closed-loop steps, as the loop's ``progress`` callback."""
-    with click.progressbar(length=steps, label=label, file=click.get_text_stream("stderr"),
-                           show_pos=True) as bar:
+    with click.progressbar(length=steps, label=label, file=sys.stderr, show_pos=True) as bar:
         def advance(step: int, total: int, sim_t: float, solve_ms: float) -> None:
             bar.update(1)
 
@@ -246,40 +246,83 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
               show_default=True, help="How to reach the built solver (tcp mirrors deployment).")
 @click.option("--crate-dir", type=click.Path(file_okay=False), default=None,
               help="Crate folder to build into / use (default generated/<name>_<agents>).")
+@click.option("--controller", type=click.Choice(["crate", "ipopt", "both"]), default="crate",
+              show_default=True,
+              help="Who flies: the built solver, the exact IPOPT baseline on the same OCP "
+                   "(true inequality constraints, margins 0), or both with the same noise "
+                   "(side by side in comparison.md).")
+@click.option("--baseline-margins", is_flag=True,
+              help="Give the IPOPT baseline the problem file's margins instead of 0.")
 def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
                  steps: int | None, seed: int | None, out: str | None, no_plots: bool,
-                 transport: str, crate_dir: str | None) -> None:
+                 transport: str, crate_dir: str | None, controller: str,
+                 baseline_margins: bool) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
-    from codegen.runtime import open_solver
     from codegen.sim.log import run_dir
-    from codegen.sim.loop import effective_spec, simulate
-    from codegen.sim.summary import format_table, summarize, write_summary
+    from codegen.sim.loop import effective_spec
 
     spec = effective_spec(_load(problem, overrides, scenario))
     if spec.scenario is None:
         raise BadInput(f"{problem}: no scenario section (add one or pass --scenario)")
-    t0 = time.perf_counter()
-    res = _build(spec, crate_dir, quiet=True)
-    click.echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
-               f"{time.perf_counter() - t0:.1f} s)")
+    if out and controller == "both":
+        raise BadInput("--out names one folder; with --controller both the runs go to "
+                       "their default folders (runs/<name>_<agents>[...][_ipopt])")
+    summaries = {}
+    for who in (["crate", "ipopt"] if controller == "both" else [controller]):
+        out_dir = Path(out) if out else run_dir(spec, scenario, seed, who)
+        summaries[who] = (_fly(spec, who, transport, crate_dir, steps, seed, out_dir,
+                               baseline_margins, plots=not no_plots), out_dir)
+    if controller == "both":
+        from codegen.sim.compare import COMPARISON_MD, comparison_markdown
+
+        md = comparison_markdown(summaries["crate"][0], summaries["ipopt"][0], "cnmpc-gen",
+                                 "IPOPT (exact)")
+        path = summaries["crate"][1] / COMPARISON_MD
+        path.write_text(md)
+        click.echo(md)
+        click.echo(f"comparison: {path}")
+
+
+def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | None,
+         seed: int | None, out_dir: Path, baseline_margins: bool, plots: bool) -> dict:
+    """One closed-loop run by `who` ("crate" or "ipopt"): log, summary, figures; the summary."""
+    from codegen.runtime import open_solver
+    from codegen.runtime.client import Solver
+    from codegen.sim.loop import simulate
+    from codegen.sim.summary import format_table, summarize, write_summary
+
     k = spec.scenario.num_steps(spec.horizon.ts) if steps is None else steps
-    with open_solver(transport, res.crate_dir) as solver, \
-            _step_bar(f"{spec.name} ({transport})", k) as bar:
-        log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar)
-    out_dir = Path(out) if out else run_dir(spec, scenario, seed, "crate")
+    if who == "crate":
+        t0 = time.perf_counter()
+        res = _build(spec, crate_dir, quiet=True)
+        click.echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
+                   f"{time.perf_counter() - t0:.1f} s)")
+        with open_solver(transport, res.crate_dir) as solver, \
+                _step_bar(f"{spec.name} ({transport})", k) as bar:
+            log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar)
+    else:
+        from codegen.verify.ipopt_controller import IpoptTransport
+
+        margins = ({"separation_margin": spec.separation.margin,
+                    "obstacle_margin": spec.obstacles.margin} if baseline_margins else {})
+        t = IpoptTransport(spec, **margins)
+        with Solver(t, manifest=t.manifest()) as solver, \
+                _step_bar(f"{spec.name} (IPOPT)", k) as bar:
+            log = simulate(spec, None, solver, steps=steps, seed=seed, progress=bar)
     log_path = log.save(out_dir)
     summ = summarize(log, spec)
     md = write_summary(summ, out_dir)
     click.echo(format_table(summ))
     click.echo(f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s "
-               f"wall time, transport {log.transport}")
+               f"wall time, {who} via {log.transport}")
     click.echo(f"log: {log_path}")
     click.echo(f"summary: {md}")
-    if not no_plots:
+    if plots:
         from codegen.sim.plots import plot_all
 
         for path in plot_all(log, spec, out_dir):
             click.echo(f"figure: {path}")
+    return summ
 
 
 # --------------------------------------------------------------------------- bench

@@ -16,8 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides
+from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides  # noqa: F401 (ROOT: kept name)
 
 from codegen.backend.manifest import Manifest, binary_path, read_manifest
 from codegen.runtime import cold_guess

@@ -16,6 +16,7 @@ def test_parse_agents():
             parse_agents(bad)
 
 
+@pytest.mark.crate
 def test_short_bench_writes_table_json_and_plots(tmp_path):
     out = tmp_path / "bench"
     rows = run_bench([2], steps=20, seed=3, baseline="ipopt", out=out, baseline_steps=3,

@@ -39,6 +39,7 @@ def test_manifest_has_what_tools_read(crates):
     assert f"pub const NF: usize = {m['n_f']};" in dims
 
 
+@pytest.mark.crate
 def test_cached_rebuild_is_fast_and_force_rebuilds(tmp_path):
     spec = spec2()
     first = build(spec, tmp_path / "c")
@@ -53,6 +54,7 @@ def test_cached_rebuild_is_fast_and_force_rebuilds(tmp_path):
     assert problem_hash(spec2("solver.max_outer_iterations=5")) != problem_hash(spec)
 
 
+@pytest.mark.crate
 def test_failed_build_leaves_previous_crate_intact(tmp_path, monkeypatch):
     spec = spec2()
     good = build(spec, tmp_path / "c")

@@ -3,6 +3,10 @@ JSON/protocol/server tests, no allocation in solve, two solvers on two threads."
 
 import subprocess
 
+import pytest
+
+pytestmark = pytest.mark.crate  # runs cargo in a generated crate
+
 
 def test_cargo_test_in_generated_crate(crates):
     _, res = crates("formation.yaml", ("agents=2",))

@@ -3,12 +3,14 @@
 import subprocess
 import sys
 
+import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS
 
 from cli import main
 
 
+@pytest.mark.crate
 def test_build_prints_stages_and_crate(tmp_path):
     out = tmp_path / "crate"
     args = ["build", str(PROBLEMS / "formation.yaml"), "--set", "agents=2", "--out", str(out)]

@@ -5,7 +5,10 @@ import sys
 import sysconfig
 from pathlib import Path
 
+import pytest
 from conftest import PROBLEMS, ROOT
+
+pytestmark = pytest.mark.crate  # pip-installs the package and builds a crate
 
 
 def _parent_site_dirs() -> list[str]:

@@ -68,7 +68,7 @@ def problem_hash(spec: ProblemSpec, target: str | None = None) -> str:
         "spec": crate_relevant,
         "generator": __version__,
         "templates": templates_digest(),
-        "casadi": ca.__version__,
+        "casadi": str(getattr(ca, "__version__", "unknown")),
         "rustc": rustc_version(),
         "target": target,
     }

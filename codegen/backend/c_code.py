@@ -5,6 +5,7 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
@@ -28,7 +29,7 @@ class CSource:
 def generate_c(kernels: Kernels, prefix: str) -> CSource:
     """Generate C for the kernels, every symbol starting with `prefix` (so several crates can
     be linked into one program without clashes)."""
-    opts = {
+    opts: dict[str, Any] = {
         "with_header": True,
         "casadi_real": "double",
         "casadi_int": "long long int",

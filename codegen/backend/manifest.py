@@ -81,7 +81,8 @@ def make_manifest(spec: ProblemSpec, problem_hash: str, csrc: CSource, crate: st
         "target": target,
         "c_size_bytes": csrc.size_bytes,
         "build_seconds": round(build_seconds, 3),
-        "versions": {"cnmpc-gen": __version__, "casadi": ca.__version__, "rustc": rustc},
+        "versions": {"cnmpc-gen": __version__,
+                     "casadi": str(getattr(ca, "__version__", "unknown")), "rustc": rustc},
     }
     return Manifest(data)
 

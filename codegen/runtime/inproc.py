@@ -206,7 +206,7 @@ class InProcessTransport:
         self._guess = np.zeros(man["n_z"])
         self._lock = threading.Lock()
         self._closed = False
-        if max_time_ms != "build":
+        if not isinstance(max_time_ms, str):
             self.set_max_time(max_time_ms)
 
     def __repr__(self) -> str:

@@ -42,7 +42,8 @@ def _stop(proc: subprocess.Popen, stderr: Any) -> None:
     try:
         if proc.poll() is None:
             try:
-                proc.stdin.close()
+                if proc.stdin is not None:
+                    proc.stdin.close()
                 proc.wait(timeout=10)
             except (OSError, subprocess.TimeoutExpired):
                 proc.kill()
@@ -147,9 +148,11 @@ class StdinTransport:
             source = "warm"
         values = list(run["parameter"]) + ([] if guess is None else list(guess))
         try:
-            self.process.stdin.write(" ".join(repr(float(v)) for v in values) + "\n")
-            self.process.stdin.flush()
-            line = self.process.stdout.readline()
+            pin, pout = self.process.stdin, self.process.stdout
+            assert pin is not None and pout is not None  # both are PIPEs
+            pin.write(" ".join(repr(float(v)) for v in values) + "\n")
+            pin.flush()
+            line = pout.readline()
         except OSError as e:
             raise self._died() from e
         if not line:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from codegen import __version__
-from codegen.backend.manifest import read_manifest
+from codegen.backend.manifest import Manifest, read_manifest
 from codegen.runtime import open_solver
 from codegen.runtime.client import Solver
 from codegen.sim.log import SimLog
@@ -41,11 +41,13 @@ Progress = Callable[[int, int, float, float], None]
 
 
 @contextmanager
-def _solver_scope(solver: Solver | str, crate_dir: Path) -> Iterator[Solver]:
+def _solver_scope(solver: Solver | str, crate_dir: Path | None) -> Iterator[Solver]:
     """`solver` itself, or a Solver opened by kind name (and closed at the end)."""
     if not isinstance(solver, str):
         yield solver
         return
+    if crate_dir is None:
+        raise ValueError(f"solver {solver!r} needs a crate_dir")
     s = open_solver(solver, crate_dir)
     try:
         yield s
@@ -71,6 +73,8 @@ def effective_spec(spec: ProblemSpec) -> ProblemSpec:
 
 def noise_std(spec: ProblemSpec) -> np.ndarray:
     """Per-state standard deviation of the plant noise, shape (8,)."""
+    if spec.scenario is None:
+        raise ValueError(f"problem {spec.name!r} has no scenario (no plant noise to draw)")
     n = spec.scenario.noise
     return np.array([n.position] * 3 + [n.velocity] * 3 + [n.attitude] * 2, dtype=float)
 
@@ -87,7 +91,7 @@ def _versions(crate_versions: dict) -> dict:
             "python": platform.python_version(), **crate_versions}
 
 
-def simulate(spec: ProblemSpec, crate_dir: str | Path, solver: Solver | str = "tcp",
+def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | str = "tcp",
              steps: int | None = None, seed: int | None = None,
              progress: Progress | None = None) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
@@ -100,9 +104,14 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path, solver: Solver | str = "t
     sc = spec.scenario
     if sc is None:
         raise ValueError(f"problem {spec.name!r} has no scenario section to simulate")
-    crate_dir = Path(crate_dir)
-    man = read_manifest(crate_dir)
-    lay = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+    if crate_dir is None:  # a controller without a crate (e.g. the exact IPOPT baseline)
+        if isinstance(solver, str) or solver.manifest is None:
+            raise ValueError("simulate() without crate_dir needs a Solver with a manifest")
+        man = Manifest(dict(solver.manifest))
+    else:
+        crate_dir = Path(crate_dir)
+        man = read_manifest(crate_dir)
+    lay = Layout.from_spec(spec)
     if man.layout != lay:
         raise ValueError(f"{crate_dir} was built for {man.layout}, the problem needs {lay}")
     ts = spec.horizon.ts
@@ -167,7 +176,8 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path, solver: Solver | str = "t
         seed=seed,
         transport=str(name),
         versions=_versions(man.data.get("versions", {})),
-        crate={"crate_dir": str(crate_dir), "problem_hash": man.problem_hash,
+        crate={"crate_dir": None if crate_dir is None else str(crate_dir),
+               "problem_hash": man.data.get("problem_hash"),
                "solver": man.data.get("solver", {})},
         wall_time_s=wall,
     )

@@ -136,14 +136,15 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     instants = _moving_instants(log, 3)
     for k in instants:
         for i in range(log.agents):
-            ax.add_patch(Circle(pos[k, i, :2], half, fill=False, color=cols[i], lw=0.6,
-                                alpha=0.4))
+            ax.add_patch(Circle((pos[k, i, 0], pos[k, i, 1]), half, fill=False, color=cols[i],
+                                lw=0.6, alpha=0.4))
     times = ", ".join(f"{log.t[k]:.1f}" for k in instants)
     ax.plot([], [], color="0.4", lw=0.8, alpha=0.6, label=f"r_safety/2 at t = {times} s")
     if close is not None:
         k, (a, b), d = close
         for i in range(log.agents):
-            ax.add_patch(Circle(pos[k, i, :2], half, fill=False, color=cols[i], lw=1.6,
+            ax.add_patch(Circle((pos[k, i, 0], pos[k, i, 1]), half, fill=False, color=cols[i],
+                                lw=1.6,
                                 ls="-" if i in (a, b) else ":"))
         mid = (pos[k, a, :2] + pos[k, b, :2]) / 2
         ax.annotate(f"closest: agents {a}-{b}\n{d:.3f} m at t = {log.t[k]:.2f} s", mid,

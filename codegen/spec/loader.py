@@ -747,7 +747,7 @@ def _check_scenario(values: dict[str, Any], entries: dict[str, _Node], path: str
     ok = True
     obs = entries.get("obstacles")
     n_obs = len(obs.value) if obs is not None and obs.kind == "seq" else 0
-    if ctx.capacity is not None and n_obs > ctx.capacity:
+    if obs is not None and ctx.capacity is not None and n_obs > ctx.capacity:
         ctx.add(obs, f"{path}.obstacles",
                 f"{n_obs} obstacles but obstacles.capacity is {ctx.capacity}")
         ok = False
@@ -867,10 +867,10 @@ def _build(schema_path: str, path: str, node: _Node | None, where: _Node | tuple
         entries = node.value
     children = _CHILDREN[schema_path]
     generated = schema_path == "scenario" and _names_generator(entries)
-    for key, child in entries.items():
+    for key, node in entries.items():
         if key not in children:
             elsewhere = [p for p in SCHEMA if _last(p) == key]
-            ctx.add(child, _join(path, key), _unknown_key(key, list(children), elsewhere))
+            ctx.add(node, _join(path, key), _unknown_key(key, list(children), elsewhere))
     values: dict[str, Any] = {}
     ok = True
     for name, (full, entry) in children.items():

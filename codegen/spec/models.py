@@ -52,7 +52,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             raise TypeError(f"{where}: expected {len(args)} values, got {len(value)}")
         pairs = enumerate(zip(value, args, strict=True))
         return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in pairs)
-    if dataclasses.is_dataclass(hint) and not isinstance(value, hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint) and not isinstance(value, hint):
         raise TypeError(f"{where}: expected {hint.__name__}, got {value!r}")
     return value
 
@@ -75,7 +75,7 @@ class _Spec:
     """Shared behaviour: type normalisation, ``to_dict`` and nested ``replace``."""
 
     def __post_init__(self) -> None:
-        hints = _hints(type(self))
+        hints = _hints(type(self))  # type: ignore[arg-type]
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             where = f"{type(self).__name__}.{f.name}"
             object.__setattr__(self, f.name, _coerce(getattr(self, f.name), hints[f.name], where))
@@ -366,4 +366,4 @@ def line_positions(center: Vec3, axis: Vec3, spacing: float, agents: int) -> Pos
     for i in range(agents):
         s = spacing * (i - (agents - 1) / 2)
         out.append(tuple(float(c + a * s) for c, a in zip(center, axis, strict=True)))
-    return tuple(out)  # type: ignore[return-value]
+    return tuple(out)  # type: ignore[arg-type]

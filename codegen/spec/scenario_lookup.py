@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from codegen.errors import Issue, ProblemFileError, ScenarioError
 from codegen.spec.loader import load_scenario, scenario_from_dict
@@ -66,6 +67,7 @@ def resolve_scenario(name_or_file: str, spec: ProblemSpec,
                                       f"{', '.join(f + ':SEED' for f in FAMILIES)})")])
     family, seed = fam
     base = spec.scenario.to_dict() if spec.scenario is not None else {}
-    data = {k: base[k] for k in ("seed", "noise", "outer_iterations") if k in base}
+    data: dict[str, Any] = {k: base[k] for k in ("seed", "noise", "outer_iterations")
+                            if k in base}
     data["generator"] = {**(base.get("generator") or {}), "family": family, "seed": seed}
     return spec.replace(scenario=scenario_from_dict(data, spec, where, scen_overrides))

@@ -300,7 +300,7 @@ def _swap_layout(seed: int, k: SwapFamilySpec, agents: int, sep: SeparationSpec,
     return Layout(start, targets, tuple(cyls), duration, text)
 
 
-_LAYOUTS = {"random": _random_layout, "swap": _swap_layout}
+_LAYOUTS: dict[str, Any] = {"random": _random_layout, "swap": _swap_layout}
 
 
 # --------------------------------------------------------------------------- public API

@@ -64,7 +64,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         o = lay.z_index(j, i, 0)
         return z[o:o + NU]
 
-    cost = 0
+    cost = ca.SX(0)
     xs = list(x0)
     positions = []
     f_obs, f_sep, f_rate = [], [], []

@@ -18,9 +18,9 @@ Slacks. Measured states under noise can make the OCP infeasible (a predicted pos
 is fixed by x0), so every collision and rate inequality has a slack s >= 0 priced
 slack_weight * s in the cost (an L1 penalty). An L1 penalty is exact: when the OCP is
 feasible and slack_weight exceeds the largest multiplier of those inequalities, the penalised
-problem has the OCP's optimum with s = 0. The default 1e5 is about 35x the largest
-multiplier measured in closed loop (formation, Na = 3, with noise: 2.8e3; one-shot formation
-states, Na = 2..6: up to 1.2e3); a larger weight only costs a few IPOPT iterations.
+problem has the OCP's optimum with s = 0. The default 1e5 exceeds every multiplier measured
+on feasible steps of the formation flown in closed loop with noise (largest: 2.8e3 at Na = 3,
+2.1e4 at Na = 4, 7.5e4 at Na = 6); 1e6 changed no step there and cost ~8 % more iterations.
 tests/test_ipopt_controller.py checks the multipliers stay below the weight on feasible states.
 
 Screening. A term is left out of a solve (its row unbounded, its lambda and slack fixed, so
