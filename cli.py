@@ -18,9 +18,11 @@ import click
 
 from codegen import __version__
 from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
+from codegen.runtime.client import FallbackExhaustedError
 
 EXIT_BAD_INPUT = 2
 EXIT_BUILD_FAILED = 3
+EXIT_FLIGHT_FAILED = 4
 
 
 # --------------------------------------------------------------------------- errors
@@ -60,6 +62,13 @@ class BuildFailed(CliError):
     exit_code = EXIT_BUILD_FAILED
 
 
+class FlightFailed(CliError):
+    """A closed loop could not continue (the solver stayed unreachable past the fallback
+    plan): exit 4."""
+
+    exit_code = EXIT_FLIGHT_FAILED
+
+
 class Cli(click.Group):
     """The command group; maps the library's errors to :class:`CliError` exit codes."""
 
@@ -74,6 +83,8 @@ class Cli(click.Group):
             raise BuildFailed(str(e), details) from e
         except TransportUnavailable as e:
             raise BuildFailed(str(e)) from e
+        except FallbackExhaustedError as e:
+            raise FlightFailed(str(e)) from e
         except FileNotFoundError as e:
             raise BadInput(str(e)) from e
         except ValueError as e:
@@ -253,10 +264,12 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
                    "(side by side in comparison.md).")
 @click.option("--baseline-margins", is_flag=True,
               help="Give the IPOPT baseline the problem file's margins instead of 0.")
+@click.option("--log-predictions", is_flag=True,
+              help="Record every step's predicted trajectories (drawn by the replay).")
 def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
                  steps: int | None, seed: int | None, out: str | None, no_plots: bool,
                  transport: str, crate_dir: str | None, controller: str,
-                 baseline_margins: bool) -> None:
+                 baseline_margins: bool, log_predictions: bool) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
     from codegen.sim.log import run_dir
     from codegen.sim.loop import effective_spec
@@ -271,7 +284,7 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
     for who in (["crate", "ipopt"] if controller == "both" else [controller]):
         out_dir = Path(out) if out else run_dir(spec, scenario, seed, who)
         summaries[who] = (_fly(spec, who, transport, crate_dir, steps, seed, out_dir,
-                               baseline_margins, plots=not no_plots), out_dir)
+                               baseline_margins, not no_plots, log_predictions), out_dir)
     if controller == "both":
         from codegen.sim.compare import COMPARISON_MD, comparison_markdown
 
@@ -284,7 +297,8 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
 
 
 def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | None,
-         seed: int | None, out_dir: Path, baseline_margins: bool, plots: bool) -> dict:
+         seed: int | None, out_dir: Path, baseline_margins: bool, plots: bool,
+         log_predictions: bool = False) -> dict:
     """One closed-loop run by `who` ("crate" or "ipopt"): log, summary, figures; the summary."""
     from codegen.runtime import open_solver
     from codegen.runtime.client import Solver
@@ -299,7 +313,8 @@ def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | Non
                    f"{time.perf_counter() - t0:.1f} s)")
         with open_solver(transport, res.crate_dir) as solver, \
                 _step_bar(f"{spec.name} ({transport})", k) as bar:
-            log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar)
+            log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar,
+                           log_predictions=log_predictions)
     else:
         from codegen.verify.ipopt_controller import IpoptTransport
 
@@ -308,8 +323,15 @@ def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | Non
         t = IpoptTransport(spec, **margins)
         with Solver(t, manifest=t.manifest()) as solver, \
                 _step_bar(f"{spec.name} (IPOPT)", k) as bar:
-            log = simulate(spec, None, solver, steps=steps, seed=seed, progress=bar)
+            log = simulate(spec, None, solver, steps=steps, seed=seed, progress=bar,
+                           log_predictions=log_predictions)
     log_path = log.save(out_dir)
+    from codegen.sim.replay import write_replay
+
+    try:
+        click.echo(f"replay: {write_replay(log, out_dir)}")
+    except ImportError as e:
+        click.echo(f"replay: skipped ({e})", err=True)
     summ = summarize(log, spec)
     md = write_summary(summ, out_dir)
     click.echo(format_table(summ))
@@ -362,6 +384,50 @@ def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
         rows.append(row)
     write_bench(rows, Path(out), seed, steps, plots=not no_plots)
     click.echo(f"results: {Path(out) / 'bench.md'}")
+
+
+# --------------------------------------------------------------------------- schema, view
+
+
+@main.command("schema")
+@click.option("--kind", type=click.Choice(["problem", "scenario"]), default="problem",
+              show_default=True, help="The schema of a problem file or of a scenario file.")
+@click.option("--write-dir", "write_dir", type=click.Path(file_okay=False), default=None,
+              metavar="DIR", help="Write problem.schema.json and scenario.schema.json into DIR "
+                                  "(e.g. problems) instead of printing.")
+def schema_cmd(kind: str, write_dir: str | None) -> None:
+    """Print the JSON Schema of problem files, generated from the one schema table."""
+    from codegen.spec.json_schema import schema_text, write_schemas
+
+    if write_dir is None:
+        click.echo(schema_text(kind), nl=False)
+        return
+    try:
+        for path in write_schemas(write_dir):
+            click.echo(f"wrote {path}")
+    except OSError as e:
+        raise BadInput(f"{write_dir}: {e.strerror or e}") from e
+
+
+@main.command("view")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--no-open", is_flag=True, help="Only write RUN_DIR/replay.html.")
+def view_cmd(run_dir: str, no_open: bool) -> None:
+    """Regenerate RUN_DIR/replay.html (an interactive 3D replay) and open it in a browser."""
+    import webbrowser
+
+    from codegen.sim.log import LOG_NAME, SimLog
+    from codegen.sim.replay import write_replay
+
+    if not (Path(run_dir) / LOG_NAME).is_file():
+        raise BadInput(f"{run_dir}: no {LOG_NAME} (a folder written by cnmpc-gen simulate)")
+    try:
+        path = write_replay(SimLog.load(run_dir), run_dir)
+    except ImportError as e:
+        raise BadInput(str(e)) from e
+    click.echo(f"replay: {path}")
+    if not no_open:
+        webbrowser.open(path.resolve().as_uri())
 
 
 # --------------------------------------------------------------------------- serve

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=problem.schema.json
 # Formation past a cylinder: the benchmark of Lindqvist et al. (IFAC 2020), scenario 1 of
 # shared/spec/problem.md.
 #
@@ -50,6 +51,8 @@ separation:
   margin: 0.1              # back-off the controller plans with (r_safety + margin) against
                            # plant noise; the paper: 0.0. m
   vertical_margin: 0.0     # back-off of the vertical edge (plans with L + vertical_margin), m
+  soft_margin: 0.0         # a band beyond the planning cylinder penalised softly, m
+  soft_weight: 1000.0      # weight of the band's squared depth
 
 obstacles:
   capacity: 1              # obstacle slots in the run-time parameter (fixed at build time)

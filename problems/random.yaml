@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=problem.schema.json
 # Generated scenarios: the two scenario families of cnmpc-gen (docs/simulation.md, "Scenario
 # families"), for stress tests beyond the paper's three experiments.
 #

@@ -45,7 +45,7 @@ def run(t: IpoptTransport, p, **extra) -> dict:
 
 
 def exact_violation(spec, p, z) -> float:
-    """Largest violation of problem.md's sets (finite heights, half-height), in metres/rad."""
+    """Largest violation of docs/model.md's sets (finite heights, half-height), in metres/rad."""
     return metrics.violations(spec, p, np.asarray(z), planning=False).max()
 
 

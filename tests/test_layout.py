@@ -1,4 +1,4 @@
-"""The layouts of problem.md (the wire contract) and their use in manifest and crate."""
+"""The layouts of docs/model.md (the wire contract) and their use in manifest and crate."""
 
 import numpy as np
 import pytest

@@ -45,7 +45,7 @@ def one_issue(text: str, overrides=()) -> str:
 
 
 def formation_y(na: int) -> list[float]:
-    """problem.md: y_i = 0.5 (i - (Na + 1) / 2), i = 1..Na."""
+    """docs/model.md: y_i = 0.5 (i - (Na + 1) / 2), i = 1..Na."""
     return [0.5 * (i - (na + 1) / 2) for i in range(1, na + 1)]
 
 
@@ -67,7 +67,7 @@ def test_formation_equals_problem_md():
     assert spec.u_ref == spec.inputs.resolved_reference(9.82) == (9.82, 0.0, 0.0)
     assert (spec.separation.r_safety, spec.separation.half_height) == (0.4, 1.0)
     assert spec.obstacles.capacity == 1
-    # The schema defaults are the paper's solver settings (problem.md) ...
+    # The schema defaults are the paper's solver settings (docs/model.md) ...
     sv = S.SolverSpec()
     assert (sv.method, sv.initial_penalty, sv.penalty_update_factor) == ("penalty", 10, 10)
     assert (sv.max_outer_iterations, sv.max_inner_iterations, sv.lbfgs_memory) == (4, 500, 10)

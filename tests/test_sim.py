@@ -57,7 +57,7 @@ CROSSING_ROTATED = "scenario.start=" + json.dumps(
 TRACKING_BOUND_M = {"formation": 0.16, "crossing": 0.1, "obstacle_course": 0.12}
 
 
-# Thresholds (nominal radii; problem.md r_safety = 0.4 m).
+# Thresholds (nominal radii; docs/model.md r_safety = 0.4 m).
 MIN_SEPARATION_M = 0.36
 MAX_PENETRATION_M = 0.02
 RATE_TOL = 1e-3  # rad per step above the rate limit
@@ -313,3 +313,22 @@ def test_run_dir_names_do_not_collide():
     assert len(names) == 6
     assert run_dir(spec) == Path("runs") / "crossing_4"
     assert run_dir(spec, "swap:3", 1, "ipopt") == Path("runs") / "crossing_4_swap-3_s1_ipopt"
+
+
+def test_log_predictions_are_the_plans(crates, tmp_path):
+    """`log_predictions`: every step's predicted positions, equal to a NumPy rollout of the
+    plan from the state the step measured; saved and read back exactly."""
+    spec, crate = _spec_and_crate(crates, "crossing")
+    log = simulate(spec, crate, "inproc", steps=8, log_predictions=True)
+    assert log.predictions is not None
+    assert log.predictions.shape == (8, spec.horizon.N, spec.agents, 3)
+    k = 5
+    # the plan of step k starts from x[k] under input u[k]: its first state is Euler(x[k], u[k])
+    first = euler_np(log.x[k], log.u[k], spec.model, spec.horizon.ts)[:, :3]
+    np.testing.assert_allclose(log.predictions[k, 0], first, rtol=0, atol=1e-12)
+    log.save(tmp_path)
+    back = SimLog.load(tmp_path)
+    np.testing.assert_array_equal(back.predictions, log.predictions)
+    assert SimLog.load(tmp_path).predictions is not None
+    plain = simulate(spec, crate, "inproc", steps=3)
+    assert plain.predictions is None and "predictions" in plain.to_dict()

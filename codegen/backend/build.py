@@ -31,7 +31,7 @@ from codegen.backend.manifest import (
     read_manifest,
 )
 from codegen.backend.render import crate_name, render_crate, symbol_prefix, templates_digest
-from codegen.backend.toolchain import check_target
+from codegen.backend.toolchain import CrossToolchain, cross_toolchain
 from codegen.errors import BuildError
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import build_kernels
@@ -61,24 +61,27 @@ def rustc_version() -> str:
     return out.stdout.strip()
 
 
-def problem_hash(spec: ProblemSpec, target: str | None = None) -> str:
-    """Content hash of everything the crate depends on."""
+def problem_hash(spec: ProblemSpec, target: str | None = None, rustc: str | None = None) -> str:
+    """Content hash of everything the crate depends on (`rustc`: the version string of the
+    compiler used, default the one on PATH)."""
     crate_relevant = {k: v for k, v in spec.to_dict().items() if k != "scenario"}
     payload = {
         "spec": crate_relevant,
         "generator": __version__,
         "templates": templates_digest(),
         "casadi": str(getattr(ca, "__version__", "unknown")),
-        "rustc": rustc_version(),
+        "rustc": rustc or rustc_version(),
         "target": target,
     }
     blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
 
 
-def default_crate_dir(spec: ProblemSpec, root: Path = DEFAULT_ROOT) -> Path:
-    """generated/<name>_<agents>."""
-    return root / f"{spec.name}_{spec.agents}"
+def default_crate_dir(spec: ProblemSpec, root: Path = DEFAULT_ROOT,
+                      target: str | None = None) -> Path:
+    """generated/<name>_<agents>, or generated/<name>_<agents>-<triple> for a build with an
+    explicit target (so a cross build never replaces the host build)."""
+    return root / (f"{spec.name}_{spec.agents}" + (f"-{target}" if target else ""))
 
 
 def is_cached(crate_dir: Path, digest: str) -> Manifest | None:
@@ -94,9 +97,9 @@ def is_cached(crate_dir: Path, digest: str) -> Manifest | None:
 
 
 def cargo_build(crate_dir: Path, target: str | None = None,
-                extra_env: dict[str, str] | None = None) -> None:
+                extra_env: dict[str, str] | None = None, cargo: str = "cargo") -> None:
     """`cargo build --release --offline` in crate_dir; BuildError with cargo's full output."""
-    cmd = ["cargo", "build", "--release", "--offline", "--quiet"]
+    cmd = [cargo, "build", "--release", "--offline", "--quiet"]
     if target:
         cmd += ["--target", target]
     env = dict(os.environ)
@@ -123,16 +126,17 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
         report(name, now - t0)
         return now
 
-    crate_dir = Path(crate_dir) if crate_dir else default_crate_dir(spec)
+    crate_dir = Path(crate_dir) if crate_dir else default_crate_dir(spec, target=target)
     t = time.perf_counter()
-    digest = problem_hash(spec, target)
+    tools = cross_toolchain(target) if target else None
+    digest = problem_hash(spec, target, tools.rust.version if tools else None)
+    _refuse_other_target(crate_dir, target, force)
     if not force:
         man = is_cached(crate_dir, digest)
         if man is not None:
             stage("cached", t)
             return BuildResult(crate_dir, man, True, stages)
     t_start = t
-    cross_env = check_target(target) if target else {}
     kernels = build_kernels(spec)
     t = stage("casadi", t)
     csrc = generate_c(kernels, symbol_prefix(spec, digest))
@@ -143,16 +147,36 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
     try:
         render_crate(spec, csrc, digest, tmp)
         t = stage("render", t)
-        cargo_build(tmp, target, cross_env)
+        cargo_build(tmp, target, tools.env if tools else None,
+                    tools.rust.cargo if tools else "cargo")
         t = stage("cargo", t)
         man = make_manifest(spec, digest, csrc, crate_name(spec), target,
-                            rustc_version(), time.perf_counter() - t_start)
+                            _rustc_used(tools), time.perf_counter() - t_start)
         man.write(tmp)
         _swap_into_place(tmp, crate_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return BuildResult(crate_dir, read_manifest(crate_dir), False, stages)
+
+
+def _rustc_used(tools: CrossToolchain | None) -> str:
+    return tools.rust.version if tools else rustc_version()
+
+
+def _refuse_other_target(crate_dir: Path, target: str | None, force: bool) -> None:
+    """BuildError when crate_dir holds a build for another target (unless `force`): a cross
+    build must not silently replace a host build, nor the reverse."""
+    try:
+        built_for = read_manifest(crate_dir).data.get("target")
+    except (OSError, ValueError, KeyError):
+        return
+    if built_for != target and not force:
+        def name(t: str | None) -> str:
+            return t or "the host"
+        raise BuildError(f"{crate_dir} holds the build for {name(built_for)}; building for "
+                         f"{name(target)} there would replace it: choose another output folder "
+                         "(the default has one per target) or force the rebuild")
 
 
 def _swap_into_place(tmp: Path, crate_dir: Path) -> None:

@@ -1,9 +1,13 @@
-"""Cross-builds: check that a Rust target and a C cross toolchain are installed.
+"""Cross-builds: find a Rust toolchain with the target's standard library and a C cross toolchain.
 
-:func:`check_target` returns the environment cargo needs for ``cargo build --target TRIPLE``
-(the C compiler and archiver build.rs uses, and the linker rustc uses), or raises
-:class:`CrossTargetError` saying exactly what to install. Values the user has set already
-(``TARGET_CC``, ``CC_<triple>``, ``AR_<triple>``, ``CARGO_TARGET_<TRIPLE>_LINKER``, ...) win.
+:func:`cross_toolchain` returns what cargo needs for ``cargo build --target TRIPLE``: the rustc
+(and its own cargo) whose sysroot holds ``lib/rustlib/<triple>/lib/libstd-*`` -- rustup's, or
+Debian's ``rustc-web`` in /usr/bin, or ``RUSTC`` when set -- and the environment for build.rs
+(C compiler, archiver) and rustc (linker). Otherwise it raises :class:`CrossTargetError` with
+the exact install commands of both routes (rustup online; Debian packages offline). Values the
+user has set (``TARGET_CC``, ``CC_<triple>``, ``AR_<triple>``, ``CARGO_TARGET_<TRIPLE>_LINKER``,
+``RUSTC``, ``CARGO``) win and are only checked. :func:`qemu_runner` gives the qemu-user command
+that runs a cross-built program on this machine (docs/embedding.md).
 """
 
 from __future__ import annotations
@@ -12,27 +16,71 @@ import os
 import shutil
 import subprocess
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
 from codegen.errors import CrossTargetError
 
-#: Rust triple -> (GNU tool prefix, Debian/Ubuntu package of the C cross compiler).
-KNOWN_TARGETS: dict[str, tuple[str, str]] = {
-    "aarch64-unknown-linux-gnu": ("aarch64-linux-gnu", "gcc-aarch64-linux-gnu"),
-    "armv7-unknown-linux-gnueabihf": ("arm-linux-gnueabihf", "gcc-arm-linux-gnueabihf"),
-    "x86_64-unknown-linux-gnu": ("x86_64-linux-gnu", "gcc-x86-64-linux-gnu"),
-    "i686-unknown-linux-gnu": ("i686-linux-gnu", "gcc-i686-linux-gnu"),
-    "riscv64gc-unknown-linux-gnu": ("riscv64-linux-gnu", "gcc-riscv64-linux-gnu"),
+#: Where Debian's rustc-web and cargo-web live (not first on PATH when rustup is installed).
+DEBIAN_RUSTC = "/usr/bin/rustc"
+
+
+@dataclass(frozen=True)
+class TargetInfo:
+    """What this machine kind needs to build for, and run, one Rust target."""
+
+    prefix: str  # GNU tool prefix: <prefix>-gcc, <prefix>-ar; sysroot /usr/<prefix>
+    gcc_package: str  # Debian package of the C cross compiler
+    debian_arch: str | None = None  # dpkg architecture with libstd-rust-web-dev (None: none)
+    qemu: str | None = None  # qemu-user binary that runs the target's programs
+
+    @property
+    def binutils_package(self) -> str:
+        return self.gcc_package.replace("gcc-", "binutils-", 1)
+
+
+KNOWN_TARGETS: dict[str, TargetInfo] = {
+    "aarch64-unknown-linux-gnu": TargetInfo("aarch64-linux-gnu", "gcc-aarch64-linux-gnu",
+                                            "arm64", "qemu-aarch64"),
+    "armv7-unknown-linux-gnueabihf": TargetInfo("arm-linux-gnueabihf",
+                                                "gcc-arm-linux-gnueabihf", "armhf", "qemu-arm"),
+    "x86_64-unknown-linux-gnu": TargetInfo("x86_64-linux-gnu", "gcc-x86-64-linux-gnu",
+                                           None, "qemu-x86_64"),
+    "i686-unknown-linux-gnu": TargetInfo("i686-linux-gnu", "gcc-i686-linux-gnu", None,
+                                         "qemu-i386"),
+    "riscv64gc-unknown-linux-gnu": TargetInfo("riscv64-linux-gnu", "gcc-riscv64-linux-gnu",
+                                              None, "qemu-riscv64"),
 }
 
 
-def _run(args: list[str]) -> str:
+@dataclass(frozen=True)
+class RustToolchain:
+    """A rustc whose sysroot holds the target's standard library, and the cargo to drive it."""
+
+    rustc: str
+    cargo: str
+    version: str  # `rustc --version`
+    sysroot: Path
+
+
+@dataclass(frozen=True)
+class CrossToolchain:
+    """Everything `cargo build --target` needs: which cargo to run and its environment."""
+
+    target: str
+    rust: RustToolchain
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def _run(args: list[str], env: Mapping[str, str] | None = None) -> str:
     try:
-        proc = subprocess.run(args, capture_output=True, text=True, check=True, timeout=60)
+        proc = subprocess.run(args, capture_output=True, text=True, check=True, timeout=60,
+                              env=None if env is None else dict(env))
     except (OSError, subprocess.SubprocessError) as e:
-        raise CrossTargetError(f"`{' '.join(args)}` failed ({e}): install Rust (rustup.rs)",
-                               ["curl https://sh.rustup.rs -sSf | sh"]) from e
+        raise CrossTargetError(f"`{' '.join(args)}` failed ({e}): install Rust (rustup.rs, or "
+                               "Debian's `apt-get install rustc-web cargo-web`)",
+                               ["apt-get install -y rustc-web cargo-web"]) from e
     return proc.stdout
 
 
@@ -50,11 +98,100 @@ def _target_list() -> frozenset[str]:
     return frozenset(_run(["rustc", "--print", "target-list"]).split())
 
 
-def rust_target_installed(target: str) -> bool:
-    """True when rustc's sysroot has the standard library for `target`."""
-    sysroot = Path(_run(["rustc", "--print", "sysroot"]).strip())
-    lib = sysroot / "lib" / "rustlib" / target / "lib"
+@lru_cache(maxsize=32)
+def _probe(rustc: str) -> tuple[str, Path] | None:
+    """(`rustc --version`, sysroot) of one rustc, or None when it does not run."""
+    try:
+        version = _run([rustc, "--version"]).strip()
+        sysroot = Path(_run([rustc, "--print", "sysroot"]).strip())
+    except CrossTargetError:
+        return None
+    return version, sysroot
+
+
+def has_std(sysroot: Path, target: str) -> bool:
+    """True when `sysroot` holds the Rust standard library for `target`."""
+    lib = Path(sysroot) / "lib" / "rustlib" / target / "lib"
     return lib.is_dir() and any(lib.glob("libstd-*"))
+
+
+def rustc_candidates(env: Mapping[str, str] | None = None) -> list[str]:
+    """The rustc programs to try, in order: ``RUSTC`` alone when set, else rustc on PATH and
+    Debian's /usr/bin/rustc."""
+    env = os.environ if env is None else env
+    if env.get("RUSTC", "").strip():
+        return [env["RUSTC"].strip()]
+    out: list[str] = []
+    for cand in (shutil.which("rustc", path=env.get("PATH")), DEBIAN_RUSTC):
+        if cand and Path(cand).is_file() and cand not in out:
+            out.append(cand)
+    return out
+
+
+def _cargo_for(rustc: str, env: Mapping[str, str]) -> str | None:
+    """``CARGO`` when set, else the cargo next to `rustc` (the matching one), else PATH's."""
+    if env.get("CARGO", "").strip():
+        return env["CARGO"].strip()
+    sibling = Path(rustc).with_name("cargo")
+    if sibling.is_file():
+        return str(sibling)
+    return shutil.which("cargo", path=env.get("PATH"))
+
+
+def install_commands(target: str) -> list[str]:
+    """The commands that install the Rust standard library (and C tools, qemu) for `target`:
+    rustup's (online) first, then Debian's packages (offline-capable mirror) when known."""
+    out = [f"rustup target add {target}"]
+    info = KNOWN_TARGETS.get(target)
+    if info and info.debian_arch:
+        a = info.debian_arch
+        out.append(f"dpkg --add-architecture {a} && apt-get update && apt-get install -y "
+                   f"rustc-web cargo-web libstd-rust-web-dev:{a} {info.gcc_package} qemu-user")
+    return out
+
+
+def find_rust(target: str, env: Mapping[str, str] | None = None) -> RustToolchain:
+    """The first rustc (see :func:`rustc_candidates`) with `target`'s standard library."""
+    env = os.environ if env is None else env
+    tried: list[str] = []
+    for rustc in rustc_candidates(env):
+        probed = _probe(rustc)
+        if probed is None:
+            tried.append(f"{rustc}: does not run")
+            continue
+        version, sysroot = probed
+        if has_std(sysroot, target):
+            cargo = _cargo_for(rustc, env)
+            if cargo is None:
+                raise CrossTargetError(f"{rustc} has the standard library for {target}, but no "
+                                       "cargo was found next to it or on PATH: install cargo "
+                                       "(Debian: cargo-web) or set CARGO",
+                                       ["apt-get install -y cargo-web"])
+            return RustToolchain(rustc, cargo, version, sysroot)
+        tried.append(f"{rustc} ({version}): no {sysroot}/lib/rustlib/{target}/lib")
+    if target not in _target_list():
+        raise CrossTargetError(f"unknown Rust target {target!r}: see `rustc --print "
+                               "target-list` (e.g. aarch64-unknown-linux-gnu)")
+    install = install_commands(target)
+    routes = f"online (rustup): `{install[0]}`"
+    if len(install) > 1:
+        routes += f"; offline, from Debian packages (rustc in /usr/bin): `{install[1]}`"
+    where = "; ".join(tried) or "no rustc found"
+    who = "RUSTC" if env.get("RUSTC", "").strip() else "any rustc found"
+    raise CrossTargetError(
+        f"the Rust standard library for target {target} is not installed for {who} ({where}). "
+        f"Install it {routes}; or set RUSTC to a rustc whose sysroot holds "
+        f"lib/rustlib/{target}/", install)
+
+
+def rust_target_installed(target: str, env: Mapping[str, str] | None = None) -> bool:
+    """True when some rustc (see :func:`rustc_candidates`) has the standard library for
+    `target`."""
+    try:
+        find_rust(target, env)
+    except CrossTargetError:
+        return False
+    return True
 
 
 def _env_key(kind: str, target: str) -> list[str]:
@@ -62,7 +199,8 @@ def _env_key(kind: str, target: str) -> list[str]:
     return [f"TARGET_{kind}", f"{kind}_{target}", f"{kind}_{target.replace('-', '_')}"]
 
 
-def _linker_key(target: str) -> str:
+def linker_key(target: str) -> str:
+    """Cargo's variable for the linker of `target`."""
     return f"CARGO_TARGET_{target.upper().replace('-', '_').replace('.', '_')}_LINKER"
 
 
@@ -86,7 +224,7 @@ def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
     if default is None:
         raise CrossTargetError(
             f"no known {what} for target {target}: set {us} (and AR_{target.replace('-', '_')}"
-            f", {_linker_key(target)}) to your cross toolchain, e.g. {us}=<prefix>-gcc")
+            f", {linker_key(target)}) to your cross toolchain, e.g. {us}=<prefix>-gcc")
     if not _found(default, env):
         install = [f"apt-get install {package}"] if package else []
         how = f"install it (Debian/Ubuntu: `{install[0]}`)" if install else "install it"
@@ -95,34 +233,15 @@ def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
     return {us: default}
 
 
-def check_target(target: str, env: Mapping[str, str] | None = None) -> dict[str, str]:
-    """Environment for ``cargo build --target TARGET``; CrossTargetError saying what to install.
-
-    Empty for the host triple (build.rs uses `cc` / `ar`). For another triple: the C compiler
-    (``CC_<triple>``), archiver (``AR_<triple>``) and linker (``CARGO_TARGET_<TRIPLE>_LINKER``);
-    a variable the user set (in `env`, default ``os.environ``) is kept and only checked.
-    """
-    env = os.environ if env is None else env
-    target = target.strip()
-    if not target or any(c.isspace() for c in target):
-        raise CrossTargetError(f"invalid target triple {target!r}")
-    if target == host_triple():
-        return {}
-    if not rust_target_installed(target):
-        if target not in _target_list():
-            raise CrossTargetError(f"unknown Rust target {target!r}: see `rustc --print "
-                                   "target-list` (e.g. aarch64-unknown-linux-gnu)")
-        cmd = f"rustup target add {target}"
-        how = (f"run `{cmd}`" if shutil.which("rustup") else
-               f"install the rust-std component for it (with rustup: `{cmd}`)")
-        raise CrossTargetError(f"the Rust standard library for target {target} is not "
-                               f"installed: {how}", [cmd])
-    prefix, package = KNOWN_TARGETS.get(target, (None, None))
-    out = _tool("CC", target, env, prefix and f"{prefix}-gcc", package, "C cross compiler")
+def _c_tools(target: str, env: Mapping[str, str]) -> dict[str, str]:
+    """C compiler and archiver for build.rs, and the linker for rustc (the C compiler)."""
+    info = KNOWN_TARGETS.get(target)
+    out = _tool("CC", target, env, info and f"{info.prefix}-gcc", info and info.gcc_package,
+                "C cross compiler")
     cc = next(iter(out.values()))
-    out |= _tool("AR", target, env, prefix and f"{prefix}-ar",
-                 package and package.replace("gcc-", "binutils-", 1), "archiver")
-    linker = _linker_key(target)
+    out |= _tool("AR", target, env, info and f"{info.prefix}-ar",
+                 info and info.binutils_package, "archiver")
+    linker = linker_key(target)
     if env.get(linker, "").strip():
         if not _found(env[linker], env):
             raise CrossTargetError(f"{linker}={env[linker]!r} is set, but it is not found")
@@ -132,5 +251,59 @@ def check_target(target: str, env: Mapping[str, str] | None = None) -> dict[str,
     return out
 
 
-__all__ = ["KNOWN_TARGETS", "CrossTargetError", "check_target", "host_triple",
-           "rust_target_installed"]
+def _valid(target: str) -> str:
+    target = target.strip()
+    if not target or any(c.isspace() for c in target):
+        raise CrossTargetError(f"invalid target triple {target!r}")
+    return target
+
+
+def cross_toolchain(target: str, env: Mapping[str, str] | None = None) -> CrossToolchain:
+    """The toolchain for ``cargo build --target TARGET``; CrossTargetError saying what to
+    install. The Rust standard library is checked first: its install lines bring the C cross
+    compiler too."""
+    env = os.environ if env is None else env
+    target = _valid(target)
+    rust = find_rust(target, env)
+    tools = {} if target == host_triple() else _c_tools(target, env)
+    return CrossToolchain(target, rust, {"RUSTC": rust.rustc, **tools})
+
+
+def check_target(target: str, env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Environment for ``cargo build --target TARGET``; CrossTargetError saying what to install.
+
+    Empty for the host triple (build.rs uses `cc` / `ar`). For another triple: ``RUSTC`` (the
+    rustc with the target's standard library), the C compiler (``CC_<triple>``), archiver
+    (``AR_<triple>``) and linker (``CARGO_TARGET_<TRIPLE>_LINKER``); a variable the user set
+    (in `env`, default ``os.environ``) is kept and only checked.
+    """
+    env = os.environ if env is None else env
+    target = _valid(target)
+    if target == host_triple():
+        return {}
+    return cross_toolchain(target, env).env
+
+
+def qemu_runner(target: str) -> list[str] | None:
+    """The qemu-user command prefix that runs `target`'s dynamically linked programs here, or
+    None (unknown target, or qemu-user / the cross sysroot not installed).
+
+    ``-L /usr/<prefix>`` finds the target's dynamic loader; ``LD_LIBRARY_PATH`` makes it load
+    the libc of the same sysroot. Without it, once Debian's multiarch ``libc6:<arch>`` is
+    installed too (libstd-rust-web-dev pulls it in), the host's /etc/ld.so.cache hands the
+    cross sysroot's loader the multiarch libc.so.6 of another glibc build, and the first
+    ``pthread_create`` loops forever (docs/embedding.md "qemu-user").
+    """
+    info = KNOWN_TARGETS.get(target)
+    if info is None or info.qemu is None or shutil.which(info.qemu) is None:
+        return None
+    sysroot = Path("/usr") / info.prefix
+    if not (sysroot / "lib").is_dir():
+        return None
+    return [info.qemu, "-L", str(sysroot), "-E", f"LD_LIBRARY_PATH={sysroot / 'lib'}"]
+
+
+__all__ = ["DEBIAN_RUSTC", "KNOWN_TARGETS", "CrossTargetError", "CrossToolchain",
+           "RustToolchain", "TargetInfo", "check_target", "cross_toolchain", "find_rust",
+           "has_std", "host_triple", "install_commands", "linker_key", "qemu_runner",
+           "rust_target_installed", "rustc_candidates"]

@@ -33,6 +33,10 @@ def _load():
 
 impl = _load()
 
+ControlStep = impl.ControlStep
+FallbackExhaustedError = impl.FallbackExhaustedError
+FallbackPlan = impl.FallbackPlan
+ResilientController = impl.ResilientController
 DEFAULT_MAX_RESPONSE_BYTES = impl.DEFAULT_MAX_RESPONSE_BYTES
 DEFAULT_TIMEOUT = impl.DEFAULT_TIMEOUT
 TOKEN_ENV = impl.TOKEN_ENV

@@ -31,6 +31,8 @@ class SimLog:
     States are the plant's (measured) states; ``u[k]`` was applied from ``t[k]`` to ``t[k+1]``
     and computed with reference ``x_ref[k]``. ``obstacles`` are the nominal rows
     (ox, oy, oz, r, l) sent to the solver (it adds its planning margin itself).
+    ``recovered[k]`` is True when step k was flown on the fallback plan (the solver gave no
+    usable answer: docs/simulation.md, "Faults"); logs written before it load as all False.
     """
 
     t: np.ndarray  # (K+1,) s
@@ -52,6 +54,10 @@ class SimLog:
     versions: dict = field(default_factory=dict)
     crate: dict = field(default_factory=dict)  # crate_dir, problem_hash, solver settings
     wall_time_s: float = 0.0
+    recovered: list[bool] = field(default_factory=list)  # (K,)
+    #: (K, N, Na, 3) predicted positions of every step's plan (j = 1..N), when logged
+    #: (``simulate(..., log_predictions=True)``); NaN for a step without a plan.
+    predictions: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -86,6 +92,12 @@ class SimLog:
             if name in ("outer_iterations", "inner_iterations"):
                 arr = arr.astype(int)
             kw[name] = arr
+        kw["recovered"] = [bool(v) for v in kw.get("recovered", [False] * k)]
+        if kw.get("predictions") is not None:
+            na = kw["u_prev0"].shape[0]
+            kw["predictions"] = np.asarray(
+                [[[[math.nan if c is None else c for c in pt] for pt in row] for row in step]
+                 for step in kw["predictions"]], dtype=float).reshape(k, -1, na, 3)
         if k == 0:
             na = kw["u_prev0"].shape[0]
             kw["u"] = kw["u"].reshape(0, na, NU)

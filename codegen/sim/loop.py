@@ -27,12 +27,15 @@ import numpy as np
 from codegen import __version__
 from codegen.backend.manifest import Manifest, read_manifest
 from codegen.runtime import open_solver
-from codegen.runtime.client import Solver
+from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
 from codegen.sim.log import SimLog
 from codegen.spec.layout import NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import euler_np
+from codegen.verify.metrics import predicted_states
 
+#: exit_status of a step on which the solver gave no answer (flown on the fallback plan).
+NO_ANSWER = "NoAnswer"
 #: progress(step, steps, sim_time_s, last_solve_ms), called after every step.
 Progress = Callable[[int, int, float, float], None]
 
@@ -53,6 +56,14 @@ def _solver_scope(solver: Solver | str, crate_dir: Path | None) -> Iterator[Solv
         yield s
     finally:
         s.close()
+
+
+def _controller(sv: Solver, lay: Layout, u_prev0: np.ndarray) -> Any:
+    """The client's ResilientController on `sv`, its fallback plan seeded with hovering (the
+    input before the first step) so that a first step without an answer holds it."""
+    ctl = ResilientController(sv)
+    ctl.plan.accept(np.tile(u_prev0.reshape(-1), lay.horizon), step=-1)
+    return ctl
 
 
 def _float_or_nan(v: Any) -> float:
@@ -93,13 +104,15 @@ def _versions(crate_versions: dict) -> dict:
 
 def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | str = "tcp",
              steps: int | None = None, seed: int | None = None,
-             progress: Progress | None = None) -> SimLog:
+             progress: Progress | None = None, log_predictions: bool = False) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
 
     ``solver``: a client ``Solver`` (any transport; it keeps its warm start), or a transport
     kind of ``codegen.runtime.TRANSPORTS`` to open (and close) one.
     ``steps``: controller steps (default: the scenario's duration / Ts); ``seed``: noise seed
-    (default: ``scenario.seed``). Raises ValueError when the crate does not fit the spec.
+    (default: ``scenario.seed``). ``log_predictions``: also record every step's predicted
+    positions (the plan, for the replay). Raises ValueError when the crate does not fit the
+    spec.
     """
     sc = spec.scenario
     if sc is None:
@@ -130,32 +143,40 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | s
     obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
 
     xs, us, refs = [x.copy()], [], []
-    solve_ms, rt_ms, outer, inner, f_inf, status = [], [], [], [], [], []
+    solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
+    preds: list[np.ndarray] = []
     t_wall = time.perf_counter()
     with _solver_scope(solver, crate_dir) as sv:
+        ctl = _controller(sv, lay, u_prev)
         for k in range(k_max):
             x_ref = np.zeros((na, NX))
             x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
             p = lay.pack_p(x, u_prev, x_ref, obstacles)
             t0 = time.perf_counter()
-            r = sv.solve_raw(p)
+            try:
+                step = ctl.solve_raw(p, step=k)
+            except FallbackExhaustedError as e:
+                raise FallbackExhaustedError(
+                    f"flight stopped at t = {k * ts:.2f} s: {e}", e.step, e.last_good_step,
+                    e.cause) from e
             rt_ms.append((time.perf_counter() - t0) * 1e3)
-            z = np.asarray(r.solution, dtype=float).reshape(-1)
-            u = lay.z_to_inputs(z)[0] if z.size == lay.n_z else np.full((na, NU), np.nan)
-            if not np.all(np.isfinite(u)):  # a failed solve: hold the previous input
-                u = u_prev.copy()
+            u = np.asarray(step.u0, dtype=float).reshape(na, NU)
             x = plant_step(x, u, spec, rng, std)
             u_prev = u
             xs.append(x.copy())
             us.append(u.copy())
             refs.append(x_ref)
-            solve_ms.append(r.solve_time_ms)
-            outer.append(int(r.num_outer_iterations))
-            inner.append(int(r.num_inner_iterations))
-            f_inf.append(_float_or_nan(r.f_inf_norm))
-            status.append(r.exit_status)
+            r = step.solution
+            if log_predictions:
+                preds.append(_plan_positions(spec, lay, p, r))
+            solve_ms.append(r.solve_time_ms if r is not None else 0.0)
+            outer.append(int(r.num_outer_iterations) if r is not None else 0)
+            inner.append(int(r.num_inner_iterations) if r is not None else 0)
+            f_inf.append(_float_or_nan(r.f_inf_norm if r is not None else None))
+            status.append(r.exit_status if r is not None else NO_ANSWER)
+            recovered.append(step.recovered)
             if progress is not None:
-                progress(k + 1, k_max, (k + 1) * ts, r.solve_time_ms)
+                progress(k + 1, k_max, (k + 1) * ts, solve_ms[-1])
         name = getattr(sv.transport, "name", type(sv.transport).__name__)
     wall = time.perf_counter() - t_wall
     return SimLog(
@@ -180,7 +201,18 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | s
                "problem_hash": man.data.get("problem_hash"),
                "solver": man.data.get("solver", {})},
         wall_time_s=wall,
+        recovered=recovered,
+        predictions=(np.asarray(preds, float).reshape(k_max, spec.horizon.N, na, 3)
+                     if log_predictions else None),
     )
+
+
+def _plan_positions(spec: ProblemSpec, lay: Layout, p: np.ndarray, r: Any) -> np.ndarray:
+    """Predicted positions (N, Na, 3) of the plan in answer `r`; NaN without a usable plan."""
+    z = None if r is None else np.asarray(r.solution, float).reshape(-1)
+    if z is None or z.size != lay.n_z or not np.all(np.isfinite(z)):
+        return np.full((spec.horizon.N, spec.agents, 3), np.nan)
+    return predicted_states(spec, p, z)[1:, :, :3]
 
 
 __all__ = ["SimLog", "effective_spec", "noise_std", "plant_step", "simulate"]

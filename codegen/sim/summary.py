@@ -30,6 +30,13 @@ def _state_refs(log: SimLog) -> np.ndarray:
     return np.concatenate([log.x_ref, log.x_ref[-1:]])
 
 
+def _max_known(v: np.ndarray) -> float:
+    """Largest value over the steps that report one (a step flown on the fallback plan without
+    an answer has NaN); NaN only when no step does."""
+    known = v[~np.isnan(v)]
+    return float(known.max()) if known.size else float(v.max())
+
+
 def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
     """All figures of merit of a run as a JSON-ready dict (distances m, times s / ms)."""
     spec = spec or log.spec()
@@ -94,8 +101,9 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "mean_outer_iterations": float(log.outer_iterations.mean()) if st.size else 0.0,
         "max_outer_iterations": int(log.outer_iterations.max()) if st.size else 0,
         "mean_inner_iterations": float(log.inner_iterations.mean()) if st.size else 0.0,
-        "max_f_inf": float(log.f_inf.max()) if st.size else 0.0,
+        "max_f_inf": _max_known(log.f_inf) if st.size else 0.0,
         "exit_status": dict(sorted(Counter(log.exit_status).items())),
+        "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
     return {
         "problem": spec.name, "agents": log.agents, "steps": log.steps,
@@ -141,6 +149,9 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                  f"{sol['max_outer_iterations']}), inner mean "
                  f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}"))
     rows.append(("exit status", ", ".join(f"{k} {v}" for k, v in sol["exit_status"].items())))
+    if sol.get("recovered_steps"):
+        rows.append(("faults", f"{sol['recovered_steps']} steps flown on the fallback plan "
+                     "(no usable answer from the solver)"))
     return rows
 
 

@@ -1,4 +1,4 @@
-"""The z / p / F layouts of problem.md: the one place that defines orders and offsets.
+"""The z / p / F layouts of docs/model.md: the one place that defines orders and offsets.
 
 Everything that packs or unpacks vectors (the OCP, the rendered Rust constants, the manifest,
 the clients, the simulator and the tests) derives its indices from :class:`Layout`.

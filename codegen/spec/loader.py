@@ -86,6 +86,48 @@ _BAD = object()  # parse result of an invalid value (its issue has been recorded
 _YAML_TAG = "tag:yaml.org,2002:"
 
 
+class _Yaml12Loader(yaml.SafeLoader):
+    """PyYAML's safe loader resolving plain scalars by the YAML 1.2 core schema, as editors and
+    JSON Schema tools do: ``1e-4`` and ``1.0e6`` are numbers, ``012`` is decimal, ``0o17``
+    octal, ``yes``/``on`` and dates are strings, ``1_000`` is a string (YAML 1.1 differs)."""
+
+    yaml_implicit_resolvers: dict = {}
+
+
+for _tag, _regexp, _first in (
+        ("null", r"^(?:~|null|Null|NULL|)$", "~nN"),
+        ("bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
+        ("int", r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$", "-+0123456789"),
+        ("float", r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+                  r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$", "-+.0123456789"),
+        ("merge", r"^(?:<<)$", "<")):
+    _Yaml12Loader.add_implicit_resolver(_YAML_TAG + _tag, re.compile(_regexp),
+                                        list(_first) + ([""] if _tag == "null" else []))
+
+
+class _Yaml12Constructor(yaml.constructor.SafeConstructor):
+    """Numbers as YAML 1.2 reads them (decimal ``012``, ``0o`` octal, no ``_`` or ``:``)."""
+
+    def construct_yaml_int(self, node: Any) -> int:
+        text = str(self.construct_scalar(node))
+        if text.startswith(("0o", "0x")):
+            return int(text[2:], 8 if text[1] == "o" else 16)
+        return int(text, 10)
+
+    def construct_yaml_float(self, node: Any) -> float:
+        text = str(self.construct_scalar(node))
+        low = text.lower()
+        if low.endswith((".inf", ".nan")):
+            return {".inf": math.inf, "+.inf": math.inf, "-.inf": -math.inf}.get(low, math.nan)
+        return float(text)
+
+
+_Yaml12Constructor.add_constructor(  # type: ignore[type-var]
+    _YAML_TAG + "int", _Yaml12Constructor.construct_yaml_int)
+_Yaml12Constructor.add_constructor(  # type: ignore[type-var]
+    _YAML_TAG + "float", _Yaml12Constructor.construct_yaml_float)
+
+
 class _Ctx:
     """Issue collector plus the values other sections depend on."""
 
@@ -115,7 +157,7 @@ def _compose(text: str, source: str, rank: int, ctx: _Ctx, path: str = "",
              fixed_loc: str | None = None) -> Any:
     """Parse YAML text into a located tree (None for an empty document, _BAD on error)."""
     try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        root = yaml.compose(text, Loader=_Yaml12Loader)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         line = mark.line + 1 if mark is not None else 1
@@ -127,7 +169,7 @@ def _compose(text: str, source: str, rank: int, ctx: _Ctx, path: str = "",
         return _BAD
     if root is None:
         return None
-    constructor = yaml.constructor.SafeConstructor()
+    constructor = _Yaml12Constructor()
 
     def where(mark: Any) -> tuple[str, tuple[int, int]]:
         line = mark.line + 1
@@ -252,7 +294,7 @@ def _check_bounds(v: float, gt: Any, ge: Any, lt: Any, le: Any) -> str | None:
 
 
 class Float(_Type):
-    """A finite number; an integer is accepted (and 1e-4 without a dot, unlike YAML 1.1)."""
+    """A finite number; an integer is accepted (``1e-4`` is one too: YAML 1.2 scalars)."""
 
     def __init__(self, gt: float | None = None, ge: float | None = None,
                  lt: float | None = None, le: float | None = None):
@@ -266,11 +308,6 @@ class Float(_Type):
         v: float | None = None
         if node.kind == "scalar" and node.tag in ("int", "float"):
             v = float(node.value)
-        elif node.kind == "scalar" and node.tag == "str" and not node.quoted:
-            try:
-                v = float(node.raw)
-            except ValueError:
-                v = None
         if v is None:
             ctx.add(node, path, f"expected a number, got {_describe(node)}")
             return _BAD
@@ -552,6 +589,12 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "separation.margin": Leaf(F_NONNEG, "Back-off added to r_safety when planning, m."),
     "separation.vertical_margin": Leaf(F_NONNEG, "Back-off added to the half-height L when "
                                        "planning (the cylinder's vertical edge), m."),
+    "separation.soft_margin": Leaf(F_NONNEG, "Width of a band around the planning cylinder "
+                                   "(radius and half-height) that is penalised softly "
+                                   "(soft_weight x depth^2, not a constraint), m."),
+    "separation.soft_weight": Leaf(F_NONNEG, "Weight of the soft band: soft_weight times the "
+                                   "squared depth (about metres) into the band, per pair and "
+                                   "predicted state."),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(Int(ge=0), "Obstacle slots M in p (fixed at build time); an "
                                           "unused slot has r = 0."),

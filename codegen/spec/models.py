@@ -1,6 +1,6 @@
 """The validated problem specification: frozen dataclasses, one per problem-file section.
 
-Every default here is a default of ``shared/spec/problem.md``. These classes only *normalise*
+Every default here is a default of ``docs/model.md``. These classes only *normalise*
 types (ints become floats where a float is declared, lists become tuples) so that ``to_dict()``
 and therefore the content hash do not depend on how a number was written. Value constraints
 (positivity, lengths, min < max, ...) live in the schema table of :mod:`codegen.spec.loader`;
@@ -108,7 +108,7 @@ class _Spec:
 
 @dataclass(frozen=True)
 class ModelSpec(_Spec):
-    """MAV model parameters (problem.md, "Agents and model")."""
+    """MAV model parameters (docs/model.md, "Agents and model")."""
 
     g: float = 9.82  # gravity, m/s^2
     tau_phi: float = 0.5  # roll time constant, s
@@ -164,6 +164,8 @@ class SeparationSpec(_Spec):
     half_height: float = 1.0
     margin: float = 0.0  # added to r_safety when planning, m
     vertical_margin: float = 0.0  # added to the half-height L when planning, m
+    soft_margin: float = 0.0  # a band beyond the planning cylinder, penalised softly, m
+    soft_weight: float = 1000.0  # weight of the soft band's squared depth (metres)
 
     @property
     def planning_radius(self) -> float:
@@ -175,6 +177,16 @@ class SeparationSpec(_Spec):
         """L + vertical_margin: the half-height the controller plans with (the back-off of the
         cylinder's vertical edge, where the product form of h is flat)."""
         return self.half_height + self.vertical_margin
+
+    @property
+    def outer_radius(self) -> float:
+        """planning_radius + soft_margin: beyond it a pair term is exactly zero."""
+        return self.planning_radius + self.soft_margin
+
+    @property
+    def outer_half_height(self) -> float:
+        """planning_half_height + soft_margin: beyond it a pair term is exactly zero."""
+        return self.planning_half_height + self.soft_margin
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The MAV model of problem.md, symbolically (CasADi SX) and numerically (NumPy).
+"""The MAV model of docs/model.md, symbolically (CasADi SX) and numerically (NumPy).
 
 The NumPy version is independent of CasADi on purpose: the simulator's plant and the tests'
 cost and violation checks use it, so they never trust the code they are checking.

@@ -47,7 +47,7 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
     """Cylinder constraint g <= 0 for position p and obstacle o = (ox, oy, oz, r, l).
 
     g = [l/2 - (pz - oz)]_+ [l/2 + (pz - oz)]_+ (r^2 - (px - ox)^2 - (py - oy)^2), so
-    [g]_+ is problem.md's h exactly (the height factors are >= 0) and {g <= 0} = {h = 0};
+    [g]_+ is docs/model.md's h exactly (the height factors are >= 0) and {g <= 0} = {h = 0};
     unlike h, g is smooth across the cylinder wall, which the augmented Lagrangian needs.
     """
     ox, oy, oz, r, length = o[0], o[1], o[2], o[3], o[4]
@@ -63,7 +63,7 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
 
 
 def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
-    """Agent-agent separation constraint g <= 0; [g]_+ is problem.md's h."""
+    """Agent-agent separation constraint g <= 0; [g]_+ is docs/model.md's h."""
     big_l = spec.separation.planning_half_height
     rs = spec.separation.planning_radius
     dz = pi[2] - pl[2]
@@ -72,6 +72,18 @@ def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     if spec.solver.scaling == "normalized":
         g = g / (big_l**2 * 2 * rs)
     return g
+
+
+def pair_soft_share(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
+    """The soft band's share of psi: soft_weight [d]_+^2, with d the normalised depth (about
+    metres near the wall) into the cylinder grown by ``separation.soft_margin``. A cost, not a
+    constraint: it keeps plans off the constraint's edge without making the OCP infeasible."""
+    sep = spec.separation
+    big_l, rs = sep.outer_half_height, sep.outer_radius
+    dz = pi[2] - pl[2]
+    d = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2
+                                             - (pi[1] - pl[1]) ** 2) / (big_l**2 * 2 * rs)
+    return sep.soft_weight * pos(d) ** 2
 
 
 def rate_g(u: ca.SX, u_prev: ca.SX, spec: ProblemSpec) -> ca.SX:
@@ -129,6 +141,8 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
     pl = ca.SX.sym("pos_l", 3)
     g_pair = pair_g(pi, pl, spec)
     phi_pair = penalty_share(g_pair, y1, c)
+    if spec.separation.soft_margin > 0 and spec.separation.soft_weight > 0:
+        phi_pair = phi_pair + pair_soft_share(pi, pl, spec)
     pair = ca.Function("pair", [pi, pl, y1, c],
                        [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
                        ["pos_i", "pos_l", "y", "c"], ["g", "phi", "g_i", "g_l"])

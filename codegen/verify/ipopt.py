@@ -3,14 +3,14 @@
 The crate solves min l(z) s.t. F(z) = 0 by penalties. Here IPOPT (CasADi ``nlpsol``) gets the
 cost l(z, p) of :mod:`codegen.symbolic.ocp` and an exact smooth reformulation of every h term.
 
-Collision terms. problem.md's h = [a2u]_+ [a2d]_+ [a1]_+ vanishes iff min(a1, a2u, a2d) <= 0:
+Collision terms. docs/model.md's h = [a2u]_+ [a2d]_+ [a1]_+ vanishes iff min(a1, a2u, a2d) <= 0:
   - obstacle s, agent i, step j = 1..N: a1 = r_eff^2 - rho^2, a2u = l/2 - (pz - oz),
     a2d = l/2 + (pz - oz) (outside radially, or above, or below the finite cylinder);
   - pair i < k, step j = 1..N: a1 = rs^2 - rho^2, a2u = L - dz, a2d = L + dz, L the
     separation half-height.
 Each term gets weights lambda in the simplex (lambda >= 0, sum 1) and the bilinear inequality
 sum_k lambda_k a_k <= s; with s = 0 it holds for some simplex lambda iff min_k a_k <= 0, so the
-feasible set in z is exactly problem.md's, finite heights included.
+feasible set in z is exactly docs/model.md's, finite heights included.
 
 Rate terms: |phi_ref_j - phi_ref_{j-1}| <= d_phi + s (same for theta). Input box: bounds on z.
 

@@ -16,7 +16,7 @@ the initial guess when that iterate is not finite); ``num_outer_iterations`` 1;
 infeasibility; ``delta_y_norm_over_c`` 0; ``penalty`` the slack weight; ``num_unreachable`` the
 slacks above 1e-6 (terms the solve could not satisfy). ``cost``, ``f2_norm``, ``f_inf_norm``
 and ``violations`` are recomputed in NumPy from the returned inputs (Euler rollout): F holds
-problem.md's h terms (unscaled, with this controller's margins) in the layout's order.
+docs/model.md's h terms (unscaled, with this controller's margins) in the layout's order.
 ``lagrange_multipliers`` is ``[]``. ``initial_lagrange_multipliers`` and ``initial_penalty``
 are accepted (length-checked) and ignored; the request ``timeout`` does not apply (use
 ``max_time_ms``).
@@ -208,7 +208,7 @@ class IpoptTransport:
         }
 
     def constraint_map(self, p: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """F(z, p) >= 0 in plain NumPy: problem.md's h terms (this controller's radii), in the
+        """F(z, p) >= 0 in plain NumPy: docs/model.md's h terms (this controller's radii), in the
         order of Layout.f_blocks (obstacle (j, i, s), separation (j, pair), rate (j, i, 4))."""
         ref, lay = self.reference, self.layout
         a = ref.term_values_np(p, z)

@@ -39,7 +39,7 @@ def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndar
 
 
 def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
-    """l(z, p) of problem.md (the j = 0 state term included)."""
+    """l(z, p) of docs/model.md (the j = 0 state term included)."""
     lay = _layout(spec)
     blocks = lay.unpack_p(p)
     u = lay.z_to_inputs(z)

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../scenario.schema.json
 # The paper's second experiment (problem.md scenario 2): four agents hovering 1 m up on a circle
 # of radius 2 m, each flying to its antipode. For agents = 4 only (explicit positions); the
 # swap:SEED family generalises it to any Na.   --scenario crossing

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../scenario.schema.json
 # The paper's third experiment (problem.md scenario 3): a line of agents 0.6 m apart flies 16 m
 # along x through four cylinders (the paper: 6 agents; the line works for any Na).
 # Needs obstacles.capacity >= 4.   --scenario obstacle_course

@@ -40,11 +40,15 @@ except ImportError:  # pragma: no cover - exercised in a subprocess test
     _np = None
 
 __all__ = [
+    "ControlStep",
     "DEFAULT_MAX_RESPONSE_BYTES",
     "DEFAULT_TIMEOUT",
     "Dimensions",
+    "FallbackExhaustedError",
+    "FallbackPlan",
     "OneShotTcpTransport",
     "ServerProcess",
+    "ResilientController",
     "ServerStartError",
     "Solution",
     "Solver",
@@ -90,6 +94,17 @@ class SolverConnectionError(ConnectionError):
 
 class SolverTimeoutError(SolverConnectionError, TimeoutError):
     """No (complete) answer within the timeout."""
+
+
+class FallbackExhaustedError(RuntimeError):
+    """No usable solution for a whole horizon: the fallback plan has no input left for `step`.
+    `last_good_step` is the step of the last plan (None: there never was one); `cause` the last
+    failure (also chained as ``__cause__``)."""
+
+    def __init__(self, message: str, step: int, last_good_step: int | None,
+                 cause: BaseException | None = None):
+        super().__init__(message)
+        self.step, self.last_good_step, self.cause = step, last_good_step, cause
 
 
 class ServerStartError(RuntimeError):
@@ -318,9 +333,11 @@ class ServerProcess:
     """A server binary run by :meth:`Solver.start`: its `process` (Popen), the address it
     listens on and its stderr. Reaped by :meth:`stop`, at garbage collection or at exit."""
 
-    def __init__(self, process: subprocess.Popen, stderr: Any, host: str, port: int):
+    def __init__(self, process: subprocess.Popen, stderr: Any, host: str, port: int,
+                 launch_args: tuple | None = None):
         self.process, self.host, self.port = process, host, port
         self._stderr = stderr
+        self._launch_args = launch_args  # (crate_dir, ip, port, token, server_args)
         self._finalizer = weakref.finalize(self, _reap, process, stderr)
 
     @classmethod
@@ -341,7 +358,16 @@ class ServerProcess:
         except BaseException:
             _reap(proc, stderr)
             raise
-        return cls(proc, stderr, host, bound)
+        return cls(proc, stderr, host, bound, (crate_dir, ip, port, token, tuple(server_args)))
+
+    def relaunch(self, deadline: float) -> ServerProcess:
+        """Stops this server (if it still runs) and launches the same command again on the same
+        crate (port None at the first launch: a new free port); waits for its ready line."""
+        if self._launch_args is None:
+            raise ServerStartError("this server was not launched by ServerProcess.launch: the "
+                                   "command to restart it is unknown")
+        self.stop()
+        return type(self).launch(*self._launch_args, deadline=deadline)
 
     def alive(self) -> bool:
         return self.process.poll() is None
@@ -444,6 +470,21 @@ class TcpTransport:
             raise SolverConnectionError(f"invalid answer from {self._where()}: "
                                         f"{text[:200]!r}")
         return answer
+
+    def restart(self, deadline: float) -> ServerProcess:
+        """Relaunch the owned server (stopping it if it still runs) and point this transport at
+        the new one; the next request connects to it. SolverConnectionError without an owned
+        server or after :meth:`close`; ServerStartError (or OSError) when it cannot start."""
+        with self._lock:
+            if self._closed:
+                raise SolverConnectionError(f"the connection to {self._where()} is closed")
+            if self.server is None:
+                raise SolverConnectionError(f"the server at {self._where()} was not started by "
+                                            "this client: it cannot be restarted (reconnect)")
+            self._drop()
+            self.server = self.server.relaunch(deadline)
+            self.host, self.port = self.server.host, self.server.port
+            return self.server
 
     def close(self) -> None:
         """Close the connection; an owned server is stopped (Kill, then terminate / kill) and
@@ -677,6 +718,61 @@ class Solver:
         raise ServerStartError(f"server at {server.host}:{server.port} did not answer Ping in "
                                f"time ({last})", server.stderr())
 
+    # -- recovery -----------------------------------------------------------------------------
+    def restart(self, startup_timeout: float = 10.0) -> None:
+        """Restart the server this Solver started (same binary, crate and options; with
+        ``port=None`` a new free port) and wait until it answers Ping. The new server starts
+        cold: send an ``initial_guess`` with the next solve (:class:`ResilientController` does).
+        SolverConnectionError for a server started elsewhere (use :meth:`reconnect`),
+        ServerStartError when it cannot start."""
+        restart = getattr(self.transport, "restart", None)
+        if restart is None:
+            raise SolverConnectionError(f"the {self.transport.name} transport cannot restart "
+                                        "its solver")
+        deadline = time.monotonic() + startup_timeout
+        server = restart(deadline)
+        self._await_ping(server, deadline)
+
+    def reconnect(self, timeout: float = 10.0, max_delay: float = 1.0) -> float:
+        """Ping until the solver answers again: the first retry at once, then after 0.05 s,
+        doubling up to `max_delay`, for at most `timeout` s in all (a persistent transport
+        reopens its connection). Returns the Ping time in ms; SolverConnectionError naming the
+        address, the attempts and the last error when it does not answer in time."""
+        deadline = time.monotonic() + timeout
+        delay, attempts = 0.05, 0
+        while True:
+            attempts += 1
+            try:
+                return self.ping(timeout=max(0.05, min(self._call_timeout(),
+                                                       deadline - time.monotonic())))
+            except (SolverConnectionError, SolverError) as e:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise SolverConnectionError(
+                        f"{self.transport!r} did not answer Ping within {timeout} s "
+                        f"({attempts} attempts): {e}") from e
+                time.sleep(min(delay, left))
+                delay = min(2 * delay, max_delay)
+
+    def recover(self, timeout: float = 10.0) -> str:
+        """Make the solver reachable again after a failed call: a server this Solver started
+        is restarted unless it is still alive and answers Ping within 1 s; any other solver is
+        reconnected (:meth:`reconnect`, bounded backoff). Returns ``"restarted"`` or
+        ``"reconnected"``; raises SolverConnectionError / ServerStartError when it cannot."""
+        server = getattr(self.transport, "server", None)
+        if server is None:
+            self.reconnect(timeout)
+            return "reconnected"
+        if server.alive():
+            with contextlib.suppress(SolverConnectionError, SolverError):
+                self.ping(timeout=min(1.0, timeout))
+                return "reconnected"
+        self.restart(timeout)
+        return "restarted"
+
+    def _call_timeout(self) -> float:
+        return float(getattr(self.transport, "timeout", DEFAULT_TIMEOUT))
+
     # -- lifetime -----------------------------------------------------------------------------
     def __enter__(self) -> Solver:
         return self
@@ -845,6 +941,181 @@ class Solver:
         if answer.get("type") == "Error":
             raise SolverError(int(answer.get("code", 0)), str(answer.get("message", "")))
         return answer
+
+
+# -- surviving a lost solver -----------------------------------------------------------------
+class FallbackPlan:
+    """The last good plan z and the inputs to fly when no new solution comes.
+
+    :meth:`accept` stores the z solved at step k (its input 0 is applied at k). At a later step
+    k + j without a usable solution, :meth:`fallback` returns input j of that plan (the plan
+    shifted by j steps), for j = 1 .. N-1; at j = N the plan has run out and it raises
+    :class:`FallbackExhaustedError` naming the step: N steps in a row without a solution, the
+    flight cannot continue safely. Steps are the controller's own step numbers (any ints that
+    grow by one per control period). Holds plain floats: no numpy needed.
+    """
+
+    def __init__(self, horizon: int, agents: int):
+        if int(horizon) < 1 or int(agents) < 1:
+            raise ValueError(f"horizon and agents must be >= 1, provided {horizon}, {agents}")
+        self.horizon, self.agents = int(horizon), int(agents)
+        self.z: list[float] | None = None
+        self.last_good_step: int | None = None
+        self.fallback_steps = 0  # steps flown on the fallback, in all
+
+    @property
+    def width(self) -> int:
+        """Numbers per input of the plan: 3 Na."""
+        return NU * self.agents
+
+    def accept(self, z: Any, step: int) -> None:
+        """Store the z (3 N Na values, any finite sequence or array) solved at `step`."""
+        shp, flat = _array("z", z)
+        if len(flat) != self.horizon * self.width:
+            raise ValueError(f"z: expected {self.horizon * self.width} values (3 N Na), "
+                             f"provided shape {shp}")
+        self.z, self.last_good_step = flat, int(step)
+
+    def age(self, step: int) -> int | None:
+        """Steps since the last good plan (None: no plan)."""
+        return None if self.last_good_step is None else int(step) - self.last_good_step
+
+    def remaining(self, step: int) -> int:
+        """How many steps from `step` on (included) the plan can still cover."""
+        age = self.age(step)
+        return 0 if age is None else max(0, min(self.horizon - age, self.horizon - 1))
+
+    def fallback(self, step: int, cause: BaseException | None = None) -> Any:
+        """Input (Na, 3) of the shifted plan for `step`; counts the step as flown on the
+        fallback. FallbackExhaustedError (chained from `cause`) when the plan has none."""
+        age = self.age(step)
+        if age is None or not 1 <= age < self.horizon:
+            why = ("no solution yet, so no plan to fall back on" if age is None else
+                   f"the last solution was at step {self.last_good_step}, {age} steps ago: its "
+                   f"plan covers {self.horizon - 1} steps (horizon N = {self.horizon})")
+            if age is not None and age < 1:
+                why = f"step {step} is not after the last solution (step {self.last_good_step})"
+            msg = f"step {step}: no usable solution and no fallback input left: {why}"
+            if cause is not None:
+                msg += f"; last failure: {cause}"
+            raise FallbackExhaustedError(msg, int(step), self.last_good_step, cause) from cause
+        self.fallback_steps += 1
+        return self._rows(self.z[age * self.width:(age + 1) * self.width])
+
+    def guess(self, step: int) -> Any:
+        """z for `step`: the plan shifted to start at `step`, its last input repeated to fill
+        the horizon (the initial guess for a server that lost its warm start); None without
+        a plan or when it has run out."""
+        age = self.age(step)
+        if age is None or not 0 <= age < self.horizon:
+            return None
+        w = self.width
+        last = self.z[-w:]
+        return _vector(self.z[age * w:] + last * age)
+
+    def _rows(self, flat: list[float]) -> Any:
+        if _np is not None:
+            return _np.array(flat, dtype=float).reshape(self.agents, NU)
+        return _reshape(list(flat), (self.agents, NU))
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """What :class:`ResilientController` decided for one step: apply `u0` (Na, 3).
+    `recovered`: flown on the fallback plan (`solution` None when the solver gave no answer,
+    else its non-finite answer); `error` says why; `recovery` what was done to the solver
+    (``"restarted"``, ``"reconnected"``, ``"failed: ..."``) or None."""
+
+    step: int
+    u0: Any
+    solution: Solution | None
+    recovered: bool
+    error: str | None = None
+    recovery: str | None = None
+
+
+class ResilientController:
+    """A :class:`Solver` that survives losing its server: one step per control period.
+
+    Each :meth:`solve_raw` / :meth:`solve` returns a :class:`ControlStep`. A finite answer is
+    applied and becomes the :class:`FallbackPlan`. When the solver gives no answer
+    (SolverConnectionError: the server died, hung past the timeout or the network broke) or a
+    non-finite one, the step flies the shifted plan's input, and a lost solver is recovered at
+    once (:meth:`Solver.recover`: restart a server the Solver started, else reconnect; tried
+    again at every later step while it fails). The first solve after a recovery sends the
+    shifted plan as ``initial_guess`` (a restarted server starts cold). N steps in a row
+    without a solution raise :class:`FallbackExhaustedError`. SolverError (a refused request)
+    and ValueError (bad arguments) propagate: they are not faults of the server.
+
+        ctl = ResilientController(Solver.start(crate))
+        for k in itertools.count():
+            apply(ctl.solve(x0, u_prev, x_ref, obstacles, step=k).u0)
+    """
+
+    def __init__(self, solver: Solver, *, plan: FallbackPlan | None = None,
+                 recover: bool = True, recover_timeout: float = 5.0):
+        d = solver._dims()
+        self.solver = solver
+        self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents)
+        self.recover, self.recover_timeout = recover, float(recover_timeout)
+        self.recoveries = 0  # successful recoveries
+        self._next_step = 0
+        self._lost: BaseException | None = None  # the failure while the solver is lost
+        self._send_guess = False
+
+    @property
+    def lost(self) -> bool:
+        """True while the solver is unreachable (recovery failed or disabled)."""
+        return self._lost is not None
+
+    def solve(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *,
+              step: int | None = None) -> ControlStep:
+        """One step in the problem's terms (:meth:`Solver.solve`)."""
+        return self.solve_raw(self.solver.pack_parameter(x0, u_prev, x_ref, obstacles), step)
+
+    def solve_raw(self, p: Any, step: int | None = None) -> ControlStep:
+        """One step with the flat parameter p; `step` None: one more than the last call's."""
+        k = self._next_step if step is None else int(step)
+        self._next_step = k + 1
+        recovery = None
+        if self._lost is not None and self.recover:  # without recover: just try again
+            recovery = self._recover(k)
+            if self._lost is not None:
+                return self._fallback(k, self._lost, None, recovery)
+        guess = self.plan.guess(k) if self._send_guess else None
+        try:
+            sol = self.solver.solve_raw(p, initial_guess=guess)
+        except SolverConnectionError as e:
+            self._lost = e
+            out = self._fallback(k, e, None, None)  # raises first when the plan has run out
+            return ControlStep(k, out.u0, None, True, out.error, self._recover(k))
+        self._send_guess = False
+        z = sol.solution
+        if len(z) == self.plan.horizon * self.plan.width and all(map(math.isfinite, z)):
+            self.plan.accept(z, k)
+            return ControlStep(k, sol.u0, sol, False, None, recovery)
+        return self._fallback(k, None, sol, recovery)
+
+    def _fallback(self, k: int, error: BaseException | None, sol: Solution | None,
+                  recovery: str | None) -> ControlStep:
+        why = (f"no answer: {error}" if error is not None else
+               f"non-finite solution ({sol.exit_status})")
+        cause = error if error is not None else RuntimeError(why)
+        u0 = self.plan.fallback(k, cause)
+        return ControlStep(k, u0, sol, True, why, recovery)
+
+    def _recover(self, k: int) -> str | None:
+        if not self.recover:
+            return None
+        try:
+            how = self.solver.recover(self.recover_timeout)
+        except (SolverConnectionError, SolverError, ServerStartError, OSError) as e:
+            self._lost = e
+            return f"failed: {e}"
+        self._lost = None
+        self._send_guess = True
+        self.recoveries += 1
+        return how
 
 
 # -- process helpers --------------------------------------------------------------------------

@@ -1,7 +1,14 @@
 //! Compiles the CasADi-generated C kernels with the system C compiler and links them
 //! statically. No external crates: the compiler is found from TARGET_CC, CC_<target>, CC (in
 //! that order, as the `cc` crate does) or `cc`; flags come from CFLAGS / TARGET_CFLAGS
-//! (appended after the default `-O3`); the archiver from TARGET_AR, AR_<target>, AR or `ar`.
+//! (appended after the defaults `-O3 -ffp-contract=off`); the archiver from TARGET_AR,
+//! AR_<target>, AR or `ar`.
+//!
+//! `-ffp-contract=off`: gcc fuses `a*b + c` into one FMA wherever the target has it (aarch64,
+//! x86-64 with `-march=haswell`...) and not on baseline x86-64, so the same crate gave other
+//! bits, other iteration counts and converged costs 7e-5 apart on aarch64. Without contraction
+//! every build computes the kernels the same way (aarch64 under qemu equals x86-64 bit for bit;
+//! docs/embedding.md). `CFLAGS=-ffp-contract=fast` brings contraction back.
 
 use std::env;
 use std::path::PathBuf;
@@ -40,8 +47,9 @@ fn flags(target: &str) -> Vec<String> {
     for var in &candidates {
         println!("cargo:rerun-if-env-changed={var}");
     }
-    // Optimise by default; flags from the environment come after, so they win.
-    let mut out = vec!["-O3".to_string()];
+    // Optimise, without FMA contraction (see above); flags from the environment come after,
+    // so they win.
+    let mut out = vec!["-O3".to_string(), "-ffp-contract=off".to_string()];
     for var in &candidates {
         if let Ok(v) = env::var(var) {
             out.extend(v.split_whitespace().map(String::from));

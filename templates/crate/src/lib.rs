@@ -280,7 +280,7 @@ pub fn cold_start(z: &mut [f64]) {
     }
 }
 
-/// Helpers to assemble the parameter p from its blocks (layout of problem.md).
+/// Helpers to assemble the parameter p from its blocks (layout of cnmpc-gen's docs/model.md).
 pub mod params {
     use crate::dims::*;
 

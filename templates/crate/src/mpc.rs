@@ -1,4 +1,4 @@
-//! The MPC problem of problem.md as a [`Problem`] for the solver core.
+//! The MPC problem of cnmpc-gen's docs/model.md as a [`Problem`] for the solver core.
 //!
 //! Single shooting: z -> predicted states by the Euler model (kernel `stage_fwd`), the cost, the
 //! penalised constraint map F and, for the gradient, one adjoint sweep (kernel `stage_adj`).

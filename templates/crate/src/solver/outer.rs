@@ -44,7 +44,7 @@ pub enum Method {
     AugmentedLagrangian,
 }
 
-/// Solver settings (defaults = problem.md's "paper's settings").
+/// Solver settings (defaults = the paper's settings; see cnmpc-gen's docs/model.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Settings {
     /// Final inner tolerance on ||r||_inf (default 1e-4).
