@@ -386,6 +386,108 @@ def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
     click.echo(f"results: {Path(out) / 'bench.md'}")
 
 
+# --------------------------------------------------------------------------- campaign
+
+
+class FlightsFailed(CliError):
+    """Some flights of the campaign failed (their rows say why): exit 1."""
+
+    exit_code = 1
+
+
+@main.command("campaign")
+@click.argument("problem", type=click.Path(dir_okay=False))
+@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Campaign folder: flights.parquet, report.md, logs/.")
+@OVERRIDES
+@click.option("--scenarios", default="problem", show_default=True,
+              metavar="LIST",
+              help="Comma list: 'problem' (the file's own scenario), scenario files or names, "
+                   "random:A-B / swap:A-B seed ranges (or single seeds).")
+@click.option("--agents", default=None, metavar="RANGE|LIST",
+              help="Agent counts, e.g. 3-6 or 3,5 (default: the problem's); scenarios with a "
+                   "fixed agent count ignore it.")
+@click.option("--seeds", default=None, metavar="RANGE|LIST",
+              help="Plant-noise seeds, e.g. 0-4 (default: the scenario's).")
+@click.option("--grid", "grid", multiple=True, metavar="KEY=LIST",
+              help="A problem-file key and a YAML flow list of its values (repeatable), e.g. "
+                   "--grid 'separation.margin=[0, 0.05, 0.1]'.")
+@click.option("--controller", type=click.Choice(["crate", "ipopt"]), default="crate",
+              show_default=True, help="The built solver, or the exact IPOPT baseline.")
+@click.option("--baseline-share", type=float, default=0.0, show_default=True, metavar="F",
+              help="With --controller crate: also fly the IPOPT baseline on this share of "
+                   "the flights.")
+@click.option("--steps", type=int, default=None, help="Steps per flight (default: the scenario's).")
+@click.option("--workers", type=int, default=None,
+              help="Local worker processes (default: the number of cores).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Fly on an existing Dask cluster instead (pip install -e '.[cluster]').")
+@click.option("--keep-time-limit", is_flag=True,
+              help="Keep solver.max_time_ms (default: off, so figures do not depend on the "
+                   "machine).")
+@click.option("--force", is_flag=True, help="Rerun flights already in the table.")
+@click.option("--retry-failed", is_flag=True, help="Rerun the failed flights of the table.")
+@click.option("--worst", type=int, default=10, show_default=True,
+              help="Keep the logs of this many worst flights (and of every failed one).")
+@click.option("--crates", "crates", type=click.Path(file_okay=False), default=None,
+              help="Root of the content-addressed crate folders (default generated/crates).")
+@click.option("--batch-size", type=int, default=None, help="Flights per task (default: auto).")
+@click.option("--report-only", is_flag=True,
+              help="Only rebuild DIR/report.md from DIR/flights.parquet.")
+def campaign_cmd(problem: str, out: str, overrides: tuple[str, ...], scenarios: str,
+                 agents: str | None, seeds: str | None, grid: tuple[str, ...], controller: str,
+                 baseline_share: float, steps: int | None, workers: int | None,
+                 scheduler: str | None, keep_time_limit: bool, force: bool,
+                 retry_failed: bool, worst: int, crates: str | None, batch_size: int | None,
+                 report_only: bool) -> None:
+    """Fly PROBLEM over a matrix of scenarios, agent counts, seeds and settings in parallel."""
+    from codegen.sim.campaign.report import write_report
+
+    if report_only:
+        click.echo(f"report: {write_report(out, worst)}")
+        return
+    from codegen.sim.campaign.executor import open_executor
+    from codegen.sim.campaign.matrix import plan_campaign
+    from codegen.sim.campaign.run import DEFAULT_CRATES, run_campaign
+
+    camp = plan_campaign(problem, overrides, scenarios, agents, seeds, grid, controller,
+                         baseline_share, steps, keep_time_limit)
+    for note in camp.notes:
+        click.echo(f"note: {note}", err=True)
+    executor = open_executor(workers, scheduler)
+    try:
+        def built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
+            click.echo(f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in "
+                       f"{secs:.1f} s)", err=True)
+
+        bar = click.progressbar(length=len(camp.flights), label="flights", file=sys.stderr,
+                                show_pos=True, show_eta=True)
+        state = {"done": 0}
+
+        def advance(done: int, failed: int, total: int) -> None:
+            if bar.length != total:
+                bar.length = total
+            bar.label = f"flights ({failed} failed)" if failed else "flights"
+            bar.update(done - state["done"])
+            state["done"] = done
+
+        click.echo(f"{len(camp.flights)} flights on {executor.description}", err=True)
+        with bar:
+            res = run_campaign(camp, out, executor, Path(crates) if crates else DEFAULT_CRATES,
+                               force, retry_failed, worst, batch_size, advance, built)
+    finally:
+        executor.close()
+    report = write_report(out, worst)
+    click.echo(f"flew {res.ran} flights ({res.skipped} already in the table) in "
+               f"{res.fly_s:.1f} s: {res.flights_per_minute:.0f} flights/min on {res.slots} "
+               f"slots, overhead {res.overhead:+.1%} beyond the flights' own time")
+    click.echo(f"table: {Path(out) / 'flights.parquet'}")
+    click.echo(f"report: {report}")
+    if res.failed_in_table:
+        raise FlightsFailed(f"{res.failed_in_table} of {res.total} flights failed (see "
+                            f"{report}, section 'Failed flights')")
+
+
 # --------------------------------------------------------------------------- schema, view
 
 

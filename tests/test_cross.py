@@ -29,7 +29,7 @@ from codegen.backend.toolchain import (
     install_commands,
     qemu_runner,
 )
-from codegen.runtime import cold_guess, open_solver
+from codegen.runtime import cold_guess
 from codegen.runtime.client import Solver as TcpSolver
 
 AARCH64, ARMV7 = "aarch64-unknown-linux-gnu", "armv7-unknown-linux-gnueabihf"
@@ -191,11 +191,30 @@ def states(man) -> list[np.ndarray]:
     return out
 
 
-def _lines(ps, z0=None) -> str:
-    def row(p):
-        v = p if z0 is None else np.concatenate([p, z0])
+def _lines(ps, z0=None, guessed=None) -> str:
+    """One line per p, followed by z0 on the lines in `guessed` (default: all when z0)."""
+    def row(k, p):
+        guess = z0 is not None and (guessed is None or k in guessed)
+        v = np.concatenate([p, z0]) if guess else p
         return " ".join(repr(float(x)) for x in v)
-    return "".join(row(p) + "\n" for p in ps)
+    return "".join(row(k, p) + "\n" for k, p in enumerate(ps))
+
+
+#: glibc's libm on x86-64 picks FMA-compiled sin/cos/exp/... at run time on CPUs with FMA;
+#: aarch64's libm uses FMA too, armhf's has none. The host reference for each target uses the
+#: matching libm (the crate's own C is compiled without contraction everywhere: build.rs).
+HOST_LIBM_ENV = {AARCH64: {}, ARMV7: {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA"}}
+
+
+def _host_stdin(host, target, ps, *args, z0=None, guessed=None) -> list[dict]:
+    """The host's solve-stdin on the same lines, with the libm variant `target` has."""
+    host_dir, host_man = host
+    proc = subprocess.run([str(binary_path(host_dir, host_man, "solve-stdin")),
+                           "--no-time-limit", *args], input=_lines(ps, z0, guessed),
+                          text=True, capture_output=True, timeout=120,
+                          env={**os.environ, **HOST_LIBM_ENV[target]})
+    assert proc.returncode == 0, proc.stderr
+    return _parse(proc.stdout, 7, 13)
 
 
 def _parse(out: str, cost_col: int, z_col: int) -> list[dict]:
@@ -239,10 +258,9 @@ def test_solve_stdin_under_qemu_agrees_with_the_host(cross_crates, host, target)
     exe = binary_path(res.crate_dir, man, "solve-stdin")
     assert f"/target/{target}/release/" in str(exe)
     assert _elf_machine(exe) == ELF_MACHINE[target]
-    host_dir, host_man = host
+    _, host_man = host
     ps = states(host_man)
-    ref = _parse(_stdin(binary_path(host_dir, host_man, "solve-stdin"), [], ps, "--cold",
-                        "--no-time-limit"), 7, 13)
+    ref = _host_stdin(host, target, ps, "--cold")
     got = _parse(_stdin(exe, qemu_runner(target), ps, "--cold", "--no-time-limit"), 7, 13)
     assert_agree(ref, got)
 
@@ -274,10 +292,9 @@ def test_static_c_example_under_qemu_agrees_with_the_host(cross_crates, host, ta
     assert "two handles on two threads: identical to one thread" in demo.stdout
     # --stdin: cnmpc_solve_next per line with the cold guess; the host's solve-stdin runs the
     # same Session policy (a guess keeps the carried multipliers and penalty).
-    host_dir, host_man = host
+    _, host_man = host
     ps, z0 = states(host_man)[:4], cold_guess(host_man)
-    ref = _parse(_stdin(binary_path(host_dir, host_man, "solve-stdin"), [], ps,
-                        "--no-time-limit", z0=z0), 7, 13)
+    ref = _host_stdin(host, target, ps, z0=z0)
     got = _parse(_stdin(exe, runner, ps, "--stdin", z0=z0), 4, 6)
     assert_agree(ref, got)
 
@@ -293,11 +310,11 @@ def test_tcp_server_under_qemu_answers_ping_and_run(cross_crates, host, target):
         line = proc.stdout.readline()  # "cnmpc-gen server formation listening on IP:PORT"
         m = re.search(r"listening on 127\.0\.0\.1:(\d+)", line)
         assert m, (line, proc.poll())
-        host_dir, host_man = host
+        _, host_man = host
         ps, z0 = states(host_man)[:3], cold_guess(host_man)
-        with open_solver("inproc", host_dir) as ref_solver:
-            ref = [ref_solver.solve_raw(p, initial_guess=z0) for p in ps[:1]] + [
-                ref_solver.solve_raw(p) for p in ps[1:]]
+        # The server's policy: the first Run with the cold guess, then warm starts; the
+        # host's solve-stdin with the same lines runs the same Session policy.
+        ref = _host_stdin(host, target, ps, z0=z0, guessed={0})
         s = TcpSolver.connect("127.0.0.1", int(m.group(1)), manifest=man.data, timeout=120)
         assert s.ping() >= 0
         got = [s.solve_raw(ps[0], initial_guess=z0)] + [s.solve_raw(p) for p in ps[1:]]
@@ -308,7 +325,7 @@ def test_tcp_server_under_qemu_answers_ping_and_run(cross_crates, host, target):
                     "inner": a.num_inner_iterations, "cost": a.cost,
                     "z": np.asarray(a.solution)}
 
-        assert_agree([as_dict(a) for a in ref], [as_dict(a) for a in got])
+        assert_agree(ref, [as_dict(a) for a in got])
         s.kill()
         assert proc.wait(timeout=60) == 0
     finally:

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -293,7 +294,7 @@ def test_cross_target_missing_rust_std_is_a_clear_error(crate, tmp_path):
     target = _uninstalled_target()
     with pytest.raises(CrossTargetError, match=f"rustup target add {target}") as e:
         check_target(target)
-    assert e.value.install == [f"rustup target add {target}"]
+    assert e.value.install[0] == f"rustup target add {target}"  # then Debian's, when known
     with pytest.raises(CrossTargetError, match="unknown Rust target"):
         check_target("no-such-target")
     assert check_target(host_triple()) == {}
@@ -307,7 +308,8 @@ def test_cross_target_missing_rust_std_is_a_clear_error(crate, tmp_path):
 def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
     import codegen.backend.toolchain as cross
 
-    monkeypatch.setattr(cross, "rust_target_installed", lambda t: True)
+    fake = cross.RustToolchain("/opt/rust/rustc", "/opt/rust/cargo", "rustc 9.9", Path("/opt"))
+    monkeypatch.setattr(cross, "find_rust", lambda t, env=None: fake)
     target = "aarch64-unknown-linux-gnu"
     with pytest.raises(CrossTargetError, match="apt-get install gcc-aarch64-linux-gnu") as e:
         check_target(target, {"PATH": str(tmp_path)})  # nothing on PATH
@@ -317,12 +319,12 @@ def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
     # User-set values win (here the host's cc / ar stand in for a cross toolchain).
     env = check_target(target, {"CC_aarch64_unknown_linux_gnu": "cc -O2",
                                 "AR_aarch64_unknown_linux_gnu": "ar"})
-    assert env == {"CC_aarch64_unknown_linux_gnu": "cc -O2",
+    assert env == {"RUSTC": "/opt/rust/rustc", "CC_aarch64_unknown_linux_gnu": "cc -O2",
                    "AR_aarch64_unknown_linux_gnu": "ar",
                    "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc"}
     if shutil.which("aarch64-linux-gnu-gcc") and shutil.which("aarch64-linux-gnu-ar"):
         assert check_target(target, {}) == {
-            "CC_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-gcc",
+            "RUSTC": "/opt/rust/rustc", "CC_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-gcc",
             "AR_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-ar",
             "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "aarch64-linux-gnu-gcc"}
     with pytest.raises(CrossTargetError, match="set CC_x86_64_unknown_freebsd"):

@@ -236,11 +236,11 @@ def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
 def _c_tools(target: str, env: Mapping[str, str]) -> dict[str, str]:
     """C compiler and archiver for build.rs, and the linker for rustc (the C compiler)."""
     info = KNOWN_TARGETS.get(target)
-    out = _tool("CC", target, env, info and f"{info.prefix}-gcc", info and info.gcc_package,
-                "C cross compiler")
+    out = _tool("CC", target, env, info.prefix + "-gcc" if info else None,
+                info.gcc_package if info else None, "C cross compiler")
     cc = next(iter(out.values()))
-    out |= _tool("AR", target, env, info and f"{info.prefix}-ar",
-                 info and info.binutils_package, "archiver")
+    out |= _tool("AR", target, env, info.prefix + "-ar" if info else None,
+                 info.binutils_package if info else None, "archiver")
     linker = linker_key(target)
     if env.get(linker, "").strip():
         if not _found(env[linker], env):
