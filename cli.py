@@ -109,35 +109,45 @@ def _load(problem: str, overrides: tuple[str, ...], scenario: str | None = None)
     return spec
 
 
-def _build(spec, out: str | None, force: bool = False, target: str | None = None,
-           quiet: bool = False):
+def _build(
+    spec, out: str | None, force: bool = False, target: str | None = None, quiet: bool = False
+):
     """Build (or reuse) the crate, printing each stage."""
     from codegen.backend.build import build
 
-    labels = {"casadi": "CasADi functions", "cgen": "C generation", "render": "render crate",
-              "cargo": "cargo build --release", "cached": "up to date (cached)"}
+    labels = {
+        "casadi": "CasADi functions",
+        "cgen": "C generation",
+        "render": "render crate",
+        "cargo": "cargo build --release",
+        "cached": "up to date (cached)",
+    }
 
     def progress(stage: str, secs: float) -> None:
         if not quiet:
             click.echo(f"  {labels.get(stage, stage):<24} {secs:7.2f} s")
 
-    return build(spec, Path(out) if out else None, force=force, target=target,
-                 progress=progress)
+    return build(spec, Path(out) if out else None, force=force, target=target, progress=progress)
 
 
 @contextlib.contextmanager
 def _step_bar(label: str, steps: int) -> Iterator[Callable[[int, int, float, float], None]]:
     """A click progress bar over closed-loop steps, as the loop's ``progress`` callback."""
     with click.progressbar(length=steps, label=label, file=sys.stderr, show_pos=True) as bar:
+
         def advance(step: int, total: int, sim_t: float, solve_ms: float) -> None:
             bar.update(1)
 
         yield advance
 
 
-OVERRIDES = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                         help="Override a key of the problem file (dotted path), e.g. "
-                              "--set agents=9.")
+OVERRIDES = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a key of the problem file (dotted path), e.g. --set agents=9.",
+)
 
 
 @click.group(cls=Cli, context_settings={"help_option_names": ["-h", "--help"]})
@@ -151,14 +161,24 @@ def main() -> None:
 
 @main.command("build")
 @click.argument("problem", type=click.Path(dir_okay=False))
-@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
-              help="Crate folder (default generated/<name>_<agents>).")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Crate folder (default generated/<name>_<agents>).",
+)
 @OVERRIDES
 @click.option("--force", is_flag=True, help="Rebuild even when the crate is up to date.")
-@click.option("--target", default=None, metavar="TRIPLE",
-              help="Rust target triple for a cross-build (e.g. aarch64-unknown-linux-gnu).")
-def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: bool,
-              target: str | None) -> None:
+@click.option(
+    "--target",
+    default=None,
+    metavar="TRIPLE",
+    help="Rust target triple for a cross-build (e.g. aarch64-unknown-linux-gnu).",
+)
+def build_cmd(
+    problem: str, out: str | None, overrides: tuple[str, ...], force: bool, target: str | None
+) -> None:
     """Validate PROBLEM, generate C with CasADi, render the Rust crate and build it."""
     t0 = time.perf_counter()
     spec = _load(problem, overrides)
@@ -166,8 +186,10 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
     res = _build(spec, out, force, target)
     m = res.manifest.data
     click.echo(f"crate: {res.crate_dir}")
-    click.echo(f"  agents {m['agents']}, horizon {m['horizon']}, n_z {m['n_z']}, n_p {m['n_p']}, "
-               f"n_f {m['n_f']}, C {m['c_size_bytes'] / 1024:.1f} kB")
+    click.echo(
+        f"  agents {m['agents']}, horizon {m['horizon']}, n_z {m['n_z']}, n_p {m['n_p']}, "
+        f"n_f {m['n_f']}, C {m['c_size_bytes'] / 1024:.1f} kB"
+    )
     for name, rel in sorted(m["binaries"].items()):
         click.echo(f"  {name}: {res.crate_dir / rel}")
 
@@ -178,8 +200,12 @@ def build_cmd(problem: str, out: str | None, overrides: tuple[str, ...], force: 
 @main.command("validate")
 @click.argument("problem", type=click.Path(dir_okay=False))
 @OVERRIDES
-@click.option("--scenario", default=None, metavar="NAME|FILE|FAMILY:SEED",
-              help="Scenario replacing the problem's (as for simulate).")
+@click.option(
+    "--scenario",
+    default=None,
+    metavar="NAME|FILE|FAMILY:SEED",
+    help="Scenario replacing the problem's (as for simulate).",
+)
 def validate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None) -> None:
     """Validate PROBLEM and print the resolved spec (every default filled in) as JSON."""
     import json
@@ -188,8 +214,14 @@ def validate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None)
 
 
 @main.command("keys")
-@click.option("--write-docs", "write_docs", type=click.Path(dir_okay=False), default=None,
-              metavar="MD", help="Rewrite the generated key table inside MD (its markers).")
+@click.option(
+    "--write-docs",
+    "write_docs",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="MD",
+    help="Rewrite the generated key table inside MD (its markers).",
+)
 def keys_cmd(write_docs: str | None) -> None:
     """Print the problem-file key table (Markdown), generated from the one schema."""
     from codegen.spec.loader import schema_markdown, update_docs
@@ -212,11 +244,21 @@ def keys_cmd(write_docs: str | None) -> None:
 @main.command("solve")
 @click.argument("problem", type=click.Path(dir_okay=False))
 @OVERRIDES
-@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
-              help="Crate folder (default generated/<name>_<agents>).")
-@click.option("--at", "at", type=float, default=None,
-              help="Scenario time (s) whose start and reference to solve at; default: the "
-                   "state near the first obstacle.")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Crate folder (default generated/<name>_<agents>).",
+)
+@click.option(
+    "--at",
+    "at",
+    type=float,
+    default=None,
+    help="Scenario time (s) whose start and reference to solve at; default: the "
+    "state near the first obstacle.",
+)
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
     from codegen.runtime import open_solver
@@ -230,9 +272,11 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
         warm = s.solve_raw(p)
     click.echo(f"solved at {where}")
     for label, r in (("cold", cold), ("warm", warm)):
-        click.echo(f"  {label}: {r.exit_status}, outer {r.num_outer_iterations}, inner "
-                   f"{r.num_inner_iterations}, {r.solve_time_ms:.3f} ms, cost {r.cost:.4f}, "
-                   f"||F||_inf {r.f_inf_norm:.2e}")
+        click.echo(
+            f"  {label}: {r.exit_status}, outer {r.num_outer_iterations}, inner "
+            f"{r.num_inner_iterations}, {r.solve_time_ms:.3f} ms, cost {r.cost:.4f}, "
+            f"||F||_inf {r.f_inf_norm:.2e}"
+        )
     click.echo("  first inputs (T, phi_ref, theta_ref) per agent:")
     for i, u in enumerate(cold.u0):
         click.echo(f"    agent {i}: {u[0]:8.4f} {u[1]:8.4f} {u[2]:8.4f}")
@@ -244,32 +288,69 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
 @main.command("simulate")
 @click.argument("problem", type=click.Path(dir_okay=False))
 @OVERRIDES
-@click.option("--scenario", default=None, metavar="NAME|FILE|FAMILY:SEED",
-              help="A scenario file, a name from problems/scenarios, or a generated layout "
-                   "(random:SEED, swap:SEED); default: the problem's own scenario.")
+@click.option(
+    "--scenario",
+    default=None,
+    metavar="NAME|FILE|FAMILY:SEED",
+    help="A scenario file, a name from problems/scenarios, or a generated layout "
+    "(random:SEED, swap:SEED); default: the problem's own scenario.",
+)
 @click.option("--steps", type=int, default=None, help="Steps to fly (default: the scenario's).")
 @click.option("--seed", type=int, default=None, help="Plant-noise seed (default: the scenario's).")
-@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
-              help="Output folder (default runs/<name>_<agents>[_<scenario>][_s<seed>]"
-                   "[_<controller>]).")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Output folder (default runs/<name>_<agents>[_<scenario>][_s<seed>][_<controller>]).",
+)
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
-@click.option("--transport", type=click.Choice(["tcp", "inproc", "stdin"]), default="tcp",
-              show_default=True, help="How to reach the built solver (tcp mirrors deployment).")
-@click.option("--crate-dir", type=click.Path(file_okay=False), default=None,
-              help="Crate folder to build into / use (default generated/<name>_<agents>).")
-@click.option("--controller", type=click.Choice(["crate", "ipopt", "both"]), default="crate",
-              show_default=True,
-              help="Who flies: the built solver, the exact IPOPT baseline on the same OCP "
-                   "(true inequality constraints, margins 0), or both with the same noise "
-                   "(side by side in comparison.md).")
-@click.option("--baseline-margins", is_flag=True,
-              help="Give the IPOPT baseline the problem file's margins instead of 0.")
-@click.option("--log-predictions", is_flag=True,
-              help="Record every step's predicted trajectories (drawn by the replay).")
-def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
-                 steps: int | None, seed: int | None, out: str | None, no_plots: bool,
-                 transport: str, crate_dir: str | None, controller: str,
-                 baseline_margins: bool, log_predictions: bool) -> None:
+@click.option(
+    "--transport",
+    type=click.Choice(["tcp", "inproc", "stdin"]),
+    default="tcp",
+    show_default=True,
+    help="How to reach the built solver (tcp mirrors deployment).",
+)
+@click.option(
+    "--crate-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Crate folder to build into / use (default generated/<name>_<agents>).",
+)
+@click.option(
+    "--controller",
+    type=click.Choice(["crate", "ipopt", "both"]),
+    default="crate",
+    show_default=True,
+    help="Who flies: the built solver, the exact IPOPT baseline on the same OCP "
+    "(true inequality constraints, margins 0), or both with the same noise "
+    "(side by side in comparison.md).",
+)
+@click.option(
+    "--baseline-margins",
+    is_flag=True,
+    help="Give the IPOPT baseline the problem file's margins instead of 0.",
+)
+@click.option(
+    "--log-predictions",
+    is_flag=True,
+    help="Record every step's predicted trajectories (drawn by the replay).",
+)
+def simulate_cmd(
+    problem: str,
+    overrides: tuple[str, ...],
+    scenario: str | None,
+    steps: int | None,
+    seed: int | None,
+    out: str | None,
+    no_plots: bool,
+    transport: str,
+    crate_dir: str | None,
+    controller: str,
+    baseline_margins: bool,
+    log_predictions: bool,
+) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
     from codegen.sim.log import run_dir
     from codegen.sim.loop import effective_spec
@@ -278,27 +359,52 @@ def simulate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None,
     if spec.scenario is None:
         raise BadInput(f"{problem}: no scenario section (add one or pass --scenario)")
     if out and controller == "both":
-        raise BadInput("--out names one folder; with --controller both the runs go to "
-                       "their default folders (runs/<name>_<agents>[...][_ipopt])")
+        raise BadInput(
+            "--out names one folder; with --controller both the runs go to "
+            "their default folders (runs/<name>_<agents>[...][_ipopt])"
+        )
     summaries = {}
-    for who in (["crate", "ipopt"] if controller == "both" else [controller]):
+    for who in ["crate", "ipopt"] if controller == "both" else [controller]:
         out_dir = Path(out) if out else run_dir(spec, scenario, seed, who)
-        summaries[who] = (_fly(spec, who, transport, crate_dir, steps, seed, out_dir,
-                               baseline_margins, not no_plots, log_predictions), out_dir)
+        summaries[who] = (
+            _fly(
+                spec,
+                who,
+                transport,
+                crate_dir,
+                steps,
+                seed,
+                out_dir,
+                baseline_margins,
+                not no_plots,
+                log_predictions,
+            ),
+            out_dir,
+        )
     if controller == "both":
         from codegen.sim.compare import COMPARISON_MD, comparison_markdown
 
-        md = comparison_markdown(summaries["crate"][0], summaries["ipopt"][0], "cnmpc-gen",
-                                 "IPOPT (exact)")
+        md = comparison_markdown(
+            summaries["crate"][0], summaries["ipopt"][0], "cnmpc-gen", "IPOPT (exact)"
+        )
         path = summaries["crate"][1] / COMPARISON_MD
         path.write_text(md)
         click.echo(md)
         click.echo(f"comparison: {path}")
 
 
-def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | None,
-         seed: int | None, out_dir: Path, baseline_margins: bool, plots: bool,
-         log_predictions: bool = False) -> dict:
+def _fly(
+    spec,
+    who: str,
+    transport: str,
+    crate_dir: str | None,
+    steps: int | None,
+    seed: int | None,
+    out_dir: Path,
+    baseline_margins: bool,
+    plots: bool,
+    log_predictions: bool = False,
+) -> dict:
     """One closed-loop run by `who` ("crate" or "ipopt"): log, summary, figures; the summary."""
     from codegen.runtime import open_solver
     from codegen.runtime.client import Solver
@@ -309,22 +415,45 @@ def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | Non
     if who == "crate":
         t0 = time.perf_counter()
         res = _build(spec, crate_dir, quiet=True)
-        click.echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
-                   f"{time.perf_counter() - t0:.1f} s)")
-        with open_solver(transport, res.crate_dir) as solver, \
-                _step_bar(f"{spec.name} ({transport})", k) as bar:
-            log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=bar,
-                           log_predictions=log_predictions)
+        click.echo(
+            f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
+            f"{time.perf_counter() - t0:.1f} s)"
+        )
+        with (
+            open_solver(transport, res.crate_dir) as solver,
+            _step_bar(f"{spec.name} ({transport})", k) as bar,
+        ):
+            log = simulate(
+                spec,
+                res.crate_dir,
+                solver,
+                steps=steps,
+                seed=seed,
+                progress=bar,
+                log_predictions=log_predictions,
+            )
     else:
         from codegen.verify.ipopt_controller import IpoptTransport
 
-        margins = ({"separation_margin": spec.separation.margin,
-                    "obstacle_margin": spec.obstacles.margin} if baseline_margins else {})
+        margins = (
+            {"separation_margin": spec.separation.margin, "obstacle_margin": spec.obstacles.margin}
+            if baseline_margins
+            else {}
+        )
         t = IpoptTransport(spec, **margins)
-        with Solver(t, manifest=t.manifest()) as solver, \
-                _step_bar(f"{spec.name} (IPOPT)", k) as bar:
-            log = simulate(spec, None, solver, steps=steps, seed=seed, progress=bar,
-                           log_predictions=log_predictions)
+        with (
+            Solver(t, manifest=t.manifest()) as solver,
+            _step_bar(f"{spec.name} (IPOPT)", k) as bar,
+        ):
+            log = simulate(
+                spec,
+                None,
+                solver,
+                steps=steps,
+                seed=seed,
+                progress=bar,
+                log_predictions=log_predictions,
+            )
     log_path = log.save(out_dir)
     from codegen.sim.replay import write_replay
 
@@ -335,8 +464,10 @@ def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | Non
     summ = summarize(log, spec)
     md = write_summary(summ, out_dir)
     click.echo(format_table(summ))
-    click.echo(f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s "
-               f"wall time, {who} via {log.transport}")
+    click.echo(
+        f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s "
+        f"wall time, {who} via {log.transport}"
+    )
     click.echo(f"log: {log_path}")
     click.echo(f"summary: {md}")
     if plots:
@@ -351,21 +482,54 @@ def _fly(spec, who: str, transport: str, crate_dir: str | None, steps: int | Non
 
 
 @main.command("bench")
-@click.option("--agents", "agents", default="2-9", show_default=True,
-              help="Agent counts: a range 2-9 or a list 2,4,6,9.")
+@click.option(
+    "--agents",
+    "agents",
+    default="2-9",
+    show_default=True,
+    help="Agent counts: a range 2-9 or a list 2,4,6,9.",
+)
 @click.option("--steps", type=int, default=None, help="Steps per run (default: the scenario's).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Plant-noise seed.")
-@click.option("--baseline", type=click.Choice(["ipopt"]), default=None,
-              help="Also solve the same states with IPOPT and report the time ratio.")
-@click.option("--baseline-steps", type=int, default=60, show_default=True,
-              help="States per Na given to the baseline.")
-@click.option("--config", "configs", multiple=True, type=click.Choice(["paper", "default"]),
-              help="Configurations to run (default: both).")
-@click.option("--out", "out", type=click.Path(file_okay=False), default="runs/bench",
-              show_default=True, help="Output folder (bench.json, bench.md, plots).")
+@click.option(
+    "--baseline",
+    type=click.Choice(["ipopt"]),
+    default=None,
+    help="Also solve the same states with IPOPT and report the time ratio.",
+)
+@click.option(
+    "--baseline-steps",
+    type=int,
+    default=60,
+    show_default=True,
+    help="States per Na given to the baseline.",
+)
+@click.option(
+    "--config",
+    "configs",
+    multiple=True,
+    type=click.Choice(["paper", "default"]),
+    help="Configurations to run (default: both).",
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default="runs/bench",
+    show_default=True,
+    help="Output folder (bench.json, bench.md, plots).",
+)
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
-def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
-              baseline_steps: int, configs: tuple[str, ...], out: str, no_plots: bool) -> None:
+def bench_cmd(
+    agents: str,
+    steps: int | None,
+    seed: int,
+    baseline: str | None,
+    baseline_steps: int,
+    configs: tuple[str, ...],
+    out: str,
+    no_plots: bool,
+) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
     from codegen.sim.bench import bench_cases, case_steps, parse_agents, run_case, write_bench
 
@@ -374,13 +538,21 @@ def bench_cmd(agents: str, steps: int | None, seed: int, baseline: str | None,
     for case in cases:
         label = f"{case.config} Na={case.agents}"
         with _step_bar(label, case_steps(case, steps)) as bar:
-            row = run_case(case, steps, seed, Path("generated") / "bench",
-                           baseline_steps if baseline == "ipopt" else 0, bar)
+            row = run_case(
+                case,
+                steps,
+                seed,
+                Path("generated") / "bench",
+                baseline_steps if baseline == "ipopt" else 0,
+                bar,
+            )
         t = row["solve_ms"]
-        click.echo(f"{case.config:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
-                   f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
-                   f"{row['separation_violation_m']:.4f} m, obst. "
-                   f"{row['obstacle_penetration_m']:.4f} m")
+        click.echo(
+            f"{case.config:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
+            f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
+            f"{row['separation_violation_m']:.4f} m, obst. "
+            f"{row['obstacle_penetration_m']:.4f} m"
+        )
         rows.append(row)
     write_bench(rows, Path(out), seed, steps, plots=not no_plots)
     click.echo(f"results: {Path(out) / 'bench.md'}")
@@ -397,49 +569,117 @@ class FlightsFailed(CliError):
 
 @main.command("campaign")
 @click.argument("problem", type=click.Path(dir_okay=False))
-@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
-              help="Campaign folder: flights.parquet, report.md, logs/.")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Campaign folder: flights.parquet, report.md, logs/.",
+)
 @OVERRIDES
-@click.option("--scenarios", default="problem", show_default=True,
-              metavar="LIST",
-              help="Comma list: 'problem' (the file's own scenario), scenario files or names, "
-                   "random:A-B / swap:A-B seed ranges (or single seeds).")
-@click.option("--agents", default=None, metavar="RANGE|LIST",
-              help="Agent counts, e.g. 3-6 or 3,5 (default: the problem's); scenarios with a "
-                   "fixed agent count ignore it.")
-@click.option("--seeds", default=None, metavar="RANGE|LIST",
-              help="Plant-noise seeds, e.g. 0-4 (default: the scenario's).")
-@click.option("--grid", "grid", multiple=True, metavar="KEY=LIST",
-              help="A problem-file key and a YAML flow list of its values (repeatable), e.g. "
-                   "--grid 'separation.margin=[0, 0.05, 0.1]'.")
-@click.option("--controller", type=click.Choice(["crate", "ipopt"]), default="crate",
-              show_default=True, help="The built solver, or the exact IPOPT baseline.")
-@click.option("--baseline-share", type=float, default=0.0, show_default=True, metavar="F",
-              help="With --controller crate: also fly the IPOPT baseline on this share of "
-                   "the flights.")
+@click.option(
+    "--scenarios",
+    default="problem",
+    show_default=True,
+    metavar="LIST",
+    help="Comma list: 'problem' (the file's own scenario), scenario files or names, "
+    "random:A-B / swap:A-B seed ranges (or single seeds).",
+)
+@click.option(
+    "--agents",
+    default=None,
+    metavar="RANGE|LIST",
+    help="Agent counts, e.g. 3-6 or 3,5 (default: the problem's); scenarios with a "
+    "fixed agent count ignore it.",
+)
+@click.option(
+    "--seeds",
+    default=None,
+    metavar="RANGE|LIST",
+    help="Plant-noise seeds, e.g. 0-4 (default: the scenario's).",
+)
+@click.option(
+    "--grid",
+    "grid",
+    multiple=True,
+    metavar="KEY=LIST",
+    help="A problem-file key and a YAML flow list of its values (repeatable), e.g. "
+    "--grid 'separation.margin=[0, 0.05, 0.1]'.",
+)
+@click.option(
+    "--controller",
+    type=click.Choice(["crate", "ipopt"]),
+    default="crate",
+    show_default=True,
+    help="The built solver, or the exact IPOPT baseline.",
+)
+@click.option(
+    "--baseline-share",
+    type=float,
+    default=0.0,
+    show_default=True,
+    metavar="F",
+    help="With --controller crate: also fly the IPOPT baseline on this share of the flights.",
+)
 @click.option("--steps", type=int, default=None, help="Steps per flight (default: the scenario's).")
-@click.option("--workers", type=int, default=None,
-              help="Local worker processes (default: the number of cores).")
-@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
-              help="Fly on an existing Dask cluster instead (pip install -e '.[cluster]').")
-@click.option("--keep-time-limit", is_flag=True,
-              help="Keep solver.max_time_ms (default: off, so figures do not depend on the "
-                   "machine).")
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="Local worker processes (default: the number of cores).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="tcp://HOST:PORT",
+    help="Fly on an existing Dask cluster instead (pip install -e '.[cluster]').",
+)
+@click.option(
+    "--keep-time-limit",
+    is_flag=True,
+    help="Keep solver.max_time_ms (default: off, so figures do not depend on the machine).",
+)
 @click.option("--force", is_flag=True, help="Rerun flights already in the table.")
 @click.option("--retry-failed", is_flag=True, help="Rerun the failed flights of the table.")
-@click.option("--worst", type=int, default=10, show_default=True,
-              help="Keep the logs of this many worst flights (and of every failed one).")
-@click.option("--crates", "crates", type=click.Path(file_okay=False), default=None,
-              help="Root of the content-addressed crate folders (default generated/crates).")
+@click.option(
+    "--worst",
+    type=int,
+    default=10,
+    show_default=True,
+    help="Keep the logs of this many worst flights (and of every failed one).",
+)
+@click.option(
+    "--crates",
+    "crates",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Root of the content-addressed crate folders (default generated/crates).",
+)
 @click.option("--batch-size", type=int, default=None, help="Flights per task (default: auto).")
-@click.option("--report-only", is_flag=True,
-              help="Only rebuild DIR/report.md from DIR/flights.parquet.")
-def campaign_cmd(problem: str, out: str, overrides: tuple[str, ...], scenarios: str,
-                 agents: str | None, seeds: str | None, grid: tuple[str, ...], controller: str,
-                 baseline_share: float, steps: int | None, workers: int | None,
-                 scheduler: str | None, keep_time_limit: bool, force: bool,
-                 retry_failed: bool, worst: int, crates: str | None, batch_size: int | None,
-                 report_only: bool) -> None:
+@click.option(
+    "--report-only", is_flag=True, help="Only rebuild DIR/report.md from DIR/flights.parquet."
+)
+def campaign_cmd(
+    problem: str,
+    out: str,
+    overrides: tuple[str, ...],
+    scenarios: str,
+    agents: str | None,
+    seeds: str | None,
+    grid: tuple[str, ...],
+    controller: str,
+    baseline_share: float,
+    steps: int | None,
+    workers: int | None,
+    scheduler: str | None,
+    keep_time_limit: bool,
+    force: bool,
+    retry_failed: bool,
+    worst: int,
+    crates: str | None,
+    batch_size: int | None,
+    report_only: bool,
+) -> None:
     """Fly PROBLEM over a matrix of scenarios, agent counts, seeds and settings in parallel."""
     from codegen.sim.campaign.report import write_report
 
@@ -450,18 +690,32 @@ def campaign_cmd(problem: str, out: str, overrides: tuple[str, ...], scenarios: 
     from codegen.sim.campaign.matrix import plan_campaign
     from codegen.sim.campaign.run import DEFAULT_CRATES, run_campaign
 
-    camp = plan_campaign(problem, overrides, scenarios, agents, seeds, grid, controller,
-                         baseline_share, steps, keep_time_limit)
+    camp = plan_campaign(
+        problem,
+        overrides,
+        scenarios,
+        agents,
+        seeds,
+        grid,
+        controller,
+        baseline_share,
+        steps,
+        keep_time_limit,
+    )
     for note in camp.notes:
         click.echo(f"note: {note}", err=True)
     executor = open_executor(workers, scheduler)
     try:
-        def built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
-            click.echo(f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in "
-                       f"{secs:.1f} s)", err=True)
 
-        bar = click.progressbar(length=len(camp.flights), label="flights", file=sys.stderr,
-                                show_pos=True, show_eta=True)
+        def built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
+            click.echo(
+                f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in {secs:.1f} s)",
+                err=True,
+            )
+
+        bar = click.progressbar(
+            length=len(camp.flights), label="flights", file=sys.stderr, show_pos=True, show_eta=True
+        )
         state = {"done": 0}
 
         def advance(done: int, failed: int, total: int) -> None:
@@ -473,30 +727,55 @@ def campaign_cmd(problem: str, out: str, overrides: tuple[str, ...], scenarios: 
 
         click.echo(f"{len(camp.flights)} flights on {executor.description}", err=True)
         with bar:
-            res = run_campaign(camp, out, executor, Path(crates) if crates else DEFAULT_CRATES,
-                               force, retry_failed, worst, batch_size, advance, built)
+            res = run_campaign(
+                camp,
+                out,
+                executor,
+                Path(crates) if crates else DEFAULT_CRATES,
+                force,
+                retry_failed,
+                worst,
+                batch_size,
+                advance,
+                built,
+            )
     finally:
         executor.close()
     report = write_report(out, worst)
-    click.echo(f"flew {res.ran} flights ({res.skipped} already in the table) in "
-               f"{res.fly_s:.1f} s: {res.flights_per_minute:.0f} flights/min on {res.slots} "
-               f"slots, overhead {res.overhead:+.1%} beyond the flights' own time")
+    click.echo(
+        f"flew {res.ran} flights ({res.skipped} already in the table) in "
+        f"{res.fly_s:.1f} s: {res.flights_per_minute:.0f} flights/min on {res.slots} "
+        f"slots, overhead {res.overhead:+.1%} beyond the flights' own time"
+    )
     click.echo(f"table: {Path(out) / 'flights.parquet'}")
     click.echo(f"report: {report}")
     if res.failed_in_table:
-        raise FlightsFailed(f"{res.failed_in_table} of {res.total} flights failed (see "
-                            f"{report}, section 'Failed flights')")
+        raise FlightsFailed(
+            f"{res.failed_in_table} of {res.total} flights failed (see "
+            f"{report}, section 'Failed flights')"
+        )
 
 
 # --------------------------------------------------------------------------- schema, view
 
 
 @main.command("schema")
-@click.option("--kind", type=click.Choice(["problem", "scenario"]), default="problem",
-              show_default=True, help="The schema of a problem file or of a scenario file.")
-@click.option("--write-dir", "write_dir", type=click.Path(file_okay=False), default=None,
-              metavar="DIR", help="Write problem.schema.json and scenario.schema.json into DIR "
-                                  "(e.g. problems) instead of printing.")
+@click.option(
+    "--kind",
+    type=click.Choice(["problem", "scenario"]),
+    default="problem",
+    show_default=True,
+    help="The schema of a problem file or of a scenario file.",
+)
+@click.option(
+    "--write-dir",
+    "write_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    metavar="DIR",
+    help="Write problem.schema.json and scenario.schema.json into DIR "
+    "(e.g. problems) instead of printing.",
+)
 def schema_cmd(kind: str, write_dir: str | None) -> None:
     """Print the JSON Schema of problem files, generated from the one schema table."""
     from codegen.spec.json_schema import schema_text, write_schemas

@@ -1,5 +1,5 @@
 # yaml-language-server: $schema=problem.schema.json
-# Crossing: four agents swap to their antipodes through the same point (problem.md scenario 2).
+# Crossing: four agents swap to their antipodes through the same point (docs/model.md, reference scenario 2).
 # Only what differs from the defaults is written; formation.yaml lists every key and its default.
 
 name: crossing

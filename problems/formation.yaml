@@ -1,6 +1,6 @@
 # yaml-language-server: $schema=problem.schema.json
 # Formation past a cylinder: the benchmark of Lindqvist et al. (IFAC 2020), scenario 1 of
-# shared/spec/problem.md.
+# docs/model.md ("Reference scenarios").
 #
 # This file writes out EVERY key with its default value, so it doubles as a template: copy it,
 # change what you need, and delete the rest (a missing key takes the default shown here).
@@ -86,7 +86,7 @@ server:
   read_timeout_ms: 5000
   token: null              # shared secret clients must send; null = none
 
-# Closed-loop simulation (problem.md scenario 1). Agent i = 0..Na-1 starts at rest at
+# Closed-loop simulation (docs/model.md, reference scenario 1). Agent i = 0..Na-1 starts at rest at
 # (0, y_i, 0) with y_i = 0.5 (i - (Na - 1) / 2): a line centred on the y axis, so the same file
 # works for any --set agents=N.
 scenario:

@@ -1,5 +1,5 @@
 # yaml-language-server: $schema=problem.schema.json
-# Obstacle course: six agents fly 16 m along x through four cylinders (problem.md scenario 3).
+# Obstacle course: six agents fly 16 m along x through four cylinders (docs/model.md, reference scenario 3).
 # Only what differs from the defaults is written; formation.yaml lists every key and its default.
 
 name: obstacle_course

@@ -18,16 +18,24 @@ import codegen.backend.build as _build_module
 #: constraint families, enough outer iterations, no time limit (deterministic), nominal radii
 #: (the comparison states put agents 0.42 m apart: feasible without a margin), and no
 #: unreachable-term detection (a closed-loop device: these problems are all feasible).
-ACCURATE = ("separation.margin=0", "obstacles.margin=0",
-            "solver.method=alm", "solver.scaling=normalized",
-            "solver.max_outer_iterations=12", "solver.infeasibility_tolerance=2e-4",
-            "solver.tolerance=1e-5", "solver.max_inner_iterations=500",
-            "solver.unreachable_ratio=null",
-            "solver.max_time_ms=null")
+ACCURATE = (
+    "separation.margin=0",
+    "obstacles.margin=0",
+    "solver.method=alm",
+    "solver.scaling=normalized",
+    "solver.max_outer_iterations=12",
+    "solver.infeasibility_tolerance=2e-4",
+    "solver.tolerance=1e-5",
+    "solver.max_inner_iterations=500",
+    "solver.unreachable_ratio=null",
+    "solver.max_time_ms=null",
+)
 #: Fixtures that build crates: every fixture building one depends on one of these.
 CRATE_FIXTURES = frozenset({"crate_cache", "crates", "crates_root"})
-UNIT_TIER_MESSAGE = ("this test builds a crate: mark it `pytest.mark.crate` or use the "
-                     "`crates` fixture (tests/conftest.py)")
+UNIT_TIER_MESSAGE = (
+    "this test builds a crate: mark it `pytest.mark.crate` or use the "
+    "`crates` fixture (tests/conftest.py)"
+)
 
 
 def pytest_collection_modifyitems(items) -> None:

@@ -25,13 +25,36 @@ from codegen.spec.layout import Layout
 FORMATION = PROBLEMS / "formation.yaml"
 HOST = "127.0.0.1"
 IO_TIMEOUT = 20.0
-OPEN_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
-               "last_problem_norm_fpr", "delta_y_norm_over_c", "f2_norm", "solve_time_ms",
-               "penalty", "solution", "lagrange_multipliers", "cost"]
-SUCCESS_FIELDS = ["exit_status", "num_outer_iterations", "num_inner_iterations",
-                  "last_problem_norm_fpr", "delta_y_norm_over_c", "f2_norm", "f_inf_norm",
-                  "solve_time_ms", "penalty", "num_unreachable", "solution",
-                  "lagrange_multipliers", "cost", "violations", "initial_guess_source"]
+OPEN_FIELDS = [
+    "exit_status",
+    "num_outer_iterations",
+    "num_inner_iterations",
+    "last_problem_norm_fpr",
+    "delta_y_norm_over_c",
+    "f2_norm",
+    "solve_time_ms",
+    "penalty",
+    "solution",
+    "lagrange_multipliers",
+    "cost",
+]
+SUCCESS_FIELDS = [
+    "exit_status",
+    "num_outer_iterations",
+    "num_inner_iterations",
+    "last_problem_norm_fpr",
+    "delta_y_norm_over_c",
+    "f2_norm",
+    "f_inf_norm",
+    "solve_time_ms",
+    "penalty",
+    "num_unreachable",
+    "solution",
+    "lagrange_multipliers",
+    "cost",
+    "violations",
+    "initial_guess_source",
+]
 
 
 # -- crates -----------------------------------------------------------------------------------
@@ -68,16 +91,21 @@ def layout4(manifest4) -> Layout:
 class ServerProcess:
     """The crate's server binary on 127.0.0.1, port chosen by the server."""
 
-    def __init__(self, crate_dir: Path, *args: str, env: dict | None = None,
-                 log_dir: Path | None = None):
+    def __init__(
+        self, crate_dir: Path, *args: str, env: dict | None = None, log_dir: Path | None = None
+    ):
         exe = binary_path(crate_dir, read_manifest(crate_dir), "server")
         self.stderr_path = Path(log_dir or crate_dir) / f"server-{time.monotonic_ns()}.err"
         self._err = open(self.stderr_path, "wb")  # noqa: SIM115 (closed in stop())
         if env is None:  # never inherit a token from the caller's environment
             env = {k: v for k, v in os.environ.items() if k != "CNMPC_SERVER_TOKEN"}
-        self.proc = subprocess.Popen([str(exe), "--ip", HOST, "--port", "0", *args],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=self._err, env=env)
+        self.proc = subprocess.Popen(
+            [str(exe), "--ip", HOST, "--port", "0", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            env=env,
+        )
         line = self._ready_line(10.0)
         self.port = int(line.rsplit(":", 1)[1])
         self.addr = (HOST, self.port)

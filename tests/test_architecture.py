@@ -80,7 +80,7 @@ def test_no_import_cycles():
         stack.append(n)
         for m in sorted(graph[n]):
             if state.get(m) == 1:
-                cycle = stack[stack.index(m):] + [m]
+                cycle = stack[stack.index(m) :] + [m]
                 raise AssertionError("import cycle: " + " -> ".join(cycle))
             if m not in state:
                 visit(m)
@@ -99,15 +99,25 @@ def test_user_interface_only_in_the_cli():
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
-                mods = [a.name for a in node.names] if isinstance(node, ast.Import) else [
-                    node.module or ""]
+                mods = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else [node.module or ""]
+                )
                 if any(m == "click" or m.startswith("click.") for m in mods):
                     offenders.append(f"{name}: imports click")
-            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and \
-                    node.func.id in ("print", "input"):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Name)
+                and node.func.id in ("print", "input")
+            ):
                 offenders.append(f"{name}:{node.lineno}: calls {node.func.id}()")
-            if isinstance(node, ast.Attribute) and node.attr in ("stdout", "stderr") and \
-                    isinstance(node.value, ast.Name) and node.value.id == "sys":
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr in ("stdout", "stderr")
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "sys"
+            ):
                 offenders.append(f"{name}:{node.lineno}: writes to sys.{node.attr}")
     assert not offenders, "\n".join(offenders)
 
@@ -122,7 +132,9 @@ def test_errors_defined_once():
             if isinstance(node, ast.ClassDef):
                 bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
                 bases |= {b.attr for b in node.bases if isinstance(b, ast.Attribute)}
-                if any(b.endswith(("Error", "Exception")) or b in ("TransportUnavailable",)
-                       for b in bases) and not node.name.startswith("_"):
+                if any(
+                    b.endswith(("Error", "Exception")) or b in ("TransportUnavailable",)
+                    for b in bases
+                ) and not node.name.startswith("_"):
                     others.append(f"{name}: class {node.name}")
     assert not others, "define these in codegen/errors.py:\n" + "\n".join(others)

@@ -19,8 +19,15 @@ def test_parse_agents():
 @pytest.mark.crate
 def test_short_bench_writes_table_json_and_plots(tmp_path):
     out = tmp_path / "bench"
-    rows = run_bench([2], steps=20, seed=3, baseline="ipopt", out=out, baseline_steps=3,
-                     crate_root=tmp_path / "crates")
+    rows = run_bench(
+        [2],
+        steps=20,
+        seed=3,
+        baseline="ipopt",
+        out=out,
+        baseline_steps=3,
+        crate_root=tmp_path / "crates",
+    )
     assert [r["config"] for r in rows] == list(CONFIGS)
     for r in rows:
         t = r["solve_ms"]

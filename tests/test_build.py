@@ -24,8 +24,21 @@ def spec2(*extra):
 def test_manifest_has_what_tools_read(crates):
     spec, res = crates("formation.yaml", ("agents=2",))
     m = json.loads((res.crate_dir / "manifest.json").read_text())
-    for key in ("name", "agents", "horizon", "ts", "n_z", "n_p", "obstacle_capacity", "n_f",
-                "layout", "solver", "server", "problem_hash", "versions"):
+    for key in (
+        "name",
+        "agents",
+        "horizon",
+        "ts",
+        "n_z",
+        "n_p",
+        "obstacle_capacity",
+        "n_f",
+        "layout",
+        "solver",
+        "server",
+        "problem_hash",
+        "versions",
+    ):
         assert key in m, key
     n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5
     assert (m["agents"], m["horizon"], m["n_z"], m["n_p"]) == (2, 30, 180, n_p)
@@ -73,8 +86,13 @@ def test_crate_builds_offline_after_copy(crates, tmp_path):
     dest = tmp_path / "elsewhere"
     shutil.copytree(res.crate_dir, dest, ignore=shutil.ignore_patterns("target"))
     env = {k: v for k, v in os.environ.items() if k != "CARGO_TARGET_DIR"}
-    proc = subprocess.run(["cargo", "build", "--release", "--offline", "--quiet"], cwd=dest,
-                          capture_output=True, text=True, env=env)
+    proc = subprocess.run(
+        ["cargo", "build", "--release", "--offline", "--quiet"],
+        cwd=dest,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr
     assert (dest / "target" / "release" / "server").is_file()
     cargo = (dest / "Cargo.toml").read_text()
@@ -87,14 +105,14 @@ def test_rendering_is_deterministic(tmp_path):
     for out in ("a", "b"):
         csrc = generate_c(build_kernels(spec), "cnmpc_x")
         render_crate(spec, csrc, digest, tmp_path / out)
-    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*")
-                   if p.is_file())
+    files = sorted(
+        p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file()
+    )
     assert files
     for rel in files:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
 
 
 def test_c_size_does_not_grow_with_agents():
-    sizes = [generate_c(build_kernels(spec2(f"agents={na}")), "p").size_bytes
-             for na in (2, 9)]
+    sizes = [generate_c(build_kernels(spec2(f"agents={na}")), "p").size_bytes for na in (2, 9)]
     assert sizes[0] == sizes[1] and sizes[0] < 100_000

@@ -37,9 +37,18 @@ from cli import main  # noqa: E402
 RANDOM = str(PROBLEMS / "random.yaml")
 #: Tiny flights: 3 agents, 20 steps.
 TINY = ("--agents", "3", "--steps", "20")
-FIGURES = ("min_separation_m", "max_separation_violation_m", "min_obstacle_clearance_m",
-           "max_obstacle_penetration_m", "tail_error_mean_m", "tail_error_max_m", "steps",
-           "not_converged_share", "unreachable_share", "recovered_steps")
+FIGURES = (
+    "min_separation_m",
+    "max_separation_violation_m",
+    "min_obstacle_clearance_m",
+    "max_obstacle_penetration_m",
+    "tail_error_mean_m",
+    "tail_error_max_m",
+    "steps",
+    "not_converged_share",
+    "unreachable_share",
+    "recovered_steps",
+)
 
 
 def _cli(*args: str):
@@ -57,7 +66,12 @@ def test_parse_ranges_lists_and_seed_ranges():
     assert parse_int_list("2-4,7", "--agents") == [2, 3, 4, 7]
     assert parse_int_list("5", "--seeds") == [5]
     assert parse_scenarios("random:3-5,swap:1,crossing,random:4") == [
-        "random:3", "random:4", "random:5", "swap:1", "crossing"]
+        "random:3",
+        "random:4",
+        "random:5",
+        "swap:1",
+        "crossing",
+    ]
     axes = parse_grid(["separation.margin=[0, 0.05]", "weights.Qu=[[5, 10, 10], [1, 1, 1]]"])
     assert axes[0].values == (0, 0.05) and axes[1].values == ([5, 10, 10], [1, 1, 1])
     with pytest.raises(ValueError, match="--agents 2-x"):
@@ -68,8 +82,9 @@ def test_parse_ranges_lists_and_seed_ranges():
 
 
 def test_plan_expands_the_matrix_and_notes_fixed_agent_counts():
-    camp = plan_campaign(RANDOM, (), "random:0-2,crossing", "3,5", "0-1",
-                         ["separation.margin=[0.05, 0.1]"], steps=20)
+    camp = plan_campaign(
+        RANDOM, (), "random:0-2,crossing", "3,5", "0-1", ["separation.margin=[0.05, 0.1]"], steps=20
+    )
     # 2 variants x (3 random x 2 Na + crossing at its own 4 agents) x 2 seeds
     assert len(camp.flights) == 2 * (3 * 2 + 1) * 2
     assert {f.key.agents for f in camp.flights if f.key.scenario == "crossing"} == {4}
@@ -83,17 +98,22 @@ def test_plan_expands_the_matrix_and_notes_fixed_agent_counts():
     assert "--set solver.max_time_ms=null" in f.replay and "--set separation.margin=" in f.replay
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--grid", "separation.margn=[0, 0.1]"), "--grid separation.margn=[0, 0.1] (value 0): "
-                                              "separation.margn: unknown key"),
-    (("--grid", "separation.margin=[0, abc]"), "separation.margin: expected a number"),
-    (("--grid", "weights.Qx=[[1, 2]]"), "weights.Qx: expected 8 values"),
-    (("--scenarios", "random:5-3"), "empty"),
-    (("--scenarios", "nowhere"), "no scenario file or name 'nowhere'"),
-    (("--scenarios", "randm:0"), "unknown scenario family"),
-    (("--seeds", ""), "the campaign matrix is empty"),
-    (("--grid", "separation.margin=[]"), "non-empty YAML list"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ("--grid", "separation.margn=[0, 0.1]"),
+            "--grid separation.margn=[0, 0.1] (value 0): separation.margn: unknown key",
+        ),
+        (("--grid", "separation.margin=[0, abc]"), "separation.margin: expected a number"),
+        (("--grid", "weights.Qx=[[1, 2]]"), "weights.Qx: expected 8 values"),
+        (("--scenarios", "random:5-3"), "empty"),
+        (("--scenarios", "nowhere"), "no scenario file or name 'nowhere'"),
+        (("--scenarios", "randm:0"), "unknown scenario family"),
+        (("--seeds", ""), "the campaign matrix is empty"),
+        (("--grid", "separation.margin=[]"), "non-empty YAML list"),
+    ],
+)
 def test_bad_input_exit_2_and_nothing_written(tmp_path, args, message):
     out = tmp_path / "camp"
     res = CliRunner().invoke(main, ["campaign", RANDOM, "--out", str(out), *TINY, *args])
@@ -107,8 +127,10 @@ def test_unreachable_scheduler_exit_2_and_nothing_written(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = tmp_path / "camp"
-    res = CliRunner().invoke(main, ["campaign", RANDOM, "--out", str(out), *TINY,
-                                    "--scheduler", f"tcp://127.0.0.1:{port}"])
+    res = CliRunner().invoke(
+        main,
+        ["campaign", RANDOM, "--out", str(out), *TINY, "--scheduler", f"tcp://127.0.0.1:{port}"],
+    )
     assert res.exit_code == 2, res.output
     assert f"--scheduler tcp://127.0.0.1:{port}: cannot reach the Dask scheduler" in res.output
     assert not out.exists()
@@ -135,8 +157,20 @@ def crates_root(crates):
 def local_run(tmp_path_factory, crates_root):
     """random:0-3, Na 3, 20 steps, 2 local workers, through the CLI."""
     out = tmp_path_factory.mktemp("camp") / "local2"
-    res = _cli(RANDOM, "--out", str(out), "--scenarios", "random:0-3", *TINY, "--workers", "2",
-               "--crates", str(crates_root), "--worst", "3")
+    res = _cli(
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0-3",
+        *TINY,
+        "--workers",
+        "2",
+        "--crates",
+        str(crates_root),
+        "--worst",
+        "3",
+    )
     assert res.exit_code == 0, res.output
     return out
 
@@ -144,12 +178,33 @@ def local_run(tmp_path_factory, crates_root):
 def test_table_columns_and_figures_recomputed(local_run):
     df = pd.read_parquet(local_run / results.FLIGHTS)
     assert len(df) == 4 and set(df["status"]) == {"ok"}
-    for col in ("problem", "variant", "scenario", "agents", "seed", "controller", "plant",
-                "status", "error", "min_separation_m", "max_separation_violation_m",
-                "min_obstacle_clearance_m", "max_obstacle_penetration_m", "tail_error_mean_m",
-                "tail_error_max_m", "solve_ms_mean", "solve_ms_p99", "solve_ms_max",
-                "steps_over_deadline", "not_converged_share", "unreachable_share",
-                "recovered_steps", "wall_s", "build_hash", "versions"):
+    for col in (
+        "problem",
+        "variant",
+        "scenario",
+        "agents",
+        "seed",
+        "controller",
+        "plant",
+        "status",
+        "error",
+        "min_separation_m",
+        "max_separation_violation_m",
+        "min_obstacle_clearance_m",
+        "max_obstacle_penetration_m",
+        "tail_error_mean_m",
+        "tail_error_max_m",
+        "solve_ms_mean",
+        "solve_ms_p99",
+        "solve_ms_max",
+        "steps_over_deadline",
+        "not_converged_share",
+        "unreachable_share",
+        "recovered_steps",
+        "wall_s",
+        "build_hash",
+        "versions",
+    ):
         assert col in df.columns, col
     assert set(df["plant"]) == {"model"} and set(df["controller"]) == {"crate"}
     assert (df["steps"] == 20).all() and (df["recovered_steps"] == 0).all()
@@ -177,11 +232,21 @@ def test_workers_1_and_2_give_the_same_figures(local_run, crates_root, tmp_path)
 def test_dask_cluster_gives_the_same_figures(local_run, crates_root, tmp_path):
     from distributed import LocalCluster
 
-    with LocalCluster(processes=True, n_workers=2, threads_per_worker=1, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
-        res = _cli(RANDOM, "--out", str(tmp_path / "dask"), "--scenarios", "random:0-3",
-                   *TINY, "--scheduler", cluster.scheduler_address,
-                   "--crates", str(crates_root))
+    with LocalCluster(
+        processes=True, n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        res = _cli(
+            RANDOM,
+            "--out",
+            str(tmp_path / "dask"),
+            "--scenarios",
+            "random:0-3",
+            *TINY,
+            "--scheduler",
+            cluster.scheduler_address,
+            "--crates",
+            str(crates_root),
+        )
     assert res.exit_code == 0, res.output
     assert "Dask at tcp://127.0.0.1" in res.output
     rows = results.read_rows(tmp_path / "dask")
@@ -191,20 +256,52 @@ def test_dask_cluster_gives_the_same_figures(local_run, crates_root, tmp_path):
 
 def test_resume_flies_only_what_is_missing(local_run, crates_root, tmp_path):
     out = tmp_path / "resume"
-    first = _cli(RANDOM, "--out", str(out), "--scenarios", "random:0-1", *TINY,
-                 "--workers", "1", "--crates", str(crates_root))  # the "interrupted" run
+    first = _cli(
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0-1",
+        *TINY,
+        "--workers",
+        "1",
+        "--crates",
+        str(crates_root),
+    )  # the "interrupted" run
     assert first.exit_code == 0, first.output
     before = {r["flight_id"]: r["finished_at"] for r in results.read_rows(out)}
-    again = _cli(RANDOM, "--out", str(out), "--scenarios", "random:0-3", *TINY,
-                 "--workers", "2", "--crates", str(crates_root))
+    again = _cli(
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0-3",
+        *TINY,
+        "--workers",
+        "2",
+        "--crates",
+        str(crates_root),
+    )
     assert again.exit_code == 0 and "flew 2 flights (2 already in the table)" in again.output
     rows = results.read_rows(out)
     assert len(rows) == 4 == len({results.key_of(r) for r in rows})  # no duplicates
-    assert all(before[r["flight_id"]] == r["finished_at"] for r in rows if r["flight_id"]
-               in before)  # nothing lost, nothing flown twice
+    assert all(
+        before[r["flight_id"]] == r["finished_at"] for r in rows if r["flight_id"] in before
+    )  # nothing lost, nothing flown twice
     assert _figures(out) == _figures(local_run)
-    forced = _cli(RANDOM, "--out", str(out), "--scenarios", "random:0-3", *TINY,
-                  "--workers", "2", "--crates", str(crates_root), "--force")
+    forced = _cli(
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0-3",
+        *TINY,
+        "--workers",
+        "2",
+        "--crates",
+        str(crates_root),
+        "--force",
+    )
     assert "flew 4 flights (0 already in the table)" in forced.output
     assert len(results.read_rows(out)) == 4
 
@@ -214,10 +311,27 @@ def test_killed_run_resumes_without_duplicates(crates_root, tmp_path):
     import time
 
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-c", "import sys; sys.path.insert(0, '.cli_snippets'); "
-           "import campaign, cli; cli.main()", "campaign", RANDOM, "--out", str(out),
-           "--scenarios", "random:0-11", "--agents", "3", "--steps", "60", "--workers", "1",
-           "--batch-size", "1", "--crates", str(crates_root)]
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; sys.path.insert(0, '.cli_snippets'); import campaign, cli; cli.main()",
+        "campaign",
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0-11",
+        "--agents",
+        "3",
+        "--steps",
+        "60",
+        "--workers",
+        "1",
+        "--batch-size",
+        "1",
+        "--crates",
+        str(crates_root),
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(results.read_rows(out)) < 2:
@@ -234,10 +348,22 @@ def test_killed_run_resumes_without_duplicates(crates_root, tmp_path):
 
 def test_failing_flight_is_a_failed_row_exit_1_and_reported(crates_root, tmp_path):
     out = tmp_path / "fail"
-    res = _cli(RANDOM, "--out", str(out), "--scenarios", "random:0,swap:0", *TINY,
-               "--set", "scenario.generator.swap.radius=[0.3, 0.4]",
-               "--set", "scenario.generator.swap.spacing=0.5", "--workers", "2",
-               "--crates", str(crates_root))
+    res = _cli(
+        RANDOM,
+        "--out",
+        str(out),
+        "--scenarios",
+        "random:0,swap:0",
+        *TINY,
+        "--set",
+        "scenario.generator.swap.radius=[0.3, 0.4]",
+        "--set",
+        "scenario.generator.swap.spacing=0.5",
+        "--workers",
+        "2",
+        "--crates",
+        str(crates_root),
+    )
     assert res.exit_code == 1, res.output
     assert "1 of 2 flights failed" in res.output
     rows = {r["scenario"]: r for r in results.read_rows(out)}
@@ -269,8 +395,13 @@ def test_replay_command_reproduces_the_flight(local_run, tmp_path):
     import shlex
 
     row = sorted(results.read_rows(local_run), key=lambda r: r["safety_margin_m"])[0]
-    args = shlex.split(row["replay"])[2:] + ["--out", str(tmp_path / "replay"), "--no-plots",
-                                             "--crate-dir", str(tmp_path / "crate")]
+    args = shlex.split(row["replay"])[2:] + [
+        "--out",
+        str(tmp_path / "replay"),
+        "--no-plots",
+        "--crate-dir",
+        str(tmp_path / "crate"),
+    ]
     res = CliRunner().invoke(main, ["simulate", *args])
     assert res.exit_code == 0, res.output
     log = SimLog.load(tmp_path / "replay")

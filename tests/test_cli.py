@@ -34,8 +34,17 @@ def test_bad_problem_file_exit_2_with_location(tmp_path):
 
 
 def test_bad_override_exit_2(tmp_path):
-    res = CliRunner().invoke(main, ["build", str(PROBLEMS / "formation.yaml"),
-                                    "--set", "agents=zero", "--out", str(tmp_path / "x")])
+    res = CliRunner().invoke(
+        main,
+        [
+            "build",
+            str(PROBLEMS / "formation.yaml"),
+            "--set",
+            "agents=zero",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+    )
     assert res.exit_code == 2 and "--set agents=zero" in res.output
 
 
@@ -46,13 +55,21 @@ def test_missing_file_exit_2(tmp_path):
 
 def test_solve_once_reports(crates):
     _, res = crates("formation.yaml", ("agents=2",))
-    out = CliRunner().invoke(main, ["solve", str(PROBLEMS / "formation.yaml"), "--set",
-                                    "agents=2", "--out", str(res.crate_dir)])
+    out = CliRunner().invoke(
+        main,
+        [
+            "solve",
+            str(PROBLEMS / "formation.yaml"),
+            "--set",
+            "agents=2",
+            "--out",
+            str(res.crate_dir),
+        ],
+    )
     assert out.exit_code == 0, out.output
     assert "cold:" in out.output and "warm:" in out.output and "agent 1:" in out.output
 
 
 def test_console_script_help():
-    proc = subprocess.run([sys.executable, "-m", "cli", "--help"], capture_output=True,
-                          text=True)
+    proc = subprocess.run([sys.executable, "-m", "cli", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "build" in proc.stdout

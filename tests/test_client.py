@@ -76,16 +76,19 @@ def test_pack_parameter_matches_layout(solver, layout4):
     # Nested lists give the same p; positions-only references are zero-padded; no obstacles.
     np.testing.assert_array_equal(
         solver.pack_parameter(x0.tolist(), u_prev.tolist(), x_ref[:, :3].tolist(), []),
-        layout4.pack_p(x0, u_prev, expand(x_ref[:, :3]), None))
-    np.testing.assert_array_equal(solver.pack_parameter(x0, u_prev, x_ref),
-                                  layout4.pack_p(x0, u_prev, x_ref))
+        layout4.pack_p(x0, u_prev, expand(x_ref[:, :3]), None),
+    )
+    np.testing.assert_array_equal(
+        solver.pack_parameter(x0, u_prev, x_ref), layout4.pack_p(x0, u_prev, x_ref)
+    )
 
 
 def test_typed_solve_matches_solve_raw(solver, layout4, manifest4):
     x0, u_prev, ref3, obs = scene(layout4)
     guess = np.asarray(cold(manifest4))
-    typed = solver.solve(x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs,
-                         initial_guess=guess.reshape(30, 4, 3))
+    typed = solver.solve(
+        x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs, initial_guess=guess.reshape(30, 4, 3)
+    )
     raw = solver.solve_raw(layout4.pack_p(x0, u_prev, expand(ref3), obs), initial_guess=guess)
     assert typed.initial_guess_source == raw.initial_guess_source == "client"
     np.testing.assert_array_equal(typed.solution, raw.solution)
@@ -136,8 +139,10 @@ BAD_TYPED = [
     (dict(initial_penalty=0.0), ["initial_penalty", "> 0"]),
     (dict(initial_penalty=float("nan")), ["initial_penalty"]),
     (dict(initial_lagrange_multipliers=[0.0] * 3), ["initial_lagrange_multipliers", "(780,)"]),
-    (dict(initial_lagrange_multipliers=[float("nan")] * 780),
-     ["initial_lagrange_multipliers[0]", "finite"]),
+    (
+        dict(initial_lagrange_multipliers=[float("nan")] * 780),
+        ["initial_lagrange_multipliers[0]", "finite"],
+    ),
 ]
 
 
@@ -156,12 +161,15 @@ def test_typed_input_errors(manifest4, layout4, bad, fragments):
         s.solve(x0=x0, u_prev=u_prev, x_ref=ref3, obstacles=obs)
 
 
-@pytest.mark.parametrize("p,fragments", [
-    (np.zeros(80), ["p", "(81,)", "(80,)"]),
-    (np.zeros((9, 9)), ["p", "(81,)", "(9, 9)"]),
-    ([0.0] * 3 + [float("nan")] + [0.0] * 77, ["p[3]", "nan"]),
-    ("abc", ["p", "expected numbers"]),
-])
+@pytest.mark.parametrize(
+    "p,fragments",
+    [
+        (np.zeros(80), ["p", "(81,)", "(80,)"]),
+        (np.zeros((9, 9)), ["p", "(81,)", "(9, 9)"]),
+        ([0.0] * 3 + [float("nan")] + [0.0] * 77, ["p[3]", "nan"]),
+        ("abc", ["p", "expected numbers"]),
+    ],
+)
 def test_raw_input_errors(manifest4, p, fragments):
     s = C.Solver.connect(HOST, free_port(), compat=True, manifest=manifest4)
     with pytest.raises(ValueError) as exc:
@@ -191,8 +199,11 @@ def test_server_errors_raise_solver_error(server, layout4):
 
 # -- lifetime ---------------------------------------------------------------------------------
 def children_named(name: str) -> list[psutil.Process]:
-    return [c for c in psutil.Process().children(recursive=True)
-            if c.is_running() and c.status() != psutil.STATUS_ZOMBIE and name in c.name()]
+    return [
+        c
+        for c in psutil.Process().children(recursive=True)
+        if c.is_running() and c.status() != psutil.STATUS_ZOMBIE and name in c.name()
+    ]
 
 
 def test_start_stop_leaves_no_process(crate4):
@@ -265,8 +276,9 @@ def test_start_timeout_is_bounded_and_cleans_up(tmp_path, crate4):
 
 def test_start_ready_but_not_answering(tmp_path, crate4):
     port = free_port()
-    crate = fake_crate(tmp_path, crate4,
-                       f'echo "cnmpc-gen server x listening on 127.0.0.1:{port}"; exec sleep 60')
+    crate = fake_crate(
+        tmp_path, crate4, f'echo "cnmpc-gen server x listening on 127.0.0.1:{port}"; exec sleep 60'
+    )
     with pytest.raises(C.ServerStartError, match="did not answer Ping"):
         C.Solver.start(crate, startup_timeout=0.5)
     assert children_named("sleep") == []
@@ -297,8 +309,10 @@ def test_connect_to_a_dead_port():
 def test_compat_mode_gives_the_same_solution(server, crate4, manifest4):
     p = obstacle_parameter(manifest4.layout)
     guess = cold(manifest4)
-    with C.Solver.connect(*server.addr, crate_dir=crate4) as persistent, \
-            C.Solver.connect(*server.addr, compat=True, crate_dir=crate4) as oneshot:
+    with (
+        C.Solver.connect(*server.addr, crate_dir=crate4) as persistent,
+        C.Solver.connect(*server.addr, compat=True, crate_dir=crate4) as oneshot,
+    ):
         a = persistent.solve_raw(p, initial_guess=guess)
         b = oneshot.solve_raw(p, initial_guess=guess)
         np.testing.assert_array_equal(a.solution, b.solution)
@@ -407,9 +421,11 @@ def test_answer_size_limit_and_bad_answers():
         conn.recv(100)
         conn.sendall(b"hello\n")
 
-    for handler, cls, text in [(endless, C.SolverConnectionError, "max_response_bytes"),
-                               (partial, C.SolverConnectionError, "middle of an answer"),
-                               (garbage, C.SolverConnectionError, "invalid answer")]:
+    for handler, cls, text in [
+        (endless, C.SolverConnectionError, "max_response_bytes"),
+        (partial, C.SolverConnectionError, "middle of an answer"),
+        (garbage, C.SolverConnectionError, "invalid answer"),
+    ]:
         fake = FakeServer(handler)
         try:
             s = C.Solver.connect(HOST, fake.port, timeout=5, max_response_bytes=100_000)
@@ -423,11 +439,19 @@ def test_answer_size_limit_and_bad_answers():
 
 def test_talks_to_an_open_server_in_compat_mode():
     """A plain OpEn server (one-shot, no extension fields) works with solve_raw."""
-    open_answer = {"exit_status": "Converged", "num_outer_iterations": 2,
-                   "num_inner_iterations": 7, "last_problem_norm_fpr": 1e-6,
-                   "delta_y_norm_over_c": 0.0, "f2_norm": 0.0, "solve_time_ms": 1.2,
-                   "penalty": 10.0, "solution": [0.1, 0.2], "lagrange_multipliers": [],
-                   "cost": 0.5}
+    open_answer = {
+        "exit_status": "Converged",
+        "num_outer_iterations": 2,
+        "num_inner_iterations": 7,
+        "last_problem_norm_fpr": 1e-6,
+        "delta_y_norm_over_c": 0.0,
+        "f2_norm": 0.0,
+        "solve_time_ms": 1.2,
+        "penalty": 10.0,
+        "solution": [0.1, 0.2],
+        "lagrange_multipliers": [],
+        "cost": 0.5,
+    }
     seen = []
 
     def open_like(fake, conn):
@@ -450,10 +474,19 @@ def test_talks_to_an_open_server_in_compat_mode():
 
 
 # -- the transport seam -----------------------------------------------------------------------
-OPEN_ANSWER = {"exit_status": "Converged", "num_outer_iterations": 2, "num_inner_iterations": 7,
-               "last_problem_norm_fpr": 1e-6, "delta_y_norm_over_c": 0.0, "f2_norm": 0.0,
-               "solve_time_ms": 1.2, "penalty": 10.0, "solution": [0.1, 0.2],
-               "lagrange_multipliers": [], "cost": 0.5}
+OPEN_ANSWER = {
+    "exit_status": "Converged",
+    "num_outer_iterations": 2,
+    "num_inner_iterations": 7,
+    "last_problem_norm_fpr": 1e-6,
+    "delta_y_norm_over_c": 0.0,
+    "f2_norm": 0.0,
+    "solve_time_ms": 1.2,
+    "penalty": 10.0,
+    "solution": [0.1, 0.2],
+    "lagrange_multipliers": [],
+    "cost": 0.5,
+}
 
 
 class Recorder:
@@ -483,8 +516,11 @@ def test_a_custom_transport_plugs_into_solver():
             s.ping()  # answered with the Pong of another number
     assert t.closed == 1
     assert t.seen[0] == ({"Ping": 1}, 0.5, True)
-    assert t.seen[1] == ({"Run": {"parameter": [1.0, 10.0], "initial_guess": [9.8, 0.0],
-                                  "initial_penalty": 5.0}}, None, True)
+    assert t.seen[1] == (
+        {"Run": {"parameter": [1.0, 10.0], "initial_guess": [9.8, 0.0], "initial_penalty": 5.0}},
+        None,
+        True,
+    )
     assert t.seen[2] == ({"Kill": 2}, None, False)
     assert isinstance(sol, C.Solution) and sol.converged and sol.num_inner_iterations == 7
     assert list(sol.solution) == [0.1, 0.2] and sol.u0 is None and sol.f_inf_norm is None
@@ -565,8 +601,13 @@ with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
 
 def test_vendored_client_runs_without_numpy(crate4, layout4):
     vendored = crate4 / "python" / "cnmpc_client.py"
-    out = subprocess.run([sys.executable, "-c", VENDORED_SCRIPT, str(vendored)],
-                         capture_output=True, text=True, timeout=60, cwd="/")
+    out = subprocess.run(
+        [sys.executable, "-c", VENDORED_SCRIPT, str(vendored)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+    )
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
     assert got["inputs_shape"] == [30, 4, 3]
@@ -578,13 +619,19 @@ def test_vendored_client_runs_without_numpy(crate4, layout4):
 
 
 # -- serve ------------------------------------------------------------------------------------
-SERVE_SCRIPT = ("import sys; from codegen.runtime.serve import serve; "
-                "sys.exit(serve(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, sys.argv[3:]))")
+SERVE_SCRIPT = (
+    "import sys; from codegen.runtime.serve import serve; "
+    "sys.exit(serve(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, sys.argv[3:]))"
+)
 
 
 def start_serve(crate, token="", *args):
-    proc = subprocess.Popen([sys.executable, "-c", SERVE_SCRIPT, str(crate), token, *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVE_SCRIPT, str(crate), token, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     assert "listening on" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
     return proc, (HOST, int(line.rsplit(":", 1)[1]))
@@ -614,8 +661,12 @@ def test_serve_returns_the_exit_status(crate4, tmp_path):
     proc, addr = start_serve(crate4)
     assert one_shot(addr, b'{"Kill": 1}') == b'{"Killed":1}\n'
     assert proc.wait(10) == 0
-    bad = subprocess.run([sys.executable, "-c", SERVE_SCRIPT, str(crate4), "", "--bogus"],
-                         capture_output=True, text=True, timeout=30)
+    bad = subprocess.run(
+        [sys.executable, "-c", SERVE_SCRIPT, str(crate4), "", "--bogus"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert bad.returncode == 2 and "--bogus" in bad.stderr
     with pytest.raises(FileNotFoundError, match="cnmpc-gen build"):
         serve(tmp_path)
@@ -640,15 +691,18 @@ def summary(xs: list[float]) -> str:
 def test_round_trip_overhead_figures(crates_root, agents):
     """Prints client wall time minus server solve time (not a timed assertion)."""
     crate = build_formation(crates_root, agents)
-    with C.Solver.start(crate) as s, \
-            C.Solver.connect(s.transport.host, s.transport.port, compat=True,
-                             crate_dir=crate) as one:
+    with (
+        C.Solver.start(crate) as s,
+        C.Solver.connect(s.transport.host, s.transport.port, compat=True, crate_dir=crate) as one,
+    ):
         p = parameter(read_manifest(crate).layout)  # hovering at the reference: ~0.1 ms solve
         overhead(s, p, 200)
         persistent = overhead(s, p, 2000)
         oneshot = overhead(one, p, 500)
         pings = [s.ping() for _ in range(500)]
         size = len(json.dumps(one.transport.request({"Run": {"parameter": list(p)}})))
-    print(f"\nNa = {agents} (answer {size / 1024:.1f} kB): persistent {summary(persistent)}; "
-          f"one-shot {summary(oneshot)}; ping {summary(pings)}")
+    print(
+        f"\nNa = {agents} (answer {size / 1024:.1f} kB): persistent {summary(persistent)}; "
+        f"one-shot {summary(oneshot)}; ping {summary(pings)}"
+    )
     assert min(persistent) > 0 and min(oneshot) > 0

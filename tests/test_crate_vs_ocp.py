@@ -14,12 +14,13 @@ def crate_eval(res, p, z, c):
     """(psi, psi value-only, cost, grad, F) from the crate's `solve-stdin --eval`."""
     exe = binary_path(res.crate_dir, res.manifest, "solve-stdin")
     line = " ".join(repr(float(v)) for v in [*p, *z, c]) + "\n"
-    out = subprocess.run([str(exe), "--eval"], input=line, capture_output=True, text=True,
-                         check=True).stdout.split()
+    out = subprocess.run(
+        [str(exe), "--eval"], input=line, capture_output=True, text=True, check=True
+    ).stdout.split()
     assert out[0] == "EVAL", out[:3]
     v = np.array([float(t) for t in out[1:]])
     n_z = len(z)
-    return v[0], v[1], v[2], v[3:3 + n_z], v[3 + n_z:]
+    return v[0], v[1], v[2], v[3 : 3 + n_z], v[3 + n_z :]
 
 
 def states(na, rng):
@@ -37,11 +38,14 @@ def states(na, rng):
     return lay.pack_p(x0, up, xr, [[3, 0, 1, 0.8, 10]])
 
 
-@pytest.mark.parametrize("na,overrides", [
-    (2, ()),
-    (4, ()),
-    (4, ("solver.scaling=normalized", "separation.margin=0.05", "obstacles.margin=0.1")),
-])
+@pytest.mark.parametrize(
+    "na,overrides",
+    [
+        (2, ()),
+        (4, ()),
+        (4, ("solver.scaling=normalized", "separation.margin=0.05", "obstacles.margin=0.1")),
+    ],
+)
 def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
     spec, res = crates("formation.yaml", (f"agents={na}", "obstacles.capacity=2", *overrides))
     fns = build_ocp(spec).functions()
@@ -55,8 +59,8 @@ def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
         psi_c, grad_c = fns["psi_grad"](z, p, c)
         f_c = np.array(fns["f"](z, p)).ravel()
         assert np.count_nonzero(f_c[: lay.n_f_obstacle]) > 0
-        assert np.count_nonzero(f_c[lay.f_blocks[1].offset: lay.f_blocks[2].offset]) > 0
-        assert np.count_nonzero(f_c[lay.f_blocks[2].offset:]) > 0
+        assert np.count_nonzero(f_c[lay.f_blocks[1].offset : lay.f_blocks[2].offset]) > 0
+        assert np.count_nonzero(f_c[lay.f_blocks[2].offset :]) > 0
         assert psi == pytest.approx(float(psi_c), rel=1e-12)
         assert psi_only == pytest.approx(psi, rel=1e-14)
         assert cost == pytest.approx(float(fns["cost"](z, p)), rel=1e-12)

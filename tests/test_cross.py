@@ -34,10 +34,13 @@ from codegen.runtime.client import Solver as TcpSolver
 
 AARCH64, ARMV7 = "aarch64-unknown-linux-gnu", "armv7-unknown-linux-gnueabihf"
 OVERRIDES = ("agents=4", "solver.max_time_ms=null")  # as tests/test_embedding.py: one host crate
-REQUIRED = os.environ.get("CI", "").lower() == "true" or os.environ.get(
-    "CNMPC_REQUIRE_CROSS") == "1"
-DEBIAN_ARM64 = ("dpkg --add-architecture arm64 && apt-get update && apt-get install -y "
-                "rustc-web cargo-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu qemu-user")
+REQUIRED = (
+    os.environ.get("CI", "").lower() == "true" or os.environ.get("CNMPC_REQUIRE_CROSS") == "1"
+)
+DEBIAN_ARM64 = (
+    "dpkg --add-architecture arm64 && apt-get update && apt-get install -y "
+    "rustc-web cargo-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu qemu-user"
+)
 
 
 # -- toolchain search and messages (no build) -------------------------------------------------
@@ -51,9 +54,9 @@ def _fake_rustc(tmp_path: Path, targets: tuple[str, ...], cargo: bool = True) ->
     bindir = tmp_path / "bin"
     bindir.mkdir()
     rustc = bindir / "rustc"
-    rustc.write_text("#!/bin/sh\n"
-                     f'case "$*" in *sysroot*) echo {sysroot};; *) echo "rustc 9.9.9 (fake)";; '
-                     "esac\n")
+    rustc.write_text(
+        f'#!/bin/sh\ncase "$*" in *sysroot*) echo {sysroot};; *) echo "rustc 9.9.9 (fake)";; esac\n'
+    )
     rustc.chmod(0o755)
     if cargo:
         (bindir / "cargo").write_text("#!/bin/sh\n")
@@ -72,10 +75,12 @@ def test_missing_std_gives_both_install_routes(tmp_path):
     assert e.value.install == [f"rustup target add {AARCH64}", DEBIAN_ARM64]
     assert install_commands(ARMV7)[1] == (
         "dpkg --add-architecture armhf && apt-get update && apt-get install -y rustc-web "
-        "cargo-web libstd-rust-web-dev:armhf gcc-arm-linux-gnueabihf qemu-user")
+        "cargo-web libstd-rust-web-dev:armhf gcc-arm-linux-gnueabihf qemu-user"
+    )
     # No Debian package for riscv64 here: rustup's line only.
     assert install_commands("riscv64gc-unknown-linux-gnu") == [
-        "rustup target add riscv64gc-unknown-linux-gnu"]
+        "rustup target add riscv64gc-unknown-linux-gnu"
+    ]
     # build() stops with the same message before any work (and leaves nothing behind).
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RUSTC", str(rustc))
@@ -91,13 +96,23 @@ def test_missing_std_gives_both_install_routes(tmp_path):
 
 def test_the_rustc_with_the_targets_std_and_its_own_cargo_are_used(tmp_path):
     rustc = _fake_rustc(tmp_path, (AARCH64,))
-    tools = cross_toolchain(AARCH64, {"RUSTC": str(rustc), "PATH": os.environ["PATH"],
-                                      "CC_aarch64_unknown_linux_gnu": "cc", "TARGET_AR": "ar"})
+    tools = cross_toolchain(
+        AARCH64,
+        {
+            "RUSTC": str(rustc),
+            "PATH": os.environ["PATH"],
+            "CC_aarch64_unknown_linux_gnu": "cc",
+            "TARGET_AR": "ar",
+        },
+    )
     assert tools.rust.rustc == str(rustc) and tools.rust.cargo == str(rustc.with_name("cargo"))
     assert tools.rust.version == "rustc 9.9.9 (fake)"
-    assert tools.env == {"RUSTC": str(rustc), "CC_aarch64_unknown_linux_gnu": "cc",
-                         "TARGET_AR": "ar",
-                         "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc"}
+    assert tools.env == {
+        "RUSTC": str(rustc),
+        "CC_aarch64_unknown_linux_gnu": "cc",
+        "TARGET_AR": "ar",
+        "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc",
+    }
     # Found without RUSTC too: Debian's /usr/bin/rustc is searched after PATH's (here: a PATH
     # whose rustc is the fake one).
     path = f"{rustc.parent}:{os.environ['PATH']}"
@@ -121,8 +136,13 @@ def test_qemu_runner_uses_the_cross_sysroots_own_libc():
         if REQUIRED:
             pytest.fail(why)
         pytest.skip(why)
-    assert runner == ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu",
-                      "-E", "LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib"]
+    assert runner == [
+        "qemu-aarch64",
+        "-L",
+        "/usr/aarch64-linux-gnu",
+        "-E",
+        "LD_LIBRARY_PATH=/usr/aarch64-linux-gnu/lib",
+    ]
 
 
 # -- cross crates, run under qemu-user --------------------------------------------------------
@@ -150,8 +170,7 @@ def cross_crates(crate_cache, tmp_path_factory):
             pytest.skip(why)
         if target not in built:
             spec, _ = crate_cache("formation.yaml", OVERRIDES)
-            out = tmp_path_factory.mktemp("cross") / default_crate_dir(spec, Path("."),
-                                                                       target).name
+            out = tmp_path_factory.mktemp("cross") / default_crate_dir(spec, Path("."), target).name
             built[target] = (spec, build(spec, out, target=target))
         return built[target]
 
@@ -178,25 +197,26 @@ def states(man) -> list[np.ndarray]:
     at the outer-iteration limit)."""
     offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
     na, out = man.data["agents"], []
-    for x, obstacle_y in [(-2.0, 0.0), (0.0, 0.5), (1.2, 0.0), (1.2, 2.0), (1.4, 0.5),
-                          (1.6, 0.0)]:
+    for x, obstacle_y in [(-2.0, 0.0), (0.0, 0.5), (1.2, 0.0), (1.2, 2.0), (1.4, 0.5), (1.6, 0.0)]:
         p = np.zeros(man.data["n_p"])
         for i in range(na):
             y = 0.5 * (i - (na - 1) / 2) + 0.15
-            p[offs["x0"] + 8 * i:offs["x0"] + 8 * i + 4] = [x, y, 1.0, 1.0]
-            p[offs["u_prev"] + 3 * i:offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
-            p[offs["x_ref"] + 8 * i:offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
-        p[offs["obstacles"]:offs["obstacles"] + 5] = [3.0, obstacle_y, 1.0, 0.8, 10.0]
+            p[offs["x0"] + 8 * i : offs["x0"] + 8 * i + 4] = [x, y, 1.0, 1.0]
+            p[offs["u_prev"] + 3 * i : offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
+            p[offs["x_ref"] + 8 * i : offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
+        p[offs["obstacles"] : offs["obstacles"] + 5] = [3.0, obstacle_y, 1.0, 0.8, 10.0]
         out.append(p)
     return out
 
 
 def _lines(ps, z0=None, guessed=None) -> str:
     """One line per p, followed by z0 on the lines in `guessed` (default: all when z0)."""
+
     def row(k, p):
         guess = z0 is not None and (guessed is None or k in guessed)
         v = np.concatenate([p, z0]) if guess else p
         return " ".join(repr(float(x)) for x in v)
+
     return "".join(row(k, p) + "\n" for k, p in enumerate(ps))
 
 
@@ -209,10 +229,14 @@ HOST_LIBM_ENV = {AARCH64: {}, ARMV7: {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,
 def _host_stdin(host, target, ps, *args, z0=None, guessed=None) -> list[dict]:
     """The host's solve-stdin on the same lines, with the libm variant `target` has."""
     host_dir, host_man = host
-    proc = subprocess.run([str(binary_path(host_dir, host_man, "solve-stdin")),
-                           "--no-time-limit", *args], input=_lines(ps, z0, guessed),
-                          text=True, capture_output=True, timeout=120,
-                          env={**os.environ, **HOST_LIBM_ENV[target]})
+    proc = subprocess.run(
+        [str(binary_path(host_dir, host_man, "solve-stdin")), "--no-time-limit", *args],
+        input=_lines(ps, z0, guessed),
+        text=True,
+        capture_output=True,
+        timeout=120,
+        env={**os.environ, **HOST_LIBM_ENV[target]},
+    )
     assert proc.returncode == 0, proc.stderr
     return _parse(proc.stdout, 7, 13)
 
@@ -223,14 +247,26 @@ def _parse(out: str, cost_col: int, z_col: int) -> list[dict]:
     for line in out.splitlines():
         w = line.split()
         assert w and w[0] == "OK", line
-        res.append({"status": w[1], "outer": int(w[2]), "inner": int(w[3]),
-                    "cost": float(w[cost_col]), "z": np.array(w[z_col:], dtype=float)})
+        res.append(
+            {
+                "status": w[1],
+                "outer": int(w[2]),
+                "inner": int(w[3]),
+                "cost": float(w[cost_col]),
+                "z": np.array(w[z_col:], dtype=float),
+            }
+        )
     return res
 
 
 def _stdin(exe, runner, ps, *args, z0=None, timeout=240) -> str:
-    proc = subprocess.run([*runner, str(exe), *args], input=_lines(ps, z0), text=True,
-                          capture_output=True, timeout=timeout)
+    proc = subprocess.run(
+        [*runner, str(exe), *args],
+        input=_lines(ps, z0),
+        text=True,
+        capture_output=True,
+        timeout=timeout,
+    )
     assert proc.returncode == 0, proc.stderr
     return proc.stdout
 
@@ -247,7 +283,8 @@ def assert_agree(host_res: list[dict], cross_res: list[dict]) -> None:
             np.testing.assert_allclose(c["z"], h["z"], rtol=0, atol=1e-9, err_msg=str(k))
     # Without FMA contraction (build.rs: -ffp-contract=off) the iteration counts are the same.
     assert [(h["outer"], h["inner"]) for h in host_res] == [
-        (c["outer"], c["inner"]) for c in cross_res]
+        (c["outer"], c["inner"]) for c in cross_res
+    ]
 
 
 @pytest.mark.parametrize("target", TARGETS)
@@ -276,16 +313,30 @@ def _elf_machine(path: Path) -> int:
 
 
 @pytest.mark.parametrize("target", TARGETS)
-def test_static_c_example_under_qemu_agrees_with_the_host(cross_crates, host, target,
-                                                          tmp_path):
+def test_static_c_example_under_qemu_agrees_with_the_host(cross_crates, host, target, tmp_path):
     _, res = cross_crates(target)
     crate = res.crate_dir
     cc = KNOWN_TARGETS[target].prefix + "-gcc"
     lib = crate / "target" / target / "release" / "libcnmpc_solver.a"
     exe = tmp_path / "c_example"
-    subprocess.run([cc, "-O2", "-std=c11", f"-I{crate / 'include'}",
-                    str(crate / "examples" / "c" / "main.c"), str(lib), "-lm", "-lpthread",
-                    "-ldl", "-o", str(exe)], check=True, capture_output=True, timeout=120)
+    subprocess.run(
+        [
+            cc,
+            "-O2",
+            "-std=c11",
+            f"-I{crate / 'include'}",
+            str(crate / "examples" / "c" / "main.c"),
+            str(lib),
+            "-lm",
+            "-lpthread",
+            "-ldl",
+            "-o",
+            str(exe),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     runner = qemu_runner(target)
     demo = subprocess.run([*runner, str(exe)], capture_output=True, text=True, timeout=240)
     assert demo.returncode == 0, demo.stderr
@@ -304,8 +355,12 @@ def test_tcp_server_under_qemu_answers_ping_and_run(cross_crates, host, target):
     _, res = cross_crates(target)
     man = res.manifest
     exe = binary_path(res.crate_dir, man, "server")
-    proc = subprocess.Popen([*qemu_runner(target), str(exe), "--ip", "127.0.0.1", "--port",
-                             "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*qemu_runner(target), str(exe), "--ip", "127.0.0.1", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = proc.stdout.readline()  # "cnmpc-gen server formation listening on IP:PORT"
         m = re.search(r"listening on 127\.0\.0\.1:(\d+)", line)
@@ -321,9 +376,13 @@ def test_tcp_server_under_qemu_answers_ping_and_run(cross_crates, host, target):
         assert [g.initial_guess_source for g in got] == ["client", "warm", "warm"]
 
         def as_dict(a):
-            return {"status": a.exit_status, "outer": a.num_outer_iterations,
-                    "inner": a.num_inner_iterations, "cost": a.cost,
-                    "z": np.asarray(a.solution)}
+            return {
+                "status": a.exit_status,
+                "outer": a.num_outer_iterations,
+                "inner": a.num_inner_iterations,
+                "cost": a.cost,
+                "z": np.asarray(a.solution),
+            }
 
         assert_agree(ref, [as_dict(a) for a in got])
         s.kill()

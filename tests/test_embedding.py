@@ -47,10 +47,10 @@ def states(man, count: int = 3) -> list[np.ndarray]:
         p = np.zeros(man.data["n_p"])
         for i in range(na):
             y = 0.5 * (i - (na - 1) / 2) + 0.15
-            p[offs["x0"] + 8 * i:offs["x0"] + 8 * i + 4] = [1.2 + 0.2 * k, y, 1.0, 1.0]
-            p[offs["u_prev"] + 3 * i:offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
-            p[offs["x_ref"] + 8 * i:offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
-        p[offs["obstacles"]:offs["obstacles"] + 5] = [3.0, 0.0, 1.0, 0.8, 10.0]
+            p[offs["x0"] + 8 * i : offs["x0"] + 8 * i + 4] = [1.2 + 0.2 * k, y, 1.0, 1.0]
+            p[offs["u_prev"] + 3 * i : offs["u_prev"] + 3 * i + 3] = [9.82, 0.0, 0.0]
+            p[offs["x_ref"] + 8 * i : offs["x_ref"] + 8 * i + 3] = [6.0, y, 1.0]
+        p[offs["obstacles"] : offs["obstacles"] + 5] = [3.0, 0.0, 1.0, 0.8, 10.0]
         out.append(p)
     return out
 
@@ -61,8 +61,7 @@ def reference(crate_dir, ps, z0) -> list:
 
 
 def run(cmd, cwd, timeout=300, env=None) -> str:
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env=env)
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, f"{cmd}: {proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     return proc.stdout
 
@@ -96,9 +95,25 @@ def c_example(crate):
     assert shutil.which("cc"), "a C compiler (cc) is a requirement of cnmpc-gen"
     exe = crate_dir / "target" / "release" / "c_example"
     # The documented command (docs/embedding.md), with warnings as errors.
-    run(["cc", "-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-Iinclude",
-         "examples/c/main.c", "target/release/libcnmpc_solver.a", "-lm", "-lpthread", "-ldl",
-         "-o", str(exe)], crate_dir)
+    run(
+        [
+            "cc",
+            "-O2",
+            "-std=c11",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-Iinclude",
+            "examples/c/main.c",
+            "target/release/libcnmpc_solver.a",
+            "-lm",
+            "-lpthread",
+            "-ldl",
+            "-o",
+            str(exe),
+        ],
+        crate_dir,
+    )
     assert (crate_dir / "include" / f"{spec.name}.h").is_file()
     return exe
 
@@ -116,15 +131,20 @@ def test_c_example_matches_solve_stdin(crate, c_example):
     z0 = cold_guess(man)
     text = "".join(" ".join(repr(float(v)) for v in [*p, *z0]) + "\n" for p in ps)
     text += " ".join("1.0" for _ in range(5)) + "\n"  # wrong length
-    proc = subprocess.run([str(c_example), "--stdin"], input=text, capture_output=True,
-                          text=True, timeout=120, check=True)
+    proc = subprocess.run(
+        [str(c_example), "--stdin"],
+        input=text,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     lines = proc.stdout.splitlines()
     assert len(lines) == len(ps) + 1 and lines[-1].startswith("ERR 3003"), proc.stdout
     for line, ref in zip(lines, reference(crate_dir, ps, z0), strict=False):
         tok = line.split()
         assert tok[0] == "OK" and tok[1] == ref.exit_status
-        assert (int(tok[2]), int(tok[3])) == (ref.num_outer_iterations,
-                                              ref.num_inner_iterations)
+        assert (int(tok[2]), int(tok[3])) == (ref.num_outer_iterations, ref.num_inner_iterations)
         z = np.array([float(t) for t in tok[6:]])
         # Same code, same inputs, no time limit: bit-identical.
         np.testing.assert_array_equal(z, ref.solution)
@@ -139,10 +159,15 @@ def test_inprocess_matches_solve_stdin(crate):
         sols = [s.solve_raw(p, initial_guess=z0) for p in ps]
         assert all(sol.initial_guess_source == "client" for sol in sols)
         offs = {b["name"]: b["offset"] for b in man.data["layout"]["p"]}
-        block = lambda name: ps[0][offs[name]:offs[name] + 8 * NA].reshape(NA, 8)  # noqa: E731
+        block = lambda name: ps[0][offs[name] : offs[name] + 8 * NA].reshape(NA, 8)  # noqa: E731
         s.transport.reset_warm_start()  # a guess keeps carried multipliers: forget them
-        typed = s.solve(x0=block("x0"), u_prev=[[9.82, 0, 0]] * NA, x_ref=block("x_ref"),
-                        obstacles=[(3, 0, 1, 0.8, 10)], initial_guess=z0)
+        typed = s.solve(
+            x0=block("x0"),
+            u_prev=[[9.82, 0, 0]] * NA,
+            x_ref=block("x_ref"),
+            obstacles=[(3, 0, 1, 0.8, 10)],
+            initial_guess=z0,
+        )
     for sol, ref in zip(sols, reference(crate_dir, ps, z0), strict=True):
         assert sol.exit_status == ref.exit_status
         assert sol.num_inner_iterations == ref.num_inner_iterations
@@ -155,8 +180,10 @@ def test_inprocess_matches_solve_stdin(crate):
 def test_inprocess_warm_start_and_errors_as_the_client(crate):
     _, crate_dir, man = crate
     p = states(man)[0]
-    with InProcessSolver(crate_dir) as s, open_solver("stdin", crate_dir,
-                                                      no_time_limit=True) as ref:
+    with (
+        InProcessSolver(crate_dir) as s,
+        open_solver("stdin", crate_dir, no_time_limit=True) as ref,
+    ):
         first, second = s.solve_raw(p), s.solve_raw(p)
         assert (first.initial_guess_source, second.initial_guess_source) == ("cold", "warm")
         r1, r2 = ref.solve_raw(p), ref.solve_raw(p)  # solve-stdin: cold, then shifted
@@ -194,8 +221,10 @@ def test_inprocess_warm_starts_as_the_tcp_server(crate):
         for kw in calls:
             a, b = ours.solve_raw(**kw), server.solve_raw(**kw)
             assert a.initial_guess_source == b.initial_guess_source
-            assert (a.exit_status, a.num_inner_iterations) == (b.exit_status,
-                                                               b.num_inner_iterations)
+            assert (a.exit_status, a.num_inner_iterations) == (
+                b.exit_status,
+                b.num_inner_iterations,
+            )
             np.testing.assert_array_equal(a.solution, b.solution)
             np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
 
@@ -215,13 +244,21 @@ def test_every_transport_answers_as_inproc(crate, kind):
     for k in ("inproc", kind):
         with open_solver(k, crate_dir) as s:
             assert s.transport.name == k
-            answers[k] = [s.solve_raw(p, initial_guess=z0 if run.get("guess") else None,
-                                      cold_start=run.get("cold_start", False))
-                          for p, run in zip(ps, RUNS, strict=True)]
+            answers[k] = [
+                s.solve_raw(
+                    p,
+                    initial_guess=z0 if run.get("guess") else None,
+                    cold_start=run.get("cold_start", False),
+                )
+                for p, run in zip(ps, RUNS, strict=True)
+            ]
     for a, b in zip(answers["inproc"], answers[kind], strict=True):
-        assert (a.exit_status, a.num_outer_iterations, a.num_inner_iterations,
-                a.initial_guess_source) == (b.exit_status, b.num_outer_iterations,
-                                            b.num_inner_iterations, b.initial_guess_source)
+        assert (
+            a.exit_status,
+            a.num_outer_iterations,
+            a.num_inner_iterations,
+            a.initial_guess_source,
+        ) == (b.exit_status, b.num_outer_iterations, b.num_inner_iterations, b.initial_guess_source)
         np.testing.assert_array_equal(a.solution, b.solution)
         assert a.cost == pytest.approx(b.cost, rel=1e-12)
         assert a.f_inf_norm == pytest.approx(b.f_inf_norm, rel=1e-12, abs=1e-300)
@@ -283,8 +320,11 @@ def test_inprocess_two_solvers_on_two_threads(crate):
 
 # -- cross-builds -----------------------------------------------------------------------------
 def _uninstalled_target() -> str:
-    for t in ("aarch64-unknown-linux-gnu", "armv7-unknown-linux-gnueabihf",
-              "riscv64gc-unknown-linux-gnu"):
+    for t in (
+        "aarch64-unknown-linux-gnu",
+        "armv7-unknown-linux-gnueabihf",
+        "riscv64gc-unknown-linux-gnu",
+    ):
         if t != host_triple() and not rust_target_installed(t):
             return t
     raise AssertionError("every candidate cross target is installed: add an uninstalled one")
@@ -317,16 +357,22 @@ def test_cross_c_compiler_defaults_and_user_values(monkeypatch, tmp_path):
     with pytest.raises(CrossTargetError, match="CC_aarch64_unknown_linux_gnu='nope-gcc'"):
         check_target(target, {"CC_aarch64_unknown_linux_gnu": "nope-gcc"})
     # User-set values win (here the host's cc / ar stand in for a cross toolchain).
-    env = check_target(target, {"CC_aarch64_unknown_linux_gnu": "cc -O2",
-                                "AR_aarch64_unknown_linux_gnu": "ar"})
-    assert env == {"RUSTC": "/opt/rust/rustc", "CC_aarch64_unknown_linux_gnu": "cc -O2",
-                   "AR_aarch64_unknown_linux_gnu": "ar",
-                   "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc"}
+    env = check_target(
+        target, {"CC_aarch64_unknown_linux_gnu": "cc -O2", "AR_aarch64_unknown_linux_gnu": "ar"}
+    )
+    assert env == {
+        "RUSTC": "/opt/rust/rustc",
+        "CC_aarch64_unknown_linux_gnu": "cc -O2",
+        "AR_aarch64_unknown_linux_gnu": "ar",
+        "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "cc",
+    }
     if shutil.which("aarch64-linux-gnu-gcc") and shutil.which("aarch64-linux-gnu-ar"):
         assert check_target(target, {}) == {
-            "RUSTC": "/opt/rust/rustc", "CC_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-gcc",
+            "RUSTC": "/opt/rust/rustc",
+            "CC_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-gcc",
             "AR_aarch64_unknown_linux_gnu": "aarch64-linux-gnu-ar",
-            "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "aarch64-linux-gnu-gcc"}
+            "CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER": "aarch64-linux-gnu-gcc",
+        }
     with pytest.raises(CrossTargetError, match="set CC_x86_64_unknown_freebsd"):
         check_target("x86_64-unknown-freebsd", {})
 

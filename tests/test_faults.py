@@ -38,9 +38,15 @@ W = 3 * NA  # numbers per input
 
 def _manifest() -> dict:
     blocks = [("x0", 0), ("u_prev", 8 * NA), ("x_ref", 11 * NA), ("obstacles", 19 * NA)]
-    return {"agents": NA, "horizon": N, "obstacle_capacity": 1, "n_z": N * W,
-            "n_p": 19 * NA + 5, "n_f": 1,
-            "layout": {"p": [{"name": n, "offset": o} for n, o in blocks]}}
+    return {
+        "agents": NA,
+        "horizon": N,
+        "obstacle_capacity": 1,
+        "n_z": N * W,
+        "n_p": 19 * NA + 5,
+        "n_f": 1,
+        "layout": {"p": [{"name": n, "offset": o} for n, o in blocks]},
+    }
 
 
 def _plan_of(call: int) -> list[float]:
@@ -74,19 +80,25 @@ class FlakyTransport:
             self._refuse = self.ping_failures
             raise SolverConnectionError(f"fake: run {call} lost")
         z = [float("nan")] * (N * W) if call in self.nan else _plan_of(call)
-        return {"exit_status": "Converged", "num_outer_iterations": 1,
-                "num_inner_iterations": 1, "last_problem_norm_fpr": 0.0,
-                "delta_y_norm_over_c": 0.0, "solve_time_ms": 0.1, "penalty": 1.0,
-                "solution": z, "lagrange_multipliers": [],
-                "initial_guess_source": "client" if "initial_guess" in request["Run"]
-                else "warm"}
+        return {
+            "exit_status": "Converged",
+            "num_outer_iterations": 1,
+            "num_inner_iterations": 1,
+            "last_problem_norm_fpr": 0.0,
+            "delta_y_norm_over_c": 0.0,
+            "solve_time_ms": 0.1,
+            "penalty": 1.0,
+            "solution": z,
+            "lagrange_multipliers": [],
+            "initial_guess_source": "client" if "initial_guess" in request["Run"] else "warm",
+        }
 
     def close(self):
         pass
 
 
 def _input(plan: list[float], j: int) -> np.ndarray:
-    return np.asarray(plan[j * W:(j + 1) * W]).reshape(NA, 3)
+    return np.asarray(plan[j * W : (j + 1) * W]).reshape(NA, 3)
 
 
 def test_fallback_plan_shifts_and_runs_out():
@@ -99,13 +111,12 @@ def test_fallback_plan_shifts_and_runs_out():
         np.testing.assert_array_equal(plan.fallback(10 + j), _input(z, j))
         assert plan.remaining(10 + j) == N - j
     assert plan.fallback_steps == N - 1
-    with pytest.raises(C.FallbackExhaustedError, match=r"step 14: .*step 10, 4 steps ago") \
-            as e:
+    with pytest.raises(C.FallbackExhaustedError, match=r"step 14: .*step 10, 4 steps ago") as e:
         plan.fallback(10 + N, cause=ConnectionError("gone"))
     assert e.value.step == 14 and e.value.last_good_step == 10
     assert isinstance(e.value.__cause__, ConnectionError)
     # The guess for step 12: the plan from input 2 on, the last input repeated.
-    np.testing.assert_array_equal(plan.guess(12), z[2 * W:] + z[-W:] * 2)
+    np.testing.assert_array_equal(plan.guess(12), z[2 * W :] + z[-W:] * 2)
     assert plan.guess(10 + N) is None
     with pytest.raises(ValueError, match="expected 24 values"):
         plan.accept(z[:-1], step=11)
@@ -125,8 +136,8 @@ def test_controller_flies_the_plan_recovers_and_guesses():
     assert steps[3].solution is None and "run 3 lost" in steps[3].error
     assert steps[3].recovery == steps[4].recovery == "reconnected"
     z2 = _plan_of(2)
-    assert t.runs[4]["initial_guess"] == z2[2 * W:] + z2[-W:] * 2  # shifted to step 4
-    assert t.runs[5]["initial_guess"] == z2[3 * W:] + z2[-W:] * 3  # shifted to step 5
+    assert t.runs[4]["initial_guess"] == z2[2 * W :] + z2[-W:] * 2  # shifted to step 4
+    assert t.runs[5]["initial_guess"] == z2[3 * W :] + z2[-W:] * 3  # shifted to step 5
     assert "initial_guess" not in t.runs[6]  # the solver's own warm start again
     np.testing.assert_array_equal(steps[5].u0, _input(_plan_of(5), 0))
     assert ctl.plan.fallback_steps == 2 and ctl.recoveries == 2 and not ctl.lost
@@ -149,8 +160,9 @@ def test_controller_plan_runs_out_after_the_horizon():
     p = np.zeros(19 * NA + 5)
     for k in range(2 + N - 1):  # steps 0, 1 solved; 2 .. N on the fallback
         assert ctl.solve_raw(p, step=k).recovered == (k >= 2)
-    with pytest.raises(C.FallbackExhaustedError,
-                       match=rf"step {N + 1}: .*last solution was at step 1") as e:
+    with pytest.raises(
+        C.FallbackExhaustedError, match=rf"step {N + 1}: .*last solution was at step 1"
+    ) as e:
         ctl.solve_raw(p, step=N + 1)
     assert isinstance(e.value.__cause__, SolverConnectionError)
 
@@ -199,6 +211,7 @@ def _kill_after(sv: Solver, k_kill: int):
             pids.append(proc.pid)
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
+
     return progress, pids
 
 
@@ -214,6 +227,7 @@ def _fly(spec, crate, k_kill, steps=None, launch_failures=0, monkeypatch=None):
             if len(calls) <= launch_failures:
                 raise impl.ServerStartError(f"test: launch {len(calls)} refused")
             return orig(*a, **kw)
+
         monkeypatch.setattr(impl.ServerProcess, "launch", classmethod(launch))
     progress, pids = _kill_after(sv, k_kill)
     try:
@@ -226,8 +240,10 @@ def _fly(spec, crate, k_kill, steps=None, launch_failures=0, monkeypatch=None):
 def _safe(log: SimLog, spec) -> None:
     pos = log.x[:, :, :3]
     assert np.all(np.isfinite(log.x))
-    assert metrics.separation_shortfall(pos, spec.separation.r_safety,
-                                        spec.separation.half_height) <= MAX_SHORTFALL_M
+    assert (
+        metrics.separation_shortfall(pos, spec.separation.r_safety, spec.separation.half_height)
+        <= MAX_SHORTFALL_M
+    )
     assert metrics.obstacle_penetration(pos, log.obstacles) <= MAX_PENETRATION_M
     assert metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max) <= 1e-9
     final = np.linalg.norm(pos[-1] - log.x_ref[-1, :, :3], axis=-1)
@@ -257,7 +273,7 @@ def test_server_killed_mid_flight_is_restarted(formation, tmp_path):
     want = np.concatenate([last_good[2:], np.repeat(last_good[-1:], 2, axis=0)]).ravel()
     np.testing.assert_array_equal(q["initial_guess"], want)
     assert a["initial_guess_source"] == "client"
-    assert all("initial_guess" not in q for q, _ in answered[k_kill + 1:])
+    assert all("initial_guess" not in q for q, _ in answered[k_kill + 1 :])
     np.testing.assert_array_equal(log.u[k_kill + 1], _plan(a, na)[0])
     _safe(log, spec)
     summ = summarize(log, spec)
@@ -273,15 +289,18 @@ def test_server_killed_mid_flight_is_restarted(formation, tmp_path):
     old = log.to_dict()
     del old["recovered"]
     back = SimLog.from_dict(old)
-    assert back.recovered == [False] * k_max and summarize(back, spec)["solver"][
-        "recovered_steps"] == 0
+    assert (
+        back.recovered == [False] * k_max
+        and summarize(back, spec)["solver"]["recovered_steps"] == 0
+    )
 
 
 def test_server_down_for_several_steps_flies_the_shifted_plan(formation, monkeypatch):
     spec, crate = formation
     na, k_kill = spec.agents, 40
-    log, rec, _, _ = _fly(spec, crate, k_kill, steps=120, launch_failures=3,
-                          monkeypatch=monkeypatch)
+    log, rec, _, _ = _fly(
+        spec, crate, k_kill, steps=120, launch_failures=3, monkeypatch=monkeypatch
+    )
     # Restart refused at steps 40, 41, 42; it works at step 43, which is solved.
     assert [k for k, r in enumerate(log.recovered) if r] == [40, 41, 42]
     assert log.steps == 120 and log.exit_status[43] != NO_ANSWER
@@ -289,8 +308,10 @@ def test_server_down_for_several_steps_flies_the_shifted_plan(formation, monkeyp
     for j in (1, 2, 3):
         np.testing.assert_array_equal(log.u[k_kill - 1 + j], last_good[j])
     pos = log.x[:, :, :3]
-    assert metrics.separation_shortfall(pos, spec.separation.r_safety,
-                                        spec.separation.half_height) <= MAX_SHORTFALL_M
+    assert (
+        metrics.separation_shortfall(pos, spec.separation.r_safety, spec.separation.half_height)
+        <= MAX_SHORTFALL_M
+    )
     assert metrics.obstacle_penetration(pos, log.obstacles) <= MAX_PENETRATION_M
     assert summarize(log, spec)["solver"]["recovered_steps"] == 3
 
@@ -311,8 +332,7 @@ def test_reconnect_to_a_server_started_elsewhere(formation):
     """Solver.connect: the server dies and comes back on the same port; reconnect retries
     with backoff until it answers; with nobody coming back it gives up in time, clearly."""
     _, crate = formation
-    server = impl.ServerProcess.launch(crate, "127.0.0.1", None, None, (),
-                                       time.monotonic() + 10)
+    server = impl.ServerProcess.launch(crate, "127.0.0.1", None, None, (), time.monotonic() + 10)
     port = server.port
     sv = Solver.connect("127.0.0.1", port, crate_dir=crate, timeout=2.0)
     try:
@@ -322,16 +342,23 @@ def test_reconnect_to_a_server_started_elsewhere(formation):
         with pytest.raises(SolverConnectionError):
             sv.ping()
         back: list = []
-        threading.Timer(0.3, lambda: back.append(impl.ServerProcess.launch(
-            crate, "127.0.0.1", port, None, (), time.monotonic() + 10))).start()
+        threading.Timer(
+            0.3,
+            lambda: back.append(
+                impl.ServerProcess.launch(crate, "127.0.0.1", port, None, (), time.monotonic() + 10)
+            ),
+        ).start()
         t0 = time.monotonic()
         assert sv.recover(timeout=5.0) == "reconnected"
         assert 0.25 < time.monotonic() - t0 < 5.0 and back
         back[0].stop()
         back[0].wait(5)
         t0 = time.monotonic()
-        with pytest.raises(SolverConnectionError, match=r"did not answer Ping within 0.4 s "
-                                                        r"\(\d+ attempts\)"):
+        with pytest.raises(
+            SolverConnectionError,
+            match=r"did not answer Ping within 0.4 s "
+            r"\(\d+ attempts\)",
+        ):
             sv.reconnect(timeout=0.4)
         assert time.monotonic() - t0 < 2.0
         with pytest.raises(SolverConnectionError, match="not started by this client"):

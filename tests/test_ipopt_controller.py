@@ -69,8 +69,9 @@ def test_flies_over_a_short_cylinder_without_detour(two):
     assert np.min(np.hypot(xs[1:, 0, 0] - 3, xs[1:, 0, 1])) < 0.1  # it passes over the centre
     assert np.min(xs[1:, 0, 2]) > 1.0  # above the top
     assert np.max(np.abs(xs[:, 0, 1])) < 1e-3  # no sideways push
-    c_short, c_tall, c_free = (metrics.cost(spec, p, z) for p, z in
-                               ((short, z_short), (tall, z_tall), (free, z_free)))
+    c_short, c_tall, c_free = (
+        metrics.cost(spec, p, z) for p, z in ((short, z_short), (tall, z_tall), (free, z_free))
+    )
     assert abs(c_short - c_free) <= 1e-6 * c_free, (c_short, c_free)
     assert c_tall > 1.01 * c_short, (c_tall, c_short)
     xt = metrics.predicted_states(spec, tall, z_tall)
@@ -83,8 +84,9 @@ def test_flies_over_a_short_cylinder_without_detour(two):
 @pytest.mark.parametrize("dz, stacked", [(1.3, True), (0.5, False)])
 def test_crossing_one_above_the_other(two, dz, stacked):
     spec, t = two
-    x0, xr = states(2, [[-1, 0, 1], [1, 0, 1 + dz]], [[1, 0, 1], [-1, 0, 1 + dz]],
-                    [[1, 0, 0], [-1, 0, 0]])
+    x0, xr = states(
+        2, [[-1, 0, 1], [1, 0, 1 + dz]], [[1, 0, 1], [-1, 0, 1 + dz]], [[1, 0, 0], [-1, 0, 0]]
+    )
     p = hover_p(spec, x0, xr)
     a = run(t, p, cold_start=True)
     z = np.asarray(a["solution"])
@@ -133,8 +135,13 @@ def test_constraints_hold_in_numpy_and_penalty_is_exact():
         assert t.last.multiplier_max < a["penalty"] / 10, t.last.multiplier_max
         pos = metrics.predicted_states(spec, p, z)[1:, :, :3]
         obs = np.min(np.hypot(pos[..., 0] - 3, pos[..., 1])) - 0.8
-        sep = min(np.min(np.hypot(*(pos[:, i, :2] - pos[:, k, :2]).T)) for i, k in
-                  ((0, 1), (0, 2), (1, 2))) - spec.separation.r_safety
+        sep = (
+            min(
+                np.min(np.hypot(*(pos[:, i, :2] - pos[:, k, :2]).T))
+                for i, k in ((0, 1), (0, 2), (1, 2))
+            )
+            - spec.separation.r_safety
+        )
         u = z.reshape(-1, 3, 3)
         rate = 0.07 - np.max(np.abs(np.diff(u[..., 1:], axis=0)))
         active |= np.array([obs, sep, rate]) < 1e-5
@@ -165,8 +172,9 @@ def test_screening_is_sound_and_changes_nothing():
 def test_infeasible_start_still_answers(two):
     spec, t = two
     # 0.2 m apart at one altitude, closing: the first predicted positions are inside.
-    x0, xr = states(2, [[0, -0.1, 1], [0, 0.1, 1]], [[0, -0.1, 1], [0, 0.1, 1]],
-                    [[0, 0.5, 0], [0, -0.5, 0]])
+    x0, xr = states(
+        2, [[0, -0.1, 1], [0, 0.1, 1]], [[0, -0.1, 1], [0, 0.1, 1]], [[0, 0.5, 0], [0, -0.5, 0]]
+    )
     p = hover_p(spec, x0, xr)
     a = run(t, p, cold_start=True)
     z = np.asarray(a["solution"])
@@ -219,8 +227,11 @@ def test_warm_start_shifts_and_protocol(two):
         c = run(t, p, initial_guess=guess.tolist())
     finally:
         t.reference.solve = solve
-    assert [a["initial_guess_source"], b["initial_guess_source"],
-            c["initial_guess_source"]] == ["cold", "warm", "client"]
+    assert [a["initial_guess_source"], b["initial_guess_source"], c["initial_guess_source"]] == [
+        "cold",
+        "warm",
+        "client",
+    ]
     np.testing.assert_array_equal(seen[0], np.tile(spec.u_ref, 60))
     za = np.asarray(a["solution"])
     np.testing.assert_array_equal(seen[1], np.concatenate([za[6:], za[-6:]]))
@@ -231,8 +242,12 @@ def test_warm_start_shifts_and_protocol(two):
     assert t.request({"Run": {"parameter": [0.0]}})["code"] == 3003
     assert t.request({"Run": {"parameter": list(p), "initial_guess": [1.0]}})["code"] == 1600
     assert t.request({"Run": {"parameter": list(p), "initial_gues": None}})["code"] == 1000
-    assert t.request({"Run": {"parameter": list(p), "initial_guess": list(guess),
-                              "cold_start": True}})["code"] == 1000
+    assert (
+        t.request(
+            {"Run": {"parameter": list(p), "initial_guess": list(guess), "cold_start": True}}
+        )["code"]
+        == 1000
+    )
     assert exit_status("Maximum_Iterations_Exceeded", True) == "NotConvergedIterations"
     assert exit_status("Maximum_WallTime_Exceeded", True) == "NotConvergedOutOfTime"
     assert exit_status("Solved_To_Acceptable_Level", True) == "Converged"

@@ -40,7 +40,7 @@ def _fly(spec, solve, seed: int = 7) -> tuple[np.ndarray, list[str], list[int]]:
         p = lay.pack_p(x, u_prev, x_ref, obstacles)
         z, status, n_inner = solve(p, guess)
         z = np.asarray(z, float)
-        guess = np.concatenate([z[3 * na:], z[-3 * na:]])  # OpEn-style shift
+        guess = np.concatenate([z[3 * na :], z[-3 * na :]])  # OpEn-style shift
         u = lay.z_to_inputs(z)[0].reshape(na, NU)
         x = euler_np(x, u, spec.model, spec.horizon.ts) + rng.standard_normal(x.shape) * std
         u_prev = u
@@ -58,6 +58,7 @@ def test_opengen_client_flies_the_native_closed_loop(crates, tmp_path):
     open_server = ServerProcess(res.crate_dir, log_dir=tmp_path)
     try:
         with Solver.connect(*native_server.addr, manifest=read_manifest(res.crate_dir)) as s:
+
             def native(p, guess):
                 sol = s.solve_raw(p)  # the server's own warm start
                 return sol.solution, sol.exit_status, sol.num_inner_iterations
@@ -67,9 +68,11 @@ def test_opengen_client_flies_the_native_closed_loop(crates, tmp_path):
         mng = OptimizerTcpManager(ip=open_server.addr[0], port=open_server.addr[1])
 
         def openclient(p, guess):
-            resp = mng.call([float(v) for v in p],
-                            None if guess is None else [float(v) for v in guess],
-                            buffer_len=1 << 16)
+            resp = mng.call(
+                [float(v) for v in p],
+                None if guess is None else [float(v) for v in guess],
+                buffer_len=1 << 16,
+            )
             assert resp.is_ok(), resp.get()
             st = resp.get()
             return st.solution, st.exit_status, st.num_inner_iterations
@@ -97,8 +100,10 @@ def test_explicit_multipliers_replace_the_carried_duals(crates, tmp_path):
     x_ref[:, :3] = np.asarray(sc.references[-1].positions, float)
     u_prev = np.tile([spec.model.g, 0.0, 0.0], (spec.agents, 1))
     p = [float(v) for v in lay.pack_p(x0, u_prev, x_ref, [c.as_param() for c in sc.obstacles])]
-    a, b = ServerProcess(res.crate_dir, log_dir=tmp_path), ServerProcess(res.crate_dir,
-                                                                          log_dir=tmp_path)
+    a, b = (
+        ServerProcess(res.crate_dir, log_dir=tmp_path),
+        ServerProcess(res.crate_dir, log_dir=tmp_path),
+    )
     try:
         ma = OptimizerTcpManager(ip=a.addr[0], port=a.addr[1])
         mb = OptimizerTcpManager(ip=b.addr[0], port=b.addr[1])

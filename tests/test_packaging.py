@@ -25,23 +25,44 @@ def test_non_editable_install_builds_a_crate(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     vpy = venv / "bin" / "python"
-    site = subprocess.run([str(vpy), "-c", "import sysconfig; print(sysconfig.get_paths()"
-                           "['purelib'])"], capture_output=True, text=True, check=True)
+    site = subprocess.run(
+        [str(vpy), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     (Path(site.stdout.strip()) / "_parent_env.pth").write_text(
-        "\n".join(_parent_site_dirs()) + "\n")
-    pip = subprocess.run([str(vpy), "-m", "pip", "install", "-q", "--no-deps", str(ROOT)],
-                         capture_output=True, text=True)
+        "\n".join(_parent_site_dirs()) + "\n"
+    )
+    pip = subprocess.run(
+        [str(vpy), "-m", "pip", "install", "-q", "--no-deps", str(ROOT)],
+        capture_output=True,
+        text=True,
+    )
     assert pip.returncode == 0, pip.stdout + pip.stderr
-    probe = subprocess.run([str(vpy), "-c",
-                            "import codegen.backend.render as r, casadi; "
-                            "print(r.templates_root())"],
-                           cwd=tmp_path, capture_output=True, text=True)
+    probe = subprocess.run(
+        [str(vpy), "-c", "import codegen.backend.render as r, casadi; print(r.templates_root())"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert probe.returncode == 0, probe.stderr
     assert str(venv) in probe.stdout  # the installed copy, not the source tree
     out = tmp_path / "crate"
-    proc = subprocess.run([str(venv / "bin" / "cnmpc-gen"), "build",
-                           str(PROBLEMS / "formation.yaml"), "--set", "agents=2",
-                           "--out", str(out)], cwd=tmp_path, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            str(venv / "bin" / "cnmpc-gen"),
+            "build",
+            str(PROBLEMS / "formation.yaml"),
+            "--set",
+            "agents=2",
+            "--out",
+            str(out),
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (out / "target" / "release" / "server").is_file()
     assert (out / "python" / "cnmpc_client.py").is_file()

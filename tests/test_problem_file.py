@@ -90,19 +90,28 @@ def test_formation_equals_problem_md():
     assert sc.num_steps(spec.horizon.ts) == 300
 
 
-RECOMMENDED_SOLVER = S.SolverSpec(method="alm", scaling="normalized", initial_penalty=1000.0,
-                                  max_penalty=1e6, max_outer_iterations=10,
-                                  max_inner_iterations=150, warm_start_duals=True,
-                                  unreachable_ratio=0.9)
+RECOMMENDED_SOLVER = S.SolverSpec(
+    method="alm",
+    scaling="normalized",
+    initial_penalty=1000.0,
+    max_penalty=1e6,
+    max_outer_iterations=10,
+    max_inner_iterations=150,
+    warm_start_duals=True,
+    unreachable_ratio=0.9,
+)
 
 
 def test_formation_writes_every_key():
     """formation.yaml doubles as a template: every key written explicitly, the defaults but for
     the recommended solver settings and margins."""
     spec = load_problem(PROBLEMS / "formation.yaml")
-    expected = S.ProblemSpec(name="formation", solver=RECOMMENDED_SOLVER,
-                             separation=S.SeparationSpec(margin=0.1),
-                             obstacles=S.ObstaclesSpec(margin=0.1))
+    expected = S.ProblemSpec(
+        name="formation",
+        solver=RECOMMENDED_SOLVER,
+        separation=S.SeparationSpec(margin=0.1),
+        obstacles=S.ObstaclesSpec(margin=0.1),
+    )
     assert dataclasses.replace(spec, scenario=None) == expected
     text = (PROBLEMS / "formation.yaml").read_text()
     for path in SCHEMA:
@@ -131,7 +140,11 @@ def test_obstacle_course():
     assert sc.start == tuple((0.0, 0.6 * (i - 3.5), 1.0) for i in range(1, 7))
     assert sc.references[0].positions == tuple((16.0, 0.6 * (i - 3.5), 1.0) for i in range(1, 7))
     assert [o.as_param() for o in sc.obstacles] == [
-        (4, 0.5, 1, 0.6, 10), (7, -0.9, 1, 0.7, 10), (10, 0.4, 1, 0.9, 10), (13, -0.5, 1, 0.5, 10)]
+        (4, 0.5, 1, 0.6, 10),
+        (7, -0.9, 1, 0.7, 10),
+        (10, 0.4, 1, 0.9, 10),
+        (13, -0.5, 1, 0.5, 10),
+    ]
 
 
 def test_minimal_file_is_all_defaults():
@@ -169,41 +182,73 @@ def test_line_generator_defaults_and_axis():
 # ----------------------------------------------------------------------------- error messages
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("name: x\nagents: true\n", "p.yaml:2: agents: expected an integer, got boolean true"),
-    ("name: x\nagents: 0\n", "p.yaml:2: agents: must be >= 1, got 0"),
-    ("name: x\nhorizon:\n  N: 30.0\n", "p.yaml:3: horizon.N: expected an integer, got number 30.0"),
-    ("name: x\nhorizon:\n  ts: 0\n", "p.yaml:3: horizon.ts: must be > 0, got 0.0"),
-    ("name: x\nhorizon:\n  ts: '0.1'\n",
-     "p.yaml:3: horizon.ts: expected a number, got string '0.1'"),
-    ("name: x\nmodel: {g: .nan}\n", "p.yaml:2: model.g: must be finite, got .nan"),
-    ("name: x\nmodel:\n  tau_phi: -1\n", "p.yaml:3: model.tau_phi: must be > 0, got -1.0"),
-    ("name: x\nweights:\n  Qx: [5, 5, 20, 3, 3, 3, 8]\n",
-     "p.yaml:3: weights.Qx: expected 8 values, got 7"),
-    ("name: x\nweights:\n  Qu: [5, -1, 10]\n", "p.yaml:3: weights.Qu[1]: must be >= 0, got -1.0"),
-    ("name: x\nweights:\n  Qu: 5\n",
-     "p.yaml:3: weights.Qu: expected a list of 3 values, got integer 5"),
-    ("name: x\ninputs:\n  min: [5, 0.5, -0.4]\n",
-     "p.yaml:3: inputs.min[1]: must be < inputs.max[1] (0.4), got 0.5"),
-    ("name: x\nsolver:\n  penalty_update_factor: 1\n",
-     "p.yaml:3: solver.penalty_update_factor: must be > 1, got 1.0"),
-    ("name: x\nsolver:\n  initial_tolerance: 0\n",
-     "p.yaml:3: solver.initial_tolerance: must be > 0, got 0.0"),
-    ("name: x\nsolver:\n  lbfgs_memory: 0\n", "p.yaml:3: solver.lbfgs_memory: must be >= 1, got 0"),
-    ("name: x\nsolver:\n  scaling: normalised\n",
-     "p.yaml:3: solver.scaling: unknown value 'normalised'; did you mean 'normalized'? "
-     "(one of: none, normalized)"),
-    ("name: x\nserver:\n  port: 0\n", "p.yaml:3: server.port: must be >= 1, got 0"),
-    ("name: x\nserver:\n  ip: 300.1.1.1\n", "p.yaml:3: server.ip: not a valid IPv4 or IPv6 "
-     "address: '300.1.1.1' (use a literal such as 127.0.0.1, 0.0.0.0 or ::1, not a host name)"),
-    ("name: 2fast\n", "p.yaml:1: name: must match [A-Za-z][A-Za-z0-9_]* (a letter, then "
-     "letters, digits or _), got '2fast'"),
-    ("agents: 3\n", "p.yaml:1: name: required key is missing"),
-    ("name: x\nhorizon: 5\n", "p.yaml:2: horizon: expected a mapping of keys, got integer 5"),
-    ("name: x\nname: y\n", "p.yaml:2: name: duplicate key 'name'"),
-    ("name: [x\n", "p.yaml:2: YAML syntax error: expected ',' or ']', but got '<stream end>'"),
-    ("- 1\n", "p.yaml:1: expected a mapping of keys at the top level, got a list"),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("name: x\nagents: true\n", "p.yaml:2: agents: expected an integer, got boolean true"),
+        ("name: x\nagents: 0\n", "p.yaml:2: agents: must be >= 1, got 0"),
+        (
+            "name: x\nhorizon:\n  N: 30.0\n",
+            "p.yaml:3: horizon.N: expected an integer, got number 30.0",
+        ),
+        ("name: x\nhorizon:\n  ts: 0\n", "p.yaml:3: horizon.ts: must be > 0, got 0.0"),
+        (
+            "name: x\nhorizon:\n  ts: '0.1'\n",
+            "p.yaml:3: horizon.ts: expected a number, got string '0.1'",
+        ),
+        ("name: x\nmodel: {g: .nan}\n", "p.yaml:2: model.g: must be finite, got .nan"),
+        ("name: x\nmodel:\n  tau_phi: -1\n", "p.yaml:3: model.tau_phi: must be > 0, got -1.0"),
+        (
+            "name: x\nweights:\n  Qx: [5, 5, 20, 3, 3, 3, 8]\n",
+            "p.yaml:3: weights.Qx: expected 8 values, got 7",
+        ),
+        (
+            "name: x\nweights:\n  Qu: [5, -1, 10]\n",
+            "p.yaml:3: weights.Qu[1]: must be >= 0, got -1.0",
+        ),
+        (
+            "name: x\nweights:\n  Qu: 5\n",
+            "p.yaml:3: weights.Qu: expected a list of 3 values, got integer 5",
+        ),
+        (
+            "name: x\ninputs:\n  min: [5, 0.5, -0.4]\n",
+            "p.yaml:3: inputs.min[1]: must be < inputs.max[1] (0.4), got 0.5",
+        ),
+        (
+            "name: x\nsolver:\n  penalty_update_factor: 1\n",
+            "p.yaml:3: solver.penalty_update_factor: must be > 1, got 1.0",
+        ),
+        (
+            "name: x\nsolver:\n  initial_tolerance: 0\n",
+            "p.yaml:3: solver.initial_tolerance: must be > 0, got 0.0",
+        ),
+        (
+            "name: x\nsolver:\n  lbfgs_memory: 0\n",
+            "p.yaml:3: solver.lbfgs_memory: must be >= 1, got 0",
+        ),
+        (
+            "name: x\nsolver:\n  scaling: normalised\n",
+            "p.yaml:3: solver.scaling: unknown value 'normalised'; did you mean 'normalized'? "
+            "(one of: none, normalized)",
+        ),
+        ("name: x\nserver:\n  port: 0\n", "p.yaml:3: server.port: must be >= 1, got 0"),
+        (
+            "name: x\nserver:\n  ip: 300.1.1.1\n",
+            "p.yaml:3: server.ip: not a valid IPv4 or IPv6 address: '300.1.1.1' "
+            "(use a literal such as 127.0.0.1, 0.0.0.0 or ::1, not a host name)",
+        ),
+        (
+            "name: 2fast\n",
+            "p.yaml:1: name: must match [A-Za-z][A-Za-z0-9_]* (a letter, then "
+            "letters, digits or _), got '2fast'",
+        ),
+        ("agents: 3\n", "p.yaml:1: name: required key is missing"),
+        ("name: x\nhorizon: 5\n", "p.yaml:2: horizon: expected a mapping of keys, got integer 5"),
+        ("name: x\nname: y\n", "p.yaml:2: name: duplicate key 'name'"),
+        ("name: [x\n", "p.yaml:2: YAML syntax error: expected ',' or ']', but got '<stream end>'"),
+        ("- 1\n", "p.yaml:1: expected a mapping of keys at the top level, got a list"),
+    ],
+)
 def test_error_message(text, expected):
     assert one_issue(text) == expected
 
@@ -215,8 +260,10 @@ def test_yaml_float_without_dot_and_int_for_float():
 
 
 def test_ipv6_and_nullables():
-    spec = load_problem_text("name: x\nserver: {ip: '::1', token: s3cret}\n"
-                             "solver: {max_time_ms: null}\nweights: {Qn: [1,1,1,1,1,1,1,1]}\n")
+    spec = load_problem_text(
+        "name: x\nserver: {ip: '::1', token: s3cret}\n"
+        "solver: {max_time_ms: null}\nweights: {Qn: [1,1,1,1,1,1,1,1]}\n"
+    )
     assert spec.server.ip == "::1" and spec.server.token == "s3cret"
     assert spec.solver.max_time_ms is None and spec.weights.terminal == (1.0,) * 8
 
@@ -255,9 +302,14 @@ def test_all_issues_collected_in_file_order():
         solver: {method: foo, tolerance: .inf}
         """)
     assert [line.split(": ")[0:2] for line in lines] == [
-        ["p.yaml:1", "name"], ["p.yaml:3", "horizon.N"], ["p.yaml:3", "horizon.ts"],
-        ["p.yaml:5", "weights.Qx"], ["p.yaml:6", "weights.Qdu[1]"],
-        ["p.yaml:7", "solver.method"], ["p.yaml:7", "solver.tolerance"]]
+        ["p.yaml:1", "name"],
+        ["p.yaml:3", "horizon.N"],
+        ["p.yaml:3", "horizon.ts"],
+        ["p.yaml:5", "weights.Qx"],
+        ["p.yaml:6", "weights.Qdu[1]"],
+        ["p.yaml:7", "solver.method"],
+        ["p.yaml:7", "solver.tolerance"],
+    ]
 
 
 # ----------------------------------------------------------------------------- scenario errors
@@ -291,7 +343,8 @@ def test_scenario_errors():
         "    - {center: [3, 0, 1], radius: 0.8, height: 10}\n"
         "    - {center: [3, 0], radius: 0, hight: 1}\n"
         "  noise: {position: -0.1}\n"
-        "  seed: 1.5\n")
+        "  seed: 1.5\n"
+    )
     lines = issues_of(text)
     assert lines == [
         "p.yaml:10: scenario.references[1].positions.line.axes: unknown key 'axes'; "
@@ -313,48 +366,58 @@ def test_scenario_errors():
 
 def test_scenario_first_reference_at_zero_and_required_keys():
     assert one_issue(textwrap.dedent(SCEN).replace("at: 0", "at: 0.5")) == (
-        "p.yaml:7: scenario.references[0].at: the first reference change must be at 0, got 0.5")
+        "p.yaml:7: scenario.references[0].at: the first reference change must be at 0, got 0.5"
+    )
     assert issues_of("name: x\nscenario: {seed: 1}\n") == [
         f"p.yaml:2: scenario.{k}: required key is missing"
-        for k in ("duration", "start", "references")]
-    assert one_issue("name: x\nscenario:\n  duration: 1\n  start: {line: {center: [0,0,0]}}\n"
-                     "  references: []\n") == (
-        "p.yaml:5: scenario.references: expected at least 1 entry, got 0")
+        for k in ("duration", "start", "references")
+    ]
+    assert one_issue(
+        "name: x\nscenario:\n  duration: 1\n  start: {line: {center: [0,0,0]}}\n  references: []\n"
+    ) == ("p.yaml:5: scenario.references: expected at least 1 entry, got 0")
 
 
 def test_scenario_coincident_start():
     text = textwrap.dedent(SCEN).replace("[1, 0, 0]]", "[0, 0, 0]]")
     assert one_issue(text) == (
-        "p.yaml:5: scenario.start: agents 0 and 1 start at the same position [0.0, 0.0, 0.0]")
+        "p.yaml:5: scenario.start: agents 0 and 1 start at the same position [0.0, 0.0, 0.0]"
+    )
 
 
 def test_scenario_capacity_follows_overrides():
     path = PROBLEMS / "obstacle_course.yaml"
     with pytest.raises(ProblemFileError) as exc:
         load_problem(path, ["obstacles.capacity=2"])
-    line = next(k for k, t in enumerate(path.read_text().splitlines(), 1)
-                if t.startswith("  obstacles:"))
+    line = next(
+        k for k, t in enumerate(path.read_text().splitlines(), 1) if t.startswith("  obstacles:")
+    )
     assert str(exc.value) == (
-        f"{path}:{line}: scenario.obstacles: 4 obstacles but obstacles.capacity is 2")
+        f"{path}:{line}: scenario.obstacles: 4 obstacles but obstacles.capacity is 2"
+    )
 
 
 def test_explicit_positions_must_match_agents():
     path = PROBLEMS / "crossing.yaml"
     with pytest.raises(ProblemFileError) as exc:
         load_problem(path, ["agents=5"])
-    assert [i.path for i in exc.value.issues] == ["scenario.start",
-                                                  "scenario.references[0].positions"]
+    assert [i.path for i in exc.value.issues] == [
+        "scenario.start",
+        "scenario.references[0].positions",
+    ]
     assert "expected 5 positions" in exc.value.issues[0].message
-    line = next(k for k, t in enumerate(path.read_text().splitlines(), 1)
-                if t.startswith("  start:"))
+    line = next(
+        k for k, t in enumerate(path.read_text().splitlines(), 1) if t.startswith("  start:")
+    )
     assert exc.value.issues[0].location == f"{path}:{line}"
 
 
 def test_separate_scenario_file(tmp_path):
     problem = load_problem(PROBLEMS / "formation.yaml")
     f = tmp_path / "swap.yaml"
-    f.write_text("duration: 8\nstart: {line: {center: [0, 0, 1]}}\nreferences:\n"
-                 "  - {at: 0, positions: {line: {center: [0, 0, 1], axis: [0, -1, 0]}}}\n")
+    f.write_text(
+        "duration: 8\nstart: {line: {center: [0, 0, 1]}}\nreferences:\n"
+        "  - {at: 0, positions: {line: {center: [0, 0, 1], axis: [0, -1, 0]}}}\n"
+    )
     sc = load_scenario(f, problem, ["scenario.seed=7"])
     assert sc.duration == 8 and sc.seed == 7
     assert sc.references[0].positions == tuple(reversed(sc.start))
@@ -364,26 +427,42 @@ def test_separate_scenario_file(tmp_path):
     with pytest.raises(ProblemFileError) as exc:
         load_scenario(f, problem, ["agents=3"])
     assert str(exc.value).splitlines() == [
-        f"{f}:2: scenario.start: expected 4 positions (one [x, y, z] per agent, agents = 4), "
-        "got 1",
+        f"{f}:2: scenario.start: expected 4 positions (one [x, y, z] per agent, agents = 4), got 1",
         f"{f}:3: scenario.references[0].positions: expected 4 positions (one [x, y, z] per "
         "agent, agents = 4), got 1",
         "--set agents=3: agents: only scenario.* keys can be set here",
     ]
-    assert load_scenario_text("scenario:\n  duration: 1\n  start: {line: {center: [0,0,0]}}\n"
-                              "  references: [{at: 0, positions: {line: {center: [0,0,1]}}}]\n",
-                              "s.yaml", problem).duration == 1
+    assert (
+        load_scenario_text(
+            "scenario:\n  duration: 1\n  start: {line: {center: [0,0,0]}}\n"
+            "  references: [{at: 0, positions: {line: {center: [0,0,1]}}}]\n",
+            "s.yaml",
+            problem,
+        ).duration
+        == 1
+    )
 
 
 # ----------------------------------------------------------------------------- overrides
 
 
 def test_overrides_are_typed():
-    spec = load_problem(PROBLEMS / "formation.yaml", [
-        "agents=9", "solver.max_outer_iterations=5", "weights.Qx=[1,2,3,4,5,6,7,8]",
-        "solver.max_time_ms=null", "solver.tolerance=1e-5", "name=other",
-        "scenario.obstacles[0].radius=1.2", "weights.Qu[0]=7", "server.token=abc",
-        "inputs.reference=[9.82, 0, 0]", "solver.max_outer_iterations=6"])
+    spec = load_problem(
+        PROBLEMS / "formation.yaml",
+        [
+            "agents=9",
+            "solver.max_outer_iterations=5",
+            "weights.Qx=[1,2,3,4,5,6,7,8]",
+            "solver.max_time_ms=null",
+            "solver.tolerance=1e-5",
+            "name=other",
+            "scenario.obstacles[0].radius=1.2",
+            "weights.Qu[0]=7",
+            "server.token=abc",
+            "inputs.reference=[9.82, 0, 0]",
+            "solver.max_outer_iterations=6",
+        ],
+    )
     assert spec.agents == 9 and spec.solver.max_outer_iterations == 6  # applied in order
     assert spec.weights.Qx == (1, 2, 3, 4, 5, 6, 7, 8) and spec.weights.Qu == (7, 10, 10)
     assert spec.solver.max_time_ms is None and spec.solver.tolerance == 1e-5
@@ -396,10 +475,22 @@ def test_overrides_are_typed():
 
 
 def test_override_errors():
-    lines = issues_of("name: x\nhorizon: 5\n", [
-        "agents=nine", "agents=true", "weights.Qx=[1,2,3,4,5,6,7]", "solver.max_outer_iteratons=3",
-        "max_outer_iterations=3", "noequals", "a..b=1", "horizon.N=3", "solver.method=[",
-        "scenario.obstacles[0].radius=1", "server.port=70000"])
+    lines = issues_of(
+        "name: x\nhorizon: 5\n",
+        [
+            "agents=nine",
+            "agents=true",
+            "weights.Qx=[1,2,3,4,5,6,7]",
+            "solver.max_outer_iteratons=3",
+            "max_outer_iterations=3",
+            "noequals",
+            "a..b=1",
+            "horizon.N=3",
+            "solver.method=[",
+            "scenario.obstacles[0].radius=1",
+            "server.port=70000",
+        ],
+    )
     assert lines == [
         "p.yaml:2: horizon: expected a mapping of keys, got integer 5",
         "--set agents=true: agents: expected an integer, got boolean true",
@@ -427,8 +518,9 @@ def test_apply_overrides_on_spec():
     assert out.solver.tolerance == 1e-5 and out.scenario.seed == 2
     with pytest.raises(ProblemFileError) as exc:
         apply_overrides(spec, ["solver.lbfgs_memory=0"])
-    assert str(exc.value) == ("--set solver.lbfgs_memory=0: solver.lbfgs_memory: "
-                              "must be >= 1, got 0")
+    assert str(exc.value) == (
+        "--set solver.lbfgs_memory=0: solver.lbfgs_memory: must be >= 1, got 0"
+    )
 
 
 # ----------------------------------------------------------------------------- to_dict / schema
@@ -484,15 +576,15 @@ def _sections() -> dict[str, type]:
 
 def test_schema_matches_dataclasses():
     for prefix, cls in _sections().items():
-        keys = [p.rpartition(".")[2] for p in SCHEMA
-                if p.rpartition(".")[0] == prefix and p != prefix]
+        keys = [
+            p.rpartition(".")[2] for p in SCHEMA if p.rpartition(".")[0] == prefix and p != prefix
+        ]
         assert keys == [f.name for f in dataclasses.fields(cls)], prefix
 
 
 def test_docs_up_to_date():
     doc = (ROOT / "docs" / "problem-file.md").read_text()
-    assert update_docs(doc) == doc, "run: cnmpc-gen keys --write-docs " \
-                                    "docs/problem-file.md"
+    assert update_docs(doc) == doc, "run: cnmpc-gen keys --write-docs docs/problem-file.md"
     assert schema_markdown() in doc
     for path in SCHEMA:
         assert f"| `{path}` |" in doc

@@ -40,8 +40,7 @@ def error_of(answer: dict) -> tuple[int, str]:
 # -- request kinds ----------------------------------------------------------------------------
 def test_ping_one_shot_and_persistent(server):
     assert one_shot(server.addr, b'{ "Ping" : 42 }') == b'{"Pong":42}\n'
-    assert one_shot(server.addr, b'{"Ping": -9007199254740992}') == \
-        b'{"Pong":-9007199254740992}\n'
+    assert one_shot(server.addr, b'{"Ping": -9007199254740992}') == b'{"Pong":-9007199254740992}\n'
     with Conn(server.addr) as c:
         for n in (1, 2, 3):
             assert c.request({"Ping": n}) == {"Pong": n}
@@ -71,8 +70,12 @@ def test_run_success_fields(server, layout4):
     r = json.loads(out)
     assert list(r) == SUCCESS_FIELDS
     assert [k for k in r if k in OPEN_FIELDS] == OPEN_FIELDS  # OpEn's members, OpEn's order
-    assert r["exit_status"] in ("Converged", "ConvergedUnreachable", "NotConvergedIterations",
-                                "NotConvergedOutOfTime")
+    assert r["exit_status"] in (
+        "Converged",
+        "ConvergedUnreachable",
+        "NotConvergedIterations",
+        "NotConvergedOutOfTime",
+    )
     assert isinstance(r["num_outer_iterations"], int) and r["num_outer_iterations"] >= 1
     assert isinstance(r["num_inner_iterations"], int) and r["num_inner_iterations"] > 0
     assert len(r["solution"]) == layout4.n_z
@@ -106,7 +109,7 @@ def test_persistent_framing(server, layout4):
     assert b"\n" in pretty
     tricky = b'{"Pong": "}]{\\"", "x": [1]}'  # brackets inside a string, an unknown kind
     with Conn(server.addr) as c:
-        c.send(b"{\"Ping\": 1}" + pretty + tricky + b'{"Ping": 01}' + b'\n{"Ping": 2}')
+        c.send(b'{"Ping": 1}' + pretty + tricky + b'{"Ping": 01}' + b'\n{"Ping": 2}')
         assert c.line() == b'{"Pong":1}'
         assert "solution" in json.loads(c.line())
         code, msg = error_of(json.loads(c.line()))
@@ -154,26 +157,45 @@ BAD_REQUESTS = {
     "parameter type": (lambda L: b'{"Run": {"parameter": "p"}}', 1000, "array of numbers"),
     "parameter item": (lambda L: encode(run_request(_p(L)[:-1] + ["x"])), 1000, "[80]"),
     "null item": (lambda L: encode(run_request(_p(L)[:-1] + [None])), 1000, "finite"),
-    "unknown field": (lambda L: encode(run_request(_p(L), initial_gues=None)), 1000,
-                      "initial_gues"),
+    "unknown field": (
+        lambda L: encode(run_request(_p(L), initial_gues=None)),
+        1000,
+        "initial_gues",
+    ),
     "penalty zero": (lambda L: encode(run_request(_p(L), initial_penalty=0)), 1000, "> 0"),
     "penalty string": (lambda L: encode(run_request(_p(L), initial_penalty="1")), 1000, "> 0"),
     "cold_start int": (lambda L: encode(run_request(_p(L), cold_start=1)), 1000, "boolean"),
-    "cold + guess": (lambda L: encode(run_request(_p(L), cold_start=True,
-                                                  initial_guess=[9.82] * L.n_z)), 1000,
-                     "contradicts"),
-    "guess type before p length": (lambda L: encode(run_request(_p(L, 5), initial_guess=7)),
-                                   1000, "initial_guess"),
+    "cold + guess": (
+        lambda L: encode(run_request(_p(L), cold_start=True, initial_guess=[9.82] * L.n_z)),
+        1000,
+        "contradicts",
+    ),
+    "guess type before p length": (
+        lambda L: encode(run_request(_p(L, 5), initial_guess=7)),
+        1000,
+        "initial_guess",
+    ),
     "p length": (lambda L: encode(run_request(_p(L, 5))), 3003, "provided 5, expected 81"),
-    "p before guess": (lambda L: encode(run_request(_p(L, 5), initial_guess=[1.0])), 3003,
-                       "parameter"),
-    "guess length": (lambda L: encode(run_request(_p(L), initial_guess=[9.82] * 7)), 1600,
-                     "provided 7, expected 360"),
-    "multiplier length": (lambda L: encode(run_request(_p(L),
-                                                       initial_lagrange_multipliers=[0.0])),
-                          1700, "provided 1, expected 780"),
-    "solver failure": (lambda L: encode(run_request([1e300] + _p(L)[1:])), 2000,
-                       "problem solution failed"),
+    "p before guess": (
+        lambda L: encode(run_request(_p(L, 5), initial_guess=[1.0])),
+        3003,
+        "parameter",
+    ),
+    "guess length": (
+        lambda L: encode(run_request(_p(L), initial_guess=[9.82] * 7)),
+        1600,
+        "provided 7, expected 360",
+    ),
+    "multiplier length": (
+        lambda L: encode(run_request(_p(L), initial_lagrange_multipliers=[0.0])),
+        1700,
+        "provided 1, expected 780",
+    ),
+    "solver failure": (
+        lambda L: encode(run_request([1e300] + _p(L)[1:])),
+        2000,
+        "problem solution failed",
+    ),
 }
 
 
@@ -190,8 +212,12 @@ def test_error_codes(server, layout4, name):
 def test_errors_keep_a_persistent_connection_open(server, layout4):
     """Parse and length errors are answered in line; the connection goes on."""
     with Conn(server.addr) as c:
-        for make, code, _ in (BAD_REQUESTS["leading zero"], BAD_REQUESTS["p length"],
-                              BAD_REQUESTS["guess length"], BAD_REQUESTS["solver failure"]):
+        for make, code, _ in (
+            BAD_REQUESTS["leading zero"],
+            BAD_REQUESTS["p length"],
+            BAD_REQUESTS["guess length"],
+            BAD_REQUESTS["solver failure"],
+        ):
             c.send(make(layout4))
             assert error_of(json.loads(c.line()))[0] == code
         assert c.request({"Ping": 9}) == {"Pong": 9}
@@ -206,9 +232,14 @@ def test_bad_first_byte_closes_the_connection(server):
 
 def test_token_required(start_server, layout4):
     srv = start_server("--token", TOKEN)
-    for req in ({"Ping": 1}, {"Ping": 1, "token": "wrong"}, {"Ping": 1, "token": 123},
-                {"Ping": 1, "token": TOKEN[:-1]}, {"Kill": 1},
-                run_request(parameter(layout4), token=TOKEN)):  # token inside Run: not it
+    for req in (
+        {"Ping": 1},
+        {"Ping": 1, "token": "wrong"},
+        {"Ping": 1, "token": 123},
+        {"Ping": 1, "token": TOKEN[:-1]},
+        {"Kill": 1},
+        run_request(parameter(layout4), token=TOKEN),
+    ):  # token inside Run: not it
         code, msg = error_of(call(srv.addr, req))
         assert code == 4001 and "token" in msg
     assert srv.alive()
@@ -283,8 +314,16 @@ def test_warm_start_shared_between_connections(server, layout4):
     assert (first["initial_guess_source"], second["initial_guess_source"]) == ("cold", "warm")
 
 
-FAILURES = ["p length", "guess length", "multiplier length", "leading zero", "cold + guess",
-            "unknown field", "solver failure", "penalty zero"]
+FAILURES = [
+    "p length",
+    "guess length",
+    "multiplier length",
+    "leading zero",
+    "cold + guess",
+    "unknown field",
+    "solver failure",
+    "penalty zero",
+]
 
 
 @pytest.mark.parametrize("name", FAILURES)

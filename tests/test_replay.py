@@ -38,7 +38,7 @@ def synthetic_log(predictions: bool = False) -> SimLog:
     goal = np.asarray(sc.references[1].positions, float)
     s = np.linspace(0, 1, K + 1)[:, None, None]
     pos = start + (goal - start) * s
-    squeeze = np.exp(-((np.arange(K + 1) - 20) / 3.0) ** 2)  # 1 at step 20
+    squeeze = np.exp(-(((np.arange(K + 1) - 20) / 3.0) ** 2))  # 1 at step 20
     pos[:, 1, 1] *= 1 - 0.7 * squeeze
     pos[:, 2, 1] *= 1 - 0.7 * squeeze
     na = spec.agents
@@ -47,13 +47,23 @@ def synthetic_log(predictions: bool = False) -> SimLog:
     x_ref = np.zeros((K, na, 8))
     x_ref[:, :, :3] = goal
     log = SimLog(
-        t=np.arange(K + 1) * spec.horizon.ts, x=x, u=np.tile([9.82, 0, 0], (K, na, 1)),
-        x_ref=x_ref, u_prev0=np.tile([9.82, 0, 0], (na, 1)),
+        t=np.arange(K + 1) * spec.horizon.ts,
+        x=x,
+        u=np.tile([9.82, 0, 0], (K, na, 1)),
+        x_ref=x_ref,
+        u_prev0=np.tile([9.82, 0, 0], (na, 1)),
         obstacles=np.array([c.as_param() for c in sc.obstacles], float),
-        solve_time_ms=1.0 + 0.01 * np.arange(K), roundtrip_ms=np.ones(K),
-        outer_iterations=np.ones(K, int), inner_iterations=np.ones(K, int),
-        f_inf=np.zeros(K), exit_status=["Converged"] * K, problem=spec.to_dict(),
-        scenario=sc.to_dict(), seed=0, transport="synthetic")
+        solve_time_ms=1.0 + 0.01 * np.arange(K),
+        roundtrip_ms=np.ones(K),
+        outer_iterations=np.ones(K, int),
+        inner_iterations=np.ones(K, int),
+        f_inf=np.zeros(K),
+        exit_status=["Converged"] * K,
+        problem=spec.to_dict(),
+        scenario=sc.to_dict(),
+        seed=0,
+        transport="synthetic",
+    )
     if predictions:
         n = spec.horizon.N
         log.predictions = pos[:K, None] + np.linspace(0, 0.5, n)[None, :, None, None] * [1, 0, 0]
@@ -130,7 +140,8 @@ def test_missing_plotly_gives_install_hint(monkeypatch):
 
 def _browser() -> str:
     exe = os.environ.get("CHROMIUM") or next(
-        filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None)
+        filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None
+    )
     if exe is None:
         why = "no chromium on PATH (apt-get install -y chromium)"
         if os.environ.get("CI") == "true" or os.environ.get("CNMPC_REQUIRE_BROWSER") == "1":
@@ -180,11 +191,24 @@ class DevTools:
 
 def _start(exe: str, profile: Path) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen(
-        [exe, "--headless=new", "--no-sandbox", "--use-gl=swiftshader",
-         "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-first-run",
-         "--no-default-browser-check", "--disable-extensions", "--remote-debugging-port=0",
-         f"--user-data-dir={profile}", "--window-size=1280,800", "about:blank"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [
+            exe,
+            "--headless=new",
+            "--no-sandbox",
+            "--use-gl=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--ignore-gpu-blocklist",
+            "--no-first-run",
+            "--no-default-browser-check",
+            "--disable-extensions",
+            "--remote-debugging-port=0",
+            f"--user-data-dir={profile}",
+            "--window-size=1280,800",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     port_file = profile / "DevToolsActivePort"
     deadline = time.monotonic() + 20
     while not port_file.exists() or not port_file.read_text().strip():
@@ -216,8 +240,13 @@ def test_replay_in_headless_chromium(tmp_path):
         dt = DevTools(target["webSocketDebuggerUrl"])
         for domain in ("Runtime", "Log", "Page"):
             dt.call(f"{domain}.enable")
-        dt.call("Emulation.setDeviceMetricsOverride", width=1280, height=800,
-                deviceScaleFactor=1, mobile=False)
+        dt.call(
+            "Emulation.setDeviceMetricsOverride",
+            width=1280,
+            height=800,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
         dt.call("Page.navigate", url=page.as_uri())
         _wait(dt, "document.body && document.body.dataset.ready === '1'")
         assert dt.eval("document.querySelector('#plot canvas') !== null")  # WebGL scene drawn
@@ -227,8 +256,10 @@ def test_replay_in_headless_chromium(tmp_path):
         assert "t = 0.00 s" in dt.eval("document.getElementById('readout').textContent")
 
         # move the slider as a person would: click its track at the middle
-        box = dt.eval("(() => { const r = document.getElementById('slider')"
-                      ".getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; })()")
+        box = dt.eval(
+            "(() => { const r = document.getElementById('slider')"
+            ".getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; })()"
+        )
         x, y = box[0] + box[2] * 0.5, box[1] + box[3] / 2
         for kind in ("mousePressed", "mouseReleased"):
             dt.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
@@ -240,15 +271,19 @@ def test_replay_in_headless_chromium(tmp_path):
         assert not np.allclose(after, np.array(before).T)
         readout = dt.eval("document.getElementById('readout').textContent")
         assert f"t = {k * 0.05:.2f} s" in readout and "(1-2)" in readout
-        warning = dt.eval("[document.getElementById('warning').className,"
-                          " document.getElementById('warning').textContent]")
+        warning = dt.eval(
+            "[document.getElementById('warning').className,"
+            " document.getElementById('warning').textContent]"
+        )
         assert warning[0] == "on" and "agents 1 and 2 are inside" in warning[1]
         shot1 = _screenshot(dt)
         assert shot1 != shot0
 
         dt.eval("cnmpcReplay.show(0)")  # play runs the clock forward
-        dt.eval("document.getElementById('speed').value = '0.5'; "
-                "document.getElementById('play').click()")  # 2 s of flight in 4 s
+        dt.eval(
+            "document.getElementById('speed').value = '0.5'; "
+            "document.getElementById('play').click()"
+        )  # 2 s of flight in 4 s
         _wait(dt, "Number(document.getElementById('slider').value) > 5", timeout=10)
         assert dt.eval("document.getElementById('play').textContent") == "Pause"
         _wait(dt, f"Number(document.getElementById('slider').value) === {K}", timeout=10)

@@ -77,8 +77,10 @@ def test_same_seed_same_bytes_other_seed_other_layout(family, specs):
     spec = specs[5]
     a, b = generate(family, 11, spec), generate(family, 11, spec)
     assert a.to_dict() == b.to_dict()
-    assert dataclasses.replace(spec, scenario=a).canonical_json() == \
-        dataclasses.replace(spec, scenario=b).canonical_json()
+    assert (
+        dataclasses.replace(spec, scenario=a).canonical_json()
+        == dataclasses.replace(spec, scenario=b).canonical_json()
+    )
     layouts = {generate(family, s, spec).start for s in range(10)}
     assert len(layouts) == 10
     assert generate(family, 11, spec).generator == S.GeneratorSpec(family, 11)
@@ -102,7 +104,8 @@ def test_golden_layout():
     assert sc.start[0] == (1.63, 1.782, 0.89)
     assert sc.description == (
         "swap:3: 4 agents fly to their antipodes across a circle of radius 2.415 m on two "
-        "levels, z 0.89 m (2) and 1.911 m (2), dz 1.021 m; 1 cylinder (r 0.395 m); 11 s")
+        "levels, z 0.89 m (2) and 1.911 m (2), dz 1.021 m; 1 cylinder (r 0.395 m); 11 s"
+    )
 
 
 # ----------------------------------------------------------------------------- constraints
@@ -173,8 +176,9 @@ def test_swap_constraints(na, specs):
             assert 0.3 - 1e-3 <= off <= 0.6 + 1e-3 and 0.2 <= c.radius <= 0.5
             assert _cylinder_clearance([[0.0, 0.0]], [c]) >= k.clearance
         assert _cylinder_clearance(np.vstack([start, target]), sc.obstacles) >= k.clearance
-        assert sc.duration == _auto_duration(2 * radius.mean()) or \
-            sc.duration == _auto_duration(2 * radius.max())
+        assert sc.duration == _auto_duration(2 * radius.mean()) or sc.duration == _auto_duration(
+            2 * radius.max()
+        )
     assert min(dzs) < 1.0 < max(dzs)  # both sides of the separation half-height
 
 
@@ -186,8 +190,7 @@ def test_swap_sometimes_has_a_cylinder(specs):
 def test_cylinders_clipped_to_capacity():
     for cap in (0, 1, 2):
         spec = load_problem(RANDOM, [f"obstacles.capacity={cap}"])
-        assert all(len(generate(f, s, spec).obstacles) <= cap
-                   for f in FAMILIES for s in range(10))
+        assert all(len(generate(f, s, spec).obstacles) <= cap for f in FAMILIES for s in range(10))
     assert len(load_problem(RANDOM, ["obstacles.capacity=0"]).scenario.obstacles) == 0
 
 
@@ -220,16 +223,26 @@ def _knobbed(family: str, **knobs) -> S.ProblemSpec:
 
 
 def test_random_knobs_change_the_output():
-    sc = _knobbed("random", x="[10, 14]", y="[-1, 3]", altitude="[1.0, 1.2]",
-                  cylinders="[4, 4]", cylinder_radius="[0.2, 0.25]", cylinder_height="[2, 3]",
-                  spacing=1.2, clearance=0.3, duration=30).scenario
+    sc = _knobbed(
+        "random",
+        x="[10, 14]",
+        y="[-1, 3]",
+        altitude="[1.0, 1.2]",
+        cylinders="[4, 4]",
+        cylinder_radius="[0.2, 0.25]",
+        cylinder_height="[2, 3]",
+        spacing=1.2,
+        clearance=0.3,
+        duration=30,
+    ).scenario
     pts = np.asarray(sc.start + sc.references[0].positions)
     assert pts[:, 0].min() >= 10 and pts[:, 0].max() <= 14
     assert pts[:, 1].min() >= -1 and pts[:, 1].max() <= 3
     assert pts[:, 2].min() >= 1.0 and pts[:, 2].max() <= 1.2
     assert len(sc.obstacles) == 4 and sc.duration == 30
-    assert all(0.2 <= c.radius <= 0.25 and 2 <= c.height <= 3 and c.center[2] == 1.1
-               for c in sc.obstacles)
+    assert all(
+        0.2 <= c.radius <= 0.25 and 2 <= c.height <= 3 and c.center[2] == 1.1 for c in sc.obstacles
+    )
     assert _min_pair_distance(sc.start) >= 1.2
     assert _cylinder_clearance(pts, sc.obstacles) >= 0.3
     base = load_problem(RANDOM).scenario
@@ -237,9 +250,16 @@ def test_random_knobs_change_the_output():
 
 
 def test_swap_knobs_change_the_output():
-    sc = _knobbed("swap", radius="[3.5, 3.5]", altitude="[1, 3]", level_gap=0.5,
-                  level_jitter=0, cylinders="[1, 1]", cylinder_offset="[0.5, 0.5]",
-                  duration=9).scenario
+    sc = _knobbed(
+        "swap",
+        radius="[3.5, 3.5]",
+        altitude="[1, 3]",
+        level_gap=0.5,
+        level_jitter=0,
+        cylinders="[1, 1]",
+        cylinder_offset="[0.5, 0.5]",
+        duration=9,
+    ).scenario
     start = np.asarray(sc.start)
     assert np.linalg.norm(start[:, :2], axis=1) == pytest.approx(3.5, abs=1e-3)
     levels = sorted(set(start[:, 2]))
@@ -248,9 +268,15 @@ def test_swap_knobs_change_the_output():
     assert math.hypot(*sc.obstacles[0].center[:2]) == pytest.approx(1.75, abs=2e-3)
     # the least radius is raised so that 9 agents stay a spacing apart: 1 / (2 sin(pi / 9))
     for seed in range(10):
-        wide = load_problem(RANDOM, ["agents=9", "scenario.generator.family=swap",
-                                     f"scenario.generator.seed={seed}",
-                                     "scenario.generator.swap.radius=[0.5, 1.5]"]).scenario
+        wide = load_problem(
+            RANDOM,
+            [
+                "agents=9",
+                "scenario.generator.family=swap",
+                f"scenario.generator.seed={seed}",
+                "scenario.generator.swap.radius=[0.5, 1.5]",
+            ],
+        ).scenario
         assert _min_pair_distance(wide.start) >= 1.0
         radius = np.linalg.norm(np.asarray(wide.start)[:, :2], axis=1)
         assert radius.min() >= 1 / (2 * math.sin(math.pi / 9)) - 1e-3
@@ -277,16 +303,16 @@ def test_bad_names_and_seeds():
     spec = load_problem(PROBLEMS / "formation.yaml")
     expected = {
         "rand:3": "--scenario rand:3: unknown scenario family 'rand'; did you mean "
-                  "'random:3'? (known families: random:SEED, swap:SEED)",
+        "'random:3'? (known families: random:SEED, swap:SEED)",
         "random:x": "--scenario random:x: the layout seed of 'random:x' must be an integer >= "
-                    "0, got 'x' (e.g. random:0)",
+        "0, got 'x' (e.g. random:0)",
         "swap:-1": "--scenario swap:-1: the layout seed of 'swap:-1' must be an integer >= 0, "
-                   "got '-1' (e.g. swap:0)",
+        "got '-1' (e.g. swap:0)",
         "swap": "--scenario swap: no scenario file or name 'swap'; for the generated family use"
-                " swap:SEED (e.g. swap:0) (names: crossing, formation, obstacle_course; "
-                "families: random:SEED, swap:SEED)",
+        " swap:SEED (e.g. swap:0) (names: crossing, formation, obstacle_course; "
+        "families: random:SEED, swap:SEED)",
         "nope": "--scenario nope: no scenario file or name 'nope' (names: crossing, formation, "
-                "obstacle_course; families: random:SEED, swap:SEED)",
+        "obstacle_course; families: random:SEED, swap:SEED)",
     }
     for name, message in expected.items():
         with pytest.raises(ProblemFileError) as exc:
@@ -304,40 +330,56 @@ def test_bad_knobs_name_the_key_and_line():
     bad = text.replace("cylinder_radius: [0.3, 0.8]", "cylinder_radius: [0.8, 0.3]")
     with pytest.raises(ProblemFileError) as exc:
         load_problem_text(bad, "r.yaml")
-    assert str(exc.value) == (f"r.yaml:{line}: scenario.generator.random.cylinder_radius: "
-                              "must be [min, max] with min <= max, got [0.8, 0.3]")
+    assert str(exc.value) == (
+        f"r.yaml:{line}: scenario.generator.random.cylinder_radius: "
+        "must be [min, max] with min <= max, got [0.8, 0.3]"
+    )
     assert _issue(["scenario.generator.random.spacing=0.3"]) == (
         "--set scenario.generator.random.spacing=0.3: scenario.generator.random.spacing: "
         "0.3 m is below the separation planning radius 0.5 m (separation.r_safety + "
-        "separation.margin): agents would start in violation")
+        "separation.margin): agents would start in violation"
+    )
     assert _issue(["scenario.generator.random.clearance=0.05"]).endswith(
         "scenario.generator.random.clearance: 0.05 m is below obstacles.margin 0.1 m: agents "
-        "would start inside a planned cylinder")
-    assert _issue(["scenario.generator.family=swap",
-                   "scenario.generator.swap.altitude=[1, 1.5]"]).endswith(
+        "would start inside a planned cylinder"
+    )
+    assert _issue(
+        ["scenario.generator.family=swap", "scenario.generator.swap.altitude=[1, 1.5]"]
+    ).endswith(
         "scenario.generator.swap.altitude: the band [1, 1.5] m is narrower than level_gap + "
-        "level_jitter = 1.1 m, so the two levels do not fit in it")
+        "level_jitter = 1.1 m, so the two levels do not fit in it"
+    )
     assert _issue(["scenario.generator.random.spaceing=1"]).endswith(
-        "unknown key; did you mean 'scenario.generator.random.spacing'?")
-    with pytest.raises(ProblemFileError, match="r.yaml:[0-9]+: scenario.generator.swap.radus: "
-                                               "unknown key 'radus'; did you mean 'radius'"):
+        "unknown key; did you mean 'scenario.generator.random.spacing'?"
+    )
+    with pytest.raises(
+        ProblemFileError,
+        match="r.yaml:[0-9]+: scenario.generator.swap.radus: "
+        "unknown key 'radus'; did you mean 'radius'",
+    ):
         load_problem_text(text.replace("radius: [2.0", "radus: [2.0"), "r.yaml")
     assert "scenario.generator.family: unknown value 'ring'" in _issue(
-        ["scenario.generator.family=ring"])
+        ["scenario.generator.family=ring"]
+    )
     assert "scenario.generator.random.cylinders[0]: must be >= 0, got -1" in _issue(
-        ["scenario.generator.random.cylinders=[-1, 2]"])
+        ["scenario.generator.random.cylinders=[-1, 2]"]
+    )
 
 
 def test_too_many_agents_is_a_clear_error():
     msg = _issue(["agents=200"])
-    assert msg.endswith("scenario.generator.random: 200 agents at least 1 m apart (spacing) do"
-                        " not fit in x [-4, 4] m, y [-4, 4] m: it holds at most 93; enlarge x /"
-                        " y or lower spacing")
-    assert "scenario.generator.random: could not place 80 agents at least 1 m apart" in \
-        _issue(["agents=80"])
+    assert msg.endswith(
+        "scenario.generator.random: 200 agents at least 1 m apart (spacing) do"
+        " not fit in x [-4, 4] m, y [-4, 4] m: it holds at most 93; enlarge x /"
+        " y or lower spacing"
+    )
+    assert "scenario.generator.random: could not place 80 agents at least 1 m apart" in _issue(
+        ["agents=80"]
+    )
     assert _issue(["agents=30", "scenario.generator.family=swap"]).endswith(
         "scenario.generator.swap.radius: 30 agents at least 1 m apart (spacing) need a circle "
-        "radius of at least 4.783 m, got at most 3 m")
+        "radius of at least 4.783 m, got at most 3 m"
+    )
     spec = load_problem(PROBLEMS / "formation.yaml", ["agents=30"])
     with pytest.raises(ProblemFileError, match=r"^--scenario swap:2: scenario.generator.swap"):
         resolve_scenario("swap:2", spec)
@@ -355,7 +397,8 @@ def test_generated_keys_must_not_be_given():
         load_problem_text(text, "g.yaml")
     assert str(exc.value) == (
         "g.yaml:4: scenario.duration: is generated by scenario.generator (random:1); leave it "
-        "out, or set scenario.generator.family: null to give it explicitly")
+        "out, or set scenario.generator.family: null to give it explicitly"
+    )
     # without a family, start/references/duration stay required
     with pytest.raises(ProblemFileError, match="scenario.start: required key is missing"):
         load_problem_text("name: g\nscenario:\n  duration: 5\n  generator: {seed: 1}\n")
@@ -395,8 +438,12 @@ def test_named_scenario_on_another_problem():
     formation = load_problem(PROBLEMS / "formation.yaml")
     crossing = resolve_scenario("crossing", formation)
     assert crossing.scenario == load_problem(PROBLEMS / "crossing.yaml").scenario
-    assert resolve_scenario("crossing", formation, overrides=["agents=4", "scenario.seed=9"]) \
-        .scenario.seed == 9
+    assert (
+        resolve_scenario(
+            "crossing", formation, overrides=["agents=4", "scenario.seed=9"]
+        ).scenario.seed
+        == 9
+    )
     with pytest.raises(ProblemFileError, match="4 obstacles but obstacles.capacity is 1"):
         resolve_scenario("obstacle_course", formation)
     path = PROBLEMS / "scenarios" / "crossing.yaml"

@@ -47,8 +47,10 @@ def validator(kind: str) -> jsonschema.Draft7Validator:
 
 
 def schema_errors(kind: str, data: Any) -> list[str]:
-    return [f"{'.'.join(map(str, e.absolute_path))}: {e.message}"
-            for e in validator(kind).iter_errors(data)]
+    return [
+        f"{'.'.join(map(str, e.absolute_path))}: {e.message}"
+        for e in validator(kind).iter_errors(data)
+    ]
 
 
 # ----------------------------------------------------------------------------- the files
@@ -57,8 +59,9 @@ def schema_errors(kind: str, data: Any) -> list[str]:
 @pytest.mark.parametrize("kind", ["problem", "scenario"])
 def test_committed_schema_is_current(kind):
     path = PROBLEMS / f"{kind}.schema.json"
-    assert path.read_text() == J.schema_text(kind), \
+    assert path.read_text() == J.schema_text(kind), (
         "regenerate: python -m codegen.spec.json_schema problems (cnmpc-gen schema --write-dir)"
+    )
     jsonschema.Draft7Validator.check_schema(json.loads(path.read_text()))
 
 
@@ -115,10 +118,39 @@ def test_shipped_scenario_validates_and_loader_agrees(path):
 # ----------------------------------------------------------------------------- YAML 1.2
 
 
-@pytest.mark.parametrize("text", [
-    "1e-4", "1.0e6", "-2.5E+3", ".5", "1.", "012", "0o17", "0x1F", "+5", "yes", "no", "on",
-    "off", "y", "1:30", "~", "null", "", "True", "FALSE", "tRue", ".inf", "-.Inf", ".NaN",
-    "'1e-4'", "0o8", "1e", "0x"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "1e-4",
+        "1.0e6",
+        "-2.5E+3",
+        ".5",
+        "1.",
+        "012",
+        "0o17",
+        "0x1F",
+        "+5",
+        "yes",
+        "no",
+        "on",
+        "off",
+        "y",
+        "1:30",
+        "~",
+        "null",
+        "",
+        "True",
+        "FALSE",
+        "tRue",
+        ".inf",
+        "-.Inf",
+        ".NaN",
+        "'1e-4'",
+        "0o8",
+        "1e",
+        "0x",
+    ],
+)
 def test_loader_reads_scalars_as_yaml_1_2(text):
     """PyYAML alone reads 1e-4 as a string, yes as true, 012 as 10 (YAML 1.1)."""
     expected = yaml12(f"v: {text}\n")["v"]
@@ -137,8 +169,10 @@ def test_loader_keeps_to_the_core_schema(text):
 
 
 def test_yaml_1_2_values_in_a_file():
-    spec = load_problem_text("name: x\nserver: {token: yes}\nsolver: {max_penalty: 1.0e6, "
-                             "tolerance: 1e-4}\nhorizon: {N: 010}\n")
+    spec = load_problem_text(
+        "name: x\nserver: {token: yes}\nsolver: {max_penalty: 1.0e6, "
+        "tolerance: 1e-4}\nhorizon: {N: 010}\n"
+    )
     assert spec.server.token == "yes" and spec.horizon.N == 10
     assert (spec.solver.max_penalty, spec.solver.tolerance) == (1e6, 1e-4)
     for bad in ("solver: {tolerance: 1e-4m}", "solver: {warm_start_duals: on}"):
@@ -198,16 +232,26 @@ class Case:
 
 #: Issues of tests/test_problem_file.py that JSON Schema cannot express, by (test, key path).
 NOT_EXPRESSIBLE = {
-    ("test_error_message", "horizon.N"):
-        "30.0 is an integer to JSON Schema (the same JSON number as 30); the loader is stricter",
-    ("test_error_message", "model.g"):
-        ".nan: JSON has no NaN, and every JSON Schema bound is false for it",
-    ("test_error_message", "inputs.min[1]"):
-        "cross-key check: inputs.min < inputs.max, entry by entry",
-    ("test_scenario_first_reference_at_zero_and_required_keys", "scenario.references[0].at"):
-        "order of the reference schedule (a check across list entries)",
-    ("test_scenario_coincident_start", "scenario.start"):
-        "two agents at the same start position (a check across list entries)",
+    (
+        "test_error_message",
+        "horizon.N",
+    ): "30.0 is an integer to JSON Schema (the same JSON number as 30); the loader is stricter",
+    (
+        "test_error_message",
+        "model.g",
+    ): ".nan: JSON has no NaN, and every JSON Schema bound is false for it",
+    (
+        "test_error_message",
+        "inputs.min[1]",
+    ): "cross-key check: inputs.min < inputs.max, entry by entry",
+    (
+        "test_scenario_first_reference_at_zero_and_required_keys",
+        "scenario.references[0].at",
+    ): "order of the reference schedule (a check across list entries)",
+    (
+        "test_scenario_coincident_start",
+        "scenario.start",
+    ): "two agents at the same start position (a check across list entries)",
 }
 _ISSUE = re.compile(r"^[^:]+:\d+: ([A-Za-z_][\w.\[\]]*): ")
 
@@ -267,7 +311,9 @@ def test_every_bad_yaml_case_is_rejected_by_the_schema(monkeypatch):
         excluded = keys <= NOT_EXPRESSIBLE.keys()
         used |= keys & NOT_EXPRESSIBLE.keys()
         if _rejected_by_schema(case.text) == excluded:
-            wrong.append(f"{case.test}: {'accepted' if not excluded else 'rejected (excluded)'}"
-                         f" {case.text!r} {list(issues)}")
+            wrong.append(
+                f"{case.test}: {'accepted' if not excluded else 'rejected (excluded)'}"
+                f" {case.text!r} {list(issues)}"
+            )
     assert wrong == []
     assert used == NOT_EXPRESSIBLE.keys(), "stale exclusions"

@@ -30,16 +30,20 @@ from codegen.runtime.client import Solver, SolverError  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 
-FUZZ = settings(max_examples=200, deadline=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=200,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 KNOWN_CODES = {1000, 1600, 1700, 2000, 3003}
 
 
 @pytest.fixture(scope="module")
 def shared_server(crate4, tmp_path_factory):
     """One server for the fuzzers (hypothesis runs many examples per test)."""
-    s = ServerProcess(crate4, "--read-timeout-ms", "2000",
-                      log_dir=tmp_path_factory.mktemp("fuzzlog"))
+    s = ServerProcess(
+        crate4, "--read-timeout-ms", "2000", log_dir=tmp_path_factory.mktemp("fuzzlog")
+    )
     yield s
     s.stop()
 
@@ -64,17 +68,32 @@ def assert_alive(addr) -> None:
 
 # -- fuzzing ----------------------------------------------------------------------------------
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70)
-    | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=20),
-    lambda inner: st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=12), inner,
-                                                                max_size=6),
-    max_leaves=40)
-RUN_KEYS = st.sampled_from(["parameter", "initial_guess", "initial_lagrange_multipliers",
-                            "initial_penalty", "cold_start", "token", "other"])
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=20),
+    lambda inner: (
+        st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=12), inner, max_size=6)
+    ),
+    max_leaves=40,
+)
+RUN_KEYS = st.sampled_from(
+    [
+        "parameter",
+        "initial_guess",
+        "initial_lagrange_multipliers",
+        "initial_penalty",
+        "cold_start",
+        "token",
+        "other",
+    ]
+)
 requests = st.one_of(
     json_values,
-    st.dictionaries(st.sampled_from(["Run", "Ping", "token", "Pong"]), json_values,
-                    min_size=1, max_size=3),
+    st.dictionaries(
+        st.sampled_from(["Run", "Ping", "token", "Pong"]), json_values, min_size=1, max_size=3
+    ),
     st.builds(lambda d: {"Run": d}, st.dictionaries(RUN_KEYS, json_values, max_size=5)),
 )
 
@@ -194,12 +213,15 @@ def test_client_disconnecting_mid_answer(start_server, layout4):
     assert len(srv.stderr().splitlines()) <= 10  # at most a line per problem
 
 
-@pytest.mark.parametrize("text", [
-    b"[" * 100_000,
-    b'{"a":' * 65 + b"1" + b"}" * 65,
-    b'{"Run": {"parameter": ' + b"[" * 70 + b"]" * 70 + b"}}",
-    b'{"Ping": ' + b"[" * 100 + b"]" * 100 + b"}",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        b"[" * 100_000,
+        b'{"a":' * 65 + b"1" + b"}" * 65,
+        b'{"Run": {"parameter": ' + b"[" * 70 + b"]" * 70 + b"}}",
+        b'{"Ping": ' + b"[" * 100 + b"]" * 100 + b"}",
+    ],
+)
 def test_deeply_nested_json(server, text):
     out = one_shot(server.addr, text)
     r = json.loads(out)
@@ -266,7 +288,9 @@ def test_soak_rss_stays_constant(server, crate4, layout4):
         secs = time.perf_counter() - t0
         after = rss_bytes(server.pid)
     growth = after - before
-    print(f"\nsoak: 5000 solves in {secs:.2f} s ({secs / 5000 * 1e6:.0f} us each), server RSS "
-          f"{before / 2**20:.2f} MiB -> {after / 2**20:.2f} MiB ({growth / 1024:+.0f} KiB)")
+    print(
+        f"\nsoak: 5000 solves in {secs:.2f} s ({secs / 5000 * 1e6:.0f} us each), server RSS "
+        f"{before / 2**20:.2f} MiB -> {after / 2**20:.2f} MiB ({growth / 1024:+.0f} KiB)"
+    )
     assert growth < 2 * 2**20
     assert bad == 10

@@ -36,15 +36,21 @@ SCENARIOS = ("formation", "crossing", "obstacle_course")
 #: recommended closed-loop settings (docs/solver.md).
 TUNED: tuple[str, ...] = ()
 DETERMINISTIC = ("solver.max_time_ms=null",)
-NOISE_FREE = ("scenario.noise.position=0", "scenario.noise.velocity=0",
-              "scenario.noise.attitude=0")
+NOISE_FREE = ("scenario.noise.position=0", "scenario.noise.velocity=0", "scenario.noise.attitude=0")
 #: The exactly symmetric crossing is a saddle: the four agents meet at the origin, the
 #: separation gradients cancel by mirror symmetry and no gradient method can pick a side.
 #: Noise breaks the symmetry; the noise-free run rotates the start by 2 degrees instead.
 _A = math.radians(2.0)
 CROSSING_ROTATED = "scenario.start=" + json.dumps(
-    [[round(x * math.cos(_A) - y * math.sin(_A), 4), round(x * math.sin(_A) + y * math.cos(_A), 4),
-      1.0] for x, y in [(2, 0), (-2, 0), (0, 2), (0, -2)]])
+    [
+        [
+            round(x * math.cos(_A) - y * math.sin(_A), 4),
+            round(x * math.sin(_A) + y * math.cos(_A), 4),
+            1.0,
+        ]
+        for x, y in [(2, 0), (-2, 0), (0, 2), (0, -2)]
+    ]
+)
 
 #: The mean tracking error over the last 2 s that each scenario meets today. The issue asks
 #: for 0.1 m everywhere; formation and obstacle course sit at 0.10-0.15 m (seed 0): with the
@@ -86,8 +92,9 @@ def noise_free_runs(crates):
     for name in SCENARIOS:
         extra = NOISE_FREE + ((CROSSING_ROTATED,) if name == "crossing" else ())
         spec, crate = _spec_and_crate(crates, name)
-        spec = effective_spec(load_problem(PROBLEMS / f"{name}.yaml",
-                                           [*TUNED, *DETERMINISTIC, *extra]))
+        spec = effective_spec(
+            load_problem(PROBLEMS / f"{name}.yaml", [*TUNED, *DETERMINISTIC, *extra])
+        )
         log = simulate(spec, crate, "stdin")
         out[name] = (spec, log, summarize(log, spec))
     return out
@@ -130,10 +137,18 @@ def test_simulate_with_a_fake_transport_follows_the_loop(crates):
         def request(self, request, timeout=None, expect_answer=True):
             seen.append(np.array(request["Run"]["parameter"]))
             u = np.tile([spec.model.g, 0.0, 0.01 * len(seen)], n * na)
-            return {"exit_status": "Converged", "num_outer_iterations": 1,
-                    "num_inner_iterations": 1, "last_problem_norm_fpr": 0.0,
-                    "delta_y_norm_over_c": 0.0, "solve_time_ms": 0.1, "penalty": 1.0,
-                    "solution": u.tolist(), "lagrange_multipliers": [], "f_inf_norm": None}
+            return {
+                "exit_status": "Converged",
+                "num_outer_iterations": 1,
+                "num_inner_iterations": 1,
+                "last_problem_norm_fpr": 0.0,
+                "delta_y_norm_over_c": 0.0,
+                "solve_time_ms": 0.1,
+                "penalty": 1.0,
+                "solution": u.tolist(),
+                "lagrange_multipliers": [],
+                "f_inf_norm": None,
+            }
 
         def close(self):
             pass
@@ -192,8 +207,9 @@ def test_tracking_error_last_2s(runs, name):
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_separation(runs, name):
     spec, log, summ = runs[name]
-    short = metrics.separation_shortfall(log.x[:, :, :3], MIN_SEPARATION_M,
-                                         spec.separation.half_height)
+    short = metrics.separation_shortfall(
+        log.x[:, :, :3], MIN_SEPARATION_M, spec.separation.half_height
+    )
     assert short == 0.0, summ["separation"]
 
 
@@ -223,8 +239,9 @@ def test_noise_free_run_has_no_violation(noise_free_runs, name):
     spec, log, summ = noise_free_runs[name]
     pos = log.x[:, :, :3]
     worst = {
-        "separation": metrics.separation_shortfall(pos, spec.separation.r_safety,
-                                                   spec.separation.half_height),
+        "separation": metrics.separation_shortfall(
+            pos, spec.separation.r_safety, spec.separation.half_height
+        ),
         "obstacle": metrics.obstacle_penetration(pos, log.obstacles),
         "rate": metrics.rate_excess(log.u, log.u_prev0, spec.inputs.rate_max),
         "bounds": metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max),
@@ -283,8 +300,19 @@ def test_plots(runs, tmp_path):
 def test_simulate_command(crates, tmp_path):
     """`cnmpc-gen simulate` (the CLI owns the orchestration): log, summary, table, exit 0."""
     _, crate = _spec_and_crate(crates, "crossing")  # the same problem: normally a cache hit
-    args = ["simulate", str(PROBLEMS / "crossing.yaml"), "--steps", "30", "--no-plots",
-            "--transport", "stdin", "--crate-dir", str(crate), "--out", str(tmp_path / "run")]
+    args = [
+        "simulate",
+        str(PROBLEMS / "crossing.yaml"),
+        "--steps",
+        "30",
+        "--no-plots",
+        "--transport",
+        "stdin",
+        "--crate-dir",
+        str(crate),
+        "--out",
+        str(tmp_path / "run"),
+    ]
     for o in (*TUNED, *DETERMINISTIC, "scenario.seed=2"):
         args += ["--set", o]
     res = CliRunner().invoke(main, args)
@@ -299,17 +327,31 @@ def test_simulate_command(crates, tmp_path):
 
 
 def test_simulate_bad_scenario_exit_2(tmp_path):
-    res = CliRunner().invoke(main, ["simulate", str(PROBLEMS / "crossing.yaml"), "--scenario",
-                                    "swop:3", "--out", str(tmp_path / "never")])
+    res = CliRunner().invoke(
+        main,
+        [
+            "simulate",
+            str(PROBLEMS / "crossing.yaml"),
+            "--scenario",
+            "swop:3",
+            "--out",
+            str(tmp_path / "never"),
+        ],
+    )
     assert res.exit_code == 2 and "swap:3" in res.output
     assert not (tmp_path / "never").exists()
 
 
 def test_run_dir_names_do_not_collide():
     spec = load_problem(PROBLEMS / "crossing.yaml")
-    names = {run_dir(spec), run_dir(spec, "swap:3"), run_dir(spec, "swap:3", 1),
-             run_dir(spec, "swap:3", 1, "ipopt"), run_dir(spec, None, 1),
-             run_dir(spec, "problems/scenarios/crossing.yaml")}
+    names = {
+        run_dir(spec),
+        run_dir(spec, "swap:3"),
+        run_dir(spec, "swap:3", 1),
+        run_dir(spec, "swap:3", 1, "ipopt"),
+        run_dir(spec, None, 1),
+        run_dir(spec, "problems/scenarios/crossing.yaml"),
+    }
     assert len(names) == 6
     assert run_dir(spec) == Path("runs") / "crossing_4"
     assert run_dir(spec, "swap:3", 1, "ipopt") == Path("runs") / "crossing_4_swap-3_s1_ipopt"

@@ -56,8 +56,9 @@ def rustc_version() -> str:
     try:
         out = subprocess.run(["rustc", "--version"], capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError) as e:
-        raise BuildError("rustc not found: install Rust (cargo and rustc >= 1.70) "
-                         "to build the generated crate") from e
+        raise BuildError(
+            "rustc not found: install Rust (cargo and rustc >= 1.70) to build the generated crate"
+        ) from e
     return out.stdout.strip()
 
 
@@ -77,8 +78,9 @@ def problem_hash(spec: ProblemSpec, target: str | None = None, rustc: str | None
     return hashlib.sha256(blob).hexdigest()
 
 
-def default_crate_dir(spec: ProblemSpec, root: Path = DEFAULT_ROOT,
-                      target: str | None = None) -> Path:
+def default_crate_dir(
+    spec: ProblemSpec, root: Path = DEFAULT_ROOT, target: str | None = None
+) -> Path:
     """generated/<name>_<agents>, or generated/<name>_<agents>-<triple> for a build with an
     explicit target (so a cross build never replaces the host build)."""
     return root / (f"{spec.name}_{spec.agents}" + (f"-{target}" if target else ""))
@@ -96,8 +98,12 @@ def is_cached(crate_dir: Path, digest: str) -> Manifest | None:
     return man if bins and all(b.is_file() for b in bins) else None
 
 
-def cargo_build(crate_dir: Path, target: str | None = None,
-                extra_env: dict[str, str] | None = None, cargo: str = "cargo") -> None:
+def cargo_build(
+    crate_dir: Path,
+    target: str | None = None,
+    extra_env: dict[str, str] | None = None,
+    cargo: str = "cargo",
+) -> None:
     """`cargo build --release --offline` in crate_dir; BuildError with cargo's full output."""
     cmd = [cargo, "build", "--release", "--offline", "--quiet"]
     if target:
@@ -110,12 +116,18 @@ def cargo_build(crate_dir: Path, target: str | None = None,
     except OSError as e:
         raise BuildError("cargo not found: install Rust (cargo) to build the crate") from e
     if proc.returncode != 0:
-        raise BuildError(f"cargo build failed (exit {proc.returncode}) in {crate_dir}",
-                         proc.stdout + proc.stderr)
+        raise BuildError(
+            f"cargo build failed (exit {proc.returncode}) in {crate_dir}", proc.stdout + proc.stderr
+        )
 
 
-def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
-          target: str | None = None, progress: Progress | None = None) -> BuildResult:
+def build(
+    spec: ProblemSpec,
+    crate_dir: Path | None = None,
+    force: bool = False,
+    target: str | None = None,
+    progress: Progress | None = None,
+) -> BuildResult:
     """Build the crate for `spec` into crate_dir (default generated/<name>_<agents>)."""
     report = progress or (lambda stage, secs: None)
     stages: dict[str, float] = {}
@@ -147,11 +159,19 @@ def build(spec: ProblemSpec, crate_dir: Path | None = None, force: bool = False,
     try:
         render_crate(spec, csrc, digest, tmp)
         t = stage("render", t)
-        cargo_build(tmp, target, tools.env if tools else None,
-                    tools.rust.cargo if tools else "cargo")
+        cargo_build(
+            tmp, target, tools.env if tools else None, tools.rust.cargo if tools else "cargo"
+        )
         t = stage("cargo", t)
-        man = make_manifest(spec, digest, csrc, crate_name(spec), target,
-                            _rustc_used(tools), time.perf_counter() - t_start)
+        man = make_manifest(
+            spec,
+            digest,
+            csrc,
+            crate_name(spec),
+            target,
+            _rustc_used(tools),
+            time.perf_counter() - t_start,
+        )
         man.write(tmp)
         _swap_into_place(tmp, crate_dir)
     except BaseException:
@@ -172,11 +192,15 @@ def _refuse_other_target(crate_dir: Path, target: str | None, force: bool) -> No
     except (OSError, ValueError, KeyError):
         return
     if built_for != target and not force:
+
         def name(t: str | None) -> str:
             return t or "the host"
-        raise BuildError(f"{crate_dir} holds the build for {name(built_for)}; building for "
-                         f"{name(target)} there would replace it: choose another output folder "
-                         "(the default has one per target) or force the rebuild")
+
+        raise BuildError(
+            f"{crate_dir} holds the build for {name(built_for)}; building for "
+            f"{name(target)} there would replace it: choose another output folder "
+            "(the default has one per target) or force the rebuild"
+        )
 
 
 def _swap_into_place(tmp: Path, crate_dir: Path) -> None:
@@ -195,5 +219,12 @@ def _swap_into_place(tmp: Path, crate_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-__all__ = ["MANIFEST_NAME", "BuildError", "BuildResult", "build", "default_crate_dir",
-           "problem_hash", "rustc_version"]
+__all__ = [
+    "MANIFEST_NAME",
+    "BuildError",
+    "BuildResult",
+    "build",
+    "default_crate_dir",
+    "problem_hash",
+    "rustc_version",
+]

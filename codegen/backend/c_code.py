@@ -44,8 +44,9 @@ def generate_c(kernels: Kernels, prefix: str) -> CSource:
         args = fn.sx_in()
         # cse: the adjoint repeats sin/cos of the attitude (10 calls -> 4) and the pair and
         # rate kernels share their [.]_+ terms; fewer instructions, same values.
-        gen.add(ca.Function(symbol, args, fn.call(args), fn.name_in(), fn.name_out(),
-                            {"cse": True}))
+        gen.add(
+            ca.Function(symbol, args, fn.call(args), fn.name_in(), fn.name_out(), {"cse": True})
+        )
         symbols[fn.name()] = symbol
     with tempfile.TemporaryDirectory() as tmp:
         gen.generate(str(Path(tmp)) + "/")

@@ -54,8 +54,15 @@ def binary_path(crate_dir: Path, man: Manifest, name: str) -> Path:
     return (Path(crate_dir) / man.binaries[name]).resolve()
 
 
-def make_manifest(spec: ProblemSpec, problem_hash: str, csrc: CSource, crate: str,
-                  target: str | None, rustc: str, build_seconds: float) -> Manifest:
+def make_manifest(
+    spec: ProblemSpec,
+    problem_hash: str,
+    csrc: CSource,
+    crate: str,
+    target: str | None,
+    rustc: str,
+    build_seconds: float,
+) -> Manifest:
     """The manifest of a crate built from `spec`."""
     lay = Layout.from_spec(spec)
     rel = Path("target") / (target or "") / "release"
@@ -73,16 +80,21 @@ def make_manifest(spec: ProblemSpec, problem_hash: str, csrc: CSource, crate: st
         "solver": spec.to_dict()["solver"],
         "server": {**spec.to_dict()["server"], "binary": str(rel / "server")},
         "binaries": {b: str(rel / b) for b in BINARIES},
-        "libraries": {"cdylib": str(rel / "libcnmpc_solver.so"),
-                      "staticlib": str(rel / "libcnmpc_solver.a"),
-                      "header": f"include/{spec.name}.h"},
+        "libraries": {
+            "cdylib": str(rel / "libcnmpc_solver.so"),
+            "staticlib": str(rel / "libcnmpc_solver.a"),
+            "header": f"include/{spec.name}.h",
+        },
         "problem_hash": problem_hash,
         "spec": spec.to_dict(),
         "target": target,
         "c_size_bytes": csrc.size_bytes,
         "build_seconds": round(build_seconds, 3),
-        "versions": {"cnmpc-gen": __version__,
-                     "casadi": str(getattr(ca, "__version__", "unknown")), "rustc": rustc},
+        "versions": {
+            "cnmpc-gen": __version__,
+            "casadi": str(getattr(ca, "__version__", "unknown")),
+            "rustc": rustc,
+        },
     }
     return Manifest(data)
 

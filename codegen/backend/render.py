@@ -37,8 +37,11 @@ def templates_root() -> Path:
 def template_files(sub: str) -> list[Path]:
     """Every file below templates/<sub>, sorted (caches and bytecode left out)."""
     root = templates_root() / sub
-    return sorted(p for p in root.rglob("*")
-                  if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc")
+    return sorted(
+        p
+        for p in root.rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"
+    )
 
 
 def templates_digest() -> str:
@@ -124,8 +127,10 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "read_timeout_ms": srv.read_timeout_ms,
             "token": "None" if srv.token is None else f"Some({rust_str(srv.token)})",
         },
-        "kernels": [{"name": k, "symbol": csrc.symbols[k], "const": k.upper(),
-                     "doc": KERNEL_DOCS[k]} for k in KERNEL_NAMES],
+        "kernels": [
+            {"name": k, "symbol": csrc.symbols[k], "const": k.upper(), "doc": KERNEL_DOCS[k]}
+            for k in KERNEL_NAMES
+        ],
     }
 
 

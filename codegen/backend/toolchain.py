@@ -41,16 +41,19 @@ class TargetInfo:
 
 
 KNOWN_TARGETS: dict[str, TargetInfo] = {
-    "aarch64-unknown-linux-gnu": TargetInfo("aarch64-linux-gnu", "gcc-aarch64-linux-gnu",
-                                            "arm64", "qemu-aarch64"),
-    "armv7-unknown-linux-gnueabihf": TargetInfo("arm-linux-gnueabihf",
-                                                "gcc-arm-linux-gnueabihf", "armhf", "qemu-arm"),
-    "x86_64-unknown-linux-gnu": TargetInfo("x86_64-linux-gnu", "gcc-x86-64-linux-gnu",
-                                           None, "qemu-x86_64"),
-    "i686-unknown-linux-gnu": TargetInfo("i686-linux-gnu", "gcc-i686-linux-gnu", None,
-                                         "qemu-i386"),
-    "riscv64gc-unknown-linux-gnu": TargetInfo("riscv64-linux-gnu", "gcc-riscv64-linux-gnu",
-                                              None, "qemu-riscv64"),
+    "aarch64-unknown-linux-gnu": TargetInfo(
+        "aarch64-linux-gnu", "gcc-aarch64-linux-gnu", "arm64", "qemu-aarch64"
+    ),
+    "armv7-unknown-linux-gnueabihf": TargetInfo(
+        "arm-linux-gnueabihf", "gcc-arm-linux-gnueabihf", "armhf", "qemu-arm"
+    ),
+    "x86_64-unknown-linux-gnu": TargetInfo(
+        "x86_64-linux-gnu", "gcc-x86-64-linux-gnu", None, "qemu-x86_64"
+    ),
+    "i686-unknown-linux-gnu": TargetInfo("i686-linux-gnu", "gcc-i686-linux-gnu", None, "qemu-i386"),
+    "riscv64gc-unknown-linux-gnu": TargetInfo(
+        "riscv64-linux-gnu", "gcc-riscv64-linux-gnu", None, "qemu-riscv64"
+    ),
 }
 
 
@@ -75,12 +78,20 @@ class CrossToolchain:
 
 def _run(args: list[str], env: Mapping[str, str] | None = None) -> str:
     try:
-        proc = subprocess.run(args, capture_output=True, text=True, check=True, timeout=60,
-                              env=None if env is None else dict(env))
+        proc = subprocess.run(
+            args,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=60,
+            env=None if env is None else dict(env),
+        )
     except (OSError, subprocess.SubprocessError) as e:
-        raise CrossTargetError(f"`{' '.join(args)}` failed ({e}): install Rust (rustup.rs, or "
-                               "Debian's `apt-get install rustc-web cargo-web`)",
-                               ["apt-get install -y rustc-web cargo-web"]) from e
+        raise CrossTargetError(
+            f"`{' '.join(args)}` failed ({e}): install Rust (rustup.rs, or "
+            "Debian's `apt-get install rustc-web cargo-web`)",
+            ["apt-get install -y rustc-web cargo-web"],
+        ) from e
     return proc.stdout
 
 
@@ -145,8 +156,10 @@ def install_commands(target: str) -> list[str]:
     info = KNOWN_TARGETS.get(target)
     if info and info.debian_arch:
         a = info.debian_arch
-        out.append(f"dpkg --add-architecture {a} && apt-get update && apt-get install -y "
-                   f"rustc-web cargo-web libstd-rust-web-dev:{a} {info.gcc_package} qemu-user")
+        out.append(
+            f"dpkg --add-architecture {a} && apt-get update && apt-get install -y "
+            f"rustc-web cargo-web libstd-rust-web-dev:{a} {info.gcc_package} qemu-user"
+        )
     return out
 
 
@@ -163,15 +176,19 @@ def find_rust(target: str, env: Mapping[str, str] | None = None) -> RustToolchai
         if has_std(sysroot, target):
             cargo = _cargo_for(rustc, env)
             if cargo is None:
-                raise CrossTargetError(f"{rustc} has the standard library for {target}, but no "
-                                       "cargo was found next to it or on PATH: install cargo "
-                                       "(Debian: cargo-web) or set CARGO",
-                                       ["apt-get install -y cargo-web"])
+                raise CrossTargetError(
+                    f"{rustc} has the standard library for {target}, but no "
+                    "cargo was found next to it or on PATH: install cargo "
+                    "(Debian: cargo-web) or set CARGO",
+                    ["apt-get install -y cargo-web"],
+                )
             return RustToolchain(rustc, cargo, version, sysroot)
         tried.append(f"{rustc} ({version}): no {sysroot}/lib/rustlib/{target}/lib")
     if target not in _target_list():
-        raise CrossTargetError(f"unknown Rust target {target!r}: see `rustc --print "
-                               "target-list` (e.g. aarch64-unknown-linux-gnu)")
+        raise CrossTargetError(
+            f"unknown Rust target {target!r}: see `rustc --print "
+            "target-list` (e.g. aarch64-unknown-linux-gnu)"
+        )
     install = install_commands(target)
     routes = f"online (rustup): `{install[0]}`"
     if len(install) > 1:
@@ -181,7 +198,9 @@ def find_rust(target: str, env: Mapping[str, str] | None = None) -> RustToolchai
     raise CrossTargetError(
         f"the Rust standard library for target {target} is not installed for {who} ({where}). "
         f"Install it {routes}; or set RUSTC to a rustc whose sysroot holds "
-        f"lib/rustlib/{target}/", install)
+        f"lib/rustlib/{target}/",
+        install,
+    )
 
 
 def rust_target_installed(target: str, env: Mapping[str, str] | None = None) -> bool:
@@ -209,38 +228,61 @@ def _found(command: str, env: Mapping[str, str]) -> bool:
     return bool(words) and shutil.which(words[0], path=env.get("PATH")) is not None
 
 
-def _tool(kind: str, target: str, env: Mapping[str, str], default: str | None,
-          package: str | None, what: str) -> dict[str, str]:
+def _tool(
+    kind: str,
+    target: str,
+    env: Mapping[str, str],
+    default: str | None,
+    package: str | None,
+    what: str,
+) -> dict[str, str]:
     """The user's setting of tool `kind` (checked), else our default (checked)."""
     keys = _env_key(kind, target)
     for key in keys:
         value = env.get(key, "").strip()
         if value:
             if not _found(value, env):
-                raise CrossTargetError(f"{key}={value!r} is set, but {value.split()[0]!r} is "
-                                       f"not found on PATH: install it or fix {key}")
+                raise CrossTargetError(
+                    f"{key}={value!r} is set, but {value.split()[0]!r} is "
+                    f"not found on PATH: install it or fix {key}"
+                )
             return {key: value}
     us = keys[2]
     if default is None:
         raise CrossTargetError(
             f"no known {what} for target {target}: set {us} (and AR_{target.replace('-', '_')}"
-            f", {linker_key(target)}) to your cross toolchain, e.g. {us}=<prefix>-gcc")
+            f", {linker_key(target)}) to your cross toolchain, e.g. {us}=<prefix>-gcc"
+        )
     if not _found(default, env):
         install = [f"apt-get install {package}"] if package else []
         how = f"install it (Debian/Ubuntu: `{install[0]}`)" if install else "install it"
-        raise CrossTargetError(f"{what} {default!r} for target {target} not found: {how}, "
-                               f"or point {us} at one", install)
+        raise CrossTargetError(
+            f"{what} {default!r} for target {target} not found: {how}, or point {us} at one",
+            install,
+        )
     return {us: default}
 
 
 def _c_tools(target: str, env: Mapping[str, str]) -> dict[str, str]:
     """C compiler and archiver for build.rs, and the linker for rustc (the C compiler)."""
     info = KNOWN_TARGETS.get(target)
-    out = _tool("CC", target, env, info.prefix + "-gcc" if info else None,
-                info.gcc_package if info else None, "C cross compiler")
+    out = _tool(
+        "CC",
+        target,
+        env,
+        info.prefix + "-gcc" if info else None,
+        info.gcc_package if info else None,
+        "C cross compiler",
+    )
     cc = next(iter(out.values()))
-    out |= _tool("AR", target, env, info.prefix + "-ar" if info else None,
-                 info.binutils_package if info else None, "archiver")
+    out |= _tool(
+        "AR",
+        target,
+        env,
+        info.prefix + "-ar" if info else None,
+        info.binutils_package if info else None,
+        "archiver",
+    )
     linker = linker_key(target)
     if env.get(linker, "").strip():
         if not _found(env[linker], env):
@@ -303,7 +345,21 @@ def qemu_runner(target: str) -> list[str] | None:
     return [info.qemu, "-L", str(sysroot), "-E", f"LD_LIBRARY_PATH={sysroot / 'lib'}"]
 
 
-__all__ = ["DEBIAN_RUSTC", "KNOWN_TARGETS", "CrossTargetError", "CrossToolchain",
-           "RustToolchain", "TargetInfo", "check_target", "cross_toolchain", "find_rust",
-           "has_std", "host_triple", "install_commands", "linker_key", "qemu_runner",
-           "rust_target_installed", "rustc_candidates"]
+__all__ = [
+    "DEBIAN_RUSTC",
+    "KNOWN_TARGETS",
+    "CrossTargetError",
+    "CrossToolchain",
+    "RustToolchain",
+    "TargetInfo",
+    "check_target",
+    "cross_toolchain",
+    "find_rust",
+    "has_std",
+    "host_triple",
+    "install_commands",
+    "linker_key",
+    "qemu_runner",
+    "rust_target_installed",
+    "rustc_candidates",
+]

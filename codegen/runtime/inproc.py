@@ -35,14 +35,18 @@ import numpy as np
 from codegen.errors import InProcessError
 from codegen.runtime.client import Solver, SolverConnectionError, SolverError, read_manifest
 
-__all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport",
-           "library_path"]
+__all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport", "library_path"]
 
 #: The C ABI versions this binding speaks (CNMPC_ABI_VERSION of the header); the newest first.
 ABI_VERSIONS = (3, 2)
 ABI_VERSION = ABI_VERSIONS[0]
-STATUS_NAMES = ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime",
-                "NotConvergedNotFiniteComputation", "ConvergedUnreachable")
+STATUS_NAMES = (
+    "Converged",
+    "NotConvergedIterations",
+    "NotConvergedOutOfTime",
+    "NotConvergedNotFiniteComputation",
+    "ConvergedUnreachable",
+)
 NOT_FINITE = 3
 SOURCE_NAMES = ("client", "warm", "cold")  # CNMPC_SOURCE_*
 ERR_SOLVER = 2000
@@ -51,12 +55,20 @@ ERR_SOLVER = 2000
 class _Report2(ctypes.Structure):
     """`cnmpc_report` of ABI version 2."""
 
-    _fields_ = [("exit_status", c_int32), ("num_unreachable", c_uint32),
-                ("num_outer_iterations", c_uint64), ("num_inner_iterations", c_uint64),
-                ("last_problem_norm_fpr", c_double), ("delta_y_norm_over_c", c_double),
-                ("f2_norm", c_double), ("f_inf_norm", c_double), ("cost", c_double),
-                ("penalty", c_double), ("solve_time_ms", c_double),
-                ("violations", c_double * 3)]
+    _fields_ = [
+        ("exit_status", c_int32),
+        ("num_unreachable", c_uint32),
+        ("num_outer_iterations", c_uint64),
+        ("num_inner_iterations", c_uint64),
+        ("last_problem_norm_fpr", c_double),
+        ("delta_y_norm_over_c", c_double),
+        ("f2_norm", c_double),
+        ("f_inf_norm", c_double),
+        ("cost", c_double),
+        ("penalty", c_double),
+        ("solve_time_ms", c_double),
+        ("violations", c_double * 3),
+    ]
 
 
 class _Report(ctypes.Structure):
@@ -79,8 +91,10 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_solver_new": (c_void_p, []),
     "cnmpc_solver_free": (c_int32, [c_void_p]),
     "cnmpc_last_error": (c_char_p, [c_void_p]),
-    "cnmpc_solve_with": (c_int32, [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP,
-                                   c_size_t, c_void_p]),
+    "cnmpc_solve_with": (
+        c_int32,
+        [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP, c_size_t, c_void_p],
+    ),
     "cnmpc_multipliers": (c_int32, [c_void_p, _DP, c_size_t]),
     "cnmpc_set_max_time_ms": (c_int32, [c_void_p, c_double]),
     "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
@@ -89,8 +103,23 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
 }
 #: Functions of ABI version 3 on.
 _SIGNATURES_3: dict[str, tuple[Any, list]] = {
-    "cnmpc_solve_next": (c_int32, [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP,
-                                   c_size_t, c_int32, _DP, c_size_t, c_void_p]),
+    "cnmpc_solve_next": (
+        c_int32,
+        [
+            c_void_p,
+            _DP,
+            c_size_t,
+            _DP,
+            c_size_t,
+            c_double,
+            _DP,
+            c_size_t,
+            c_int32,
+            _DP,
+            c_size_t,
+            c_void_p,
+        ],
+    ),
 }
 
 
@@ -110,9 +139,11 @@ def library_path(crate_dir: str | os.PathLike, manifest: dict | None = None) -> 
         rel = Path("target") / (man.get("target") or "") / "release" / _library_name()
     path = (Path(crate_dir) / rel).resolve()
     if not path.is_file():
-        raise InProcessError(f"{path} is missing: the crate was built without the C ABI "
-                             "(crate-type cdylib); rebuild it with this cnmpc-gen "
-                             f"(cnmpc-gen build PROBLEM.yaml --out {crate_dir})")
+        raise InProcessError(
+            f"{path} is missing: the crate was built without the C ABI "
+            "(crate-type cdylib); rebuild it with this cnmpc-gen "
+            f"(cnmpc-gen build PROBLEM.yaml --out {crate_dir})"
+        )
     return path
 
 
@@ -144,28 +175,34 @@ def _load(path: Path, man: dict) -> ctypes.CDLL:
         raise InProcessError(f"cannot load {path}: {e}{hint}") from e
     abi = lib.cnmpc_abi_version()
     if abi not in _REPORTS:
-        raise InProcessError(f"{path} speaks C ABI version {abi}, this cnmpc-gen "
-                             f"{ABI_VERSIONS} (rebuild the crate with this cnmpc-gen)")
+        raise InProcessError(
+            f"{path} speaks C ABI version {abi}, this cnmpc-gen "
+            f"{ABI_VERSIONS} (rebuild the crate with this cnmpc-gen)"
+        )
     for name, (restype, argtypes) in {**_SIGNATURES, **(_SIGNATURES_3 if abi >= 3 else {})}.items():
         fn = getattr(lib, name, None)
         if fn is None:
             raise InProcessError(f"{path} has no function {name}: rebuild the crate")
         fn.restype, fn.argtypes = restype, argtypes
-    facts = {"sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_REPORTS[abi])),
-             "n_z": (lib.cnmpc_nz(), man["n_z"]), "n_p": (lib.cnmpc_np(), man["n_p"]),
-             "n_f": (lib.cnmpc_nf(), man["n_f"]),
-             "problem hash": (lib.cnmpc_problem_hash().decode(), man["problem_hash"])}
+    facts = {
+        "sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_REPORTS[abi])),
+        "n_z": (lib.cnmpc_nz(), man["n_z"]),
+        "n_p": (lib.cnmpc_np(), man["n_p"]),
+        "n_f": (lib.cnmpc_nf(), man["n_f"]),
+        "problem hash": (lib.cnmpc_problem_hash().decode(), man["problem_hash"]),
+    }
     for what, (have, want) in facts.items():
         if have != want:
-            raise InProcessError(f"{path} does not match its manifest: {what} is {have!r}, "
-                                 f"expected {want!r} (rebuild the crate)")
+            raise InProcessError(
+                f"{path} does not match its manifest: {what} is {have!r}, "
+                f"expected {want!r} (rebuild the crate)"
+            )
     _LOADED.setdefault(key, man["problem_hash"])
     return lib
 
 
 def _ptr(a: np.ndarray) -> Any:
     return a.ctypes.data_as(_DP)
-
 
 
 def _error(code: int, message: str) -> dict:
@@ -193,8 +230,11 @@ class InProcessTransport:
             raise InProcessError("cnmpc_solver_new failed")
         self._handle = handle
         self._finalizer = weakref.finalize(self, self._lib.cnmpc_solver_free, handle)
-        self._n = {"parameter": man["n_p"], "initial_guess": man["n_z"],
-                   "initial_lagrange_multipliers": man["n_f"]}
+        self._n = {
+            "parameter": man["n_p"],
+            "initial_guess": man["n_z"],
+            "initial_lagrange_multipliers": man["n_f"],
+        }
         self._p = np.zeros(man["n_p"])
         self._z = np.zeros(man["n_z"])
         self._y0 = np.zeros(man["n_f"])
@@ -235,8 +275,9 @@ class InProcessTransport:
             self._closed = True
         self._finalizer()
 
-    def request(self, request: dict, timeout: float | None = None,
-                expect_answer: bool = True) -> dict:
+    def request(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict:
         with self._lock:
             self._check_open()
             if "Ping" in request:
@@ -306,12 +347,19 @@ class InProcessTransport:
             if guess is not None:
                 self._guess[:] = guess
             code = lib.cnmpc_solve_next(
-                self._handle, _ptr(self._p), self._p.size,
-                None if guess is None else _ptr(self._guess), z.size,
+                self._handle,
+                _ptr(self._p),
+                self._p.size,
+                None if guess is None else _ptr(self._guess),
+                z.size,
                 run.get("initial_penalty") or 0.0,
-                _ptr(self._y0) if with_multipliers else None, self._y0.size,
-                1 if run.get("cold_start") else 0, _ptr(z), z.size,
-                ctypes.byref(self._report))
+                _ptr(self._y0) if with_multipliers else None,
+                self._y0.size,
+                1 if run.get("cold_start") else 0,
+                _ptr(z),
+                z.size,
+                ctypes.byref(self._report),
+            )
             return code, SOURCE_NAMES[self._report.initial_guess_source] if code == 0 else ""
         return self._python_policy(run, with_multipliers)
 
@@ -332,10 +380,17 @@ class InProcessTransport:
             code, source = lib.cnmpc_reset_warm_start(self._handle), "cold"
         if code != 0:
             return code, source
-        code = lib.cnmpc_solve_with(self._handle, _ptr(self._p), self._p.size, _ptr(z), z.size,
-                                    run.get("initial_penalty") or 0.0,
-                                    _ptr(self._y0) if with_multipliers else None,
-                                    self._y0.size, ctypes.byref(self._report))
+        code = lib.cnmpc_solve_with(
+            self._handle,
+            _ptr(self._p),
+            self._p.size,
+            _ptr(z),
+            z.size,
+            run.get("initial_penalty") or 0.0,
+            _ptr(self._y0) if with_multipliers else None,
+            self._y0.size,
+            ctypes.byref(self._report),
+        )
         if code == ERR_SOLVER:
             self._has_last = False  # as the server: a failed solver starts afresh
         elif code == 0 and self._report.exit_status != NOT_FINITE:
@@ -344,8 +399,11 @@ class InProcessTransport:
         return code, source
 
 
-def InProcessSolver(crate_dir: str | os.PathLike, *,  # noqa: N802 (reads as a class)
-                    max_time_ms: float | None | str = "build") -> Solver:
+def InProcessSolver(
+    crate_dir: str | os.PathLike,
+    *,  # noqa: N802 (reads as a class)
+    max_time_ms: float | None | str = "build",
+) -> Solver:
     """``Solver(InProcessTransport(crate_dir, max_time_ms=...), manifest=...)``."""
     transport = InProcessTransport(crate_dir, max_time_ms=max_time_ms)
     return Solver(transport, manifest=transport.manifest)

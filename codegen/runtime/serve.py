@@ -14,8 +14,13 @@ from codegen.runtime.client import server_command
 FORWARDED = (signal.SIGINT, signal.SIGTERM)
 
 
-def serve(crate_dir: str | os.PathLike, ip: str | None = None, port: int | None = None,
-          token: str | None = None, args: Sequence[str] = ()) -> int:
+def serve(
+    crate_dir: str | os.PathLike,
+    ip: str | None = None,
+    port: int | None = None,
+    token: str | None = None,
+    args: Sequence[str] = (),
+) -> int:
     """Run CRATE_DIR's server binary until it exits; returns its exit status.
 
     Never compiles: a missing build raises FileNotFoundError naming the build command.

@@ -29,8 +29,13 @@ from codegen.runtime.client import SolverConnectionError
 
 __all__ = ["StdinTransport"]
 
-RUN_MEMBERS = {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty",
-               "cold_start"}
+RUN_MEMBERS = {
+    "parameter",
+    "initial_guess",
+    "initial_lagrange_multipliers",
+    "initial_penalty",
+    "cold_start",
+}
 
 
 def _error(code: int, message: str) -> dict:
@@ -67,8 +72,10 @@ class StdinTransport:
         self.manifest = read_manifest(self.crate_dir)
         exe = binary_path(self.crate_dir, self.manifest, "solve-stdin")
         if not exe.is_file():
-            raise FileNotFoundError(f"{exe} is missing: build the crate first (cnmpc-gen build "
-                                    f"PROBLEM.yaml --out {crate_dir})")
+            raise FileNotFoundError(
+                f"{exe} is missing: build the crate first (cnmpc-gen build "
+                f"PROBLEM.yaml --out {crate_dir})"
+            )
         self._args = [str(exe)] + (["--no-time-limit"] if no_time_limit else [])
         self._n_z = self.manifest.data["n_z"]
         self._lock = threading.Lock()
@@ -79,9 +86,14 @@ class StdinTransport:
         """A fresh solve-stdin process: no previous solution, no carried multipliers."""
         self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 (closed by _stop)
         try:
-            self.process = subprocess.Popen(self._args, stdin=subprocess.PIPE,
-                                            stdout=subprocess.PIPE, stderr=self._stderr,
-                                            text=True, bufsize=1)
+            self.process = subprocess.Popen(
+                self._args,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=self._stderr,
+                text=True,
+                bufsize=1,
+            )
         except BaseException:
             self._stderr.close()
             raise
@@ -91,8 +103,9 @@ class StdinTransport:
     def __repr__(self) -> str:
         return f"<StdinTransport {self.crate_dir} pid {self.process.pid}>"
 
-    def request(self, request: dict, timeout: float | None = None,
-                expect_answer: bool = True) -> dict:
+    def request(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict:
         with self._lock:
             if self._closed:
                 raise SolverConnectionError(f"{self!r} is closed")
@@ -130,8 +143,11 @@ class StdinTransport:
             return _error(1000, f"unknown member {unknown[0]!r} of Run")
         for key in ("initial_lagrange_multipliers", "initial_penalty"):
             if run.get(key) is not None:
-                return _error(1000, f"the stdin transport cannot send {key} (solve-stdin takes "
-                                    "p and an initial guess only)")
+                return _error(
+                    1000,
+                    f"the stdin transport cannot send {key} (solve-stdin takes "
+                    "p and an initial guess only)",
+                )
         guess, cold = run.get("initial_guess"), bool(run.get("cold_start"))
         if guess is not None and cold:
             return _error(1000, "cold_start together with an initial_guess is contradictory")

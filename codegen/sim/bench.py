@@ -31,16 +31,32 @@ from codegen.verify.ipopt import IpoptReference
 PROBLEM = SHIPPED_PROBLEMS / "formation.yaml"
 
 #: The paper's table (its hardware): Na -> (mean ms, max ms).
-PAPER_TABLE = {2: (1.19, 11.4), 3: (2.02, 18.8), 4: (2.86, 26.7), 5: (4.43, 29.8),
-               6: (5.61, 40.5), 7: (7.08, 50.0), 8: (8.49, 51.1), 9: (9.93, 61.3)}
+PAPER_TABLE = {
+    2: (1.19, 11.4),
+    3: (2.02, 18.8),
+    4: (2.86, 26.7),
+    5: (4.43, 29.8),
+    6: (5.61, 40.5),
+    7: (7.08, 50.0),
+    8: (8.49, 51.1),
+    9: (9.93, 61.3),
+}
 
 #: Overrides per configuration, on top of the problem file.
 CONFIGS: dict[str, tuple[str, ...]] = {
-    "paper": ("solver.method=penalty", "solver.scaling=none", "solver.max_outer_iterations=4",
-              "solver.initial_penalty=10", "solver.penalty_update_factor=10",
-              "solver.initial_tolerance=null", "solver.warm_start_duals=false",
-              "solver.unreachable_ratio=null", "solver.max_inner_iterations=500",
-              "separation.margin=0", "obstacles.margin=0"),
+    "paper": (
+        "solver.method=penalty",
+        "solver.scaling=none",
+        "solver.max_outer_iterations=4",
+        "solver.initial_penalty=10",
+        "solver.penalty_update_factor=10",
+        "solver.initial_tolerance=null",
+        "solver.warm_start_duals=false",
+        "solver.unreachable_ratio=null",
+        "solver.max_inner_iterations=500",
+        "separation.margin=0",
+        "obstacles.margin=0",
+    ),
     "default": (),
 }
 DEADLINE_MS = 50.0
@@ -74,8 +90,12 @@ def parse_agents(text: str) -> list[int]:
 
 def _stats(values: np.ndarray) -> dict[str, float]:
     v = np.asarray(values, float)
-    return {"mean": float(v.mean()), "median": float(np.median(v)),
-            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+    return {
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+    }
 
 
 def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
@@ -99,9 +119,12 @@ def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
         r = ref.solve(p, z)
         times.append(r.solve_time_ms)
         ok += r.success
-        z = np.concatenate([r.z[3 * spec.agents:], r.z[-3 * spec.agents:]])
-    return {**{f"{k}_ms": v for k, v in _stats(np.array(times)).items()},
-            "steps": len(ps), "success": ok}
+        z = np.concatenate([r.z[3 * spec.agents :], r.z[-3 * spec.agents :]])
+    return {
+        **{f"{k}_ms": v for k, v in _stats(np.array(times)).items()},
+        "steps": len(ps),
+        "success": ok,
+    }
 
 
 def case_spec(case: BenchCase):
@@ -118,8 +141,14 @@ def case_steps(case: BenchCase, steps: int | None) -> int:
     return spec.scenario.num_steps(spec.horizon.ts)
 
 
-def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
-             baseline_steps: int, progress: Callable | None = None) -> dict:
+def run_case(
+    case: BenchCase,
+    steps: int | None,
+    seed: int,
+    crate_root: Path,
+    baseline_steps: int,
+    progress: Callable | None = None,
+) -> dict:
     """Build and fly one case; returns its row of figures."""
     spec = case_spec(case)
     t0 = time.perf_counter()
@@ -134,10 +163,14 @@ def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
         "steps": log.steps,
         "solve_ms": _stats(times),
         "over_deadline": int(np.sum(times > DEADLINE_MS)),
-        "outer": {"mean": float(np.mean(log.outer_iterations)),
-                  "max": int(np.max(log.outer_iterations))},
-        "inner": {"mean": float(np.mean(log.inner_iterations)),
-                  "max": int(np.max(log.inner_iterations))},
+        "outer": {
+            "mean": float(np.mean(log.outer_iterations)),
+            "max": int(np.max(log.outer_iterations)),
+        },
+        "inner": {
+            "mean": float(np.mean(log.inner_iterations)),
+            "max": int(np.max(log.inner_iterations)),
+        },
         "separation_violation_m": s["separation"]["shortfall_m"],
         "obstacle_penetration_m": s["obstacles"]["max_penetration_m"],
         "final_error_m": max(a["mean_error_last_2s_m"] for a in s["tracking"]),
@@ -150,7 +183,8 @@ def run_case(case: BenchCase, steps: int | None, seed: int, crate_root: Path,
     if baseline_steps:
         row["ipopt"] = ipopt_baseline(spec, log, baseline_steps)
         row["ipopt"]["ratio_mean"] = row["ipopt"]["mean_ms"] / max(
-            float(np.mean(times[: row["ipopt"]["steps"]])), 1e-9)
+            float(np.mean(times[: row["ipopt"]["steps"]])), 1e-9
+        )
     return row
 
 
@@ -163,29 +197,43 @@ def _status_counts(counts: dict[str, int]) -> str:
 
 def to_markdown(rows: Sequence[dict], meta: dict) -> str:
     """The benchmark table(s) as Markdown."""
-    lines = [f"# cnmpc-gen bench ({meta['date']})", "",
-             f"Machine: {meta['machine']}. Formation scenario, {meta['seed_text']}; solve times "
-             "server-side, no time limit; violations recomputed in NumPy from the log. The "
-             "paper's numbers were measured on other hardware.", ""]
+    lines = [
+        f"# cnmpc-gen bench ({meta['date']})",
+        "",
+        f"Machine: {meta['machine']}. Formation scenario, {meta['seed_text']}; solve times "
+        "server-side, no time limit; violations recomputed in NumPy from the log. The "
+        "paper's numbers were measured on other hardware.",
+        "",
+    ]
     for config in dict.fromkeys(r["config"] for r in rows):
-        lines += [f"## `{config}`", "",
-                  "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
-                  "mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | paper mean/max ms "
-                  "| IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
-                  "|" + "---|" * 16]
+        lines += [
+            f"## `{config}`",
+            "",
+            "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
+            "mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | paper mean/max ms "
+            "| IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
+            "|" + "---|" * 16,
+        ]
         for r in (r for r in rows if r["config"] == config):
             t = r["solve_ms"]
-            paper = (f"{r['paper_ms']['mean']:.2f} / {r['paper_ms']['max']:.1f}"
-                     if "paper_ms" in r else "-")
-            ip = (f"{r['ipopt']['mean_ms']:.1f} ({r['ipopt']['ratio_mean']:.0f}x)"
-                  if "ipopt" in r else "-")
+            paper = (
+                f"{r['paper_ms']['mean']:.2f} / {r['paper_ms']['max']:.1f}"
+                if "paper_ms" in r
+                else "-"
+            )
+            ip = (
+                f"{r['ipopt']['mean_ms']:.1f} ({r['ipopt']['ratio_mean']:.0f}x)"
+                if "ipopt" in r
+                else "-"
+            )
             lines.append(
                 f"| {r['agents']} | {t['mean']:.2f} | {t['median']:.2f} | {t['p99']:.2f} | "
                 f"{t['max']:.2f} | {r['over_deadline']} | {r['outer']['mean']:.2f} / "
                 f"{r['outer']['max']} | {r['inner']['mean']:.1f} / {r['inner']['max']} | "
                 f"{r['separation_violation_m']:.4f} | {r['obstacle_penetration_m']:.4f} | "
                 f"{r['final_error_m']:.3f} | {paper} | {ip} | {r['build_s']:.1f} | "
-                f"{r['c_size_bytes'] / 1024:.0f} | {_status_counts(r['exit_status'])} |")
+                f"{r['c_size_bytes'] / 1024:.0f} | {_status_counts(r['exit_status'])} |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -197,18 +245,30 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     plt = pyplot()
     paths = []
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"),
-                             strict=False):
+    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"), strict=False):
         rs = [r for r in rows if r["config"] == config]
         na = [r["agents"] for r in rs]
         for key, marker in (("mean", "o"), ("p99", "s"), ("max", "^")):
-            ax.plot(na, [r["solve_ms"][key] for r in rs], style, marker=marker,
-                    label=f"{config}: {key}")
+            ax.plot(
+                na, [r["solve_ms"][key] for r in rs], style, marker=marker, label=f"{config}: {key}"
+            )
     pn = sorted(PAPER_TABLE)
-    ax.plot(pn, [PAPER_TABLE[n][0] for n in pn], ":", color="gray", marker="o",
-            label="paper: mean (other hardware)")
-    ax.plot(pn, [PAPER_TABLE[n][1] for n in pn], ":", color="black", marker="^",
-            label="paper: max (other hardware)")
+    ax.plot(
+        pn,
+        [PAPER_TABLE[n][0] for n in pn],
+        ":",
+        color="gray",
+        marker="o",
+        label="paper: mean (other hardware)",
+    )
+    ax.plot(
+        pn,
+        [PAPER_TABLE[n][1] for n in pn],
+        ":",
+        color="black",
+        marker="^",
+        label="paper: max (other hardware)",
+    )
     ax.axhline(DEADLINE_MS, color="red", lw=0.8, label="Ts = 50 ms")
     ax.set_yscale("log")
     ax.set_xlabel("number of agents Na")
@@ -222,14 +282,23 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"),
-                             strict=False):
+    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"), strict=False):
         rs = [r for r in rows if r["config"] == config]
         na = [r["agents"] for r in rs]
-        ax.plot(na, [r["separation_violation_m"] for r in rs], style, marker="o",
-                label=f"{config}: separation")
-        ax.plot(na, [r["obstacle_penetration_m"] for r in rs], style, marker="s",
-                label=f"{config}: obstacle")
+        ax.plot(
+            na,
+            [r["separation_violation_m"] for r in rs],
+            style,
+            marker="o",
+            label=f"{config}: separation",
+        )
+        ax.plot(
+            na,
+            [r["obstacle_penetration_m"] for r in rs],
+            style,
+            marker="s",
+            label=f"{config}: obstacle",
+        )
     ax.axhline(0.01, color="red", lw=0.8, label="target 0.01 m")
     ax.set_xlabel("number of agents Na")
     ax.set_ylabel("max violation [m]")
@@ -251,12 +320,18 @@ def bench_cases(configs: Sequence[str], agents: Sequence[int]) -> list[BenchCase
     return [BenchCase(config, na) for config in configs for na in agents]
 
 
-def write_bench(rows: Sequence[dict], out: Path, seed: int, steps: int | None,
-                plots: bool = True) -> list[Path]:
+def write_bench(
+    rows: Sequence[dict], out: Path, seed: int, steps: int | None, plots: bool = True
+) -> list[Path]:
     """bench.json, bench.md and (optionally) the figures in `out`; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seed": seed,
-            "seed_text": f"seed {seed}", "steps": steps, "machine": _machine()}
+    meta = {
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "seed": seed,
+        "seed_text": f"seed {seed}",
+        "steps": steps,
+        "machine": _machine(),
+    }
     paths = [out / "bench.json", out / "bench.md"]
     paths[0].write_text(json.dumps({"meta": meta, "rows": list(rows)}, indent=2) + "\n")
     paths[1].write_text(to_markdown(rows, meta) + "\n")
@@ -265,15 +340,23 @@ def write_bench(rows: Sequence[dict], out: Path, seed: int, steps: int | None,
     return paths
 
 
-def run_bench(agents: Sequence[int], steps: int | None, seed: int, baseline: str | None,
-              out: Path, configs: Sequence[str] = ("paper", "default"),
-              baseline_steps: int = 60, crate_root: Path = Path("generated") / "bench",
-              plots: bool = True) -> list[dict]:
+def run_bench(
+    agents: Sequence[int],
+    steps: int | None,
+    seed: int,
+    baseline: str | None,
+    out: Path,
+    configs: Sequence[str] = ("paper", "default"),
+    baseline_steps: int = 60,
+    crate_root: Path = Path("generated") / "bench",
+    plots: bool = True,
+) -> list[dict]:
     """Run every (config, Na) case and write the results into `out` (no output of its own:
     the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
-    rows = [run_case(case, steps, seed, crate_root,
-                     baseline_steps if baseline == "ipopt" else 0)
-            for case in bench_cases(configs, agents)]
+    rows = [
+        run_case(case, steps, seed, crate_root, baseline_steps if baseline == "ipopt" else 0)
+        for case in bench_cases(configs, agents)
+    ]
     write_bench(rows, out, seed, steps, plots)
     return rows
 

@@ -23,6 +23,7 @@ def _converged_share(s: dict[str, Any]) -> float:
 
 def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str]]:
     """(quantity, value of a, value of b) for the summaries `a` and `b` (sim.summary)."""
+
     def mm(v: float | None) -> str:
         return "-" if v is None else f"{v:.4f}"
 
@@ -34,16 +35,26 @@ def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str
         ("obstacle penetration m", mm(oa["max_penetration_m"]), mm(ob["max_penetration_m"])),
         ("min obstacle clearance m", mm(oa["min_clearance_m"]), mm(ob["min_clearance_m"])),
         ("tail error (mean over agents, last 2 s) m", mm(_tail_error(a)), mm(_tail_error(b))),
-        ("worst agent tail error m",
-         mm(max(t["mean_error_last_2s_m"] for t in a["tracking"])),
-         mm(max(t["mean_error_last_2s_m"] for t in b["tracking"]))),
-        ("rate excess rad", f"{a['inputs']['rate_excess_rad']:.2e}",
-         f"{b['inputs']['rate_excess_rad']:.2e}"),
-        ("solve time mean / max ms",
-         f"{a['solver']['mean_ms']:.2f} / {a['solver']['max_ms']:.2f}",
-         f"{b['solver']['mean_ms']:.2f} / {b['solver']['max_ms']:.2f}"),
-        ("steps Converged", f"{100 * _converged_share(a):.1f} %",
-         f"{100 * _converged_share(b):.1f} %"),
+        (
+            "worst agent tail error m",
+            mm(max(t["mean_error_last_2s_m"] for t in a["tracking"])),
+            mm(max(t["mean_error_last_2s_m"] for t in b["tracking"])),
+        ),
+        (
+            "rate excess rad",
+            f"{a['inputs']['rate_excess_rad']:.2e}",
+            f"{b['inputs']['rate_excess_rad']:.2e}",
+        ),
+        (
+            "solve time mean / max ms",
+            f"{a['solver']['mean_ms']:.2f} / {a['solver']['max_ms']:.2f}",
+            f"{b['solver']['mean_ms']:.2f} / {b['solver']['max_ms']:.2f}",
+        ),
+        (
+            "steps Converged",
+            f"{100 * _converged_share(a):.1f} %",
+            f"{100 * _converged_share(b):.1f} %",
+        ),
     ]
 
 
@@ -53,14 +64,17 @@ def tracking_ratio(a: dict[str, Any], b: dict[str, Any]) -> float:
     return _tail_error(a) / eb if eb > 0 else float("inf")
 
 
-def comparison_markdown(a: dict[str, Any], b: dict[str, Any], label_a: str, label_b: str
-                        ) -> str:
+def comparison_markdown(a: dict[str, Any], b: dict[str, Any], label_a: str, label_b: str) -> str:
     """A Markdown page with the side-by-side table and the tracking ratio."""
-    lines = [f"# {a['problem']} ({a['agents']} agents, noise seed {a['seed']}): "
-             f"{label_a} vs {label_b}", "",
-             "Both runs fly the same scenario with the same noise draws; every figure is "
-             "recomputed in NumPy from the logs (nominal radii).", "",
-             f"| quantity | {label_a} | {label_b} |", "|---|---|---|"]
+    lines = [
+        f"# {a['problem']} ({a['agents']} agents, noise seed {a['seed']}): {label_a} vs {label_b}",
+        "",
+        "Both runs fly the same scenario with the same noise draws; every figure is "
+        "recomputed in NumPy from the logs (nominal radii).",
+        "",
+        f"| quantity | {label_a} | {label_b} |",
+        "|---|---|---|",
+    ]
     lines += [f"| {q} | {va} | {vb} |" for q, va, vb in comparison_rows(a, b)]
     lines += ["", f"Tracking ratio ({label_a} / {label_b}): {tracking_ratio(a, b):.3f}", ""]
     return "\n".join(lines)

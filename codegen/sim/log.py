@@ -20,8 +20,19 @@ from codegen.spec.models import ProblemSpec
 LOG_NAME = "log.json"
 
 
-_ARRAYS = ("t", "x", "u", "x_ref", "u_prev0", "obstacles", "solve_time_ms", "roundtrip_ms",
-           "outer_iterations", "inner_iterations", "f_inf")
+_ARRAYS = (
+    "t",
+    "x",
+    "u",
+    "x_ref",
+    "u_prev0",
+    "obstacles",
+    "solve_time_ms",
+    "roundtrip_ms",
+    "outer_iterations",
+    "inner_iterations",
+    "f_inf",
+)
 
 
 @dataclass
@@ -96,8 +107,12 @@ class SimLog:
         if kw.get("predictions") is not None:
             na = kw["u_prev0"].shape[0]
             kw["predictions"] = np.asarray(
-                [[[[math.nan if c is None else c for c in pt] for pt in row] for row in step]
-                 for step in kw["predictions"]], dtype=float).reshape(k, -1, na, 3)
+                [
+                    [[[math.nan if c is None else c for c in pt] for pt in row] for row in step]
+                    for step in kw["predictions"]
+                ],
+                dtype=float,
+            ).reshape(k, -1, na, 3)
         if k == 0:
             na = kw["u_prev0"].shape[0]
             kw["u"] = kw["u"].reshape(0, na, NU)
@@ -123,16 +138,22 @@ class SimLog:
         return cls.from_dict(json.loads(p.read_text()))
 
 
-def run_dir(spec: ProblemSpec, scenario: str | None = None, seed: int | None = None,
-            controller: str = "crate", root: Path = Path("runs")) -> Path:
+def run_dir(
+    spec: ProblemSpec,
+    scenario: str | None = None,
+    seed: int | None = None,
+    controller: str = "crate",
+    root: Path = Path("runs"),
+) -> Path:
     """The default folder of a run: ``runs/<name>_<agents>`` with ``_<scenario>`` when a
     scenario was chosen, ``_s<seed>`` when a noise seed was, and ``_<controller>`` for any
     controller but the built solver, so that runs of different kinds never overwrite each
     other while the plain ``cnmpc-gen simulate problem.yaml`` keeps its short name."""
     name = f"{spec.name}_{spec.agents}"
     if scenario:
-        name += "_" + "".join(ch if ch.isalnum() or ch in "-_" else "-"
-                              for ch in Path(scenario).stem)
+        name += "_" + "".join(
+            ch if ch.isalnum() or ch in "-_" else "-" for ch in Path(scenario).stem
+        )
     if seed is not None:
         name += f"_s{seed}"
     if controller != "crate":

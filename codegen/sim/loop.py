@@ -90,21 +90,32 @@ def noise_std(spec: ProblemSpec) -> np.ndarray:
     return np.array([n.position] * 3 + [n.velocity] * 3 + [n.attitude] * 2, dtype=float)
 
 
-def plant_step(x: np.ndarray, u: np.ndarray, spec: ProblemSpec, rng: np.random.Generator,
-               std: np.ndarray) -> np.ndarray:
+def plant_step(
+    x: np.ndarray, u: np.ndarray, spec: ProblemSpec, rng: np.random.Generator, std: np.ndarray
+) -> np.ndarray:
     """x(k+1) = Euler(x(k), u(k)) + w(k), w ~ N(0, diag(std^2)) drawn as (Na, 8) from ``rng``."""
     w = rng.standard_normal(x.shape) * std
     return euler_np(x, u, spec.model, spec.horizon.ts) + w
 
 
 def _versions(crate_versions: dict) -> dict:
-    return {"cnmpc-gen": __version__, "numpy": np.__version__,
-            "python": platform.python_version(), **crate_versions}
+    return {
+        "cnmpc-gen": __version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        **crate_versions,
+    }
 
 
-def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | str = "tcp",
-             steps: int | None = None, seed: int | None = None,
-             progress: Progress | None = None, log_predictions: bool = False) -> SimLog:
+def simulate(
+    spec: ProblemSpec,
+    crate_dir: str | Path | None,
+    solver: Solver | str = "tcp",
+    steps: int | None = None,
+    seed: int | None = None,
+    progress: Progress | None = None,
+    log_predictions: bool = False,
+) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
 
     ``solver``: a client ``Solver`` (any transport; it keeps its warm start), or a transport
@@ -157,8 +168,8 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | s
                 step = ctl.solve_raw(p, step=k)
             except FallbackExhaustedError as e:
                 raise FallbackExhaustedError(
-                    f"flight stopped at t = {k * ts:.2f} s: {e}", e.step, e.last_good_step,
-                    e.cause) from e
+                    f"flight stopped at t = {k * ts:.2f} s: {e}", e.step, e.last_good_step, e.cause
+                ) from e
             rt_ms.append((time.perf_counter() - t0) * 1e3)
             u = np.asarray(step.u0, dtype=float).reshape(na, NU)
             x = plant_step(x, u, spec, rng, std)
@@ -197,13 +208,18 @@ def simulate(spec: ProblemSpec, crate_dir: str | Path | None, solver: Solver | s
         seed=seed,
         transport=str(name),
         versions=_versions(man.data.get("versions", {})),
-        crate={"crate_dir": None if crate_dir is None else str(crate_dir),
-               "problem_hash": man.data.get("problem_hash"),
-               "solver": man.data.get("solver", {})},
+        crate={
+            "crate_dir": None if crate_dir is None else str(crate_dir),
+            "problem_hash": man.data.get("problem_hash"),
+            "solver": man.data.get("solver", {}),
+        },
         wall_time_s=wall,
         recovered=recovered,
-        predictions=(np.asarray(preds, float).reshape(k_max, spec.horizon.N, na, 3)
-                     if log_predictions else None),
+        predictions=(
+            np.asarray(preds, float).reshape(k_max, spec.horizon.N, na, 3)
+            if log_predictions
+            else None
+        ),
     )
 
 

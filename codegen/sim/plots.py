@@ -23,8 +23,10 @@ def pyplot() -> Any:
     try:
         import matplotlib
     except ImportError as e:
-        raise ImportError("plotting needs matplotlib: pip install 'cnmpc-gen[plots]' "
-                          "(or pip install matplotlib), or pass --no-plots") from e
+        raise ImportError(
+            "plotting needs matplotlib: pip install 'cnmpc-gen[plots]' "
+            "(or pip install matplotlib), or pass --no-plots"
+        ) from e
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
@@ -85,8 +87,15 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             continue
         z0, z1 = max(oz - length / 2, zlo), min(oz + length / 2, zhi)
         th, zz = np.meshgrid(np.linspace(0, 2 * np.pi, 48), np.linspace(z0, z1, 2))
-        ax.plot_surface(ox + r * np.cos(th), oy + r * np.sin(th), zz, color="0.55", alpha=0.35,
-                        linewidth=0, shade=True)
+        ax.plot_surface(
+            ox + r * np.cos(th),
+            oy + r * np.sin(th),
+            zz,
+            color="0.55",
+            alpha=0.35,
+            linewidth=0,
+            shade=True,
+        )
     for i in range(log.agents):
         ax.plot(*pos[:, i].T, color=cols[i], lw=1.6, label=f"agent {i}")
         ax.scatter(*pos[0, i], color=cols[i], marker="o", s=25)
@@ -120,12 +129,28 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     for s, (ox, oy, _oz, r, _l) in enumerate(log.obstacles):
         if r <= 0:
             continue
-        ax.add_patch(Circle((ox, oy), r, color="0.6", alpha=0.6, lw=0,
-                            label="obstacle (nominal r)" if s == 0 else None))
+        ax.add_patch(
+            Circle(
+                (ox, oy),
+                r,
+                color="0.6",
+                alpha=0.6,
+                lw=0,
+                label="obstacle (nominal r)" if s == 0 else None,
+            )
+        )
         if spec.obstacles.margin > 0:
-            ax.add_patch(Circle((ox, oy), r + spec.obstacles.margin, fill=False, ls="--",
-                                color="0.35", lw=1,
-                                label="obstacle + margin (planned)" if s == 0 else None))
+            ax.add_patch(
+                Circle(
+                    (ox, oy),
+                    r + spec.obstacles.margin,
+                    fill=False,
+                    ls="--",
+                    color="0.35",
+                    lw=1,
+                    label="obstacle + margin (planned)" if s == 0 else None,
+                )
+            )
     for i in range(log.agents):
         ax.plot(pos[:, i, 0], pos[:, i, 1], color=cols[i], lw=1.4, label=f"agent {i}")
         ax.plot(*pos[0, i, :2], "o", color=cols[i], ms=5)
@@ -136,28 +161,47 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     instants = _moving_instants(log, 3)
     for k in instants:
         for i in range(log.agents):
-            ax.add_patch(Circle((pos[k, i, 0], pos[k, i, 1]), half, fill=False, color=cols[i],
-                                lw=0.6, alpha=0.4))
+            ax.add_patch(
+                Circle(
+                    (pos[k, i, 0], pos[k, i, 1]), half, fill=False, color=cols[i], lw=0.6, alpha=0.4
+                )
+            )
     times = ", ".join(f"{log.t[k]:.1f}" for k in instants)
     ax.plot([], [], color="0.4", lw=0.8, alpha=0.6, label=f"r_safety/2 at t = {times} s")
     if close is not None:
         k, (a, b), d = close
         for i in range(log.agents):
-            ax.add_patch(Circle((pos[k, i, 0], pos[k, i, 1]), half, fill=False, color=cols[i],
-                                lw=1.6,
-                                ls="-" if i in (a, b) else ":"))
+            ax.add_patch(
+                Circle(
+                    (pos[k, i, 0], pos[k, i, 1]),
+                    half,
+                    fill=False,
+                    color=cols[i],
+                    lw=1.6,
+                    ls="-" if i in (a, b) else ":",
+                )
+            )
         mid = (pos[k, a, :2] + pos[k, b, :2]) / 2
-        ax.annotate(f"closest: agents {a}-{b}\n{d:.3f} m at t = {log.t[k]:.2f} s", mid,
-                    xytext=(45, -60), textcoords="offset points", fontsize=9,
-                    bbox={"fc": "white", "alpha": 0.85, "ec": "0.6"},
-                    arrowprops={"arrowstyle": "->", "color": "k"})
+        ax.annotate(
+            f"closest: agents {a}-{b}\n{d:.3f} m at t = {log.t[k]:.2f} s",
+            mid,
+            xytext=(45, -60),
+            textcoords="offset points",
+            fontsize=9,
+            bbox={"fc": "white", "alpha": 0.85, "ec": "0.6"},
+            arrowprops={"arrowstyle": "->", "color": "k"},
+        )
     ax.set_aspect("equal")
     ax.autoscale_view()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.grid(alpha=0.3)
-    ax.set_title(_title(log, f"top view; circles r_safety/2 = {half:g} m around agents "
-                             "(bold: closest approach)"), fontsize=10)
+    ax.set_title(
+        _title(
+            log, f"top view; circles r_safety/2 = {half:g} m around agents (bold: closest approach)"
+        ),
+        fontsize=10,
+    )
     ax.legend(loc="best", fontsize=8, ncols=2)
     return _save(fig, path)
 
@@ -167,15 +211,17 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     each agent's clearance to the nearest cylinder."""
     plt = pyplot()
     has_obs = bool(np.any(log.obstacles[:, 3] > 0)) if log.obstacles.size else False
-    fig, axes = plt.subplots(2 if has_obs else 1, 1, figsize=(10, 7 if has_obs else 4.5),
-                             sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        2 if has_obs else 1, 1, figsize=(10, 7 if has_obs else 4.5), sharex=True, squeeze=False
+    )
     ax = axes[0, 0]
     r_s, margin = spec.separation.r_safety, spec.separation.margin
     if log.agents > 1:
         dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
         for c, (i, k) in enumerate(pairs):
-            ax.plot(log.t, dist[:, c], lw=0.9, alpha=0.7,
-                    label=f"{i}-{k}" if len(pairs) <= 10 else None)
+            ax.plot(
+                log.t, dist[:, c], lw=0.9, alpha=0.7, label=f"{i}-{k}" if len(pairs) <= 10 else None
+            )
         ax.plot(log.t, dist.min(axis=1), color="k", lw=1.8, label="min over pairs")
     ax.axhline(r_s, color="r", lw=1.5, label=f"r_safety = {r_s:g} m")
     if margin > 0:
@@ -193,8 +239,13 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=f"agent {i}")
         ax.axhline(0, color="r", lw=1.5, label="cylinder surface")
         if spec.obstacles.margin > 0:
-            ax.axhline(spec.obstacles.margin, color="r", ls="--", lw=1,
-                       label=f"margin {spec.obstacles.margin:g} m")
+            ax.axhline(
+                spec.obstacles.margin,
+                color="r",
+                ls="--",
+                lw=1,
+                label=f"margin {spec.obstacles.margin:g} m",
+            )
         ax.set_ylim(-0.1, 1.5)
         ax.set_ylabel("clearance to nearest\ncylinder (m)")
         ax.grid(alpha=0.3)
@@ -206,8 +257,9 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
 def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     """Solve time per step with the deadline, outer iterations and ||F||_inf."""
     plt = pyplot()
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True,
-                             gridspec_kw={"height_ratios": [2.2, 1, 1]})
+    fig, axes = plt.subplots(
+        3, 1, figsize=(10, 7.5), sharex=True, gridspec_kw={"height_ratios": [2.2, 1, 1]}
+    )
     t = log.t[:-1]
     deadline = spec.horizon.ts * 1e3
     ax = axes[0]
@@ -217,8 +269,10 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     stats = ""
     if st.size:
         ax.axhline(st.mean(), color="C1", ls="--", lw=1, label=f"mean {st.mean():.2f} ms")
-        stats = (f"median {np.median(st):.2f}, p99 {np.percentile(st, 99):.2f}, max "
-                 f"{st.max():.2f} ms; {int(np.sum(st > deadline))} over deadline")
+        stats = (
+            f"median {np.median(st):.2f}, p99 {np.percentile(st, 99):.2f}, max "
+            f"{st.max():.2f} ms; {int(np.sum(st > deadline))} over deadline"
+        )
     if st.size and st.max() > 0 and st.max() / max(np.median(st), 1e-3) > 30:
         ax.set_yscale("log")
         ax.set_ylim(top=max(st.max(), deadline) * 3)
@@ -227,20 +281,28 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.set_ylabel("solve time (ms)")
     ax.set_title(_title(log, f"solver ({log.transport} transport)"))
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8, title=stats if st.size else None,
-              title_fontsize=8)
+    ax.legend(loc="upper right", fontsize=8, title=stats if st.size else None, title_fontsize=8)
     ax = axes[1]
     ax.step(t, log.outer_iterations, where="post", lw=0.9, color="C2")
-    ax.axhline(log.crate.get("solver", {}).get("max_outer_iterations",
-                                               spec.solver.max_outer_iterations),
-               color="0.5", ls=":", lw=1, label="max")
+    ax.axhline(
+        log.crate.get("solver", {}).get("max_outer_iterations", spec.solver.max_outer_iterations),
+        color="0.5",
+        ls=":",
+        lw=1,
+        label="max",
+    )
     ax.set_ylabel("outer\niterations")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[2]
     ax.semilogy(t, np.maximum(log.f_inf, 1e-12), lw=0.9, color="C3")
-    ax.axhline(spec.solver.infeasibility_tolerance, color="0.5", ls=":", lw=1,
-               label=f"tolerance {spec.solver.infeasibility_tolerance:g}")
+    ax.axhline(
+        spec.solver.infeasibility_tolerance,
+        color="0.5",
+        ls=":",
+        lw=1,
+        label=f"tolerance {spec.solver.infeasibility_tolerance:g}",
+    )
     ax.set_ylim(bottom=1e-9)
     ax.set_ylabel("||F(z)||_inf")
     ax.set_xlabel("time (s)")
@@ -258,8 +320,7 @@ def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     t = log.t[:-1]
     for k, ax in enumerate(axes):
         for i in range(log.agents):
-            ax.step(t, log.u[:, i, k], where="post", color=cols[i], lw=0.9,
-                    label=f"agent {i}")
+            ax.step(t, log.u[:, i, k], where="post", color=cols[i], lw=0.9, label=f"agent {i}")
         lo, hi = spec.inputs.min[k], spec.inputs.max[k]
         ax.axhline(lo, color="r", ls="--", lw=1, label="bounds")
         ax.axhline(hi, color="r", ls="--", lw=1)
@@ -267,11 +328,17 @@ def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         ax.set_ylim(lo - pad, hi + pad)
         ax.set_ylabel(names[k])
         ax.grid(alpha=0.3)
-    axes[0].set_title(_title(log, "inputs (rate limit "
-                                  f"{spec.inputs.rate_max[0]:g} rad per step on φ_ref, θ_ref)"))
+    axes[0].set_title(
+        _title(log, f"inputs (rate limit {spec.inputs.rate_max[0]:g} rad per step on φ_ref, θ_ref)")
+    )
     handles, labels = axes[0].get_legend_handles_labels()
-    axes[0].legend(handles[:log.agents + 1], labels[:log.agents + 1], loc="upper right",
-                   fontsize=8, ncols=min(log.agents + 1, 6))
+    axes[0].legend(
+        handles[: log.agents + 1],
+        labels[: log.agents + 1],
+        loc="upper right",
+        fontsize=8,
+        ncols=min(log.agents + 1, 6),
+    )
     axes[-1].set_xlabel("time (s)")
     return _save(fig, path)
 
@@ -313,5 +380,13 @@ def plot_all(log: SimLog, spec: ProblemSpec | None, out_dir: str | Path) -> list
     return [fn(log, spec, out / f"{name}.png") for name, fn in FIGURES.items()]
 
 
-__all__ = ["FIGURES", "plot_all", "plot_distances", "plot_inputs", "plot_paths_3d",
-           "plot_solver", "plot_top_view", "plot_tracking"]
+__all__ = [
+    "FIGURES",
+    "plot_all",
+    "plot_distances",
+    "plot_inputs",
+    "plot_paths_3d",
+    "plot_solver",
+    "plot_top_view",
+    "plot_tracking",
+]

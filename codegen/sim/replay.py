@@ -39,8 +39,9 @@ def _plotly_js() -> str:
     try:
         from plotly.offline import get_plotlyjs  # type: ignore[import-untyped]
     except ImportError as e:
-        raise ImportError("the replay needs plotly: pip install 'cnmpc-gen[view]' "
-                          "(or pip install plotly)") from e
+        raise ImportError(
+            "the replay needs plotly: pip install 'cnmpc-gen[view]' (or pip install plotly)"
+        ) from e
     return get_plotlyjs()
 
 
@@ -68,8 +69,14 @@ def _cylinder_mesh(ox: float, oy: float, z0: float, z1: float, r: float) -> dict
         i += [s, s, 2 * n, 2 * n + 1]
         j += [t, n + t, t, n + s]
         k += [n + t, n + s, s, n + t]
-    return {"x": [_num(v) for v in x], "y": [_num(v) for v in y], "z": [_num(v) for v in z],
-            "i": i, "j": j, "k": k}
+    return {
+        "x": [_num(v) for v in x],
+        "y": [_num(v) for v in y],
+        "z": [_num(v) for v in z],
+        "i": i,
+        "j": j,
+        "k": k,
+    }
 
 
 def replay_data(log: SimLog) -> dict[str, Any]:
@@ -117,17 +124,27 @@ def replay_data(log: SimLog) -> dict[str, Any]:
     if preds is not None and np.asarray(preds).size:
         p = np.asarray(preds, float)  # (K, N, Na, 3)
         if p.ndim != 4 or p.shape[0] != k_steps or p.shape[2:] != (na, 3):
-            raise ValueError(f"log.predictions must have shape (K={k_steps}, N, Na={na}, 3), "
-                             f"got {p.shape}")
+            raise ValueError(
+                f"log.predictions must have shape (K={k_steps}, N, Na={na}, 3), got {p.shape}"
+            )
         p = np.concatenate([p, p[-1:]]).transpose(0, 2, 1, 3)  # (K+1, Na, N, 3)
         pred_data = _nested(p)
 
     return {
-        "name": spec.name, "agents": na, "ts": spec.horizon.ts,
-        "t": [_num(v) for v in log.t], "pos": _nested(pos), "ref": _nested(ref),
-        "r_safety": sep.r_safety, "half_height": sep.half_height,
-        "min_sep": min_sep, "pair": which, "solve_ms": solve, "obstacles": obstacles,
-        "box": box, "predictions": pred_data,
+        "name": spec.name,
+        "agents": na,
+        "ts": spec.horizon.ts,
+        "t": [_num(v) for v in log.t],
+        "pos": _nested(pos),
+        "ref": _nested(ref),
+        "r_safety": sep.r_safety,
+        "half_height": sep.half_height,
+        "min_sep": min_sep,
+        "pair": which,
+        "solve_ms": solve,
+        "obstacles": obstacles,
+        "box": box,
+        "predictions": pred_data,
         "description": (log.scenario or {}).get("description") or "",
     }
 
@@ -137,9 +154,11 @@ def replay_html(log: SimLog, title: str | None = None) -> str:
     data = replay_data(log)
     title = title or f"{data['name']}: {data['agents']} agents, {data['t'][-1]:g} s"
     payload = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
-    return (_PAGE.replace("@TITLE@", html.escape(title))
-            .replace("@PLOTLY@", _plotly_js().replace("</script", "<\\/script"))
-            .replace("@DATA@", payload))
+    return (
+        _PAGE.replace("@TITLE@", html.escape(title))
+        .replace("@PLOTLY@", _plotly_js().replace("</script", "<\\/script"))
+        .replace("@DATA@", payload)
+    )
 
 
 def write_replay(log: SimLog, out_dir: str | Path, title: str | None = None) -> Path:

@@ -47,42 +47,63 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
     err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
     window = log.t >= log.t[-1] - SETTLE_WINDOW_S - 1e-9
     offset = np.linalg.norm((pos - refs)[window].mean(axis=0), axis=-1)  # (Na,)
-    agents = [{"agent": i, "final_error_m": float(err[-1, i]),
-               "mean_error_last_2s_m": float(err[window, i].mean()),
-               "max_error_last_2s_m": float(err[window, i].max()),
-               "offset_last_2s_m": float(offset[i])}
-              for i in range(log.agents)]
+    agents = [
+        {
+            "agent": i,
+            "final_error_m": float(err[-1, i]),
+            "mean_error_last_2s_m": float(err[window, i].mean()),
+            "max_error_last_2s_m": float(err[window, i].max()),
+            "offset_last_2s_m": float(offset[i]),
+        }
+        for i in range(log.agents)
+    ]
 
     r_s, half = spec.separation.r_safety, spec.separation.half_height
-    sep: dict[str, Any] = {"r_safety_m": r_s, "margin_m": spec.separation.margin,
-                           "min_distance_m": None, "pair": None, "time_s": None,
-                           "shortfall_m": 0.0}
+    sep: dict[str, Any] = {
+        "r_safety_m": r_s,
+        "margin_m": spec.separation.margin,
+        "min_distance_m": None,
+        "pair": None,
+        "time_s": None,
+        "shortfall_m": 0.0,
+    }
     if log.agents > 1:
         dist, pairs = metrics.pair_distances(pos, half)
         k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
         if np.isfinite(dist[k, c]):
-            sep.update(min_distance_m=float(dist[k, c]), pair=list(pairs[c]),
-                       time_s=float(log.t[k]))
+            sep.update(
+                min_distance_m=float(dist[k, c]), pair=list(pairs[c]), time_s=float(log.t[k])
+            )
         sep["shortfall_m"] = metrics.separation_shortfall(pos, r_s, half)
 
-    obs: dict[str, Any] = {"count": int(np.sum(log.obstacles[:, 3] > 0)) if log.obstacles.size
-                           else 0, "margin_m": spec.obstacles.margin,
-                           "max_penetration_m": metrics.obstacle_penetration(pos, log.obstacles),
-                           "min_clearance_m": None, "agent": None, "obstacle": None,
-                           "time_s": None}
+    obs: dict[str, Any] = {
+        "count": int(np.sum(log.obstacles[:, 3] > 0)) if log.obstacles.size else 0,
+        "margin_m": spec.obstacles.margin,
+        "max_penetration_m": metrics.obstacle_penetration(pos, log.obstacles),
+        "min_clearance_m": None,
+        "agent": None,
+        "obstacle": None,
+        "time_s": None,
+    }
     if obs["count"]:
         clr = metrics.obstacle_clearance(pos, log.obstacles)
         k, i, s = np.unravel_index(int(np.argmin(clr)), clr.shape)
         if np.isfinite(clr[k, i, s]):
-            obs.update(min_clearance_m=float(clr[k, i, s]), agent=int(i), obstacle=int(s),
-                       time_s=float(log.t[k]))
+            obs.update(
+                min_clearance_m=float(clr[k, i, s]),
+                agent=int(i),
+                obstacle=int(s),
+                time_s=float(log.t[k]),
+            )
 
-    inputs: dict[str, Any] = {"bounds_excess": 0.0, "rate_excess_rad": 0.0,
-                              "rate_steps_over_1e-3": 0}
+    inputs: dict[str, Any] = {
+        "bounds_excess": 0.0,
+        "rate_excess_rad": 0.0,
+        "rate_steps_over_1e-3": 0,
+    }
     if log.steps:
         inputs["bounds_excess"] = metrics.bounds_excess(log.u, spec.inputs.min, spec.inputs.max)
-        inputs["rate_excess_rad"] = metrics.rate_excess(log.u, log.u_prev0,
-                                                        spec.inputs.rate_max)
+        inputs["rate_excess_rad"] = metrics.rate_excess(log.u, log.u_prev0, spec.inputs.rate_max)
         prev = np.concatenate([log.u_prev0[None], log.u[:-1]])
         d = np.abs(log.u[..., 1:3] - prev[..., 1:3]) - np.asarray(spec.inputs.rate_max)
         inputs["rate_steps_over_1e-3"] = int(np.sum(np.any(d > 1e-3, axis=(1, 2))))
@@ -106,11 +127,18 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
     return {
-        "problem": spec.name, "agents": log.agents, "steps": log.steps,
-        "duration_s": float(log.t[-1]), "seed": log.seed, "transport": log.transport,
+        "problem": spec.name,
+        "agents": log.agents,
+        "steps": log.steps,
+        "duration_s": float(log.t[-1]),
+        "seed": log.seed,
+        "transport": log.transport,
         "wall_time_s": log.wall_time_s,
         "noise": log.scenario.get("noise", {}),
-        "tracking": agents, "separation": sep, "obstacles": obs, "inputs": inputs,
+        "tracking": agents,
+        "separation": sep,
+        "obstacles": obs,
+        "inputs": inputs,
         "solver": solver,
     }
 
@@ -121,37 +149,75 @@ def _f(v: Any, fmt: str = ".3f", unit: str = "") -> str:
 
 def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
     sep, obs, inp, sol = s["separation"], s["obstacles"], s["inputs"], s["solver"]
-    rows = [("run", f"{s['problem']}, {s['agents']} agents, {s['steps']} steps "
-                    f"({s['duration_s']:.2f} s), seed {s['seed']}, {s['transport']}, "
-                    f"{s['wall_time_s']:.1f} s wall")]
+    rows = [
+        (
+            "run",
+            f"{s['problem']}, {s['agents']} agents, {s['steps']} steps "
+            f"({s['duration_s']:.2f} s), seed {s['seed']}, {s['transport']}, "
+            f"{s['wall_time_s']:.1f} s wall",
+        )
+    ]
     for a in s["tracking"]:
-        rows.append((f"agent {a['agent']} position error",
-                     f"final {a['final_error_m']:.3f} m; last 2 s: mean "
-                     f"{a['mean_error_last_2s_m']:.3f} m, offset of the mean position "
-                     f"{a['offset_last_2s_m']:.3f} m"))
+        rows.append(
+            (
+                f"agent {a['agent']} position error",
+                f"final {a['final_error_m']:.3f} m; last 2 s: mean "
+                f"{a['mean_error_last_2s_m']:.3f} m, offset of the mean position "
+                f"{a['offset_last_2s_m']:.3f} m",
+            )
+        )
     if sep["min_distance_m"] is not None:
-        rows.append(("min separation",
-                     f"{sep['min_distance_m']:.3f} m (pair {sep['pair'][0]}-{sep['pair'][1]} "
-                     f"at t = {sep['time_s']:.2f} s); r_safety {sep['r_safety_m']:g} m, "
-                     f"margin {sep['margin_m']:g} m, shortfall {sep['shortfall_m']:.3f} m"))
+        rows.append(
+            (
+                "min separation",
+                f"{sep['min_distance_m']:.3f} m (pair {sep['pair'][0]}-{sep['pair'][1]} "
+                f"at t = {sep['time_s']:.2f} s); r_safety {sep['r_safety_m']:g} m, "
+                f"margin {sep['margin_m']:g} m, shortfall {sep['shortfall_m']:.3f} m",
+            )
+        )
     if obs["count"]:
-        rows.append(("obstacles", f"max penetration {obs['max_penetration_m']:.3f} m; min "
-                     f"clearance {_f(obs['min_clearance_m'])} m (agent {obs['agent']}, "
-                     f"obstacle {obs['obstacle']}, t = {_f(obs['time_s'], '.2f')} s); margin "
-                     f"{obs['margin_m']:g} m"))
-    rows.append(("inputs", f"bounds excess {inp['bounds_excess']:.2e}, rate excess "
-                 f"{inp['rate_excess_rad']:.2e} rad ({inp['rate_steps_over_1e-3']} steps "
-                 "> 1e-3)"))
-    rows.append(("solve time", f"mean {sol['mean_ms']:.2f}, median {sol['median_ms']:.2f}, "
-                 f"p99 {sol['p99_ms']:.2f}, max {sol['max_ms']:.2f} ms; "
-                 f"{sol['steps_over_deadline']} steps over {sol['deadline_ms']:g} ms"))
-    rows.append(("iterations", f"outer mean {sol['mean_outer_iterations']:.2f} (max "
-                 f"{sol['max_outer_iterations']}), inner mean "
-                 f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}"))
+        rows.append(
+            (
+                "obstacles",
+                f"max penetration {obs['max_penetration_m']:.3f} m; min "
+                f"clearance {_f(obs['min_clearance_m'])} m (agent {obs['agent']}, "
+                f"obstacle {obs['obstacle']}, t = {_f(obs['time_s'], '.2f')} s); margin "
+                f"{obs['margin_m']:g} m",
+            )
+        )
+    rows.append(
+        (
+            "inputs",
+            f"bounds excess {inp['bounds_excess']:.2e}, rate excess "
+            f"{inp['rate_excess_rad']:.2e} rad ({inp['rate_steps_over_1e-3']} steps "
+            "> 1e-3)",
+        )
+    )
+    rows.append(
+        (
+            "solve time",
+            f"mean {sol['mean_ms']:.2f}, median {sol['median_ms']:.2f}, "
+            f"p99 {sol['p99_ms']:.2f}, max {sol['max_ms']:.2f} ms; "
+            f"{sol['steps_over_deadline']} steps over {sol['deadline_ms']:g} ms",
+        )
+    )
+    rows.append(
+        (
+            "iterations",
+            f"outer mean {sol['mean_outer_iterations']:.2f} (max "
+            f"{sol['max_outer_iterations']}), inner mean "
+            f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}",
+        )
+    )
     rows.append(("exit status", ", ".join(f"{k} {v}" for k, v in sol["exit_status"].items())))
     if sol.get("recovered_steps"):
-        rows.append(("faults", f"{sol['recovered_steps']} steps flown on the fallback plan "
-                     "(no usable answer from the solver)"))
+        rows.append(
+            (
+                "faults",
+                f"{sol['recovered_steps']} steps flown on the fallback plan "
+                "(no usable answer from the solver)",
+            )
+        )
     return rows
 
 
@@ -164,17 +230,31 @@ def format_table(s: dict[str, Any]) -> str:
 
 def to_markdown(s: dict[str, Any]) -> str:
     """The summary as a Markdown page."""
-    lines = [f"# Closed-loop run: {s['problem']} ({s['agents']} agents)", "",
-             "Recomputed in NumPy from `log.json`; distances in metres, nominal radii.", "",
-             "| quantity | value |", "|---|---|"]
+    lines = [
+        f"# Closed-loop run: {s['problem']} ({s['agents']} agents)",
+        "",
+        "Recomputed in NumPy from `log.json`; distances in metres, nominal radii.",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {v} |" for k, v in _rows(s)]
-    lines += ["", "## Per agent", "", "Position error = distance to the reference; the offset "
-              "is the distance of the mean position over the last 2 s to the reference.", "",
-              "| agent | final error (m) | mean error last 2 s (m) | max error last 2 s (m) | "
-              "offset last 2 s (m) |", "|---|---|---|---|---|"]
-    lines += [f"| {a['agent']} | {a['final_error_m']:.4f} | {a['mean_error_last_2s_m']:.4f} | "
-              f"{a['max_error_last_2s_m']:.4f} | {a['offset_last_2s_m']:.4f} |"
-              for a in s["tracking"]]
+    lines += [
+        "",
+        "## Per agent",
+        "",
+        "Position error = distance to the reference; the offset "
+        "is the distance of the mean position over the last 2 s to the reference.",
+        "",
+        "| agent | final error (m) | mean error last 2 s (m) | max error last 2 s (m) | "
+        "offset last 2 s (m) |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {a['agent']} | {a['final_error_m']:.4f} | {a['mean_error_last_2s_m']:.4f} | "
+        f"{a['max_error_last_2s_m']:.4f} | {a['offset_last_2s_m']:.4f} |"
+        for a in s["tracking"]
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -188,5 +268,4 @@ def write_summary(s: dict[str, Any], out_dir: str | Path) -> Path:
     return md
 
 
-__all__ = ["SETTLE_WINDOW_S", "format_table",
-           "summarize", "to_markdown", "write_summary"]
+__all__ = ["SETTLE_WINDOW_S", "format_table", "summarize", "to_markdown", "write_summary"]

@@ -26,14 +26,24 @@ from typing import Any
 
 from codegen.spec import loader as L
 
-__all__ = ["DRAFT", "PROBLEM_SCHEMA", "SCENARIO_SCHEMA", "problem_schema", "scenario_schema",
-           "schema_text", "value_schema", "write_schemas"]
+__all__ = [
+    "DRAFT",
+    "PROBLEM_SCHEMA",
+    "SCENARIO_SCHEMA",
+    "problem_schema",
+    "scenario_schema",
+    "schema_text",
+    "value_schema",
+    "write_schemas",
+]
 
 DRAFT = "http://json-schema.org/draft-07/schema#"  # the draft editors support best
 PROBLEM_SCHEMA = "problem.schema.json"  # file names, next to the YAML files that use them
 SCENARIO_SCHEMA = "scenario.schema.json"
-_NOTE = ("Generated from codegen/spec/loader.py SCHEMA by `cnmpc-gen schema`; do not edit by "
-         "hand. The loader also runs cross-key checks this schema cannot express.")
+_NOTE = (
+    "Generated from codegen/spec/loader.py SCHEMA by `cnmpc-gen schema`; do not edit by "
+    "hand. The loader also runs cross-key checks this schema cannot express."
+)
 
 
 # --------------------------------------------------------------------------- value types
@@ -64,8 +74,7 @@ def value_schema(t: L._Type) -> dict[str, Any]:
     if isinstance(t, L.IPAddress):
         return {"type": "string", "anyOf": [{"format": "ipv4"}, {"format": "ipv6"}]}
     if isinstance(t, L.Vec):
-        out = {"type": "array", "items": value_schema(t.item), "minItems": t.n,
-               "maxItems": t.n}
+        out = {"type": "array", "items": value_schema(t.item), "minItems": t.n, "maxItems": t.n}
         if t.nonzero:
             out["not"] = {"items": {"const": 0}}  # not all zeros
         return out
@@ -73,17 +82,33 @@ def value_schema(t: L._Type) -> dict[str, Any]:
         parts = {k: value_schema(v) for k, v in t._parts.items()}
         for k, d in L._LINE_DEFAULTS.items():
             parts[k]["default"] = _json_value(d)
-        line = {"type": "object", "properties": parts, "additionalProperties": False,
-                "required": [k for k in t._parts if k not in L._LINE_DEFAULTS],
-                "description": "Agents on a line through `center` along `axis`, `spacing` "
-                               "apart, in agent order."}
-        return {"anyOf": [
-            {"type": "array", "items": value_schema(L._POINT),
-             "description": "One [x, y, z] per agent (as many as `agents`)."},
-            {"type": "object", "properties": {"line": line}, "required": ["line"],
-             "additionalProperties": False}]}
-    raise TypeError(f"no JSON Schema for the loader's value type {type(t).__name__}: "
-                    "add it to codegen/spec/json_schema.py value_schema()")
+        line = {
+            "type": "object",
+            "properties": parts,
+            "additionalProperties": False,
+            "required": [k for k in t._parts if k not in L._LINE_DEFAULTS],
+            "description": "Agents on a line through `center` along `axis`, `spacing` "
+            "apart, in agent order.",
+        }
+        return {
+            "anyOf": [
+                {
+                    "type": "array",
+                    "items": value_schema(L._POINT),
+                    "description": "One [x, y, z] per agent (as many as `agents`).",
+                },
+                {
+                    "type": "object",
+                    "properties": {"line": line},
+                    "required": ["line"],
+                    "additionalProperties": False,
+                },
+            ]
+        }
+    raise TypeError(
+        f"no JSON Schema for the loader's value type {type(t).__name__}: "
+        "add it to codegen/spec/json_schema.py value_schema()"
+    )
 
 
 def _json_value(v: Any) -> Any:
@@ -97,8 +122,11 @@ def _json_value(v: Any) -> Any:
 
 def _required(schema_path: str) -> list[str]:
     cls = L._section_class(schema_path)
-    return [name for name in L._CHILDREN[schema_path]
-            if L._field_default(cls, name) is dataclasses.MISSING]
+    return [
+        name
+        for name in L._CHILDREN[schema_path]
+        if L._field_default(cls, name) is dataclasses.MISSING
+    ]
 
 
 def _entry_schema(path: str, entry: L.Leaf | L.Section | L.Items, parent: str) -> dict:
@@ -107,13 +135,17 @@ def _entry_schema(path: str, entry: L.Leaf | L.Section | L.Items, parent: str) -
         out = {"description": entry.doc, **value_schema(entry.type)}
     elif isinstance(entry, L.Section):
         # null is an empty section (all defaults), or no section when its default is None
-        nullable = (L._field_default(L._section_class(parent), L._last(path)) is None
-                    or not _required(path))
+        nullable = L._field_default(
+            L._section_class(parent), L._last(path)
+        ) is None or not _required(path)
         out = _section(path, entry.doc, nullable)
     else:
         item = _section(path + "[]", entry.doc, nullable=not _required(path + "[]"))
-        out = {"description": entry.doc, "type": "array" if entry.min_items else
-               ["array", "null"], "items": item}
+        out = {
+            "description": entry.doc,
+            "type": "array" if entry.min_items else ["array", "null"],
+            "items": item,
+        }
         if entry.min_items:
             out["minItems"] = entry.min_items
     default = L._field_default(L._section_class(parent), L._last(path))
@@ -124,8 +156,10 @@ def _entry_schema(path: str, entry: L.Leaf | L.Section | L.Items, parent: str) -
 
 def _section(schema_path: str, doc: str, nullable: bool) -> dict[str, Any]:
     """A mapping: its keys (no others), the required ones; nullable as the loader reads it."""
-    props = {name: _entry_schema(full, entry, schema_path)
-             for name, (full, entry) in L._CHILDREN[schema_path].items()}
+    props = {
+        name: _entry_schema(full, entry, schema_path)
+        for name, (full, entry) in L._CHILDREN[schema_path].items()
+    }
     out: dict[str, Any] = {"type": ["object", "null"] if nullable else "object"}
     if doc:
         out["description"] = doc
@@ -136,9 +170,16 @@ def _section(schema_path: str, doc: str, nullable: bool) -> dict[str, Any]:
     if [k for k in required if k not in generated]:
         out["required"] = [k for k in required if k not in generated]
     if generated:  # a scenario naming generator.family gets these from the family
-        out["if"] = {"properties": {"generator": {
-            "type": "object", "required": ["family"],
-            "properties": {"family": {"type": "string"}}}}, "required": ["generator"]}
+        out["if"] = {
+            "properties": {
+                "generator": {
+                    "type": "object",
+                    "required": ["family"],
+                    "properties": {"family": {"type": "string"}},
+                }
+            },
+            "required": ["generator"],
+        }
         out["else"] = {"required": generated}
     return out
 
@@ -149,8 +190,13 @@ def _section(schema_path: str, doc: str, nullable: bool) -> dict[str, Any]:
 def problem_schema() -> dict[str, Any]:
     """The JSON Schema of a problem file (problems/*.yaml)."""
     body = _section("", "", nullable=False)
-    return {"$schema": DRAFT, "title": "cnmpc-gen problem file", "$comment": _NOTE,
-            "description": "A cnmpc-gen problem (docs/problem-file.md).", **body}
+    return {
+        "$schema": DRAFT,
+        "title": "cnmpc-gen problem file",
+        "$comment": _NOTE,
+        "description": "A cnmpc-gen problem (docs/problem-file.md).",
+        **body,
+    }
 
 
 def scenario_schema() -> dict[str, Any]:
@@ -160,16 +206,29 @@ def scenario_schema() -> dict[str, Any]:
     scen["type"] = "object"  # an empty scenario file is an error
     scen.pop("default", None)
     ref = {"$ref": "#/definitions/scenario"}
-    return {"$schema": DRAFT, "title": "cnmpc-gen scenario file", "$comment": _NOTE,
-            "description": "A closed-loop scenario for `--scenario FILE` "
-                           "(docs/problem-file.md#a-scenario-in-its-own-file---scenario-file).",
-            "definitions": {"scenario": scen},
-            "anyOf": [ref, {"type": "object", "properties": {"scenario": ref},
-                            "required": ["scenario"], "additionalProperties": False}]}
+    return {
+        "$schema": DRAFT,
+        "title": "cnmpc-gen scenario file",
+        "$comment": _NOTE,
+        "description": "A closed-loop scenario for `--scenario FILE` "
+        "(docs/problem-file.md#a-scenario-in-its-own-file---scenario-file).",
+        "definitions": {"scenario": scen},
+        "anyOf": [
+            ref,
+            {
+                "type": "object",
+                "properties": {"scenario": ref},
+                "required": ["scenario"],
+                "additionalProperties": False,
+            },
+        ],
+    }
 
 
-_KINDS = {"problem": (PROBLEM_SCHEMA, problem_schema),
-          "scenario": (SCENARIO_SCHEMA, scenario_schema)}
+_KINDS = {
+    "problem": (PROBLEM_SCHEMA, problem_schema),
+    "scenario": (SCENARIO_SCHEMA, scenario_schema),
+}
 
 
 def schema_text(kind: str = "problem") -> str:

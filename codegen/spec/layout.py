@@ -38,8 +38,12 @@ class Block:
         return self.offset + self.length
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "offset": self.offset, "length": self.length,
-                "shape": list(self.shape)}
+        return {
+            "name": self.name,
+            "offset": self.offset,
+            "length": self.length,
+            "shape": list(self.shape),
+        }
 
 
 @dataclass(frozen=True)
@@ -84,8 +88,12 @@ class Layout:
     @property
     def p_blocks(self) -> tuple[Block, ...]:
         na, m = self.agents, self.capacity
-        sizes = (("x0", (na, NX)), ("u_prev", (na, NU)), ("x_ref", (na, NX)),
-                 ("obstacles", (m, NO)))
+        sizes = (
+            ("x0", (na, NX)),
+            ("u_prev", (na, NU)),
+            ("x_ref", (na, NX)),
+            ("obstacles", (m, NO)),
+        )
         blocks, off = [], 0
         for name, shape in sizes:
             length = int(np.prod(shape))
@@ -141,30 +149,37 @@ class Layout:
             arr = np.asarray(value, dtype=float)
             if arr.shape != b.shape:
                 raise ValueError(f"{name}: expected shape {b.shape}, got {arr.shape}")
-            p[b.offset:b.stop] = arr.reshape(-1)
+            p[b.offset : b.stop] = arr.reshape(-1)
         ob = self.p_block("obstacles")
         rows = np.zeros((0, NO)) if obstacles is None else np.asarray(obstacles, dtype=float)
         if rows.size == 0:
             rows = rows.reshape(0, NO)
         if rows.ndim != 2 or rows.shape[1] != NO:
-            raise ValueError(f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
-                             f"got shape {rows.shape}")
+            raise ValueError(
+                f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
+                f"got shape {rows.shape}"
+            )
         if rows.shape[0] > self.capacity:
-            raise ValueError(f"obstacles: {rows.shape[0]} given, the capacity built is "
-                             f"{self.capacity}")
-        p[ob.offset:ob.offset + rows.size] = rows.reshape(-1)
+            raise ValueError(
+                f"obstacles: {rows.shape[0]} given, the capacity built is {self.capacity}"
+            )
+        p[ob.offset : ob.offset + rows.size] = rows.reshape(-1)
         return p
 
     def unpack_p(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """Inverse of :meth:`pack_p`: block name -> array of the block's shape."""
         p = np.asarray(p, dtype=float)
-        return {b.name: p[b.offset:b.stop].reshape(b.shape) for b in self.p_blocks}
+        return {b.name: p[b.offset : b.stop].reshape(b.shape) for b in self.p_blocks}
 
     def as_dict(self) -> dict:
         """The layout section of the manifest."""
         return {
-            "z": {"length": self.n_z, "order": "time-major",
-                  "index": "z[(j * agents + i) * 3 + k]", "inputs": list(INPUT_NAMES)},
+            "z": {
+                "length": self.n_z,
+                "order": "time-major",
+                "index": "z[(j * agents + i) * 3 + k]",
+                "inputs": list(INPUT_NAMES),
+            },
             "p": [b.as_dict() for b in self.p_blocks],
             "f": [b.as_dict() for b in self.f_blocks],
             "states": list(STATE_NAMES),

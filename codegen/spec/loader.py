@@ -52,9 +52,19 @@ from codegen.spec.models import (
 )
 
 __all__ = [
-    "SCHEMA", "Issue", "ProblemFileError", "apply_overrides", "load_problem",
-    "load_problem_text", "load_scenario", "load_scenario_text", "scenario_from_dict",
-    "schema_markdown", "spec_from_dict", "update_docs", "validate_spec",
+    "SCHEMA",
+    "Issue",
+    "ProblemFileError",
+    "apply_overrides",
+    "load_problem",
+    "load_problem_text",
+    "load_scenario",
+    "load_scenario_text",
+    "scenario_from_dict",
+    "schema_markdown",
+    "spec_from_dict",
+    "update_docs",
+    "validate_spec",
 ]
 
 NAME_PATTERN = r"[A-Za-z][A-Za-z0-9_]*"
@@ -95,14 +105,20 @@ class _Yaml12Loader(yaml.SafeLoader):
 
 
 for _tag, _regexp, _first in (
-        ("null", r"^(?:~|null|Null|NULL|)$", "~nN"),
-        ("bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
-        ("int", r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$", "-+0123456789"),
-        ("float", r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
-                  r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$", "-+.0123456789"),
-        ("merge", r"^(?:<<)$", "<")):
-    _Yaml12Loader.add_implicit_resolver(_YAML_TAG + _tag, re.compile(_regexp),
-                                        list(_first) + ([""] if _tag == "null" else []))
+    ("null", r"^(?:~|null|Null|NULL|)$", "~nN"),
+    ("bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
+    ("int", r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$", "-+0123456789"),
+    (
+        "float",
+        r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+        r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$",
+        "-+.0123456789",
+    ),
+    ("merge", r"^(?:<<)$", "<"),
+):
+    _Yaml12Loader.add_implicit_resolver(
+        _YAML_TAG + _tag, re.compile(_regexp), list(_first) + ([""] if _tag == "null" else [])
+    )
 
 
 class _Yaml12Constructor(yaml.constructor.SafeConstructor):
@@ -123,17 +139,23 @@ class _Yaml12Constructor(yaml.constructor.SafeConstructor):
 
 
 _Yaml12Constructor.add_constructor(  # type: ignore[type-var]
-    _YAML_TAG + "int", _Yaml12Constructor.construct_yaml_int)
+    _YAML_TAG + "int", _Yaml12Constructor.construct_yaml_int
+)
 _Yaml12Constructor.add_constructor(  # type: ignore[type-var]
-    _YAML_TAG + "float", _Yaml12Constructor.construct_yaml_float)
+    _YAML_TAG + "float", _Yaml12Constructor.construct_yaml_float
+)
 
 
 class _Ctx:
     """Issue collector plus the values other sections depend on."""
 
-    def __init__(self, agents: int | None = None, capacity: int | None = None,
-                 separation: SeparationSpec | None = None,
-                 obstacles: ObstaclesSpec | None = None):
+    def __init__(
+        self,
+        agents: int | None = None,
+        capacity: int | None = None,
+        separation: SeparationSpec | None = None,
+        obstacles: ObstaclesSpec | None = None,
+    ):
         self.agents = agents
         self.capacity = capacity
         self.separation = separation  # scenario families need these two
@@ -153,16 +175,20 @@ def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _compose(text: str, source: str, rank: int, ctx: _Ctx, path: str = "",
-             fixed_loc: str | None = None) -> Any:
+def _compose(
+    text: str, source: str, rank: int, ctx: _Ctx, path: str = "", fixed_loc: str | None = None
+) -> Any:
     """Parse YAML text into a located tree (None for an empty document, _BAD on error)."""
     try:
         root = yaml.compose(text, Loader=_Yaml12Loader)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         line = mark.line + 1 if mark is not None else 1
-        ctx.add((fixed_loc or f"{source}:{line}", (rank, line)), path,
-                f"YAML syntax error: {e.problem or e.context or e}")
+        ctx.add(
+            (fixed_loc or f"{source}:{line}", (rank, line)),
+            path,
+            f"YAML syntax error: {e.problem or e.context or e}",
+        )
         return _BAD
     except yaml.YAMLError as e:
         ctx.add((fixed_loc or f"{source}:1", (rank, 1)), path, f"YAML error: {e}")
@@ -187,9 +213,10 @@ def _compose(text: str, source: str, rank: int, ctx: _Ctx, path: str = "",
             except yaml.YAMLError as e:
                 ctx.add((loc, order), path, f"cannot read value: {getattr(e, 'problem', e)}")
                 return _Node("bad", None, loc, order)
-            tag = node.tag[len(_YAML_TAG):] if node.tag.startswith(_YAML_TAG) else node.tag
-            return _Node("scalar", value, loc, order, tag, str(node.value),
-                         node.style in ("'", '"'))
+            tag = node.tag[len(_YAML_TAG) :] if node.tag.startswith(_YAML_TAG) else node.tag
+            return _Node(
+                "scalar", value, loc, order, tag, str(node.value), node.style in ("'", '"')
+            )
         if node.tag not in (_YAML_TAG + "map", _YAML_TAG + "seq"):
             ctx.add((loc, order), path, f"unsupported YAML tag {node.tag}")
             return _Node("bad", None, loc, order)
@@ -222,12 +249,14 @@ def _compose(text: str, source: str, rank: int, ctx: _Ctx, path: str = "",
 def _from_python(obj: Any, loc: str, order: tuple[int, int]) -> _Node:
     """Located tree of plain Python data (e.g. ``ProblemSpec.to_dict()``)."""
     if isinstance(obj, dict):
-        return _Node("map", {str(k): _from_python(v, loc, order) for k, v in obj.items()},
-                     loc, order)
+        return _Node(
+            "map", {str(k): _from_python(v, loc, order) for k, v in obj.items()}, loc, order
+        )
     if isinstance(obj, (list, tuple)):
         return _Node("seq", [_from_python(v, loc, order) for v in obj], loc, order)
     tag = {bool: "bool", int: "int", float: "float", str: "str", type(None): "null"}.get(
-        type(obj), type(obj).__name__)
+        type(obj), type(obj).__name__
+    )
     raw = "null" if obj is None else str(obj).lower() if isinstance(obj, bool) else str(obj)
     return _Node("scalar", obj, loc, order, tag, raw, isinstance(obj, str))
 
@@ -280,14 +309,21 @@ class _Type(abc.ABC):
 
 
 def _bounds_text(gt: Any, ge: Any, lt: Any, le: Any) -> str:
-    parts = [f"{op} {_fmt(v)}" for op, v in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
-             if v is not None]
+    parts = [
+        f"{op} {_fmt(v)}"
+        for op, v in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
+        if v is not None
+    ]
     return ", ".join(parts)
 
 
 def _check_bounds(v: float, gt: Any, ge: Any, lt: Any, le: Any) -> str | None:
-    for op, bound, ok in ((">", gt, lambda: v > gt), (">=", ge, lambda: v >= ge),
-                          ("<", lt, lambda: v < lt), ("<=", le, lambda: v <= le)):
+    for op, bound, ok in (
+        (">", gt, lambda: v > gt),
+        (">=", ge, lambda: v >= ge),
+        ("<", lt, lambda: v < lt),
+        ("<=", le, lambda: v <= le),
+    ):
         if bound is not None and not ok():
             return f"must be {op} {_fmt(bound)}, got {_fmt(v)}"
     return None
@@ -296,8 +332,13 @@ def _check_bounds(v: float, gt: Any, ge: Any, lt: Any, le: Any) -> str | None:
 class Float(_Type):
     """A finite number; an integer is accepted (``1e-4`` is one too: YAML 1.2 scalars)."""
 
-    def __init__(self, gt: float | None = None, ge: float | None = None,
-                 lt: float | None = None, le: float | None = None):
+    def __init__(
+        self,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ):
         self.bounds = (gt, ge, lt, le)
         b = _bounds_text(*self.bounds)
         self.name = f"float {b}" if b else "float"
@@ -360,8 +401,11 @@ class Str(_Type):
             return _BAD
         s = node.value
         if self.pattern and not re.fullmatch(self.pattern, s):
-            ctx.add(node, path, f"must match {self.pattern} (a letter, then letters, digits or"
-                                f" _), got '{s}'")
+            ctx.add(
+                node,
+                path,
+                f"must match {self.pattern} (a letter, then letters, digits or _), got '{s}'",
+            )
             return _BAD
         if not s:
             ctx.add(node, path, "must not be empty")
@@ -380,14 +424,16 @@ class Choice(_Type):
         if node.kind == "bad":
             return _BAD
         if not (node.kind == "scalar" and node.tag == "str"):
-            ctx.add(node, path, f"expected one of {', '.join(self.choices)}, got "
-                                f"{_describe(node)}")
+            ctx.add(node, path, f"expected one of {', '.join(self.choices)}, got {_describe(node)}")
             return _BAD
         if node.value not in self.choices:
             close = difflib.get_close_matches(node.value, self.choices, n=1, cutoff=0.5)
             hint = f"; did you mean '{close[0]}'?" if close else ""
-            ctx.add(node, path, f"unknown value '{node.value}'{hint} (one of: "
-                                f"{', '.join(self.choices)})")
+            ctx.add(
+                node,
+                path,
+                f"unknown value '{node.value}'{hint} (one of: {', '.join(self.choices)})",
+            )
             return _BAD
         return node.value
 
@@ -406,8 +452,12 @@ class IPAddress(_Type):
         try:
             return str(ipaddress.ip_address(node.raw.strip()))
         except ValueError:
-            ctx.add(node, path, f"not a valid IPv4 or IPv6 address: '{node.raw}' (use a literal"
-                                " such as 127.0.0.1, 0.0.0.0 or ::1, not a host name)")
+            ctx.add(
+                node,
+                path,
+                f"not a valid IPv4 or IPv6 address: '{node.raw}' (use a literal"
+                " such as 127.0.0.1, 0.0.0.0 or ::1, not a host name)",
+            )
             return _BAD
 
 
@@ -479,15 +529,23 @@ class PositionsType(_Type):
         if node.kind == "seq":
             points = [_POINT.parse(el, f"{path}[{i}]", ctx) for i, el in enumerate(node.value)]
             if ctx.agents is not None and len(points) != ctx.agents:
-                ctx.add(node, path, f"expected {ctx.agents} positions (one [x, y, z] per agent,"
-                                    f" agents = {ctx.agents}), got {len(points)}")
+                ctx.add(
+                    node,
+                    path,
+                    f"expected {ctx.agents} positions (one [x, y, z] per agent,"
+                    f" agents = {ctx.agents}), got {len(points)}",
+                )
                 return _BAD
             if ctx.agents is None or any(p is _BAD for p in points):
                 return _BAD
             return tuple(points)
         if node.kind != "map":
-            ctx.add(node, path, "expected a list of [x, y, z] positions or a {line: ...} "
-                                f"generator, got {_describe(node)}")
+            ctx.add(
+                node,
+                path,
+                "expected a list of [x, y, z] positions or a {line: ...} "
+                f"generator, got {_describe(node)}",
+            )
             return _BAD
         ok = True
         for key, child in node.value.items():
@@ -500,8 +558,9 @@ class PositionsType(_Type):
             return _BAD
         lpath = _join(path, "line")
         if line.kind != "map":
-            ctx.add(line, lpath, f"expected a mapping with center, axis, spacing, got "
-                                 f"{_describe(line)}")
+            ctx.add(
+                line, lpath, f"expected a mapping with center, axis, spacing, got {_describe(line)}"
+            )
             return _BAD
         for key, child in line.value.items():
             if key not in self._parts:
@@ -568,66 +627,96 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "model.K_phi": Leaf(F_POS, "Roll gain."),
     "model.K_theta": Leaf(F_POS, "Pitch gain."),
     "model.damping": Leaf(Vec(3, F_NONNEG), "Linear drag [Ax, Ay, Az], 1/s."),
-    "weights": Section(WeightsSpec, "Diagonal cost weights. State order [px, py, pz, vx, vy, vz,"
-                                    " phi, theta]; input order [T, phi_ref, theta_ref]."),
+    "weights": Section(
+        WeightsSpec,
+        "Diagonal cost weights. State order [px, py, pz, vx, vy, vz,"
+        " phi, theta]; input order [T, phi_ref, theta_ref].",
+    ),
     "weights.Qx": Leaf(Vec(8, F_NONNEG), "State tracking weight, stages j = 0..N-1."),
     "weights.Qu": Leaf(Vec(3, F_NONNEG), "Input tracking weight (towards inputs.reference)."),
     "weights.Qdu": Leaf(Vec(3, F_NONNEG), "Input change weight on u_j - u_{j-1}."),
-    "weights.Qn": Leaf(Nullable(Vec(8, F_NONNEG)),
-                       "Terminal state weight (j = N); null: same as Qx."),
+    "weights.Qn": Leaf(
+        Nullable(Vec(8, F_NONNEG)), "Terminal state weight (j = N); null: same as Qx."
+    ),
     "inputs": Section(InputsSpec, "Input box (hard, by projection) and rate limits (penalised)."),
-    "inputs.min": Leaf(Vec(3, Float()), "Lower input bounds [T (m/s^2), phi_ref (rad), "
-                                        "theta_ref (rad)]; each below inputs.max."),
+    "inputs.min": Leaf(
+        Vec(3, Float()),
+        "Lower input bounds [T (m/s^2), phi_ref (rad), theta_ref (rad)]; each below inputs.max.",
+    ),
     "inputs.max": Leaf(Vec(3, Float()), "Upper input bounds."),
-    "inputs.rate_max": Leaf(Vec(2, F_POS), "Largest change per step of [phi_ref, theta_ref], "
-                                           "rad."),
-    "inputs.reference": Leaf(Nullable(Vec(3, Float())),
-                             "Input reference u_ref; null: hover [model.g, 0, 0]."),
+    "inputs.rate_max": Leaf(Vec(2, F_POS), "Largest change per step of [phi_ref, theta_ref], rad."),
+    "inputs.reference": Leaf(
+        Nullable(Vec(3, Float())), "Input reference u_ref; null: hover [model.g, 0, 0]."
+    ),
     "separation": Section(SeparationSpec, "Agent-agent separation cylinder."),
     "separation.r_safety": Leaf(F_POS, "Horizontal safety distance between agents, m."),
     "separation.half_height": Leaf(F_POS, "Vertical half-height L of the separation cylinder, m."),
     "separation.margin": Leaf(F_NONNEG, "Back-off added to r_safety when planning, m."),
-    "separation.vertical_margin": Leaf(F_NONNEG, "Back-off added to the half-height L when "
-                                       "planning (the cylinder's vertical edge), m."),
-    "separation.soft_margin": Leaf(F_NONNEG, "Width of a band around the planning cylinder "
-                                   "(radius and half-height) that is penalised softly "
-                                   "(soft_weight x depth^2, not a constraint), m."),
-    "separation.soft_weight": Leaf(F_NONNEG, "Weight of the soft band: soft_weight times the "
-                                   "squared depth (about metres) into the band, per pair and "
-                                   "predicted state."),
+    "separation.vertical_margin": Leaf(
+        F_NONNEG,
+        "Back-off added to the half-height L when planning (the cylinder's vertical edge), m.",
+    ),
+    "separation.soft_margin": Leaf(
+        F_NONNEG,
+        "Width of a band around the planning cylinder "
+        "(radius and half-height) that is penalised softly "
+        "(soft_weight x depth^2, not a constraint), m.",
+    ),
+    "separation.soft_weight": Leaf(
+        F_NONNEG,
+        "Weight of the soft band: soft_weight times the "
+        "squared depth (about metres) into the band, per pair and "
+        "predicted state.",
+    ),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
-    "obstacles.capacity": Leaf(Int(ge=0), "Obstacle slots M in p (fixed at build time); an "
-                                          "unused slot has r = 0."),
+    "obstacles.capacity": Leaf(
+        Int(ge=0), "Obstacle slots M in p (fixed at build time); an unused slot has r = 0."
+    ),
     "obstacles.margin": Leaf(F_NONNEG, "Added to every active obstacle radius when planning, m."),
     "solver": Section(SolverSpec, "Outer loop around PANOC and its limits."),
-    "solver.method": Leaf(Choice("penalty", "alm"), "`penalty`: the paper's quadratic penalty "
-                                                    "method; `alm`: augmented Lagrangian."),
+    "solver.method": Leaf(
+        Choice("penalty", "alm"),
+        "`penalty`: the paper's quadratic penalty method; `alm`: augmented Lagrangian.",
+    ),
     "solver.initial_penalty": Leaf(F_POS, "Penalty c of the first outer iteration."),
-    "solver.penalty_update_factor": Leaf(Float(gt=1), "c is multiplied by this after each "
-                                                      "outer iteration."),
-    "solver.max_penalty": Leaf(Nullable(F_POS), "Largest penalty c; null: no cap (the paper). "
-                                                "Keeps inner problems well conditioned when a "
-                                                "constraint cannot be met."),
-    "solver.max_outer_iterations": Leaf(Int(ge=1), "Outer iterations (the paper: 4; 5 for "
-                                                   "the crossing)."),
+    "solver.penalty_update_factor": Leaf(
+        Float(gt=1), "c is multiplied by this after each outer iteration."
+    ),
+    "solver.max_penalty": Leaf(
+        Nullable(F_POS),
+        "Largest penalty c; null: no cap (the paper). "
+        "Keeps inner problems well conditioned when a "
+        "constraint cannot be met.",
+    ),
+    "solver.max_outer_iterations": Leaf(
+        Int(ge=1), "Outer iterations (the paper: 4; 5 for the crossing)."
+    ),
     "solver.max_inner_iterations": Leaf(Int(ge=1), "PANOC iterations per inner problem."),
     "solver.tolerance": Leaf(F_POS, "PANOC tolerance on the fixed-point residual."),
-    "solver.initial_tolerance": Leaf(Nullable(F_POS), "Tolerance of the first inner problem; "
-                                                      "null: solver.tolerance."),
-    "solver.infeasibility_tolerance": Leaf(F_POS, "Outer loop stops when ||F(z)||_inf is "
-                                                  "below this."),
+    "solver.initial_tolerance": Leaf(
+        Nullable(F_POS), "Tolerance of the first inner problem; null: solver.tolerance."
+    ),
+    "solver.infeasibility_tolerance": Leaf(
+        F_POS, "Outer loop stops when ||F(z)||_inf is below this."
+    ),
     "solver.lbfgs_memory": Leaf(Int(ge=1), "L-BFGS memory."),
-    "solver.max_time_ms": Leaf(Nullable(F_POS), "Time limit per solve, ms; null: no limit "
-                                                "(benchmarks)."),
-    "solver.scaling": Leaf(Choice("none", "normalized"), "`normalized`: scale the constraint "
-                                                         "families alike (same sets)."),
-    "solver.warm_start_duals": Leaf(Bool(), "Start each solve from the previous solve's "
-                                            "multipliers (shifted) and penalty."),
-    "solver.unreachable_ratio": Leaf(Nullable(Float(gt=0, lt=1)),
-                                     "A term still violated after a penalty increase shrank it "
-                                     "by less than this ratio is unreachable (e.g. fixed by x0): "
-                                     "it stays penalised but stops counting for convergence; "
-                                     "null: never (the paper)."),
+    "solver.max_time_ms": Leaf(
+        Nullable(F_POS), "Time limit per solve, ms; null: no limit (benchmarks)."
+    ),
+    "solver.scaling": Leaf(
+        Choice("none", "normalized"),
+        "`normalized`: scale the constraint families alike (same sets).",
+    ),
+    "solver.warm_start_duals": Leaf(
+        Bool(), "Start each solve from the previous solve's multipliers (shifted) and penalty."
+    ),
+    "solver.unreachable_ratio": Leaf(
+        Nullable(Float(gt=0, lt=1)),
+        "A term still violated after a penalty increase shrank it "
+        "by less than this ratio is unreachable (e.g. fixed by x0): "
+        "it stays penalised but stops counting for convergence; "
+        "null: never (the paper).",
+    ),
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),
@@ -637,84 +726,123 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario": Section(ScenarioSpec, "Closed-loop simulation; null or absent: none."),
     "scenario.duration": Leaf(F_POS, "Simulated time, s."),
     "scenario.start": Leaf(_POSITIONS, "Start positions; agents start at rest, level."),
-    "scenario.references": Items(ReferenceChange, "Position reference schedule, sorted by "
-                                                  "`at`, the first at 0.", min_items=1),
+    "scenario.references": Items(
+        ReferenceChange, "Position reference schedule, sorted by `at`, the first at 0.", min_items=1
+    ),
     "scenario.references[].at": Leaf(F_NONNEG, "Time from which this reference applies, s."),
-    "scenario.references[].positions": Leaf(_POSITIONS, "Reference position of every agent "
-                                                        "(zero velocity and attitude)."),
+    "scenario.references[].positions": Leaf(
+        _POSITIONS, "Reference position of every agent (zero velocity and attitude)."
+    ),
     "scenario.seed": Leaf(Int(ge=0), "Seed of the plant noise."),
     "scenario.noise": Section(NoiseSpec, "Standard deviations of the Gaussian plant noise."),
     "scenario.noise.position": Leaf(F_NONNEG, "Position noise, m."),
     "scenario.noise.velocity": Leaf(F_NONNEG, "Velocity noise, m/s."),
     "scenario.noise.attitude": Leaf(F_NONNEG, "Roll and pitch noise, rad."),
-    "scenario.obstacles": Items(Cylinder, "Cylinders present in the run (at most "
-                                          "obstacles.capacity)."),
+    "scenario.obstacles": Items(
+        Cylinder, "Cylinders present in the run (at most obstacles.capacity)."
+    ),
     "scenario.obstacles[].center": Leaf(_POINT, "Centre [ox, oy, oz], m."),
     "scenario.obstacles[].radius": Leaf(F_POS, "Radius r, m."),
     "scenario.obstacles[].height": Leaf(F_POS, "Height l, m (extends l/2 above and below oz)."),
-    "scenario.outer_iterations": Leaf(Nullable(Int(ge=1)), "Overrides "
-                                      "solver.max_outer_iterations in this run; null: no."),
-    "scenario.generator": Section(GeneratorSpec, "A scenario family that generates `start`, "
-                                  "`references`, `obstacles` and `duration` "
-                                  "(docs/simulation.md#scenario-families); null or absent: none."),
-    "scenario.generator.family": Leaf(Nullable(Choice(*_families.FAMILIES)),
-                                      "`random` or `swap`: generate the scenario (then leave "
-                                      "start, references, obstacles and duration out); null: "
-                                      "the knobs below only serve `--scenario FAMILY:SEED`."),
-    "scenario.generator.seed": Leaf(Int(ge=0), "Layout seed: picks the layout only (the noise "
-                                               "has `scenario.seed`)."),
-    "scenario.generator.random": Section(RandomFamilySpec, "Knobs of `random:SEED`: random "
-                                         "starts, targets and cylinders in an area."),
-    "scenario.generator.random.x": Leaf(_RANGE, "x range [min, max] of starts, targets and "
-                                                "cylinder centres, m."),
+    "scenario.outer_iterations": Leaf(
+        Nullable(Int(ge=1)), "Overrides solver.max_outer_iterations in this run; null: no."
+    ),
+    "scenario.generator": Section(
+        GeneratorSpec,
+        "A scenario family that generates `start`, "
+        "`references`, `obstacles` and `duration` "
+        "(docs/simulation.md#scenario-families); null or absent: none.",
+    ),
+    "scenario.generator.family": Leaf(
+        Nullable(Choice(*_families.FAMILIES)),
+        "`random` or `swap`: generate the scenario (then leave "
+        "start, references, obstacles and duration out); null: "
+        "the knobs below only serve `--scenario FAMILY:SEED`.",
+    ),
+    "scenario.generator.seed": Leaf(
+        Int(ge=0), "Layout seed: picks the layout only (the noise has `scenario.seed`)."
+    ),
+    "scenario.generator.random": Section(
+        RandomFamilySpec, "Knobs of `random:SEED`: random starts, targets and cylinders in an area."
+    ),
+    "scenario.generator.random.x": Leaf(
+        _RANGE, "x range [min, max] of starts, targets and cylinder centres, m."
+    ),
     "scenario.generator.random.y": Leaf(_RANGE, "y range [min, max], m."),
-    "scenario.generator.random.altitude": Leaf(_BAND, "Altitude band [min, max] of starts and "
-                                                      "targets, m."),
-    "scenario.generator.random.cylinders": Leaf(_COUNTS, "Number of cylinders [min, max], "
-                                                         "clipped to obstacles.capacity."),
+    "scenario.generator.random.altitude": Leaf(
+        _BAND, "Altitude band [min, max] of starts and targets, m."
+    ),
+    "scenario.generator.random.cylinders": Leaf(
+        _COUNTS, "Number of cylinders [min, max], clipped to obstacles.capacity."
+    ),
     "scenario.generator.random.cylinder_radius": Leaf(_SIZES, "Cylinder radius range, m."),
-    "scenario.generator.random.cylinder_height": Leaf(_SIZES, "Cylinder height range, m; "
-                                                      "centred on the middle of the band."),
-    "scenario.generator.random.spacing": Leaf(F_POS, "Least horizontal distance between two "
-                                                     "starts, and between two targets (at least "
-                                                     "the separation planning radius); also "
-                                                     "between cylinder surfaces, m."),
-    "scenario.generator.random.clearance": Leaf(F_NONNEG, "Least horizontal distance of a "
-                                                          "start or target from a cylinder "
-                                                          "surface (at least obstacles.margin), "
-                                                          "m."),
-    "scenario.generator.random.duration": Leaf(Nullable(F_POS), "Simulated time, s; null: 6 s "
-                                                                "+ 1 s per metre of the longest"
-                                                                " start-target leg."),
-    "scenario.generator.swap": Section(SwapFamilySpec, "Knobs of `swap:SEED`: antipodal swaps "
-                                       "through the centre of a circle on two flight levels."),
-    "scenario.generator.swap.radius": Leaf(_SIZES, "Circle radius range, m; its min is raised "
-                                                   "to fit the agents `spacing` apart."),
-    "scenario.generator.swap.altitude": Leaf(_BAND, "Band [min, max] both flight levels lie "
-                                                    "in, m."),
-    "scenario.generator.swap.level_gap": Leaf(Nullable(F_NONNEG), "Nominal height between the "
-                                                                  "two levels, m; null: "
-                                                                  "separation.half_height."),
-    "scenario.generator.swap.level_jitter": Leaf(F_NONNEG, "The gap is drawn uniformly from "
-                                                           "level_gap +- this, m."),
-    "scenario.generator.swap.spacing": Leaf(F_POS, "Least horizontal distance between "
-                                                   "neighbours on the circle (at least the "
-                                                   "separation planning radius), m."),
-    "scenario.generator.swap.cylinders": Leaf(_COUNTS, "Number of cylinders [min, max], "
-                                                       "clipped to obstacles.capacity."),
+    "scenario.generator.random.cylinder_height": Leaf(
+        _SIZES, "Cylinder height range, m; centred on the middle of the band."
+    ),
+    "scenario.generator.random.spacing": Leaf(
+        F_POS,
+        "Least horizontal distance between two "
+        "starts, and between two targets (at least "
+        "the separation planning radius); also "
+        "between cylinder surfaces, m.",
+    ),
+    "scenario.generator.random.clearance": Leaf(
+        F_NONNEG,
+        "Least horizontal distance of a "
+        "start or target from a cylinder "
+        "surface (at least obstacles.margin), "
+        "m.",
+    ),
+    "scenario.generator.random.duration": Leaf(
+        Nullable(F_POS),
+        "Simulated time, s; null: 6 s + 1 s per metre of the longest start-target leg.",
+    ),
+    "scenario.generator.swap": Section(
+        SwapFamilySpec,
+        "Knobs of `swap:SEED`: antipodal swaps "
+        "through the centre of a circle on two flight levels.",
+    ),
+    "scenario.generator.swap.radius": Leaf(
+        _SIZES, "Circle radius range, m; its min is raised to fit the agents `spacing` apart."
+    ),
+    "scenario.generator.swap.altitude": Leaf(
+        _BAND, "Band [min, max] both flight levels lie in, m."
+    ),
+    "scenario.generator.swap.level_gap": Leaf(
+        Nullable(F_NONNEG),
+        "Nominal height between the two levels, m; null: separation.half_height.",
+    ),
+    "scenario.generator.swap.level_jitter": Leaf(
+        F_NONNEG, "The gap is drawn uniformly from level_gap +- this, m."
+    ),
+    "scenario.generator.swap.spacing": Leaf(
+        F_POS,
+        "Least horizontal distance between "
+        "neighbours on the circle (at least the "
+        "separation planning radius), m.",
+    ),
+    "scenario.generator.swap.cylinders": Leaf(
+        _COUNTS, "Number of cylinders [min, max], clipped to obstacles.capacity."
+    ),
     "scenario.generator.swap.cylinder_radius": Leaf(_SIZES, "Cylinder radius range, m."),
     "scenario.generator.swap.cylinder_height": Leaf(_SIZES, "Cylinder height range, m."),
-    "scenario.generator.swap.cylinder_offset": Leaf(_FRACTIONS, "Distance of a cylinder axis "
-                                                                "from the centre, as a fraction"
-                                                                " of the circle radius."),
-    "scenario.generator.swap.clearance": Leaf(F_NONNEG, "Least horizontal distance of the "
-                                                        "centre, every start and every target "
-                                                        "from a cylinder surface (at least "
-                                                        "obstacles.margin), m."),
-    "scenario.generator.swap.duration": Leaf(Nullable(F_POS), "Simulated time, s; null: 6 s + "
-                                                              "1 s per metre of the diameter."),
-    "scenario.description": Leaf(Nullable(Str()), "One line for logs and reports; null: none, "
-                                                  "or the generator's."),
+    "scenario.generator.swap.cylinder_offset": Leaf(
+        _FRACTIONS,
+        "Distance of a cylinder axis from the centre, as a fraction of the circle radius.",
+    ),
+    "scenario.generator.swap.clearance": Leaf(
+        F_NONNEG,
+        "Least horizontal distance of the "
+        "centre, every start and every target "
+        "from a cylinder surface (at least "
+        "obstacles.margin), m.",
+    ),
+    "scenario.generator.swap.duration": Leaf(
+        Nullable(F_POS), "Simulated time, s; null: 6 s + 1 s per metre of the diameter."
+    ),
+    "scenario.description": Leaf(
+        Nullable(Str()), "One line for logs and reports; null: none, or the generator's."
+    ),
 }
 
 
@@ -762,8 +890,7 @@ def _field_default(cls: type, name: str) -> Any:
 # --------------------------------------------------------------------------- cross-key checks
 
 
-def _check_inputs(values: dict[str, Any], entries: dict[str, _Node], path: str,
-                  ctx: _Ctx) -> bool:
+def _check_inputs(values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx) -> bool:
     lo, hi = values.get("min"), values.get("max")
     if lo is None or hi is None:
         return True
@@ -771,8 +898,9 @@ def _check_inputs(values: dict[str, Any], entries: dict[str, _Node], path: str,
     blame = entries.get("min") or entries.get("max")
     for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
         if a >= b and blame is not None:
-            ctx.add(blame, f"{path}.min[{k}]",
-                    f"must be < {path}.max[{k}] ({_fmt(b)}), got {_fmt(a)}")
+            ctx.add(
+                blame, f"{path}.min[{k}]", f"must be < {path}.max[{k}] ({_fmt(b)}), got {_fmt(a)}"
+            )
             ok = False
     return ok
 
@@ -784,15 +912,17 @@ def _number(node: _Node | None) -> float | None:
     return None
 
 
-def _check_scenario(values: dict[str, Any], entries: dict[str, _Node], path: str,
-                    ctx: _Ctx) -> bool:
+def _check_scenario(
+    values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx
+) -> bool:
     """Cross-key checks; they read the nodes, so they run even if some entries are invalid."""
     ok = True
     obs = entries.get("obstacles")
     n_obs = len(obs.value) if obs is not None and obs.kind == "seq" else 0
     if obs is not None and ctx.capacity is not None and n_obs > ctx.capacity:
-        ctx.add(obs, f"{path}.obstacles",
-                f"{n_obs} obstacles but obstacles.capacity is {ctx.capacity}")
+        ctx.add(
+            obs, f"{path}.obstacles", f"{n_obs} obstacles but obstacles.capacity is {ctx.capacity}"
+        )
         ok = False
     refs = entries.get("references")
     if refs is not None and refs.kind == "seq":
@@ -803,13 +933,18 @@ def _check_scenario(values: dict[str, Any], entries: dict[str, _Node], path: str
             if at is None or at_node is None:
                 continue
             if i == 0 and at != 0:
-                ctx.add(at_node, f"{path}.references[0].at",
-                        f"the first reference change must be at 0, got {_fmt(at)}")
+                ctx.add(
+                    at_node,
+                    f"{path}.references[0].at",
+                    f"the first reference change must be at 0, got {_fmt(at)}",
+                )
                 ok = False
             if prev is not None and at <= prev:
-                ctx.add(at_node, f"{path}.references[{i}].at",
-                        f"must be later than the previous change (at {_fmt(prev)}), "
-                        f"got {_fmt(at)}")
+                ctx.add(
+                    at_node,
+                    f"{path}.references[{i}].at",
+                    f"must be later than the previous change (at {_fmt(prev)}), got {_fmt(at)}",
+                )
                 ok = False
             prev = at
     start = values.get("start")
@@ -817,8 +952,11 @@ def _check_scenario(values: dict[str, Any], entries: dict[str, _Node], path: str
         seen: dict[tuple[float, ...], int] = {}
         for i, p in enumerate(start):
             if p in seen:
-                ctx.add(entries["start"], f"{path}.start",
-                        f"agents {seen[p]} and {i} start at the same position {list(p)}")
+                ctx.add(
+                    entries["start"],
+                    f"{path}.start",
+                    f"agents {seen[p]} and {i} start at the same position {list(p)}",
+                )
                 ok = False
             seen.setdefault(p, i)
     if _names_generator(entries):
@@ -857,24 +995,31 @@ def _generate(values: dict[str, Any], entries: dict[str, _Node], path: str, ctx:
         keys = e.key.split(".")
         ctx.add(_node_at(entries["generator"], keys[1:]), f"{path}.{e.key}", e.message)
         return False
-    made = {"duration": lay.duration, "start": lay.start,
-            "references": (ReferenceChange(0.0, lay.targets),), "obstacles": lay.cylinders}
+    made = {
+        "duration": lay.duration,
+        "start": lay.start,
+        "references": (ReferenceChange(0.0, lay.targets),),
+        "obstacles": lay.cylinders,
+    }
     ok = True
     for key, value in made.items():
         if key not in entries:
             values[key] = value
         elif key in values and values[key] != value:
-            ctx.add(entries[key], f"{path}.{key}", f"is generated by scenario.generator "
-                    f"({gen.name}); leave it out, or set scenario.generator.family: null to "
-                    "give it explicitly")
+            ctx.add(
+                entries[key],
+                f"{path}.{key}",
+                f"is generated by scenario.generator "
+                f"({gen.name}); leave it out, or set scenario.generator.family: null to "
+                "give it explicitly",
+            )
             ok = False
     if values.get("description") is None:
         values["description"] = lay.description
     return ok
 
 
-def _check_family(values: dict[str, Any], entries: dict[str, _Node], path: str,
-                  ctx: _Ctx) -> bool:
+def _check_family(values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx) -> bool:
     """A family's knobs alone: every [min, max] range ordered."""
     issues = _families.knob_issues(_last(path), values)
     for key, message in issues:
@@ -888,15 +1033,18 @@ _CHECKS: dict[str, Callable[[dict[str, Any], dict[str, _Node], str, _Ctx], bool]
     "scenario.generator.random": _check_family,
     "scenario.generator.swap": _check_family,
 }
-_CONTEXT_KEYS = {"agents": "agents", "obstacles.capacity": "capacity",
-                 "separation": "separation", "obstacles": "obstacles"}
+_CONTEXT_KEYS = {
+    "agents": "agents",
+    "obstacles.capacity": "capacity",
+    "separation": "separation",
+    "obstacles": "obstacles",
+}
 
 
 # --------------------------------------------------------------------------- building
 
 
-def _build(schema_path: str, path: str, node: _Node | None, where: _Node | tuple,
-           ctx: _Ctx) -> Any:
+def _build(schema_path: str, path: str, node: _Node | None, where: _Node | tuple, ctx: _Ctx) -> Any:
     """Validate a mapping node against the schema section ``schema_path``."""
     cls = _section_class(schema_path)
     if node is not None and node.kind == "bad":
@@ -983,8 +1131,9 @@ def _build_problem(root: Any, source: str, ctx: _Ctx) -> Any:
 _SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
-def _override_target(text: str, where: tuple[str, tuple[int, int]],
-                     ctx: _Ctx) -> tuple[list[str | int], str] | None:
+def _override_target(
+    text: str, where: tuple[str, tuple[int, int]], ctx: _Ctx
+) -> tuple[list[str | int], str] | None:
     """Parse the KEY of KEY=VALUE into segments; check it names a schema key."""
     key = text.strip()
     segments: list[str | int] = []
@@ -992,8 +1141,12 @@ def _override_target(text: str, where: tuple[str, tuple[int, int]],
     for part in key.split("."):
         m = _SEGMENT.fullmatch(part.strip())
         if not m:
-            ctx.add(where, key, "not a key path (use dotted names such as "
-                                "solver.max_outer_iterations, [i] for list entries)")
+            ctx.add(
+                where,
+                key,
+                "not a key path (use dotted names such as "
+                "solver.max_outer_iterations, [i] for list entries)",
+            )
             return None
         segments.append(m[1])
         schema_parts.append(m[1])
@@ -1005,7 +1158,8 @@ def _override_target(text: str, where: tuple[str, tuple[int, int]],
         return segments, key
     base = SCHEMA.get(spath.removesuffix("[]")) if spath.endswith("[]") else None
     if isinstance(base, Items) or (
-            isinstance(base, Leaf) and isinstance(base.type, (Vec, PositionsType))):
+        isinstance(base, Leaf) and isinstance(base.type, (Vec, PositionsType))
+    ):
         return segments, key  # one entry of a list, e.g. weights.Qx[2]
     close = difflib.get_close_matches(spath, list(SCHEMA), n=1, cutoff=0.6)
     same_leaf = [p for p in SCHEMA if _last(p) == _last(spath)]
@@ -1019,8 +1173,9 @@ def _override_target(text: str, where: tuple[str, tuple[int, int]],
     return None
 
 
-def _apply_overrides(root: Any, overrides: Sequence[str], ctx: _Ctx,
-                     only_prefix: str | None = None) -> Any:
+def _apply_overrides(
+    root: Any, overrides: Sequence[str], ctx: _Ctx, only_prefix: str | None = None
+) -> Any:
     """Splice each ``KEY=VALUE`` (VALUE parsed as YAML) into the located tree, in order."""
     for rank, text in enumerate(overrides, start=10):
         loc = f"--set {text}"
@@ -1050,8 +1205,14 @@ def _apply_overrides(root: Any, overrides: Sequence[str], ctx: _Ctx,
     return root
 
 
-def _splice(root: _Node, segments: list[str | int], value: _Node, key: str,
-            where: tuple[str, tuple[int, int]], ctx: _Ctx) -> None:
+def _splice(
+    root: _Node,
+    segments: list[str | int],
+    value: _Node,
+    key: str,
+    where: tuple[str, tuple[int, int]],
+    ctx: _Ctx,
+) -> None:
     created: list[tuple[_Node, str]] = []  # sections created on the way, undone on error
 
     def fail(message: str) -> None:
@@ -1098,8 +1259,13 @@ def _read(path: str | Path, ctx: _Ctx) -> str | None:
         return None
 
 
-def _load(text: str | None, filename: str, overrides: Sequence[str],
-          scenario: tuple[str | None, str] | None, ctx: _Ctx) -> ProblemSpec:
+def _load(
+    text: str | None,
+    filename: str,
+    overrides: Sequence[str],
+    scenario: tuple[str | None, str] | None,
+    ctx: _Ctx,
+) -> ProblemSpec:
     root = _BAD if text is None else _compose(text, filename, 0, ctx)
     if scenario is not None:
         stext, sname = scenario
@@ -1126,14 +1292,16 @@ def _unwrap_scenario(node: Any) -> Any:
     return node
 
 
-def load_problem_text(text: str, filename: str = "<string>",
-                      overrides: Sequence[str] = ()) -> ProblemSpec:
+def load_problem_text(
+    text: str, filename: str = "<string>", overrides: Sequence[str] = ()
+) -> ProblemSpec:
     """Validate problem-file text; ``filename`` is used in the issue locations."""
     return _load(text, filename, overrides, None, _Ctx())
 
 
-def load_problem(path: str | Path, overrides: Sequence[str] = (),
-                 scenario: str | Path | None = None) -> ProblemSpec:
+def load_problem(
+    path: str | Path, overrides: Sequence[str] = (), scenario: str | Path | None = None
+) -> ProblemSpec:
     """Load and validate a problem file, then apply ``--set`` overrides.
 
     ``scenario``: a scenario file (``--scenario``) replacing the file's ``scenario`` section
@@ -1147,12 +1315,17 @@ def load_problem(path: str | Path, overrides: Sequence[str] = (),
 
 def _problem_ctx(problem: ProblemSpec) -> _Ctx:
     """Issue collector knowing what a scenario is checked and generated against."""
-    return _Ctx(agents=problem.agents, capacity=problem.obstacles.capacity,
-                separation=problem.separation, obstacles=problem.obstacles)
+    return _Ctx(
+        agents=problem.agents,
+        capacity=problem.obstacles.capacity,
+        separation=problem.separation,
+        obstacles=problem.obstacles,
+    )
 
 
-def load_scenario_text(text: str, filename: str, problem: ProblemSpec,
-                       overrides: Sequence[str] = ()) -> ScenarioSpec:
+def load_scenario_text(
+    text: str, filename: str, problem: ProblemSpec, overrides: Sequence[str] = ()
+) -> ScenarioSpec:
     """Validate a scenario mapping against ``problem`` (its agents and obstacle capacity)."""
     ctx = _problem_ctx(problem)
     snode = _unwrap_scenario(_compose(text, filename, 0, ctx, path="scenario"))
@@ -1161,8 +1334,12 @@ def load_scenario_text(text: str, filename: str, problem: ProblemSpec,
     return _scenario_of(snode, f"{filename}:1", overrides, ctx)
 
 
-def scenario_from_dict(data: dict[str, Any], problem: ProblemSpec, source: str = "<dict>",
-                       overrides: Sequence[str] = ()) -> ScenarioSpec:
+def scenario_from_dict(
+    data: dict[str, Any],
+    problem: ProblemSpec,
+    source: str = "<dict>",
+    overrides: Sequence[str] = (),
+) -> ScenarioSpec:
     """Validate a scenario mapping given as plain data (``source`` names it in issues);
     a ``generator.family`` in it is generated for ``problem``."""
     ctx = _problem_ctx(problem)
@@ -1173,8 +1350,7 @@ def _scenario_of(snode: Any, loc: str, overrides: Sequence[str], ctx: _Ctx) -> A
     """Build a located scenario mapping (``loc`` blames the mapping itself)."""
     if isinstance(snode, _Node):
         snode.loc, snode.order = loc, (0, 1)
-    root = _Node("map", {"scenario": snode}, loc, (0, 1)) \
-        if isinstance(snode, _Node) else _BAD
+    root = _Node("map", {"scenario": snode}, loc, (0, 1)) if isinstance(snode, _Node) else _BAD
     root = _apply_overrides(root, overrides, ctx, only_prefix="scenario")
     scen = _BAD
     if isinstance(root, _Node):
@@ -1184,8 +1360,9 @@ def _scenario_of(snode: Any, loc: str, overrides: Sequence[str], ctx: _Ctx) -> A
     return scen
 
 
-def load_scenario(path: str | Path, problem: ProblemSpec,
-                  overrides: Sequence[str] = ()) -> ScenarioSpec:
+def load_scenario(
+    path: str | Path, problem: ProblemSpec, overrides: Sequence[str] = ()
+) -> ScenarioSpec:
     """Load a scenario file (just the scenario mapping) for ``--scenario FILE``."""
     ctx = _Ctx()
     text = _read(path, ctx)
@@ -1193,8 +1370,9 @@ def load_scenario(path: str | Path, problem: ProblemSpec,
     return load_scenario_text(text or "", str(path), problem, overrides)
 
 
-def spec_from_dict(data: dict[str, Any], source: str = "<dict>",
-                   overrides: Sequence[str] = ()) -> ProblemSpec:
+def spec_from_dict(
+    data: dict[str, Any], source: str = "<dict>", overrides: Sequence[str] = ()
+) -> ProblemSpec:
     """Validate plain data (e.g. a manifest's ``ProblemSpec.to_dict()``) like a file."""
     ctx = _Ctx()
     root = _apply_overrides(_from_python(data, source, (0, 0)), overrides, ctx)
@@ -1254,8 +1432,7 @@ def schema_markdown() -> str:
         if isinstance(entry, Section):
             typ = "mapping"
         elif isinstance(entry, Items):
-            typ = "list of mappings" + (f" (at least {entry.min_items})"
-                                        if entry.min_items else "")
+            typ = "list of mappings" + (f" (at least {entry.min_items})" if entry.min_items else "")
         else:
             typ = entry.type.name
         cells = [f"`{path}`", typ, _doc_default(path), entry.doc]
@@ -1263,9 +1440,11 @@ def schema_markdown() -> str:
     return "\n".join(rows) + "\n"
 
 
-DOCS_BEGIN = ("<!-- BEGIN KEY TABLE: generated from codegen/spec/loader.py SCHEMA by "
-              "`cnmpc-gen keys --write-docs docs/problem-file.md`; "
-              "do not edit by hand -->")
+DOCS_BEGIN = (
+    "<!-- BEGIN KEY TABLE: generated from codegen/spec/loader.py SCHEMA by "
+    "`cnmpc-gen keys --write-docs docs/problem-file.md`; "
+    "do not edit by hand -->"
+)
 DOCS_END = "<!-- END KEY TABLE -->"
 
 

@@ -131,7 +131,15 @@ class WeightsSpec(_Spec):
     """Diagonal cost weights; ``Qn`` is the terminal state weight (None: same as Qx)."""
 
     Qx: tuple[float, float, float, float, float, float, float, float] = (
-        5.0, 5.0, 20.0, 3.0, 3.0, 3.0, 8.0, 8.0)
+        5.0,
+        5.0,
+        20.0,
+        3.0,
+        3.0,
+        3.0,
+        8.0,
+        8.0,
+    )
     Qu: Vec3 = (5.0, 10.0, 10.0)
     Qdu: Vec3 = (10.0, 25.0, 25.0)
     Qn: tuple[float, float, float, float, float, float, float, float] | None = None
@@ -368,8 +376,7 @@ class ProblemSpec(_Spec):
 
     def canonical_json(self) -> str:
         """``to_dict()`` as compact JSON with sorted keys (stable input for a content hash)."""
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
-                          allow_nan=False)
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
 def line_positions(center: Vec3, axis: Vec3, spacing: float, agents: int) -> Positions:

@@ -31,14 +31,18 @@ def _scenario_file(name: str, problem_file: str | Path | None) -> Path | None:
     if p.is_file():
         return p
     stem = name if name.endswith((".yaml", ".yml")) else f"{name}.yaml"
-    dirs = ([Path(problem_file).parent / "scenarios"] if problem_file is not None else []) \
-        + [SHIPPED_SCENARIOS]
+    dirs = ([Path(problem_file).parent / "scenarios"] if problem_file is not None else []) + [
+        SHIPPED_SCENARIOS
+    ]
     return next((d / stem for d in dirs if (d / stem).is_file()), None)
 
 
-def resolve_scenario(name_or_file: str, spec: ProblemSpec,
-                     problem_file: str | Path | None = None,
-                     overrides: Sequence[str] = ()) -> ProblemSpec:
+def resolve_scenario(
+    name_or_file: str,
+    spec: ProblemSpec,
+    problem_file: str | Path | None = None,
+    overrides: Sequence[str] = (),
+) -> ProblemSpec:
     """``spec`` with the scenario ``--scenario NAME_OR_FILE`` names, concrete and validated.
 
     ``name_or_file``: a scenario file; ``FAMILY:SEED`` (``random:17``, ``swap:3``: generated
@@ -60,14 +64,24 @@ def resolve_scenario(name_or_file: str, spec: ProblemSpec,
         raise ProblemFileError([Issue(where, "", e.message)]) from None
     if fam is None:
         known = ", ".join(scenario_names(problem_file)) or "none"
-        hint = (f"; for the generated family use {name_or_file}:SEED (e.g. {name_or_file}:0)"
-                if name_or_file in FAMILIES else "")
-        raise ProblemFileError([Issue(where, "", f"no scenario file or name "
-                                      f"'{name_or_file}'{hint} (names: {known}; families: "
-                                      f"{', '.join(f + ':SEED' for f in FAMILIES)})")])
+        hint = (
+            f"; for the generated family use {name_or_file}:SEED (e.g. {name_or_file}:0)"
+            if name_or_file in FAMILIES
+            else ""
+        )
+        raise ProblemFileError(
+            [
+                Issue(
+                    where,
+                    "",
+                    f"no scenario file or name "
+                    f"'{name_or_file}'{hint} (names: {known}; families: "
+                    f"{', '.join(f + ':SEED' for f in FAMILIES)})",
+                )
+            ]
+        )
     family, seed = fam
     base = spec.scenario.to_dict() if spec.scenario is not None else {}
-    data: dict[str, Any] = {k: base[k] for k in ("seed", "noise", "outer_iterations")
-                            if k in base}
+    data: dict[str, Any] = {k: base[k] for k in ("seed", "noise", "outer_iterations") if k in base}
     data["generator"] = {**(base.get("generator") or {}), "family": family, "seed": seed}
     return spec.replace(scenario=scenario_from_dict(data, spec, where, scen_overrides))

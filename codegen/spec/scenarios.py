@@ -45,8 +45,16 @@ from codegen.spec.models import (
     Vec3,
 )
 
-__all__ = ["FAMILIES", "SHIPPED_SCENARIOS", "Layout", "ScenarioError", "generate",
-           "knob_issues", "layout", "parse_family"]
+__all__ = [
+    "FAMILIES",
+    "SHIPPED_SCENARIOS",
+    "Layout",
+    "ScenarioError",
+    "generate",
+    "knob_issues",
+    "layout",
+    "parse_family",
+]
 
 FAMILIES = ("random", "swap")
 #: The shipped scenario files (``--scenario NAME``).
@@ -57,8 +65,14 @@ _RESTARTS = 25  # layout attempts before giving up
 _SETTLE_S, _S_PER_M = 6.0, 1.0  # automatic duration: 6 s + 1 s per metre of the longest leg
 _RANGES = {  # the [min, max] knobs of each family
     "random": ("x", "y", "altitude", "cylinders", "cylinder_radius", "cylinder_height"),
-    "swap": ("radius", "altitude", "cylinders", "cylinder_radius", "cylinder_height",
-             "cylinder_offset"),
+    "swap": (
+        "radius",
+        "altitude",
+        "cylinders",
+        "cylinder_radius",
+        "cylinder_height",
+        "cylinder_offset",
+    ),
 }
 
 
@@ -116,8 +130,10 @@ def _auto_duration(knob: float | None, leg: float) -> float:
 
 
 def _clear_of(p: Sequence[float], cylinders: Sequence[Cylinder], clearance: float) -> bool:
-    return all(math.hypot(p[0] - c.center[0], p[1] - c.center[1]) >= c.radius + clearance
-               for c in cylinders)
+    return all(
+        math.hypot(p[0] - c.center[0], p[1] - c.center[1]) >= c.radius + clearance
+        for c in cylinders
+    )
 
 
 def _apart(p: Sequence[float], others: Sequence[Sequence[float]], spacing: float) -> bool:
@@ -146,32 +162,39 @@ def knob_issues(family: str, knobs: Mapping[str, Any]) -> list[tuple[str, str]]:
     for key in _RANGES[family]:
         v = knobs.get(key)
         if v is not None and v[0] > v[1]:
-            out.append((key, f"must be [min, max] with min <= max, got [{_g(v[0])}, "
-                             f"{_g(v[1])}]"))
+            out.append((key, f"must be [min, max] with min <= max, got [{_g(v[0])}, {_g(v[1])}]"))
     return out
 
 
-def _check(family: str, knobs: RandomFamilySpec | SwapFamilySpec, sep: SeparationSpec,
-           obs: ObstaclesSpec) -> None:
+def _check(
+    family: str, knobs: RandomFamilySpec | SwapFamilySpec, sep: SeparationSpec, obs: ObstaclesSpec
+) -> None:
     """Raise ScenarioError for knobs that cannot work with this problem."""
     where = f"generator.{family}"
     for key, msg in knob_issues(family, knobs.to_dict()):
         raise ScenarioError(f"{where}.{key}", msg)
     if knobs.spacing < sep.planning_radius:
-        raise ScenarioError(f"{where}.spacing", f"{_g(knobs.spacing)} m is below the separation "
-                            f"planning radius {_g(sep.planning_radius)} m (separation.r_safety "
-                            "+ separation.margin): agents would start in violation")
+        raise ScenarioError(
+            f"{where}.spacing",
+            f"{_g(knobs.spacing)} m is below the separation "
+            f"planning radius {_g(sep.planning_radius)} m (separation.r_safety "
+            "+ separation.margin): agents would start in violation",
+        )
     if knobs.clearance < obs.margin:
-        raise ScenarioError(f"{where}.clearance", f"{_g(knobs.clearance)} m is below "
-                            f"obstacles.margin {_g(obs.margin)} m: agents would start inside "
-                            "a planned cylinder")
+        raise ScenarioError(
+            f"{where}.clearance",
+            f"{_g(knobs.clearance)} m is below "
+            f"obstacles.margin {_g(obs.margin)} m: agents would start inside "
+            "a planned cylinder",
+        )
 
 
 # --------------------------------------------------------------------------- random
 
 
-def _random_layout(seed: int, k: RandomFamilySpec, agents: int, sep: SeparationSpec,
-                   obs: ObstaclesSpec) -> Layout:
+def _random_layout(
+    seed: int, k: RandomFamilySpec, agents: int, sep: SeparationSpec, obs: ObstaclesSpec
+) -> Layout:
     _check("random", k, sep, obs)
     rng = _Rng("random", seed)
     (x0, x1), (y0, y1), (a0, a1) = k.x, k.y, k.altitude
@@ -181,9 +204,12 @@ def _random_layout(seed: int, k: RandomFamilySpec, agents: int, sep: SeparationS
     most = math.floor((width + s) * (depth + s) / (s * s * math.sqrt(3) / 2))
     area = f"x [{_g(x0)}, {_g(x1)}] m, y [{_g(y0)}, {_g(y1)}] m"
     if agents > most:
-        raise ScenarioError("generator.random", f"{agents} agents at least {_g(s)} m apart "
-                            f"(spacing) do not fit in {area}: it holds at most {most}; enlarge "
-                            "x / y or lower spacing")
+        raise ScenarioError(
+            "generator.random",
+            f"{agents} agents at least {_g(s)} m apart "
+            f"(spacing) do not fit in {area}: it holds at most {most}; enlarge "
+            "x / y or lower spacing",
+        )
     z_mid = _mm((a0 + a1) / 2)
 
     def point(placed: list[Vec3], cyls: list[Cylinder]) -> Vec3 | None:
@@ -196,10 +222,16 @@ def _random_layout(seed: int, k: RandomFamilySpec, agents: int, sep: SeparationS
     def cylinder(cyls: list[Cylinder]) -> Cylinder | None:
         for _ in range(_TRIES):
             r = _mm(rng.uniform(*k.cylinder_radius))
-            c = Cylinder((_mm(rng.uniform(x0, x1)), _mm(rng.uniform(y0, y1)), z_mid), r,
-                         _mm(rng.uniform(*k.cylinder_height)))
-            if all(math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
-                   >= c.radius + o.radius + s for o in cyls):
+            c = Cylinder(
+                (_mm(rng.uniform(x0, x1)), _mm(rng.uniform(y0, y1)), z_mid),
+                r,
+                _mm(rng.uniform(*k.cylinder_height)),
+            )
+            if all(
+                math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
+                >= c.radius + o.radius + s
+                for o in cyls
+            ):
                 return c
         return None
 
@@ -222,47 +254,64 @@ def _random_layout(seed: int, k: RandomFamilySpec, agents: int, sep: SeparationS
             start, targets = tuple(sets[0]), tuple(sets[1])
             leg = max(math.dist(a, b) for a, b in zip(start, targets, strict=True))
             duration = _auto_duration(k.duration, leg)
-            text = (f"random:{seed}: {_plural(agents, 'agent')} between random points in "
-                    f"{area}, z [{_g(a0)}, {_g(a1)}] m, at least {_g(s)} m apart; "
-                    f"{_radii_text(cyls)}; longest leg {leg:.1f} m; {_g(duration)} s")
+            text = (
+                f"random:{seed}: {_plural(agents, 'agent')} between random points in "
+                f"{area}, z [{_g(a0)}, {_g(a1)}] m, at least {_g(s)} m apart; "
+                f"{_radii_text(cyls)}; longest leg {leg:.1f} m; {_g(duration)} s"
+            )
             return Layout(start, targets, tuple(cyls), duration, text)
-    raise ScenarioError("generator.random", f"could not place {_plural(agents, 'agent')} at "
-                        f"least {_g(s)} m apart and {_g(k.clearance)} m clear of "
-                        f"{_plural(n_cyl, 'cylinder')} in {area} (layout seed {seed}); enlarge "
-                        "x / y or lower spacing, clearance or cylinders")
+    raise ScenarioError(
+        "generator.random",
+        f"could not place {_plural(agents, 'agent')} at "
+        f"least {_g(s)} m apart and {_g(k.clearance)} m clear of "
+        f"{_plural(n_cyl, 'cylinder')} in {area} (layout seed {seed}); enlarge "
+        "x / y or lower spacing, clearance or cylinders",
+    )
 
 
 # --------------------------------------------------------------------------- swap
 
 
-def _swap_layout(seed: int, k: SwapFamilySpec, agents: int, sep: SeparationSpec,
-                 obs: ObstaclesSpec) -> Layout:
+def _swap_layout(
+    seed: int, k: SwapFamilySpec, agents: int, sep: SeparationSpec, obs: ObstaclesSpec
+) -> Layout:
     _check("swap", k, sep, obs)
     rng = _Rng("swap", seed)
     gap = sep.half_height if k.level_gap is None else k.level_gap
     a0, a1 = k.altitude
     if a1 - a0 < gap + k.level_jitter:
-        raise ScenarioError("generator.swap.altitude", f"the band [{_g(a0)}, {_g(a1)}] m is "
-                            f"narrower than level_gap + level_jitter = {_g(gap + k.level_jitter)}"
-                            " m, so the two levels do not fit in it")
+        raise ScenarioError(
+            "generator.swap.altitude",
+            f"the band [{_g(a0)}, {_g(a1)}] m is "
+            f"narrower than level_gap + level_jitter = {_g(gap + k.level_jitter)}"
+            " m, so the two levels do not fit in it",
+        )
     need = k.spacing / (2 * math.sin(math.pi / agents)) if agents > 1 else 0.0
     r_lo, r_hi = max(k.radius[0], need), k.radius[1]
     if r_lo > r_hi:
-        raise ScenarioError("generator.swap.radius", f"{agents} agents at least {_g(k.spacing)} "
-                            f"m apart (spacing) need a circle radius of at least {need:.3f} m, "
-                            f"got at most {_g(r_hi)} m")
+        raise ScenarioError(
+            "generator.swap.radius",
+            f"{agents} agents at least {_g(k.spacing)} "
+            f"m apart (spacing) need a circle radius of at least {need:.3f} m, "
+            f"got at most {_g(r_hi)} m",
+        )
     step = 2 * math.pi / agents
     for _ in range(_TRIES):
         radius = _mm(rng.uniform(r_lo, r_hi))
         theta0 = rng.uniform(0.0, step)
-        ring = [(_mm(radius * math.cos(theta0 + i * step)),
-                 _mm(radius * math.sin(theta0 + i * step))) for i in range(agents)]
+        ring = [
+            (_mm(radius * math.cos(theta0 + i * step)), _mm(radius * math.sin(theta0 + i * step)))
+            for i in range(agents)
+        ]
         if all(_apart(p, ring[:i], k.spacing) for i, p in enumerate(ring)):
             break
     else:
-        raise ScenarioError("generator.swap.radius", f"could not space {agents} agents "
-                            f"{_g(k.spacing)} m apart on a circle of radius {_g(r_lo)} to "
-                            f"{_g(r_hi)} m; widen radius")
+        raise ScenarioError(
+            "generator.swap.radius",
+            f"could not space {agents} agents "
+            f"{_g(k.spacing)} m apart on a circle of radius {_g(r_lo)} to "
+            f"{_g(r_hi)} m; widen radius",
+        )
     dz = _mm(gap + rng.uniform(-k.level_jitter, k.level_jitter))
     low = _mm(rng.uniform(a0, a1 - dz))
     high = _mm(low + dz)
@@ -279,24 +328,37 @@ def _swap_layout(seed: int, k: SwapFamilySpec, agents: int, sep: SeparationSpec,
             break
         r = _mm(rng.uniform(*k.cylinder_radius))
         dist, angle = rng.uniform(*k.cylinder_offset) * radius, rng.uniform(0.0, 2 * math.pi)
-        c = Cylinder((_mm(dist * math.cos(angle)), _mm(dist * math.sin(angle)), z_mid), r,
-                     _mm(rng.uniform(*k.cylinder_height)))
-        if (_clear_of((0.0, 0.0), [c], k.clearance)
-                and all(_clear_of(p, [c], k.clearance) for p in points)
-                and all(math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
-                        >= r + o.radius + k.spacing for o in cyls)):
+        c = Cylinder(
+            (_mm(dist * math.cos(angle)), _mm(dist * math.sin(angle)), z_mid),
+            r,
+            _mm(rng.uniform(*k.cylinder_height)),
+        )
+        if (
+            _clear_of((0.0, 0.0), [c], k.clearance)
+            and all(_clear_of(p, [c], k.clearance) for p in points)
+            and all(
+                math.hypot(c.center[0] - o.center[0], c.center[1] - o.center[1])
+                >= r + o.radius + k.spacing
+                for o in cyls
+            )
+        ):
             cyls.append(c)
     if len(cyls) < n_cyl:
-        raise ScenarioError("generator.swap.cylinders", f"could not fit "
-                            f"{_plural(n_cyl, 'cylinder')} (radius {_g(k.cylinder_radius[0])} to"
-                            f" {_g(k.cylinder_radius[1])} m) between the centre and the circle "
-                            f"(radius {_g(radius)} m) {_g(k.clearance)} m clear of both (layout "
-                            f"seed {seed}); lower cylinder_radius or clearance, or widen "
-                            "cylinder_offset or radius")
+        raise ScenarioError(
+            "generator.swap.cylinders",
+            f"could not fit "
+            f"{_plural(n_cyl, 'cylinder')} (radius {_g(k.cylinder_radius[0])} to"
+            f" {_g(k.cylinder_radius[1])} m) between the centre and the circle "
+            f"(radius {_g(radius)} m) {_g(k.clearance)} m clear of both (layout "
+            f"seed {seed}); lower cylinder_radius or clearance, or widen "
+            "cylinder_offset or radius",
+        )
     duration = _auto_duration(k.duration, 2 * radius)
-    text = (f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
-            f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
-            f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s")
+    text = (
+        f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
+        f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
+        f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s"
+    )
     return Layout(start, targets, tuple(cyls), duration, text)
 
 
@@ -306,12 +368,15 @@ _LAYOUTS: dict[str, Any] = {"random": _random_layout, "swap": _swap_layout}
 # --------------------------------------------------------------------------- public API
 
 
-def layout(gen: GeneratorSpec, agents: int, separation: SeparationSpec,
-           obstacles: ObstaclesSpec) -> Layout:
+def layout(
+    gen: GeneratorSpec, agents: int, separation: SeparationSpec, obstacles: ObstaclesSpec
+) -> Layout:
     """The layout of ``gen.family`` with ``gen.seed`` and its knobs (raises ScenarioError)."""
     if gen.family not in _LAYOUTS:
-        raise ScenarioError("generator.family", f"unknown family {gen.family!r} (known "
-                            f"families: {', '.join(FAMILIES)})")
+        raise ScenarioError(
+            "generator.family",
+            f"unknown family {gen.family!r} (known families: {', '.join(FAMILIES)})",
+        )
     if agents < 1:
         raise ScenarioError("generator", f"needs at least one agent, got {agents}")
     knobs = gen.random if gen.family == "random" else gen.swap
@@ -323,19 +388,27 @@ def generate(family: str, seed: int, spec: ProblemSpec) -> ScenarioSpec:
     the knobs of ``spec.scenario.generator`` (defaults if none), and the noise, noise seed and
     outer iterations of ``spec.scenario``. Raises ScenarioError naming the knob to change."""
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError("generator.seed", f"the layout seed must be an integer >= 0, got "
-                            f"{seed!r}")
+        raise ScenarioError(
+            "generator.seed", f"the layout seed must be an integer >= 0, got {seed!r}"
+        )
     base = spec.scenario
-    knobs = base.generator if base is not None and base.generator is not None \
-        else GeneratorSpec()
+    knobs = base.generator if base is not None and base.generator is not None else GeneratorSpec()
     gen = GeneratorSpec(family, seed, knobs.random, knobs.swap)
     lay = layout(gen, spec.agents, spec.separation, spec.obstacles)
-    kept: dict[str, Any] = {} if base is None else {
-        "seed": base.seed, "noise": base.noise, "outer_iterations": base.outer_iterations}
-    return ScenarioSpec(duration=lay.duration, start=lay.start,
-                        references=(ReferenceChange(0.0, lay.targets),),
-                        obstacles=lay.cylinders, generator=gen, description=lay.description,
-                        **kept)
+    kept: dict[str, Any] = (
+        {}
+        if base is None
+        else {"seed": base.seed, "noise": base.noise, "outer_iterations": base.outer_iterations}
+    )
+    return ScenarioSpec(
+        duration=lay.duration,
+        start=lay.start,
+        references=(ReferenceChange(0.0, lay.targets),),
+        obstacles=lay.cylinders,
+        generator=gen,
+        description=lay.description,
+        **kept,
+    )
 
 
 def parse_family(name: str) -> tuple[str, int] | None:
@@ -351,9 +424,14 @@ def parse_family(name: str) -> tuple[str, int] | None:
 
         close = difflib.get_close_matches(family, FAMILIES, n=1, cutoff=0.5)
         hint = f"; did you mean '{close[0]}:{seed}'?" if close else ""
-        raise ScenarioError("generator.family", f"unknown scenario family '{family}'{hint} "
-                            f"(known families: {', '.join(f + ':SEED' for f in FAMILIES)})")
+        raise ScenarioError(
+            "generator.family",
+            f"unknown scenario family '{family}'{hint} "
+            f"(known families: {', '.join(f + ':SEED' for f in FAMILIES)})",
+        )
     if not re.fullmatch(r"\d+", seed):
-        raise ScenarioError("generator.seed", f"the layout seed of '{name}' must be an integer"
-                            f" >= 0, got '{seed}' (e.g. {family}:0)")
+        raise ScenarioError(
+            "generator.seed",
+            f"the layout seed of '{name}' must be an integer >= 0, got '{seed}' (e.g. {family}:0)",
+        )
     return family, int(seed)

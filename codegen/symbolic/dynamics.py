@@ -41,16 +41,19 @@ def continuous_np(x: np.ndarray, u: np.ndarray, m: ModelSpec) -> np.ndarray:
     vx, vy, vz, phi, theta = (x[..., k] for k in range(3, 8))
     thrust, phi_ref, theta_ref = u[..., 0], u[..., 1], u[..., 2]
     ax, ay, az = m.damping
-    return np.stack([
-        vx,
-        vy,
-        vz,
-        np.cos(phi) * np.sin(theta) * thrust - ax * vx,
-        -np.sin(phi) * thrust - ay * vy,
-        np.cos(phi) * np.cos(theta) * thrust - m.g - az * vz,
-        (m.K_phi * phi_ref - phi) / m.tau_phi,
-        (m.K_theta * theta_ref - theta) / m.tau_theta,
-    ], axis=-1)
+    return np.stack(
+        [
+            vx,
+            vy,
+            vz,
+            np.cos(phi) * np.sin(theta) * thrust - ax * vx,
+            -np.sin(phi) * thrust - ay * vy,
+            np.cos(phi) * np.cos(theta) * thrust - m.g - az * vz,
+            (m.K_phi * phi_ref - phi) / m.tau_phi,
+            (m.K_theta * theta_ref - theta) / m.tau_theta,
+        ],
+        axis=-1,
+    )
 
 
 def euler_np(x: np.ndarray, u: np.ndarray, m: ModelSpec, ts: float) -> np.ndarray:

@@ -53,8 +53,11 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
     ox, oy, oz, r, length = o[0], o[1], o[2], o[3], o[4]
     r_eff = r + spec.obstacles.margin
     dz = p[2] - oz
-    g = pos(length / 2 - dz) * pos(length / 2 + dz) * (
-        r_eff**2 - (p[0] - ox) ** 2 - (p[1] - oy) ** 2)
+    g = (
+        pos(length / 2 - dz)
+        * pos(length / 2 + dz)
+        * (r_eff**2 - (p[0] - ox) ** 2 - (p[1] - oy) ** 2)
+    )
     if spec.solver.scaling == "normalized":
         # ~ penetration depth in metres near the wall: divide by (l/2)^2 * 2 r.
         g = g / (ca.fmax((length / 2) ** 2, 1e-12) * 2 * ca.fmax(r_eff, 1e-12))
@@ -67,8 +70,7 @@ def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     big_l = spec.separation.planning_half_height
     rs = spec.separation.planning_radius
     dz = pi[2] - pl[2]
-    g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2
-                                             - (pi[1] - pl[1]) ** 2)
+    g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2 - (pi[1] - pl[1]) ** 2)
     if spec.solver.scaling == "normalized":
         g = g / (big_l**2 * 2 * rs)
     return g
@@ -81,8 +83,12 @@ def pair_soft_share(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     sep = spec.separation
     big_l, rs = sep.outer_half_height, sep.outer_radius
     dz = pi[2] - pl[2]
-    d = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2
-                                             - (pi[1] - pl[1]) ** 2) / (big_l**2 * 2 * rs)
+    d = (
+        pos(big_l - dz)
+        * pos(big_l + dz)
+        * (rs**2 - (pi[0] - pl[0]) ** 2 - (pi[1] - pl[1]) ** 2)
+        / (big_l**2 * 2 * rs)
+    )
     return sep.soft_weight * pos(d) ** 2
 
 
@@ -116,17 +122,26 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
 
     x_next = euler_sx(x, u, spec.model, spec.horizon.ts)
     stage_cost = _quad(x_ref - x, w.Qx) + _quad(u_ref - u, w.Qu) + _quad(u - u_prev, w.Qdu)
-    stage_fwd = ca.Function("stage_fwd", [x, u, u_prev, x_ref], [x_next, stage_cost],
-                            ["x", "u", "u_prev", "x_ref"], ["x_next", "l"])
+    stage_fwd = ca.Function(
+        "stage_fwd",
+        [x, u, u_prev, x_ref],
+        [x_next, stage_cost],
+        ["x", "u", "u_prev", "x_ref"],
+        ["x_next", "l"],
+    )
     lagr = stage_cost + ca.dot(lam, x_next)
     stage_adj = ca.Function(
-        "stage_adj", [x, u, u_prev, x_ref, lam],
+        "stage_adj",
+        [x, u, u_prev, x_ref, lam],
         [ca.gradient(lagr, x), ca.gradient(lagr, u), ca.gradient(lagr, u_prev)],
-        ["x", "u", "u_prev", "x_ref", "lam"], ["lam_x", "g_u", "g_uprev"])
+        ["x", "u", "u_prev", "x_ref", "lam"],
+        ["lam_x", "g_u", "g_uprev"],
+    )
 
     term_cost = _quad(x_ref - x, w.terminal)
-    term = ca.Function("term", [x, x_ref], [term_cost, ca.gradient(term_cost, x)],
-                       ["x", "x_ref"], ["l", "g_x"])
+    term = ca.Function(
+        "term", [x, x_ref], [term_cost, ca.gradient(term_cost, x)], ["x", "x_ref"], ["l", "g_x"]
+    )
 
     c = ca.SX.sym("c")
     y1 = ca.SX.sym("y")
@@ -134,8 +149,13 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
     o = ca.SX.sym("obs", NO)
     g_obs = obstacle_g(p, o, spec)
     phi_obs = penalty_share(g_obs, y1, c)
-    obs = ca.Function("obs", [p, o, y1, c], [g_obs, phi_obs, ca.gradient(phi_obs, p)],
-                      ["pos", "obs", "y", "c"], ["g", "phi", "g_pos"])
+    obs = ca.Function(
+        "obs",
+        [p, o, y1, c],
+        [g_obs, phi_obs, ca.gradient(phi_obs, p)],
+        ["pos", "obs", "y", "c"],
+        ["g", "phi", "g_pos"],
+    )
 
     pi = ca.SX.sym("pos_i", 3)
     pl = ca.SX.sym("pos_l", 3)
@@ -143,15 +163,22 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
     phi_pair = penalty_share(g_pair, y1, c)
     if spec.separation.soft_margin > 0 and spec.separation.soft_weight > 0:
         phi_pair = phi_pair + pair_soft_share(pi, pl, spec)
-    pair = ca.Function("pair", [pi, pl, y1, c],
-                       [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
-                       ["pos_i", "pos_l", "y", "c"], ["g", "phi", "g_i", "g_l"])
+    pair = ca.Function(
+        "pair",
+        [pi, pl, y1, c],
+        [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
+        ["pos_i", "pos_l", "y", "c"],
+        ["g", "phi", "g_i", "g_l"],
+    )
 
     y4 = ca.SX.sym("y", NRATE)
     g_rate = rate_g(u, u_prev, spec)
     phi_rate = penalty_share(g_rate, y4, c)
-    rate = ca.Function("rate", [u, u_prev, y4, c],
-                       [g_rate, phi_rate, ca.gradient(phi_rate, u),
-                        ca.gradient(phi_rate, u_prev)],
-                       ["u", "u_prev", "y", "c"], ["g", "phi", "g_u", "g_uprev"])
+    rate = ca.Function(
+        "rate",
+        [u, u_prev, y4, c],
+        [g_rate, phi_rate, ca.gradient(phi_rate, u), ca.gradient(phi_rate, u_prev)],
+        ["u", "u_prev", "y", "c"],
+        ["g", "phi", "g_u", "g_uprev"],
+    )
     return Kernels(stage_fwd, stage_adj, term, obs, pair, rate)

@@ -39,8 +39,9 @@ class Ocp:
             "cost": ca.Function("cost", [self.z, self.p], [self.cost]),
             "f": ca.Function("f", [self.z, self.p], [self.f]),
             "psi": ca.Function("psi", [self.z, self.p, c], [psi]),
-            "psi_grad": ca.Function("psi_grad", [self.z, self.p, c],
-                                    [psi, ca.gradient(psi, self.z)]),
+            "psi_grad": ca.Function(
+                "psi_grad", [self.z, self.p, c], [psi, ca.gradient(psi, self.z)]
+            ),
         }
 
 
@@ -54,7 +55,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
 
     def block(name: str, i: int, width: int) -> ca.SX:
         b = lay.p_block(name)
-        return p[b.offset + i * width:b.offset + (i + 1) * width]
+        return p[b.offset + i * width : b.offset + (i + 1) * width]
 
     x0 = [block("x0", i, NX) for i in range(na)]
     u_prev0 = [block("u_prev", i, NU) for i in range(na)]
@@ -63,7 +64,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
 
     def u_at(j: int, i: int) -> ca.SX:
         o = lay.z_index(j, i, 0)
-        return z[o:o + NU]
+        return z[o : o + NU]
 
     cost = ca.SX(0)
     soft = ca.SX(0)

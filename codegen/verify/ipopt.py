@@ -36,6 +36,7 @@ import ctypes
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -108,10 +109,10 @@ def reach_boxes(spec: ProblemSpec, x0: np.ndarray) -> tuple[np.ndarray, np.ndarr
         a_r = np.zeros_like(vc)
         a_r[:, 0] = t_abs * np.sin(ang[:, 1])
         a_r[:, 1] = t_abs * np.sin(ang[:, 0])
-        c_lo = np.where(np.all(att <= np.pi / 2, axis=1), np.cos(ang[:, 0]) * np.cos(ang[:, 1]),
-                        -1.0)
-        corners = np.stack([u_lo[0] * c_lo, u_hi[0] * c_lo, u_lo[0] + 0 * c_lo,
-                            u_hi[0] + 0 * c_lo])
+        c_lo = np.where(
+            np.all(att <= np.pi / 2, axis=1), np.cos(ang[:, 0]) * np.cos(ang[:, 1]), -1.0
+        )
+        corners = np.stack([u_lo[0] * c_lo, u_hi[0] * c_lo, u_lo[0] + 0 * c_lo, u_hi[0] + 0 * c_lo])
         z_lo, z_hi = corners.min(axis=0) - m.g, corners.max(axis=0) - m.g
         a_c = np.zeros_like(vc)
         a_c[:, 2], a_r[:, 2] = (z_lo + z_hi) / 2, (z_hi - z_lo) / 2
@@ -137,11 +138,20 @@ class IpoptReference:
     leave the BLAS as it is).
     """
 
-    def __init__(self, spec: ProblemSpec, ocp: Ocp | None = None, tol: float = 1e-8,
-                 max_iter: int = 3000, *, separation_margin: float | None = None,
-                 obstacle_margin: float | None = None, slack_weight: float = SLACK_WEIGHT,
-                 max_time_ms: float | None = None, screen: bool = True,
-                 blas_threads: int | None = 1):
+    def __init__(
+        self,
+        spec: ProblemSpec,
+        ocp: Ocp | None = None,
+        tol: float = 1e-8,
+        max_iter: int = 3000,
+        *,
+        separation_margin: float | None = None,
+        obstacle_margin: float | None = None,
+        slack_weight: float = SLACK_WEIGHT,
+        max_time_ms: float | None = None,
+        screen: bool = True,
+        blas_threads: int | None = 1,
+    ):
         if slack_weight <= 0:
             raise ValueError(f"slack_weight must be > 0, got {slack_weight!r}")
         self.spec = spec
@@ -149,9 +159,9 @@ class IpoptReference:
         self._kernels = ocp.kernels if ocp is not None else build_kernels(spec)
         self._p = ca.SX.sym("p", self.layout.n_p)
         self.r_safety = spec.separation.r_safety + (
-            spec.separation.margin if separation_margin is None else separation_margin)
-        self.obstacle_margin = (spec.obstacles.margin if obstacle_margin is None
-                                else obstacle_margin)
+            spec.separation.margin if separation_margin is None else separation_margin
+        )
+        self.obstacle_margin = spec.obstacles.margin if obstacle_margin is None else obstacle_margin
         self.slack_weight = float(slack_weight)
         self.screen = screen
         lay = self.layout
@@ -171,19 +181,21 @@ class IpoptReference:
         w = ca.SX.sym("w", self.n_w)
         p = self._p
         z = w[:nz]
-        xs = ca.reshape(w[self._i_x:self._i_lam], NX, n * na)  # column j * Na + i: step j+1
-        lam = ca.reshape(w[self._i_lam:self._i_sc], 3, nt)
-        s_c, s_r = w[self._i_sc:self._i_sr], w[self._i_sr:]
+        xs = ca.reshape(w[self._i_x : self._i_lam], NX, n * na)  # column j * Na + i: step j+1
+        lam = ca.reshape(w[self._i_lam : self._i_sc], 3, nt)
+        s_c, s_r = w[self._i_sc : self._i_sr], w[self._i_sr :]
         k = self._kernels
 
         def blk(name: str, i: int, width: int) -> ca.SX:
             b = lay.p_block(name)
-            return p[b.offset + i * width:b.offset + (i + 1) * width]
+            return p[b.offset + i * width : b.offset + (i + 1) * width]
 
         def u_at(j: int, i: int) -> ca.SX:
-            return z[lay.z_index(j, i, 0):lay.z_index(j, i, 0) + NU]
+            return z[lay.z_index(j, i, 0) : lay.z_index(j, i, 0) + NU]
 
-        cost, dyn, rate = 0, [], []
+        cost: Any = ca.SX(0)
+        dyn: list[Any] = []
+        rate_rows: list[Any] = []
         for j in range(n):
             for i in range(na):
                 x = blk("x0", i, NX) if j == 0 else xs[:, (j - 1) * na + i]
@@ -191,10 +203,10 @@ class IpoptReference:
                 x_next, l_stage = k.stage_fwd(x, u_at(j, i), up, blk("x_ref", i, NX))
                 cost += l_stage
                 dyn.append(xs[:, j * na + i] - x_next)
-                rate.append(u_at(j, i)[1:3] - up[1:3])
+                rate_rows.append(u_at(j, i)[1:3] - up[1:3])
         for i in range(na):
             cost += k.term(xs[:, (n - 1) * na + i], blk("x_ref", i, NX))[0]
-        rate = ca.vertcat(*rate)
+        rate = ca.vertcat(*rate_rows)
         a = self._term_values(xs[:3, :].T)  # 3 x nt
         coll = ca.sum1(lam * a).T - s_c
         simplex = ca.sum1(lam).T
@@ -202,25 +214,34 @@ class IpoptReference:
         self.n_dyn = nxs
         f = cost + self.slack_weight * (ca.sum1(s_c) + ca.sum1(s_r))
         nlp = {"x": w, "p": p, "f": f, "g": g}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": tol,
-                "ipopt.max_iter": max_iter, "ipopt.sb": "yes",
-                "ipopt.constr_viol_tol": min(tol, 1e-8)}
+        opts: dict[str, Any] = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.tol": tol,
+            "ipopt.max_iter": max_iter,
+            "ipopt.sb": "yes",
+            "ipopt.constr_viol_tol": min(tol, 1e-8),
+        }
         if max_time_ms is not None:
             opts["ipopt.max_wall_time"] = max_time_ms / 1e3
         if blas_threads is not None:
             limit_blas_threads(blas_threads)
         self._solver = ca.nlpsol("reference", "ipopt", nlp, opts)
         d = np.repeat(np.asarray(spec.inputs.rate_max, float)[None], n * na, axis=0).ravel()
-        self._lbg = np.concatenate([np.zeros(nxs), np.full(nt, -np.inf), np.ones(nt),
-                                    np.full(self.n_rate, -np.inf), -d])
-        self._ubg = np.concatenate([np.zeros(nxs), np.zeros(nt), np.ones(nt), d,
-                                    np.full(self.n_rate, np.inf)])
+        self._lbg = np.concatenate(
+            [np.zeros(nxs), np.full(nt, -np.inf), np.ones(nt), np.full(self.n_rate, -np.inf), -d]
+        )
+        self._ubg = np.concatenate(
+            [np.zeros(nxs), np.zeros(nt), np.ones(nt), d, np.full(self.n_rate, np.inf)]
+        )
         lbz = np.tile(spec.inputs.min, n * na)
         ubz = np.tile(spec.inputs.max, n * na)
-        self._lbx = np.concatenate([lbz, np.full(nxs, -np.inf),
-                                    np.zeros(3 * nt + nt + self.n_rate)])
-        self._ubx = np.concatenate([ubz, np.full(nxs, np.inf), np.ones(3 * nt),
-                                    np.full(nt + self.n_rate, np.inf)])
+        self._lbx = np.concatenate(
+            [lbz, np.full(nxs, -np.inf), np.zeros(3 * nt + nt + self.n_rate)]
+        )
+        self._ubx = np.concatenate(
+            [ubz, np.full(nxs, np.inf), np.ones(3 * nt), np.full(nt + self.n_rate, np.inf)]
+        )
 
     # -- symbolic pieces ----------------------------------------------------------------------
     def _term_values(self, pos: ca.SX) -> ca.SX:
@@ -239,15 +260,21 @@ class IpoptReference:
                     rho2 = (pi[0] - ox) ** 2 + (pi[1] - oy) ** 2
                     dz = pi[2] - oz
                     # An inactive slot (r = 0) always holds (a1 < 0).
-                    cols.append(ca.vertcat(ca.if_else(r > 0, r_eff**2 - rho2, -1.0),
-                                           ln / 2 - dz, ln / 2 + dz))
+                    cols.append(
+                        ca.vertcat(
+                            ca.if_else(r > 0, r_eff**2 - rho2, -1.0), ln / 2 - dz, ln / 2 + dz
+                        )
+                    )
         big_l, rs2 = self.spec.separation.half_height, self.r_safety**2
         for j in range(n):
             for i, k in lay.pairs():
                 pi, pk = pos[j * na + i, :], pos[j * na + k, :]
                 dz = pi[2] - pk[2]
-                cols.append(ca.vertcat(rs2 - (pi[0] - pk[0]) ** 2 - (pi[1] - pk[1]) ** 2,
-                                       big_l - dz, big_l + dz))
+                cols.append(
+                    ca.vertcat(
+                        rs2 - (pi[0] - pk[0]) ** 2 - (pi[1] - pk[1]) ** 2, big_l - dz, big_l + dz
+                    )
+                )
         return ca.horzcat(*cols) if cols else ca.SX(3, 0)
 
     # -- numeric pieces -----------------------------------------------------------------------
@@ -260,15 +287,27 @@ class IpoptReference:
         ox, oy, oz, r, ln = (obs[:, q][None, None] for q in range(NO))
         rho2 = (pos[..., 0:1] - ox) ** 2 + (pos[..., 1:2] - oy) ** 2  # (N, Na, M)
         dz = pos[..., 2:3] - oz
-        a_obs = np.stack([np.where(r > 0, (r + self.obstacle_margin) ** 2 - rho2, -1.0),
-                          ln / 2 - dz + 0 * rho2, ln / 2 + dz + 0 * rho2], axis=-1)
+        a_obs = np.stack(
+            [
+                np.where(r > 0, (r + self.obstacle_margin) ** 2 - rho2, -1.0),
+                ln / 2 - dz + 0 * rho2,
+                ln / 2 + dz + 0 * rho2,
+            ],
+            axis=-1,
+        )
         pairs = lay.pairs()
         if pairs:
             ii, kk = np.array(pairs).T
             d = pos[:, ii] - pos[:, kk]
             big_l = spec.separation.half_height
-            a_sep = np.stack([self.r_safety**2 - d[..., 0] ** 2 - d[..., 1] ** 2,
-                              big_l - d[..., 2], big_l + d[..., 2]], axis=-1)
+            a_sep = np.stack(
+                [
+                    self.r_safety**2 - d[..., 0] ** 2 - d[..., 1] ** 2,
+                    big_l - d[..., 2],
+                    big_l + d[..., 2],
+                ],
+                axis=-1,
+            )
         else:
             a_sep = np.zeros((lay.horizon, 0, 3))
         return np.concatenate([a_obs.reshape(-1, 3), a_sep.reshape(-1, 3)])
@@ -285,15 +324,18 @@ class IpoptReference:
         ctr = obs[:, :3][None, None]  # (1, 1, M, 3)
         gap = _min_gap(c[:, :, None] - ctr, r[:, :, None])  # (N, Na, M, 3)
         r_eff = obs[:, 3] + self.obstacle_margin
-        keep_obs = ((obs[:, 3] > 0)[None, None]
-                    & (np.hypot(gap[..., 0], gap[..., 1]) < r_eff + SCREEN_BUFFER)
-                    & (gap[..., 2] < obs[:, 4] / 2 + SCREEN_BUFFER))
+        keep_obs = (
+            (obs[:, 3] > 0)[None, None]
+            & (np.hypot(gap[..., 0], gap[..., 1]) < r_eff + SCREEN_BUFFER)
+            & (gap[..., 2] < obs[:, 4] / 2 + SCREEN_BUFFER)
+        )
         pairs = lay.pairs()
         if pairs:
             ii, kk = np.array(pairs).T
             gp = _min_gap(c[:, ii] - c[:, kk], r[:, ii] + r[:, kk])
-            keep_sep = ((np.hypot(gp[..., 0], gp[..., 1]) < self.r_safety + SCREEN_BUFFER)
-                        & (gp[..., 2] < spec.separation.half_height + SCREEN_BUFFER))
+            keep_sep = (np.hypot(gp[..., 0], gp[..., 1]) < self.r_safety + SCREEN_BUFFER) & (
+                gp[..., 2] < spec.separation.half_height + SCREEN_BUFFER
+            )
         else:
             keep_sep = np.zeros((lay.horizon, 0), bool)
         return np.concatenate([keep_obs.ravel(), keep_sep.ravel()])
@@ -310,8 +352,11 @@ class IpoptReference:
         a = self.term_values_np(p, z0)
         lam = np.zeros_like(a)
         lam[np.arange(len(a)), np.argmin(a, axis=1) if len(a) else []] = 1.0
-        s_c = np.where(keep, np.maximum(a.min(axis=1, initial=np.inf), 0.0), 0.0) \
-            if len(a) else np.zeros(0)
+        s_c = (
+            np.where(keep, np.maximum(a.min(axis=1, initial=np.inf), 0.0), 0.0)
+            if len(a)
+            else np.zeros(0)
+        )
         d = np.tile(np.asarray(self.spec.inputs.rate_max, float), self.n_rate // 2)
         s_r = np.maximum(np.abs(self.rate_deltas_np(p, z0)) - d, 0.0)
         lay, spec = self.layout, self.spec
@@ -322,7 +367,7 @@ class IpoptReference:
     def solve(self, p: np.ndarray, z0: np.ndarray) -> ReferenceResult:
         """Solve at parameter p from initial guess z0 (clipped into the box)."""
         p = np.asarray(p, float)
-        lbz, ubz = self._lbx[:self.layout.n_z], self._ubx[:self.layout.n_z]
+        lbz, ubz = self._lbx[: self.layout.n_z], self._ubx[: self.layout.n_z]
         z0 = np.clip(np.asarray(z0, float), lbz, ubz)
         keep = self.screen_terms(p)
         w0 = self.initial_point(p, z0, keep)
@@ -341,16 +386,23 @@ class IpoptReference:
         wall = (time.perf_counter() - t0) * 1e3
         st = self._solver.stats()
         w = np.array(sol["x"]).ravel()
-        z = np.clip(w[:self.layout.n_z], lbz, ubz)
-        slacks = w[self._i_sc:]
+        z = np.clip(w[: self.layout.n_z], lbz, ubz)
+        slacks = w[self._i_sc :]
         lam_g = np.abs(np.array(sol["lam_g"]).ravel())
-        mult = np.concatenate([lam_g[nd:nd + nt], lam_g[nd + 2 * nt:]])
+        mult = np.concatenate([lam_g[nd : nd + nt], lam_g[nd + 2 * nt :]])
         its = st.get("iterations") or {}
         inf_du = float(its["inf_du"][-1]) if its.get("inf_du") else float("nan")
         status = str(st["return_status"])
         return ReferenceResult(
-            z, float(sol["f"]) - self.slack_weight * float(np.sum(slacks)), status,
-            status in CONVERGED, int(st.get("iter_count", -1)),
+            z,
+            float(sol["f"]) - self.slack_weight * float(np.sum(slacks)),
+            status,
+            status in CONVERGED,
+            int(st.get("iter_count", -1)),
             float(st.get("t_wall_total", wall / 1e3)) * 1e3,
-            float(np.max(slacks, initial=0.0)), int(np.sum(slacks > SLACK_ACTIVE)),
-            inf_du, float(np.max(mult, initial=0.0)), int(np.sum(keep)))
+            float(np.max(slacks, initial=0.0)),
+            int(np.sum(slacks > SLACK_ACTIVE)),
+            inf_du,
+            float(np.max(mult, initial=0.0)),
+            int(np.sum(keep)),
+        )

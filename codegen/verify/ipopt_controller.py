@@ -38,8 +38,13 @@ from codegen.verify.ipopt import SLACK_WEIGHT, IpoptReference, ReferenceResult
 
 __all__ = ["IpoptTransport", "exit_status"]
 
-RUN_MEMBERS = {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty",
-               "cold_start"}
+RUN_MEMBERS = {
+    "parameter",
+    "initial_guess",
+    "initial_lagrange_multipliers",
+    "initial_penalty",
+    "cold_start",
+}
 _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 
 
@@ -61,18 +66,17 @@ def _error(code: int, message: str) -> dict:
 def _vector(name: str, value: Any, length: int, code: int) -> np.ndarray | dict:
     """value as a finite float vector of `length`, or an error answer."""
     if not isinstance(value, (list, tuple, np.ndarray)):
-        return _error(1000, f"\"{name}\" must be an array of numbers")
+        return _error(1000, f'"{name}" must be an array of numbers')
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        return _error(1000, f"\"{name}\" must be an array of numbers")
+        return _error(1000, f'"{name}" must be an array of numbers')
     if arr.ndim != 1:
-        return _error(1000, f"\"{name}\" must be a flat array of numbers")
+        return _error(1000, f'"{name}" must be a flat array of numbers')
     if not np.all(np.isfinite(arr)):
-        return _error(1000, f"\"{name}\" holds a non-finite number")
+        return _error(1000, f'"{name}" holds a non-finite number')
     if arr.size != length:
-        return _error(code, f"wrong length of \"{name}\": provided {arr.size}, "
-                            f"expected {length}")
+        return _error(code, f'wrong length of "{name}": provided {arr.size}, expected {length}')
     return arr
 
 
@@ -85,20 +89,36 @@ class IpoptTransport:
 
     name = "ipopt"
 
-    def __init__(self, spec: ProblemSpec, *, separation_margin: float = 0.0,
-                 obstacle_margin: float = 0.0, slack_weight: float = SLACK_WEIGHT,
-                 tol: float = 1e-8, max_iter: int = 3000, max_time_ms: float | None = None,
-                 screen: bool = True):
-        for label, v in (("separation_margin", separation_margin),
-                         ("obstacle_margin", obstacle_margin)):
+    def __init__(
+        self,
+        spec: ProblemSpec,
+        *,
+        separation_margin: float = 0.0,
+        obstacle_margin: float = 0.0,
+        slack_weight: float = SLACK_WEIGHT,
+        tol: float = 1e-8,
+        max_iter: int = 3000,
+        max_time_ms: float | None = None,
+        screen: bool = True,
+    ):
+        for label, v in (
+            ("separation_margin", separation_margin),
+            ("obstacle_margin", obstacle_margin),
+        ):
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{label} must be a finite number >= 0, got {v!r}")
         self.spec = spec
         self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
         self.reference = IpoptReference(
-            spec, tol=tol, max_iter=max_iter, separation_margin=separation_margin,
-            obstacle_margin=obstacle_margin, slack_weight=slack_weight,
-            max_time_ms=max_time_ms, screen=screen)
+            spec,
+            tol=tol,
+            max_iter=max_iter,
+            separation_margin=separation_margin,
+            obstacle_margin=obstacle_margin,
+            slack_weight=slack_weight,
+            max_time_ms=max_time_ms,
+            screen=screen,
+        )
         u = np.clip(np.asarray(spec.u_ref, float), spec.inputs.min, spec.inputs.max)
         self._cold = np.tile(u, self.layout.n_z // NU)
         self._previous: np.ndarray | None = None
@@ -112,23 +132,36 @@ class IpoptTransport:
     def manifest(self) -> dict:
         """The manifest keys the client reads (dimensions and layouts), from the Layout."""
         lay = self.layout
-        return {"name": self.spec.name, "agents": lay.agents, "horizon": lay.horizon,
-                "ts": self.spec.horizon.ts, "obstacle_capacity": lay.capacity,
-                "n_z": lay.n_z, "n_p": lay.n_p, "n_f": lay.n_f, "layout": lay.as_dict(),
-                "solver": {"name": "ipopt", "slack_weight": self.reference.slack_weight,
-                           "r_safety": self.reference.r_safety,
-                           "obstacle_margin": self.reference.obstacle_margin},
-                "spec": self.spec.to_dict()}
+        return {
+            "name": self.spec.name,
+            "agents": lay.agents,
+            "horizon": lay.horizon,
+            "ts": self.spec.horizon.ts,
+            "obstacle_capacity": lay.capacity,
+            "n_z": lay.n_z,
+            "n_p": lay.n_p,
+            "n_f": lay.n_f,
+            "layout": lay.as_dict(),
+            "solver": {
+                "name": "ipopt",
+                "slack_weight": self.reference.slack_weight,
+                "r_safety": self.reference.r_safety,
+                "obstacle_margin": self.reference.obstacle_margin,
+            },
+            "spec": self.spec.to_dict(),
+        }
 
-    def request(self, request: dict, timeout: float | None = None,
-                expect_answer: bool = True) -> dict:
+    def request(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict:
         with self._lock:
             if self._closed:
                 raise SolverConnectionError(f"{self!r} is closed")
             kinds = sorted(set(request) - {"token"})
             if len(kinds) != 1 or kinds[0] not in ("Ping", "Kill", "Run"):
-                return _error(1000, f"expected exactly one request kind of Ping, Kill, Run; "
-                                    f"got {kinds}")
+                return _error(
+                    1000, f"expected exactly one request kind of Ping, Kill, Run; got {kinds}"
+                )
             if "Ping" in request:
                 return {"Pong": request["Ping"]}
             if "Kill" in request:
@@ -136,7 +169,7 @@ class IpoptTransport:
                 return {"Killed": request["Kill"]} if expect_answer else {}
             run = request["Run"]
             if not isinstance(run, dict):
-                return _error(1000, "\"Run\" must be an object")
+                return _error(1000, '"Run" must be an object')
             return self._run(run)
 
     def close(self) -> None:
@@ -151,13 +184,13 @@ class IpoptTransport:
         if unknown:
             return _error(1000, f"unknown member {unknown[0]!r} of Run")
         if "parameter" not in run:
-            return _error(1000, "missing member \"parameter\" of Run")
+            return _error(1000, 'missing member "parameter" of Run')
         p = _vector("parameter", run["parameter"], lay.n_p, 3003)
         if isinstance(p, dict):
             return p
         guess, cold = run.get("initial_guess"), run.get("cold_start")
         if cold is not None and not isinstance(cold, bool):
-            return _error(1000, "\"cold_start\" must be a boolean or null")
+            return _error(1000, '"cold_start" must be a boolean or null')
         if guess is not None and cold:
             return _error(1000, "cold_start together with an initial_guess is contradictory")
         if guess is not None:
@@ -172,23 +205,28 @@ class IpoptTransport:
             guess = np.concatenate([self._previous[k:], self._previous[-k:]])
             source = "warm"
         if run.get("initial_lagrange_multipliers") is not None:
-            y = _vector("initial_lagrange_multipliers", run["initial_lagrange_multipliers"],
-                        lay.n_f, 1700)
+            y = _vector(
+                "initial_lagrange_multipliers", run["initial_lagrange_multipliers"], lay.n_f, 1700
+            )
             if isinstance(y, dict):
                 return y
         c = run.get("initial_penalty")
-        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float))
-                              or not math.isfinite(c) or c <= 0):
-            return _error(1000, "\"initial_penalty\" must be a finite number > 0 or null")
+        if c is not None and (
+            isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0
+        ):
+            return _error(1000, '"initial_penalty" must be a finite number > 0 or null')
         res = self.last = self.reference.solve(p, guess)
         finite = bool(np.all(np.isfinite(res.z)))
-        z = res.z if finite else np.clip(guess, self.reference._lbx[:lay.n_z],
-                                         self.reference._ubx[:lay.n_z])
+        z = (
+            res.z
+            if finite
+            else np.clip(guess, self.reference._lbx[: lay.n_z], self.reference._ubx[: lay.n_z])
+        )
         status = exit_status(res.status, finite)
         if finite:
             self._previous = z.copy()
         f = self.constraint_map(p, z)
-        fam = {b.name: f[b.offset:b.stop] for b in lay.f_blocks}
+        fam = {b.name: f[b.offset : b.stop] for b in lay.f_blocks}
         return {
             "exit_status": status,
             "num_outer_iterations": 1,
@@ -217,6 +255,8 @@ class IpoptTransport:
         prev = np.concatenate([lay.unpack_p(p)["u_prev"][None], u[:-1]])
         d = u[..., 1:3] - prev[..., 1:3]  # (N, Na, 2)
         lim = np.asarray(self.spec.inputs.rate_max, float)
-        rate = np.stack([-d[..., 0] - lim[0], d[..., 0] - lim[0],
-                         -d[..., 1] - lim[1], d[..., 1] - lim[1]], axis=-1)
+        rate = np.stack(
+            [-d[..., 0] - lim[0], d[..., 0] - lim[0], -d[..., 1] - lim[1], d[..., 1] - lim[1]],
+            axis=-1,
+        )
         return np.concatenate([h, np.maximum(rate, 0.0).ravel()])

@@ -49,12 +49,16 @@ def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
     state = np.sum(np.asarray(w.Qx) * dx[:-1] ** 2) + np.sum(np.asarray(w.terminal) * dx[-1] ** 2)
     u_ref = np.asarray(spec.u_ref)
     prev = np.concatenate([blocks["u_prev"][None], u[:-1]])
-    return float(state + np.sum(np.asarray(w.Qu) * (u_ref - u) ** 2)
-                 + np.sum(np.asarray(w.Qdu) * (u - prev) ** 2))
+    return float(
+        state
+        + np.sum(np.asarray(w.Qu) * (u_ref - u) ** 2)
+        + np.sum(np.asarray(w.Qdu) * (u - prev) ** 2)
+    )
 
 
-def obstacle_clearance(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
-                       ) -> np.ndarray:
+def obstacle_clearance(
+    positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
+) -> np.ndarray:
     """Horizontal distance of positions (..., Na, 3) to every cylinder surface (radius grown by
     `margin`), shape (..., Na, n_obstacles): positive outside, inf where the point is above or
     below the cylinder or the obstacle is inactive (r = 0)."""
@@ -69,16 +73,18 @@ def obstacle_clearance(positions: np.ndarray, obstacles: np.ndarray, margin: flo
     return out
 
 
-def obstacle_penetration(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
-                         ) -> float:
+def obstacle_penetration(
+    positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
+) -> float:
     """Deepest penetration of positions (..., 3) into active cylinders (rows ox oy oz r l),
     with radii grown by `margin`; 0 when none is entered."""
     clr = obstacle_clearance(np.asarray(positions, float).reshape(-1, 1, 3), obstacles, margin)
     return max(float(-clr.min()), 0.0) if clr.size else 0.0
 
 
-def pair_distances(positions: np.ndarray, half_height: float
-                   ) -> tuple[np.ndarray, list[tuple[int, int]]]:
+def pair_distances(
+    positions: np.ndarray, half_height: float
+) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """Horizontal distance of every pair i < k over positions (T, Na, 3): shape (T, n_pairs),
     inf where the pair is at least `half_height` apart vertically (the separation constraint
     does not apply there); and the pairs in that column order."""
@@ -114,8 +120,9 @@ def bounds_excess(inputs: np.ndarray, u_min, u_max) -> float:
     return max(float(np.max(u - np.asarray(u_max))), float(np.max(np.asarray(u_min) - u)), 0.0)
 
 
-def violations(spec: ProblemSpec, p: np.ndarray, z: np.ndarray, planning: bool = True
-               ) -> Violations:
+def violations(
+    spec: ProblemSpec, p: np.ndarray, z: np.ndarray, planning: bool = True
+) -> Violations:
     """Violations of the predicted trajectory of (p, z); `planning` uses the margins the solver
     plans with (r_safety + margin, r + margin), otherwise the nominal radii."""
     lay = _layout(spec)
@@ -124,8 +131,9 @@ def violations(spec: ProblemSpec, p: np.ndarray, z: np.ndarray, planning: bool =
     u = lay.z_to_inputs(z)
     r_s = spec.separation.r_safety + (spec.separation.margin if planning else 0.0)
     return Violations(
-        obstacle=obstacle_penetration(xs, blocks["obstacles"],
-                                      spec.obstacles.margin if planning else 0.0),
+        obstacle=obstacle_penetration(
+            xs, blocks["obstacles"], spec.obstacles.margin if planning else 0.0
+        ),
         separation=separation_shortfall(xs, r_s, spec.separation.half_height),
         rate=rate_excess(u, blocks["u_prev"], spec.inputs.rate_max),
         bounds=bounds_excess(u, spec.inputs.min, spec.inputs.max),

@@ -1,5 +1,5 @@
 # yaml-language-server: $schema=../scenario.schema.json
-# The paper's second experiment (problem.md scenario 2): four agents hovering 1 m up on a circle
+# The paper's second experiment (docs/model.md, reference scenario 2): four agents hovering 1 m up on a circle
 # of radius 2 m, each flying to its antipode. For agents = 4 only (explicit positions); the
 # swap:SEED family generalises it to any Na.   --scenario crossing
 duration: 10.0             # s

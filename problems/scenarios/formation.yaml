@@ -1,5 +1,5 @@
 # yaml-language-server: $schema=../scenario.schema.json
-# The paper's first experiment (shared/spec/problem.md scenario 1): a line of agents takes off
+# The paper's first experiment (docs/model.md, reference scenario 1): a line of agents takes off
 # to 1 m and flies 6 m along x past a cylinder. The line generator makes it work for any Na.
 # Needs obstacles.capacity >= 1.   cnmpc-gen simulate PROBLEM.yaml --scenario formation
 duration: 15.0             # s

@@ -1,5 +1,5 @@
 # yaml-language-server: $schema=../scenario.schema.json
-# The paper's third experiment (problem.md scenario 3): a line of agents 0.6 m apart flies 16 m
+# The paper's third experiment (docs/model.md, reference scenario 3): a line of agents 0.6 m apart flies 16 m
 # along x through four cylinders (the paper: 6 agents; the line works for any Na).
 # Needs obstacles.capacity >= 4.   --scenario obstacle_course
 duration: 20.0             # s

@@ -71,9 +71,17 @@ DEFAULT_MAX_RESPONSE_BYTES = 16 << 20
 #: Environment variable the server reads its token from (keeps it out of the process list).
 TOKEN_ENV = "CNMPC_SERVER_TOKEN"
 BUILD_HINT = "build the crate first: cnmpc-gen build PROBLEM.yaml --out {crate}"
-OPEN_FIELDS = ("exit_status", "num_outer_iterations", "num_inner_iterations",
-               "last_problem_norm_fpr", "delta_y_norm_over_c", "solve_time_ms", "penalty",
-               "solution", "lagrange_multipliers")
+OPEN_FIELDS = (
+    "exit_status",
+    "num_outer_iterations",
+    "num_inner_iterations",
+    "last_problem_norm_fpr",
+    "delta_y_norm_over_c",
+    "solve_time_ms",
+    "penalty",
+    "solution",
+    "lagrange_multipliers",
+)
 READY_PREFIX = "cnmpc-gen server "
 READY_MARK = " listening on "
 
@@ -101,8 +109,13 @@ class FallbackExhaustedError(RuntimeError):
     `last_good_step` is the step of the last plan (None: there never was one); `cause` the last
     failure (also chained as ``__cause__``)."""
 
-    def __init__(self, message: str, step: int, last_good_step: int | None,
-                 cause: BaseException | None = None):
+    def __init__(
+        self,
+        message: str,
+        step: int,
+        last_good_step: int | None,
+        cause: BaseException | None = None,
+    ):
         super().__init__(message)
         self.step, self.last_good_step, self.cause = step, last_good_step, cause
 
@@ -122,8 +135,10 @@ def read_manifest(crate_dir: str | os.PathLike) -> dict:
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} not found: {crate_dir} is not a built crate; "
-                                + BUILD_HINT.format(crate=crate_dir)) from None
+        raise FileNotFoundError(
+            f"{path} not found: {crate_dir} is not a built crate; "
+            + BUILD_HINT.format(crate=crate_dir)
+        ) from None
     data = json.loads(text)
     if not isinstance(data, dict) or "agents" not in data:
         raise ValueError(f"{path}: not a cnmpc-gen manifest")
@@ -136,14 +151,19 @@ def server_binary(crate_dir: str | os.PathLike, manifest: Mapping | None = None)
     rel = (man.get("server") or {}).get("binary") or man["binaries"]["server"]
     exe = (Path(crate_dir) / rel).resolve()
     if not exe.is_file():
-        raise FileNotFoundError(f"server binary {exe} is missing; "
-                                + BUILD_HINT.format(crate=crate_dir))
+        raise FileNotFoundError(
+            f"server binary {exe} is missing; " + BUILD_HINT.format(crate=crate_dir)
+        )
     return exe
 
 
-def server_command(crate_dir: str | os.PathLike, ip: str | None = None,
-                   port: int | None = None, token: str | None = None,
-                   args: Sequence[str] = ()) -> tuple[list[str], dict[str, str]]:
+def server_command(
+    crate_dir: str | os.PathLike,
+    ip: str | None = None,
+    port: int | None = None,
+    token: str | None = None,
+    args: Sequence[str] = (),
+) -> tuple[list[str], dict[str, str]]:
     """(argv, environment) that run the crate's server; None keeps the build's default.
 
     The token goes into the environment (``CNMPC_SERVER_TOKEN``), not onto the command line.
@@ -177,8 +197,15 @@ class Dimensions:
     @classmethod
     def from_manifest(cls, man: Mapping) -> Dimensions:
         blocks = {b["name"]: b["offset"] for b in man["layout"]["p"]}
-        return cls(man["agents"], man["horizon"], man["obstacle_capacity"], man["n_z"],
-                   man["n_p"], man["n_f"], blocks)
+        return cls(
+            man["agents"],
+            man["horizon"],
+            man["obstacle_capacity"],
+            man["n_z"],
+            man["n_p"],
+            man["n_f"],
+            blocks,
+        )
 
 
 # -- result -----------------------------------------------------------------------------------
@@ -231,7 +258,7 @@ def _reshape(values: list[float], shape: tuple[int, ...]) -> Any:
     """Nested lists of `shape` from a flat row-major list."""
     out: Any = values
     for n in reversed(shape[1:]):
-        out = [out[i:i + n] for i in range(0, len(out), n)]
+        out = [out[i : i + n] for i in range(0, len(out), n)]
     return out
 
 
@@ -249,8 +276,7 @@ def _flatten(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
 
 def _nested(name: str, value: Any) -> tuple[tuple[int, ...], list[float]]:
     if isinstance(value, (bool, str, bytes, Mapping)):
-        raise ValueError(f"{name}: expected numbers, found {type(value).__name__} "
-                         f"{value!r:.60}")
+        raise ValueError(f"{name}: expected numbers, found {type(value).__name__} {value!r:.60}")
     if isinstance(value, (int, float)):
         return (), [float(value)]
     if hasattr(value, "__float__") and not hasattr(value, "__len__"):
@@ -283,8 +309,9 @@ def _check_finite(name: str, shape: tuple[int, ...], flat: list[float]) -> None:
     if all(map(math.isfinite, flat)):
         return
     k = next(i for i, v in enumerate(flat) if not math.isfinite(v))
-    raise ValueError(f"{name}{_index(shape or (len(flat),), k)} = {flat[k]!r}: "
-                     "every value must be finite")
+    raise ValueError(
+        f"{name}{_index(shape or (len(flat),), k)} = {flat[k]!r}: every value must be finite"
+    )
 
 
 def _array(name: str, value: Any, *shapes: tuple[int, ...]) -> tuple[tuple[int, ...], list]:
@@ -305,8 +332,9 @@ def _check_penalty(initial_penalty: float | None) -> float | None:
     except (TypeError, ValueError):
         c = math.nan
     if not (math.isfinite(c) and c > 0):
-        raise ValueError("initial_penalty: must be a finite number > 0, provided "
-                         f"{initial_penalty!r}")
+        raise ValueError(
+            f"initial_penalty: must be a finite number > 0, provided {initial_penalty!r}"
+        )
     return c
 
 
@@ -323,8 +351,9 @@ class Transport(Protocol):
 
     name: str
 
-    def request(self, request: dict, timeout: float | None = None,
-                expect_answer: bool = True) -> dict: ...
+    def request(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict: ...
 
     def close(self) -> None: ...
 
@@ -333,23 +362,36 @@ class ServerProcess:
     """A server binary run by :meth:`Solver.start`: its `process` (Popen), the address it
     listens on and its stderr. Reaped by :meth:`stop`, at garbage collection or at exit."""
 
-    def __init__(self, process: subprocess.Popen, stderr: Any, host: str, port: int,
-                 launch_args: tuple | None = None):
+    def __init__(
+        self,
+        process: subprocess.Popen,
+        stderr: Any,
+        host: str,
+        port: int,
+        launch_args: tuple | None = None,
+    ):
         self.process, self.host, self.port = process, host, port
         self._stderr = stderr
         self._launch_args = launch_args  # (crate_dir, ip, port, token, server_args)
         self._finalizer = weakref.finalize(self, _reap, process, stderr)
 
     @classmethod
-    def launch(cls, crate_dir: str | os.PathLike, ip: str | None, port: int | None,
-               token: str | None, server_args: Sequence[str], deadline: float) -> ServerProcess:
+    def launch(
+        cls,
+        crate_dir: str | os.PathLike,
+        ip: str | None,
+        port: int | None,
+        token: str | None,
+        server_args: Sequence[str],
+        deadline: float,
+    ) -> ServerProcess:
         """Runs the crate's server (port None: a free one) and waits for its ready line."""
-        argv, env = server_command(crate_dir, ip, 0 if port is None else port, token,
-                                   server_args)
+        argv, env = server_command(crate_dir, ip, 0 if port is None else port, token, server_args)
         stderr = tempfile.TemporaryFile()  # noqa: SIM115 (owned by the reaper)
         try:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                    stderr=stderr, env=env)
+            proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr, env=env
+            )
         except BaseException:
             stderr.close()
             raise
@@ -364,8 +406,10 @@ class ServerProcess:
         """Stops this server (if it still runs) and launches the same command again on the same
         crate (port None at the first launch: a new free port); waits for its ready line."""
         if self._launch_args is None:
-            raise ServerStartError("this server was not launched by ServerProcess.launch: the "
-                                   "command to restart it is unknown")
+            raise ServerStartError(
+                "this server was not launched by ServerProcess.launch: the "
+                "command to restart it is unknown"
+            )
         self.stop()
         return type(self).launch(*self._launch_args, deadline=deadline)
 
@@ -412,10 +456,16 @@ class TcpTransport:
     name = "tcp"
     mode = "persistent"
 
-    def __init__(self, host: str, port: int, *, token: str | None = None,
-                 timeout: float = DEFAULT_TIMEOUT,
-                 max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
-                 server: ServerProcess | None = None):
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        token: str | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+        server: ServerProcess | None = None,
+    ):
         self.host, self.port = host, int(port)
         self.token, self.timeout = token, float(timeout)
         self.max_response_bytes = int(max_response_bytes)
@@ -440,8 +490,9 @@ class TcpTransport:
             if self._sock is None and not self._closed:
                 self._sock = self._open(time.monotonic() + self.timeout)
 
-    def request(self, request: dict, timeout: float | None = None,
-                expect_answer: bool = True) -> dict:
+    def request(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict:
         if self.token is not None:
             request = {**request, "token": self.token}
         data = json.dumps(request, separators=(",", ":"), allow_nan=False).encode()
@@ -464,11 +515,11 @@ class TcpTransport:
         try:
             answer = json.loads(text)
         except ValueError as e:
-            raise SolverConnectionError(f"invalid answer from {self._where()}: "
-                                        f"{e}: {text[:200]!r}") from None
+            raise SolverConnectionError(
+                f"invalid answer from {self._where()}: {e}: {text[:200]!r}"
+            ) from None
         if not isinstance(answer, dict):
-            raise SolverConnectionError(f"invalid answer from {self._where()}: "
-                                        f"{text[:200]!r}")
+            raise SolverConnectionError(f"invalid answer from {self._where()}: {text[:200]!r}")
         return answer
 
     def restart(self, deadline: float) -> ServerProcess:
@@ -479,8 +530,10 @@ class TcpTransport:
             if self._closed:
                 raise SolverConnectionError(f"the connection to {self._where()} is closed")
             if self.server is None:
-                raise SolverConnectionError(f"the server at {self._where()} was not started by "
-                                            "this client: it cannot be restarted (reconnect)")
+                raise SolverConnectionError(
+                    f"the server at {self._where()} was not started by "
+                    "this client: it cannot be restarted (reconnect)"
+                )
             self._drop()
             self.server = self.server.relaunch(deadline)
             self.host, self.port = self.server.host, self.server.port
@@ -521,7 +574,8 @@ class TcpTransport:
         except OSError as e:
             raise SolverConnectionError(
                 f"cannot connect to {self._where()}: {e.strerror or e} (is the server "
-                "running? start it with `cnmpc-gen serve CRATE_DIR`)") from e
+                "running? start it with `cnmpc-gen serve CRATE_DIR`)"
+            ) from e
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return sock
 
@@ -551,9 +605,10 @@ class TcpTransport:
                 if fresh or attempt:
                     if not expect_answer:
                         return b""  # e.g. Kill to a server that exits without answering
-                    raise SolverConnectionError(f"connection to {self._where()} closed "
-                                                "without an answer" + (f" ({e})" if str(e) else
-                                                                       "")) from None
+                    raise SolverConnectionError(
+                        f"connection to {self._where()} closed "
+                        "without an answer" + (f" ({e})" if str(e) else "")
+                    ) from None
             except SolverConnectionError:
                 self._drop()
                 raise
@@ -571,20 +626,23 @@ class TcpTransport:
             i = buf.find(b"\n", start)
             if i >= 0:
                 line = bytes(buf[:i])
-                del buf[:i + 1]
+                del buf[: i + 1]
                 return line
             start = len(buf)
             if not self._recv_into(self._sock, buf, deadline):
                 if not buf:
                     raise _Stale()
-                raise SolverConnectionError(f"connection to {self._where()} closed in the "
-                                            "middle of an answer")
+                raise SolverConnectionError(
+                    f"connection to {self._where()} closed in the middle of an answer"
+                )
 
     def _recv_into(self, sock: socket.socket, buf: bytearray, deadline: float) -> bool:
         """One bounded recv appended to buf; False at EOF. Raises on timeout or size."""
         if len(buf) > self.max_response_bytes:
-            raise SolverConnectionError(f"answer from {self._where()} is larger than "
-                                        f"max_response_bytes = {self.max_response_bytes}")
+            raise SolverConnectionError(
+                f"answer from {self._where()} is larger than "
+                f"max_response_bytes = {self.max_response_bytes}"
+            )
         left = deadline - time.monotonic()
         if left <= 0:
             raise SolverTimeoutError(f"no answer from {self._where()} within {self.timeout} s")
@@ -592,13 +650,15 @@ class TcpTransport:
         try:
             chunk = sock.recv(min(1 << 16, self.max_response_bytes + 1 - len(buf)))
         except TimeoutError:
-            raise SolverTimeoutError(f"no answer from {self._where()} within "
-                                     f"{self.timeout} s") from None
+            raise SolverTimeoutError(
+                f"no answer from {self._where()} within {self.timeout} s"
+            ) from None
         except ConnectionError as e:
             if not buf:
                 raise _Stale(str(e)) from None
-            raise SolverConnectionError(f"connection to {self._where()} broken in the middle "
-                                        f"of an answer: {e}") from None
+            raise SolverConnectionError(
+                f"connection to {self._where()} broken in the middle of an answer: {e}"
+            ) from None
         buf += chunk
         return bool(chunk)
 
@@ -624,8 +684,9 @@ class OneShotTcpTransport(TcpTransport):
         except _Stale as e:
             if not expect_answer:
                 return b""
-            raise SolverConnectionError(f"{self._where()} closed the connection without an "
-                                        f"answer ({e})") from None
+            raise SolverConnectionError(
+                f"{self._where()} closed the connection without an answer ({e})"
+            ) from None
         except SolverConnectionError:
             raise
         except OSError as e:
@@ -633,8 +694,7 @@ class OneShotTcpTransport(TcpTransport):
         finally:
             sock.close()
         if not buf and expect_answer:
-            raise SolverConnectionError(f"{self._where()} closed the connection without an "
-                                        "answer")
+            raise SolverConnectionError(f"{self._where()} closed the connection without an answer")
         return bytes(buf).strip()
 
 
@@ -660,27 +720,44 @@ class Solver:
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
-    def connect(cls, host: str, port: int, token: str | None = None, compat: bool = False,
-                timeout: float = DEFAULT_TIMEOUT, *, manifest: Mapping | Any | None = None,
-                crate_dir: str | os.PathLike | None = None,
-                max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES) -> Solver:
+    def connect(
+        cls,
+        host: str,
+        port: int,
+        token: str | None = None,
+        compat: bool = False,
+        timeout: float = DEFAULT_TIMEOUT,
+        *,
+        manifest: Mapping | Any | None = None,
+        crate_dir: str | os.PathLike | None = None,
+        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+    ) -> Solver:
         """A running server. `manifest` or `crate_dir` gives the dimensions (see the class).
         In persistent mode the connection is opened now (errors surface here); `compat=True`
         speaks OpEn's one-shot framing (:class:`OneShotTcpTransport`)."""
         if manifest is None and crate_dir is not None:
             manifest = read_manifest(crate_dir)
         kind = OneShotTcpTransport if compat else TcpTransport
-        transport = kind(host, port, token=token, timeout=timeout,
-                         max_response_bytes=max_response_bytes)
+        transport = kind(
+            host, port, token=token, timeout=timeout, max_response_bytes=max_response_bytes
+        )
         transport.open()
         return cls(transport, manifest=manifest)
 
     @classmethod
-    def start(cls, crate_dir: str | os.PathLike | None = None, ip: str = "127.0.0.1",
-              port: int | None = None, token: str | None = None,
-              startup_timeout: float = 10.0, *, compat: bool = False,
-              timeout: float = DEFAULT_TIMEOUT, server_args: Sequence[str] = (),
-              max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES) -> Solver:
+    def start(
+        cls,
+        crate_dir: str | os.PathLike | None = None,
+        ip: str = "127.0.0.1",
+        port: int | None = None,
+        token: str | None = None,
+        startup_timeout: float = 10.0,
+        *,
+        compat: bool = False,
+        timeout: float = DEFAULT_TIMEOUT,
+        server_args: Sequence[str] = (),
+        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+    ) -> Solver:
         """Run the crate's server binary (never builds) and connect to it.
 
         `crate_dir` None: the crate this file was vendored into (``python/..``). `port` None:
@@ -695,8 +772,17 @@ class Solver:
         server = ServerProcess.launch(crate_dir, ip, port, token, server_args, deadline)
         try:
             kind = OneShotTcpTransport if compat else TcpTransport
-            s = cls(kind(server.host, server.port, token=token, timeout=timeout,
-                         max_response_bytes=max_response_bytes, server=server), manifest=man)
+            s = cls(
+                kind(
+                    server.host,
+                    server.port,
+                    token=token,
+                    timeout=timeout,
+                    max_response_bytes=max_response_bytes,
+                    server=server,
+                ),
+                manifest=man,
+            )
             s._await_ping(server, deadline)
         except BaseException:
             server.stop()
@@ -713,10 +799,14 @@ class Solver:
                 last = e
                 time.sleep(0.01)
         if not server.alive():
-            raise ServerStartError(f"server exited with status {server.process.returncode} "
-                                   "before answering Ping", server.stderr())
-        raise ServerStartError(f"server at {server.host}:{server.port} did not answer Ping in "
-                               f"time ({last})", server.stderr())
+            raise ServerStartError(
+                f"server exited with status {server.process.returncode} before answering Ping",
+                server.stderr(),
+            )
+        raise ServerStartError(
+            f"server at {server.host}:{server.port} did not answer Ping in time ({last})",
+            server.stderr(),
+        )
 
     # -- recovery -----------------------------------------------------------------------------
     def restart(self, startup_timeout: float = 10.0) -> None:
@@ -727,8 +817,9 @@ class Solver:
         ServerStartError when it cannot start."""
         restart = getattr(self.transport, "restart", None)
         if restart is None:
-            raise SolverConnectionError(f"the {self.transport.name} transport cannot restart "
-                                        "its solver")
+            raise SolverConnectionError(
+                f"the {self.transport.name} transport cannot restart its solver"
+            )
         deadline = time.monotonic() + startup_timeout
         server = restart(deadline)
         self._await_ping(server, deadline)
@@ -743,14 +834,16 @@ class Solver:
         while True:
             attempts += 1
             try:
-                return self.ping(timeout=max(0.05, min(self._call_timeout(),
-                                                       deadline - time.monotonic())))
+                return self.ping(
+                    timeout=max(0.05, min(self._call_timeout(), deadline - time.monotonic()))
+                )
             except (SolverConnectionError, SolverError) as e:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise SolverConnectionError(
                         f"{self.transport!r} did not answer Ping within {timeout} s "
-                        f"({attempts} attempts): {e}") from e
+                        f"({attempts} attempts): {e}"
+                    ) from e
                 time.sleep(min(delay, left))
                 delay = min(2 * delay, max_delay)
 
@@ -807,10 +900,18 @@ class Solver:
         rows (ox, oy, oz, r, l); ValueError naming the argument on a bad shape or value."""
         return _vector(self._pack(x0, u_prev, x_ref, obstacles))
 
-    def solve(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *,
-              initial_guess: Any = None, cold_start: bool = False,
-              initial_lagrange_multipliers: Any = None,
-              initial_penalty: float | None = None) -> Solution:
+    def solve(
+        self,
+        x0: Any,
+        u_prev: Any,
+        x_ref: Any,
+        obstacles: Any = None,
+        *,
+        initial_guess: Any = None,
+        cold_start: bool = False,
+        initial_lagrange_multipliers: Any = None,
+        initial_penalty: float | None = None,
+    ) -> Solution:
         """Solve in the problem's terms (see :meth:`pack_parameter`).
 
         x_ref rows of 3 values are positions: velocity and attitude references are then 0.
@@ -821,13 +922,17 @@ class Solver:
         p = self._pack(x0, u_prev, x_ref, obstacles)
         guess = None
         if initial_guess is not None:
-            guess = _array("initial_guess", initial_guess, (d.horizon, d.agents, NU),
-                           (d.n_z,))[1]
+            guess = _array("initial_guess", initial_guess, (d.horizon, d.agents, NU), (d.n_z,))[1]
         return self._solve(p, guess, initial_lagrange_multipliers, initial_penalty, cold_start)
 
-    def solve_raw(self, p: Any, initial_guess: Any = None,
-                  initial_lagrange_multipliers: Any = None,
-                  initial_penalty: float | None = None, cold_start: bool = False) -> Solution:
+    def solve_raw(
+        self,
+        p: Any,
+        initial_guess: Any = None,
+        initial_lagrange_multipliers: Any = None,
+        initial_penalty: float | None = None,
+        cold_start: bool = False,
+    ) -> Solution:
         """Solve with a flat parameter p (layout of docs/protocol.md), OpEn style."""
         d = self.dims
         shp, p = _array("p", p)
@@ -842,8 +947,10 @@ class Solver:
     # -- internals: packing -------------------------------------------------------------------
     def _dims(self) -> Dimensions:
         if self.dims is None:
-            raise RuntimeError("solve() needs the crate's dimensions: pass manifest= or "
-                               "crate_dir= to Solver.connect(), or use solve_raw(p)")
+            raise RuntimeError(
+                "solve() needs the crate's dimensions: pass manifest= or "
+                "crate_dir= to Solver.connect(), or use solve_raw(p)"
+            )
         return self.dims
 
     def _pack(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any) -> list[float]:
@@ -851,38 +958,52 @@ class Solver:
         na, m = d.agents, d.capacity
         extra = sorted(set(d.p_offsets) - {"x0", "u_prev", "x_ref", "obstacles"})
         if extra:
-            raise RuntimeError(f"parameter blocks {extra} are unknown to this client: use "
-                               "solve_raw(p) or the client vendored with the crate")
+            raise RuntimeError(
+                f"parameter blocks {extra} are unknown to this client: use "
+                "solve_raw(p) or the client vendored with the crate"
+            )
         x0 = _array("x0", x0, (na, NX))[1]
         u_prev = _array("u_prev", u_prev, (na, NU))[1]
         shp, ref = _array("x_ref", x_ref, (na, NX), (na, 3))
         if shp == (na, 3):
-            ref = [v for i in range(na) for v in ref[3 * i:3 * i + 3] + [0.0] * (NX - 3)]
+            ref = [v for i in range(na) for v in ref[3 * i : 3 * i + 3] + [0.0] * (NX - 3)]
         rows: list[float] = []
         if obstacles is not None:
             shp, rows = _flatten("obstacles", obstacles)
             if shp in ((0,), (0, NO)):
                 shp, rows = (0, NO), []
             if len(shp) != 2 or shp[1] != NO:
-                raise ValueError(f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
-                                 f"shape (k, {NO}) with k <= {m}, provided {shp}")
+                raise ValueError(
+                    f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
+                    f"shape (k, {NO}) with k <= {m}, provided {shp}"
+                )
             if shp[0] > m:
-                raise ValueError(f"obstacles: {shp[0]} rows provided, the build has room for "
-                                 f"{m} (obstacles.capacity)")
+                raise ValueError(
+                    f"obstacles: {shp[0]} rows provided, the build has room for "
+                    f"{m} (obstacles.capacity)"
+                )
             _check_finite("obstacles", shp, rows)
             for k in range(shp[0]):
                 r, h = rows[NO * k + 3], rows[NO * k + 4]
                 if r < 0 or h < 0:
-                    raise ValueError(f"obstacles[{k}]: radius and height must be >= 0, "
-                                     f"provided r = {r!r}, l = {h!r}")
+                    raise ValueError(
+                        f"obstacles[{k}]: radius and height must be >= 0, "
+                        f"provided r = {r!r}, l = {h!r}"
+                    )
         p = [0.0] * d.n_p
         for name, vals in (("x0", x0), ("u_prev", u_prev), ("x_ref", ref), ("obstacles", rows)):
             off = d.p_offsets[name]
-            p[off:off + len(vals)] = vals
+            p[off : off + len(vals)] = vals
         return p
 
-    def _solve(self, p: list[float], guess: list[float] | None, multipliers: Any,
-               initial_penalty: float | None, cold_start: bool) -> Solution:
+    def _solve(
+        self,
+        p: list[float],
+        guess: list[float] | None,
+        multipliers: Any,
+        initial_penalty: float | None,
+        cold_start: bool,
+    ) -> Solution:
         if cold_start and guess is not None:
             raise ValueError("cold_start=True contradicts an initial_guess")
         run: dict[str, Any] = {"parameter": p}
@@ -891,7 +1012,8 @@ class Solver:
         if multipliers is not None:
             d = self.dims
             run["initial_lagrange_multipliers"] = _array(
-                "initial_lagrange_multipliers", multipliers, *([(d.n_f,)] if d else []))[1]
+                "initial_lagrange_multipliers", multipliers, *([(d.n_f,)] if d else [])
+            )[1]
         c = _check_penalty(initial_penalty)
         if c is not None:
             run["initial_penalty"] = c
@@ -912,32 +1034,44 @@ class Solver:
         if self.dims is not None:
             d = self.dims
             if len(z) != d.n_z:
-                raise SolverConnectionError(f"invalid answer to Run: {len(z)} values in "
-                                            f"solution, expected {d.n_z}")
+                raise SolverConnectionError(
+                    f"invalid answer to Run: {len(z)} values in solution, expected {d.n_z}"
+                )
             shape = (d.horizon, d.agents, NU)
             inputs = solution.reshape(shape) if _np is not None else _reshape(z, shape)
             u0 = inputs[0]
         return Solution(
-            exit_status=r["exit_status"], num_outer_iterations=r["num_outer_iterations"],
+            exit_status=r["exit_status"],
+            num_outer_iterations=r["num_outer_iterations"],
             num_inner_iterations=r["num_inner_iterations"],
             last_problem_norm_fpr=r["last_problem_norm_fpr"],
-            delta_y_norm_over_c=r["delta_y_norm_over_c"], f2_norm=r.get("f2_norm"),
-            f_inf_norm=r.get("f_inf_norm"), solve_time_ms=r["solve_time_ms"],
-            penalty=r["penalty"], cost=r.get("cost"), solution=solution,
+            delta_y_norm_over_c=r["delta_y_norm_over_c"],
+            f2_norm=r.get("f2_norm"),
+            f_inf_norm=r.get("f_inf_norm"),
+            solve_time_ms=r["solve_time_ms"],
+            penalty=r["penalty"],
+            cost=r.get("cost"),
+            solution=solution,
             lagrange_multipliers=_vector(r["lagrange_multipliers"]),
-            violations=r.get("violations"), initial_guess_source=r.get("initial_guess_source"),
-            num_unreachable=r.get("num_unreachable"), u0=u0, inputs=inputs,
-            round_trip_ms=round_trip_ms)
+            violations=r.get("violations"),
+            initial_guess_source=r.get("initial_guess_source"),
+            num_unreachable=r.get("num_unreachable"),
+            u0=u0,
+            inputs=inputs,
+            round_trip_ms=round_trip_ms,
+        )
 
     # -- internals: the transport -------------------------------------------------------------
-    def _call(self, request: dict, timeout: float | None = None,
-              expect_answer: bool = True) -> dict:
+    def _call(
+        self, request: dict, timeout: float | None = None, expect_answer: bool = True
+    ) -> dict:
         """One request through the transport. The one place where an answer of type Error
         becomes :class:`SolverError`, whatever the transport."""
         answer = self.transport.request(request, timeout, expect_answer)
         if not isinstance(answer, dict):
-            raise SolverConnectionError(f"invalid answer from the {self.transport.name} "
-                                        f"transport: {answer!r:.200}")
+            raise SolverConnectionError(
+                f"invalid answer from the {self.transport.name} transport: {answer!r:.200}"
+            )
         if answer.get("type") == "Error":
             raise SolverError(int(answer.get("code", 0)), str(answer.get("message", "")))
         return answer
@@ -972,8 +1106,9 @@ class FallbackPlan:
         """Store the z (3 N Na values, any finite sequence or array) solved at `step`."""
         shp, flat = _array("z", z)
         if len(flat) != self.horizon * self.width:
-            raise ValueError(f"z: expected {self.horizon * self.width} values (3 N Na), "
-                             f"provided shape {shp}")
+            raise ValueError(
+                f"z: expected {self.horizon * self.width} values (3 N Na), provided shape {shp}"
+            )
         self.z, self.last_good_step = flat, int(step)
 
     def age(self, step: int) -> int | None:
@@ -990,9 +1125,12 @@ class FallbackPlan:
         fallback. FallbackExhaustedError (chained from `cause`) when the plan has none."""
         age = self.age(step)
         if age is None or not 1 <= age < self.horizon:
-            why = ("no solution yet, so no plan to fall back on" if age is None else
-                   f"the last solution was at step {self.last_good_step}, {age} steps ago: its "
-                   f"plan covers {self.horizon - 1} steps (horizon N = {self.horizon})")
+            why = (
+                "no solution yet, so no plan to fall back on"
+                if age is None
+                else f"the last solution was at step {self.last_good_step}, {age} steps ago: its "
+                f"plan covers {self.horizon - 1} steps (horizon N = {self.horizon})"
+            )
             if age is not None and age < 1:
                 why = f"step {step} is not after the last solution (step {self.last_good_step})"
             msg = f"step {step}: no usable solution and no fallback input left: {why}"
@@ -1000,7 +1138,7 @@ class FallbackPlan:
                 msg += f"; last failure: {cause}"
             raise FallbackExhaustedError(msg, int(step), self.last_good_step, cause) from cause
         self.fallback_steps += 1
-        return self._rows(self.z[age * self.width:(age + 1) * self.width])
+        return self._rows(self.z[age * self.width : (age + 1) * self.width])
 
     def guess(self, step: int) -> Any:
         """z for `step`: the plan shifted to start at `step`, its last input repeated to fill
@@ -1011,7 +1149,7 @@ class FallbackPlan:
             return None
         w = self.width
         last = self.z[-w:]
-        return _vector(self.z[age * w:] + last * age)
+        return _vector(self.z[age * w :] + last * age)
 
     def _rows(self, flat: list[float]) -> Any:
         if _np is not None:
@@ -1052,8 +1190,14 @@ class ResilientController:
             apply(ctl.solve(x0, u_prev, x_ref, obstacles, step=k).u0)
     """
 
-    def __init__(self, solver: Solver, *, plan: FallbackPlan | None = None,
-                 recover: bool = True, recover_timeout: float = 5.0):
+    def __init__(
+        self,
+        solver: Solver,
+        *,
+        plan: FallbackPlan | None = None,
+        recover: bool = True,
+        recover_timeout: float = 5.0,
+    ):
         d = solver._dims()
         self.solver = solver
         self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents)
@@ -1068,8 +1212,9 @@ class ResilientController:
         """True while the solver is unreachable (recovery failed or disabled)."""
         return self._lost is not None
 
-    def solve(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *,
-              step: int | None = None) -> ControlStep:
+    def solve(
+        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *, step: int | None = None
+    ) -> ControlStep:
         """One step in the problem's terms (:meth:`Solver.solve`)."""
         return self.solve_raw(self.solver.pack_parameter(x0, u_prev, x_ref, obstacles), step)
 
@@ -1096,10 +1241,14 @@ class ResilientController:
             return ControlStep(k, sol.u0, sol, False, None, recovery)
         return self._fallback(k, None, sol, recovery)
 
-    def _fallback(self, k: int, error: BaseException | None, sol: Solution | None,
-                  recovery: str | None) -> ControlStep:
-        why = (f"no answer: {error}" if error is not None else
-               f"non-finite solution ({sol.exit_status})")
+    def _fallback(
+        self, k: int, error: BaseException | None, sol: Solution | None, recovery: str | None
+    ) -> ControlStep:
+        why = (
+            f"no answer: {error}"
+            if error is not None
+            else f"non-finite solution ({sol.exit_status})"
+        )
         cause = error if error is not None else RuntimeError(why)
         u0 = self.plan.fallback(k, cause)
         return ControlStep(k, u0, sol, True, why, recovery)
@@ -1136,13 +1285,15 @@ def _wait_ready(proc: subprocess.Popen, deadline: float, stderr: Any) -> tuple[s
     threading.Thread(target=pump, name="cnmpc-server-stdout", daemon=True).start()
     while not done.wait(0.005):
         if time.monotonic() > deadline:
-            raise ServerStartError("server did not report that it is listening in time",
-                                   _read_stderr(stderr))
+            raise ServerStartError(
+                "server did not report that it is listening in time", _read_stderr(stderr)
+            )
     ready = [ln for ln in lines if READY_MARK in ln]
     if not ready:
         proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        raise ServerStartError(f"server exited with status {proc.returncode} before listening",
-                               _read_stderr(stderr))
+        raise ServerStartError(
+            f"server exited with status {proc.returncode} before listening", _read_stderr(stderr)
+        )
     addr = ready[0].split(READY_MARK, 1)[1].strip()
     host, _, port = addr.rpartition(":")
     host = host.strip("[]")

@@ -32,11 +32,11 @@ class CrateCache:
 
     root: Path
     _by_key: dict[tuple[str, tuple[str, ...]], tuple[ProblemSpec, BuildResult]] = field(
-        default_factory=dict)
+        default_factory=dict
+    )
     _by_hash: dict[str, BuildResult] = field(default_factory=dict)
 
-    def get(self, problem: str = "formation.yaml",
-            overrides=()) -> tuple[ProblemSpec, BuildResult]:
+    def get(self, problem: str = "formation.yaml", overrides=()) -> tuple[ProblemSpec, BuildResult]:
         key = (problem, tuple(overrides))
         if key not in self._by_key:
             spec = load_problem(PROBLEMS / problem, list(key[1]))
@@ -66,5 +66,11 @@ def cache_for(root: Path) -> CrateCache:
     return _CACHES[root]
 
 
-__all__ = ["FORMATION_NO_DUAL_WARM_START", "PROBLEMS", "ROOT", "CrateCache", "cache_for",
-           "formation_overrides"]
+__all__ = [
+    "FORMATION_NO_DUAL_WARM_START",
+    "PROBLEMS",
+    "ROOT",
+    "CrateCache",
+    "cache_for",
+    "formation_overrides",
+]

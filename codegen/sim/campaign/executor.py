@@ -62,8 +62,9 @@ class LocalExecutor:
         self.slots = n
         self.description = f"{n} local worker{'s' if n != 1 else ''}"
         methods = multiprocessing.get_all_start_methods()
-        self._ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods
-                                                else "spawn")
+        self._ctx = multiprocessing.get_context(
+            "forkserver" if "forkserver" in methods else "spawn"
+        )
         if self._ctx.get_start_method() == "forkserver":
             self._ctx.set_forkserver_preload(["codegen.sim.campaign.flight"])
         self._pool: cf.ProcessPoolExecutor | None = None
@@ -72,8 +73,9 @@ class LocalExecutor:
         if self._pool is None or getattr(self._pool, "_broken", False):
             if self._pool is not None:
                 self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = cf.ProcessPoolExecutor(self.slots, mp_context=self._ctx,
-                                                initializer=_single_thread)
+            self._pool = cf.ProcessPoolExecutor(
+                self.slots, mp_context=self._ctx, initializer=_single_thread
+            )
         return self._pool
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future:
@@ -99,21 +101,22 @@ class DaskExecutor:
         try:
             from distributed import Client
         except ImportError as e:
-            raise ValueError("--scheduler needs the distributed package (pip install -e "
-                             "'.[cluster]')") from e
+            raise ValueError(
+                "--scheduler needs the distributed package (pip install -e '.[cluster]')"
+            ) from e
         try:
             self._client = Client(address, timeout=timeout_s, set_as_default=False)
         except (OSError, TimeoutError) as e:
-            raise ValueError(f"--scheduler {address}: cannot reach the Dask scheduler "
-                             f"({type(e).__name__}: {e})") from None
+            raise ValueError(
+                f"--scheduler {address}: cannot reach the Dask scheduler ({type(e).__name__}: {e})"
+            ) from None
         workers = self._client.scheduler_info().get("workers", {})
         if not workers:
             try:
                 self._client.wait_for_workers(1, timeout=timeout_s)
             except (OSError, TimeoutError):
                 self._client.close()
-                raise ValueError(f"--scheduler {address}: the scheduler has no workers") \
-                    from None
+                raise ValueError(f"--scheduler {address}: the scheduler has no workers") from None
             workers = self._client.scheduler_info().get("workers", {})
         self.slots = max(1, sum(int(w.get("nthreads", 1)) for w in workers.values()))
         self.description = f"Dask at {address} ({len(workers)} workers, {self.slots} threads)"
@@ -147,8 +150,10 @@ def open_executor(workers: int | None = None, scheduler: str | None = None) -> E
     """A :class:`DaskExecutor` on ``scheduler`` when given, else a :class:`LocalExecutor`."""
     if scheduler:
         if workers is not None:
-            raise ValueError("--workers and --scheduler exclude each other (the cluster's "
-                             "workers fly the flights)")
+            raise ValueError(
+                "--workers and --scheduler exclude each other (the cluster's "
+                "workers fly the flights)"
+            )
         return DaskExecutor(scheduler)
     return LocalExecutor(workers)
 

@@ -45,8 +45,10 @@ def crate_blob(crate_dir: str | Path) -> CrateBlob:
     man = read_manifest(crate_dir)
     lib = library_path(crate_dir, man)
     rel = lib.relative_to(crate_dir.resolve()).as_posix()
-    return CrateBlob(man["problem_hash"], {MANIFEST_NAME: (crate_dir / MANIFEST_NAME)
-                                           .read_bytes(), rel: lib.read_bytes()})
+    return CrateBlob(
+        man["problem_hash"],
+        {MANIFEST_NAME: (crate_dir / MANIFEST_NAME).read_bytes(), rel: lib.read_bytes()},
+    )
 
 
 #: Crates unpacked by this process: problem hash -> folder.
@@ -55,8 +57,9 @@ _UNPACKED: dict[str, Path] = {}
 
 def cache_root() -> Path:
     """Where workers unpack crates (``$CNMPC_CAMPAIGN_CACHE`` or the temp folder)."""
-    return Path(os.environ.get("CNMPC_CAMPAIGN_CACHE")
-                or Path(tempfile.gettempdir()) / "cnmpc-gen-crates")
+    return Path(
+        os.environ.get("CNMPC_CAMPAIGN_CACHE") or Path(tempfile.gettempdir()) / "cnmpc-gen-crates"
+    )
 
 
 def materialize(blob: CrateBlob) -> Path:
@@ -106,8 +109,10 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
     tail_max = [a["max_error_last_2s_m"] for a in s["tracking"]]
     min_sep = _num(sep["min_distance_m"])
     min_clr = _num(obs["min_clearance_m"])
-    margin = min(min_sep - spec.separation.r_safety if np.isfinite(min_sep) else np.inf,
-                 min_clr if np.isfinite(min_clr) else np.inf)
+    margin = min(
+        min_sep - spec.separation.r_safety if np.isfinite(min_sep) else np.inf,
+        min_clr if np.isfinite(min_clr) else np.inf,
+    )
     return {
         "steps": log.steps,
         "min_separation_m": min_sep,
@@ -121,10 +126,12 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
         "solve_ms_p99": sol["p99_ms"],
         "solve_ms_max": sol["max_ms"],
         "steps_over_deadline": sol["steps_over_deadline"],
-        "not_converged_share": float(sum(not str(x).startswith("Converged") for x in status)
-                                     / k) if len(status) else 0.0,
+        "not_converged_share": float(sum(not str(x).startswith("Converged") for x in status) / k)
+        if len(status)
+        else 0.0,
         "unreachable_share": float(sum(x == "ConvergedUnreachable" for x in status) / k)
-        if len(status) else 0.0,
+        if len(status)
+        else 0.0,
         "recovered_steps": int(np.sum(recovered)) if recovered is not None else 0,
         "sim_s": float(log.wall_time_s),
         "transport": log.transport,
@@ -136,15 +143,25 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
 def base_row(flight: Flight, problem: str) -> dict[str, Any]:
     """The row's identity columns (those of a failed flight too)."""
     k = flight.key
-    return {"problem": problem, "variant": flight.variant.label,
-            "variant_json": flight.variant.as_json(), "variant_hash": k.variant_hash,
-            "scenario": k.scenario, "agents": k.agents, "seed": k.seed,
-            "controller": k.controller, "plant": k.plant, "flight_id": flight.flight_id,
-            "r_safety_m": flight.r_safety, "replay": flight.replay,
-            "build_hash": flight.crate_hash or ""}
+    return {
+        "problem": problem,
+        "variant": flight.variant.label,
+        "variant_json": flight.variant.as_json(),
+        "variant_hash": k.variant_hash,
+        "scenario": k.scenario,
+        "agents": k.agents,
+        "seed": k.seed,
+        "controller": k.controller,
+        "plant": k.plant,
+        "flight_id": flight.flight_id,
+        "r_safety_m": flight.r_safety,
+        "replay": flight.replay,
+        "build_hash": flight.crate_hash or "",
+    }
 
 
 def _open(flight: Flight, crate_dir: Path | None):
+    assert flight.spec is not None  # flights with a spec error never get here
     if flight.key.controller == "ipopt":
         from codegen.runtime.client import Solver
         from codegen.verify.ipopt_controller import IpoptTransport
@@ -153,6 +170,8 @@ def _open(flight: Flight, crate_dir: Path | None):
         return Solver(t, manifest=t.manifest()), None
     from codegen.runtime import open_solver
 
+    if crate_dir is None:
+        raise RuntimeError("no crate was shipped with this flight")
     return open_solver("inproc", crate_dir), crate_dir
 
 
@@ -168,6 +187,7 @@ def fly(flight: Flight, problem: str, blob: CrateBlob | None) -> FlightResult:
             raise RuntimeError(flight.error)
         crate_dir = materialize(blob) if blob is not None else None
         solver, cdir = _open(flight, crate_dir)
+        assert flight.spec is not None
         with solver:
             log = simulate(flight.spec, cdir, solver, steps=flight.steps, seed=flight.key.seed)
         row.update(figures(log, flight.spec), status="ok", error="")
@@ -185,5 +205,14 @@ def run_batch(flights: list[Flight], problem: str, blob: CrateBlob | None) -> li
     return [fly(f, problem, blob) for f in flights]
 
 
-__all__ = ["CrateBlob", "FlightResult", "base_row", "cache_root", "crate_blob", "figures",
-           "fly", "materialize", "run_batch"]
+__all__ = [
+    "CrateBlob",
+    "FlightResult",
+    "base_row",
+    "cache_root",
+    "crate_blob",
+    "figures",
+    "fly",
+    "materialize",
+    "run_batch",
+]

@@ -10,6 +10,7 @@ becomes a failed row (``Flight.error``) and the campaign goes on.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -50,8 +51,10 @@ def parse_int_list(text: str | None, what: str) -> list[int]:
             continue
         m = re.fullmatch(r"(\d+)\s*-\s*(\d+)|(\d+)", part)
         if m is None:
-            raise ValueError(f"{what} {text}: '{part}' is neither an integer >= 0 nor a "
-                             "range A-B (e.g. 2-9 or 2,4,6)")
+            raise ValueError(
+                f"{what} {text}: '{part}' is neither an integer >= 0 nor a "
+                "range A-B (e.g. 2-9 or 2,4,6)"
+            )
         if m[3] is not None:
             out.add(int(m[3]))
             continue
@@ -76,8 +79,9 @@ def parse_scenarios(text: str | None) -> list[str]:
         else:
             lo, hi = int(m[2]), int(m[3])
             if lo > hi:
-                raise ValueError(f"--scenarios {text}: the seed range '{part}' is empty "
-                                 f"({lo} > {hi})")
+                raise ValueError(
+                    f"--scenarios {text}: the seed range '{part}' is empty ({lo} > {hi})"
+                )
             names = [f"{m[1]}:{s}" for s in range(lo, hi + 1)]
         out += [n for n in names if n not in out]
     return out
@@ -101,18 +105,19 @@ def parse_grid(items: Sequence[str]) -> list[GridAxis]:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"--grid {item}: expected KEY=LIST, e.g. "
-                             "--grid 'separation.margin=[0, 0.05, 0.1]'")
+            raise ValueError(
+                f"--grid {item}: expected KEY=LIST, e.g. --grid 'separation.margin=[0, 0.05, 0.1]'"
+            )
         if key == "agents":
             raise ValueError(f"--grid {item}: use --agents for the agent counts")
         try:
             values = yaml.safe_load(raw)
         except yaml.YAMLError as e:
-            raise ValueError(f"--grid {item}: the values are not a YAML flow list ({e})"
-                             ) from None
+            raise ValueError(f"--grid {item}: the values are not a YAML flow list ({e})") from None
         if not isinstance(values, list) or not values:
-            raise ValueError(f"--grid {item}: the values must be a non-empty YAML list, e.g. "
-                             f"{key}=[a, b]")
+            raise ValueError(
+                f"--grid {item}: the values must be a non-empty YAML list, e.g. {key}=[a, b]"
+            )
         if any(a.key == key for a in axes):
             raise ValueError(f"--grid {item}: the key {key} is already a grid axis")
         axes.append(GridAxis(key, tuple(values), item))
@@ -157,8 +162,14 @@ class FlightKey:
     plant: str
 
     def as_tuple(self) -> tuple:
-        return (self.variant_hash, self.scenario, self.agents, self.seed, self.controller,
-                self.plant)
+        return (
+            self.variant_hash,
+            self.scenario,
+            self.agents,
+            self.seed,
+            self.controller,
+            self.plant,
+        )
 
 
 @dataclass
@@ -201,16 +212,18 @@ def variant_hash(spec: ProblemSpec, steps: int | None) -> str:
     return _hash({"spec": d, "steps": steps})[:16]
 
 
-def _grid_error(e: ProblemFileError, variant: Variant, axes: Sequence[GridAxis]
-                ) -> ProblemFileError:
+def _grid_error(
+    e: ProblemFileError, variant: Variant, axes: Sequence[GridAxis]
+) -> ProblemFileError:
     """The loader's ``--set KEY=VALUE`` issues of grid keys, located at the ``--grid``."""
     by_set = {f"--set {o}": (a, o) for a, o in zip(axes, variant.overrides, strict=True)}
     issues = []
     for i in e.issues:
         if i.location in by_set:
             axis, o = by_set[i.location]
-            issues.append(Issue(f"--grid {axis.text} (value {o.partition('=')[2]})",
-                                i.path, i.message))
+            issues.append(
+                Issue(f"--grid {axis.text} (value {o.partition('=')[2]})", i.path, i.message)
+            )
         else:
             issues.append(i)
     return ProblemFileError(issues)
@@ -252,8 +265,15 @@ def _read_yaml(path: str | Path) -> Any:
         return None  # the loader reports a broken file with its location
 
 
-def replay_command(problem_file: str, scenario: str, agents: int, seed: int,
-                   overrides: Sequence[str], steps: int | None, controller: str) -> str:
+def replay_command(
+    problem_file: str,
+    scenario: str,
+    agents: int,
+    seed: int,
+    overrides: Sequence[str],
+    steps: int | None,
+    controller: str,
+) -> str:
     """The ``cnmpc-gen simulate`` command that flies exactly this flight again."""
     args = ["cnmpc-gen", "simulate", problem_file]
     if scenario != OWN_SCENARIO:
@@ -284,12 +304,19 @@ def ipopt_available() -> str | None:
     return None
 
 
-def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
-                  scenarios: str | None = OWN_SCENARIO, agents: str | None = None,
-                  seeds: str | None = None, grid: Sequence[str] = (),
-                  controller: str = "crate", baseline_share: float = 0.0,
-                  steps: int | None = None, keep_time_limit: bool = False,
-                  plant: str = "model") -> Campaign:
+def plan_campaign(
+    problem_file: str,
+    overrides: Sequence[str] = (),
+    scenarios: str | None = OWN_SCENARIO,
+    agents: str | None = None,
+    seeds: str | None = None,
+    grid: Sequence[str] = (),
+    controller: str = "crate",
+    baseline_share: float = 0.0,
+    steps: int | None = None,
+    keep_time_limit: bool = False,
+    plant: str = "model",
+) -> Campaign:
     """Validate and expand a campaign; raises ProblemFileError / ValueError (nothing written).
 
     ``agents``/``seeds``: ranges or lists (default: the problem's agent count, the scenario's
@@ -307,8 +334,10 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
     if not (0.0 <= baseline_share <= 1.0):
         raise ValueError(f"--baseline-share {baseline_share}: a share between 0 and 1")
     if baseline_share and controller != "crate":
-        raise ValueError("--baseline-share needs --controller crate (it adds IPOPT flights "
-                         "to the built solver's)")
+        raise ValueError(
+            "--baseline-share needs --controller crate (it adds IPOPT flights "
+            "to the built solver's)"
+        )
     if (controller == "ipopt" or baseline_share) and (why := ipopt_available()):
         raise ValueError(f"--controller ipopt: {why}")
     if steps is not None and steps < 0:
@@ -319,12 +348,15 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
     try:
         base = load_problem(problem_file, user)
     except OSError as e:
-        raise FileNotFoundError(f"{problem_file}: cannot read the problem file: "
-                                f"{e.strerror or e}") from e
+        raise FileNotFoundError(
+            f"{problem_file}: cannot read the problem file: {e.strerror or e}"
+        ) from e
     agent_counts = parse_int_list(agents, "--agents") if agents is not None else [base.agents]
     seed_list = parse_int_list(seeds, "--seeds") if seeds is not None else None
-    variants = [Variant(tuple(zip([a.key for a in axes], vals, strict=True)))
-                for vals in product(*(a.values for a in axes))]
+    variants = [
+        Variant(tuple(zip([a.key for a in axes], vals, strict=True)))
+        for vals in product(*(a.values for a in axes))
+    ]
     notes: list[str] = []
 
     # The agent counts each scenario flies (a scenario with explicit starts fixes its own).
@@ -333,8 +365,10 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
         fixed = None
         if tok == OWN_SCENARIO:
             if base.scenario is None:
-                raise ValueError(f"{problem_file}: no scenario section, so --scenarios "
-                                 f"{OWN_SCENARIO} has nothing to fly (name a scenario)")
+                raise ValueError(
+                    f"{problem_file}: no scenario section, so --scenarios "
+                    f"{OWN_SCENARIO} has nothing to fly (name a scenario)"
+                )
             fixed = _fixed_agents((_read_yaml(problem_file) or {}).get("scenario"))
         else:
             try:
@@ -348,8 +382,10 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
                     raise ValueError(f"--scenarios {tok}: no such scenario")
                 fixed = _fixed_agents(_read_yaml(path))
         if fixed is not None and agent_counts != [fixed]:
-            notes.append(f"scenario {tok} has a fixed agent count ({fixed}): --agents is "
-                         f"ignored for it, it flies with {fixed} agents")
+            notes.append(
+                f"scenario {tok} has a fixed agent count ({fixed}): --agents is "
+                f"ignored for it, it flies with {fixed} agents"
+            )
         per_token.append((tok, [fixed] if fixed is not None else agent_counts))
 
     flights: list[Flight] = []
@@ -370,14 +406,18 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
                 sp = specs[na]
                 error, fspec = "", None
                 try:
-                    fspec = sp if tok == OWN_SCENARIO else resolve_scenario(
-                        tok, sp, problem_file, vo)
+                    fspec = (
+                        sp if tok == OWN_SCENARIO else resolve_scenario(tok, sp, problem_file, vo)
+                    )
                 except ProblemFileError as e:
                     if parse_family(tok) is None:
                         raise  # a scenario file that does not fit: bad input
                     error = f"scenario {tok} for {na} agents: {e}"
-                fseeds = seed_list if seed_list is not None else [
-                    (fspec or sp).scenario.seed if (fspec or sp).scenario else 0]
+                fseeds = (
+                    seed_list
+                    if seed_list is not None
+                    else [(fspec or sp).scenario.seed if (fspec or sp).scenario else 0]
+                )
                 for seed in fseeds:
                     ctrls = [controller]
                     for ctrl in ctrls:
@@ -390,34 +430,79 @@ def plan_campaign(problem_file: str, overrides: Sequence[str] = (),
                                 crate_hash_of[ck] = problem_hash(eff)
                                 crate_specs.setdefault(crate_hash_of[ck], eff)
                             chash = crate_hash_of[ck]
-                        flights.append(Flight(
-                            key, variant, eff, chash, steps,
-                            replay_command(problem_file, tok, na, int(seed), replay_overrides,
-                                           steps, ctrl),
-                            flight_id(key), sp.separation.r_safety, error))
+                        flights.append(
+                            Flight(
+                                key,
+                                variant,
+                                eff,
+                                chash,
+                                steps,
+                                replay_command(
+                                    problem_file, tok, na, int(seed), replay_overrides, steps, ctrl
+                                ),
+                                flight_id(key),
+                                sp.separation.r_safety,
+                                error,
+                            )
+                        )
     if baseline_share:
         for i in baseline_flights(len(flights), baseline_share):
             f = flights[i]
-            k = FlightKey(*f.key.as_tuple()[:4], "ipopt", f.key.plant)
-            flights.append(Flight(k, f.variant, f.spec, None, f.steps,
-                                  replay_command(problem_file, k.scenario, k.agents, k.seed,
-                                                 tuple(o for o in user + f.variant.overrides
-                                                       if not o.startswith("agents=")),
-                                                 f.steps, "ipopt"),
-                                  flight_id(k), f.r_safety, f.error))
+            k = dataclasses.replace(f.key, controller="ipopt")
+            flights.append(
+                Flight(
+                    k,
+                    f.variant,
+                    f.spec,
+                    None,
+                    f.steps,
+                    replay_command(
+                        problem_file,
+                        k.scenario,
+                        k.agents,
+                        k.seed,
+                        tuple(o for o in user + f.variant.overrides if not o.startswith("agents=")),
+                        f.steps,
+                        "ipopt",
+                    ),
+                    flight_id(k),
+                    f.r_safety,
+                    f.error,
+                )
+            )
     if not flights:
-        raise ValueError("the campaign matrix is empty: no flights to fly (check --scenarios, "
-                         "--agents, --seeds and --grid)")
+        raise ValueError(
+            "the campaign matrix is empty: no flights to fly (check --scenarios, "
+            "--agents, --seeds and --grid)"
+        )
     return Campaign(str(problem_file), base.name, user, flights, notes, crate_specs)
 
 
 def flight_id(key: FlightKey) -> str:
     """A file-name-safe id of a flight (its log folder's name)."""
-    return (f"{_safe(key.scenario)}-na{key.agents}-s{key.seed}-{key.controller}-"
-            f"{key.plant}-{key.variant_hash[:8]}")
+    return (
+        f"{_safe(key.scenario)}-na{key.agents}-s{key.seed}-{key.controller}-"
+        f"{key.plant}-{key.variant_hash[:8]}"
+    )
 
 
-__all__ = ["CONTROLLERS", "NO_TIME_LIMIT", "OWN_SCENARIO", "PLANTS", "Campaign", "Flight",
-           "FlightKey", "GridAxis", "Variant", "baseline_flights", "flight_id",
-           "ipopt_available", "parse_grid", "parse_int_list", "parse_scenarios",
-           "plan_campaign", "replay_command", "variant_hash"]
+__all__ = [
+    "CONTROLLERS",
+    "NO_TIME_LIMIT",
+    "OWN_SCENARIO",
+    "PLANTS",
+    "Campaign",
+    "Flight",
+    "FlightKey",
+    "GridAxis",
+    "Variant",
+    "baseline_flights",
+    "flight_id",
+    "ipopt_available",
+    "parse_grid",
+    "parse_int_list",
+    "parse_scenarios",
+    "plan_campaign",
+    "replay_command",
+    "variant_hash",
+]

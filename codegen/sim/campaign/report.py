@@ -40,8 +40,9 @@ def _groups(rows: list[dict], *cols: str) -> dict[tuple, list[dict]]:
     return dict(sorted(g.items(), key=lambda kv: tuple(str(x) for x in kv[0])))
 
 
-def _cdf_figure(rows: list[dict], column: str, xlabel: str, path: Path,
-                line: float | None) -> Path | None:
+def _cdf_figure(
+    rows: list[dict], column: str, xlabel: str, path: Path, line: float | None
+) -> Path | None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,13 +82,24 @@ def _solve_figure(rows: list[dict], path: Path) -> Path | None:
         return None
     fig, ax = plt.subplots(figsize=(6, 3.6))
     nas = [na for (na,) in g]
-    for col, label in (("solve_ms_mean", "mean"), ("solve_ms_p99", "p99"),
-                       ("solve_ms_max", "max")):
-        ax.plot(nas, [np.median(_finite([r[col] for r in rs])) if _finite(
-            [r[col] for r in rs]).size else np.nan for rs in g.values()], "o-",
-            label=f"{label} (median over flights)")
-    ax.plot(nas, [np.max(_finite([r["solve_ms_max"] for r in rs]), initial=np.nan)
-                  for rs in g.values()], "k^--", label="max over flights")
+    for col, label in (("solve_ms_mean", "mean"), ("solve_ms_p99", "p99"), ("solve_ms_max", "max")):
+        ax.plot(
+            nas,
+            [
+                np.median(_finite([r[col] for r in rs]))
+                if _finite([r[col] for r in rs]).size
+                else np.nan
+                for rs in g.values()
+            ],
+            "o-",
+            label=f"{label} (median over flights)",
+        )
+    ax.plot(
+        nas,
+        [np.max(_finite([r["solve_ms_max"] for r in rs]), initial=np.nan) for rs in g.values()],
+        "k^--",
+        label="max over flights",
+    )
     ax.set_xlabel("agents")
     ax.set_ylabel("solve time, ms")
     ax.set_yscale("log")
@@ -107,21 +119,29 @@ def _baseline_table(rows: list[dict]) -> list[str]:
     pairs = [(d["crate"], d["ipopt"]) for d in by_key.values() if "crate" in d and "ipopt" in d]
     if not pairs:
         return []
-    lines = ["## Tracking against the IPOPT baseline", "",
-             f"{len(pairs)} flights flown by both controllers (same scenario, agents, noise "
-             "seed). Differences are cnmpc-gen minus IPOPT.", "",
-             "| Na | pairs | tail error mean (crate / ipopt, m) | median diff (m) | "
-             "min separation (crate / ipopt, m) | solve ms mean (crate / ipopt) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "## Tracking against the IPOPT baseline",
+        "",
+        f"{len(pairs)} flights flown by both controllers (same scenario, agents, noise "
+        "seed). Differences are cnmpc-gen minus IPOPT.",
+        "",
+        "| Na | pairs | tail error mean (crate / ipopt, m) | median diff (m) | "
+        "min separation (crate / ipopt, m) | solve ms mean (crate / ipopt) |",
+        "|---|---|---|---|---|---|",
+    ]
     g: dict[int, list[tuple[dict, dict]]] = defaultdict(list)
     for c, i in pairs:
         g[c["agents"]].append((c, i))
     for na, ps in sorted(g.items()):
         ce = _finite([c["tail_error_mean_m"] for c, _ in ps])
         ie = _finite([i["tail_error_mean_m"] for _, i in ps])
-        diff = _finite([c["tail_error_mean_m"] - i["tail_error_mean_m"] for c, i in ps
-                        if c["tail_error_mean_m"] is not None
-                        and i["tail_error_mean_m"] is not None])
+        diff = _finite(
+            [
+                c["tail_error_mean_m"] - i["tail_error_mean_m"]
+                for c, i in ps
+                if c["tail_error_mean_m"] is not None and i["tail_error_mean_m"] is not None
+            ]
+        )
         cs = _finite([c["min_separation_m"] for c, _ in ps])
         is_ = _finite([i["min_separation_m"] for _, i in ps])
         ct = _finite([c["solve_ms_mean"] for c, _ in ps])
@@ -130,11 +150,13 @@ def _baseline_table(rows: list[dict]) -> list[str]:
         def m(a: np.ndarray, f: str = ".4f") -> str:
             return f"{np.mean(a):{f}}" if a.size else "-"
 
-        lines.append(f"| {na} | {len(ps)} | {m(ce)} / {m(ie)} | "
-                     f"{np.median(diff) if diff.size else float('nan'):+.4f} | "
-                     f"{np.min(cs) if cs.size else float('nan'):.3f} / "
-                     f"{np.min(is_) if is_.size else float('nan'):.3f} | "
-                     f"{m(ct, '.2f')} / {m(it, '.2f')} |")
+        lines.append(
+            f"| {na} | {len(ps)} | {m(ce)} / {m(ie)} | "
+            f"{np.median(diff) if diff.size else float('nan'):+.4f} | "
+            f"{np.min(cs) if cs.size else float('nan'):.3f} / "
+            f"{np.min(is_) if is_.size else float('nan'):.3f} | "
+            f"{m(ct, '.2f')} / {m(it, '.2f')} |"
+        )
     return [*lines, ""]
 
 
@@ -145,81 +167,122 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
     ok = [r for r in rows if r["status"] == "ok"]
     failed = [r for r in rows if r["status"] != "ok"]
     problems = sorted({r["problem"] for r in rows})
-    lines = [f"# Campaign report: {', '.join(problems) or 'no flights'}", "",
-             f"{len(rows)} flights in the table ({out_dir / results.FLIGHTS}): {len(ok)} ok, "
-             f"{len(failed)} failed. Figures are recomputed in NumPy from each flight's log; "
-             "distances in metres with nominal radii (no margins).", "",
-             "| variant | controller | Na | flights | failed | scenarios | seeds |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Campaign report: {', '.join(problems) or 'no flights'}",
+        "",
+        f"{len(rows)} flights in the table ({out_dir / results.FLIGHTS}): {len(ok)} ok, "
+        f"{len(failed)} failed. Figures are recomputed in NumPy from each flight's log; "
+        "distances in metres with nominal radii (no margins).",
+        "",
+        "| variant | controller | Na | flights | failed | scenarios | seeds |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for (v, c, na), rs in _groups(rows, "variant", "controller", "agents").items():
-        lines.append(f"| {v} | {c} | {na} | {len(rs)} | "
-                     f"{sum(r['status'] != 'ok' for r in rs)} | "
-                     f"{len({r['scenario'] for r in rs})} | {len({r['seed'] for r in rs})} |")
+        lines.append(
+            f"| {v} | {c} | {na} | {len(rs)} | "
+            f"{sum(r['status'] != 'ok' for r in rs)} | "
+            f"{len({r['scenario'] for r in rs})} | {len({r['seed'] for r in rs})} |"
+        )
     lines += ["", "## Safety", ""]
     r_s = sorted({r["r_safety_m"] for r in ok if r["r_safety_m"] is not None})
     for col, label, fname, line in (
-            ("min_separation_m", "min horizontal separation (m)", "cdf_separation.png",
-             r_s[0] if len(r_s) == 1 else None),
-            ("min_obstacle_clearance_m", "min obstacle clearance (m)", "cdf_clearance.png", 0.0)):
+        (
+            "min_separation_m",
+            "min horizontal separation (m)",
+            "cdf_separation.png",
+            r_s[0] if len(r_s) == 1 else None,
+        ),
+        ("min_obstacle_clearance_m", "min obstacle clearance (m)", "cdf_clearance.png", 0.0),
+    ):
         p = _cdf_figure(ok, col, label, figs / fname, line)
         if p is not None:
             lines += [f"![CDF of the {label}]({FIGURES}/{fname})", ""]
-    lines += ["Violation quantiles over the flights (0 = no violation; separation: r_safety "
-              "minus the smallest horizontal distance of a pair within the half-height; "
-              "obstacles: deepest penetration).", "",
-              "| variant | controller | Na | flights | sep. violated | sep. p50 / p90 / p99 / "
-              "max (m) | obst. violated | obst. p50 / p90 / p99 / max (m) |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "Violation quantiles over the flights (0 = no violation; separation: r_safety "
+        "minus the smallest horizontal distance of a pair within the half-height; "
+        "obstacles: deepest penetration).",
+        "",
+        "| variant | controller | Na | flights | sep. violated | sep. p50 / p90 / p99 / "
+        "max (m) | obst. violated | obst. p50 / p90 / p99 / max (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for (v, c, na), rs in _groups(ok, "variant", "controller", "agents").items():
         sv = _finite([r["max_separation_violation_m"] for r in rs])
         ov = _finite([r["max_obstacle_penetration_m"] for r in rs])
-        lines.append(f"| {v} | {c} | {na} | {len(rs)} | {int(np.sum(sv > 0))} | "
-                     + " / ".join(_q(sv, q) for q in QUANTILES) + f" | {int(np.sum(ov > 0))} | "
-                     + " / ".join(_q(ov, q) for q in QUANTILES) + " |")
+        lines.append(
+            f"| {v} | {c} | {na} | {len(rs)} | {int(np.sum(sv > 0))} | "
+            + " / ".join(_q(sv, q) for q in QUANTILES)
+            + f" | {int(np.sum(ov > 0))} | "
+            + " / ".join(_q(ov, q) for q in QUANTILES)
+            + " |"
+        )
     lines += ["", "## Solve times", ""]
     crate_ok = [r for r in ok if r["controller"] == "crate"] or ok
     if _solve_figure(crate_ok, figs / "solve_times.png") is not None:
         lines += [f"![solve-time percentiles per Na]({FIGURES}/solve_times.png)", ""]
-    lines += ["Per flight: the mean, p99 and max of its solve times; here their percentiles "
-              "over the flights.", "",
-              "| variant | controller | Na | mean: p50 / p99 (ms) | p99: p50 / p99 (ms) | "
-              "max: p50 / max (ms) | steps over deadline | not converged | unreachable | "
-              "recovered steps |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "Per flight: the mean, p99 and max of its solve times; here their percentiles "
+        "over the flights.",
+        "",
+        "| variant | controller | Na | mean: p50 / p99 (ms) | p99: p50 / p99 (ms) | "
+        "max: p50 / max (ms) | steps over deadline | not converged | unreachable | "
+        "recovered steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for (v, c, na), rs in _groups(ok, "variant", "controller", "agents").items():
-        mean, p99, mx = (_finite([r[k] for r in rs]) for k in
-                         ("solve_ms_mean", "solve_ms_p99", "solve_ms_max"))
-        lines.append(f"| {v} | {c} | {na} | {_q(mean, .5)} / {_q(mean, .99)} | "
-                     f"{_q(p99, .5)} / {_q(p99, .99)} | {_q(mx, .5)} / {_q(mx, 1.0)} | "
-                     f"{sum(r['steps_over_deadline'] or 0 for r in rs)} | "
-                     f"{np.mean(_finite([r['not_converged_share'] for r in rs])):.2%} | "
-                     f"{np.mean(_finite([r['unreachable_share'] for r in rs])):.2%} | "
-                     f"{sum(r['recovered_steps'] or 0 for r in rs)} |")
+        mean, p99, mx = (
+            _finite([r[k] for r in rs]) for k in ("solve_ms_mean", "solve_ms_p99", "solve_ms_max")
+        )
+        lines.append(
+            f"| {v} | {c} | {na} | {_q(mean, 0.5)} / {_q(mean, 0.99)} | "
+            f"{_q(p99, 0.5)} / {_q(p99, 0.99)} | {_q(mx, 0.5)} / {_q(mx, 1.0)} | "
+            f"{sum(r['steps_over_deadline'] or 0 for r in rs)} | "
+            f"{np.mean(_finite([r['not_converged_share'] for r in rs])):.2%} | "
+            f"{np.mean(_finite([r['unreachable_share'] for r in rs])):.2%} | "
+            f"{sum(r['recovered_steps'] or 0 for r in rs)} |"
+        )
     lines += ["", *_baseline_table(ok)]
-    lines += [f"## The {worst} worst flights", "",
-              "Ranked by the safety margin: the smaller of (min separation - r_safety) and the "
-              "min obstacle clearance (negative = violated), then the tail error. Each command "
-              "replays the flight exactly (no time limit, same noise seed).", "",
-              "| # | flight | variant | margin (m) | min sep. (m) | clearance (m) | "
-              "tail err. max (m) | log |", "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        f"## The {worst} worst flights",
+        "",
+        "Ranked by the safety margin: the smaller of (min separation - r_safety) and the "
+        "min obstacle clearance (negative = violated), then the tail error. Each command "
+        "replays the flight exactly (no time limit, same noise seed).",
+        "",
+        "| # | flight | variant | margin (m) | min sep. (m) | clearance (m) | "
+        "tail err. max (m) | log |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     worst_list = worst_rows(rows, worst)
     for i, r in enumerate(worst_list, 1):
         log = out_dir / results.LOGS / r["flight_id"] / LOG_NAME
         link = f"[log]({results.LOGS}/{r['flight_id']}/{LOG_NAME})" if log.is_file() else "-"
-        lines.append(f"| {i} | {r['scenario']}, Na {r['agents']}, seed {r['seed']}, "
-                     f"{r['controller']} | {r['variant']} | {_f(r['safety_margin_m'])} | "
-                     f"{_f(r['min_separation_m'])} | {_f(r['min_obstacle_clearance_m'])} | "
-                     f"{_f(r['tail_error_max_m'])} | {link} |")
+        lines.append(
+            f"| {i} | {r['scenario']}, Na {r['agents']}, seed {r['seed']}, "
+            f"{r['controller']} | {r['variant']} | {_f(r['safety_margin_m'])} | "
+            f"{_f(r['min_separation_m'])} | {_f(r['min_obstacle_clearance_m'])} | "
+            f"{_f(r['tail_error_max_m'])} | {link} |"
+        )
     lines += [""]
     for i, r in enumerate(worst_list, 1):
-        lines += [f"{i}. `{r['flight_id']}`:", "", "   ```bash", f"   {r['replay']}",
-                  "   ```", ""]
+        lines += [f"{i}. `{r['flight_id']}`:", "", "   ```bash", f"   {r['replay']}", "   ```", ""]
     if failed:
-        lines += ["## Failed flights", "",
-                  f"{len(failed)} flights could not complete; each has "
-                  f"`{results.LOGS}/<flight>/{FAILURE_NAME}` (row and traceback).", ""]
+        lines += [
+            "## Failed flights",
+            "",
+            f"{len(failed)} flights could not complete; each has "
+            f"`{results.LOGS}/<flight>/{FAILURE_NAME}` (row and traceback).",
+            "",
+        ]
         for r in sorted(failed, key=lambda r: r["flight_id"]):
-            lines += [f"- `{r['flight_id']}`: {r['error']}", "", "  ```bash",
-                      f"  {r['replay']}", "  ```", ""]
+            lines += [
+                f"- `{r['flight_id']}`: {r['error']}",
+                "",
+                "  ```bash",
+                f"  {r['replay']}",
+                "  ```",
+                "",
+            ]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -24,20 +24,46 @@ KEY_COLUMNS = ("variant_hash", "scenario", "agents", "seed", "controller", "plan
 
 _STR, _F, _I = pa.string(), pa.float64(), pa.int64()
 #: The table's columns, in order (every part file has exactly this schema).
-SCHEMA = pa.schema([
-    ("problem", _STR), ("variant", _STR), ("variant_json", _STR), ("variant_hash", _STR),
-    ("scenario", _STR), ("agents", _I), ("seed", _I), ("controller", _STR), ("plant", _STR),
-    ("status", _STR), ("error", _STR), ("steps", _I),
-    ("min_separation_m", _F), ("max_separation_violation_m", _F),
-    ("min_obstacle_clearance_m", _F), ("max_obstacle_penetration_m", _F),
-    ("safety_margin_m", _F), ("r_safety_m", _F),
-    ("tail_error_mean_m", _F), ("tail_error_max_m", _F),
-    ("solve_ms_mean", _F), ("solve_ms_p99", _F), ("solve_ms_max", _F),
-    ("steps_over_deadline", _I), ("not_converged_share", _F), ("unreachable_share", _F),
-    ("recovered_steps", _I), ("wall_s", _F), ("sim_s", _F),
-    ("build_hash", _STR), ("versions", _STR), ("transport", _STR), ("worker", _STR),
-    ("flight_id", _STR), ("replay", _STR), ("finished_at", _F),
-])
+SCHEMA = pa.schema(
+    [
+        ("problem", _STR),
+        ("variant", _STR),
+        ("variant_json", _STR),
+        ("variant_hash", _STR),
+        ("scenario", _STR),
+        ("agents", _I),
+        ("seed", _I),
+        ("controller", _STR),
+        ("plant", _STR),
+        ("status", _STR),
+        ("error", _STR),
+        ("steps", _I),
+        ("min_separation_m", _F),
+        ("max_separation_violation_m", _F),
+        ("min_obstacle_clearance_m", _F),
+        ("max_obstacle_penetration_m", _F),
+        ("safety_margin_m", _F),
+        ("r_safety_m", _F),
+        ("tail_error_mean_m", _F),
+        ("tail_error_max_m", _F),
+        ("solve_ms_mean", _F),
+        ("solve_ms_p99", _F),
+        ("solve_ms_max", _F),
+        ("steps_over_deadline", _I),
+        ("not_converged_share", _F),
+        ("unreachable_share", _F),
+        ("recovered_steps", _I),
+        ("wall_s", _F),
+        ("sim_s", _F),
+        ("build_hash", _STR),
+        ("versions", _STR),
+        ("transport", _STR),
+        ("worker", _STR),
+        ("flight_id", _STR),
+        ("replay", _STR),
+        ("finished_at", _F),
+    ]
+)
 
 
 def flights_dir(out_dir: str | Path) -> Path:
@@ -125,5 +151,16 @@ def drop_keys(out_dir: str | Path, keys: Iterable[tuple], failed_only: bool = Fa
     return len(rows) - len(kept)
 
 
-__all__ = ["FLIGHTS", "KEY_COLUMNS", "LOGS", "SCHEMA", "done_keys", "drop_keys",
-           "flights_dir", "read_rows", "read_table", "to_table", "write_part"]
+__all__ = [
+    "FLIGHTS",
+    "KEY_COLUMNS",
+    "LOGS",
+    "SCHEMA",
+    "done_keys",
+    "drop_keys",
+    "flights_dir",
+    "read_rows",
+    "read_table",
+    "to_table",
+    "write_part",
+]

@@ -60,8 +60,9 @@ class CampaignResult:
         return self.slots * self.fly_s / self.sim_s - 1.0 if self.sim_s > 0 else math.nan
 
 
-def pending_flights(campaign: Campaign, out_dir: str | Path, force: bool = False,
-                    retry_failed: bool = False) -> list[Flight]:
+def pending_flights(
+    campaign: Campaign, out_dir: str | Path, force: bool = False, retry_failed: bool = False
+) -> list[Flight]:
     """The flights still to fly: all with ``force``, else those whose key is not in the table
     (with ``retry_failed``, failed rows count as missing)."""
     if force:
@@ -71,8 +72,12 @@ def pending_flights(campaign: Campaign, out_dir: str | Path, force: bool = False
     return [f for f in campaign.flights if f.key.as_tuple() not in have]
 
 
-def build_crates(campaign: Campaign, flights: list[Flight], crates_root: str | Path,
-                 progress: BuildProgress | None = None) -> dict[str, Path]:
+def build_crates(
+    campaign: Campaign,
+    flights: list[Flight],
+    crates_root: str | Path,
+    progress: BuildProgress | None = None,
+) -> dict[str, Path]:
     """Build (or find cached) every crate ``flights`` need: content hash -> crate folder."""
     from codegen.backend.build import build
 
@@ -95,7 +100,7 @@ def batches(flights: list[Flight], size: int) -> list[list[Flight]]:
     out = []
     for (_, ctrl), fs in groups.items():
         n = 1 if ctrl == "ipopt" else size
-        out += [fs[i:i + n] for i in range(0, len(fs), n)]
+        out += [fs[i : i + n] for i in range(0, len(fs), n)]
     return out
 
 
@@ -118,12 +123,14 @@ def worst_rows(rows: list[dict[str, Any]], k: int) -> list[dict[str, Any]]:
 def _write_failure(out_dir: Path, res: FlightResult) -> None:
     d = out_dir / results.LOGS / res.row["flight_id"]
     d.mkdir(parents=True, exist_ok=True)
-    (d / FAILURE_NAME).write_text(json.dumps({**res.row, "traceback": res.traceback},
-                                             indent=2, default=str) + "\n")
+    (d / FAILURE_NAME).write_text(
+        json.dumps({**res.row, "traceback": res.traceback}, indent=2, default=str) + "\n"
+    )
 
 
-def _keep_logs(out_dir: Path, candidates: dict[str, SimLog], keep: int,
-               matrix_ids: set[str]) -> list[str]:
+def _keep_logs(
+    out_dir: Path, candidates: dict[str, SimLog], keep: int, matrix_ids: set[str]
+) -> list[str]:
     """Save the logs of the table's ``keep`` worst flights (those flown in this run come from
     ``candidates``); drop the logs of flights of this matrix that are no longer among them."""
     worst = [r["flight_id"] for r in worst_rows(results.read_rows(out_dir), keep)]
@@ -146,17 +153,27 @@ def _lost(batch: list[Flight], problem: str, err: BaseException) -> list[FlightR
     out = []
     for f in batch:
         row = base_row(f, problem)
-        row.update(status="failed", error=f"worker lost: {type(err).__name__}: {err}",
-                   finished_at=time.time())
+        row.update(
+            status="failed",
+            error=f"worker lost: {type(err).__name__}: {err}",
+            finished_at=time.time(),
+        )
         out.append(FlightResult(row))
     return out
 
 
-def run_campaign(campaign: Campaign, out_dir: str | Path, executor: Executor,
-                 crates_root: str | Path = DEFAULT_CRATES, force: bool = False,
-                 retry_failed: bool = False, keep_worst: int = 10,
-                 batch_size: int | None = None, progress: Progress | None = None,
-                 build_progress: BuildProgress | None = None) -> CampaignResult:
+def run_campaign(
+    campaign: Campaign,
+    out_dir: str | Path,
+    executor: Executor,
+    crates_root: str | Path = DEFAULT_CRATES,
+    force: bool = False,
+    retry_failed: bool = False,
+    keep_worst: int = 10,
+    batch_size: int | None = None,
+    progress: Progress | None = None,
+    build_progress: BuildProgress | None = None,
+) -> CampaignResult:
     """Fly the campaign's missing flights (all with ``force``) on ``executor`` into
     ``out_dir``; see the module docstring. Ctrl-C keeps every finished batch (and the worst
     logs so far)."""
@@ -184,8 +201,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, executor: Executor,
         h = batch[0].crate_hash
         if h is not None and h not in shared:
             shared[h] = executor.share(crate_blob(crates[h]))
-        fut = executor.submit(run_batch, batch, campaign.problem,
-                              shared.get(h) if h else None)
+        fut = executor.submit(run_batch, batch, campaign.problem, shared.get(h) if h else None)
         pending[fut] = batch
         return True
 
@@ -219,16 +235,41 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, executor: Executor,
                 submit_next()
     finally:
         fly_s = time.perf_counter() - t0
-        kept = _keep_logs(out_dir, {k: v[1] for k, v in candidates.items()}, keep_worst,
-                          {f.flight_id for f in campaign.flights})
+        kept = _keep_logs(
+            out_dir,
+            {k: v[1] for k, v in candidates.items()},
+            keep_worst,
+            {f.flight_id for f in campaign.flights},
+        )
     rows = results.read_table(out_dir).select([*results.KEY_COLUMNS, "status"]).to_pylist()
     matrix = set(keys)
-    failed_in_table = sum(1 for r in rows if r["status"] == "failed"
-                          and results.key_of(r) in matrix)
-    return CampaignResult(out_dir, len(campaign.flights), len(campaign.flights) - len(todo),
-                          done, failed, failed_in_table, fly_s, worker_s, sim_s,
-                          executor.slots, kept)
+    failed_in_table = sum(
+        1 for r in rows if r["status"] == "failed" and results.key_of(r) in matrix
+    )
+    return CampaignResult(
+        out_dir,
+        len(campaign.flights),
+        len(campaign.flights) - len(todo),
+        done,
+        failed,
+        failed_in_table,
+        fly_s,
+        worker_s,
+        sim_s,
+        executor.slots,
+        kept,
+    )
 
 
-__all__ = ["DEFAULT_CRATES", "FAILURE_NAME", "BuildProgress", "CampaignResult", "Progress",
-           "batches", "build_crates", "pending_flights", "run_campaign", "worst_rows"]
+__all__ = [
+    "DEFAULT_CRATES",
+    "FAILURE_NAME",
+    "BuildProgress",
+    "CampaignResult",
+    "Progress",
+    "batches",
+    "build_crates",
+    "pending_flights",
+    "run_campaign",
+    "worst_rows",
+]
