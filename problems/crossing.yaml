@@ -19,6 +19,7 @@ solver:
 
 separation:
   margin: 0.1              # plan with r_safety + 0.1 m against plant noise
+  vertical_margin: 0.1     # and with L + 0.1 m: pairs passing one above the other (the paper: 0)
 
 obstacles:
   capacity: 1              # one (unused) obstacle slot, so the solver can take one at run time

@@ -50,9 +50,8 @@ separation:
   half_height: 1.0         # L, m
   margin: 0.1              # back-off the controller plans with (r_safety + margin) against
                            # plant noise; the paper: 0.0. m
-  vertical_margin: 0.0     # back-off of the vertical edge (plans with L + vertical_margin), m
-  soft_margin: 0.0         # a band beyond the planning cylinder penalised softly, m
-  soft_weight: 1000.0      # weight of the band's squared depth
+  vertical_margin: 0.1     # back-off of the vertical edge (plans with L + vertical_margin)
+                           # for pairs passing one above the other; the paper: 0.0. m
 
 obstacles:
   capacity: 1              # obstacle slots in the run-time parameter (fixed at build time)

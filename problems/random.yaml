@@ -17,6 +17,7 @@ agents: 4                  # any Na: the layout is generated for it (--set agent
 
 separation:
   margin: 0.1              # plan with r_safety + 0.1 m against plant noise (the paper: 0)
+  vertical_margin: 0.1     # and with L + 0.1 m: pairs passing one above the other (the paper: 0)
 
 obstacles:
   capacity: 4              # cylinder slots; a family's cylinder count is clipped to this

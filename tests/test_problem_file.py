@@ -109,7 +109,7 @@ def test_formation_writes_every_key():
     expected = S.ProblemSpec(
         name="formation",
         solver=RECOMMENDED_SOLVER,
-        separation=S.SeparationSpec(margin=0.1),
+        separation=S.SeparationSpec(margin=0.1, vertical_margin=0.1),
         obstacles=S.ObstaclesSpec(margin=0.1),
     )
     assert dataclasses.replace(spec, scenario=None) == expected

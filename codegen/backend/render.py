@@ -102,8 +102,8 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "u_max": [rust_float(v) for v in spec.inputs.max],
         "u_ref": [rust_float(v) for v in u_ref],
         "rate_max": [rust_float(v) for v in spec.inputs.rate_max],
-        "r_pair": rust_float(spec.separation.outer_radius),
-        "half_height": rust_float(spec.separation.outer_half_height),
+        "r_pair": rust_float(spec.separation.planning_radius),
+        "half_height": rust_float(spec.separation.planning_half_height),
         "obs_margin": rust_float(spec.obstacles.margin),
         "solver": {
             "tolerance": rust_float(s.tolerance),

@@ -656,18 +656,6 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         F_NONNEG,
         "Back-off added to the half-height L when planning (the cylinder's vertical edge), m.",
     ),
-    "separation.soft_margin": Leaf(
-        F_NONNEG,
-        "Width of a band around the planning cylinder "
-        "(radius and half-height) that is penalised softly "
-        "(soft_weight x depth^2, not a constraint), m.",
-    ),
-    "separation.soft_weight": Leaf(
-        F_NONNEG,
-        "Weight of the soft band: soft_weight times the "
-        "squared depth (about metres) into the band, per pair and "
-        "predicted state.",
-    ),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(
         Int(ge=0), "Obstacle slots M in p (fixed at build time); an unused slot has r = 0."

@@ -172,8 +172,6 @@ class SeparationSpec(_Spec):
     half_height: float = 1.0
     margin: float = 0.0  # added to r_safety when planning, m
     vertical_margin: float = 0.0  # added to the half-height L when planning, m
-    soft_margin: float = 0.0  # a band beyond the planning cylinder, penalised softly, m
-    soft_weight: float = 1000.0  # weight of the soft band's squared depth (metres)
 
     @property
     def planning_radius(self) -> float:
@@ -185,16 +183,6 @@ class SeparationSpec(_Spec):
         """L + vertical_margin: the half-height the controller plans with (the back-off of the
         cylinder's vertical edge, where the product form of h is flat)."""
         return self.half_height + self.vertical_margin
-
-    @property
-    def outer_radius(self) -> float:
-        """planning_radius + soft_margin: beyond it a pair term is exactly zero."""
-        return self.planning_radius + self.soft_margin
-
-    @property
-    def outer_half_height(self) -> float:
-        """planning_half_height + soft_margin: beyond it a pair term is exactly zero."""
-        return self.planning_half_height + self.soft_margin
 
 
 @dataclass(frozen=True)

@@ -76,22 +76,6 @@ def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     return g
 
 
-def pair_soft_share(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
-    """The soft band's share of psi: soft_weight [d]_+^2, with d the normalised depth (about
-    metres near the wall) into the cylinder grown by ``separation.soft_margin``. A cost, not a
-    constraint: it keeps plans off the constraint's edge without making the OCP infeasible."""
-    sep = spec.separation
-    big_l, rs = sep.outer_half_height, sep.outer_radius
-    dz = pi[2] - pl[2]
-    d = (
-        pos(big_l - dz)
-        * pos(big_l + dz)
-        * (rs**2 - (pi[0] - pl[0]) ** 2 - (pi[1] - pl[1]) ** 2)
-        / (big_l**2 * 2 * rs)
-    )
-    return sep.soft_weight * pos(d) ** 2
-
-
 def rate_g(u: ca.SX, u_prev: ca.SX, spec: ProblemSpec) -> ca.SX:
     """The four rate constraints g <= 0: prev - now - d, now - prev - d for phi_ref, theta_ref."""
     d_phi, d_theta = spec.inputs.rate_max
@@ -161,8 +145,6 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
     pl = ca.SX.sym("pos_l", 3)
     g_pair = pair_g(pi, pl, spec)
     phi_pair = penalty_share(g_pair, y1, c)
-    if spec.separation.soft_margin > 0 and spec.separation.soft_weight > 0:
-        phi_pair = phi_pair + pair_soft_share(pi, pl, spec)
     pair = ca.Function(
         "pair",
         [pi, pl, y1, c],

@@ -14,7 +14,7 @@ import casadi as ca
 
 from codegen.spec.layout import NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.kernels import Kernels, build_kernels, pair_soft_share, pos
+from codegen.symbolic.kernels import Kernels, build_kernels, pos
 
 
 @dataclass(frozen=True)
@@ -29,12 +29,11 @@ class Ocp:
     cost: ca.SX  #: l(z, p), the j = 0 state term included
     f: ca.SX  #: F(z, p) = [g(z, p)]_+ >= 0, want 0 (docs/model.md's h terms)
     positions: ca.SX  #: predicted positions, (N * Na) x 3 rows for j = 1..N, agent-minor
-    soft: ca.SX  #: the separation soft band's share of psi (0 without a soft band)
 
     def functions(self) -> dict[str, ca.Function]:
-        """CasADi Functions: l(z,p), F(z,p), psi(z,p,c) = l + soft + c |F|^2, its gradient."""
+        """CasADi Functions: l(z,p), F(z,p), psi(z,p,c) = l + c |F|^2 and its gradient."""
         c = ca.SX.sym("c")
-        psi = self.cost + self.soft + c * ca.sumsqr(self.f)
+        psi = self.cost + c * ca.sumsqr(self.f)
         return {
             "cost": ca.Function("cost", [self.z, self.p], [self.cost]),
             "f": ca.Function("f", [self.z, self.p], [self.f]),
@@ -67,8 +66,6 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         return z[o : o + NU]
 
     cost = ca.SX(0)
-    soft = ca.SX(0)
-    banded = spec.separation.soft_margin > 0 and spec.separation.soft_weight > 0
     xs = list(x0)
     positions = []
     f_obs, f_sep, f_rate = [], [], []
@@ -87,10 +84,8 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
                 f_obs.append(pos(k.obs(xs[i][:3], obstacles[s], 0, 1)[0]))
         for i, other in lay.pairs():
             f_sep.append(pos(k.pair(xs[i][:3], xs[other][:3], 0, 1)[0]))
-            if banded:
-                soft += pair_soft_share(xs[i][:3], xs[other][:3], spec)
     for i in range(na):
         cost += k.term(xs[i], x_ref[i])[0]
     f = ca.vertcat(*f_obs, *f_sep, *f_rate)
     assert f.shape[0] == lay.n_f
-    return Ocp(spec, lay, k, z, p, cost, f, ca.vertcat(*positions), soft)
+    return Ocp(spec, lay, k, z, p, cost, f, ca.vertcat(*positions))
