@@ -64,3 +64,12 @@ class TransportUnavailable(RuntimeError):
 
 class InProcessError(TransportUnavailable):
     """The crate's shared library is missing, cannot be loaded or does not match its manifest."""
+
+
+class PlantUnavailable(TransportUnavailable):
+    """A plant cannot be flown here (its optional dependency, e.g. rotorpy, is missing);
+    the message says what to install."""
+
+
+class IdentificationError(ValueError):
+    """A flight log cannot identify the model: names the column, row or parameter to blame."""

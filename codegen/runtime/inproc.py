@@ -37,23 +37,14 @@ from codegen.runtime.client import Solver, SolverConnectionError, SolverError, r
 
 __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport", "library_path"]
 
-#: The C ABI versions this binding speaks (CNMPC_ABI_VERSION of the header); the newest first.
-ABI_VERSIONS = (3, 2)
-ABI_VERSION = ABI_VERSIONS[0]
-STATUS_NAMES = (
-    "Converged",
-    "NotConvergedIterations",
-    "NotConvergedOutOfTime",
-    "NotConvergedNotFiniteComputation",
-    "ConvergedUnreachable",
-)
-NOT_FINITE = 3
-SOURCE_NAMES = ("client", "warm", "cold")  # CNMPC_SOURCE_*
-ERR_SOLVER = 2000
+#: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header). Older crates are
+#: refused with a message to rebuild them: the warm-start policy lives only in the crate
+#: (``cnmpc_solve_next``), so no older policy is kept here.
+ABI_VERSION = 3
 
 
-class _Report2(ctypes.Structure):
-    """`cnmpc_report` of ABI version 2."""
+class _Report(ctypes.Structure):
+    """`cnmpc_report` of the header."""
 
     _fields_ = [
         ("exit_status", c_int32),
@@ -68,16 +59,8 @@ class _Report2(ctypes.Structure):
         ("penalty", c_double),
         ("solve_time_ms", c_double),
         ("violations", c_double * 3),
+        ("initial_guess_source", c_int32),
     ]
-
-
-class _Report(ctypes.Structure):
-    """`cnmpc_report` of the header (ABI version 3: version 2 plus the guess source)."""
-
-    _fields_ = [*_Report2._fields_, ("initial_guess_source", c_int32)]
-
-
-_REPORTS = {3: _Report, 2: _Report2}
 
 
 _DP = POINTER(c_double)
@@ -100,9 +83,8 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_shift_warm_start": (c_int32, [_DP, c_size_t]),
-}
-#: Functions of ABI version 3 on.
-_SIGNATURES_3: dict[str, tuple[Any, list]] = {
+    "cnmpc_exit_status_name": (c_char_p, [c_int32]),
+    "cnmpc_guess_source_name": (c_char_p, [c_int32]),
     "cnmpc_solve_next": (
         c_int32,
         [
@@ -174,18 +156,18 @@ def _load(path: Path, man: dict) -> ctypes.CDLL:
         hint = f" (the crate was built for {target}, not this machine)" if target else ""
         raise InProcessError(f"cannot load {path}: {e}{hint}") from e
     abi = lib.cnmpc_abi_version()
-    if abi not in _REPORTS:
+    if abi != ABI_VERSION:
         raise InProcessError(
-            f"{path} speaks C ABI version {abi}, this cnmpc-gen "
-            f"{ABI_VERSIONS} (rebuild the crate with this cnmpc-gen)"
+            f"{path} speaks C ABI version {abi}, this cnmpc-gen {ABI_VERSION} (rebuild the "
+            "crate with this cnmpc-gen: cnmpc-gen build PROBLEM.yaml --force)"
         )
-    for name, (restype, argtypes) in {**_SIGNATURES, **(_SIGNATURES_3 if abi >= 3 else {})}.items():
+    for name, (restype, argtypes) in _SIGNATURES.items():
         fn = getattr(lib, name, None)
         if fn is None:
             raise InProcessError(f"{path} has no function {name}: rebuild the crate")
         fn.restype, fn.argtypes = restype, argtypes
     facts = {
-        "sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_REPORTS[abi])),
+        "sizeof(cnmpc_report)": (lib.cnmpc_report_size(), ctypes.sizeof(_Report)),
         "n_z": (lib.cnmpc_nz(), man["n_z"]),
         "n_p": (lib.cnmpc_np(), man["n_p"]),
         "n_f": (lib.cnmpc_nf(), man["n_f"]),
@@ -239,10 +221,7 @@ class InProcessTransport:
         self._z = np.zeros(man["n_z"])
         self._y0 = np.zeros(man["n_f"])
         self._y = np.zeros(man["n_f"])
-        self._last = np.zeros(man["n_z"])
-        self._has_last = False
-        self._abi = self._lib.cnmpc_abi_version()
-        self._report = _REPORTS[self._abi]()
+        self._report = _Report()
         self._guess = np.zeros(man["n_z"])
         self._lock = threading.Lock()
         self._closed = False
@@ -266,7 +245,6 @@ class InProcessTransport:
         guess starts cold."""
         with self._lock:
             self._check_open()
-            self._has_last = False
             self._raise(self._lib.cnmpc_reset_warm_start(self._handle))
 
     def close(self) -> None:
@@ -319,7 +297,7 @@ class InProcessTransport:
         r = self._report
         obstacle, separation, rate = r.violations
         return {
-            "exit_status": STATUS_NAMES[r.exit_status],
+            "exit_status": self._lib.cnmpc_exit_status_name(r.exit_status).decode(),
             "num_outer_iterations": r.num_outer_iterations,
             "num_inner_iterations": r.num_inner_iterations,
             "last_problem_norm_fpr": r.last_problem_norm_fpr,
@@ -337,66 +315,30 @@ class InProcessTransport:
         }
 
     def _solve_next(self, run: dict, with_multipliers: bool) -> tuple[int, str]:
-        """One MPC step with the server's warm-start policy (docs/protocol.md, "Warm start"):
-        initial z from the client's guess, the shifted previous solution or the cold start;
-        solve into self._z / self._report; keep what the next Run starts from. Returns (code,
-        initial_guess_source). ABI 3: the crate's own cnmpc_solve_next."""
-        lib, z = self._lib, self._z
-        if self._abi >= 3:
-            guess = run.get("initial_guess")
-            if guess is not None:
-                self._guess[:] = guess
-            code = lib.cnmpc_solve_next(
-                self._handle,
-                _ptr(self._p),
-                self._p.size,
-                None if guess is None else _ptr(self._guess),
-                z.size,
-                run.get("initial_penalty") or 0.0,
-                _ptr(self._y0) if with_multipliers else None,
-                self._y0.size,
-                1 if run.get("cold_start") else 0,
-                _ptr(z),
-                z.size,
-                ctypes.byref(self._report),
-            )
-            return code, SOURCE_NAMES[self._report.initial_guess_source] if code == 0 else ""
-        return self._python_policy(run, with_multipliers)
-
-    def _python_policy(self, run: dict, with_multipliers: bool) -> tuple[int, str]:
-        """ABI 2 libraries (no cnmpc_solve_next): the same policy, copied in Python."""
-        # replaced by cnmpc_solve_next: the crate applies this policy itself (ABI 3); this
-        # Python copy goes when ABI 2 crates need not load any more (one policy, in the crate).
+        """One MPC step through the crate's own warm-start policy (``cnmpc_solve_next``,
+        docs/protocol.md "Warm start"): solve into self._z / self._report. Returns (code,
+        initial_guess_source)."""
         lib, z = self._lib, self._z
         guess = run.get("initial_guess")
         if guess is not None:
-            z[:] = guess
-            code, source = lib.cnmpc_reset_warm_start(self._handle), "client"
-        elif self._has_last and not run.get("cold_start", False):
-            z[:] = self._last
-            code, source = lib.cnmpc_shift_warm_start(_ptr(z), z.size), "warm"
-        else:
-            lib.cnmpc_cold_start(_ptr(z), z.size)
-            code, source = lib.cnmpc_reset_warm_start(self._handle), "cold"
-        if code != 0:
-            return code, source
-        code = lib.cnmpc_solve_with(
+            self._guess[:] = guess
+        code = lib.cnmpc_solve_next(
             self._handle,
             _ptr(self._p),
             self._p.size,
-            _ptr(z),
+            None if guess is None else _ptr(self._guess),
             z.size,
             run.get("initial_penalty") or 0.0,
             _ptr(self._y0) if with_multipliers else None,
             self._y0.size,
+            1 if run.get("cold_start") else 0,
+            _ptr(z),
+            z.size,
             ctypes.byref(self._report),
         )
-        if code == ERR_SOLVER:
-            self._has_last = False  # as the server: a failed solver starts afresh
-        elif code == 0 and self._report.exit_status != NOT_FINITE:
-            self._last[:] = z
-            self._has_last = True
-        return code, source
+        if code != 0:
+            return code, ""
+        return code, lib.cnmpc_guess_source_name(self._report.initial_guess_source).decode()
 
 
 def InProcessSolver(

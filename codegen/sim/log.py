@@ -39,9 +39,12 @@ _ARRAYS = (
 class SimLog:
     """Everything a closed-loop run produced; K steps, Na agents.
 
-    States are the plant's (measured) states; ``u[k]`` was applied from ``t[k]`` to ``t[k+1]``
-    and computed with reference ``x_ref[k]``. ``obstacles`` are the nominal rows
-    (ox, oy, oz, r, l) sent to the solver (it adds its planning margin itself).
+    ``x`` is the plant's TRUE state (every safety and tracking figure uses it);
+    ``x_measured`` is what the controller was sent, when it differs (measurement noise, a
+    realistic plant: docs/plant.md), else None (also in logs written before it). ``u[k]``
+    was applied from ``t[k]`` to ``t[k+1]`` and computed with reference ``x_ref[k]``.
+    ``obstacles`` are the nominal rows (ox, oy, oz, r, l) sent to the solver (it adds its
+    planning margin itself).
     ``recovered[k]`` is True when step k was flown on the fallback plan (the solver gave no
     usable answer: docs/simulation.md, "Faults"); logs written before it load as all False.
     """
@@ -69,6 +72,10 @@ class SimLog:
     #: (K, N, Na, 3) predicted positions of every step's plan (j = 1..N), when logged
     #: (``simulate(..., log_predictions=True)``); NaN for a step without a plan.
     predictions: np.ndarray | None = None
+    #: (K+1, Na, 8) measured states sent to the controller; None: the true states ``x``.
+    x_measured: np.ndarray | None = None
+    #: the plant that was flown (codegen.sim.plants.Plant.describe()); None in older logs.
+    plant: dict | None = None
 
     @property
     def steps(self) -> int:
@@ -113,6 +120,9 @@ class SimLog:
                 ],
                 dtype=float,
             ).reshape(k, -1, na, 3)
+        if kw.get("x_measured") is not None:
+            xm = np.asarray(kw["x_measured"], dtype=float)
+            kw["x_measured"] = xm.reshape(kw["x"].shape)
         if k == 0:
             na = kw["u_prev0"].shape[0]
             kw["u"] = kw["u"].reshape(0, na, NU)

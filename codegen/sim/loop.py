@@ -2,10 +2,12 @@
 
 Every Ts the loop sends the measured state, the previous input, the references and the
 obstacles (one parameter p, :meth:`codegen.spec.layout.Layout.pack_p`) to the solver, applies the
-first input of the answer to the plant and records everything. The plant is the forward-Euler
-model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian noise
-(problem.md, "Closed-loop simulation"). The solver keeps its own warm start (the previous
-solution shifted by one step).
+first input of the answer to the plant and records everything. The plant is a
+:class:`codegen.sim.plants.Plant` (``scenario.plant``, docs/plant.md): by default the
+forward-Euler model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian
+noise (problem.md, "Closed-loop simulation"), or rotorpy's quadrotor. The controller is sent
+the plant's *measured* state (the seam where an estimator goes); the log keeps the true state
+too. The solver keeps its own warm start (the previous solution shifted by one step).
 
 The loop talks to a client ``Solver`` (codegen.runtime.client) over any transport
 (``codegen.runtime.open_solver``): the crate's TCP server (the deployment path, default), its C
@@ -29,6 +31,7 @@ from codegen.backend.manifest import Manifest, read_manifest
 from codegen.runtime import open_solver
 from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
 from codegen.sim.log import SimLog
+from codegen.sim.plants import Plant, make_plant, noise_vector, with_plant
 from codegen.spec.layout import NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import euler_np
@@ -84,10 +87,7 @@ def effective_spec(spec: ProblemSpec) -> ProblemSpec:
 
 def noise_std(spec: ProblemSpec) -> np.ndarray:
     """Per-state standard deviation of the plant noise, shape (8,)."""
-    if spec.scenario is None:
-        raise ValueError(f"problem {spec.name!r} has no scenario (no plant noise to draw)")
-    n = spec.scenario.noise
-    return np.array([n.position] * 3 + [n.velocity] * 3 + [n.attitude] * 2, dtype=float)
+    return noise_vector(spec)
 
 
 def plant_step(
@@ -115,6 +115,7 @@ def simulate(
     seed: int | None = None,
     progress: Progress | None = None,
     log_predictions: bool = False,
+    plant: Plant | str | None = None,
 ) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
 
@@ -122,12 +123,17 @@ def simulate(
     kind of ``codegen.runtime.TRANSPORTS`` to open (and close) one.
     ``steps``: controller steps (default: the scenario's duration / Ts); ``seed``: noise seed
     (default: ``scenario.seed``). ``log_predictions``: also record every step's predicted
-    positions (the plan, for the replay). Raises ValueError when the crate does not fit the
-    spec.
+    positions (the plan, for the replay). ``plant``: a :class:`codegen.sim.plants.Plant`, a
+    ``--plant`` text (``model``, ``rotorpy``, ``rotorpy:VEHICLE``: replaces
+    ``scenario.plant``'s name and vehicle) or None (``scenario.plant``). Raises ValueError
+    when the crate does not fit the spec.
     """
-    sc = spec.scenario
-    if sc is None:
+    if spec.scenario is None:
         raise ValueError(f"problem {spec.name!r} has no scenario section to simulate")
+    if isinstance(plant, str):
+        spec = with_plant(spec, plant)
+    sc = spec.scenario
+    assert sc is not None
     if crate_dir is None:  # a controller without a crate (e.g. the exact IPOPT baseline)
         if isinstance(solver, str) or solver.manifest is None:
             raise ValueError("simulate() without crate_dir needs a Solver with a manifest")
@@ -144,16 +150,21 @@ def simulate(
         raise ValueError(f"steps must be >= 0, got {k_max}")
     seed = sc.seed if seed is None else int(seed)
     rng = np.random.default_rng(seed)
-    std = noise_std(spec)
     na = spec.agents
+    fixed_delay, delay_solve = sc.plant.delay, sc.plant.delay_solve
+    if fixed_delay >= ts:
+        raise ValueError(f"scenario.plant.delay ({fixed_delay} s) must be < horizon.ts ({ts} s)")
+    flown = make_plant(spec, rng) if plant is None or isinstance(plant, str) else plant
 
     x = np.zeros((na, NX))
     x[:, :3] = np.asarray(sc.start, float)
+    flown.reset(x)
+    x_meas = flown.measured(rng)
     hover = np.array([spec.model.g, 0.0, 0.0])
     u_prev = np.tile(hover, (na, 1))
     obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
 
-    xs, us, refs = [x.copy()], [], []
+    xs, xms, us, refs, delays = [x.copy()], [x_meas.copy()], [], [], []
     solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
     preds: list[np.ndarray] = []
     t_wall = time.perf_counter()
@@ -162,7 +173,7 @@ def simulate(
         for k in range(k_max):
             x_ref = np.zeros((na, NX))
             x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
-            p = lay.pack_p(x, u_prev, x_ref, obstacles)
+            p = lay.pack_p(x_meas, u_prev, x_ref, obstacles)
             t0 = time.perf_counter()
             try:
                 step = ctl.solve_raw(p, step=k)
@@ -172,9 +183,13 @@ def simulate(
                 ) from e
             rt_ms.append((time.perf_counter() - t0) * 1e3)
             u = np.asarray(step.u0, dtype=float).reshape(na, NU)
-            x = plant_step(x, u, spec, rng, std)
+            delay = fixed_delay + (rt_ms[-1] * 1e-3 if delay_solve else 0.0)
+            delays.append(min(delay, ts))
+            x = flown.step(u, ts, delay)
+            x_meas = flown.measured(rng)
             u_prev = u
             xs.append(x.copy())
+            xms.append(x_meas.copy())
             us.append(u.copy())
             refs.append(x_ref)
             r = step.solution
@@ -190,9 +205,13 @@ def simulate(
                 progress(k + 1, k_max, (k + 1) * ts, solve_ms[-1])
         name = getattr(sv.transport, "name", type(sv.transport).__name__)
     wall = time.perf_counter() - t_wall
+    x_true, x_seen = np.stack(xs), np.stack(xms)
+    plant_info = flown.describe()
+    if any(delays):
+        plant_info["delays_s"] = delays
     return SimLog(
         t=np.arange(k_max + 1) * ts,
-        x=np.stack(xs),
+        x=x_true,
         u=np.asarray(us, float).reshape(k_max, na, NU),
         x_ref=np.asarray(refs, float).reshape(k_max, na, NX),
         u_prev0=np.tile(hover, (na, 1)),
@@ -220,6 +239,8 @@ def simulate(
             if log_predictions
             else None
         ),
+        x_measured=None if np.array_equal(x_seen, x_true) else x_seen,
+        plant=plant_info,
     )
 
 

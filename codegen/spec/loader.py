@@ -39,6 +39,7 @@ from codegen.spec.models import (
     ModelSpec,
     NoiseSpec,
     ObstaclesSpec,
+    PlantSpec,
     ProblemSpec,
     RandomFamilySpec,
     ReferenceChange,
@@ -48,6 +49,7 @@ from codegen.spec.models import (
     SolverSpec,
     SwapFamilySpec,
     WeightsSpec,
+    WindSpec,
     line_positions,
 )
 
@@ -831,6 +833,50 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario.description": Leaf(
         Nullable(Str()), "One line for logs and reports; null: none, or the generator's."
     ),
+    "scenario.plant": Section(
+        PlantSpec, "What the loop flies (docs/plant.md): plant, noise mode, delay, wind."
+    ),
+    "scenario.plant.name": Leaf(
+        Choice("model", "rotorpy"),
+        "`model`: the prediction model (forward Euler); `rotorpy`: rotorpy's quadrotor "
+        "(optional extra `cnmpc-gen[rotorpy]`).",
+    ),
+    "scenario.plant.vehicle": Leaf(
+        Choice("hummingbird", "crazyflie"), "rotorpy vehicle (ignored by the model plant)."
+    ),
+    "scenario.plant.noise_mode": Leaf(
+        Nullable(Choice("process", "measurement", "none")),
+        "`process`: scenario.noise added to the state every step; `measurement`: added to "
+        "what the controller sees only; null: process on the model, measurement on rotorpy.",
+    ),
+    "scenario.plant.delay": Leaf(
+        F_NONNEG, "Actuation delay, s (< horizon.ts): the previous input holds this long."
+    ),
+    "scenario.plant.delay_solve": Leaf(
+        Bool(), "Add each step's measured solve time (round trip) to the delay."
+    ),
+    "scenario.plant.inner_dt": Leaf(
+        Float(gt=0, le=0.01), "rotorpy integration step inside each period, s."
+    ),
+    "scenario.plant.integrator": Leaf(
+        Choice("rk4", "rk45"),
+        "rotorpy integrator per inner step: `rk4` (fixed step, fast) or `rk45` "
+        "(rotorpy's own Multirotor.step, scipy's adaptive RK45).",
+    ),
+    "scenario.plant.wind": Section(WindSpec, "Wind profile, world frame (rotorpy and model)."),
+    "scenario.plant.wind.kind": Leaf(
+        Choice("none", "constant", "sinusoid", "ladder"),
+        "`constant`: velocity; `sinusoid`: velocity + amplitude sin(2 pi frequency "
+        "(t + phase)); `ladder`: steps levels from min to max, each held duration s.",
+    ),
+    "scenario.plant.wind.velocity": Leaf(_POINT, "Mean wind [wx, wy, wz], m/s."),
+    "scenario.plant.wind.amplitude": Leaf(Vec(3, F_NONNEG), "Gust amplitude per axis, m/s."),
+    "scenario.plant.wind.frequency": Leaf(Vec(3, F_NONNEG), "Gust frequency per axis, Hz."),
+    "scenario.plant.wind.phase": Leaf(_POINT, "Gust phase offset per axis, s."),
+    "scenario.plant.wind.min": Leaf(_POINT, "Ladder: lowest level per axis, m/s."),
+    "scenario.plant.wind.max": Leaf(_POINT, "Ladder: highest level per axis (>= min), m/s."),
+    "scenario.plant.wind.duration": Leaf(Vec(3, F_POS), "Ladder: time a level is held, s."),
+    "scenario.plant.wind.steps": Leaf(Vec(3, Int(ge=1)), "Ladder: number of levels per axis."),
 }
 
 
@@ -1015,8 +1061,24 @@ def _check_family(values: dict[str, Any], entries: dict[str, _Node], path: str, 
     return not issues
 
 
+def _check_wind(values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx) -> bool:
+    lo, hi = values.get("min"), values.get("max")
+    if lo is None or hi is None:
+        return True
+    ok = True
+    blame = entries.get("max") or entries.get("min")
+    for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
+        if b < a and blame is not None:
+            ctx.add(
+                blame, f"{path}.max[{k}]", f"must be >= {path}.min[{k}] ({_fmt(a)}), got {_fmt(b)}"
+            )
+            ok = False
+    return ok
+
+
 _CHECKS: dict[str, Callable[[dict[str, Any], dict[str, _Node], str, _Ctx], bool]] = {
     "inputs": _check_inputs,
+    "scenario.plant.wind": _check_wind,
     "scenario": _check_scenario,
     "scenario.generator.random": _check_family,
     "scenario.generator.swap": _check_family,

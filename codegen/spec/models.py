@@ -311,6 +311,39 @@ class GeneratorSpec(_Spec):
 
 
 @dataclass(frozen=True)
+class WindSpec(_Spec):
+    """A wind profile (world frame, m/s): ``constant`` = ``velocity``; ``sinusoid`` =
+    ``velocity`` + amplitude * sin(2 pi frequency (t + phase)) per axis (gusts about a mean);
+    ``ladder`` = rotorpy's LadderWind, ``steps`` levels from ``min`` to ``max``, each held
+    ``duration`` seconds."""
+
+    kind: str = "none"  # none | constant | sinusoid | ladder
+    velocity: Vec3 = (0.0, 0.0, 0.0)  # mean wind, m/s (constant, sinusoid)
+    amplitude: Vec3 = (0.0, 0.0, 0.0)  # gust amplitude per axis, m/s (sinusoid)
+    frequency: Vec3 = (0.2, 0.2, 0.2)  # gust frequency per axis, Hz (sinusoid)
+    phase: Vec3 = (0.0, 0.0, 0.0)  # gust phase offset per axis, s (sinusoid)
+    min: Vec3 = (0.0, 0.0, 0.0)  # lowest level per axis, m/s (ladder)
+    max: Vec3 = (1.0, 1.0, 0.0)  # highest level per axis, m/s (ladder)
+    duration: Vec3 = (2.0, 2.0, 2.0)  # time each level is held, s (ladder)
+    steps: tuple[int, int, int] = (5, 5, 1)  # levels per axis (ladder)
+
+
+@dataclass(frozen=True)
+class PlantSpec(_Spec):
+    """What the closed loop flies (docs/plant.md): the prediction model or rotorpy's vehicle,
+    the noise mode, the actuation delay and the wind."""
+
+    name: str = "model"  # model | rotorpy
+    vehicle: str = "hummingbird"  # hummingbird | crazyflie (rotorpy)
+    noise_mode: str | None = None  # process | measurement | none; None: by plant
+    delay: float = 0.0  # fixed actuation delay, s (< horizon.ts)
+    delay_solve: bool = False  # also wait the measured solve time (round trip) per step
+    inner_dt: float = 0.005  # rotorpy integration step inside a period, s
+    integrator: str = "rk4"  # rk4 (fixed step) | rk45 (rotorpy's Multirotor.step, scipy)
+    wind: WindSpec = field(default_factory=WindSpec)
+
+
+@dataclass(frozen=True)
 class ScenarioSpec(_Spec):
     """A closed-loop simulation: start, reference schedule, obstacles, noise.
 
@@ -327,6 +360,7 @@ class ScenarioSpec(_Spec):
     outer_iterations: int | None = None  # overrides solver.max_outer_iterations in this run
     generator: GeneratorSpec | None = None  # the family that generated this scenario, if any
     description: str | None = None  # one line for logs and reports
+    plant: PlantSpec = field(default_factory=PlantSpec)  # what the loop flies
 
     def num_steps(self, ts: float) -> int:
         """Number of controller steps in ``duration``."""

@@ -838,8 +838,8 @@ mod tests {
     use std::ffi::CStr;
 
     fn parameter() -> Vec<f64> {
-        let mut x0 = vec![0.0; NA * NX];
-        let mut xr = vec![0.0; NA * NX];
+        let mut x0 = [0.0; NA * NX];
+        let mut xr = [0.0; NA * NX];
         let mut up = [0.0; NA * NU];
         for i in 0..NA {
             let y = 0.5 * i as f64;
