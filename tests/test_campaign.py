@@ -383,6 +383,9 @@ def test_report_names_the_worst_flights_and_their_logs_exist(local_run):
     for r in rows[:3]:
         assert r["flight_id"] in section and r["replay"] in section
         assert (local_run / results.LOGS / r["flight_id"] / "log.json").is_file()
+        # the kept flights have their interactive replay, linked from the report
+        assert (local_run / results.LOGS / r["flight_id"] / "replay.html").is_file()
+        assert f"{results.LOGS}/{r['flight_id']}/replay.html" in report
     assert not (local_run / results.LOGS / rows[3]["flight_id"]).exists()
     assert (local_run / "report" / "cdf_separation.png").is_file()
     # rebuilt from the table alone

@@ -257,6 +257,8 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
     for i, r in enumerate(worst_list, 1):
         log = out_dir / results.LOGS / r["flight_id"] / LOG_NAME
         link = f"[log]({results.LOGS}/{r['flight_id']}/{LOG_NAME})" if log.is_file() else "-"
+        if (log.parent / "replay.html").is_file():
+            link += f", [replay]({results.LOGS}/{r['flight_id']}/replay.html)"
         lines.append(
             f"| {i} | {r['scenario']}, Na {r['agents']}, seed {r['seed']}, "
             f"{r['controller']} | {r['variant']} | {_f(r['safety_margin_m'])} | "

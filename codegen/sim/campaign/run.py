@@ -128,6 +128,16 @@ def _write_failure(out_dir: Path, res: FlightResult) -> None:
     )
 
 
+def _write_replay(log: SimLog, folder: Path) -> None:
+    """replay.html next to a kept log, when plotly (the `view` extra) is installed."""
+    try:
+        from codegen.sim.replay import write_replay
+
+        write_replay(log, folder)
+    except ImportError:
+        pass  # the report then links the log only
+
+
 def _keep_logs(
     out_dir: Path, candidates: dict[str, SimLog], keep: int, matrix_ids: set[str]
 ) -> list[str]:
@@ -138,6 +148,7 @@ def _keep_logs(
     for fid in worst:
         if fid in candidates:
             candidates[fid].save(logs / fid)
+            _write_replay(candidates[fid], logs / fid)
     if logs.is_dir():
         for d in logs.iterdir():
             if d.name in matrix_ids and d.name not in worst and (d / LOG_NAME).is_file():

@@ -1,0 +1,165 @@
+# yaml-language-server: $schema=problem.schema.json
+# Excitation flight for model identification (docs/plant.md, "Identification").
+#
+# The formation's controller settings, flown through a reference schedule that jumps every 2 s
+# to a new pseudo-random point (x, y and altitude), so that thrust, roll and pitch commands
+# and the velocities on all three axes vary widely and independently: a log rich enough for
+# `cnmpc-gen identify` to fit tau, K and damping. Fly it on either plant:
+#   cnmpc-gen simulate problems/excitation.yaml --plant rotorpy --out runs/excite
+#   cnmpc-gen identify runs/excite/log.json --out runs/excite/model.yaml --figure runs/excite/fit.png
+#
+# Units: metres, seconds, radians; thrust T is a mass-normalised acceleration (m/s^2).
+
+name: excitation           # letters, digits, _; names the generated crate
+agents: 2                  # Na (any: the agents fly a line 1.5 m apart)
+
+horizon:
+  N: 30                    # prediction steps (30 * 0.05 s = 1.5 s look-ahead)
+  ts: 0.05                 # sampling time = forward-Euler step = controller period, s
+
+# Per-agent model, state x = [px, py, pz, vx, vy, vz, phi, theta], input u = [T, phi_ref, theta_ref]:
+#   p' = v,  v' = R(phi, theta) [0, 0, T] - [0, 0, g] - diag(damping) v,
+#   phi' = (K_phi phi_ref - phi) / tau_phi,  theta' = (K_theta theta_ref - theta) / tau_theta
+model:
+  g: 9.82                  # gravity, m/s^2
+  tau_phi: 0.5             # roll time constant, s
+  tau_theta: 0.5           # pitch time constant, s
+  K_phi: 1.0               # roll gain
+  K_theta: 1.0             # pitch gain
+  damping: [0.1, 0.1, 0.2] # linear drag [Ax, Ay, Az], 1/s
+
+# Diagonal weights of the stage cost |x_ref - x|^2_Qx + |u_ref - u|^2_Qu + |u - u_prev|^2_Qdu.
+weights:
+  #    px py pz  vx vy vz phi theta
+  Qx: [5, 5, 20, 3, 3, 3, 8, 8]
+  #    T  phi_ref theta_ref
+  Qu: [5, 10, 10]
+  Qdu: [10, 25, 25]        # penalises input changes between steps (and against u_prev)
+  Qn: null                 # terminal weight at j = N; null = same as Qx
+
+inputs:
+  #     T     phi_ref  theta_ref
+  min: [5.0,  -0.4,    -0.4]   # hard box, enforced by projection
+  max: [13.5,  0.4,     0.4]
+  rate_max: [0.07, 0.07]       # largest change of phi_ref, theta_ref per step (penalised), rad
+  reference: null              # u_ref; null = hover [g, 0, 0]
+
+# Agents i and l must not come closer than r_safety horizontally while within half_height
+# vertically (a cylinder around each agent); penalised at every predicted state.
+separation:
+  r_safety: 0.4            # m
+  half_height: 1.0         # L, m
+  margin: 0.1              # back-off the controller plans with (r_safety + margin) against
+                           # plant noise; the paper: 0.0. m
+  vertical_margin: 0.1     # back-off of the vertical edge (plans with L + vertical_margin)
+                           # for pairs passing one above the other; the paper: 0.0. m
+
+obstacles:
+  capacity: 0              # obstacle slots in the run-time parameter (fixed at build time)
+  margin: 0.1              # added to every active obstacle radius when planning (paper: 0.0), m
+
+# Outer loop around PANOC. These are cnmpc-gen's recommended settings; the paper's are
+# method: penalty, scaling: none, initial_penalty: 10, max_outer_iterations: 4,
+# max_inner_iterations: 500, no dual warm start, unreachable_ratio: null, margins 0 (the schema
+# defaults, and the `paper` configuration of `cnmpc-gen bench`). See docs/solver.md for why.
+solver:
+  method: alm              # penalty (the paper) | alm (augmented Lagrangian)
+  initial_penalty: 1000.0  # c0 (the paper: 10)
+  penalty_update_factor: 10.0
+  max_penalty: 1.0e6       # cap on c; null = none (the paper)
+  max_outer_iterations: 10
+  max_inner_iterations: 150    # PANOC iterations per inner problem (the paper: 500)
+  tolerance: 1.0e-4            # PANOC fixed-point residual
+  initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
+  infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
+  lbfgs_memory: 10
+  max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
+  scaling: normalized      # none (the paper) | normalized (scale the constraint families alike)
+  warm_start_duals: true   # start each solve from the previous multipliers and penalty
+  unreachable_ratio: 0.9   # a violated term a penalty increase shrank by less than 10 % is
+                           # unreachable (fixed by x0): it stops counting; null = never
+
+server:
+  ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces
+  port: 8333
+  max_request_bytes: 1048576
+  read_timeout_ms: 5000
+  token: null              # shared secret clients must send; null = none
+
+# 40 s of reference jumps (generated once with numpy seed 2026, written out here): each
+# change moves the whole line's centre to a new point in x in [-2, 2], y in [-1.5, 1.5],
+# altitude in [0.6, 1.8] m.
+scenario:
+  duration: 40.0           # s
+  seed: 0                  # noise seed
+  noise:                   # the paper's standard deviations
+    position: 0.01         # m
+    velocity: 0.005        # m/s
+    attitude: 0.001        # rad
+  start:
+    line: {center: [0, 0, 0], axis: [0, 1, 0], spacing: 1.5}
+  references:
+    - at: 0.0
+      positions:
+        line: {center: [0, 0, 1.2], axis: [0, 1, 0], spacing: 1.5}
+    - at: 2.0
+      positions:
+        line: {center: [-1.28, 0.42, 1.16], axis: [0, 1, 0], spacing: 1.5}
+    - at: 4.0
+      positions:
+        line: {center: [-0.52, -0.44, 1.55], axis: [0, 1, 0], spacing: 1.5}
+    - at: 6.0
+      positions:
+        line: {center: [1.62, -0.97, 1.38], axis: [0, 1, 0], spacing: 1.5}
+    - at: 8.0
+      positions:
+        line: {center: [-0.81, 1.4, 1.7], axis: [0, 1, 0], spacing: 1.5}
+    - at: 10.0
+      positions:
+        line: {center: [0.54, 0.76, 1.22], axis: [0, 1, 0], spacing: 1.5}
+    - at: 12.0
+      positions:
+        line: {center: [1.3, -0.15, 1.01], axis: [0, 1, 0], spacing: 1.5}
+    - at: 14.0
+      positions:
+        line: {center: [-0.89, -0.82, 1.23], axis: [0, 1, 0], spacing: 1.5}
+    - at: 16.0
+      positions:
+        line: {center: [-0.28, 0.49, 0.62], axis: [0, 1, 0], spacing: 1.5}
+    - at: 18.0
+      positions:
+        line: {center: [-0.21, -0.4, 0.83], axis: [0, 1, 0], spacing: 1.5}
+    - at: 20.0
+      positions:
+        line: {center: [0.38, -0.19, 0.96], axis: [0, 1, 0], spacing: 1.5}
+    - at: 22.0
+      positions:
+        line: {center: [-1.16, 1.12, 1.56], axis: [0, 1, 0], spacing: 1.5}
+    - at: 24.0
+      positions:
+        line: {center: [0.43, -0.46, 1.74], axis: [0, 1, 0], spacing: 1.5}
+    - at: 26.0
+      positions:
+        line: {center: [0.25, -0.2, 1.68], axis: [0, 1, 0], spacing: 1.5}
+    - at: 28.0
+      positions:
+        line: {center: [-0.72, 0.59, 0.98], axis: [0, 1, 0], spacing: 1.5}
+    - at: 30.0
+      positions:
+        line: {center: [-0.95, 0.6, 0.87], axis: [0, 1, 0], spacing: 1.5}
+    - at: 32.0
+      positions:
+        line: {center: [-0.03, 0.24, 0.83], axis: [0, 1, 0], spacing: 1.5}
+    - at: 34.0
+      positions:
+        line: {center: [0.92, 0.15, 1.35], axis: [0, 1, 0], spacing: 1.5}
+    - at: 36.0
+      positions:
+        line: {center: [-0.51, -0.24, 1.19], axis: [0, 1, 0], spacing: 1.5}
+    - at: 38.0
+      positions:
+        line: {center: [-0.12, 0.53, 1.29], axis: [0, 1, 0], spacing: 1.5}
+  plant:
+    name: model            # model | rotorpy (or --plant on the command line)
+    vehicle: hummingbird
+    noise_mode: null       # null: process on the model, measurement on rotorpy
