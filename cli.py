@@ -333,6 +333,15 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
     help="Give the IPOPT baseline the problem file's margins instead of 0.",
 )
 @click.option(
+    "--plant",
+    "plant",
+    default=None,
+    metavar="model|rotorpy|rotorpy:hummingbird|rotorpy:crazyflie",
+    help="What the loop flies (default: the scenario's `plant` key, else the model): the "
+    "prediction model, or rotorpy's quadrotor (optional extra cnmpc-gen[rotorpy]; "
+    "vehicle hummingbird by default). Sets scenario.plant.name and .vehicle.",
+)
+@click.option(
     "--log-predictions",
     is_flag=True,
     help="Record every step's predicted trajectories (drawn by the replay).",
@@ -350,6 +359,7 @@ def simulate_cmd(
     controller: str,
     baseline_margins: bool,
     log_predictions: bool,
+    plant: str | None,
 ) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
     from codegen.sim.log import run_dir
@@ -358,6 +368,10 @@ def simulate_cmd(
     spec = effective_spec(_load(problem, overrides, scenario))
     if spec.scenario is None:
         raise BadInput(f"{problem}: no scenario section (add one or pass --scenario)")
+    if plant is not None:
+        from codegen.sim.plants import with_plant
+
+        spec = with_plant(spec, plant)  # a bad name is a ValueError: exit 2
     if out and controller == "both":
         raise BadInput(
             "--out names one folder; with --controller both the runs go to "
@@ -365,7 +379,7 @@ def simulate_cmd(
         )
     summaries = {}
     for who in ["crate", "ipopt"] if controller == "both" else [controller]:
-        out_dir = Path(out) if out else run_dir(spec, scenario, seed, who)
+        out_dir = Path(out) if out else run_dir(spec, scenario, seed, who, plant=plant)
         summaries[who] = (
             _fly(
                 spec,
@@ -556,6 +570,51 @@ def bench_cmd(
         rows.append(row)
     write_bench(rows, Path(out), seed, steps, plots=not no_plots)
     click.echo(f"results: {Path(out) / 'bench.md'}")
+
+
+# --------------------------------------------------------------------------- identify
+
+
+@main.command("identify")
+@click.argument("log", type=click.Path(exists=True))
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False),
+    required=True,
+    metavar="FILE.yaml",
+    help="Write the identified `model:` block (a problem-file fragment) here.",
+)
+@click.option(
+    "--per-agent", is_flag=True, help="Also fit one parameter set per agent (as comments)."
+)
+@click.option(
+    "--figure",
+    "figure",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="PNG",
+    help="Save predicted (one step ahead) against measured states (needs matplotlib).",
+)
+@click.option(
+    "--g", "g", type=float, default=None, help="Gravity, m/s^2 (default: the log's, else 9.82)."
+)
+def identify_cmd(log: str, out: str, per_agent: bool, figure: str | None, g: float | None) -> None:
+    """Fit tau_phi, tau_theta, K_phi, K_theta and damping to a flight LOG (a CSV with header
+    t,agent,px,py,pz,vx,vy,vz,phi,theta,T,phi_ref,theta_ref or a simulation's log.json)."""
+    from codegen.sim.identify import identify
+
+    model = identify(log, per_agent=per_agent, g=g)  # IdentificationError (ValueError): exit 2
+    path = model.write(out)
+    click.echo(model.report())
+    click.echo(f"model: {path}")
+    if figure:
+        try:
+            click.echo(f"figure: {model.figure(figure)}")
+        except ImportError as e:
+            raise BadInput(
+                f"--figure needs matplotlib: pip install 'cnmpc-gen[plots]' ({e})"
+            ) from e
 
 
 # --------------------------------------------------------------------------- campaign

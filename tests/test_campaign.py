@@ -14,6 +14,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS, ROOT
 
+from cli import main  # noqa: E402
 from codegen.errors import ProblemFileError
 from codegen.sim.campaign import results
 from codegen.sim.campaign.executor import LocalExecutor
@@ -28,11 +29,6 @@ from codegen.sim.campaign.matrix import (
 from codegen.sim.campaign.run import FAILURE_NAME, run_campaign
 from codegen.sim.log import SimLog
 from codegen.verify import metrics
-
-sys.path.insert(0, str(ROOT / ".cli_snippets"))
-import campaign as _snippet  # noqa: E402,F401  (registers `cnmpc-gen campaign`)
-
-from cli import main  # noqa: E402
 
 RANDOM = str(PROBLEMS / "random.yaml")
 #: Tiny flights: 3 agents, 20 steps.
@@ -314,7 +310,7 @@ def test_killed_run_resumes_without_duplicates(crates_root, tmp_path):
     cmd = [
         sys.executable,
         "-c",
-        "import sys; sys.path.insert(0, '.cli_snippets'); import campaign, cli; cli.main()",
+        "import cli; cli.main()",
         "campaign",
         RANDOM,
         "--out",

@@ -73,3 +73,40 @@ def test_solve_once_reports(crates):
 def test_console_script_help():
     proc = subprocess.run([sys.executable, "-m", "cli", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "build" in proc.stdout
+
+
+def test_simulate_bad_plant_exit_2_before_building(tmp_path):
+    res = CliRunner().invoke(
+        main,
+        [
+            "simulate",
+            str(PROBLEMS / "formation.yaml"),
+            "--plant",
+            "rotorpy:blimp",
+            "--crate-dir",
+            str(tmp_path / "never"),
+            "--out",
+            str(tmp_path / "run"),
+        ],
+    )
+    assert res.exit_code == 2, res.output
+    assert "blimp" in res.output
+    assert not (tmp_path / "never").exists() and not (tmp_path / "run").exists()
+
+
+def test_every_command_is_registered():
+    """The commands the docs promise are on the `cnmpc-gen` group (cli.py holds them all)."""
+    for name in (
+        "build",
+        "validate",
+        "keys",
+        "solve",
+        "simulate",
+        "bench",
+        "campaign",
+        "identify",
+        "schema",
+        "view",
+        "serve",
+    ):
+        assert name in main.commands, name

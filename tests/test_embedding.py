@@ -407,3 +407,24 @@ def test_inprocess_loads_a_rebuilt_crate_from_the_same_path(crate, crates, tmp_p
     install(four_dir, dest)  # and back
     with InProcessSolver(dest) as s:
         assert s.dims.agents == 4 and s.solve_raw(p4).solution.size == four.data["n_z"]
+
+
+def test_python_error_codes_are_the_crates(crate):
+    """The client's protocol error codes (used by the Python transports) equal the crate's
+    one table, as its rendered C header states it."""
+    import re
+
+    from codegen.runtime import client as C
+
+    _, crate_dir, _ = crate
+    header = next((crate_dir / "include").glob("*.h")).read_text()
+    defined = {m[0]: int(m[1]) for m in re.findall(r"#define CNMPC_ERR_(\w+) (\d+)", header)}
+    for name in ("INVALID_ARGUMENT", "INITIAL_GUESS", "MULTIPLIERS", "SOLVER", "PARAMETER"):
+        assert getattr(C, f"ERR_{name}") == defined[name], name
+    assert {
+        "parameter",
+        "initial_guess",
+        "initial_lagrange_multipliers",
+        "initial_penalty",
+        "cold_start",
+    } == C.RUN_MEMBERS

@@ -34,6 +34,13 @@ def _load():
 impl = _load()
 
 ControlStep = impl.ControlStep
+ERR_INITIAL_GUESS = impl.ERR_INITIAL_GUESS
+ERR_INVALID_ARGUMENT = impl.ERR_INVALID_ARGUMENT
+ERR_MULTIPLIERS = impl.ERR_MULTIPLIERS
+ERR_PARAMETER = impl.ERR_PARAMETER
+ERR_SOLVER = impl.ERR_SOLVER
+RUN_MEMBERS = impl.RUN_MEMBERS
+error_answer = impl.error_answer
 FallbackExhaustedError = impl.FallbackExhaustedError
 FallbackPlan = impl.FallbackPlan
 ResilientController = impl.ResilientController

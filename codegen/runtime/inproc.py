@@ -33,7 +33,17 @@ from typing import Any
 import numpy as np
 
 from codegen.errors import InProcessError
-from codegen.runtime.client import Solver, SolverConnectionError, SolverError, read_manifest
+from codegen.runtime.client import (
+    ERR_INITIAL_GUESS,
+    ERR_INVALID_ARGUMENT,
+    ERR_MULTIPLIERS,
+    ERR_PARAMETER,
+    Solver,
+    SolverConnectionError,
+    SolverError,
+    error_answer,
+    read_manifest,
+)
 
 __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTransport", "library_path"]
 
@@ -187,10 +197,6 @@ def _ptr(a: np.ndarray) -> Any:
     return a.ctypes.data_as(_DP)
 
 
-def _error(code: int, message: str) -> dict:
-    return {"type": "Error", "code": int(code), "message": message}
-
-
 class InProcessTransport:
     """The solver of a built crate, loaded into this process (see the module docstring).
 
@@ -264,7 +270,7 @@ class InProcessTransport:
                 return {"Killed": request["Kill"]}
             if "Run" in request:
                 return self._run(request["Run"])
-            return _error(1000, f"unknown request kind: {sorted(request)}")
+            return error_answer(ERR_INVALID_ARGUMENT, f"unknown request kind: {sorted(request)}")
 
     # -- internals ----------------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -283,8 +289,12 @@ class InProcessTransport:
         for key, n in self._n.items():
             v = run.get(key)
             if v is not None and len(v) != n:
-                code = {"parameter": 3003, "initial_guess": 1600}.get(key, 1700)
-                return _error(code, f'wrong length of "{key}": provided {len(v)}, expected {n}')
+                code = {"parameter": ERR_PARAMETER, "initial_guess": ERR_INITIAL_GUESS}.get(
+                    key, ERR_MULTIPLIERS
+                )
+                return error_answer(
+                    code, f'wrong length of "{key}": provided {len(v)}, expected {n}'
+                )
         self._p[:] = run["parameter"]
         y0 = run.get("initial_lagrange_multipliers")
         if y0 is not None:
@@ -293,7 +303,7 @@ class InProcessTransport:
         if code == 0:
             code = self._lib.cnmpc_multipliers(self._handle, _ptr(self._y), self._y.size)
         if code != 0:
-            return _error(code, self._message())
+            return error_answer(code, self._message())
         r = self._report
         obstacle, separation, rate = r.violations
         return {

@@ -25,21 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from codegen.backend.manifest import binary_path, read_manifest
-from codegen.runtime.client import SolverConnectionError
+from codegen.runtime.client import (
+    ERR_INVALID_ARGUMENT,
+    RUN_MEMBERS,
+    SolverConnectionError,
+    error_answer,
+)
 
 __all__ = ["StdinTransport"]
-
-RUN_MEMBERS = {
-    "parameter",
-    "initial_guess",
-    "initial_lagrange_multipliers",
-    "initial_penalty",
-    "cold_start",
-}
-
-
-def _error(code: int, message: str) -> dict:
-    return {"type": "Error", "code": int(code), "message": message}
 
 
 def _stop(proc: subprocess.Popen, stderr: Any) -> None:
@@ -119,7 +112,7 @@ class StdinTransport:
                 return {"Pong": request["Ping"]}
             if "Run" in request:
                 return self._run(request["Run"])
-            return _error(1000, f"unknown request kind: {sorted(request)}")
+            return error_answer(ERR_INVALID_ARGUMENT, f"unknown request kind: {sorted(request)}")
 
     def close(self) -> None:
         """Stop the process (EOF on its stdin, then kill). Idempotent."""
@@ -140,17 +133,19 @@ class StdinTransport:
     def _run(self, run: dict) -> dict:
         unknown = sorted(set(run) - RUN_MEMBERS)
         if unknown:
-            return _error(1000, f"unknown member {unknown[0]!r} of Run")
+            return error_answer(ERR_INVALID_ARGUMENT, f"unknown member {unknown[0]!r} of Run")
         for key in ("initial_lagrange_multipliers", "initial_penalty"):
             if run.get(key) is not None:
-                return _error(
-                    1000,
+                return error_answer(
+                    ERR_INVALID_ARGUMENT,
                     f"the stdin transport cannot send {key} (solve-stdin takes "
                     "p and an initial guess only)",
                 )
         guess, cold = run.get("initial_guess"), bool(run.get("cold_start"))
         if guess is not None and cold:
-            return _error(1000, "cold_start together with an initial_guess is contradictory")
+            return error_answer(
+                ERR_INVALID_ARGUMENT, "cold_start together with an initial_guess is contradictory"
+            )
         if cold:
             # No per-line cold start in solve-stdin: a fresh process starts cold (hover guess,
             # zero multipliers), exactly as the server's cold_start.
@@ -175,7 +170,7 @@ class StdinTransport:
             raise self._died()
         tok = line.split()
         if tok[0] == "ERR":
-            return _error(int(tok[1]), " ".join(tok[2:]))
+            return error_answer(int(tok[1]), " ".join(tok[2:]))
         num = [float(t) for t in tok[4:]]
         z = num[9:]
         if tok[0] != "OK" or len(z) != self._n_z:

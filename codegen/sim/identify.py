@@ -287,7 +287,7 @@ def _lstsq(
     sv = np.linalg.svd(X / scale, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     if cond > COND_MAX:
-        names = " and ".join(sorted(set(params.values())))
+        names = " and ".join(sorted({n for v in params.values() for n in v.split(" and ")}))
         raise IdentificationError(
             f"cannot identify {names}: the inputs do not excite them independently (condition "
             f"number {cond:.3g} of the regression); vary {', '.join(cols)} more"

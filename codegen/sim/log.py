@@ -154,6 +154,7 @@ def run_dir(
     seed: int | None = None,
     controller: str = "crate",
     root: Path = Path("runs"),
+    plant: str | None = None,
 ) -> Path:
     """The default folder of a run: ``runs/<name>_<agents>`` with ``_<scenario>`` when a
     scenario was chosen, ``_s<seed>`` when a noise seed was, and ``_<controller>`` for any
@@ -168,6 +169,8 @@ def run_dir(
         name += f"_s{seed}"
     if controller != "crate":
         name += f"_{controller}"
+    if plant and plant != "model":
+        name += "_" + "".join(ch if ch.isalnum() else "-" for ch in plant)
     return root / name
 
 

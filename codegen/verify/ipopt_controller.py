@@ -30,7 +30,15 @@ from typing import Any
 
 import numpy as np
 
-from codegen.runtime.client import SolverConnectionError
+from codegen.runtime.client import (
+    ERR_INITIAL_GUESS,
+    ERR_INVALID_ARGUMENT,
+    ERR_MULTIPLIERS,
+    ERR_PARAMETER,
+    RUN_MEMBERS,
+    SolverConnectionError,
+    error_answer,
+)
 from codegen.spec.layout import NU, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
@@ -38,13 +46,6 @@ from codegen.verify.ipopt import SLACK_WEIGHT, IpoptReference, ReferenceResult
 
 __all__ = ["IpoptTransport", "exit_status"]
 
-RUN_MEMBERS = {
-    "parameter",
-    "initial_guess",
-    "initial_lagrange_multipliers",
-    "initial_penalty",
-    "cold_start",
-}
 _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 
 
@@ -59,24 +60,22 @@ def exit_status(ipopt_status: str, finite: bool) -> str:
     return "NotConvergedIterations"
 
 
-def _error(code: int, message: str) -> dict:
-    return {"type": "Error", "code": code, "message": message}
-
-
 def _vector(name: str, value: Any, length: int, code: int) -> np.ndarray | dict:
     """value as a finite float vector of `length`, or an error answer."""
     if not isinstance(value, (list, tuple, np.ndarray)):
-        return _error(1000, f'"{name}" must be an array of numbers')
+        return error_answer(ERR_INVALID_ARGUMENT, f'"{name}" must be an array of numbers')
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        return _error(1000, f'"{name}" must be an array of numbers')
+        return error_answer(ERR_INVALID_ARGUMENT, f'"{name}" must be an array of numbers')
     if arr.ndim != 1:
-        return _error(1000, f'"{name}" must be a flat array of numbers')
+        return error_answer(ERR_INVALID_ARGUMENT, f'"{name}" must be a flat array of numbers')
     if not np.all(np.isfinite(arr)):
-        return _error(1000, f'"{name}" holds a non-finite number')
+        return error_answer(ERR_INVALID_ARGUMENT, f'"{name}" holds a non-finite number')
     if arr.size != length:
-        return _error(code, f'wrong length of "{name}": provided {arr.size}, expected {length}')
+        return error_answer(
+            code, f'wrong length of "{name}": provided {arr.size}, expected {length}'
+        )
     return arr
 
 
@@ -159,8 +158,9 @@ class IpoptTransport:
                 raise SolverConnectionError(f"{self!r} is closed")
             kinds = sorted(set(request) - {"token"})
             if len(kinds) != 1 or kinds[0] not in ("Ping", "Kill", "Run"):
-                return _error(
-                    1000, f"expected exactly one request kind of Ping, Kill, Run; got {kinds}"
+                return error_answer(
+                    ERR_INVALID_ARGUMENT,
+                    f"expected exactly one request kind of Ping, Kill, Run; got {kinds}",
                 )
             if "Ping" in request:
                 return {"Pong": request["Ping"]}
@@ -169,7 +169,7 @@ class IpoptTransport:
                 return {"Killed": request["Kill"]} if expect_answer else {}
             run = request["Run"]
             if not isinstance(run, dict):
-                return _error(1000, '"Run" must be an object')
+                return error_answer(ERR_INVALID_ARGUMENT, '"Run" must be an object')
             return self._run(run)
 
     def close(self) -> None:
@@ -182,19 +182,21 @@ class IpoptTransport:
         lay = self.layout
         unknown = sorted(set(run) - RUN_MEMBERS)
         if unknown:
-            return _error(1000, f"unknown member {unknown[0]!r} of Run")
+            return error_answer(ERR_INVALID_ARGUMENT, f"unknown member {unknown[0]!r} of Run")
         if "parameter" not in run:
-            return _error(1000, 'missing member "parameter" of Run')
-        p = _vector("parameter", run["parameter"], lay.n_p, 3003)
+            return error_answer(ERR_INVALID_ARGUMENT, 'missing member "parameter" of Run')
+        p = _vector("parameter", run["parameter"], lay.n_p, ERR_PARAMETER)
         if isinstance(p, dict):
             return p
         guess, cold = run.get("initial_guess"), run.get("cold_start")
         if cold is not None and not isinstance(cold, bool):
-            return _error(1000, '"cold_start" must be a boolean or null')
+            return error_answer(ERR_INVALID_ARGUMENT, '"cold_start" must be a boolean or null')
         if guess is not None and cold:
-            return _error(1000, "cold_start together with an initial_guess is contradictory")
+            return error_answer(
+                ERR_INVALID_ARGUMENT, "cold_start together with an initial_guess is contradictory"
+            )
         if guess is not None:
-            guess = _vector("initial_guess", guess, lay.n_z, 1600)
+            guess = _vector("initial_guess", guess, lay.n_z, ERR_INITIAL_GUESS)
             if isinstance(guess, dict):
                 return guess
             source = "client"
@@ -206,7 +208,10 @@ class IpoptTransport:
             source = "warm"
         if run.get("initial_lagrange_multipliers") is not None:
             y = _vector(
-                "initial_lagrange_multipliers", run["initial_lagrange_multipliers"], lay.n_f, 1700
+                "initial_lagrange_multipliers",
+                run["initial_lagrange_multipliers"],
+                lay.n_f,
+                ERR_MULTIPLIERS,
             )
             if isinstance(y, dict):
                 return y
@@ -214,7 +219,9 @@ class IpoptTransport:
         if c is not None and (
             isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0
         ):
-            return _error(1000, '"initial_penalty" must be a finite number > 0 or null')
+            return error_answer(
+                ERR_INVALID_ARGUMENT, '"initial_penalty" must be a finite number > 0 or null'
+            )
         res = self.last = self.reference.solve(p, guess)
         finite = bool(np.all(np.isfinite(res.z)))
         z = (

@@ -40,6 +40,13 @@ except ImportError:  # pragma: no cover - exercised in a subprocess test
     _np = None
 
 __all__ = [
+    "ERR_INITIAL_GUESS",
+    "ERR_INVALID_ARGUMENT",
+    "ERR_MULTIPLIERS",
+    "ERR_PARAMETER",
+    "ERR_SOLVER",
+    "RUN_MEMBERS",
+    "error_answer",
     "ControlStep",
     "DEFAULT_MAX_RESPONSE_BYTES",
     "DEFAULT_TIMEOUT",
@@ -82,6 +89,25 @@ OPEN_FIELDS = (
     "solution",
     "lagrange_multipliers",
 )
+#: The members a Run request may carry (docs/protocol.md).
+RUN_MEMBERS = frozenset(
+    {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty", "cold_start"}
+)
+#: Error codes of the protocol, as in the crate's one table (ErrorCode, src/solver/status.rs,
+#: and the CNMPC_ERR_* of its C header; a test checks that they agree). Transports written in
+#: Python (in-process checks, solve-stdin, the IPOPT baseline) answer with these.
+ERR_INVALID_ARGUMENT = 1000
+ERR_INITIAL_GUESS = 1600
+ERR_MULTIPLIERS = 1700
+ERR_SOLVER = 2000
+ERR_PARAMETER = 3003
+
+
+def error_answer(code: int, message: str) -> dict:
+    """An Error answer of the protocol (what a transport returns for a refused request)."""
+    return {"type": "Error", "code": int(code), "message": message}
+
+
 READY_PREFIX = "cnmpc-gen server "
 READY_MARK = " listening on "
 
