@@ -12,7 +12,7 @@ from conftest_server import ServerProcess
 from opengen.tcp import OptimizerTcpManager  # a dev (test-only) dependency
 
 from codegen.backend.manifest import read_manifest
-from codegen.sim.loop import noise_std
+from codegen.sim.plants import noise_vector as noise_std
 from codegen.spec.layout import NU, NX, Layout
 from codegen.symbolic.dynamics import euler_np
 

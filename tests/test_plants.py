@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from codegen.errors import ProblemFileError
 from codegen.sim.log import SimLog
-from codegen.sim.loop import effective_spec, noise_std, plant_step, simulate
+from codegen.sim.loop import effective_spec, simulate
 from codegen.sim.plants import (
     ModelPlant,
     RotorpyPlant,
@@ -25,6 +25,7 @@ from codegen.sim.plants import (
     wind_profile,
     with_plant,
 )
+from codegen.sim.plants import noise_vector as noise_std
 from codegen.spec.layout import NX
 from codegen.spec.loader import load_problem, load_problem_text
 from codegen.spec.models import WindSpec
@@ -36,6 +37,12 @@ G_ROTORPY = 9.81  # rotorpy's gravity
 
 def _spec(*overrides):
     return load_problem(PROBLEMS / "formation.yaml", list(overrides))
+
+
+def historic_plant_step(x, u, spec, rng, std):
+    """The plant as it was before the Plant seam (the reference ModelPlant must equal):
+    x(k+1) = Euler(x(k), u(k)) + w(k), w ~ N(0, diag(std^2)) drawn as (Na, 8) from rng."""
+    return euler_np(x, u, spec.model, spec.horizon.ts) + rng.standard_normal(x.shape) * std
 
 
 # --------------------------------------------------------------------------- the model plant
@@ -54,7 +61,7 @@ def test_model_plant_is_the_historic_plant_bit_for_bit():
     for _ in range(20):
         x_new = plant.step(u, spec.horizon.ts)
         assert np.array_equal(plant.measured(rng_a), x_new)  # process noise: sees the state
-        x = plant_step(x, u, spec, rng_b, std)
+        x = historic_plant_step(x, u, spec, rng_b, std)
         assert np.array_equal(x_new, x)
 
 

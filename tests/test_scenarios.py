@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codegen.sim.loop import noise_std, plant_step
+from codegen.sim.plants import ModelPlant, noise_vector
 from codegen.spec import models as S
 from codegen.spec.layout import NX, Layout
 from codegen.spec.loader import (
@@ -204,13 +204,14 @@ def test_generated_scenario_flies_in_the_loop(specs):
         x[:, :3] = np.asarray(sc.start, float)
         obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
         u = np.tile([spec.model.g, 0.0, 0.0], (spec.agents, 1))
-        rng = np.random.default_rng(sc.seed)
+        plant = ModelPlant(spec.model, noise_vector(spec), np.random.default_rng(sc.seed))
+        plant.reset(x)
         for step in range(3):
             x_ref = np.zeros((spec.agents, NX))
             x_ref[:, :3] = np.asarray(sc.reference_at(step * spec.horizon.ts), float)
             p = lay.pack_p(x, u, x_ref, obstacles)
             assert p.shape == (lay.n_p,) and np.all(np.isfinite(p))
-            x = plant_step(x, u, spec, rng, noise_std(spec))
+            x = plant.step(u, spec.horizon.ts)
         assert sc.num_steps(spec.horizon.ts) == round(sc.duration / spec.horizon.ts)
 
 

@@ -84,15 +84,10 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_solver_new": (c_void_p, []),
     "cnmpc_solver_free": (c_int32, [c_void_p]),
     "cnmpc_last_error": (c_char_p, [c_void_p]),
-    "cnmpc_solve_with": (
-        c_int32,
-        [c_void_p, _DP, c_size_t, _DP, c_size_t, c_double, _DP, c_size_t, c_void_p],
-    ),
     "cnmpc_multipliers": (c_int32, [c_void_p, _DP, c_size_t]),
     "cnmpc_set_max_time_ms": (c_int32, [c_void_p, c_double]),
     "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
-    "cnmpc_shift_warm_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_exit_status_name": (c_char_p, [c_int32]),
     "cnmpc_guess_source_name": (c_char_p, [c_int32]),
     "cnmpc_solve_next": (

@@ -31,10 +31,9 @@ from codegen.backend.manifest import Manifest, read_manifest
 from codegen.runtime import open_solver
 from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
 from codegen.sim.log import SimLog
-from codegen.sim.plants import Plant, make_plant, noise_vector, with_plant
+from codegen.sim.plants import Plant, make_plant, with_plant
 from codegen.spec.layout import NU, NX, Layout
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.dynamics import euler_np
 from codegen.verify.metrics import predicted_states
 
 #: exit_status of a step on which the solver gave no answer (flown on the fallback plan).
@@ -83,19 +82,6 @@ def effective_spec(spec: ProblemSpec) -> ProblemSpec:
     if sc is not None and sc.outer_iterations is not None:
         return spec.replace(solver__max_outer_iterations=sc.outer_iterations)
     return spec
-
-
-def noise_std(spec: ProblemSpec) -> np.ndarray:
-    """Per-state standard deviation of the plant noise, shape (8,)."""
-    return noise_vector(spec)
-
-
-def plant_step(
-    x: np.ndarray, u: np.ndarray, spec: ProblemSpec, rng: np.random.Generator, std: np.ndarray
-) -> np.ndarray:
-    """x(k+1) = Euler(x(k), u(k)) + w(k), w ~ N(0, diag(std^2)) drawn as (Na, 8) from ``rng``."""
-    w = rng.standard_normal(x.shape) * std
-    return euler_np(x, u, spec.model, spec.horizon.ts) + w
 
 
 def _versions(crate_versions: dict) -> dict:
@@ -252,4 +238,4 @@ def _plan_positions(spec: ProblemSpec, lay: Layout, p: np.ndarray, r: Any) -> np
     return predicted_states(spec, p, z)[1:, :, :3]
 
 
-__all__ = ["SimLog", "effective_spec", "noise_std", "plant_step", "simulate"]
+__all__ = ["SimLog", "effective_spec", "simulate"]
