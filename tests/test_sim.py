@@ -22,7 +22,8 @@ from conftest import PROBLEMS
 from cli import main
 from codegen.runtime.client import Solver, read_manifest
 from codegen.sim.log import SimLog, run_dir
-from codegen.sim.loop import effective_spec, plant_step, simulate
+from codegen.sim.loop import effective_spec, simulate
+from codegen.sim.plants import ModelPlant, noise_vector
 from codegen.sim.summary import format_table, summarize, write_summary
 from codegen.spec.layout import NX
 from codegen.spec.loader import load_problem
@@ -108,20 +109,22 @@ def test_plant_without_noise_is_the_euler_model():
     rng = np.random.default_rng(1)
     x = rng.normal(size=(spec.agents, NX)) * 0.1
     u = np.tile([10.0, 0.1, -0.1], (spec.agents, 1))
-    nxt = plant_step(x, u, spec, rng, np.zeros(NX))
+    plant = ModelPlant(spec.model, np.zeros(NX), rng)
+    plant.reset(x)
+    nxt = plant.step(u, spec.horizon.ts)
     np.testing.assert_array_equal(nxt, euler_np(x, u, spec.model, spec.horizon.ts))
 
 
 def test_plant_noise_has_the_documented_std():
     spec = load_problem(PROBLEMS / "formation.yaml")
-    from codegen.sim.loop import noise_std
-
-    std = noise_std(spec)
+    std = noise_vector(spec)
     np.testing.assert_allclose(std, [0.01] * 3 + [0.005] * 3 + [0.001] * 2)
     rng = np.random.default_rng(0)
     x = np.zeros((20000, NX))
     u = np.tile([spec.model.g, 0.0, 0.0], (20000, 1))
-    w = plant_step(x, u, spec, rng, std) - euler_np(x, u, spec.model, spec.horizon.ts)
+    plant = ModelPlant(spec.model, std, rng)
+    plant.reset(x)
+    w = plant.step(u, spec.horizon.ts) - euler_np(x, u, spec.model, spec.horizon.ts)
     np.testing.assert_allclose(w.std(axis=0), std, rtol=0.03)
 
 
