@@ -78,6 +78,17 @@ solver:
   unreachable_ratio: 0.9   # a violated term a penalty increase shrank by less than 10 % is
                            # unreachable (fixed by x0): it stops counting; null = never
 
+# Disturbance observer for offset-free tracking (docs/model.md, "Offset-free tracking"): a
+# Kalman filter per agent and axis on the one-step velocity residual estimates a constant
+# acceleration offset d (wind, drag and thrust mismatch); d goes into p's disturbance block and
+# the MPC tracks the attitude and thrust that hold still against it. Off: d = 0 is sent.
+estimator:
+  enabled: false           # run it in closed loops (simulate, campaigns); the crate always has it
+  disturbance_std: 0.015   # random-walk std of d per step, m/s^2: the filter's speed (~0.5 s)
+  residual_std: 0.15       # std of the one-step residual, m/s^2 (velocity noise * sqrt(2) / ts)
+  initial_std: 1.0         # std of d before the first update, m/s^2
+  limit: 3.0               # |d| per axis is clamped to this, m/s^2
+
 server:
   ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces
   port: 8333

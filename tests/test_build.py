@@ -40,10 +40,16 @@ def test_manifest_has_what_tools_read(crates):
         "versions",
     ):
         assert key in m, key
-    n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5
+    n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5 + 2 * 3
     assert (m["agents"], m["horizon"], m["n_z"], m["n_p"]) == (2, 30, 180, n_p)
     assert m["n_f"] == 30 * 2 * 1 + 30 * 1 + 4 * 30 * 2
-    assert [b["name"] for b in m["layout"]["p"]] == ["x0", "u_prev", "x_ref", "obstacles"]
+    assert [b["name"] for b in m["layout"]["p"]] == [
+        "x0",
+        "u_prev",
+        "x_ref",
+        "obstacles",
+        "disturbance",
+    ]
     assert m["server"]["ip"] == "127.0.0.1" and m["server"]["port"] == 8333
     assert (res.crate_dir / m["server"]["binary"]).is_file()
     assert set(m["versions"]) == {"cnmpc-gen", "casadi", "rustc"}

@@ -164,9 +164,9 @@ def test_typed_input_errors(manifest4, layout4, bad, fragments):
 @pytest.mark.parametrize(
     "p,fragments",
     [
-        (np.zeros(80), ["p", "(81,)", "(80,)"]),
-        (np.zeros((9, 9)), ["p", "(81,)", "(9, 9)"]),
-        ([0.0] * 3 + [float("nan")] + [0.0] * 77, ["p[3]", "nan"]),
+        (np.zeros(92), ["p", "(93,)", "(92,)"]),
+        (np.zeros((9, 9)), ["p", "(93,)", "(9, 9)"]),
+        ([0.0] * 3 + [float("nan")] + [0.0] * 89, ["p[3]", "nan"]),
         ("abc", ["p", "expected numbers"]),
     ],
 )
@@ -182,7 +182,7 @@ def test_server_errors_raise_solver_error(server, layout4):
     with C.Solver.connect(*server.addr) as s:  # no manifest: lengths are the server's job
         p = parameter(layout4)
         for kwargs, code, text in [
-            (dict(p=p[:5]), 3003, "provided 5, expected 81"),
+            (dict(p=p[:5]), 3003, "provided 5, expected 93"),
             (dict(p=p, initial_guess=[9.8] * 7), 1600, "initial_guess"),
             (dict(p=p, initial_lagrange_multipliers=[0.0]), 1700, "multipliers"),
             (dict(p=[1e300] + p[1:]), 2000, "failed"),
@@ -530,8 +530,8 @@ def test_a_custom_transport_plugs_into_solver():
 def test_custom_transport_with_manifest_checks_before_sending(manifest4, layout4):
     t = Recorder()
     s = C.Solver(t, manifest=manifest4)
-    with pytest.raises(ValueError, match=r"p: expected shape \(81,\)"):
-        s.solve_raw([0.0] * 80)
+    with pytest.raises(ValueError, match=r"p: expected shape \(93,\)"):
+        s.solve_raw([0.0] * 92)
     assert t.seen == []  # refused before the transport saw anything
     bad = Recorder(dict(OPEN_ANSWER))  # two values in solution, the build has 360
     with pytest.raises(C.SolverConnectionError, match="360"):

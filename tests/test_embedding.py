@@ -202,7 +202,7 @@ def test_inprocess_warm_start_and_errors_as_the_client(crate):
         # The transport answers errors as the server does (a dict; the Solver raises).
         answer = s.transport.request({"Run": {"parameter": list(p[:-1])}})
         assert answer["type"] == "Error" and answer["code"] == 3003, answer
-        assert "provided 80, expected 81" in answer["message"]
+        assert f"provided {p.size - 1}, expected {p.size}" in answer["message"]
         # An error of the library itself (past the client's checks) comes back the same way.
         answer = s.transport.request({"Run": {"parameter": list(p), "initial_penalty": -1.0}})
         assert answer["type"] == "Error" and answer["code"] != 0, answer

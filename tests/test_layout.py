@@ -6,13 +6,21 @@ import pytest
 from codegen.spec.layout import NO, NU, NX, Layout
 
 
-def test_sizes_follow_problem_md():
+def test_sizes_follow_the_model_doc():
+    """problem.md's layout, with the disturbance block (3 Na) appended after the obstacles
+    (docs/model.md, "Offset-free tracking")."""
     lay = Layout(agents=4, horizon=30, capacity=2)
     assert lay.n_z == 3 * 30 * 4
-    assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5
+    assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5 + 4 * 3
     assert lay.n_f == 30 * 4 * 2 + 30 * 6 + 4 * 30 * 4
-    assert [b.name for b in lay.p_blocks] == ["x0", "u_prev", "x_ref", "obstacles"]
-    assert [b.offset for b in lay.p_blocks] == [0, 32, 44, 76]
+    assert [b.name for b in lay.p_blocks] == [
+        "x0",
+        "u_prev",
+        "x_ref",
+        "obstacles",
+        "disturbance",
+    ]
+    assert [b.offset for b in lay.p_blocks] == [0, 32, 44, 76, 86]
     assert lay.pairs()[:3] == [(0, 1), (0, 2), (0, 3)]
 
 
@@ -31,9 +39,12 @@ def test_pack_unpack_roundtrip_and_errors():
     rng = np.random.default_rng(1)
     x0, up, xr = rng.normal(size=(2, NX)), rng.normal(size=(2, NU)), rng.normal(size=(2, NX))
     obs = [[3, 0, 1, 0.8, 10]]
-    p = lay.pack_p(x0, up, xr, obs)
+    assert np.all(lay.unpack_p(lay.pack_p(x0, up, xr, obs))["disturbance"] == 0)  # default
+    d = rng.normal(size=(2, 3))
+    p = lay.pack_p(x0, up, xr, obs, d)
     back = lay.unpack_p(p)
     np.testing.assert_array_equal(back["x0"], x0)
+    np.testing.assert_array_equal(back["disturbance"], d)
     np.testing.assert_array_equal(back["obstacles"][0], obs[0])
     assert np.all(back["obstacles"][1:] == 0)  # unused slots are inactive (r = 0)
     with pytest.raises(ValueError, match="x0"):
@@ -42,3 +53,5 @@ def test_pack_unpack_roundtrip_and_errors():
         lay.pack_p(x0, up, xr, np.zeros((4, NO)))
     with pytest.raises(ValueError, match="obstacles"):
         lay.pack_p(x0, up, xr, np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="disturbance"):
+        lay.pack_p(x0, up, xr, obs, np.zeros((2, 2)))

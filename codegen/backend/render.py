@@ -20,12 +20,14 @@ from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import KERNEL_NAMES
 
 KERNEL_DOCS = {
+    "targets": "the offset-free state and input targets of one agent (from x_ref and d).",
     "stage_fwd": "one Euler step and its stage cost.",
     "stage_adj": "adjoint of one stage (co-state, input gradients).",
     "term": "terminal cost and its gradient.",
     "obs": "one cylinder term, its penalty share and gradient.",
     "pair": "one agent-pair separation term, its penalty share and gradients.",
     "rate": "the four input-rate terms of one agent and step, penalty share and gradients.",
+    "observer": "one disturbance-observer update of one agent (estimate, variance, innovation).",
 }
 
 
@@ -92,6 +94,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "horizon": spec.horizon.N,
         "capacity": spec.obstacles.capacity,
         "ts": rust_float(spec.horizon.ts),
+        "g": rust_float(spec.model.g),
         "n_pairs": lay.n_pairs,
         "n_z": lay.n_z,
         "n_p": lay.n_p,
@@ -105,6 +108,10 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "r_pair": rust_float(spec.separation.planning_radius),
         "half_height": rust_float(spec.separation.planning_half_height),
         "obs_margin": rust_float(spec.obstacles.margin),
+        "estimator": {
+            "enabled": "true" if spec.estimator.enabled else "false",
+            "initial_variance": rust_float(spec.estimator.initial_std**2),
+        },
         "solver": {
             "tolerance": rust_float(s.tolerance),
             "initial_tolerance": rust_option_float(s.initial_tolerance),
@@ -127,6 +134,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "read_timeout_ms": srv.read_timeout_ms,
             "token": "None" if srv.token is None else f"Some({rust_str(srv.token)})",
         },
+        "kernel_consts": ", ".join(k.upper() for k in KERNEL_NAMES),
         "kernels": [
             {"name": k, "symbol": csrc.symbols[k], "const": k.upper(), "doc": KERNEL_DOCS[k]}
             for k in KERNEL_NAMES

@@ -50,7 +50,7 @@ __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTranspo
 #: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header). Older crates are
 #: refused with a message to rebuild them: the warm-start policy lives only in the crate
 #: (``cnmpc_solve_next``), so no older policy is kept here.
-ABI_VERSION = 3
+ABI_VERSION = 4
 
 
 class _Report(ctypes.Structure):
@@ -90,6 +90,11 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_exit_status_name": (c_char_p, [c_int32]),
     "cnmpc_guess_source_name": (c_char_p, [c_int32]),
+    "cnmpc_estimate": (
+        c_int32,
+        [c_void_p, _DP, c_size_t, _DP, c_size_t, _DP, c_size_t, _DP, c_size_t],
+    ),
+    "cnmpc_reset_estimator": (c_int32, [c_void_p]),
     "cnmpc_solve_next": (
         c_int32,
         [
@@ -247,6 +252,32 @@ class InProcessTransport:
         with self._lock:
             self._check_open()
             self._raise(self._lib.cnmpc_reset_warm_start(self._handle))
+
+    def estimate(self, x_prev: Any, u: Any, x_meas: Any) -> np.ndarray:
+        """One update of the crate's disturbance observer (``cnmpc_estimate``, the same filter
+        as :class:`codegen.runtime.estimator.DisturbanceEstimator`): previous measured state
+        (Na, 8), input applied since (Na, 3), state measured now (Na, 8) -> estimate (Na, 3).
+        SolverError with the crate's message on bad input."""
+        na = self.manifest["agents"]
+        bufs = [np.ascontiguousarray(v, dtype=float).reshape(-1) for v in (x_prev, u, x_meas)]
+        d = np.zeros(na * 3)
+        with self._lock:
+            self._check_open()
+            self._raise(
+                self._lib.cnmpc_estimate(
+                    self._handle,
+                    *(a for b in bufs for a in (_ptr(b), b.size)),
+                    _ptr(d),
+                    d.size,
+                )
+            )
+        return d.reshape(na, 3)
+
+    def reset_estimator(self) -> None:
+        """Back to d = 0 and the observer's initial variance."""
+        with self._lock:
+            self._check_open()
+            self._raise(self._lib.cnmpc_reset_estimator(self._handle))
 
     def close(self) -> None:
         """Free the solver handle. Idempotent."""

@@ -101,9 +101,11 @@ def _stats(values: np.ndarray) -> dict[str, float]:
 def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
     """The parameter p the controller sent at every step of a closed-loop log."""
     ps = []
+    x_sent = log.x if log.x_measured is None else log.x_measured
     for k in range(log.steps):
         u_prev = log.u_prev0 if k == 0 else log.u[k - 1]
-        ps.append(layout.pack_p(log.x[k], u_prev, log.x_ref[k], log.obstacles))
+        d = None if log.disturbance is None else log.disturbance[k]
+        ps.append(layout.pack_p(x_sent[k], u_prev, log.x_ref[k], log.obstacles, d))
     return ps
 
 

@@ -45,6 +45,7 @@ class SimLog:
     was applied from ``t[k]`` to ``t[k+1]`` and computed with reference ``x_ref[k]``.
     ``obstacles`` are the nominal rows (ox, oy, oz, r, l) sent to the solver (it adds its
     planning margin itself).
+    ``disturbance[k]`` is the observer's estimate sent with step k (None: zeros).
     ``recovered[k]`` is True when step k was flown on the fallback plan (the solver gave no
     usable answer: docs/simulation.md, "Faults"); logs written before it load as all False.
     """
@@ -76,6 +77,9 @@ class SimLog:
     x_measured: np.ndarray | None = None
     #: the plant that was flown (codegen.sim.plants.Plant.describe()); None in older logs.
     plant: dict | None = None
+    #: (K, Na, 3) disturbance estimate sent with step k (p's disturbance block) when the
+    #: observer ran (``estimator.enabled``); None: zeros were sent.
+    disturbance: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -120,6 +124,8 @@ class SimLog:
                 ],
                 dtype=float,
             ).reshape(k, -1, na, 3)
+        if kw.get("disturbance") is not None:
+            kw["disturbance"] = np.asarray(kw["disturbance"], dtype=float).reshape(k, -1, 3)
         if kw.get("x_measured") is not None:
             xm = np.asarray(kw["x_measured"], dtype=float)
             kw["x_measured"] = xm.reshape(kw["x"].shape)

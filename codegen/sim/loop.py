@@ -30,6 +30,7 @@ from codegen import __version__
 from codegen.backend.manifest import Manifest, read_manifest
 from codegen.runtime import open_solver
 from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
+from codegen.runtime.estimator import DisturbanceEstimator
 from codegen.sim.log import SimLog
 from codegen.sim.plants import Plant, make_plant, with_plant
 from codegen.spec.layout import NU, NX, Layout
@@ -150,7 +151,11 @@ def simulate(
     u_prev = np.tile(hover, (na, 1))
     obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
 
-    xs, xms, us, refs, delays = [x.copy()], [x_meas.copy()], [], [], []
+    # The disturbance observer (estimator.enabled): updated from each new measurement, its
+    # estimate goes into p's disturbance block; without it d = 0 (docs/model.md).
+    estimator = DisturbanceEstimator(spec) if spec.estimator.enabled else None
+    d_hat = np.zeros((na, 3))
+    xs, xms, us, refs, delays, ds = [x.copy()], [x_meas.copy()], [], [], [], []
     solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
     preds: list[np.ndarray] = []
     t_wall = time.perf_counter()
@@ -159,7 +164,8 @@ def simulate(
         for k in range(k_max):
             x_ref = np.zeros((na, NX))
             x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
-            p = lay.pack_p(x_meas, u_prev, x_ref, obstacles)
+            p = lay.pack_p(x_meas, u_prev, x_ref, obstacles, d_hat)
+            ds.append(d_hat)
             t0 = time.perf_counter()
             try:
                 step = ctl.solve_raw(p, step=k)
@@ -172,7 +178,9 @@ def simulate(
             delay = fixed_delay + (rt_ms[-1] * 1e-3 if delay_solve else 0.0)
             delays.append(min(delay, ts))
             x = flown.step(u, ts, delay)
-            x_meas = flown.measured(rng)
+            x_before, x_meas = x_meas, flown.measured(rng)
+            if estimator is not None:
+                d_hat = estimator.update(x_before, u, x_meas)
             u_prev = u
             xs.append(x.copy())
             xms.append(x_meas.copy())
@@ -227,6 +235,7 @@ def simulate(
         ),
         x_measured=None if np.array_equal(x_seen, x_true) else x_seen,
         plant=plant_info,
+        disturbance=None if estimator is None else np.asarray(ds, float).reshape(k_max, na, 3),
     )
 
 

@@ -126,6 +126,14 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "exit_status": dict(sorted(Counter(log.exit_status).items())),
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
+    estimator: dict[str, Any] | None = None
+    if log.disturbance is not None and log.steps:
+        last = log.disturbance[log.t[:-1] >= log.t[-2] - 2.0]  # estimates of the last 2 s
+        estimator = {
+            "final_m_s2": log.disturbance[-1].tolist(),
+            "mean_last_2s_m_s2": last.mean(axis=0).tolist(),
+            "max_abs_m_s2": float(np.abs(log.disturbance).max()),
+        }
     return {
         "problem": spec.name,
         "agents": log.agents,
@@ -140,6 +148,7 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "obstacles": obs,
         "inputs": inputs,
         "solver": solver,
+        "estimator": estimator,
     }
 
 
@@ -183,6 +192,17 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                 f"clearance {_f(obs['min_clearance_m'])} m (agent {obs['agent']}, "
                 f"obstacle {obs['obstacle']}, t = {_f(obs['time_s'], '.2f')} s); margin "
                 f"{obs['margin_m']:g} m",
+            )
+        )
+    est = s.get("estimator")
+    if est is not None:
+        mean = np.asarray(est["mean_last_2s_m_s2"])
+        rows.append(
+            (
+                "disturbance estimate",
+                "last 2 s, mean over agents (dx, dy, dz) = "
+                f"({', '.join(f'{v:.3f}' for v in mean.mean(axis=0))}) m/s^2; "
+                f"largest |d| {est['max_abs_m_s2']:.3f} m/s^2",
             )
         )
     rows.append(

@@ -17,6 +17,7 @@ if TYPE_CHECKING:
 NX = 8  #: states per agent: px, py, pz, vx, vy, vz, phi, theta
 NU = 3  #: inputs per agent: T, phi_ref, theta_ref
 NO = 5  #: values per obstacle: ox, oy, oz, r, l
+ND = 3  #: disturbance values per agent: the acceleration offset d in v' (m/s^2)
 NRATE = 4  #: rate terms per agent and step
 STATE_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta")
 INPUT_NAMES = ("T", "phi_ref", "theta_ref")
@@ -93,6 +94,7 @@ class Layout:
             ("u_prev", (na, NU)),
             ("x_ref", (na, NX)),
             ("obstacles", (m, NO)),
+            ("disturbance", (na, ND)),
         )
         blocks, off = [], 0
         for name, shape in sizes:
@@ -137,14 +139,18 @@ class Layout:
         return np.asarray(u, dtype=float).reshape(-1).copy()
 
     # -- p ----------------------------------------------------------------------------------
-    def pack_p(self, x0, u_prev, x_ref, obstacles=None) -> np.ndarray:
-        """Assemble p from (Na,8), (Na,3), (Na,8) arrays and up to M obstacle rows.
+    def pack_p(self, x0, u_prev, x_ref, obstacles=None, disturbance=None) -> np.ndarray:
+        """Assemble p from (Na,8), (Na,3), (Na,8) arrays, up to M obstacle rows and the
+        (Na,3) disturbance estimate (None: zeros, no offset).
 
         Obstacle rows are (ox, oy, oz, r, l); missing rows are inactive (all zero).
         Raises ValueError naming the argument on a shape mismatch.
         """
         p = np.zeros(self.n_p)
-        for name, value in (("x0", x0), ("u_prev", u_prev), ("x_ref", x_ref)):
+        if disturbance is None:
+            disturbance = np.zeros((self.agents, ND))
+        blocks = (("x0", x0), ("u_prev", u_prev), ("x_ref", x_ref), ("disturbance", disturbance))
+        for name, value in blocks:
             b = self.p_block(name)
             arr = np.asarray(value, dtype=float)
             if arr.shape != b.shape:
@@ -184,5 +190,6 @@ class Layout:
             "f": [b.as_dict() for b in self.f_blocks],
             "states": list(STATE_NAMES),
             "obstacle_fields": list(OBSTACLE_FIELDS),
+            "disturbance_fields": ["dx", "dy", "dz"],
             "pairs": [list(pr) for pr in self.pairs()],
         }

@@ -33,6 +33,7 @@ from codegen.errors import Issue, ProblemFileError
 from codegen.spec import scenarios as _families
 from codegen.spec.models import (
     Cylinder,
+    EstimatorSpec,
     GeneratorSpec,
     HorizonSpec,
     InputsSpec,
@@ -707,6 +708,21 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         "it stays penalised but stops counting for convergence; "
         "null: never (the paper).",
     ),
+    "estimator": Section(
+        EstimatorSpec,
+        "Disturbance observer for offset-free tracking (d in p's disturbance block).",
+    ),
+    "estimator.enabled": Leaf(
+        Bool(), "Run the observer in closed loops and send its estimate; false: send d = 0."
+    ),
+    "estimator.disturbance_std": Leaf(
+        F_POS, "Random-walk std of the acceleration offset d per step, m/s^2 (speed of the filter)."
+    ),
+    "estimator.residual_std": Leaf(
+        F_POS, "Std of the one-step acceleration residual (measurement noise / Ts), m/s^2."
+    ),
+    "estimator.initial_std": Leaf(F_POS, "Std of d before the first update, m/s^2."),
+    "estimator.limit": Leaf(F_POS, "Clamp of |d| per axis, m/s^2."),
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),

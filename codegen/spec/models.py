@@ -198,6 +198,20 @@ class ObstaclesSpec(_Spec):
 
 
 @dataclass(frozen=True)
+class EstimatorSpec(_Spec):
+    """The disturbance observer of docs/model.md ("Offset-free tracking"): a per-agent,
+    per-axis Kalman filter on the one-step velocity residual that estimates the acceleration
+    offset d_i sent in p's disturbance block. Its settings are compiled into the crate's
+    `observer` kernel; `enabled` decides whether loops (the simulator, controllers) run it."""
+
+    enabled: bool = False
+    disturbance_std: float = 0.015  # random-walk std of d per step, m/s^2
+    residual_std: float = 0.15  # std of the one-step acceleration residual, m/s^2
+    initial_std: float = 1.0  # std of d before the first update, m/s^2
+    limit: float = 3.0  # |d| per axis is clamped to this, m/s^2
+
+
+@dataclass(frozen=True)
 class SolverSpec(_Spec):
     """Outer penalty (or ALM) loop around PANOC, and its limits."""
 
@@ -388,6 +402,7 @@ class ProblemSpec(_Spec):
     separation: SeparationSpec = field(default_factory=SeparationSpec)
     obstacles: ObstaclesSpec = field(default_factory=ObstaclesSpec)
     solver: SolverSpec = field(default_factory=SolverSpec)
+    estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
     server: ServerSpec = field(default_factory=ServerSpec)
     scenario: ScenarioSpec | None = None
 

@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen.spec.layout import NO, NRATE, NU, NX
+from codegen.spec.layout import ND, NO, NRATE, NU, NX
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.dynamics import euler_sx
+from codegen.symbolic.dynamics import euler_sx, steady_state_sx
 
-KERNEL_NAMES = ("stage_fwd", "stage_adj", "term", "obs", "pair", "rate")
+KERNEL_NAMES = ("targets", "stage_fwd", "stage_adj", "term", "obs", "pair", "rate", "observer")
 
 
 def pos(a) -> ca.SX:
@@ -28,12 +28,14 @@ def pos(a) -> ca.SX:
 class Kernels:
     """The kernel Functions of one problem, in generation order."""
 
+    targets: ca.Function
     stage_fwd: ca.Function
     stage_adj: ca.Function
     term: ca.Function
     obs: ca.Function
     pair: ca.Function
     rate: ca.Function
+    observer: ca.Function
 
     def all(self) -> tuple[ca.Function, ...]:
         return tuple(getattr(self, name) for name in KERNEL_NAMES)
@@ -94,37 +96,81 @@ def penalty_share(g: ca.SX, y: ca.SX, c: ca.SX) -> ca.SX:
     return ca.sum1(pos(2 * c * g + y) ** 2 - y**2) / (4 * c)
 
 
+def offset_references(
+    x_ref: ca.SX, u_ref: ca.DM, d: ca.SX, spec: ProblemSpec
+) -> tuple[ca.SX, ca.SX]:
+    """The references the cost tracks under the disturbance estimate d (offset-free MPC's
+    target): the attitude and input that hold an agent still against d replace hover's, so a
+    constant d leaves no steady-state position error. With d = 0 they are x_ref and u_ref
+    exactly (docs/model.md, "Offset-free tracking")."""
+    m = spec.model
+    thrust, phi, theta = steady_state_sx(d, m)
+    x_eff = x_ref + ca.vertcat(ca.DM.zeros(6), phi, theta)
+    u_eff = u_ref + ca.vertcat(thrust - m.g, phi / m.K_phi, theta / m.K_theta)
+    return x_eff, u_eff
+
+
+def observer_sx(
+    x_prev: ca.SX, u: ca.SX, x_meas: ca.SX, d: ca.SX, var: ca.SX, spec: ProblemSpec
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """One update of the disturbance observer for one agent: (d', var', innovation).
+
+    Per axis a scalar Kalman filter with a random-walk model d_k+1 = d_k + w: the
+    measurement is the one-step residual (v_meas - v_pred) / Ts + d, where v_pred is the
+    model's prediction from the previous measured state x_prev under the applied input u and
+    the current estimate d (so the innovation is (v_meas - v_pred) / Ts). The estimate is
+    clamped to +- estimator.limit.
+    """
+    e = spec.estimator
+    ts = spec.horizon.ts
+    v_pred = euler_sx(x_prev, u, spec.model, ts, d)[3:6]
+    innovation = (x_meas[3:6] - v_pred) / ts
+    var_pred = var + e.disturbance_std**2
+    gain = var_pred / (var_pred + e.residual_std**2)
+    d_new = ca.fmin(ca.fmax(d + gain * innovation, -e.limit), e.limit)
+    return d_new, (1 - gain) * var_pred, innovation
+
+
 def build_kernels(spec: ProblemSpec) -> Kernels:
-    """Create the six kernel Functions for `spec`."""
+    """Create the kernel Functions of KERNEL_NAMES for `spec`."""
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     u_prev = ca.SX.sym("u_prev", NU)
     x_ref = ca.SX.sym("x_ref", NX)
+    d = ca.SX.sym("d", ND)
     lam = ca.SX.sym("lam", NX)
     w = spec.weights
-    u_ref = ca.DM(list(spec.inputs.resolved_reference(spec.model.g)))
+    u_ref0 = ca.DM(list(spec.inputs.resolved_reference(spec.model.g)))
+    # The offset-free targets depend on p only: evaluated once per agent and solve (the crate
+    # does it when the parameter is set), not in every stage evaluation.
+    x_tgt_expr, u_tgt_expr = offset_references(x_ref, u_ref0, d, spec)
+    targets = ca.Function(
+        "targets", [x_ref, d], [x_tgt_expr, u_tgt_expr], ["x_ref", "d"], ["x_tgt", "u_tgt"]
+    )
+    x_tgt = ca.SX.sym("x_tgt", NX)
+    u_tgt = ca.SX.sym("u_tgt", NU)
 
-    x_next = euler_sx(x, u, spec.model, spec.horizon.ts)
-    stage_cost = _quad(x_ref - x, w.Qx) + _quad(u_ref - u, w.Qu) + _quad(u - u_prev, w.Qdu)
+    x_next = euler_sx(x, u, spec.model, spec.horizon.ts, d)
+    stage_cost = _quad(x_tgt - x, w.Qx) + _quad(u_tgt - u, w.Qu) + _quad(u - u_prev, w.Qdu)
     stage_fwd = ca.Function(
         "stage_fwd",
-        [x, u, u_prev, x_ref],
+        [x, u, u_prev, x_tgt, u_tgt, d],
         [x_next, stage_cost],
-        ["x", "u", "u_prev", "x_ref"],
+        ["x", "u", "u_prev", "x_tgt", "u_tgt", "d"],
         ["x_next", "l"],
     )
     lagr = stage_cost + ca.dot(lam, x_next)
     stage_adj = ca.Function(
         "stage_adj",
-        [x, u, u_prev, x_ref, lam],
+        [x, u, u_prev, x_tgt, u_tgt, d, lam],
         [ca.gradient(lagr, x), ca.gradient(lagr, u), ca.gradient(lagr, u_prev)],
-        ["x", "u", "u_prev", "x_ref", "lam"],
+        ["x", "u", "u_prev", "x_tgt", "u_tgt", "d", "lam"],
         ["lam_x", "g_u", "g_uprev"],
     )
 
-    term_cost = _quad(x_ref - x, w.terminal)
+    term_cost = _quad(x_tgt - x, w.terminal)
     term = ca.Function(
-        "term", [x, x_ref], [term_cost, ca.gradient(term_cost, x)], ["x", "x_ref"], ["l", "g_x"]
+        "term", [x, x_tgt], [term_cost, ca.gradient(term_cost, x)], ["x", "x_tgt"], ["l", "g_x"]
     )
 
     c = ca.SX.sym("c")
@@ -163,4 +209,23 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["u", "u_prev", "y", "c"],
         ["g", "phi", "g_u", "g_uprev"],
     )
-    return Kernels(stage_fwd, stage_adj, term, obs, pair, rate)
+    return Kernels(targets, stage_fwd, stage_adj, term, obs, pair, rate, observer_function(spec))
+
+
+def observer_function(spec: ProblemSpec) -> ca.Function:
+    """The `observer` kernel: (x_prev, u, x_meas, d, var) -> (d_next, var_next, innovation)
+    for one agent (:func:`observer_sx`); the crate's Estimator and cnmpc-gen's Python loops
+    evaluate this one Function."""
+    x_prev = ca.SX.sym("x_prev", NX)
+    u = ca.SX.sym("u", NU)
+    x_meas = ca.SX.sym("x_meas", NX)
+    d = ca.SX.sym("d", ND)
+    var = ca.SX.sym("var", ND)
+    d_new, var_new, innovation = observer_sx(x_prev, u, x_meas, d, var, spec)
+    return ca.Function(
+        "observer",
+        [x_prev, u, x_meas, d, var],
+        [d_new, var_new, innovation],
+        ["x_prev", "u", "x_meas", "d", "var"],
+        ["d_next", "var_next", "innovation"],
+    )

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from codegen.spec.layout import NO, NU, NX, Layout
+from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import Kernels, build_kernels, pos
 
@@ -60,6 +60,8 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
     u_prev0 = [block("u_prev", i, NU) for i in range(na)]
     x_ref = [block("x_ref", i, NX) for i in range(na)]
     obstacles = [block("obstacles", s, NO) for s in range(m)]
+    dist = [block("disturbance", i, ND) for i in range(na)]
+    tgt = [k.targets(x_ref[i], dist[i]) for i in range(na)]  # (x_tgt, u_tgt) per agent
 
     def u_at(j: int, i: int) -> ca.SX:
         o = lay.z_index(j, i, 0)
@@ -73,7 +75,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         nxt = []
         for i in range(na):
             up = u_prev0[i] if j == 0 else u_at(j - 1, i)
-            x_next, l_stage = k.stage_fwd(xs[i], u_at(j, i), up, x_ref[i])
+            x_next, l_stage = k.stage_fwd(xs[i], u_at(j, i), up, *tgt[i], dist[i])
             cost += l_stage
             nxt.append(x_next)
             f_rate.append(pos(k.rate(u_at(j, i), up, ca.DM.zeros(4), 1)[0]))
@@ -85,7 +87,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         for i, other in lay.pairs():
             f_sep.append(pos(k.pair(xs[i][:3], xs[other][:3], 0, 1)[0]))
     for i in range(na):
-        cost += k.term(xs[i], x_ref[i])[0]
+        cost += k.term(xs[i], tgt[i][0])[0]
     f = ca.vertcat(*f_obs, *f_sep, *f_rate)
     assert f.shape[0] == lay.n_f
     return Ocp(spec, lay, k, z, p, cost, f, ca.vertcat(*positions))

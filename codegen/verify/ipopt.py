@@ -41,7 +41,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from codegen.spec.layout import NO, NU, NX, Layout
+from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import rollout_np
 from codegen.symbolic.kernels import build_kernels
@@ -193,6 +193,7 @@ class IpoptReference:
         def u_at(j: int, i: int) -> ca.SX:
             return z[lay.z_index(j, i, 0) : lay.z_index(j, i, 0) + NU]
 
+        tgt = [k.targets(blk("x_ref", i, NX), blk("disturbance", i, ND)) for i in range(na)]
         cost: Any = ca.SX(0)
         dyn: list[Any] = []
         rate_rows: list[Any] = []
@@ -200,12 +201,12 @@ class IpoptReference:
             for i in range(na):
                 x = blk("x0", i, NX) if j == 0 else xs[:, (j - 1) * na + i]
                 up = blk("u_prev", i, NU) if j == 0 else u_at(j - 1, i)
-                x_next, l_stage = k.stage_fwd(x, u_at(j, i), up, blk("x_ref", i, NX))
+                x_next, l_stage = k.stage_fwd(x, u_at(j, i), up, *tgt[i], blk("disturbance", i, ND))
                 cost += l_stage
                 dyn.append(xs[:, j * na + i] - x_next)
                 rate_rows.append(u_at(j, i)[1:3] - up[1:3])
         for i in range(na):
-            cost += k.term(xs[:, (n - 1) * na + i], blk("x_ref", i, NX))[0]
+            cost += k.term(xs[:, (n - 1) * na + i], tgt[i][0])[0]
         rate = ca.vertcat(*rate_rows)
         a = self._term_values(xs[:3, :].T)  # 3 x nt
         coll = ca.sum1(lam * a).T - s_c
@@ -282,7 +283,9 @@ class IpoptReference:
         """(n_terms, 3) values (a1, a2u, a2d) at (p, z), in plain NumPy."""
         lay, spec = self.layout, self.spec
         blocks = lay.unpack_p(p)
-        pos = rollout_np(blocks["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts)[1:, :, :3]
+        pos = rollout_np(
+            blocks["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts, blocks["disturbance"]
+        )[1:, :, :3]
         obs = blocks["obstacles"]
         ox, oy, oz, r, ln = (obs[:, q][None, None] for q in range(NO))
         rho2 = (pos[..., 0:1] - ox) ** 2 + (pos[..., 1:2] - oy) ** 2  # (N, Na, M)
@@ -360,7 +363,10 @@ class IpoptReference:
         d = np.tile(np.asarray(self.spec.inputs.rate_max, float), self.n_rate // 2)
         s_r = np.maximum(np.abs(self.rate_deltas_np(p, z0)) - d, 0.0)
         lay, spec = self.layout, self.spec
-        xs = rollout_np(lay.unpack_p(p)["x0"], lay.z_to_inputs(z0), spec.model, spec.horizon.ts)
+        blocks = lay.unpack_p(p)
+        xs = rollout_np(
+            blocks["x0"], lay.z_to_inputs(z0), spec.model, spec.horizon.ts, blocks["disturbance"]
+        )
         return np.concatenate([z0, xs[1:].ravel(), lam.ravel(), s_c, s_r])
 
     # -- solving ------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import numpy as np
 
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.dynamics import rollout_np
+from codegen.symbolic.dynamics import rollout_np, steady_state_np
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,10 @@ def _layout(spec: ProblemSpec) -> Layout:
 def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(N+1, Na, 8) states predicted by the Euler model from p's x0 and z's inputs."""
     lay = _layout(spec)
-    return rollout_np(lay.unpack_p(p)["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts)
+    blocks = lay.unpack_p(p)
+    return rollout_np(
+        blocks["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts, blocks["disturbance"]
+    )
 
 
 def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
@@ -44,10 +47,16 @@ def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
     blocks = lay.unpack_p(p)
     u = lay.z_to_inputs(z)
     xs = predicted_states(spec, p, z)
-    w = spec.weights
-    dx = blocks["x_ref"][None] - xs
+    w, m = spec.weights, spec.model
+    # Offset-free targets (docs/model.md): the attitude and input that hold still against d.
+    ss = steady_state_np(blocks["disturbance"], m)  # (Na, 3): T, phi, theta
+    x_ref = blocks["x_ref"].copy()
+    x_ref[:, 6:8] += ss[:, 1:3]
+    u_ref = np.asarray(spec.u_ref)[None] + np.stack(
+        [ss[:, 0] - m.g, ss[:, 1] / m.K_phi, ss[:, 2] / m.K_theta], axis=-1
+    )
+    dx = x_ref[None] - xs
     state = np.sum(np.asarray(w.Qx) * dx[:-1] ** 2) + np.sum(np.asarray(w.terminal) * dx[-1] ** 2)
-    u_ref = np.asarray(spec.u_ref)
     prev = np.concatenate([blocks["u_prev"][None], u[:-1]])
     return float(
         state

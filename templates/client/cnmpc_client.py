@@ -71,6 +71,7 @@ __all__ = [
 ]
 
 NX, NU, NO = 8, 3, 5  # states per agent, inputs per agent, values per obstacle row
+ND = 3  # disturbance values per agent: the acceleration offset (dx, dy, dz), m/s^2
 #: Seconds allowed for each call (connect + send + answer) unless told otherwise.
 DEFAULT_TIMEOUT = 10.0
 #: Largest answer accepted, in bytes (a solution of 9 agents is about 100 kB).
@@ -921,10 +922,13 @@ class Solver:
         """Ask the server to exit (Kill). A server started by :meth:`start` is then reaped."""
         self._call({"Kill": next(self._ids)}, expect_answer=False)
 
-    def pack_parameter(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None) -> Any:
-        """p from x0 (Na, 8), u_prev (Na, 3), x_ref (Na, 8) or (Na, 3) and up to M obstacle
-        rows (ox, oy, oz, r, l); ValueError naming the argument on a bad shape or value."""
-        return _vector(self._pack(x0, u_prev, x_ref, obstacles))
+    def pack_parameter(
+        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, disturbance: Any = None
+    ) -> Any:
+        """p from x0 (Na, 8), u_prev (Na, 3), x_ref (Na, 8) or (Na, 3), up to M obstacle
+        rows (ox, oy, oz, r, l) and the disturbance estimate (Na, 3) of an observer (None:
+        zeros); ValueError naming the argument on a bad shape or value."""
+        return _vector(self._pack(x0, u_prev, x_ref, obstacles, disturbance))
 
     def solve(
         self,
@@ -933,6 +937,7 @@ class Solver:
         x_ref: Any,
         obstacles: Any = None,
         *,
+        disturbance: Any = None,
         initial_guess: Any = None,
         cold_start: bool = False,
         initial_lagrange_multipliers: Any = None,
@@ -945,7 +950,7 @@ class Solver:
         or (3 N Na,)) or None for the server's warm start; `cold_start` forgets it.
         """
         d = self._dims()
-        p = self._pack(x0, u_prev, x_ref, obstacles)
+        p = self._pack(x0, u_prev, x_ref, obstacles, disturbance)
         guess = None
         if initial_guess is not None:
             guess = _array("initial_guess", initial_guess, (d.horizon, d.agents, NU), (d.n_z,))[1]
@@ -979,10 +984,12 @@ class Solver:
             )
         return self.dims
 
-    def _pack(self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any) -> list[float]:
+    def _pack(
+        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any, disturbance: Any = None
+    ) -> list[float]:
         d = self._dims()
         na, m = d.agents, d.capacity
-        extra = sorted(set(d.p_offsets) - {"x0", "u_prev", "x_ref", "obstacles"})
+        extra = sorted(set(d.p_offsets) - {"x0", "u_prev", "x_ref", "obstacles", "disturbance"})
         if extra:
             raise RuntimeError(
                 f"parameter blocks {extra} are unknown to this client: use "
@@ -1016,8 +1023,17 @@ class Solver:
                         f"obstacles[{k}]: radius and height must be >= 0, "
                         f"provided r = {r!r}, l = {h!r}"
                     )
+        blocks = [("x0", x0), ("u_prev", u_prev), ("x_ref", ref), ("obstacles", rows)]
+        if disturbance is not None:
+            if "disturbance" not in d.p_offsets:
+                raise ValueError(
+                    "disturbance: this crate's parameter has no disturbance block (built by an "
+                    "older cnmpc-gen): rebuild it"
+                )
+            dist = _array("disturbance", disturbance, (na, ND))[1]
+            blocks.append(("disturbance", dist))
         p = [0.0] * d.n_p
-        for name, vals in (("x0", x0), ("u_prev", u_prev), ("x_ref", ref), ("obstacles", rows)):
+        for name, vals in blocks:
             off = d.p_offsets[name]
             p[off : off + len(vals)] = vals
         return p
@@ -1239,10 +1255,18 @@ class ResilientController:
         return self._lost is not None
 
     def solve(
-        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, *, step: int | None = None
+        self,
+        x0: Any,
+        u_prev: Any,
+        x_ref: Any,
+        obstacles: Any = None,
+        *,
+        disturbance: Any = None,
+        step: int | None = None,
     ) -> ControlStep:
         """One step in the problem's terms (:meth:`Solver.solve`)."""
-        return self.solve_raw(self.solver.pack_parameter(x0, u_prev, x_ref, obstacles), step)
+        p = self.solver.pack_parameter(x0, u_prev, x_ref, obstacles, disturbance)
+        return self.solve_raw(p, step)
 
     def solve_raw(self, p: Any, step: int | None = None) -> ControlStep:
         """One step with the flat parameter p; `step` None: one more than the last call's."""

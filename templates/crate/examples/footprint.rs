@@ -58,7 +58,9 @@ fn parameter() -> Vec<f64> {
         &[]
     };
     let mut p = vec![0.0; NP];
-    assert!(params::assemble(&mut p, &x0, &u_prev, &x_ref, obstacles));
+    assert!(params::assemble(
+        &mut p, &x0, &u_prev, &x_ref, obstacles, None
+    ));
     p
 }
 

@@ -24,7 +24,9 @@ fn main() {
         &[]
     };
     let mut p = vec![0.0; NP];
-    assert!(params::assemble(&mut p, &x0, &u_prev, &x_ref, obstacles));
+    assert!(params::assemble(
+        &mut p, &x0, &u_prev, &x_ref, obstacles, None
+    ));
 
     // All memory is allocated here; solve() allocates nothing.
     let mut solver = Solver::new();

@@ -2,8 +2,9 @@
 //!
 //! The problem (model, cost, constraints, dimensions) is fixed at generation time; see
 //! [`dims`] for its sizes and `manifest.json` for the same facts in JSON. At run time a
-//! [`Solver`] takes the parameter p (initial states, previous inputs, references, obstacles:
-//! the layout of [`dims`] and `manifest.json`) and returns the inputs z over the horizon.
+//! [`Solver`] takes the parameter p (initial states, previous inputs, references, obstacles,
+//! disturbance estimate: the layout of [`dims`] and `manifest.json`) and returns the inputs z
+//! over the horizon.
 //!
 //! ```no_run
 //! use cnmpc_solver::{dims, Solver};
@@ -28,12 +29,13 @@
 //! ```
 //!
 //! Modules: [`solver`] (the problem-agnostic PANOC + penalty/ALM core), [`mpc`] (this
-//! problem), [`session`] (the warm-start policy), [`net`] (TCP server, protocol, JSON),
-//! [`ffi`] (the C ABI).
+//! problem), [`session`] (the warm-start policy), [`estimator`] (the disturbance observer for
+//! offset-free tracking), [`net`] (TCP server, protocol, JSON), [`ffi`] (the C ABI).
 
 #![deny(missing_docs)]
 
 pub mod dims;
+pub mod estimator;
 pub mod ffi;
 mod kernels;
 pub mod mpc;
@@ -42,6 +44,7 @@ pub mod session;
 pub mod solver;
 
 use dims::*;
+pub use estimator::Estimator;
 pub use session::{GuessSource, NextStart, Session, Step};
 use solver::status::{check_finite, check_len};
 pub use solver::{ErrorCode, ExitStatus, Method, Report, Settings, SolverError};
@@ -284,8 +287,9 @@ pub fn cold_start(z: &mut [f64]) {
 pub mod params {
     use crate::dims::*;
 
-    /// Write x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX) and obstacle rows (at most M,
-    /// each ox, oy, oz, r, l; missing rows are inactive) into `p` (length NP).
+    /// Write x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX), obstacle rows (at most M,
+    /// each ox, oy, oz, r, l; missing rows are inactive) and the disturbance estimate
+    /// (NA x ND; `None`: zeros) into `p` (length NP).
     /// Returns false (and leaves `p` unchanged) when a length is wrong.
     pub fn assemble(
         p: &mut [f64],
@@ -293,14 +297,22 @@ pub mod params {
         u_prev: &[f64],
         x_ref: &[f64],
         obstacles: &[[f64; NO]],
+        disturbance: Option<&[f64]>,
     ) -> bool {
         if p.len() != NP
             || x0.len() != NA * NX
             || u_prev.len() != NA * NU
             || x_ref.len() != NA * NX
             || obstacles.len() > M
+            || disturbance.is_some_and(|d| d.len() != NA * ND)
         {
             return false;
+        }
+        match disturbance {
+            Some(d) => p[P_DIST..P_DIST + NA * ND].copy_from_slice(d),
+            None => p[P_DIST..P_DIST + NA * ND]
+                .iter_mut()
+                .for_each(|v| *v = 0.0),
         }
         p[P_X0..P_X0 + NA * NX].copy_from_slice(x0);
         p[P_UPREV..P_UPREV + NA * NU].copy_from_slice(u_prev);

@@ -32,6 +32,10 @@ pub struct MpcProblem {
     y_scratch: Vec<f64>,
     /// Held penalty per term (0: use c); see `Problem::hold_penalties`.
     c_held: Vec<f64>,
+    /// Offset-free state targets of every agent (kernel `targets` of x_ref and d), NA x NX.
+    x_tgt: Vec<f64>,
+    /// Offset-free input targets of every agent, NA x NU.
+    u_tgt: Vec<f64>,
     ws: Workspace,
 }
 
@@ -71,6 +75,8 @@ impl MpcProblem {
             zeros: vec![0.0; NF],
             y_scratch: vec![0.0; NF],
             c_held: vec![0.0; NF],
+            x_tgt: vec![0.0; NA * NX],
+            u_tgt: vec![0.0; NA * NU],
             ws: Workspace::new(&ffi::ALL),
         }
     }
@@ -91,6 +97,18 @@ impl MpcProblem {
                 self.lower[i * NU + k] = lo;
                 self.upper[i * NU + k] = hi;
             }
+        }
+        for i in 0..NA {
+            let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+            let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+            self.ws.eval(
+                ffi::TARGETS.0,
+                [xr, d],
+                [
+                    &mut self.x_tgt[i * NX..(i + 1) * NX],
+                    &mut self.u_tgt[i * NU..(i + 1) * NU],
+                ],
+            );
         }
         self.active.clear();
         for s in 0..M {
@@ -132,8 +150,11 @@ impl MpcProblem {
                 let xn = &mut rest[i * NX..(i + 1) * NX];
                 let u = &z[u_off(j, i)..u_off(j, i) + NU];
                 let up = Self::u_prev_of(&self.p, z, j, i);
-                let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
-                self.ws.eval(ffi::STAGE_FWD.0, [x, u, up, xr], [xn, &mut l]);
+                let xt = &self.x_tgt[i * NX..(i + 1) * NX];
+                let ut = &self.u_tgt[i * NU..(i + 1) * NU];
+                let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+                self.ws
+                    .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, d], [xn, &mut l]);
                 cost += l[0];
             }
         }
@@ -147,8 +168,8 @@ impl MpcProblem {
         let mut g = [0.0; NX];
         for i in 0..NA {
             let x = &self.xs[x_off(N, i)..x_off(N, i) + NX];
-            let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
-            self.ws.eval(ffi::TERM.0, [x, xr], [&mut l, &mut g]);
+            let xt = &self.x_tgt[i * NX..(i + 1) * NX];
+            self.ws.eval(ffi::TERM.0, [x, xt], [&mut l, &mut g]);
             cost += l[0];
             if seed {
                 self.lam[i * NX..(i + 1) * NX].copy_from_slice(&g);
@@ -324,11 +345,13 @@ impl MpcProblem {
                 let x = &self.xs[x_off(j, i)..x_off(j, i) + NX];
                 let u = &z[u_off(j, i)..u_off(j, i) + NU];
                 let up = Self::u_prev_of(&self.p, z, j, i);
-                let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+                let xt = &self.x_tgt[i * NX..(i + 1) * NX];
+                let ut = &self.u_tgt[i * NU..(i + 1) * NU];
+                let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
                 let lam = &self.lam[i * NX..(i + 1) * NX];
                 self.ws.eval(
                     ffi::STAGE_ADJ.0,
-                    [x, u, up, xr, lam],
+                    [x, u, up, xt, ut, d, lam],
                     [&mut lam_x, &mut g_u, &mut g_up],
                 );
                 for k in 0..NU {

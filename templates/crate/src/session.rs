@@ -280,7 +280,9 @@ mod tests {
             Vec::new()
         };
         let mut p = vec![0.0; NP];
-        assert!(crate::params::assemble(&mut p, &x0, &up, &xr, &obstacles));
+        assert!(crate::params::assemble(
+            &mut p, &x0, &up, &xr, &obstacles, None
+        ));
         p
     }
 

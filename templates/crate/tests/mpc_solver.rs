@@ -54,7 +54,7 @@ fn demo_parameter(shift: f64) -> Vec<f64> {
         Vec::new()
     };
     let mut p = vec![0.0; NP];
-    assert!(params::assemble(&mut p, &x0, &up, &xr, &obstacles));
+    assert!(params::assemble(&mut p, &x0, &up, &xr, &obstacles, None));
     p
 }
 

@@ -23,7 +23,8 @@
 //!   After a panic inside a solve the handle's solver is recreated and the call returns
 //!   [`CNMPC_ERR_SOLVER`].
 
-use crate::dims::{M, N, NA, NF, NO, NP, NU, NX, NZ};
+use crate::dims::{M, N, NA, ND, NF, NO, NP, NU, NX, NZ};
+use crate::estimator::Estimator;
 use crate::session::{GuessSource, NextStart, Session};
 use crate::solver::status::{WHAT_INITIAL_GUESS, WHAT_INITIAL_MULTIPLIERS};
 use crate::{ErrorCode, ExitStatus, Report, Solver, SolverError, WHAT_PARAMETER};
@@ -36,7 +37,9 @@ use std::time::Duration;
 
 /// Version of this C ABI (bumped on any incompatible change). 3: `cnmpc_solve_next`,
 /// `cnmpc_report.initial_guess_source`, `cnmpc_error_symbol`, `cnmpc_guess_source_name`.
-pub const CNMPC_ABI_VERSION: u32 = 3;
+/// 4: p's disturbance block (NP grows by 3 NA), `cnmpc_assemble_parameter`'s `disturbance`,
+/// the observer `cnmpc_estimate`, `cnmpc_reset_estimator`, `cnmpc_set_disturbance`.
+pub const CNMPC_ABI_VERSION: u32 = 4;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;
@@ -147,6 +150,7 @@ pub struct CnmpcSolver {
 
 struct Inner {
     session: Session,
+    estimator: Estimator,
     message: CString,
 }
 
@@ -399,6 +403,7 @@ pub extern "C" fn cnmpc_solver_new() -> *mut CnmpcSolver {
             busy: AtomicBool::new(false),
             inner: UnsafeCell::new(Inner {
                 session: Session::new(),
+                estimator: Estimator::new(),
                 message: CString::default(),
             }),
         }))
@@ -741,6 +746,110 @@ pub unsafe extern "C" fn cnmpc_reset_warm_start(handle: *mut CnmpcSolver) -> i32
     unsafe { with_handle(handle, body) }
 }
 
+/// One update of the handle's disturbance observer ([`crate::Estimator`], docs/model.md
+/// "Offset-free tracking") from the previous measured state `x_prev` (NA x NX), the input
+/// applied since `u` (NA x NU) and the state measured now `x_meas` (NA x NX); writes the new
+/// estimate (NA x ND) into `d`, ready for `cnmpc_assemble_parameter`. On an error nothing
+/// changes.
+///
+/// # Safety
+/// `handle` as [`cnmpc_last_error`]; the inputs point to their lengths of readable doubles,
+/// `d` to `d_len` writable doubles that overlap no input.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn cnmpc_estimate(
+    handle: *mut CnmpcSolver,
+    x_prev: *const f64,
+    x_prev_len: usize,
+    u: *const f64,
+    u_len: usize,
+    x_meas: *const f64,
+    x_meas_len: usize,
+    d: *mut f64,
+    d_len: usize,
+) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        for (ptr, what) in [(x_prev, "x_prev"), (u, "u"), (x_meas, "x_meas")] {
+            if ptr.is_null() {
+                return Err(null(what));
+            }
+        }
+        if d.is_null() {
+            return Err(null("d"));
+        }
+        if d_len != NA * ND {
+            return Err(invalid(format!(
+                "wrong dimension of d (output): provided {d_len}, expected {}",
+                NA * ND
+            )));
+        }
+        for (ptr, len) in [(x_prev, x_prev_len), (u, u_len), (x_meas, x_meas_len)] {
+            if overlaps(ptr, len, d, d_len) {
+                return Err(invalid("d overlaps an input".to_string()));
+            }
+        }
+        let estimate = {
+            // SAFETY: non-null, lengths as given by the caller (checked by `update`).
+            let (xp, uu, xm) = unsafe {
+                (
+                    std::slice::from_raw_parts(x_prev, x_prev_len),
+                    std::slice::from_raw_parts(u, u_len),
+                    std::slice::from_raw_parts(x_meas, x_meas_len),
+                )
+            };
+            inner
+                .estimator
+                .update(xp, uu, xm)
+                .map_err(|e| (CNMPC_ERR_INVALID_ARGUMENT, format!("estimator: {e}")))?
+        };
+        // SAFETY: non-null, length checked, writable by contract, no overlap with the inputs.
+        unsafe { std::ptr::copy_nonoverlapping(estimate.as_ptr(), d, NA * ND) };
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Sets the observer's estimate (NA x ND doubles from `d`; the variance is kept), e.g. to
+/// carry it over from a previous flight.
+///
+/// # Safety
+/// `handle` as [`cnmpc_last_error`]; `d` points to `d_len` readable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_set_disturbance(
+    handle: *mut CnmpcSolver,
+    d: *const f64,
+    d_len: usize,
+) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        if d.is_null() {
+            return Err(null("d"));
+        }
+        // SAFETY: non-null, `d_len` readable doubles by contract.
+        let d = unsafe { std::slice::from_raw_parts(d, d_len) };
+        inner
+            .estimator
+            .set_disturbance(d)
+            .map_err(|e| (CNMPC_ERR_INVALID_ARGUMENT, format!("estimator: {e}")))
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Resets the observer to d = 0 and its initial variance.
+///
+/// # Safety
+/// As [`cnmpc_last_error`].
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_reset_estimator(handle: *mut CnmpcSolver) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        inner.estimator.reset();
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
 /// Writes the cold-start guess (hover input, clamped into the bounds) into `z` (length NZ).
 ///
 /// # Safety
@@ -777,13 +886,15 @@ pub unsafe extern "C" fn cnmpc_shift_warm_start(z: *mut f64, z_len: usize) -> i3
         .map_or(CNMPC_ERR_SOLVER, |_| CNMPC_OK)
 }
 
-/// Assembles p (length NP) from x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX) and
+/// Assembles p (length NP) from x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX),
 /// `n_obstacles` <= M obstacle rows of 5 values (ox, oy, oz, r, l; missing rows inactive;
-/// `obstacles` may be NULL when `n_obstacles` is 0).
+/// `obstacles` may be NULL when `n_obstacles` is 0) and the disturbance estimate (NA x ND, from
+/// [`cnmpc_estimate`]; NULL: zeros).
 ///
 /// # Safety
 /// `p` points to `p_len` writable doubles, the inputs to their readable sizes above.
 #[no_mangle]
+#[allow(clippy::too_many_arguments)]
 pub unsafe extern "C" fn cnmpc_assemble_parameter(
     p: *mut f64,
     p_len: usize,
@@ -792,6 +903,7 @@ pub unsafe extern "C" fn cnmpc_assemble_parameter(
     x_ref: *const f64,
     obstacles: *const f64,
     n_obstacles: usize,
+    disturbance: *const f64,
 ) -> i32 {
     if p.is_null() || x0.is_null() || u_prev.is_null() || x_ref.is_null() {
         return CNMPC_ERR_NULL_POINTER;
@@ -808,7 +920,7 @@ pub unsafe extern "C" fn cnmpc_assemble_parameter(
     let body = || {
         let mut rows = [[0.0; NO]; M];
         // SAFETY: non-null and sized by contract; copied before p is written.
-        let (x0, up, xr) = unsafe {
+        let (x0, up, xr, d) = unsafe {
             if n_obstacles > 0 {
                 let flat = std::slice::from_raw_parts(obstacles, n_obstacles * NO);
                 for (row, src) in rows.iter_mut().zip(flat.chunks_exact(NO)) {
@@ -819,11 +931,13 @@ pub unsafe extern "C" fn cnmpc_assemble_parameter(
                 std::slice::from_raw_parts(x0, NA * NX).to_vec(),
                 std::slice::from_raw_parts(u_prev, NA * NU).to_vec(),
                 std::slice::from_raw_parts(x_ref, NA * NX).to_vec(),
+                (!disturbance.is_null())
+                    .then(|| std::slice::from_raw_parts(disturbance, NA * ND).to_vec()),
             )
         };
         // SAFETY: non-null, length checked, writable by contract.
         let p = unsafe { std::slice::from_raw_parts_mut(p, NP) };
-        if crate::params::assemble(p, &x0, &up, &xr, &rows[..n_obstacles]) {
+        if crate::params::assemble(p, &x0, &up, &xr, &rows[..n_obstacles], d.as_deref()) {
             CNMPC_OK
         } else {
             CNMPC_ERR_INVALID_ARGUMENT
@@ -858,10 +972,96 @@ mod tests {
                 xr.as_ptr(),
                 std::ptr::null(),
                 0,
+                std::ptr::null(),
             )
         };
         assert_eq!(code, CNMPC_OK);
         p
+    }
+
+    #[test]
+    fn estimate_is_the_rust_estimator_and_feeds_the_parameter() {
+        let h = cnmpc_solver_new();
+        let mut est = Estimator::new();
+        let x_prev = vec![0.0; NA * NX];
+        let u: Vec<f64> = (0..NA * NU).map(|k| crate::dims::U_REF[k % NU]).collect();
+        let mut x_meas = x_prev.clone();
+        let mut d = vec![0.0; NA * ND];
+        for k in 0..20 {
+            for i in 0..NA {
+                x_meas[i * NX + 3] = 0.01 * (k as f64 + 1.0) + 0.001 * i as f64;
+                x_meas[i * NX + 5] = -0.004;
+            }
+            // SAFETY: a live handle and buffers of the stated lengths.
+            let code = unsafe {
+                cnmpc_estimate(
+                    h,
+                    x_prev.as_ptr(),
+                    NA * NX,
+                    u.as_ptr(),
+                    NA * NU,
+                    x_meas.as_ptr(),
+                    NA * NX,
+                    d.as_mut_ptr(),
+                    NA * ND,
+                )
+            };
+            assert_eq!(code, CNMPC_OK, "{}", message(h));
+            assert_eq!(d, est.update(&x_prev, &u, &x_meas).unwrap(), "step {k}");
+        }
+        assert!(d.iter().any(|v| *v != 0.0));
+        // The estimate lands in p's disturbance block.
+        let mut p = parameter();
+        let x0 = &p[crate::dims::P_X0..crate::dims::P_X0 + NA * NX].to_vec();
+        let up = &p[crate::dims::P_UPREV..crate::dims::P_UPREV + NA * NU].to_vec();
+        let xr = &p[crate::dims::P_XREF..crate::dims::P_XREF + NA * NX].to_vec();
+        // SAFETY: buffers of the right sizes.
+        let code = unsafe {
+            cnmpc_assemble_parameter(
+                p.as_mut_ptr(),
+                NP,
+                x0.as_ptr(),
+                up.as_ptr(),
+                xr.as_ptr(),
+                std::ptr::null(),
+                0,
+                d.as_ptr(),
+            )
+        };
+        assert_eq!(code, CNMPC_OK);
+        assert_eq!(
+            &p[crate::dims::P_DIST..crate::dims::P_DIST + NA * ND],
+            &d[..]
+        );
+        // Errors: a code and a message naming the input; the estimate is unchanged.
+        let before = d.clone();
+        // SAFETY: as above, with a wrong length.
+        let code = unsafe {
+            cnmpc_estimate(
+                h,
+                x_prev.as_ptr(),
+                NA * NX - 1,
+                u.as_ptr(),
+                NA * NU,
+                x_meas.as_ptr(),
+                NA * NX,
+                d.as_mut_ptr(),
+                NA * ND,
+            )
+        };
+        assert_eq!(code, CNMPC_ERR_INVALID_ARGUMENT);
+        assert!(message(h).contains("previous state"), "{}", message(h));
+        assert_eq!(d, before);
+        // SAFETY: a live handle and a buffer of the stated length.
+        unsafe {
+            assert_eq!(cnmpc_reset_estimator(h), CNMPC_OK);
+            assert_eq!(cnmpc_set_disturbance(h, d.as_ptr(), NA * ND), CNMPC_OK);
+            assert_eq!(
+                cnmpc_set_disturbance(h, d.as_ptr(), 1),
+                CNMPC_ERR_INVALID_ARGUMENT
+            );
+            assert_eq!(cnmpc_solver_free(h), CNMPC_OK);
+        }
     }
 
     fn message(h: *const CnmpcSolver) -> String {
