@@ -272,3 +272,31 @@ def test_constant_wind_leaves_an_offset_only_without_the_observer(formation):
             assert summarize(log, spec)["estimator"] is None
     assert errors[False] > 0.15, errors
     assert errors[True] < 0.03, errors
+
+
+def test_rotorpy_wind_is_estimated_and_rejected(formation):
+    """rotorpy's Hummingbird, spread formation, 2 m/s wind along +x, 8 s: the estimate pushes
+    downwind (+x) and the observer removes most of the downwind offset; both runs stay safe.
+    (The full table, with gusts and identified parameters, is docs/plant.md's.)"""
+    pytest.importorskip("rotorpy")
+    _, crate = formation
+    base = effective_spec(
+        _spec(
+            "solver.max_time_ms=null",
+            *APART,
+            "scenario.plant.name=rotorpy",
+            "scenario.plant.wind.kind=constant",
+            "scenario.plant.wind.velocity=[2, 0, 0]",
+        )
+    )
+    offsets = {}
+    for enabled in (False, True):
+        log = simulate(base.replace(estimator__enabled=enabled), crate, "inproc", steps=160)
+        tail = log.t[1:] > log.t[-1] - 2.0
+        offsets[enabled] = float((log.x[1:, :, 0] - log.x_ref[:, :, 0])[tail].mean())
+        pos = log.x[:, :, :3]
+        assert metrics.separation_shortfall(pos, base.separation.r_safety, 1.0) <= 0.02
+        if enabled:
+            assert log.disturbance[-20:, :, 0].mean() > 0.3  # m/s^2, downwind
+    assert offsets[False] > 0.2, offsets
+    assert abs(offsets[True]) < 0.5 * offsets[False], offsets
