@@ -310,10 +310,10 @@ def test_bad_names_and_seeds():
         "swap:-1": "--scenario swap:-1: the layout seed of 'swap:-1' must be an integer >= 0, "
         "got '-1' (e.g. swap:0)",
         "swap": "--scenario swap: no scenario file or name 'swap'; for the generated family use"
-        " swap:SEED (e.g. swap:0) (names: crossing, formation, obstacle_course; "
+        " swap:SEED (e.g. swap:0) (names: crossing, formation, grid, obstacle_course; "
         "families: random:SEED, swap:SEED)",
-        "nope": "--scenario nope: no scenario file or name 'nope' (names: crossing, formation, "
-        "obstacle_course; families: random:SEED, swap:SEED)",
+        "nope": "--scenario nope: no scenario file or name 'nope' (names: crossing, "
+        "formation, grid, obstacle_course; families: random:SEED, swap:SEED)",
     }
     for name, message in expected.items():
         with pytest.raises(ProblemFileError) as exc:
@@ -435,7 +435,7 @@ def test_shipped_scenarios_match_the_problem_files(name):
 
 
 def test_named_scenario_on_another_problem():
-    assert scenario_names() == ["crossing", "formation", "obstacle_course"]
+    assert scenario_names() == ["crossing", "formation", "grid", "obstacle_course"]
     formation = load_problem(PROBLEMS / "formation.yaml")
     crossing = resolve_scenario("crossing", formation)
     assert crossing.scenario == load_problem(PROBLEMS / "crossing.yaml").scenario
@@ -449,3 +449,33 @@ def test_named_scenario_on_another_problem():
         resolve_scenario("obstacle_course", formation)
     path = PROBLEMS / "scenarios" / "crossing.yaml"
     assert resolve_scenario(str(path), formation).scenario == crossing.scenario
+
+
+def test_grid_generator_places_a_centred_block():
+    spec = resolve_scenario(
+        "grid", load_problem(PROBLEMS / "formation.yaml", ["agents=7"]), overrides=["agents=7"]
+    )
+    start = np.asarray(spec.scenario.start)
+    assert start.shape == (7, 3) and np.all(start[:, 2] == 0.0)
+    # 3 columns along y, 3 rows along -x: rows at x = 0.5, 0, -0.5; the last row one agent.
+    np.testing.assert_allclose(start[:3], [[0.5, -0.5, 0], [0.5, 0, 0], [0.5, 0.5, 0]])
+    np.testing.assert_allclose(start[6], [-0.5, -0.5, 0])
+    d = np.linalg.norm(start[:, None, :2] - start[None, :, :2], axis=-1)
+    assert d[np.triu_indices(7, 1)].min() == pytest.approx(0.5)
+    text = (PROBLEMS / "formation.yaml").read_text()
+    with pytest.raises(ProblemFileError, match=r"grid.colums.*did you mean 'columns'"):
+        load_problem_text(
+            text.replace(
+                "start:\n    line: {center: [0, 0, 0], axis: [0, 1, 0], spacing: 0.5}",
+                "start:\n    grid: {center: [0, 0, 0], colums: 2}",
+            ),
+            "g.yaml",
+        )
+    with pytest.raises(ProblemFileError, match="exactly one of the keys 'line', 'grid'"):
+        load_problem_text(
+            text.replace(
+                "start:\n    line: {center: [0, 0, 0], axis: [0, 1, 0], spacing: 0.5}",
+                "start:\n    line: {center: [0, 0, 0]}\n    grid: {center: [0, 0, 0]}",
+            ),
+            "g.yaml",
+        )

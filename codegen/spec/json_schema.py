@@ -90,6 +90,17 @@ def value_schema(t: L._Type) -> dict[str, Any]:
             "description": "Agents on a line through `center` along `axis`, `spacing` "
             "apart, in agent order.",
         }
+        gparts = {k: value_schema(v) for k, v in t._grid_parts.items()}
+        for k, d in L._GRID_DEFAULTS.items():
+            gparts[k]["default"] = _json_value(d)
+        grid = {
+            "type": "object",
+            "properties": gparts,
+            "additionalProperties": False,
+            "required": [k for k in t._grid_parts if k not in L._GRID_DEFAULTS],
+            "description": "Agents in rows of `columns` (null: ceil(sqrt(agents))) centred on "
+            "`center`, `spacing` apart: columns along +y, rows stacked along -x.",
+        }
         return {
             "anyOf": [
                 {
@@ -101,6 +112,12 @@ def value_schema(t: L._Type) -> dict[str, Any]:
                     "type": "object",
                     "properties": {"line": line},
                     "required": ["line"],
+                    "additionalProperties": False,
+                },
+                {
+                    "type": "object",
+                    "properties": {"grid": grid},
+                    "required": ["grid"],
                     "additionalProperties": False,
                 },
             ]

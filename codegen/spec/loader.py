@@ -51,6 +51,7 @@ from codegen.spec.models import (
     SwapFamilySpec,
     WeightsSpec,
     WindSpec,
+    grid_positions,
     line_positions,
 )
 
@@ -518,13 +519,17 @@ class Vec(_Type):
 
 _POINT = Vec(3, Float())
 _LINE_DEFAULTS = {"axis": (0.0, 1.0, 0.0), "spacing": 0.5}
+_GRID_DEFAULTS: dict[str, Any] = {"spacing": 0.5, "columns": None}
 
 
 class PositionsType(_Type):
-    """One [x, y, z] per agent: an explicit list, or ``{line: {center, axis, spacing}}``."""
+    """One [x, y, z] per agent: an explicit list, ``{line: {center, axis, spacing}}`` or
+    ``{grid: {center, spacing, columns}}``."""
 
     name = "positions"
     _parts = {"center": _POINT, "axis": Vec(3, Float(), nonzero=True), "spacing": Float(gt=0)}
+    _grid_parts = {"center": _POINT, "spacing": Float(gt=0), "columns": Nullable(Int(ge=1))}
+    _generators = {"line": (_parts, _LINE_DEFAULTS), "grid": (_grid_parts, _GRID_DEFAULTS)}
 
     def parse(self, node: _Node, path: str, ctx: _Ctx) -> Any:
         if node.kind == "bad":
@@ -546,40 +551,43 @@ class PositionsType(_Type):
             ctx.add(
                 node,
                 path,
-                "expected a list of [x, y, z] positions or a {line: ...} "
+                "expected a list of [x, y, z] positions or a {line: ...} / {grid: ...} "
                 f"generator, got {_describe(node)}",
             )
             return _BAD
         ok = True
         for key, child in node.value.items():
-            if key != "line":
-                ctx.add(child, _join(path, key), _unknown_key(key, ["line"]))
+            if key not in self._generators:
+                ctx.add(child, _join(path, key), _unknown_key(key, list(self._generators)))
                 ok = False
-        line = node.value.get("line")
-        if line is None:
-            ctx.add(node, path, "a position generator needs the key 'line'")
+        kinds = [k for k in self._generators if k in node.value]
+        if len(kinds) != 1:
+            ctx.add(node, path, "a position generator needs exactly one of the keys 'line', 'grid'")
             return _BAD
-        lpath = _join(path, "line")
-        if line.kind != "map":
-            ctx.add(
-                line, lpath, f"expected a mapping with center, axis, spacing, got {_describe(line)}"
-            )
+        kind = kinds[0]
+        parts, defaults = self._generators[kind]
+        gen = node.value[kind]
+        lpath = _join(path, kind)
+        if gen.kind != "map":
+            ctx.add(gen, lpath, f"expected a mapping with {', '.join(parts)}, got {_describe(gen)}")
             return _BAD
-        for key, child in line.value.items():
-            if key not in self._parts:
-                ctx.add(child, _join(lpath, key), _unknown_key(key, list(self._parts)))
+        for key, child in gen.value.items():
+            if key not in parts:
+                ctx.add(child, _join(lpath, key), _unknown_key(key, list(parts)))
                 ok = False
         vals: dict[str, Any] = {}
-        for key, typ in self._parts.items():
-            if key in line.value:
-                vals[key] = typ.parse(line.value[key], _join(lpath, key), ctx)
-            elif key in _LINE_DEFAULTS:
-                vals[key] = _LINE_DEFAULTS[key]
+        for key, typ in parts.items():
+            if key in gen.value:
+                vals[key] = typ.parse(gen.value[key], _join(lpath, key), ctx)
+            elif key in defaults:
+                vals[key] = defaults[key]
             else:
-                ctx.add(line, _join(lpath, key), "required key is missing")
+                ctx.add(gen, _join(lpath, key), "required key is missing")
                 vals[key] = _BAD
         if not ok or ctx.agents is None or any(v is _BAD for v in vals.values()):
             return _BAD
+        if kind == "grid":
+            return grid_positions(vals["center"], vals["spacing"], vals["columns"], ctx.agents)
         return line_positions(vals["center"], vals["axis"], vals["spacing"], ctx.agents)
 
 

@@ -416,6 +416,25 @@ class ProblemSpec(_Spec):
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
+def grid_positions(center: Vec3, spacing: float, columns: int | None, agents: int) -> Positions:
+    """Agents in rows of `columns` (None: ceil(sqrt(agents))) in the horizontal plane at the
+    height of `center`, `spacing` apart: agent k in row k // columns (rows stacked along -x)
+    and column k % columns (along +y), the whole grid centred on `center`."""
+    cols = columns if columns is not None else max(1, math.ceil(math.sqrt(agents)))
+    rows = math.ceil(agents / cols)
+    out = []
+    for k in range(agents):
+        r, c = divmod(k, cols)
+        out.append(
+            (
+                float(center[0] - spacing * (r - (rows - 1) / 2)),
+                float(center[1] + spacing * (c - (cols - 1) / 2)),
+                float(center[2]),
+            )
+        )
+    return tuple(out)
+
+
 def line_positions(center: Vec3, axis: Vec3, spacing: float, agents: int) -> Positions:
     """p_i = center + axis * spacing * (i - (agents - 1) / 2), i = 0..agents-1."""
     out = []

@@ -32,6 +32,15 @@ pub struct MpcProblem {
     y_scratch: Vec<f64>,
     /// Held penalty per term (0: use c); see `Problem::hold_penalties`.
     c_held: Vec<f64>,
+    /// Agents sorted by predicted x and by predicted y (sweep and prune), kept between calls:
+    /// nearly sorted.
+    order: [Vec<usize>; 2],
+    /// Pairs that may be nonzero at the state being evaluated: (pair index, i, l).
+    candidates: Vec<(usize, usize, usize)>,
+    /// (i, l) of every pair index.
+    pair_agents: Vec<(usize, usize)>,
+    /// Screen pairs by sweep and prune (NA >= SWEEP_MIN_AGENTS), else scan them all.
+    sweep: bool,
     /// Offset-free state targets of every agent (kernel `targets` of x_ref and d), NA x NX.
     x_tgt: Vec<f64>,
     /// Offset-free input targets of every agent, NA x NU.
@@ -55,6 +64,16 @@ fn x_off(j: usize, i: usize) -> usize {
     (j * NA + i) * NX
 }
 
+/// Below this many agents the pair terms scan every pair (measured: the sweep costs 1-2 % at
+/// NA = 9 and saves 5 % at 25, 22 % at 50; docs/performance.md).
+const SWEEP_MIN_AGENTS: usize = 16;
+
+/// Index of pair (i, l), i < l, in the lexicographic order of the separation block.
+#[inline]
+fn pair_index(i: usize, l: usize) -> usize {
+    i * (2 * NA - i - 1) / 2 + (l - i - 1)
+}
+
 impl MpcProblem {
     /// Allocate every buffer for this problem's dimensions.
     pub fn new() -> MpcProblem {
@@ -75,6 +94,12 @@ impl MpcProblem {
             zeros: vec![0.0; NF],
             y_scratch: vec![0.0; NF],
             c_held: vec![0.0; NF],
+            order: [(0..NA).collect(), (0..NA).collect()],
+            candidates: Vec::with_capacity(2 * NPAIRS),
+            pair_agents: (0..NA)
+                .flat_map(|i| (i + 1..NA).map(move |l| (i, l)))
+                .collect(),
+            sweep: NA >= SWEEP_MIN_AGENTS,
             x_tgt: vec![0.0; NA * NX],
             u_tgt: vec![0.0; NA * NU],
             ws: Workspace::new(&ffi::ALL),
@@ -245,48 +270,151 @@ impl MpcProblem {
     }
 
     /// The separation terms of predicted state `j` (pairs i < l in lexicographic order),
-    /// added to `total`. Screens on the state's positions first (cheap) and calls the kernel
-    /// only for pairs that can be nonzero.
+    /// added to `total`. Calls the kernel only for pairs that can be nonzero: those with a
+    /// nonzero multiplier, and those within the cylinder (horizontal distance below the
+    /// separation radius and vertical below the half-height). From SWEEP_MIN_AGENTS agents the
+    /// close pairs are found by sweep and prune ([`MpcProblem::close_pairs`]), so the cost
+    /// grows with the close pairs, not with NA^2; the kernel calls happen in pair order with
+    /// the same test as a full scan, so the result is bit-identical to evaluating every pair.
     fn pair_terms(&mut self, j: usize, y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
-        let want_grad = out.grad.is_some();
-        let (mut g, mut phi) = ([0.0], [0.0]);
-        let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
-        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
-        let yj = &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS];
-        let mut pair = 0;
-        for i in 0..NA {
-            let pi = &xj[i * NX..i * NX + 3];
-            for l in i + 1..NA {
-                let this = pair;
-                pair += 1;
-                let pl = &xj[l * NX..l * NX + 3];
-                let dx = pi[0] - pl[0];
-                let dy = pi[1] - pl[1];
-                if yj[this] == 0.0
-                    && (dx * dx + dy * dy >= R_PAIR * R_PAIR
-                        || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
-                {
-                    continue;
-                }
-                let idx = F_SEP + (j - 1) * NPAIRS + this;
-                let yy = [yj[this]];
-                let ci = held_or(self.c_held[idx], c);
-                self.ws.eval(
-                    ffi::PAIR.0,
-                    [pi, pl, &yy, &[ci]],
-                    [&mut g, &mut phi, &mut g_i, &mut g_l],
-                );
-                *total += phi[0];
-                out.record(idx, g[0], yy[0], ci);
-                if want_grad {
-                    let bi = (j * NA + i) * 3;
-                    let bl = (j * NA + l) * 3;
-                    for k in 0..3 {
-                        self.pos_grad[bi + k] += g_i[k];
-                        self.pos_grad[bl + k] += g_l[k];
-                    }
+        if self.sweep {
+            self.close_pairs(j, &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS]);
+            for k in 0..self.candidates.len() {
+                let (this, i, l) = self.candidates[k];
+                self.pair_term(j, this, i, l, y, c, out, total);
+            }
+        } else {
+            let mut this = 0;
+            for i in 0..NA {
+                for l in i + 1..NA {
+                    self.pair_term(j, this, i, l, y, c, out, total);
+                    this += 1;
                 }
             }
+        }
+    }
+
+    /// Pair `this` = (i, l) of state `j`: skipped when its multiplier is zero and the agents
+    /// are outside each other's cylinder (the term is exactly zero), else evaluated.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn pair_term(
+        &mut self,
+        j: usize,
+        this: usize,
+        i: usize,
+        l: usize,
+        y: &[f64],
+        c: f64,
+        out: &mut Sinks,
+        total: &mut f64,
+    ) {
+        let idx = F_SEP + (j - 1) * NPAIRS + this;
+        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
+        let pi = &xj[i * NX..i * NX + 3];
+        let pl = &xj[l * NX..l * NX + 3];
+        let dx = pi[0] - pl[0];
+        let dy = pi[1] - pl[1];
+        if y[idx] == 0.0
+            && (dx * dx + dy * dy >= R_PAIR * R_PAIR || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
+        {
+            return;
+        }
+        let (mut g, mut phi) = ([0.0], [0.0]);
+        let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
+        let yy = [y[idx]];
+        let ci = held_or(self.c_held[idx], c);
+        self.ws.eval(
+            ffi::PAIR.0,
+            [pi, pl, &yy, &[ci]],
+            [&mut g, &mut phi, &mut g_i, &mut g_l],
+        );
+        *total += phi[0];
+        out.record(idx, g[0], yy[0], ci);
+        if out.grad.is_some() {
+            let bi = (j * NA + i) * 3;
+            let bl = (j * NA + l) * 3;
+            for k in 0..3 {
+                self.pos_grad[bi + k] += g_i[k];
+                self.pos_grad[bl + k] += g_l[k];
+            }
+        }
+    }
+
+    /// Fill `candidates` with every pair of state `j` that may have a nonzero term, as
+    /// (pair index, i, l) sorted by pair index: pairs closer than the separation radius in x
+    /// and y and than the half-height in z (a superset of the pairs inside the cylinder), and
+    /// pairs with a nonzero multiplier in `yj`. Sweep and prune along the horizontal axis on
+    /// which the agents spread most: the agents sorted on it (an insertion sort from the
+    /// previous call's order, nearly sorted already), each compared with the following ones
+    /// until the gap on that axis reaches the radius.
+    fn close_pairs(&mut self, j: usize, yj: &[f64]) {
+        if !self.sweep {
+            // Few pairs: all of them, in order (the sweep would cost more than it saves).
+            self.candidates.clear();
+            let all = self.pair_agents.iter().enumerate();
+            self.candidates
+                .extend(all.map(|(this, &(i, l))| (this, i, l)));
+            return;
+        }
+        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for i in 0..NA {
+            for a in 0..2 {
+                lo[a] = lo[a].min(xj[i * NX + a]);
+                hi[a] = hi[a].max(xj[i * NX + a]);
+            }
+        }
+        // Sweep axis `a`, check axis `b`.
+        let (a, b) = if hi[1] - lo[1] > hi[0] - lo[0] {
+            (1, 0)
+        } else {
+            (0, 1)
+        };
+        let key = |i: usize| xj[i * NX + a];
+        let order = &mut self.order[a];
+        for k in 1..NA {
+            let mut m = k;
+            while m > 0 && key(order[m - 1]) > key(order[m]) {
+                order.swap(m - 1, m);
+                m -= 1;
+            }
+        }
+        let cand = &mut self.candidates;
+        cand.clear();
+        for k in 0..NA {
+            let i = order[k];
+            let pi = &xj[i * NX..i * NX + 3];
+            for &l in &order[k + 1..] {
+                let pl = &xj[l * NX..l * NX + 3];
+                if pl[a] - pi[a] >= R_PAIR {
+                    break;
+                }
+                if (pl[b] - pi[b]).abs() < R_PAIR && (pl[2] - pi[2]).abs() < HALF_HEIGHT {
+                    let (p, q) = if i < l { (i, l) } else { (l, i) };
+                    cand.push((pair_index(p, q), p, q));
+                }
+            }
+        }
+        let close = cand.len();
+        // Pairs with a multiplier count even when far apart (the augmented Lagrangian). Most
+        // multipliers are zero: test 8 at a time (the bits without the sign, OR-ed).
+        let nonzero = |v: &f64| v.to_bits() << 1 != 0;
+        for (c, chunk) in yj.chunks(8).enumerate() {
+            if chunk.iter().fold(0u64, |acc, v| acc | (v.to_bits() << 1)) == 0 {
+                continue;
+            }
+            for (k, v) in chunk.iter().enumerate() {
+                if nonzero(v) {
+                    let this = c * 8 + k;
+                    let (i, l) = self.pair_agents[this];
+                    cand.push((this, i, l));
+                }
+            }
+        }
+        cand.sort_unstable();
+        if cand.len() > close {
+            cand.dedup_by_key(|t| t.0);
         }
     }
 
@@ -492,5 +620,92 @@ impl Problem for MpcProblem {
         );
         y.copy_from_slice(&y_new);
         self.y_scratch = y_new;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The separation terms by a full scan of every pair (the screening's reference).
+    fn full_scan(m: &mut MpcProblem, j: usize, y: &[f64], c: f64, grad: &mut [f64]) -> f64 {
+        let (mut g, mut phi) = ([0.0], [0.0]);
+        let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
+        let mut total = 0.0;
+        let mut pair = 0;
+        for i in 0..NA {
+            for l in i + 1..NA {
+                let this = pair;
+                pair += 1;
+                let pi: Vec<f64> = m.xs[x_off(j, i)..x_off(j, i) + 3].to_vec();
+                let pl: Vec<f64> = m.xs[x_off(j, l)..x_off(j, l) + 3].to_vec();
+                let (dx, dy) = (pi[0] - pl[0], pi[1] - pl[1]);
+                let yv = y[F_SEP + (j - 1) * NPAIRS + this];
+                if yv == 0.0
+                    && (dx * dx + dy * dy >= R_PAIR * R_PAIR
+                        || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
+                {
+                    continue;
+                }
+                m.ws.eval(
+                    ffi::PAIR.0,
+                    [&pi, &pl, &[yv], &[c]],
+                    [&mut g, &mut phi, &mut g_i, &mut g_l],
+                );
+                total += phi[0];
+                for k in 0..3 {
+                    grad[(j * NA + i) * 3 + k] += g_i[k];
+                    grad[(j * NA + l) * 3 + k] += g_l[k];
+                }
+            }
+        }
+        total
+    }
+
+    #[test]
+    fn pair_screening_is_bit_identical_to_a_full_scan() {
+        let mut m = MpcProblem::new();
+        let mut seed = 12345u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let y0 = vec![0.0; NF];
+        for trial in 0..80 {
+            m.sweep = trial % 4 < 2; // both the sweep and the plain scan, at any NA
+                                     // Crowded (everyone within a few radii) or spread, with some equal x coordinates.
+            let span = if trial % 2 == 0 { 1.0 } else { 4.0 * NA as f64 };
+            for v in m.xs.iter_mut() {
+                *v = span * rnd();
+            }
+            if NA > 2 {
+                let x0 = m.xs[x_off(1, 0)];
+                m.xs[x_off(1, 2)] = x0;
+            }
+            let mut y = y0.clone();
+            if trial % 3 == 0 {
+                for v in y[F_SEP..F_SEP + N * NPAIRS].iter_mut() {
+                    if rnd() < 0.05 {
+                        *v = 10.0 * rnd(); // far pairs with a multiplier count too
+                    }
+                }
+            }
+            for j in 1..=N {
+                let mut want = vec![0.0; (N + 1) * NA * 3];
+                let total_want = full_scan(&mut m, j, &y, 100.0, &mut want);
+                m.pos_grad.iter_mut().for_each(|v| *v = 0.0);
+                let mut grad = vec![0.0; NZ];
+                let mut out = Sinks {
+                    grad: Some(&mut grad),
+                    ..Sinks::default()
+                };
+                let mut total = 0.0;
+                m.pair_terms(j, &y, 100.0, &mut out, &mut total);
+                assert_eq!(total.to_bits(), total_want.to_bits(), "trial {trial} j {j}");
+                assert_eq!(m.pos_grad, want, "trial {trial} j {j}");
+            }
+        }
     }
 }
