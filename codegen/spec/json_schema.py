@@ -79,28 +79,25 @@ def value_schema(t: L._Type) -> dict[str, Any]:
             out["not"] = {"items": {"const": 0}}  # not all zeros
         return out
     if isinstance(t, L.PositionsType):
-        parts = {k: value_schema(v) for k, v in t._parts.items()}
-        for k, d in L._LINE_DEFAULTS.items():
-            parts[k]["default"] = _json_value(d)
-        line = {
-            "type": "object",
-            "properties": parts,
-            "additionalProperties": False,
-            "required": [k for k in t._parts if k not in L._LINE_DEFAULTS],
-            "description": "Agents on a line through `center` along `axis`, `spacing` "
-            "apart, in agent order.",
-        }
-        gparts = {k: value_schema(v) for k, v in t._grid_parts.items()}
-        for k, d in L._GRID_DEFAULTS.items():
-            gparts[k]["default"] = _json_value(d)
-        grid = {
-            "type": "object",
-            "properties": gparts,
-            "additionalProperties": False,
-            "required": [k for k in t._grid_parts if k not in L._GRID_DEFAULTS],
-            "description": "Agents in rows of `columns` (null: ceil(sqrt(agents))) centred on "
+        descriptions = {
+            "line": "Agents on a line through `center` along `axis`, `spacing` apart, in agent "
+            "order.",
+            "grid": "Agents in rows of `columns` (null: ceil(sqrt(agents))) centred on "
             "`center`, `spacing` apart: columns along +y, rows stacked along -x.",
         }
+        gens = {}
+        for kind, (gen_parts, defaults) in t._generators.items():
+            props = {k: value_schema(v) for k, v in gen_parts.items()}
+            for k, d in defaults.items():
+                props[k]["default"] = _json_value(d)
+            gens[kind] = {
+                "type": "object",
+                "properties": props,
+                "additionalProperties": False,
+                "required": [k for k in gen_parts if k not in defaults],
+                "description": descriptions[kind],
+            }
+        line, grid = gens["line"], gens["grid"]
         return {
             "anyOf": [
                 {
