@@ -533,6 +533,14 @@ def _fly(
     show_default=True,
     help="Output folder (bench.json, bench.md, plots).",
 )
+@click.option(
+    "--scenario",
+    "scenarios",
+    multiple=True,
+    type=click.Choice(["line", "grid"]),
+    help="The formation's line (default) and/or the same route as a 2-D grid "
+    "(problems/scenarios/grid.yaml); repeatable.",
+)
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
 def bench_cmd(
     agents: str,
@@ -542,15 +550,18 @@ def bench_cmd(
     baseline_steps: int,
     configs: tuple[str, ...],
     out: str,
+    scenarios: tuple[str, ...],
     no_plots: bool,
 ) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
     from codegen.sim.bench import bench_cases, case_steps, parse_agents, run_case, write_bench
 
-    cases = bench_cases(configs or ("paper", "default"), parse_agents(agents))
+    cases = bench_cases(
+        configs or ("paper", "default"), parse_agents(agents), scenarios or ("line",)
+    )
     rows = []
     for case in cases:
-        label = f"{case.config} Na={case.agents}"
+        label = f"{case.label} Na={case.agents}"
         with _step_bar(label, case_steps(case, steps)) as bar:
             row = run_case(
                 case,
@@ -562,7 +573,7 @@ def bench_cmd(
             )
         t = row["solve_ms"]
         click.echo(
-            f"{case.config:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
+            f"{case.label:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
             f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
             f"{row['separation_violation_m']:.4f} m, obst. "
             f"{row['obstacle_penetration_m']:.4f} m"

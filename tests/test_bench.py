@@ -2,9 +2,18 @@
 
 import json
 
+import numpy as np
 import pytest
 
-from codegen.sim.bench import CONFIGS, PAPER_TABLE, parse_agents, run_bench
+from codegen.sim.bench import (
+    CONFIGS,
+    PAPER_TABLE,
+    BenchCase,
+    bench_cases,
+    case_spec,
+    parse_agents,
+    run_bench,
+)
 
 
 def test_parse_agents():
@@ -42,3 +51,42 @@ def test_short_bench_writes_table_json_and_plots(tmp_path):
     assert "## `paper`" in md and "## `default`" in md and "other hardware" in md
     assert (out / "bench_time.png").stat().st_size > 10_000
     assert (out / "bench_violation.png").stat().st_size > 10_000
+
+
+def test_grid_cases_fly_the_grid_route():
+    spec = case_spec(BenchCase("default", 4, "grid"))
+    np.testing.assert_allclose(
+        spec.scenario.start,
+        [[0.25, -0.25, 0], [0.25, 0.25, 0], [-0.25, -0.25, 0], [-0.25, 0.25, 0]],
+    )
+    assert spec.solver.max_time_ms is None and spec.agents == 4
+    line = case_spec(BenchCase("default", 4))
+    assert line.scenario.start != spec.scenario.start
+    assert [c.label for c in bench_cases(["default"], [4], ["line", "grid"])] == [
+        "default",
+        "default, grid",
+    ]
+    with pytest.raises(ValueError, match="unknown scenario 'ring'"):
+        bench_cases(["default"], [4], ["ring"])
+
+
+@pytest.mark.crate
+def test_bench_reports_line_and_grid_side_by_side(tmp_path):
+    out = tmp_path / "bench"
+    rows = run_bench(
+        [2],
+        steps=10,
+        seed=1,
+        baseline=None,
+        out=out,
+        configs=("default",),
+        crate_root=tmp_path / "crates",
+        plots=False,
+        scenarios=("line", "grid"),
+    )
+    assert [(r["scenario"], r["label"]) for r in rows] == [
+        ("line", "default"),
+        ("grid", "default, grid"),
+    ]
+    md = (out / "bench.md").read_text()
+    assert "## `default`" in md and "## `default, grid`" in md

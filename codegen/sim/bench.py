@@ -26,6 +26,7 @@ from codegen.sim.summary import summarize
 from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
+from codegen.spec.scenario_lookup import resolve_scenario
 from codegen.verify.ipopt import IpoptReference
 
 PROBLEM = SHIPPED_PROBLEMS / "formation.yaml"
@@ -62,12 +63,22 @@ CONFIGS: dict[str, tuple[str, ...]] = {
 DEADLINE_MS = 50.0
 
 
+#: Scenarios a case can fly: the formation's line, or the same route as a 2-D grid.
+SCENARIOS = ("line", "grid")
+
+
 @dataclass(frozen=True)
 class BenchCase:
-    """One (configuration, Na) cell of the benchmark."""
+    """One (configuration, scenario, Na) cell of the benchmark."""
 
     config: str
     agents: int
+    scenario: str = "line"
+
+    @property
+    def label(self) -> str:
+        """The row group: the configuration, with the scenario unless it is the line."""
+        return self.config if self.scenario == "line" else f"{self.config}, {self.scenario}"
 
 
 def parse_agents(text: str) -> list[int]:
@@ -130,9 +141,13 @@ def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
 
 
 def case_spec(case: BenchCase):
-    """The problem one case flies: the formation at Na agents with the case's settings."""
+    """The problem one case flies: the formation at Na agents with the case's settings, on the
+    line or on ``problems/scenarios/grid.yaml``."""
     overrides = [f"agents={case.agents}", "solver.max_time_ms=null", *CONFIGS[case.config]]
-    return load_problem(PROBLEM, overrides)
+    spec = load_problem(PROBLEM, overrides)
+    if case.scenario == "line":
+        return spec
+    return resolve_scenario(case.scenario, spec, PROBLEM, overrides)
 
 
 def case_steps(case: BenchCase, steps: int | None) -> int:
@@ -161,6 +176,8 @@ def run_case(
     times = np.asarray(log.solve_time_ms, float)
     row = {
         "config": case.config,
+        "scenario": case.scenario,
+        "label": case.label,
         "agents": case.agents,
         "steps": log.steps,
         "solve_ms": _stats(times),
@@ -190,6 +207,11 @@ def run_case(
     return row
 
 
+def _label(row: dict) -> str:
+    """A row's group (rows written before scenarios existed: their configuration)."""
+    return str(row.get("label", row["config"]))
+
+
 def _status_counts(counts: dict[str, int]) -> str:
     """Steps ending Converged / ConvergedUnreachable / anything else."""
     c = counts.get("Converged", 0)
@@ -202,12 +224,13 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
     lines = [
         f"# cnmpc-gen bench ({meta['date']})",
         "",
-        f"Machine: {meta['machine']}. Formation scenario, {meta['seed_text']}; solve times "
+        f"Machine: {meta['machine']}. Formation route (line, or `grid`: the same route as a "
+        f"2-D block), {meta['seed_text']}; solve times "
         "server-side, no time limit; violations recomputed in NumPy from the log. The "
         "paper's numbers were measured on other hardware.",
         "",
     ]
-    for config in dict.fromkeys(r["config"] for r in rows):
+    for config in dict.fromkeys(_label(r) for r in rows):
         lines += [
             f"## `{config}`",
             "",
@@ -216,7 +239,7 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
             "| IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
             "|" + "---|" * 16,
         ]
-        for r in (r for r in rows if r["config"] == config):
+        for r in (r for r in rows if _label(r) == config):
             t = r["solve_ms"]
             paper = (
                 f"{r['paper_ms']['mean']:.2f} / {r['paper_ms']['max']:.1f}"
@@ -247,8 +270,10 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     plt = pyplot()
     paths = []
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"), strict=False):
-        rs = [r for r in rows if r["config"] == config]
+    for config, style in zip(
+        dict.fromkeys(_label(r) for r in rows), ("-", "--", "-.", ":"), strict=False
+    ):
+        rs = [r for r in rows if _label(r) == config]
         na = [r["agents"] for r in rs]
         for key, marker in (("mean", "o"), ("p99", "s"), ("max", "^")):
             ax.plot(
@@ -284,8 +309,10 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(dict.fromkeys(r["config"] for r in rows), ("-", "--"), strict=False):
-        rs = [r for r in rows if r["config"] == config]
+    for config, style in zip(
+        dict.fromkeys(_label(r) for r in rows), ("-", "--", "-.", ":"), strict=False
+    ):
+        rs = [r for r in rows if _label(r) == config]
         na = [r["agents"] for r in rs]
         ax.plot(
             na,
@@ -314,12 +341,23 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     return paths
 
 
-def bench_cases(configs: Sequence[str], agents: Sequence[int]) -> list[BenchCase]:
-    """Every (configuration, Na) cell in run order; ValueError on an unknown configuration."""
+def bench_cases(
+    configs: Sequence[str], agents: Sequence[int], scenarios: Sequence[str] = ("line",)
+) -> list[BenchCase]:
+    """Every (configuration, scenario, Na) cell in run order; ValueError on an unknown
+    configuration or scenario."""
     for config in configs:
         if config not in CONFIGS:
             raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
-    return [BenchCase(config, na) for config in configs for na in agents]
+    for scenario in scenarios:
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
+    return [
+        BenchCase(config, na, scenario)
+        for config in configs
+        for scenario in scenarios
+        for na in agents
+    ]
 
 
 def write_bench(
@@ -352,12 +390,13 @@ def run_bench(
     baseline_steps: int = 60,
     crate_root: Path = Path("generated") / "bench",
     plots: bool = True,
+    scenarios: Sequence[str] = ("line",),
 ) -> list[dict]:
     """Run every (config, Na) case and write the results into `out` (no output of its own:
     the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
     rows = [
         run_case(case, steps, seed, crate_root, baseline_steps if baseline == "ipopt" else 0)
-        for case in bench_cases(configs, agents)
+        for case in bench_cases(configs, agents, scenarios)
     ]
     write_bench(rows, out, seed, steps, plots)
     return rows
