@@ -122,3 +122,11 @@ def test_rendering_is_deterministic(tmp_path):
 def test_c_size_does_not_grow_with_agents():
     sizes = [generate_c(build_kernels(spec2(f"agents={na}")), "p").size_bytes for na in (2, 9)]
     assert sizes[0] == sizes[1] and sizes[0] < 100_000
+
+
+def test_hash_ignores_what_only_the_loops_read():
+    """estimator.enabled decides whether loops run the observer the crate always has: toggling
+    it keeps the crate; the observer's settings are compiled in and change it."""
+    spec = spec2()
+    assert problem_hash(spec2("estimator.enabled=true")) == problem_hash(spec)
+    assert problem_hash(spec2("estimator.disturbance_std=0.03")) != problem_hash(spec)

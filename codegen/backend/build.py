@@ -66,6 +66,11 @@ def problem_hash(spec: ProblemSpec, target: str | None = None, rustc: str | None
     """Content hash of everything the crate depends on (`rustc`: the version string of the
     compiler used, default the one on PATH)."""
     crate_relevant = {k: v for k, v in spec.to_dict().items() if k != "scenario"}
+    # Only the loops read estimator.enabled (the crate always has the observer): toggling it
+    # must not rebuild the crate.
+    crate_relevant["estimator"] = {
+        k: v for k, v in crate_relevant["estimator"].items() if k != "enabled"
+    }
     payload = {
         "spec": crate_relevant,
         "generator": __version__,

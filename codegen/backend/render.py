@@ -108,10 +108,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "r_pair": rust_float(spec.separation.planning_radius),
         "half_height": rust_float(spec.separation.planning_half_height),
         "obs_margin": rust_float(spec.obstacles.margin),
-        "estimator": {
-            "enabled": "true" if spec.estimator.enabled else "false",
-            "initial_variance": rust_float(spec.estimator.initial_std**2),
-        },
+        "estimator": {"initial_variance": rust_float(spec.estimator.initial_std**2)},
         "solver": {
             "tolerance": rust_float(s.tolerance),
             "initial_tolerance": rust_option_float(s.initial_tolerance),
