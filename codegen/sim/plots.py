@@ -202,7 +202,8 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         ),
         fontsize=10,
     )
-    ax.legend(loc="best", fontsize=8, ncols=2)
+    # Below the axes: inside, it can cover the paths or the closest-approach label.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=8, ncols=4)
     return _save(fig, path)
 
 
