@@ -541,6 +541,14 @@ def _fly(
     help="The formation's line (default) and/or the same route as a 2-D grid "
     "(problems/scenarios/grid.yaml); repeatable.",
 )
+@click.option(
+    "--threads",
+    "threads",
+    default=None,
+    metavar="LIST",
+    help="Fly every case with each of these solver thread counts, e.g. 1,2, one after the "
+    "other, and report the speed-up (default: the build's threads).",
+)
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
 def bench_cmd(
     agents: str,
@@ -551,13 +559,23 @@ def bench_cmd(
     configs: tuple[str, ...],
     out: str,
     scenarios: tuple[str, ...],
+    threads: str | None,
     no_plots: bool,
 ) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
-    from codegen.sim.bench import bench_cases, case_steps, parse_agents, run_case, write_bench
+    from codegen.sim.bench import (
+        bench_cases,
+        case_steps,
+        parse_agents,
+        parse_threads,
+        run_case,
+        speedups,
+        write_bench,
+    )
 
+    counts: list[int | None] = [None] if threads is None else list(parse_threads(threads))
     cases = bench_cases(
-        configs or ("paper", "default"), parse_agents(agents), scenarios or ("line",)
+        configs or ("paper", "default"), parse_agents(agents), scenarios or ("line",), counts
     )
     rows = []
     for case in cases:
@@ -579,6 +597,13 @@ def bench_cmd(
             f"{row['obstacle_penetration_m']:.4f} m"
         )
         rows.append(row)
+    for u in speedups(rows):
+        a, b = u["threads"]
+        click.echo(
+            f"{u['config']}, {u['scenario']} Na={u['agents']}: {a} -> {b} threads "
+            f"{u['speedup_mean']:.2f}x (means), {u['speedup_median_step']:.2f}x (median step), "
+            f"identical flights: {'yes' if u['identical'] else 'NO'}"
+        )
     write_bench(rows, Path(out), seed, steps, plots=not no_plots)
     click.echo(f"results: {Path(out) / 'bench.md'}")
 

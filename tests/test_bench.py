@@ -12,7 +12,9 @@ from codegen.sim.bench import (
     bench_cases,
     case_spec,
     parse_agents,
+    parse_threads,
     run_bench,
+    speedups,
 )
 
 
@@ -23,6 +25,69 @@ def test_parse_agents():
     for bad in ("x", "1", "3-", ""):
         with pytest.raises(ValueError, match="--agents"):
             parse_agents(bad)
+
+
+def test_parse_threads_and_thread_cases():
+    assert parse_threads("1,2") == [1, 2]
+    assert parse_threads("2, 1,2") == [2, 1]
+    for bad in ("x", "0", "65", ""):
+        with pytest.raises(ValueError, match="--threads"):
+            parse_threads(bad)
+    cases = bench_cases(["default"], [4, 9], ["line"], [1, 2])
+    assert [(c.agents, c.threads, c.label) for c in cases] == [
+        (4, 1, "default, 1 thread"),
+        (4, 2, "default, 2 threads"),
+        (9, 1, "default, 1 thread"),
+        (9, 2, "default, 2 threads"),
+    ]
+    assert cases[0].flight == cases[1].flight != cases[2].flight
+
+
+def test_speedups_pair_the_thread_counts_of_one_flight():
+    def row(agents, threads, times, fp="f"):
+        return {
+            "config": "default",
+            "scenario": "line",
+            "agents": agents,
+            "threads": threads,
+            "fingerprint": fp,
+            "solve_ms_steps": times,
+        }
+
+    rows = [
+        row(9, 1, [2.0, 4.0]),
+        row(9, 2, [1.0, 4.0]),
+        row(25, 1, [9.0, 9.0]),
+        row(25, 2, [6.0, 6.0], fp="other"),
+        row(50, None, [30.0]),
+    ]
+    ups = speedups(rows)
+    assert [(u["agents"], u["threads"]) for u in ups] == [(9, (1, 2)), (25, (1, 2))]
+    assert ups[0]["speedup_mean"] == pytest.approx(6.0 / 5.0)
+    assert ups[0]["speedup_median_step"] == pytest.approx(1.5)
+    assert ups[0]["identical"] and not ups[1]["identical"]
+
+
+@pytest.mark.crate
+def test_bench_threads_fly_identical_flights(tmp_path):
+    out = tmp_path / "bench"
+    rows = run_bench(
+        [2],
+        steps=12,
+        seed=2,
+        baseline=None,
+        out=out,
+        configs=("default",),
+        crate_root=tmp_path / "crates",
+        plots=False,
+        threads=(1, 2),
+    )
+    assert [r["threads"] for r in rows] == [1, 2]
+    assert rows[0]["fingerprint"] == rows[1]["fingerprint"]
+    assert len(rows[0]["solve_ms_steps"]) == 12
+    md = (out / "bench.md").read_text()
+    assert "## Threads" in md and "| default | line | 2 | 1 -> 2 |" in md
+    assert md.rstrip().endswith("| yes |")
 
 
 @pytest.mark.crate

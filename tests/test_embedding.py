@@ -428,3 +428,53 @@ def test_python_error_codes_are_the_crates(crate):
         "initial_penalty",
         "cold_start",
     } == C.RUN_MEMBERS
+
+
+# -- threads ----------------------------------------------------------------------------------
+def test_threads_leave_every_answer_bit_identical(crate):
+    """The same Runs with 1, 2 and 3 solver threads, in-process and over TCP (--threads):
+    identical solutions, multipliers and iteration counts; the default below 20 agents is 1."""
+    _, crate_dir, man = crate
+    ps = states(man, len(RUNS))
+    answers = {}
+    for kind, threads in (("inproc", 1), ("inproc", 2), ("inproc", 3), ("tcp", 2)):
+        with open_solver(kind, crate_dir, threads=threads) as s:
+            if kind == "inproc":
+                assert s.transport.threads == threads
+            answers[kind, threads] = [
+                s.solve_raw(p, cold_start=run.get("cold_start", False))
+                for p, run in zip(ps, RUNS, strict=True)
+            ]
+    ref = answers["inproc", 1]
+    for key, got in answers.items():
+        for a, b in zip(ref, got, strict=True):
+            assert (a.exit_status, a.num_inner_iterations) == (
+                b.exit_status,
+                b.num_inner_iterations,
+            ), key
+            np.testing.assert_array_equal(a.solution, b.solution)
+            np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
+            assert a.cost == b.cost, key
+    with open_solver("inproc", crate_dir) as s:
+        assert s.transport.threads == 1 == s.transport._lib.cnmpc_default_threads()
+
+
+def test_bad_thread_counts_are_clear_errors(crate):
+    _, crate_dir, man = crate
+    with InProcessSolver(crate_dir) as s:
+        for bad in (0, 65, -1):
+            with pytest.raises(SolverError, match="threads") as e:
+                s.transport.set_threads(bad)
+            assert e.value.code == 1000
+        with pytest.raises(ValueError, match="threads"):
+            s.transport.set_threads("2")
+        assert s.transport.threads == 1
+        assert s.solve_raw(states(man, 1)[0]).exit_status  # still solving
+    with pytest.raises(ValueError, match="stdin"):
+        open_solver("stdin", crate_dir, threads=2)
+    server = crate_dir / "target" / "release" / "server"
+    for bad in ("0", "65", "x"):
+        proc = subprocess.run(
+            [str(server), "--port", "0", "--threads", bad], capture_output=True, text=True
+        )
+        assert proc.returncode == 2 and "--threads" in proc.stderr, proc.stderr

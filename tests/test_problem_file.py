@@ -232,6 +232,8 @@ def test_line_generator_defaults_and_axis():
             "(one of: none, normalized)",
         ),
         ("name: x\nserver:\n  port: 0\n", "p.yaml:3: server.port: must be >= 1, got 0"),
+        ("name: x\nsolver:\n  threads: 0\n", "p.yaml:3: solver.threads: must be >= 1, got 0"),
+        ("name: x\nsolver:\n  threads: 65\n", "p.yaml:3: solver.threads: must be <= 64, got 65"),
         (
             "name: x\nserver:\n  ip: 300.1.1.1\n",
             "p.yaml:3: server.ip: not a valid IPv4 or IPv6 address: '300.1.1.1' "
@@ -286,7 +288,7 @@ def test_unknown_keys_did_you_mean():
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
         "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, "
         "tolerance, initial_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, "
-        "scaling, warm_start_duals, unreachable_ratio)",
+        "threads, scaling, warm_start_duals, unreachable_ratio)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
     ]
 

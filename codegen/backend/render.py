@@ -16,7 +16,7 @@ import jinja2
 from codegen import __version__
 from codegen.backend.c_code import CSource
 from codegen.spec.layout import Layout
-from codegen.spec.models import ProblemSpec
+from codegen.spec.models import AUTO_THREADS_MIN_AGENTS, ProblemSpec
 from codegen.symbolic.kernels import KERNEL_NAMES
 
 KERNEL_DOCS = {
@@ -120,6 +120,8 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "infeasibility_tolerance": rust_float(s.infeasibility_tolerance),
             "lbfgs_memory": s.lbfgs_memory,
             "max_time_ms": rust_option_float(s.max_time_ms),
+            "threads": "None" if s.threads is None else f"Some({s.threads})",
+            "auto_threads_min_agents": AUTO_THREADS_MIN_AGENTS,
             "alm": "true" if s.method == "alm" else "false",
             "warm_start_duals": "true" if s.warm_start_duals else "false",
             "unreachable_ratio": rust_option_float(s.unreachable_ratio),

@@ -50,7 +50,7 @@ __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTranspo
 #: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header). Older crates are
 #: refused with a message to rebuild them: the warm-start policy lives only in the crate
 #: (``cnmpc_solve_next``), so no older policy is kept here.
-ABI_VERSION = 4
+ABI_VERSION = 5
 
 
 class _Report(ctypes.Structure):
@@ -86,6 +86,8 @@ _SIGNATURES: dict[str, tuple[Any, list]] = {
     "cnmpc_last_error": (c_char_p, [c_void_p]),
     "cnmpc_multipliers": (c_int32, [c_void_p, _DP, c_size_t]),
     "cnmpc_set_max_time_ms": (c_int32, [c_void_p, c_double]),
+    "cnmpc_set_threads": (c_int32, [c_void_p, c_uint32]),
+    "cnmpc_threads": (c_int32, [c_void_p, ctypes.POINTER(c_uint32)]),
     "cnmpc_reset_warm_start": (c_int32, [c_void_p]),
     "cnmpc_cold_start": (c_int32, [_DP, c_size_t]),
     "cnmpc_exit_status_name": (c_char_p, [c_int32]),
@@ -201,13 +203,20 @@ class InProcessTransport:
     """The solver of a built crate, loaded into this process (see the module docstring).
 
     `max_time_ms`: per-solve time limit; "build" keeps the problem file's, None removes it.
-    A call cannot be interrupted (the request `timeout` does not apply); the solver's own time
-    limit bounds it.
+    `threads`: threads per solve (1 to 64); None keeps the build's default (``solver.threads``,
+    or chosen by size). The answers do not depend on it. A call cannot be interrupted (the
+    request `timeout` does not apply); the solver's own time limit bounds it.
     """
 
     name = "inproc"
 
-    def __init__(self, crate_dir: str | os.PathLike, *, max_time_ms: float | None | str = "build"):
+    def __init__(
+        self,
+        crate_dir: str | os.PathLike,
+        *,
+        max_time_ms: float | None | str = "build",
+        threads: int | None = None,
+    ):
         man = read_manifest(crate_dir)
         self.crate_dir = Path(crate_dir)
         self.manifest = man
@@ -233,6 +242,8 @@ class InProcessTransport:
         self._closed = False
         if not isinstance(max_time_ms, str):
             self.set_max_time(max_time_ms)
+        if threads is not None:
+            self.set_threads(threads)
 
     def __repr__(self) -> str:
         return f"<InProcessTransport {self.library}{' closed' if self._closed else ''}>"
@@ -245,6 +256,26 @@ class InProcessTransport:
         with self._lock:
             self._check_open()
             self._raise(self._lib.cnmpc_set_max_time_ms(self._handle, ms))
+
+    def set_threads(self, threads: int) -> None:
+        """Solve on `threads` threads (started now, not during a solve). The answers are
+        bit-identical for any number. The crate checks the range (1 to 64) and its error names
+        the setting; a non-integer is a ValueError."""
+        if isinstance(threads, bool) or not isinstance(threads, int | np.integer):
+            raise ValueError(f"threads: must be an integer, provided {threads!r}")
+        n = int(threads) if 0 <= threads < 2**32 else 0
+        with self._lock:
+            self._check_open()
+            self._raise(self._lib.cnmpc_set_threads(self._handle, n))
+
+    @property
+    def threads(self) -> int:
+        """The number of threads solves use."""
+        n = c_uint32(0)
+        with self._lock:
+            self._check_open()
+            self._raise(self._lib.cnmpc_threads(self._handle, ctypes.byref(n)))
+        return int(n.value)
 
     def reset_warm_start(self) -> None:
         """Forget the previous solution (and carried multipliers): the next Run without a
@@ -381,7 +412,8 @@ def InProcessSolver(
     crate_dir: str | os.PathLike,
     *,  # noqa: N802 (reads as a class)
     max_time_ms: float | None | str = "build",
+    threads: int | None = None,
 ) -> Solver:
-    """``Solver(InProcessTransport(crate_dir, max_time_ms=...), manifest=...)``."""
-    transport = InProcessTransport(crate_dir, max_time_ms=max_time_ms)
+    """``Solver(InProcessTransport(crate_dir, max_time_ms=..., threads=...), manifest=...)``."""
+    transport = InProcessTransport(crate_dir, max_time_ms=max_time_ms, threads=threads)
     return Solver(transport, manifest=transport.manifest)

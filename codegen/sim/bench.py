@@ -10,6 +10,7 @@ shifted previous solution) and reports the time ratio.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import time
@@ -69,16 +70,27 @@ SCENARIOS = ("line", "grid")
 
 @dataclass(frozen=True)
 class BenchCase:
-    """One (configuration, scenario, Na) cell of the benchmark."""
+    """One (configuration, scenario, Na, threads) cell of the benchmark; `threads` None: the
+    build's default."""
 
     config: str
     agents: int
     scenario: str = "line"
+    threads: int | None = None
 
     @property
     def label(self) -> str:
-        """The row group: the configuration, with the scenario unless it is the line."""
-        return self.config if self.scenario == "line" else f"{self.config}, {self.scenario}"
+        """The row group: the configuration, with the scenario unless it is the line and the
+        thread count when one is asked for."""
+        label = self.config if self.scenario == "line" else f"{self.config}, {self.scenario}"
+        if self.threads is not None:
+            label += f", {self.threads} thread{'s' if self.threads > 1 else ''}"
+        return label
+
+    @property
+    def flight(self) -> tuple[str, str, int]:
+        """What the flight depends on (not the thread count): its cases fly the same flight."""
+        return (self.config, self.scenario, self.agents)
 
 
 def parse_agents(text: str) -> list[int]:
@@ -97,6 +109,26 @@ def parse_agents(text: str) -> list[int]:
     if not out or min(out) < 2:
         raise ValueError("--agents: at least 2 agents per case")
     return sorted(out)
+
+
+def parse_threads(text: str) -> list[int]:
+    """`1,2` -> [1, 2] (in the given order, no repeats); ValueError naming --threads."""
+    out: list[int] = []
+    for part in text.split(","):
+        try:
+            n = int(part.strip())
+        except ValueError:
+            raise ValueError(f"--threads: cannot read {part.strip()!r} (use e.g. 1,2)") from None
+        if not 1 <= n <= 64:
+            raise ValueError(f"--threads: {n} is not in 1..64")
+        if n not in out:
+            out.append(n)
+    return out
+
+
+def fingerprint(log: SimLog) -> str:
+    """A hash of the inputs flown: equal for bit-identical flights."""
+    return hashlib.sha256(np.ascontiguousarray(log.u, dtype=float).tobytes()).hexdigest()[:16]
 
 
 def _stats(values: np.ndarray) -> dict[str, float]:
@@ -171,7 +203,9 @@ def run_case(
     t0 = time.perf_counter()
     res = build(spec, crate_root / f"{case.config}_{case.agents}")
     build_s = time.perf_counter() - t0
-    log = simulate(spec, res.crate_dir, "tcp", steps=steps, seed=seed, progress=progress)
+    log = simulate(
+        spec, res.crate_dir, "tcp", steps=steps, seed=seed, progress=progress, threads=case.threads
+    )
     s = summarize(log, spec)
     times = np.asarray(log.solve_time_ms, float)
     row = {
@@ -179,6 +213,9 @@ def run_case(
         "scenario": case.scenario,
         "label": case.label,
         "agents": case.agents,
+        "threads": case.threads,
+        "fingerprint": fingerprint(log),
+        "solve_ms_steps": [float(v) for v in times],
         "steps": log.steps,
         "solve_ms": _stats(times),
         "over_deadline": int(np.sum(times > DEADLINE_MS)),
@@ -260,7 +297,68 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
                 f"{r['c_size_bytes'] / 1024:.0f} | {_status_counts(r['exit_status'])} |"
             )
         lines.append("")
+    lines += thread_table(rows)
     return "\n".join(lines)
+
+
+def speedups(rows: Sequence[dict]) -> list[dict]:
+    """For every flight flown with several thread counts, each count's speed-up against the
+    smallest: the ratio of mean solve times (= of the sums) and the median of the per-step
+    ratios, and whether the flights were bit-identical (they must be)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r.get("threads") is not None:
+            groups.setdefault((r["config"], r.get("scenario", "line"), r["agents"]), []).append(r)
+    out = []
+    for (config, scenario, agents), rs in groups.items():
+        if len(rs) < 2:
+            continue
+        rs = sorted(rs, key=lambda r: r["threads"])
+        base = rs[0]
+        t0 = np.asarray(base["solve_ms_steps"], float)
+        for r in rs[1:]:
+            t = np.asarray(r["solve_ms_steps"], float)
+            out.append(
+                {
+                    "config": config,
+                    "scenario": scenario,
+                    "agents": agents,
+                    "threads": (base["threads"], r["threads"]),
+                    "mean_ms": (float(t0.mean()), float(t.mean())),
+                    "max_ms": (float(t0.max()), float(t.max())),
+                    "speedup_mean": float(t0.mean() / max(t.mean(), 1e-12)),
+                    "speedup_median_step": float(np.median(t0 / np.maximum(t, 1e-12))),
+                    "identical": base["fingerprint"] == r["fingerprint"],
+                }
+            )
+    return out
+
+
+def thread_table(rows: Sequence[dict]) -> list[str]:
+    """The speed-up table (empty when no flight was flown with several thread counts)."""
+    ups = speedups(rows)
+    if not ups:
+        return []
+    lines = [
+        "## Threads",
+        "",
+        "The same flight with each thread count, one after the other (bit-identical flights: "
+        "the answers do not depend on the thread count, only the time).",
+        "",
+        "| configuration | scenario | Na | threads | mean ms | max ms | speed-up (means) | "
+        "speed-up (median step) | identical flights |",
+        "|" + "---|" * 9,
+    ]
+    for u in ups:
+        a, b = u["threads"]
+        lines.append(
+            f"| {u['config']} | {u['scenario']} | {u['agents']} | {a} -> {b} | "
+            f"{u['mean_ms'][0]:.2f} -> {u['mean_ms'][1]:.2f} | "
+            f"{u['max_ms'][0]:.1f} -> {u['max_ms'][1]:.1f} | {u['speedup_mean']:.2f}x | "
+            f"{u['speedup_median_step']:.2f}x | {'yes' if u['identical'] else 'NO'} |"
+        )
+    lines.append("")
+    return lines
 
 
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
@@ -342,10 +440,14 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
 
 
 def bench_cases(
-    configs: Sequence[str], agents: Sequence[int], scenarios: Sequence[str] = ("line",)
+    configs: Sequence[str],
+    agents: Sequence[int],
+    scenarios: Sequence[str] = ("line",),
+    threads: Sequence[int | None] = (None,),
 ) -> list[BenchCase]:
-    """Every (configuration, scenario, Na) cell in run order; ValueError on an unknown
-    configuration or scenario."""
+    """Every (configuration, scenario, Na, threads) cell in run order (the thread counts of
+    one flight one after the other, so that their speed-up is measured under the same load);
+    ValueError on an unknown configuration or scenario."""
     for config in configs:
         if config not in CONFIGS:
             raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
@@ -353,10 +455,11 @@ def bench_cases(
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
     return [
-        BenchCase(config, na, scenario)
+        BenchCase(config, na, scenario, t)
         for config in configs
         for scenario in scenarios
         for na in agents
+        for t in threads
     ]
 
 
@@ -391,12 +494,13 @@ def run_bench(
     crate_root: Path = Path("generated") / "bench",
     plots: bool = True,
     scenarios: Sequence[str] = ("line",),
+    threads: Sequence[int | None] = (None,),
 ) -> list[dict]:
     """Run every (config, Na) case and write the results into `out` (no output of its own:
     the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
     rows = [
         run_case(case, steps, seed, crate_root, baseline_steps if baseline == "ipopt" else 0)
-        for case in bench_cases(configs, agents, scenarios)
+        for case in bench_cases(configs, agents, scenarios, threads)
     ]
     write_bench(rows, out, seed, steps, plots)
     return rows

@@ -47,14 +47,17 @@ Progress = Callable[[int, int, float, float], None]
 
 
 @contextmanager
-def _solver_scope(solver: Solver | str, crate_dir: Path | None) -> Iterator[Solver]:
-    """`solver` itself, or a Solver opened by kind name (and closed at the end)."""
+def _solver_scope(
+    solver: Solver | str, crate_dir: Path | None, threads: int | None = None
+) -> Iterator[Solver]:
+    """`solver` itself, or a Solver opened by kind name (with `threads`, None: the build's
+    default) and closed at the end."""
     if not isinstance(solver, str):
         yield solver
         return
     if crate_dir is None:
         raise ValueError(f"solver {solver!r} needs a crate_dir")
-    s = open_solver(solver, crate_dir)
+    s = open_solver(solver, crate_dir, **({} if threads is None else {"threads": threads}))
     try:
         yield s
     finally:
@@ -103,6 +106,7 @@ def simulate(
     progress: Progress | None = None,
     log_predictions: bool = False,
     plant: Plant | str | None = None,
+    threads: int | None = None,
 ) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
 
@@ -112,8 +116,9 @@ def simulate(
     (default: ``scenario.seed``). ``log_predictions``: also record every step's predicted
     positions (the plan, for the replay). ``plant``: a :class:`codegen.sim.plants.Plant`, a
     ``--plant`` text (``model``, ``rotorpy``, ``rotorpy:VEHICLE``: replaces
-    ``scenario.plant``'s name and vehicle) or None (``scenario.plant``). Raises ValueError
-    when the crate does not fit the spec.
+    ``scenario.plant``'s name and vehicle) or None (``scenario.plant``). ``threads``: the
+    solver's threads when ``solver`` is a kind to open (None: the build's default; the flight
+    does not depend on it). Raises ValueError when the crate does not fit the spec.
     """
     if spec.scenario is None:
         raise ValueError(f"problem {spec.name!r} has no scenario section to simulate")
@@ -159,7 +164,7 @@ def simulate(
     solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
     preds: list[np.ndarray] = []
     t_wall = time.perf_counter()
-    with _solver_scope(solver, crate_dir) as sv:
+    with _solver_scope(solver, crate_dir, threads) as sv:
         ctl = _controller(sv, lay, u_prev)
         for k in range(k_max):
             x_ref = np.zeros((na, NX))

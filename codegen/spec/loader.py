@@ -32,6 +32,7 @@ import yaml
 from codegen.errors import Issue, ProblemFileError
 from codegen.spec import scenarios as _families
 from codegen.spec.models import (
+    AUTO_THREADS_MIN_AGENTS,
     Cylinder,
     EstimatorSpec,
     GeneratorSpec,
@@ -701,6 +702,13 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "solver.lbfgs_memory": Leaf(Int(ge=1), "L-BFGS memory."),
     "solver.max_time_ms": Leaf(
         Nullable(F_POS), "Time limit per solve, ms; null: no limit (benchmarks)."
+    ),
+    "solver.threads": Leaf(
+        Nullable(Int(ge=1, le=64)),
+        "Threads per solver (the build's default; servers, the C ABI and the in-process "
+        "binding can override it); null: 2 from "
+        f"{AUTO_THREADS_MIN_AGENTS} agents if the machine has 2 cores, else 1. "
+        "Results are bit-identical for any number.",
     ),
     "solver.scaling": Leaf(
         Choice("none", "normalized"),

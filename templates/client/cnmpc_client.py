@@ -784,16 +784,21 @@ class Solver:
         timeout: float = DEFAULT_TIMEOUT,
         server_args: Sequence[str] = (),
         max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+        threads: int | None = None,
     ) -> Solver:
         """Run the crate's server binary (never builds) and connect to it.
 
         `crate_dir` None: the crate this file was vendored into (``python/..``). `port` None:
         a free port chosen by the server. Waits (at most `startup_timeout` s) until Ping
         answers; :meth:`close` (or leaving the ``with`` block) stops the server. `server_args`
-        are extra options of the binary, e.g. ``["--read-timeout-ms", "1000"]``.
+        are extra options of the binary, e.g. ``["--read-timeout-ms", "1000"]``. `threads`:
+        the server's solver threads (``--threads``; None: the build's default); the answers
+        do not depend on it.
         """
         if crate_dir is None:
             crate_dir = Path(__file__).resolve().parent.parent
+        if threads is not None:
+            server_args = [*server_args, "--threads", str(int(threads))]
         man = read_manifest(crate_dir)
         deadline = time.monotonic() + startup_timeout
         server = ServerProcess.launch(crate_dir, ip, port, token, server_args, deadline)

@@ -160,6 +160,10 @@ def base_row(flight: Flight, problem: str) -> dict[str, Any]:
     }
 
 
+#: Solver threads of a campaign flight (flights run side by side, one per core).
+FLIGHT_THREADS = 1
+
+
 def _open(flight: Flight, crate_dir: Path | None):
     assert flight.spec is not None  # flights with a spec error never get here
     if flight.key.controller == "ipopt":
@@ -172,7 +176,9 @@ def _open(flight: Flight, crate_dir: Path | None):
 
     if crate_dir is None:
         raise RuntimeError("no crate was shipped with this flight")
-    return open_solver("inproc", crate_dir), crate_dir
+    # One thread per flight: a campaign runs flights side by side on the cores (and the
+    # flight does not depend on the thread count).
+    return open_solver("inproc", crate_dir, threads=FLIGHT_THREADS), crate_dir
 
 
 def fly(flight: Flight, problem: str, blob: CrateBlob | None) -> FlightResult:

@@ -29,6 +29,16 @@ pub struct Workspace {
 // dereferenced by Rust; a Workspace moved to another thread carries no borrowed data.
 unsafe impl Send for Workspace {}
 
+/// Spare bytes left unused after every per-thread buffer, so that no two threads' buffers
+/// (consecutive heap blocks) share a cache line (false sharing costs more than the work).
+pub const SPARE_BYTES: usize = 128;
+
+/// `v` with [`SPARE_BYTES`] of unused capacity after its elements.
+pub fn padded<T>(mut v: Vec<T>) -> Vec<T> {
+    v.reserve_exact(SPARE_BYTES.div_ceil(std::mem::size_of::<T>().max(1)));
+    v
+}
+
 impl Workspace {
     /// Size the work arrays for all `kernels` (the maximum of their needs).
     pub fn new(kernels: &[(CasadiFn, WorkFn)]) -> Workspace {
@@ -43,10 +53,10 @@ impl Workspace {
             w = w.max(sw.max(0) as usize);
         }
         Workspace {
-            arg: vec![std::ptr::null(); a.max(1)],
-            res: vec![std::ptr::null_mut(); r.max(1)],
-            iw: vec![0; i.max(1)],
-            w: vec![0.0; w.max(1)],
+            arg: padded(vec![std::ptr::null(); a.max(1)]),
+            res: padded(vec![std::ptr::null_mut(); r.max(1)]),
+            iw: padded(vec![0; i.max(1)]),
+            w: padded(vec![0.0; w.max(1)]),
         }
     }
 

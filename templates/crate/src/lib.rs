@@ -40,6 +40,7 @@ pub mod ffi;
 mod kernels;
 pub mod mpc;
 pub mod net;
+mod pool;
 pub mod session;
 pub mod solver;
 
@@ -77,9 +78,22 @@ pub fn default_settings() -> Settings {
     }
 }
 
-/// A solver for this problem. All memory is allocated in [`Solver::new`]; solving allocates
-/// nothing. Each solver owns its work arrays, so several can live in one process (and run on
-/// different threads).
+/// The number of threads a new [`Solver`] uses: `solver.threads` of the problem file
+/// ([`THREADS`]) or, when unset, 2 from [`AUTO_THREADS_MIN_AGENTS`] agents (at most the cores
+/// of this machine) and 1 below.
+pub fn default_threads() -> usize {
+    THREADS.unwrap_or_else(|| {
+        if NA >= AUTO_THREADS_MIN_AGENTS {
+            std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
+        } else {
+            1
+        }
+    })
+}
+
+/// A solver for this problem. All memory is allocated (and the worker threads, if any, are
+/// started) in [`Solver::new`]; solving allocates nothing. Each solver owns its work arrays
+/// and threads, so several can live in one process (and run on different threads).
 pub struct Solver {
     problem: mpc::MpcProblem,
     outer: OuterSolver,
@@ -106,10 +120,15 @@ impl Solver {
         })
     }
 
-    /// A solver with custom settings (e.g. without the time limit, for benchmarks).
+    /// A solver with custom settings (e.g. without the time limit, for benchmarks), with
+    /// [`default_threads`] threads (1 if the system cannot start another thread).
     pub fn with_settings(settings: Settings) -> Result<Solver, SolverError> {
+        let mut problem = mpc::MpcProblem::new();
+        if problem.set_threads(default_threads()).is_err() {
+            problem.set_threads(1)?;
+        }
         Ok(Solver {
-            problem: mpc::MpcProblem::new(),
+            problem,
             outer: OuterSolver::new(NZ, NF, &settings)?,
             f: vec![0.0; NF],
             violations: [0.0; 3],
@@ -122,6 +141,18 @@ impl Solver {
     /// The settings in force.
     pub fn settings(&self) -> &Settings {
         self.outer.settings()
+    }
+
+    /// Evaluate cost and gradient on `threads` threads (1 to [`mpc::MAX_THREADS`]): this one and
+    /// `threads - 1` workers started here (not during a solve). Results are bit-identical for
+    /// any number; only the time changes. On error the solver keeps its threads.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), SolverError> {
+        self.problem.set_threads(threads)
+    }
+
+    /// The number of threads solves use.
+    pub fn threads(&self) -> usize {
+        self.problem.threads()
     }
 
     /// Change the settings (the L-BFGS memory is fixed at construction).

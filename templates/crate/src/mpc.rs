@@ -7,36 +7,30 @@
 //! a pair farther apart horizontally than the separation radius (or vertically than the
 //! half-height), or a point outside an obstacle's radius or height, has a term that is exactly
 //! zero with a zero gradient, so skipping it is exact and the cost grows with the active pairs.
+//!
+//! Threads ([`MpcProblem::set_threads`]): the rollout, the rate terms and the adjoint sweep are
+//! independent per agent, and the obstacle and pair terms of a predicted state touch only that
+//! state's entries, so each lane of a thread pool (`pool.rs`) takes a fixed share of the agents
+//! (rollout, rate terms, adjoint) or of the predicted states (obstacle and pair terms). Every sum is then formed on the calling thread in the
+//! one order of the serial code (stage costs step by step, agent by agent; penalty shares in
+//! evaluation order), so the results are bit-identical for any number of threads.
 
 use crate::dims::*;
 use crate::ffi::casadi as ffi;
-use crate::kernels::Workspace;
-use crate::solver::Problem;
+use crate::kernels::{padded, Workspace};
+use crate::pool::{share, Lanes, Pool};
+use crate::solver::{Problem, SolverError};
 
-/// Workspace and parameter of the MPC problem; all memory is allocated in [`MpcProblem::new`].
-pub struct MpcProblem {
+/// Largest number of threads a solver accepts.
+pub const MAX_THREADS: usize = 64;
+
+/// What the parallel phases read: set with the parameter, fixed during an evaluation.
+struct Data {
     p: Vec<f64>,
-    lower: Vec<f64>,
-    upper: Vec<f64>,
-    /// Predicted states, (N + 1) x NA x NX, time-major.
-    xs: Vec<f64>,
-    /// Gradient of the penalty terms w.r.t. the predicted positions, (N + 1) x NA x 3.
-    pos_grad: Vec<f64>,
-    /// Co-state of every agent during the adjoint sweep, NA x NX.
-    lam: Vec<f64>,
     /// Slots of the obstacles with r > 0.
     active: Vec<usize>,
-    /// Zero multipliers for plain constraint evaluation.
-    zeros: Vec<f64>,
-    /// Scratch for the multiplier update.
-    y_scratch: Vec<f64>,
     /// Held penalty per term (0: use c); see `Problem::hold_penalties`.
     c_held: Vec<f64>,
-    /// Agents sorted by predicted x and by predicted y (sweep and prune), kept between calls:
-    /// nearly sorted.
-    order: [Vec<usize>; 2],
-    /// Pairs that may be nonzero at the state being evaluated: (pair index, i, l).
-    candidates: Vec<(usize, usize, usize)>,
     /// (i, l) of every pair index.
     pair_agents: Vec<(usize, usize)>,
     /// Screen pairs by sweep and prune (NA >= SWEEP_MIN_AGENTS), else scan them all.
@@ -45,7 +39,62 @@ pub struct MpcProblem {
     x_tgt: Vec<f64>,
     /// Offset-free input targets of every agent, NA x NU.
     u_tgt: Vec<f64>,
+}
+
+/// The scratch of one lane (one thread): kernel work arrays and pair-screening state. Aligned
+/// (and its buffers padded, [`padded`]) so that lanes never share a cache line.
+#[repr(align(128))]
+struct Lane {
     ws: Workspace,
+    /// Agents sorted by predicted x and by predicted y (sweep and prune), kept between calls:
+    /// nearly sorted.
+    order: [Vec<usize>; 2],
+    /// Pairs that may be nonzero at the state being evaluated: (pair index, i, l).
+    candidates: Vec<(usize, usize, usize)>,
+    /// Penalty shares phi of the obstacle and pair terms this lane evaluated, in order.
+    phis: Vec<f64>,
+}
+
+impl Lane {
+    /// A lane for `steps` predicted states (capacity for every term they can have).
+    fn new(steps: usize) -> Lane {
+        Lane {
+            ws: Workspace::new(&ffi::ALL),
+            order: [padded((0..NA).collect()), padded((0..NA).collect())],
+            candidates: padded(Vec::with_capacity(2 * NPAIRS)),
+            phis: padded(Vec::with_capacity(steps * (NA * M + NPAIRS))),
+        }
+    }
+}
+
+/// Workspace and parameter of the MPC problem; all memory is allocated in [`MpcProblem::new`]
+/// (and [`MpcProblem::set_threads`]).
+pub struct MpcProblem {
+    data: Data,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+    /// Predicted states, (N + 1) x NA x NX, time-major.
+    xs: Vec<f64>,
+    /// Predicted positions, (N + 1) x NA x 3 (what the obstacle and pair terms read: a third
+    /// of the bytes of `xs` to move between the threads' caches).
+    pos: Vec<f64>,
+    /// Rate-term penalty shares, NA x N (0 where a term was skipped).
+    rate_phi: Vec<f64>,
+    /// Gradient of the penalty terms w.r.t. the predicted positions, (N + 1) x NA x 3.
+    pos_grad: Vec<f64>,
+    /// Co-state of every agent during the adjoint sweep, NA x NX.
+    lam: Vec<f64>,
+    /// Stage costs, NA x N (agent-major: one lane's agents are contiguous).
+    stage_l: Vec<f64>,
+    /// Terminal costs, NA.
+    term_l: Vec<f64>,
+    /// Zero multipliers for plain constraint evaluation.
+    zeros: Vec<f64>,
+    /// Scratch for the multiplier update.
+    y_scratch: Vec<f64>,
+    /// One per thread; lane 0 also serves the serial parts.
+    lanes: Vec<Lane>,
+    pool: Pool,
 }
 
 impl Default for MpcProblem {
@@ -74,8 +123,25 @@ fn pair_index(i: usize, l: usize) -> usize {
     i * (2 * NA - i - 1) / 2 + (l - i - 1)
 }
 
+/// Input `k`-block of agent `i` at step `j`, with u_{-1} = u_prev from p.
+#[inline]
+fn u_prev_of<'a>(p: &'a [f64], z: &'a [f64], j: usize, i: usize) -> &'a [f64] {
+    if j == 0 {
+        &p[P_UPREV + i * NU..P_UPREV + (i + 1) * NU]
+    } else {
+        &z[u_off(j - 1, i)..u_off(j - 1, i) + NU]
+    }
+}
+
+/// The predicted states `j0..j1` (1-based) of a lane, as 0-based step indices of `share`.
+#[inline]
+fn steps_of(lanes: usize, lane: usize) -> (usize, usize) {
+    let r = share(N, lanes, lane);
+    (r.start + 1, r.end + 1)
+}
+
 impl MpcProblem {
-    /// Allocate every buffer for this problem's dimensions.
+    /// Allocate every buffer for this problem's dimensions, with one thread.
     pub fn new() -> MpcProblem {
         let mut lower = vec![0.0; NZ];
         let mut upper = vec![0.0; NZ];
@@ -84,26 +150,60 @@ impl MpcProblem {
             upper[k] = U_MAX[k % NU];
         }
         MpcProblem {
-            p: vec![0.0; NP],
+            data: Data {
+                p: vec![0.0; NP],
+                active: Vec::with_capacity(M),
+                c_held: vec![0.0; NF],
+                pair_agents: (0..NA)
+                    .flat_map(|i| (i + 1..NA).map(move |l| (i, l)))
+                    .collect(),
+                sweep: NA >= SWEEP_MIN_AGENTS,
+                x_tgt: vec![0.0; NA * NX],
+                u_tgt: vec![0.0; NA * NU],
+            },
             lower,
             upper,
             xs: vec![0.0; (N + 1) * NA * NX],
+            pos: vec![0.0; (N + 1) * NA * 3],
+            rate_phi: vec![0.0; NA * N],
             pos_grad: vec![0.0; (N + 1) * NA * 3],
             lam: vec![0.0; NA * NX],
-            active: Vec::with_capacity(M),
+            stage_l: vec![0.0; NA * N],
+            term_l: vec![0.0; NA],
             zeros: vec![0.0; NF],
             y_scratch: vec![0.0; NF],
-            c_held: vec![0.0; NF],
-            order: [(0..NA).collect(), (0..NA).collect()],
-            candidates: Vec::with_capacity(2 * NPAIRS),
-            pair_agents: (0..NA)
-                .flat_map(|i| (i + 1..NA).map(move |l| (i, l)))
-                .collect(),
-            sweep: NA >= SWEEP_MIN_AGENTS,
-            x_tgt: vec![0.0; NA * NX],
-            u_tgt: vec![0.0; NA * NU],
-            ws: Workspace::new(&ffi::ALL),
+            lanes: vec![Lane::new(N)],
+            // A pool of one lane starts no thread and cannot fail.
+            pool: Pool::new(1).unwrap_or_else(|e| unreachable!("{e}")),
         }
+    }
+
+    /// Evaluate with `threads` threads (1 to [`MAX_THREADS`]; this thread and `threads - 1`
+    /// workers, started here once). The results do not depend on it, only the time does.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), SolverError> {
+        if !(1..=MAX_THREADS).contains(&threads) {
+            return Err(SolverError::InvalidSettings {
+                what: "threads (1 to 64)",
+            });
+        }
+        if threads == self.lanes.len() {
+            return Ok(());
+        }
+        let pool = Pool::new(threads).map_err(|what| SolverError::Internal { what })?;
+        debug_assert_eq!(pool.lanes(), threads);
+        self.pool = pool;
+        self.lanes = (0..threads)
+            .map(|t| {
+                let (j0, j1) = steps_of(threads, t);
+                Lane::new(j1 - j0)
+            })
+            .collect();
+        Ok(())
+    }
+
+    /// The number of threads evaluations use.
+    pub fn threads(&self) -> usize {
+        self.lanes.len()
     }
 
     /// Set the parameter (length NP, already validated by the caller).
@@ -113,39 +213,41 @@ impl MpcProblem {
     /// them. The box of step 0 is the input box intersected with u_prev +- rate limit (never
     /// empty: if u_prev lies outside the input box, the nearest bound is used).
     pub fn set_parameter(&mut self, p: &[f64]) {
-        self.p.copy_from_slice(p);
+        let d = &mut self.data;
+        d.p.copy_from_slice(p);
         for i in 0..NA {
-            for (k, d) in [(1, RATE_MAX[0]), (2, RATE_MAX[1])] {
-                let up = self.p[P_UPREV + i * NU + k];
-                let lo = (up - d).max(U_MIN[k]).min(U_MAX[k]);
-                let hi = (up + d).min(U_MAX[k]).max(lo);
+            for (k, r) in [(1, RATE_MAX[0]), (2, RATE_MAX[1])] {
+                let up = d.p[P_UPREV + i * NU + k];
+                let lo = (up - r).max(U_MIN[k]).min(U_MAX[k]);
+                let hi = (up + r).min(U_MAX[k]).max(lo);
                 self.lower[i * NU + k] = lo;
                 self.upper[i * NU + k] = hi;
             }
         }
+        let ws = &mut self.lanes[0].ws;
         for i in 0..NA {
-            let xr = &self.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
-            let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
-            self.ws.eval(
+            let xr = &d.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+            let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+            ws.eval(
                 ffi::TARGETS.0,
-                [xr, d],
+                [xr, dist],
                 [
-                    &mut self.x_tgt[i * NX..(i + 1) * NX],
-                    &mut self.u_tgt[i * NU..(i + 1) * NU],
+                    &mut d.x_tgt[i * NX..(i + 1) * NX],
+                    &mut d.u_tgt[i * NU..(i + 1) * NU],
                 ],
             );
         }
-        self.active.clear();
+        d.active.clear();
         for s in 0..M {
-            if self.p[P_OBS + s * NO + 3] > 0.0 {
-                self.active.push(s);
+            if d.p[P_OBS + s * NO + 3] > 0.0 {
+                d.active.push(s);
             }
         }
     }
 
     /// The parameter currently set.
     pub fn parameter(&self) -> &[f64] {
-        &self.p
+        &self.data.p
     }
 
     /// Predicted states of the last evaluation, (N + 1) x NA x NX.
@@ -153,389 +255,554 @@ impl MpcProblem {
         &self.xs
     }
 
-    /// Input `k`-block of agent `i` at step `j`, with u_{-1} = u_prev from p.
-    #[inline]
-    fn u_prev_of<'a>(p: &'a [f64], z: &'a [f64], j: usize, i: usize) -> &'a [f64] {
-        if j == 0 {
-            &p[P_UPREV + i * NU..P_UPREV + (i + 1) * NU]
-        } else {
-            &z[u_off(j - 1, i)..u_off(j - 1, i) + NU]
-        }
-    }
-
-    /// Roll the model out over the horizon; returns the stage costs (j = 0..N-1).
-    fn forward(&mut self, z: &[f64]) -> f64 {
-        self.xs[..NA * NX].copy_from_slice(&self.p[P_X0..P_X0 + NA * NX]);
+    /// Roll the model out over the horizon (lanes share the agents); returns the sum of the
+    /// stage costs and, with `terminal`, of the terminal costs (whose gradients seed the
+    /// co-states when `seed`). With `rate`, the same lanes also evaluate the rate terms of
+    /// their agents (they need only z and p): shares into `rate_phi`, gradients and F / y_new
+    /// entries into `rate`'s sinks.
+    fn forward(
+        &mut self,
+        z: &[f64],
+        terminal: bool,
+        seed: bool,
+        rate: Option<RateSinks<'_>>,
+    ) -> (f64, f64) {
+        let lanes_n = self.lanes.len();
+        let d = &self.data;
+        let xs = Lanes::new(&mut self.xs);
+        let pos = Lanes::new(&mut self.pos);
+        let lam = Lanes::new(&mut self.lam);
+        let stage_l = Lanes::new(&mut self.stage_l);
+        let term_l = Lanes::new(&mut self.term_l);
+        let rate_phi = Lanes::new(&mut self.rate_phi);
+        let lanes = Lanes::new(&mut self.lanes);
+        self.pool.run(&|t| {
+            // SAFETY (every `part` below): lane t touches only its own Lane and the entries of
+            // its own agents (states, positions, co-states, costs, rate terms and their
+            // gradient and F / y_new entries), disjoint from every other lane's.
+            let lane = unsafe { &mut lanes.part(t, 1)[0] };
+            for i in share(NA, lanes_n, t) {
+                let x0 = &d.p[P_X0 + i * NX..P_X0 + (i + 1) * NX];
+                unsafe { xs.part(x_off(0, i), NX) }.copy_from_slice(x0);
+                unsafe { pos.part(i * 3, 3) }.copy_from_slice(&x0[..3]);
+                let costs = unsafe { stage_l.part(i * N, N) };
+                let xt = &d.x_tgt[i * NX..(i + 1) * NX];
+                let ut = &d.u_tgt[i * NU..(i + 1) * NU];
+                let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+                let mut l = [0.0];
+                for (j, cost) in costs.iter_mut().enumerate() {
+                    let x = unsafe { xs.part(x_off(j, i), NX) };
+                    let xn = unsafe { xs.part(x_off(j + 1, i), NX) };
+                    let u = &z[u_off(j, i)..u_off(j, i) + NU];
+                    let up = u_prev_of(&d.p, z, j, i);
+                    lane.ws
+                        .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, dist], [xn, &mut l]);
+                    *cost = l[0];
+                    unsafe { pos.part(((j + 1) * NA + i) * 3, 3) }.copy_from_slice(&xn[..3]);
+                }
+                if terminal {
+                    let mut g = [0.0; NX];
+                    let x = unsafe { xs.part(x_off(N, i), NX) };
+                    lane.ws.eval(ffi::TERM.0, [x, xt], [&mut l, &mut g]);
+                    let t_i = unsafe { term_l.part(i, 1) };
+                    t_i[0] = l[0];
+                    if seed {
+                        unsafe { lam.part(i * NX, NX) }.copy_from_slice(&g);
+                    }
+                }
+                if let Some(r) = rate.as_ref() {
+                    rate_terms(d, lane, z, i, r, unsafe { rate_phi.part(i * N, N) });
+                }
+            }
+        });
+        // The serial order: step by step, agent by agent; then the terminal costs.
         let mut cost = 0.0;
-        let mut l = [0.0];
         for j in 0..N {
-            let (done, rest) = self.xs.split_at_mut(x_off(j + 1, 0));
             for i in 0..NA {
-                let x = &done[x_off(j, i)..x_off(j, i) + NX];
-                let xn = &mut rest[i * NX..(i + 1) * NX];
-                let u = &z[u_off(j, i)..u_off(j, i) + NU];
-                let up = Self::u_prev_of(&self.p, z, j, i);
-                let xt = &self.x_tgt[i * NX..(i + 1) * NX];
-                let ut = &self.u_tgt[i * NU..(i + 1) * NU];
-                let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
-                self.ws
-                    .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, d], [xn, &mut l]);
-                cost += l[0];
+                cost += self.stage_l[i * N + j];
             }
         }
-        cost
-    }
-
-    /// Terminal cost; with `grad`, also seeds the co-states with its gradient.
-    fn terminal(&mut self, seed: bool) -> f64 {
-        let mut cost = 0.0;
-        let mut l = [0.0];
-        let mut g = [0.0; NX];
-        for i in 0..NA {
-            let x = &self.xs[x_off(N, i)..x_off(N, i) + NX];
-            let xt = &self.x_tgt[i * NX..(i + 1) * NX];
-            self.ws.eval(ffi::TERM.0, [x, xt], [&mut l, &mut g]);
-            cost += l[0];
-            if seed {
-                self.lam[i * NX..(i + 1) * NX].copy_from_slice(&g);
+        let mut term = 0.0;
+        if terminal {
+            for &v in &self.term_l {
+                term += v;
             }
         }
-        cost
+        (cost, term)
     }
 
-    /// Sum of the penalty shares phi over all constraints, after `forward` (see the kernels:
-    /// with y = 0 this is c |F|^2). The sinks are optional: `grad` receives the rate-term
-    /// gradients (and `pos_grad` the position gradients); `f` receives F = \[g\]_+; `y_new`
-    /// receives the updated multipliers \[y + 2 c g\]_+. A term is skipped when its multiplier
-    /// is zero and its geometry makes g <= 0 (then phi, its gradient, F and y_new are all 0).
-    fn penalty_terms(&mut self, z: &[f64], y: &[f64], c: f64, mut out: Sinks) -> f64 {
-        if out.grad.is_some() {
-            self.pos_grad.iter_mut().for_each(|v| *v = 0.0);
+    /// The sum of every penalty share after `forward` (with its rate terms): the obstacle and
+    /// pair terms ([`MpcProblem::state_terms`], with their sinks), then the rate terms, in the
+    /// serial order (step by step, agent by agent; a skipped term adds an exact 0).
+    fn penalty_total(
+        &mut self,
+        y: &[f64],
+        c: f64,
+        grad: bool,
+        f: Option<&mut [f64]>,
+        y_new: Option<&mut [f64]>,
+    ) -> f64 {
+        let mut total = self.state_terms(y, c, grad, f, y_new);
+        for j in 0..N {
+            for i in 0..NA {
+                total += self.rate_phi[i * N + j];
+            }
         }
-        if let Some(f) = out.f.as_deref_mut() {
-            f.iter_mut().for_each(|v| *v = 0.0);
-        }
-        if let Some(yn) = out.y_new.as_deref_mut() {
-            yn.iter_mut().for_each(|v| *v = 0.0);
-        }
-        // One running sum, in a fixed order (per state: obstacles, then pairs; then the rate
-        // terms), so every caller adds the shares up identically.
-        let mut total = 0.0;
-        for j in 1..=N {
-            self.obstacle_terms(j, y, c, &mut out, &mut total);
-            self.pair_terms(j, y, c, &mut out, &mut total);
-        }
-        self.rate_terms(z, y, c, &mut out, &mut total);
         total
     }
 
-    /// The obstacle terms of predicted state `j` (all active obstacles, all agents), added to
-    /// `total`; position gradients go to `pos_grad` when `out` wants the gradient.
-    fn obstacle_terms(&mut self, j: usize, y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
-        let want_grad = out.grad.is_some();
-        let (mut g, mut phi) = ([0.0], [0.0]);
-        let mut g_pos = [0.0; 3];
-        let mut obs_row = [0.0; NO];
-        for &s in &self.active {
-            obs_row.copy_from_slice(&self.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
-            let r_eff = obs_row[3] + OBS_MARGIN;
-            let half = 0.5 * obs_row[4];
-            for i in 0..NA {
-                let idx = F_OBS + ((j - 1) * NA + i) * M + s;
-                let px = &self.xs[x_off(j, i)..x_off(j, i) + 3];
-                let dx = px[0] - obs_row[0];
-                let dy = px[1] - obs_row[1];
-                if y[idx] == 0.0
-                    && (dx * dx + dy * dy >= r_eff * r_eff || (px[2] - obs_row[2]).abs() >= half)
-                {
-                    continue;
-                }
-                let yy = [y[idx]];
-                let ci = held_or(self.c_held[idx], c);
-                self.ws.eval(
-                    ffi::OBS.0,
-                    [px, &obs_row, &yy, &[ci]],
-                    [&mut g, &mut phi, &mut g_pos],
-                );
-                *total += phi[0];
-                out.record(idx, g[0], y[idx], ci);
-                if want_grad {
-                    let b = (j * NA + i) * 3;
-                    for (pg, gk) in self.pos_grad[b..b + 3].iter_mut().zip(g_pos) {
-                        *pg += gk;
-                    }
-                }
-            }
-        }
-    }
-
-    /// The separation terms of predicted state `j` (pairs i < l in lexicographic order),
-    /// added to `total`. Calls the kernel only for pairs that can be nonzero: those with a
-    /// nonzero multiplier, and those within the cylinder (horizontal distance below the
-    /// separation radius and vertical below the half-height). From SWEEP_MIN_AGENTS agents the
-    /// close pairs are found by sweep and prune ([`MpcProblem::close_pairs`]), so the cost
-    /// grows with the close pairs, not with NA^2; the kernel calls happen in pair order with
-    /// the same test as a full scan, so the result is bit-identical to evaluating every pair.
-    fn pair_terms(&mut self, j: usize, y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
-        if self.sweep {
-            self.close_pairs(j, &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS]);
-            for k in 0..self.candidates.len() {
-                let (this, i, l) = self.candidates[k];
-                self.pair_term(j, this, i, l, y, c, out, total);
-            }
-        } else {
-            let mut this = 0;
-            for i in 0..NA {
-                for l in i + 1..NA {
-                    self.pair_term(j, this, i, l, y, c, out, total);
-                    this += 1;
-                }
-            }
-        }
-    }
-
-    /// Pair `this` = (i, l) of state `j`: skipped when its multiplier is zero and the agents
-    /// are outside each other's cylinder (the term is exactly zero), else evaluated.
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn pair_term(
+    /// The obstacle and pair terms of every predicted state (lanes share the states), summed
+    /// in the serial order: per state, obstacles then pairs. Their entries of `f` and `y_new`
+    /// are written (every other entry of those blocks zeroed), and with `grad` the position
+    /// gradients go to `pos_grad`.
+    fn state_terms(
         &mut self,
-        j: usize,
-        this: usize,
-        i: usize,
-        l: usize,
         y: &[f64],
         c: f64,
-        out: &mut Sinks,
-        total: &mut f64,
-    ) {
-        let idx = F_SEP + (j - 1) * NPAIRS + this;
-        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
-        let pi = &xj[i * NX..i * NX + 3];
-        let pl = &xj[l * NX..l * NX + 3];
-        let dx = pi[0] - pl[0];
-        let dy = pi[1] - pl[1];
-        if y[idx] == 0.0
-            && (dx * dx + dy * dy >= R_PAIR * R_PAIR || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
-        {
-            return;
-        }
-        let (mut g, mut phi) = ([0.0], [0.0]);
-        let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
-        let yy = [y[idx]];
-        let ci = held_or(self.c_held[idx], c);
-        self.ws.eval(
-            ffi::PAIR.0,
-            [pi, pl, &yy, &[ci]],
-            [&mut g, &mut phi, &mut g_i, &mut g_l],
-        );
-        *total += phi[0];
-        out.record(idx, g[0], yy[0], ci);
-        if out.grad.is_some() {
-            let bi = (j * NA + i) * 3;
-            let bl = (j * NA + l) * 3;
-            for k in 0..3 {
-                self.pos_grad[bi + k] += g_i[k];
-                self.pos_grad[bl + k] += g_l[k];
+        grad: bool,
+        f: Option<&mut [f64]>,
+        y_new: Option<&mut [f64]>,
+    ) -> f64 {
+        let lanes_n = self.lanes.len();
+        let d = &self.data;
+        let pos = &self.pos[..];
+        let f = f.map(Lanes::new);
+        let y_new = y_new.map(Lanes::new);
+        let pos_grad = Lanes::new(&mut self.pos_grad);
+        let lanes = Lanes::new(&mut self.lanes);
+        self.pool.run(&|t| {
+            // SAFETY (every `part` below): lane t touches only its own Lane and the entries of
+            // its own predicted states j0..j1 (position gradients, F and y_new rows), disjoint
+            // from every other lane's.
+            let lane = unsafe { &mut lanes.part(t, 1)[0] };
+            lane.phis.clear();
+            let (j0, j1) = steps_of(lanes_n, t);
+            let rows = j1 - j0;
+            let obs = (F_OBS + (j0 - 1) * NA * M, rows * NA * M);
+            let sep = (F_SEP + (j0 - 1) * NPAIRS, rows * NPAIRS);
+            let mut out = StateSinks {
+                j0,
+                pos_grad: grad.then(|| unsafe { pos_grad.part(j0 * NA * 3, rows * NA * 3) }),
+                f_obs: f.map(|v| unsafe { v.part(obs.0, obs.1) }),
+                f_sep: f.map(|v| unsafe { v.part(sep.0, sep.1) }),
+                y_obs: y_new.map(|v| unsafe { v.part(obs.0, obs.1) }),
+                y_sep: y_new.map(|v| unsafe { v.part(sep.0, sep.1) }),
+            };
+            out.zero();
+            for j in j0..j1 {
+                obstacle_terms(d, lane, pos, j, y, c, &mut out);
+                pair_terms(d, lane, pos, j, y, c, &mut out);
+            }
+        });
+        let mut total = 0.0;
+        for lane in &self.lanes {
+            for &phi in &lane.phis {
+                total += phi;
             }
         }
+        total
     }
 
-    /// Fill `candidates` with every pair of state `j` that may have a nonzero term, as
-    /// (pair index, i, l) sorted by pair index: pairs closer than the separation radius in x
-    /// and y and than the half-height in z (a superset of the pairs inside the cylinder), and
-    /// pairs with a nonzero multiplier in `yj`. Sweep and prune along the horizontal axis on
-    /// which the agents spread most: the agents sorted on it (an insertion sort from the
-    /// previous call's order, nearly sorted already), each compared with the following ones
-    /// until the gap on that axis reaches the radius.
-    fn close_pairs(&mut self, j: usize, yj: &[f64]) {
-        if !self.sweep {
-            // Few pairs: all of them, in order (the sweep would cost more than it saves).
-            self.candidates.clear();
-            let all = self.pair_agents.iter().enumerate();
-            self.candidates
-                .extend(all.map(|(this, &(i, l))| (this, i, l)));
-            return;
-        }
-        let xj = &self.xs[x_off(j, 0)..x_off(j + 1, 0)];
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for i in 0..NA {
-            for a in 0..2 {
-                lo[a] = lo[a].min(xj[i * NX + a]);
-                hi[a] = hi[a].max(xj[i * NX + a]);
-            }
-        }
-        // Sweep axis `a`, check axis `b`.
-        let (a, b) = if hi[1] - lo[1] > hi[0] - lo[0] {
-            (1, 0)
-        } else {
-            (0, 1)
-        };
-        let key = |i: usize| xj[i * NX + a];
-        let order = &mut self.order[a];
-        for k in 1..NA {
-            let mut m = k;
-            while m > 0 && key(order[m - 1]) > key(order[m]) {
-                order.swap(m - 1, m);
-                m -= 1;
-            }
-        }
-        let cand = &mut self.candidates;
-        cand.clear();
-        for k in 0..NA {
-            let i = order[k];
-            let pi = &xj[i * NX..i * NX + 3];
-            for &l in &order[k + 1..] {
-                let pl = &xj[l * NX..l * NX + 3];
-                if pl[a] - pi[a] >= R_PAIR {
-                    break;
+    /// Adjoint sweep (lanes share the agents): adds the gradient of cost + position penalties
+    /// w.r.t. z to `grad`.
+    fn backward(&mut self, z: &[f64], grad: &mut [f64]) {
+        let lanes_n = self.lanes.len();
+        let d = &self.data;
+        let xs = &self.xs[..];
+        let pos_grad = &self.pos_grad[..];
+        let grad = Lanes::new(grad);
+        let lam = Lanes::new(&mut self.lam);
+        let lanes = Lanes::new(&mut self.lanes);
+        self.pool.run(&|t| {
+            // SAFETY (every `part` below): lane t touches only its own Lane and the co-states
+            // and gradient entries of its own agents, disjoint from every other lane's.
+            let lane = unsafe { &mut lanes.part(t, 1)[0] };
+            let mut lam_x = [0.0; NX];
+            let mut g_u = [0.0; NU];
+            let mut g_up = [0.0; NU];
+            for i in share(NA, lanes_n, t) {
+                let lam_i = unsafe { lam.part(i * NX, NX) };
+                for k in 0..3 {
+                    lam_i[k] += pos_grad[(N * NA + i) * 3 + k];
                 }
-                if (pl[b] - pi[b]).abs() < R_PAIR && (pl[2] - pi[2]).abs() < HALF_HEIGHT {
-                    let (p, q) = if i < l { (i, l) } else { (l, i) };
-                    cand.push((pair_index(p, q), p, q));
-                }
-            }
-        }
-        let close = cand.len();
-        // Pairs with a multiplier count even when far apart (the augmented Lagrangian). Most
-        // multipliers are zero: test 8 at a time (the bits without the sign, OR-ed).
-        let nonzero = |v: &f64| v.to_bits() << 1 != 0;
-        for (c, chunk) in yj.chunks(8).enumerate() {
-            if chunk.iter().fold(0u64, |acc, v| acc | (v.to_bits() << 1)) == 0 {
-                continue;
-            }
-            for (k, v) in chunk.iter().enumerate() {
-                if nonzero(v) {
-                    let this = c * 8 + k;
-                    let (i, l) = self.pair_agents[this];
-                    cand.push((this, i, l));
-                }
-            }
-        }
-        cand.sort_unstable();
-        if cand.len() > close {
-            cand.dedup_by_key(|t| t.0);
-        }
-    }
-
-    /// The rate terms of every step and agent (on the inputs directly), added to `total`;
-    /// their gradients go straight into `out.grad`. Rate terms always use c (never held).
-    fn rate_terms(&mut self, z: &[f64], y: &[f64], c: f64, out: &mut Sinks, total: &mut f64) {
-        let cc = [c];
-        let mut phi = [0.0];
-        let mut g4 = [0.0; 4];
-        let (mut g_u, mut g_up) = ([0.0; NU], [0.0; NU]);
-        for j in 0..N {
-            for i in 0..NA {
-                let idx = F_RATE + (j * NA + i) * 4;
-                let u = &z[u_off(j, i)..u_off(j, i) + NU];
-                let up = Self::u_prev_of(&self.p, z, j, i);
-                // Within both rate limits and no multiplier: every g <= 0, the term is zero.
-                if (u[1] - up[1]).abs() <= RATE_MAX[0]
-                    && (u[2] - up[2]).abs() <= RATE_MAX[1]
-                    && y[idx..idx + 4].iter().all(|&v| v == 0.0)
-                {
-                    continue;
-                }
-                self.ws.eval(
-                    ffi::RATE.0,
-                    [u, up, &y[idx..idx + 4], &cc],
-                    [&mut g4, &mut phi, &mut g_u, &mut g_up],
-                );
-                *total += phi[0];
-                for k in 0..4 {
-                    out.record(idx + k, g4[k], y[idx + k], c);
-                }
-                if let Some(gr) = out.grad.as_deref_mut() {
+                let xt = &d.x_tgt[i * NX..(i + 1) * NX];
+                let ut = &d.u_tgt[i * NU..(i + 1) * NU];
+                let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+                for j in (0..N).rev() {
+                    let x = &xs[x_off(j, i)..x_off(j, i) + NX];
+                    let u = &z[u_off(j, i)..u_off(j, i) + NU];
+                    let up = u_prev_of(&d.p, z, j, i);
+                    lane.ws.eval(
+                        ffi::STAGE_ADJ.0,
+                        [x, u, up, xt, ut, dist, lam_i],
+                        [&mut lam_x, &mut g_u, &mut g_up],
+                    );
+                    let gj = unsafe { grad.part(u_off(j, i), NU) };
                     for k in 0..NU {
-                        gr[u_off(j, i) + k] += g_u[k];
-                        if j > 0 {
-                            gr[u_off(j - 1, i) + k] += g_up[k];
+                        gj[k] += g_u[k];
+                    }
+                    if j > 0 {
+                        let gp = unsafe { grad.part(u_off(j - 1, i), NU) };
+                        for k in 0..NU {
+                            gp[k] += g_up[k];
+                        }
+                        let b = (j * NA + i) * 3;
+                        for (lk, pg) in lam_x.iter_mut().zip(&pos_grad[b..b + 3]) {
+                            *lk += pg;
                         }
                     }
+                    lam_i.copy_from_slice(&lam_x);
                 }
             }
-        }
-    }
-
-    /// Adjoint sweep: adds the gradient of cost + position penalties w.r.t. z to `grad`.
-    fn backward(&mut self, z: &[f64], grad: &mut [f64]) {
-        for i in 0..NA {
-            for k in 0..3 {
-                self.lam[i * NX + k] += self.pos_grad[(N * NA + i) * 3 + k];
-            }
-        }
-        let mut lam_x = [0.0; NX];
-        let mut g_u = [0.0; NU];
-        let mut g_up = [0.0; NU];
-        for j in (0..N).rev() {
-            for i in 0..NA {
-                let x = &self.xs[x_off(j, i)..x_off(j, i) + NX];
-                let u = &z[u_off(j, i)..u_off(j, i) + NU];
-                let up = Self::u_prev_of(&self.p, z, j, i);
-                let xt = &self.x_tgt[i * NX..(i + 1) * NX];
-                let ut = &self.u_tgt[i * NU..(i + 1) * NU];
-                let d = &self.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
-                let lam = &self.lam[i * NX..(i + 1) * NX];
-                self.ws.eval(
-                    ffi::STAGE_ADJ.0,
-                    [x, u, up, xt, ut, d, lam],
-                    [&mut lam_x, &mut g_u, &mut g_up],
-                );
-                for k in 0..NU {
-                    grad[u_off(j, i) + k] += g_u[k];
-                    if j > 0 {
-                        grad[u_off(j - 1, i) + k] += g_up[k];
-                    }
-                }
-                if j > 0 {
-                    let b = (j * NA + i) * 3;
-                    for (lk, pg) in lam_x.iter_mut().zip(&self.pos_grad[b..b + 3]) {
-                        *lk += pg;
-                    }
-                }
-                self.lam[i * NX..(i + 1) * NX].copy_from_slice(&lam_x);
-            }
-        }
+        });
     }
 
     /// Cost l(z) (no penalty) and F(z) written into `f`, plus the largest term of each family
     /// (obstacle, separation, rate).
     pub fn evaluate(&mut self, z: &[f64], f: &mut [f64]) -> (f64, [f64; 3]) {
-        let l = self.forward(z) + self.terminal(false);
         let zeros = std::mem::take(&mut self.zeros);
-        self.penalty_terms(
-            z,
-            &zeros,
-            1.0,
-            Sinks {
-                f: Some(f),
-                ..Sinks::default()
-            },
-        );
+        f[F_RATE..].iter_mut().for_each(|v| *v = 0.0);
+        let rate = RateSinks {
+            y: &zeros,
+            c: 1.0,
+            grad: None,
+            f: Some(Lanes::new(f)),
+            y_new: None,
+        };
+        let (stage, term) = self.forward(z, true, false, Some(rate));
+        self.penalty_total(&zeros, 1.0, false, Some(f), None);
         self.zeros = zeros;
-        (l, family_max(f))
+        (stage + term, family_max(f))
     }
 }
 
-/// Optional outputs of [`MpcProblem::penalty_terms`].
-#[derive(Default)]
-struct Sinks<'a> {
-    grad: Option<&'a mut [f64]>,
-    f: Option<&'a mut [f64]>,
-    y_new: Option<&'a mut [f64]>,
+/// The rate terms of agent `i` at every step (on the inputs directly): shares into `phis`
+/// (step j at j; 0 when skipped), F / y_new entries and gradients into `r`'s sinks. Rate terms
+/// always use c (never held).
+fn rate_terms(d: &Data, lane: &mut Lane, z: &[f64], i: usize, r: &RateSinks, phis: &mut [f64]) {
+    let cc = [r.c];
+    let mut phi = [0.0];
+    let mut g4 = [0.0; 4];
+    let (mut g_u, mut g_up) = ([0.0; NU], [0.0; NU]);
+    for (j, share) in phis.iter_mut().enumerate() {
+        *share = 0.0;
+        let idx = F_RATE + (j * NA + i) * 4;
+        let u = &z[u_off(j, i)..u_off(j, i) + NU];
+        let up = u_prev_of(&d.p, z, j, i);
+        let y = &r.y[idx..idx + 4];
+        // Within both rate limits and no multiplier: every g <= 0, the term is zero.
+        if (u[1] - up[1]).abs() <= RATE_MAX[0]
+            && (u[2] - up[2]).abs() <= RATE_MAX[1]
+            && y.iter().all(|&v| v == 0.0)
+        {
+            continue;
+        }
+        lane.ws.eval(
+            ffi::RATE.0,
+            [u, up, y, &cc],
+            [&mut g4, &mut phi, &mut g_u, &mut g_up],
+        );
+        *share = phi[0];
+        // SAFETY (every `part` below): these entries belong to agent i, whose lane this is.
+        record_into(
+            r.f.map(|v| unsafe { v.part(idx, 4) }),
+            r.y_new.map(|v| unsafe { v.part(idx, 4) }),
+            g4,
+            y,
+            r.c,
+        );
+        if let Some(gr) = r.grad {
+            let gj = unsafe { gr.part(u_off(j, i), NU) };
+            for k in 0..NU {
+                gj[k] += g_u[k];
+            }
+            if j > 0 {
+                let gp = unsafe { gr.part(u_off(j - 1, i), NU) };
+                for k in 0..NU {
+                    gp[k] += g_up[k];
+                }
+            }
+        }
+    }
 }
 
-impl Sinks<'_> {
-    /// Record constraint `idx` with value g, multiplier y, penalty c.
+/// The rate-term inputs and sinks of a forward pass: multipliers, penalty, and optionally the
+/// gradient, F and y_new (whole vectors; each lane writes only its agents' entries).
+struct RateSinks<'a> {
+    y: &'a [f64],
+    c: f64,
+    grad: Option<Lanes<'a, f64>>,
+    f: Option<Lanes<'a, f64>>,
+    y_new: Option<Lanes<'a, f64>>,
+}
+
+/// F = \[g\]_+ and y_new = \[y + 2 c g\]_+ of the terms g with multipliers y (same lengths).
+#[inline]
+fn record_into<const K: usize>(
+    f: Option<&mut [f64]>,
+    yn: Option<&mut [f64]>,
+    g: [f64; K],
+    y: &[f64],
+    c: f64,
+) {
+    if let Some(f) = f {
+        for k in 0..K {
+            f[k] = g[k].max(0.0);
+        }
+    }
+    if let Some(yn) = yn {
+        for k in 0..K {
+            yn[k] = (y[k] + 2.0 * c * g[k]).max(0.0);
+        }
+    }
+}
+
+/// The obstacle terms of predicted state `j` (all active obstacles, all agents), recorded in
+/// `lane.phis`; position gradients go to `out.pos_grad`.
+fn obstacle_terms(
+    d: &Data,
+    lane: &mut Lane,
+    pos: &[f64],
+    j: usize,
+    y: &[f64],
+    c: f64,
+    out: &mut StateSinks,
+) {
+    let (mut g, mut phi) = ([0.0], [0.0]);
+    let mut g_pos = [0.0; 3];
+    let mut obs_row = [0.0; NO];
+    for &s in &d.active {
+        obs_row.copy_from_slice(&d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
+        let r_eff = obs_row[3] + OBS_MARGIN;
+        let half = 0.5 * obs_row[4];
+        for i in 0..NA {
+            let idx = F_OBS + ((j - 1) * NA + i) * M + s;
+            let px = &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
+            let dx = px[0] - obs_row[0];
+            let dy = px[1] - obs_row[1];
+            if y[idx] == 0.0
+                && (dx * dx + dy * dy >= r_eff * r_eff || (px[2] - obs_row[2]).abs() >= half)
+            {
+                continue;
+            }
+            let yy = [y[idx]];
+            let ci = held_or(d.c_held[idx], c);
+            lane.ws.eval(
+                ffi::OBS.0,
+                [px, &obs_row, &yy, &[ci]],
+                [&mut g, &mut phi, &mut g_pos],
+            );
+            lane.phis.push(phi[0]);
+            out.record_obs(idx, g[0], y[idx], ci);
+            if let Some(pg) = out.pos_grad.as_deref_mut() {
+                let b = ((j - out.j0) * NA + i) * 3;
+                for (pg, gk) in pg[b..b + 3].iter_mut().zip(g_pos) {
+                    *pg += gk;
+                }
+            }
+        }
+    }
+}
+
+/// The separation terms of predicted state `j` (pairs i < l in lexicographic order), recorded
+/// in `lane.phis`. Calls the kernel only for pairs that can be nonzero: those with a nonzero
+/// multiplier, and those within the cylinder (horizontal distance below the separation radius
+/// and vertical below the half-height). From SWEEP_MIN_AGENTS agents the close pairs are found
+/// by sweep and prune ([`close_pairs`]), so the cost grows with the close pairs, not with
+/// NA^2; the kernel calls happen in pair order with the same test as a full scan, so the
+/// result is bit-identical to evaluating every pair.
+fn pair_terms(
+    d: &Data,
+    lane: &mut Lane,
+    pos: &[f64],
+    j: usize,
+    y: &[f64],
+    c: f64,
+    out: &mut StateSinks,
+) {
+    let xj = &pos[j * NA * 3..(j + 1) * NA * 3];
+    if d.sweep {
+        close_pairs(
+            d,
+            lane,
+            xj,
+            &y[F_SEP + (j - 1) * NPAIRS..F_SEP + j * NPAIRS],
+        );
+        for k in 0..lane.candidates.len() {
+            let (this, i, l) = lane.candidates[k];
+            pair_term(d, lane, xj, j, this, i, l, y, c, out);
+        }
+    } else {
+        let mut this = 0;
+        for i in 0..NA {
+            for l in i + 1..NA {
+                pair_term(d, lane, xj, j, this, i, l, y, c, out);
+                this += 1;
+            }
+        }
+    }
+}
+
+/// Pair `this` = (i, l) of state `j` (positions `xj`): skipped when its multiplier is zero and
+/// the agents are outside each other's cylinder (the term is exactly zero), else evaluated.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pair_term(
+    d: &Data,
+    lane: &mut Lane,
+    xj: &[f64],
+    j: usize,
+    this: usize,
+    i: usize,
+    l: usize,
+    y: &[f64],
+    c: f64,
+    out: &mut StateSinks,
+) {
+    let idx = F_SEP + (j - 1) * NPAIRS + this;
+    let pi = &xj[i * 3..i * 3 + 3];
+    let pl = &xj[l * 3..l * 3 + 3];
+    let dx = pi[0] - pl[0];
+    let dy = pi[1] - pl[1];
+    if y[idx] == 0.0
+        && (dx * dx + dy * dy >= R_PAIR * R_PAIR || (pi[2] - pl[2]).abs() >= HALF_HEIGHT)
+    {
+        return;
+    }
+    let (mut g, mut phi) = ([0.0], [0.0]);
+    let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
+    let yy = [y[idx]];
+    let ci = held_or(d.c_held[idx], c);
+    lane.ws.eval(
+        ffi::PAIR.0,
+        [pi, pl, &yy, &[ci]],
+        [&mut g, &mut phi, &mut g_i, &mut g_l],
+    );
+    lane.phis.push(phi[0]);
+    out.record_sep(idx, g[0], yy[0], ci);
+    if let Some(pg) = out.pos_grad.as_deref_mut() {
+        let bi = ((j - out.j0) * NA + i) * 3;
+        let bl = ((j - out.j0) * NA + l) * 3;
+        for k in 0..3 {
+            pg[bi + k] += g_i[k];
+            pg[bl + k] += g_l[k];
+        }
+    }
+}
+
+/// Fill `lane.candidates` with every pair of the state with positions `xj` that may have a
+/// nonzero term, as (pair index, i, l) sorted by pair index: pairs closer than the separation
+/// radius in x and y and than the half-height in z (a superset of the pairs inside the
+/// cylinder), and pairs with a nonzero multiplier in `yj`. Sweep and prune along the
+/// horizontal axis on which the agents spread most: the agents sorted on it (an insertion sort
+/// from the lane's previous order, nearly sorted already), each compared with the following
+/// ones until the gap on that axis reaches the radius. The set does not depend on the previous
+/// order (ties included), so neither does the result.
+fn close_pairs(d: &Data, lane: &mut Lane, xj: &[f64], yj: &[f64]) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for i in 0..NA {
+        for a in 0..2 {
+            lo[a] = lo[a].min(xj[i * 3 + a]);
+            hi[a] = hi[a].max(xj[i * 3 + a]);
+        }
+    }
+    // Sweep axis `a`, check axis `b`.
+    let (a, b) = if hi[1] - lo[1] > hi[0] - lo[0] {
+        (1, 0)
+    } else {
+        (0, 1)
+    };
+    let key = |i: usize| xj[i * 3 + a];
+    let order = &mut lane.order[a];
+    for k in 1..NA {
+        let mut m = k;
+        while m > 0 && key(order[m - 1]) > key(order[m]) {
+            order.swap(m - 1, m);
+            m -= 1;
+        }
+    }
+    let cand = &mut lane.candidates;
+    cand.clear();
+    for k in 0..NA {
+        let i = order[k];
+        let pi = &xj[i * 3..i * 3 + 3];
+        for &l in &order[k + 1..] {
+            let pl = &xj[l * 3..l * 3 + 3];
+            if pl[a] - pi[a] >= R_PAIR {
+                break;
+            }
+            if (pl[b] - pi[b]).abs() < R_PAIR && (pl[2] - pi[2]).abs() < HALF_HEIGHT {
+                let (p, q) = if i < l { (i, l) } else { (l, i) };
+                cand.push((pair_index(p, q), p, q));
+            }
+        }
+    }
+    let close = cand.len();
+    // Pairs with a multiplier count even when far apart (the augmented Lagrangian). Most
+    // multipliers are zero: test 8 at a time (the bits without the sign, OR-ed).
+    let nonzero = |v: &f64| v.to_bits() << 1 != 0;
+    for (c, chunk) in yj.chunks(8).enumerate() {
+        if chunk.iter().fold(0u64, |acc, v| acc | (v.to_bits() << 1)) == 0 {
+            continue;
+        }
+        for (k, v) in chunk.iter().enumerate() {
+            if nonzero(v) {
+                let this = c * 8 + k;
+                let (i, l) = d.pair_agents[this];
+                cand.push((this, i, l));
+            }
+        }
+    }
+    cand.sort_unstable();
+    if cand.len() > close {
+        cand.dedup_by_key(|t| t.0);
+    }
+}
+
+/// The outputs of one lane's predicted states `j0..`: rows of the position gradients and of
+/// the obstacle and separation blocks of F and y_new.
+struct StateSinks<'a> {
+    j0: usize,
+    pos_grad: Option<&'a mut [f64]>,
+    f_obs: Option<&'a mut [f64]>,
+    f_sep: Option<&'a mut [f64]>,
+    y_obs: Option<&'a mut [f64]>,
+    y_sep: Option<&'a mut [f64]>,
+}
+
+impl StateSinks<'_> {
+    /// Zero every row (the terms skipped are zero).
+    fn zero(&mut self) {
+        for s in [
+            self.pos_grad.as_deref_mut(),
+            self.f_obs.as_deref_mut(),
+            self.f_sep.as_deref_mut(),
+            self.y_obs.as_deref_mut(),
+            self.y_sep.as_deref_mut(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            s.iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+
+    /// Record obstacle term `idx` (index in F) with value g, multiplier y, penalty c.
     #[inline]
-    fn record(&mut self, idx: usize, g: f64, y: f64, c: f64) {
-        if let Some(f) = self.f.as_deref_mut() {
-            f[idx] = g.max(0.0);
-        }
-        if let Some(yn) = self.y_new.as_deref_mut() {
-            yn[idx] = (y + 2.0 * c * g).max(0.0);
-        }
+    fn record_obs(&mut self, idx: usize, g: f64, y: f64, c: f64) {
+        let k = idx - F_OBS - (self.j0 - 1) * NA * M;
+        let f = self.f_obs.as_deref_mut().map(|v| &mut v[k..k + 1]);
+        let yn = self.y_obs.as_deref_mut().map(|v| &mut v[k..k + 1]);
+        record_into(f, yn, [g], &[y], c);
+    }
+
+    /// Record separation term `idx` (index in F) with value g, multiplier y, penalty c.
+    #[inline]
+    fn record_sep(&mut self, idx: usize, g: f64, y: f64, c: f64) {
+        let k = idx - F_SEP - (self.j0 - 1) * NPAIRS;
+        let f = self.f_sep.as_deref_mut().map(|v| &mut v[k..k + 1]);
+        let yn = self.y_sep.as_deref_mut().map(|v| &mut v[k..k + 1]);
+        record_into(f, yn, [g], &[y], c);
     }
 }
 
@@ -574,25 +841,31 @@ impl Problem for MpcProblem {
 
     fn psi_grad(&mut self, z: &[f64], y: &[f64], c: f64, grad: &mut [f64]) -> f64 {
         grad.iter_mut().for_each(|g| *g = 0.0);
-        let mut v = self.forward(z);
-        v += self.terminal(true);
-        v += self.penalty_terms(
-            z,
+        let rate = RateSinks {
             y,
             c,
-            Sinks {
-                grad: Some(&mut *grad),
-                ..Sinks::default()
-            },
-        );
+            grad: Some(Lanes::new(grad)),
+            f: None,
+            y_new: None,
+        };
+        let (stage, term) = self.forward(z, true, true, Some(rate));
+        let mut v = stage + term;
+        v += self.penalty_total(y, c, true, None, None);
         self.backward(z, grad);
         v
     }
 
     fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64 {
-        let mut v = self.forward(z);
-        v += self.terminal(false);
-        v + self.penalty_terms(z, y, c, Sinks::default())
+        let rate = RateSinks {
+            y,
+            c,
+            grad: None,
+            f: None,
+            y_new: None,
+        };
+        let (stage, term) = self.forward(z, true, false, Some(rate));
+        let v = stage + term;
+        v + self.penalty_total(y, c, false, None, None)
     }
 
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
@@ -602,22 +875,22 @@ impl Problem for MpcProblem {
     /// Obstacle and separation terms use their held penalty; rate terms (one kernel call for
     /// four terms, always reachable) keep c.
     fn hold_penalties(&mut self, c_held: &[f64]) {
-        self.c_held.copy_from_slice(c_held);
+        self.data.c_held.copy_from_slice(c_held);
     }
 
     /// y <- \[y + 2 c g\]_+ for the inequalities g <= 0 behind F = \[g\]_+.
     fn update_multipliers(&mut self, z: &[f64], _f: &[f64], c: f64, y: &mut [f64]) {
-        self.forward(z);
         let mut y_new = std::mem::take(&mut self.y_scratch);
-        self.penalty_terms(
-            z,
+        y_new[F_RATE..].iter_mut().for_each(|v| *v = 0.0);
+        let rate = RateSinks {
             y,
             c,
-            Sinks {
-                y_new: Some(&mut y_new),
-                ..Sinks::default()
-            },
-        );
+            grad: None,
+            f: None,
+            y_new: Some(Lanes::new(&mut y_new)),
+        };
+        self.forward(z, false, false, Some(rate));
+        self.penalty_total(y, c, false, None, Some(&mut y_new));
         y.copy_from_slice(&y_new);
         self.y_scratch = y_new;
     }
@@ -626,6 +899,16 @@ impl Problem for MpcProblem {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A deterministic pseudo-random sequence in [0, 1).
+    fn rng(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
 
     /// The separation terms by a full scan of every pair (the screening's reference).
     fn full_scan(m: &mut MpcProblem, j: usize, y: &[f64], c: f64, grad: &mut [f64]) -> f64 {
@@ -637,8 +920,8 @@ mod tests {
             for l in i + 1..NA {
                 let this = pair;
                 pair += 1;
-                let pi: Vec<f64> = m.xs[x_off(j, i)..x_off(j, i) + 3].to_vec();
-                let pl: Vec<f64> = m.xs[x_off(j, l)..x_off(j, l) + 3].to_vec();
+                let pi: Vec<f64> = m.pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3].to_vec();
+                let pl: Vec<f64> = m.pos[(j * NA + l) * 3..(j * NA + l) * 3 + 3].to_vec();
                 let (dx, dy) = (pi[0] - pl[0], pi[1] - pl[1]);
                 let yv = y[F_SEP + (j - 1) * NPAIRS + this];
                 if yv == 0.0
@@ -647,7 +930,7 @@ mod tests {
                 {
                     continue;
                 }
-                m.ws.eval(
+                m.lanes[0].ws.eval(
                     ffi::PAIR.0,
                     [&pi, &pl, &[yv], &[c]],
                     [&mut g, &mut phi, &mut g_i, &mut g_l],
@@ -665,24 +948,18 @@ mod tests {
     #[test]
     fn pair_screening_is_bit_identical_to_a_full_scan() {
         let mut m = MpcProblem::new();
-        let mut seed = 12345u64;
-        let mut rnd = move || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = rng(12345);
         let y0 = vec![0.0; NF];
         for trial in 0..80 {
-            m.sweep = trial % 4 < 2; // both the sweep and the plain scan, at any NA
-                                     // Crowded (everyone within a few radii) or spread, with some equal x coordinates.
+            m.data.sweep = trial % 4 < 2; // both the sweep and the plain scan, at any NA
+                                          // Crowded (everyone within a few radii) or spread, with some equal x coordinates.
             let span = if trial % 2 == 0 { 1.0 } else { 4.0 * NA as f64 };
-            for v in m.xs.iter_mut() {
+            for v in m.pos.iter_mut() {
                 *v = span * rnd();
             }
             if NA > 2 {
-                let x0 = m.xs[x_off(1, 0)];
-                m.xs[x_off(1, 2)] = x0;
+                let x0 = m.pos[NA * 3];
+                m.pos[(NA + 2) * 3] = x0;
             }
             let mut y = y0.clone();
             if trial % 3 == 0 {
@@ -695,17 +972,127 @@ mod tests {
             for j in 1..=N {
                 let mut want = vec![0.0; (N + 1) * NA * 3];
                 let total_want = full_scan(&mut m, j, &y, 100.0, &mut want);
-                m.pos_grad.iter_mut().for_each(|v| *v = 0.0);
-                let mut grad = vec![0.0; NZ];
-                let mut out = Sinks {
-                    grad: Some(&mut grad),
-                    ..Sinks::default()
+                let mut pos_grad = vec![0.0; N * NA * 3];
+                let mut out = StateSinks {
+                    j0: 1,
+                    pos_grad: Some(&mut pos_grad),
+                    f_obs: None,
+                    f_sep: None,
+                    y_obs: None,
+                    y_sep: None,
                 };
+                let lane = &mut m.lanes[0];
+                lane.phis.clear();
+                pair_terms(&m.data, lane, &m.pos, j, &y, 100.0, &mut out);
                 let mut total = 0.0;
-                m.pair_terms(j, &y, 100.0, &mut out, &mut total);
+                for &phi in &m.lanes[0].phis {
+                    total += phi;
+                }
                 assert_eq!(total.to_bits(), total_want.to_bits(), "trial {trial} j {j}");
-                assert_eq!(m.pos_grad, want, "trial {trial} j {j}");
+                assert_eq!(pos_grad[..], want[NA * 3..], "trial {trial} j {j}");
             }
+        }
+    }
+
+    /// A parameter with the agents within a few separation radii of each other, some of the
+    /// obstacles active, references and disturbances: every term family is exercised.
+    fn crowded_parameter(rnd: &mut impl FnMut() -> f64) -> Vec<f64> {
+        let mut p = vec![0.0; NP];
+        let span = (NA as f64).sqrt() * R_PAIR;
+        for i in 0..NA {
+            let x = &mut p[P_X0 + i * NX..P_X0 + (i + 1) * NX];
+            x[0] = span * rnd();
+            x[1] = span * rnd();
+            x[2] = 1.0 + 0.3 * rnd();
+            for v in &mut x[3..] {
+                *v = 0.2 * (rnd() - 0.5);
+            }
+            let u = &mut p[P_UPREV + i * NU..P_UPREV + (i + 1) * NU];
+            u.copy_from_slice(&[G, 0.05 * (rnd() - 0.5), 0.05 * (rnd() - 0.5)]);
+            let r = &mut p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
+            r[0] = span * rnd() + 2.0;
+            r[1] = span * rnd();
+            r[2] = 1.0;
+            for k in 0..ND {
+                p[P_DIST + i * ND + k] = 0.1 * (rnd() - 0.5);
+            }
+        }
+        for s in 0..M {
+            let o = &mut p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
+            if s % 2 == 0 {
+                o.copy_from_slice(&[span * rnd(), span * rnd(), 1.0, 0.3, 4.0]);
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn any_thread_count_gives_bit_identical_results() {
+        let mut rnd = rng(777);
+        let threads = [1usize, 2, 3, NA.min(MAX_THREADS), (N + 3).min(MAX_THREADS)];
+        let mut problems: Vec<MpcProblem> = threads
+            .iter()
+            .map(|&t| {
+                let mut m = MpcProblem::new();
+                m.set_threads(t).unwrap();
+                assert_eq!(m.threads(), t);
+                m
+            })
+            .collect();
+        for trial in 0..6 {
+            let p = crowded_parameter(&mut rnd);
+            let z: Vec<f64> = (0..NZ)
+                .map(|k| U_MIN[k % NU] + (U_MAX[k % NU] - U_MIN[k % NU]) * rnd())
+                .collect();
+            let mut y = vec![0.0; NF];
+            if trial % 2 == 1 {
+                for v in y.iter_mut() {
+                    if rnd() < 0.1 {
+                        *v = rnd();
+                    }
+                }
+            }
+            let mut held = vec![0.0; NF];
+            if trial == 3 {
+                held.iter_mut().step_by(7).for_each(|v| *v = 50.0);
+            }
+            let mut want: Option<(Vec<u64>, Vec<f64>)> = None;
+            for m in problems.iter_mut() {
+                m.set_parameter(&p);
+                m.hold_penalties(&held);
+                let mut grad = vec![0.0; NZ];
+                let v = m.psi_grad(&z, &y, 30.0, &mut grad);
+                let w = m.psi(&z, &y, 30.0);
+                let mut f = vec![0.0; NF];
+                let l = m.constraints(&z, &mut f);
+                let mut yn = y.clone();
+                m.update_multipliers(&z, &f, 30.0, &mut yn);
+                let bits = vec![v.to_bits(), w.to_bits(), l.to_bits()];
+                let mut all = grad.clone();
+                all.extend_from_slice(&f);
+                all.extend_from_slice(&yn);
+                all.extend_from_slice(m.predicted_states());
+                match &want {
+                    None => want = Some((bits, all)),
+                    Some((wb, wa)) => {
+                        assert_eq!(&bits, wb, "trial {trial}, {} threads", m.threads());
+                        let same = all.iter().zip(wa).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "trial {trial}, {} threads", m.threads());
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn thread_counts_out_of_range_are_refused() {
+        let mut m = MpcProblem::new();
+        for bad in [0, MAX_THREADS + 1] {
+            assert!(matches!(
+                m.set_threads(bad),
+                Err(SolverError::InvalidSettings { .. })
+            ));
+            assert_eq!(m.threads(), 1);
         }
     }
 }

@@ -23,7 +23,7 @@
 //! A solve that ends with a status other than `NotConvergedNotFiniteComputation` and whose
 //! solution, multipliers and report are finite becomes the previous solution (and carries its
 //! multipliers and penalty). After a panic inside the solver the solver is recreated (same
-//! settings) and the warm start is forgotten.
+//! settings and threads) and the warm start is forgotten.
 
 use crate::dims::NZ;
 use crate::{cold_start, shift_warm_start, ExitStatus, Report, Solver, SolverError};
@@ -250,10 +250,12 @@ impl Session {
             && finite(self.solver.multipliers())
     }
 
-    /// After a solver panic: a new solver with the same settings, no warm start.
+    /// After a solver panic: a new solver with the same settings and threads, no warm start.
     fn recover(&mut self) {
         let settings = *self.solver.settings();
+        let threads = self.solver.threads();
         self.solver = Solver::with_settings(settings).unwrap_or_else(|_| Solver::new());
+        let _ = self.solver.set_threads(threads);
         self.has_last = false;
     }
 }

@@ -35,6 +35,7 @@ fn usage() -> String {
          \x20 --max-request-bytes <N>     largest request accepted [default: {max}]\n\
          \x20 --read-timeout-ms <MS>      time allowed to receive a request [default: {timeout}]\n\
          \x20 --max-connections <N>       connections served at once [default: {conns}]\n\
+         \x20 --threads <N>               solver threads, 1 to 64 (same answers) [default: {threads}]\n\
          \x20 -h, --help                  print this help\n\
          \x20 -V, --version               print the version\n",
         name = dims::NAME,
@@ -49,6 +50,7 @@ fn usage() -> String {
         max = dims::MAX_REQUEST_BYTES,
         timeout = dims::READ_TIMEOUT_MS,
         conns = DEFAULT_MAX_CONNECTIONS,
+        threads = cnmpc_solver::default_threads(),
     )
 }
 
@@ -75,7 +77,8 @@ where
             | "--token"
             | "--max-request-bytes"
             | "--read-timeout-ms"
-            | "--max-connections" => {
+            | "--max-connections"
+            | "--threads" => {
                 let value = match inline {
                     Some(v) => v,
                     None => args
@@ -104,6 +107,15 @@ fn apply(config: &mut Config, name: &str, value: &str) -> Result<(), String> {
             config.read_timeout = Duration::from_millis(positive::<u64>(name, value)?)
         }
         "--max-connections" => config.max_connections = positive(name, value)?,
+        "--threads" => {
+            config.threads = positive(name, value)?;
+            if config.threads > cnmpc_solver::mpc::MAX_THREADS {
+                return Err(format!(
+                    "{name} must be at most {}",
+                    cnmpc_solver::mpc::MAX_THREADS
+                ));
+            }
+        }
         _ => return Err(format!("unknown option {name}")),
     }
     Ok(())
@@ -234,12 +246,15 @@ mod tests {
             "--read-timeout-ms=250",
             "--max-connections",
             "3",
+            "--threads=2",
         ]);
         assert_eq!((c.ip.as_str(), c.port), ("0.0.0.0", 7000));
         assert_eq!(c.token.as_deref(), Some("t"));
         assert_eq!(c.max_request_bytes, 99);
         assert_eq!(c.read_timeout, Duration::from_millis(250));
         assert_eq!(c.max_connections, 3);
+        assert_eq!(c.threads, 2);
+        assert_eq!(serve(&[]).threads, cnmpc_solver::default_threads());
         let c = match parse_args(args(&[]), Some("envtok".into())) {
             Ok(Action::Serve(c)) => c,
             other => panic!("{other:?}"),
@@ -264,6 +279,8 @@ mod tests {
             &["--max-request-bytes", "0"],
             &["--read-timeout-ms", "-1"],
             &["--token="],
+            &["--threads", "0"],
+            &["--threads", "65"],
             &["--frobnicate"],
             &["extra"],
         ] {

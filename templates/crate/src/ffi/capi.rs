@@ -39,7 +39,8 @@ use std::time::Duration;
 /// `cnmpc_report.initial_guess_source`, `cnmpc_error_symbol`, `cnmpc_guess_source_name`.
 /// 4: p's disturbance block (NP grows by 3 NA), `cnmpc_assemble_parameter`'s `disturbance`,
 /// the observer `cnmpc_estimate`, `cnmpc_reset_estimator`, `cnmpc_set_disturbance`.
-pub const CNMPC_ABI_VERSION: u32 = 4;
+/// 5: threads, `cnmpc_set_threads`, `cnmpc_threads`, `cnmpc_default_threads`.
+pub const CNMPC_ABI_VERSION: u32 = 5;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;
@@ -229,7 +230,9 @@ unsafe fn with_handle(handle: *const CnmpcSolver, body: impl FnOnce(&mut Inner) 
             Err(_) => {
                 // The solver's state is unknown after a panic: start afresh (as the server).
                 let inner = guard.inner();
-                if let Ok(fresh) = catch_unwind(Session::new) {
+                let threads = inner.session.solver().threads();
+                if let Ok(mut fresh) = catch_unwind(Session::new) {
+                    let _ = fresh.solver_mut().set_threads(threads);
                     inner.session = fresh;
                 }
                 Err(solver_error(SolverError::Internal {
@@ -730,6 +733,54 @@ pub unsafe extern "C" fn cnmpc_set_max_time_ms(handle: *mut CnmpcSolver, max_tim
     unsafe { with_handle(handle, body) }
 }
 
+/// Sets the number of threads the handle's solves use, 1 to 64: the calling thread and
+/// `threads - 1` workers, started here (not during a solve). Results are bit-identical for any
+/// number; only the time changes. A new handle has [`cnmpc_default_threads`]. On an error
+/// (0 or more than 64: `CNMPC_ERR_INVALID_ARGUMENT`) the handle keeps its threads.
+///
+/// # Safety
+/// As [`cnmpc_last_error`].
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_set_threads(handle: *mut CnmpcSolver, threads: u32) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        let n = usize::try_from(threads).unwrap_or(usize::MAX);
+        inner
+            .session
+            .solver_mut()
+            .set_threads(n)
+            .map_err(solver_error)
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// Writes the number of threads the handle's solves use into `*threads`.
+///
+/// # Safety
+/// `handle` as [`cnmpc_last_error`]; `threads` points to a writable `uint32_t`.
+#[no_mangle]
+pub unsafe extern "C" fn cnmpc_threads(handle: *const CnmpcSolver, threads: *mut u32) -> i32 {
+    let body = |inner: &mut Inner| -> Outcome {
+        if threads.is_null() {
+            return Err(null("threads"));
+        }
+        let n = u32::try_from(inner.session.solver().threads()).unwrap_or(u32::MAX);
+        // SAFETY: non-null; writable by the caller's contract.
+        unsafe { *threads = n };
+        Ok(())
+    };
+    // SAFETY: forwarded contract.
+    unsafe { with_handle(handle, body) }
+}
+
+/// The number of threads a new handle uses: the problem file's `solver.threads` or, when it
+/// is unset, one chosen by the number of agents and the cores of this machine
+/// ([`crate::default_threads`]).
+#[no_mangle]
+pub extern "C" fn cnmpc_default_threads() -> u32 {
+    u32::try_from(crate::default_threads()).unwrap_or(u32::MAX)
+}
+
 /// Forgets the warm start: the previous solution [`cnmpc_solve_next`] would shift, and the
 /// multipliers and penalty carried between solves (`solver.warm_start_duals`). For the raw
 /// [`cnmpc_solve`], call it together with a cold start.
@@ -1069,6 +1120,48 @@ mod tests {
         unsafe { CStr::from_ptr(cnmpc_last_error(h)) }
             .to_string_lossy()
             .into_owned()
+    }
+
+    #[test]
+    fn threads_are_set_and_read_and_give_the_same_answer() {
+        let p = parameter();
+        let h = cnmpc_solver_new();
+        let mut report = CnmpcReport::default();
+        let mut answers = Vec::new();
+        // SAFETY: valid buffers and handle throughout.
+        unsafe {
+            let mut n = 0u32;
+            assert_eq!(cnmpc_threads(h, &mut n), CNMPC_OK);
+            assert_eq!(n, cnmpc_default_threads());
+            assert_eq!(cnmpc_set_max_time_ms(h, 0.0), CNMPC_OK);
+            for threads in [1u32, 2, 3, 1] {
+                assert_eq!(cnmpc_set_threads(h, threads), CNMPC_OK, "{}", message(h));
+                assert_eq!(cnmpc_threads(h, &mut n), CNMPC_OK);
+                assert_eq!(n, threads);
+                let mut z = vec![0.0; NZ];
+                crate::cold_start(&mut z);
+                assert_eq!(cnmpc_reset_warm_start(h), CNMPC_OK); // the same start every time
+                let code = cnmpc_solve(h, p.as_ptr(), NP, z.as_mut_ptr(), NZ, &mut report);
+                assert_eq!(code, CNMPC_OK, "{}", message(h));
+                answers.push((z, report.num_inner_iterations, report.cost.to_bits()));
+            }
+            for bad in [0u32, 65] {
+                assert_eq!(cnmpc_set_threads(h, bad), CNMPC_ERR_INVALID_ARGUMENT);
+                assert!(message(h).contains("threads"), "{}", message(h));
+                assert_eq!(cnmpc_threads(h, &mut n), CNMPC_OK);
+                assert_eq!(n, 1);
+            }
+            assert_eq!(
+                cnmpc_threads(h, std::ptr::null_mut()),
+                CNMPC_ERR_NULL_POINTER
+            );
+            assert_eq!(
+                cnmpc_set_threads(std::ptr::null_mut(), 2),
+                CNMPC_ERR_INVALID_HANDLE
+            );
+            assert_eq!(cnmpc_solver_free(h), CNMPC_OK);
+        }
+        assert!(answers.windows(2).all(|w| w[0] == w[1]));
     }
 
     #[test]

@@ -63,6 +63,8 @@ pub struct Config {
     pub read_timeout: Duration,
     /// Most connections served at once.
     pub max_connections: usize,
+    /// Threads of the solver (1 to [`crate::mpc::MAX_THREADS`]; answers do not depend on it).
+    pub threads: usize,
 }
 
 impl Default for Config {
@@ -74,6 +76,7 @@ impl Default for Config {
             max_request_bytes: dims::MAX_REQUEST_BYTES,
             read_timeout: Duration::from_millis(dims::READ_TIMEOUT_MS),
             max_connections: DEFAULT_MAX_CONNECTIONS,
+            threads: crate::default_threads(),
         }
     }
 }
@@ -104,11 +107,16 @@ impl Server {
     /// Validates `config`, creates the solver (all its memory) and binds the listener.
     pub fn bind(config: Config) -> io::Result<Server> {
         validate(&config)?;
+        let mut session = Session::new();
+        session
+            .solver_mut()
+            .set_threads(config.threads)
+            .map_err(|e| io::Error::other(e.to_string()))?;
         let listener = TcpListener::bind((config.ip.as_str(), config.port))?;
         let (tx, rx) = mpsc::channel();
         let shared = Arc::new(Shared {
             config,
-            session: Mutex::new(Session::new()),
+            session: Mutex::new(session),
             active: AtomicUsize::new(0),
             rejecting: AtomicUsize::new(0),
             stopping: AtomicBool::new(false),
@@ -169,6 +177,9 @@ fn validate(config: &Config) -> io::Result<()> {
     }
     if config.token.as_deref() == Some("") {
         return bad("token must not be empty");
+    }
+    if !(1..=crate::mpc::MAX_THREADS).contains(&config.threads) {
+        return bad("threads must be in 1..=64");
     }
     Ok(())
 }
@@ -677,6 +688,7 @@ mod tests {
             max_request_bytes: 1 << 20,
             read_timeout: Duration::from_secs(5),
             max_connections: 4,
+            threads: 1,
         }
     }
 
