@@ -6,6 +6,8 @@ import shutil
 import subprocess
 import time
 
+import casadi as ca
+import numpy as np
 import pytest
 from conftest import PROBLEMS
 
@@ -130,3 +132,24 @@ def test_hash_ignores_what_only_the_loops_read():
     spec = spec2()
     assert problem_hash(spec2("estimator.enabled=true")) == problem_hash(spec)
     assert problem_hash(spec2("estimator.disturbance_std=0.03")) != problem_hash(spec)
+
+
+def test_adjoint_with_the_rollouts_sin_cos_is_the_full_gradient():
+    """stage_adj takes the attitude's sin / cos from stage_fwd instead of evaluating them:
+    with them it equals reverse mode through the whole stage (l + lam . x_next)."""
+    k = build_kernels(spec2())
+    syms = [ca.SX.sym(n, m) for n, m in (("x", 8), ("u", 3), ("up", 3), ("xt", 8), ("ut", 3))]
+    d, lam = ca.SX.sym("d", 3), ca.SX.sym("lam", 8)
+    x_next, l_stage, _ = k.stage_fwd(*syms, d)
+    lagr = l_stage + ca.dot(lam, x_next)
+    full = ca.Function("full", [*syms, d, lam], [ca.gradient(lagr, v) for v in syms[:3]])
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        vals = [rng.normal(size=n) for n in (8, 3, 3, 8, 3, 3, 8)]
+        trig = np.array(k.stage_fwd(*vals[:6])[2]).ravel()
+        phi, theta = vals[0][6], vals[0][7]
+        np.testing.assert_allclose(
+            trig, [np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)], rtol=1e-15
+        )
+        for got, want in zip(k.stage_adj(*vals, trig), full(*vals), strict=True):
+            np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-13, atol=1e-13)

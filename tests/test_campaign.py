@@ -140,6 +140,23 @@ def test_a_flight_that_raises_in_the_worker_is_a_failed_row(tmp_path):
     assert res.row["scenario"] == "random:0" and res.row["agents"] == 3
 
 
+def test_flights_solve_on_one_thread_each(monkeypatch, tmp_path):
+    """Flights run side by side on the cores: each flight's solver gets one thread."""
+    import codegen.runtime as runtime
+    from codegen.sim.campaign import flight as flight_mod
+
+    seen = {}
+
+    def fake_open(kind, crate_dir, **kw):
+        seen.update(kind=kind, **kw)
+        return object()
+
+    monkeypatch.setattr(runtime, "open_solver", fake_open)
+    camp = plan_campaign(RANDOM, (), "random:0", "3", None, steps=5)
+    flight_mod._open(camp.flights[0], tmp_path)
+    assert seen == {"kind": "inproc", "threads": 1} and flight_mod.FLIGHT_THREADS == 1
+
+
 # --------------------------------------------------------------------------- running
 
 

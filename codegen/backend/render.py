@@ -21,8 +21,8 @@ from codegen.symbolic.kernels import KERNEL_NAMES
 
 KERNEL_DOCS = {
     "targets": "the offset-free state and input targets of one agent (from x_ref and d).",
-    "stage_fwd": "one Euler step and its stage cost.",
-    "stage_adj": "adjoint of one stage (co-state, input gradients).",
+    "stage_fwd": "one Euler step, its stage cost and the attitude's sin / cos.",
+    "stage_adj": "adjoint of one stage (co-state, input gradients), given the sin / cos.",
     "term": "terminal cost and its gradient.",
     "obs": "one cylinder term, its penalty share and gradient.",
     "pair": "one agent-pair separation term, its penalty share and gradients.",

@@ -12,16 +12,27 @@ import numpy as np
 from codegen.spec.models import ModelSpec
 
 
-def continuous_sx(x: ca.SX, u: ca.SX, m: ModelSpec, d: ca.SX | None = None) -> ca.SX:
+def attitude_trig_sx(x: ca.SX) -> ca.SX:
+    """(sin phi, cos phi, sin theta, cos theta) of state x: the only transcendental part of f."""
+    phi, theta = x[6], x[7]
+    return ca.vertcat(ca.sin(phi), ca.cos(phi), ca.sin(theta), ca.cos(theta))
+
+
+def continuous_sx(
+    x: ca.SX, u: ca.SX, m: ModelSpec, d: ca.SX | None = None, trig: ca.SX | None = None
+) -> ca.SX:
     """x' = f(x, u, d) for one agent (yaw-compensated world frame, yaw = 0); d (3) is the
-    acceleration offset of the disturbance block, added to v' (None: no offset)."""
+    acceleration offset of the disturbance block, added to v' (None: no offset). `trig`: the
+    values of :func:`attitude_trig_sx` to use instead of computing them (a symbol, for a
+    kernel that receives them; None: sin and cos of x's attitude)."""
     vx, vy, vz, phi, theta = x[3], x[4], x[5], x[6], x[7]
     thrust, phi_ref, theta_ref = u[0], u[1], u[2]
     ax, ay, az = m.damping
+    s_phi, c_phi, s_theta, c_theta = ca.vertsplit(attitude_trig_sx(x) if trig is None else trig, 1)
     acc = [
-        ca.cos(phi) * ca.sin(theta) * thrust - ax * vx,
-        -ca.sin(phi) * thrust - ay * vy,
-        ca.cos(phi) * ca.cos(theta) * thrust - m.g - az * vz,
+        c_phi * s_theta * thrust - ax * vx,
+        -s_phi * thrust - ay * vy,
+        c_phi * c_theta * thrust - m.g - az * vz,
     ]
     if d is not None:
         acc = [a + d[k] for k, a in enumerate(acc)]
@@ -35,9 +46,16 @@ def continuous_sx(x: ca.SX, u: ca.SX, m: ModelSpec, d: ca.SX | None = None) -> c
     )
 
 
-def euler_sx(x: ca.SX, u: ca.SX, m: ModelSpec, ts: float, d: ca.SX | None = None) -> ca.SX:
-    """One forward-Euler step of length ts."""
-    return x + ts * continuous_sx(x, u, m, d)
+def euler_sx(
+    x: ca.SX,
+    u: ca.SX,
+    m: ModelSpec,
+    ts: float,
+    d: ca.SX | None = None,
+    trig: ca.SX | None = None,
+) -> ca.SX:
+    """One forward-Euler step of length ts (`trig`: see :func:`continuous_sx`)."""
+    return x + ts * continuous_sx(x, u, m, d, trig)
 
 
 def steady_state_sx(d: ca.SX, m: ModelSpec) -> tuple[ca.SX, ca.SX, ca.SX]:

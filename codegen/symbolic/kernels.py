@@ -14,7 +14,7 @@ import casadi as ca
 
 from codegen.spec.layout import ND, NO, NRATE, NU, NX
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.dynamics import euler_sx, steady_state_sx
+from codegen.symbolic.dynamics import attitude_trig_sx, euler_sx, steady_state_sx
 
 KERNEL_NAMES = ("targets", "stage_fwd", "stage_adj", "term", "obs", "pair", "rate", "observer")
 
@@ -152,19 +152,32 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
 
     x_next = euler_sx(x, u, spec.model, spec.horizon.ts, d)
     stage_cost = _quad(x_tgt - x, w.Qx) + _quad(u_tgt - u, w.Qu) + _quad(u - u_prev, w.Qdu)
+    # The forward step also returns sin / cos of the attitude (computed for x_next anyway), so
+    # that the adjoint of the same stage does not evaluate them again (they were about a
+    # quarter of an evaluation's time).
     stage_fwd = ca.Function(
         "stage_fwd",
         [x, u, u_prev, x_tgt, u_tgt, d],
-        [x_next, stage_cost],
+        [x_next, stage_cost, attitude_trig_sx(x)],
         ["x", "u", "u_prev", "x_tgt", "u_tgt", "d"],
-        ["x_next", "l"],
+        ["x_next", "l", "trig"],
     )
-    lagr = stage_cost + ca.dot(lam, x_next)
+    # The adjoint with the trig values as an input: the gradient of the Lagrangian with them
+    # held fixed, plus the chain rule through them (d sin = cos, d cos = -sin).
+    trig = ca.SX.sym("trig", 4)
+    lagr = stage_cost + ca.dot(lam, euler_sx(x, u, spec.model, spec.horizon.ts, d, trig))
+    g_trig = ca.gradient(lagr, trig)
+    s_phi, c_phi, s_theta, c_theta = ca.vertsplit(trig, 1)
+    through_trig = ca.vertcat(
+        ca.SX.zeros(6),
+        g_trig[0] * c_phi - g_trig[1] * s_phi,
+        g_trig[2] * c_theta - g_trig[3] * s_theta,
+    )
     stage_adj = ca.Function(
         "stage_adj",
-        [x, u, u_prev, x_tgt, u_tgt, d, lam],
-        [ca.gradient(lagr, x), ca.gradient(lagr, u), ca.gradient(lagr, u_prev)],
-        ["x", "u", "u_prev", "x_tgt", "u_tgt", "d", "lam"],
+        [x, u, u_prev, x_tgt, u_tgt, d, lam, trig],
+        [ca.gradient(lagr, x) + through_trig, ca.gradient(lagr, u), ca.gradient(lagr, u_prev)],
+        ["x", "u", "u_prev", "x_tgt", "u_tgt", "d", "lam", "trig"],
         ["lam_x", "g_u", "g_uprev"],
     )
 

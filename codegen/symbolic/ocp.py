@@ -75,7 +75,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         nxt = []
         for i in range(na):
             up = u_prev0[i] if j == 0 else u_at(j - 1, i)
-            x_next, l_stage = k.stage_fwd(xs[i], u_at(j, i), up, *tgt[i], dist[i])
+            x_next, l_stage, _ = k.stage_fwd(xs[i], u_at(j, i), up, *tgt[i], dist[i])
             cost += l_stage
             nxt.append(x_next)
             f_rate.append(pos(k.rate(u_at(j, i), up, ca.DM.zeros(4), 1)[0]))

@@ -201,7 +201,9 @@ class IpoptReference:
             for i in range(na):
                 x = blk("x0", i, NX) if j == 0 else xs[:, (j - 1) * na + i]
                 up = blk("u_prev", i, NU) if j == 0 else u_at(j - 1, i)
-                x_next, l_stage = k.stage_fwd(x, u_at(j, i), up, *tgt[i], blk("disturbance", i, ND))
+                x_next, l_stage, _ = k.stage_fwd(
+                    x, u_at(j, i), up, *tgt[i], blk("disturbance", i, ND)
+                )
                 cost += l_stage
                 dyn.append(xs[:, j * na + i] - x_next)
                 rate_rows.append(u_at(j, i)[1:3] - up[1:3])

@@ -80,6 +80,9 @@ pub struct MpcProblem {
     pos: Vec<f64>,
     /// Rate-term penalty shares, NA x N (0 where a term was skipped).
     rate_phi: Vec<f64>,
+    /// sin / cos of every predicted attitude from the rollout, NA x N x 4 (agent-major), for
+    /// the adjoint of the same stage (kernel `stage_adj` takes them instead of recomputing).
+    trig: Vec<f64>,
     /// Gradient of the penalty terms w.r.t. the predicted positions, (N + 1) x NA x 3.
     pos_grad: Vec<f64>,
     /// Co-state of every agent during the adjoint sweep, NA x NX.
@@ -166,6 +169,7 @@ impl MpcProblem {
             xs: vec![0.0; (N + 1) * NA * NX],
             pos: vec![0.0; (N + 1) * NA * 3],
             rate_phi: vec![0.0; NA * N],
+            trig: vec![0.0; NA * N * 4],
             pos_grad: vec![0.0; (N + 1) * NA * 3],
             lam: vec![0.0; NA * NX],
             stage_l: vec![0.0; NA * N],
@@ -275,6 +279,7 @@ impl MpcProblem {
         let stage_l = Lanes::new(&mut self.stage_l);
         let term_l = Lanes::new(&mut self.term_l);
         let rate_phi = Lanes::new(&mut self.rate_phi);
+        let trig = Lanes::new(&mut self.trig);
         let lanes = Lanes::new(&mut self.lanes);
         self.pool.run(&|t| {
             // SAFETY (every `part` below): lane t touches only its own Lane and the entries of
@@ -286,6 +291,7 @@ impl MpcProblem {
                 unsafe { xs.part(x_off(0, i), NX) }.copy_from_slice(x0);
                 unsafe { pos.part(i * 3, 3) }.copy_from_slice(&x0[..3]);
                 let costs = unsafe { stage_l.part(i * N, N) };
+                let trig_i = unsafe { trig.part(i * N * 4, N * 4) };
                 let xt = &d.x_tgt[i * NX..(i + 1) * NX];
                 let ut = &d.u_tgt[i * NU..(i + 1) * NU];
                 let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
@@ -295,8 +301,9 @@ impl MpcProblem {
                     let xn = unsafe { xs.part(x_off(j + 1, i), NX) };
                     let u = &z[u_off(j, i)..u_off(j, i) + NU];
                     let up = u_prev_of(&d.p, z, j, i);
+                    let sc = &mut trig_i[j * 4..(j + 1) * 4];
                     lane.ws
-                        .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, dist], [xn, &mut l]);
+                        .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, dist], [xn, &mut l, sc]);
                     *cost = l[0];
                     unsafe { pos.part(((j + 1) * NA + i) * 3, 3) }.copy_from_slice(&xn[..3]);
                 }
@@ -410,6 +417,7 @@ impl MpcProblem {
         let d = &self.data;
         let xs = &self.xs[..];
         let pos_grad = &self.pos_grad[..];
+        let trig = &self.trig[..];
         let grad = Lanes::new(grad);
         let lam = Lanes::new(&mut self.lam);
         let lanes = Lanes::new(&mut self.lanes);
@@ -432,9 +440,10 @@ impl MpcProblem {
                     let x = &xs[x_off(j, i)..x_off(j, i) + NX];
                     let u = &z[u_off(j, i)..u_off(j, i) + NU];
                     let up = u_prev_of(&d.p, z, j, i);
+                    let sc = &trig[(i * N + j) * 4..(i * N + j + 1) * 4];
                     lane.ws.eval(
                         ffi::STAGE_ADJ.0,
-                        [x, u, up, xt, ut, dist, lam_i],
+                        [x, u, up, xt, ut, dist, lam_i, sc],
                         [&mut lam_x, &mut g_u, &mut g_up],
                     );
                     let gj = unsafe { grad.part(u_off(j, i), NU) };
@@ -1029,7 +1038,9 @@ mod tests {
     #[test]
     fn any_thread_count_gives_bit_identical_results() {
         let mut rnd = rng(777);
-        let threads = [1usize, 2, 3, NA.min(MAX_THREADS), (N + 3).min(MAX_THREADS)];
+        // Uneven shares too (5 lanes over NA agents and N states) and, with few agents, more
+        // lanes than agents.
+        let threads = [1usize, 2, 3, 5, (NA + 1).min(8)];
         let mut problems: Vec<MpcProblem> = threads
             .iter()
             .map(|&t| {

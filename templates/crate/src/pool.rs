@@ -20,8 +20,10 @@ use std::time::{Duration, Instant};
 /// The job of a run: called once per lane with the lane's index.
 type Job<'a> = dyn Fn(usize) + Sync + 'a;
 
-/// How long a waiting thread spins before it yields, and yields before it parks.
-const SPIN: Duration = Duration::from_micros(200);
+/// How long a waiting thread spins before it yields, and yields before it parks. The spin is
+/// short: when the scheduler puts two lanes on one core, a spinning lane holds up the one it
+/// waits for until it yields (measured: 2 - 13x slower solves at 2 agents with 200 us).
+const SPIN: Duration = Duration::from_micros(20);
 const YIELD: Duration = Duration::from_millis(2);
 
 /// State shared by the caller and the workers.
