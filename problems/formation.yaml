@@ -73,7 +73,7 @@ solver:
   infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
-  threads: null            # solver threads; null = by size (2 from 20 agents on 2 cores)
+  threads: null            # solver threads; null = by size (2 from 40 agents on 2 cores)
   scaling: normalized      # none (the paper) | normalized (scale the constraint families alike)
   warm_start_duals: true   # start each solve from the previous multipliers and penalty
   unreachable_ratio: 0.9   # a violated term a penalty increase shrank by less than 10 % is

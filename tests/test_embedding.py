@@ -262,6 +262,12 @@ def test_every_transport_answers_as_inproc(crate, kind):
         np.testing.assert_array_equal(a.solution, b.solution)
         assert a.cost == pytest.approx(b.cost, rel=1e-12)
         assert a.f_inf_norm == pytest.approx(b.f_inf_norm, rel=1e-12, abs=1e-300)
+        if kind != "stdin":  # solve-stdin does not print the work counters
+            assert a.num_gradient_evaluations > a.num_inner_iterations
+            assert (a.num_gradient_evaluations, a.num_cost_evaluations) == (
+                b.num_gradient_evaluations,
+                b.num_cost_evaluations,
+            )
     sources = [a.initial_guess_source for a in answers[kind]]
     assert sources == ["cold", "warm", "cold", "warm", "client", "warm"]
 
@@ -433,7 +439,7 @@ def test_python_error_codes_are_the_crates(crate):
 # -- threads ----------------------------------------------------------------------------------
 def test_threads_leave_every_answer_bit_identical(crate):
     """The same Runs with 1, 2 and 3 solver threads, in-process and over TCP (--threads):
-    identical solutions, multipliers and iteration counts; the default below 20 agents is 1."""
+    identical solutions, multipliers and iteration counts; the default below 40 agents is 1."""
     _, crate_dir, man = crate
     ps = states(man, len(RUNS))
     answers = {}

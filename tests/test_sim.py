@@ -158,6 +158,7 @@ def test_simulate_with_a_fake_transport_follows_the_loop(crates):
 
     log = simulate(spec, crate, Solver(Hover(), manifest=read_manifest(crate)), steps=60, seed=3)
     assert log.transport == "fake" and np.isnan(log.f_inf).all()
+    assert log.grad_evaluations is None  # a server that does not report its work
     from codegen.spec.layout import Layout
 
     lay = Layout(na, n, spec.obstacles.capacity)
@@ -192,8 +193,12 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
     assert "NotConvergedNotFiniteComputation" not in summ["solver"]["exit_status"]
     path = log.save(tmp_path)
     back = SimLog.load(path)
-    for f in ("t", "x", "u", "x_ref", "solve_time_ms", "f_inf"):
+    for f in ("t", "x", "u", "x_ref", "solve_time_ms", "f_inf", "grad_evaluations"):
         np.testing.assert_array_equal(getattr(back, f), getattr(log, f))
+    # Every solve's work: at least one gradient per inner iteration (and one to start).
+    assert np.all(log.grad_evaluations > log.inner_iterations)
+    assert summ["solver"]["max_grad_evaluations"] == log.grad_evaluations.max()
+    assert "gradient evaluations mean" in format_table(summ)
     assert back.exit_status == log.exit_status and back.problem == log.problem
     assert summarize(back) == summ
     md = write_summary(summ, tmp_path)

@@ -70,6 +70,8 @@ class _Report(ctypes.Structure):
         ("solve_time_ms", c_double),
         ("violations", c_double * 3),
         ("initial_guess_source", c_int32),
+        ("num_gradient_evaluations", c_uint64),
+        ("num_cost_evaluations", c_uint64),
     ]
 
 
@@ -374,6 +376,8 @@ class InProcessTransport:
             "solve_time_ms": r.solve_time_ms,
             "penalty": r.penalty,
             "num_unreachable": r.num_unreachable,
+            "num_gradient_evaluations": r.num_gradient_evaluations,
+            "num_cost_evaluations": r.num_cost_evaluations,
             "solution": self._z.copy(),
             "lagrange_multipliers": self._y.copy(),
             "cost": r.cost,

@@ -227,6 +227,8 @@ def run_case(
             "mean": float(np.mean(log.inner_iterations)),
             "max": int(np.max(log.inner_iterations)),
         },
+        # The work per step (machine-independent): gradient evaluations of each solve.
+        "grad_evaluations": _work(log.grad_evaluations),
         "separation_violation_m": s["separation"]["shortfall_m"],
         "obstacle_penetration_m": s["obstacles"]["max_penetration_m"],
         "final_error_m": max(a["mean_error_last_2s_m"] for a in s["tracking"]),
@@ -247,6 +249,19 @@ def run_case(
 def _label(row: dict) -> str:
     """A row's group (rows written before scenarios existed: their configuration)."""
     return str(row.get("label", row["config"]))
+
+
+def _work(grads: np.ndarray | None) -> dict[str, float] | None:
+    """Mean and max gradient evaluations per step (None when the solver did not report)."""
+    if grads is None or not grads.size:
+        return None
+    return {"mean": float(np.mean(grads)), "max": int(np.max(grads))}
+
+
+def _grads(row: dict) -> str:
+    """Gradient evaluations per step, mean / max ("-" in rows written before they were)."""
+    g = row.get("grad_evaluations")
+    return "-" if g is None else f"{g['mean']:.1f} / {g['max']}"
 
 
 def _status_counts(counts: dict[str, int]) -> str:
@@ -272,9 +287,9 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
             f"## `{config}`",
             "",
             "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
-            "mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | paper mean/max ms "
-            "| IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
-            "|" + "---|" * 16,
+            "mean/max | gradients mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | "
+            "paper mean/max ms | IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
+            "|" + "---|" * 17,
         ]
         for r in (r for r in rows if _label(r) == config):
             t = r["solve_ms"]
@@ -292,6 +307,7 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
                 f"| {r['agents']} | {t['mean']:.2f} | {t['median']:.2f} | {t['p99']:.2f} | "
                 f"{t['max']:.2f} | {r['over_deadline']} | {r['outer']['mean']:.2f} / "
                 f"{r['outer']['max']} | {r['inner']['mean']:.1f} / {r['inner']['max']} | "
+                f"{_grads(r)} | "
                 f"{r['separation_violation_m']:.4f} | {r['obstacle_penetration_m']:.4f} | "
                 f"{r['final_error_m']:.3f} | {paper} | {ip} | {r['build_s']:.1f} | "
                 f"{r['c_size_bytes'] / 1024:.0f} | {_status_counts(r['exit_status'])} |"

@@ -80,6 +80,10 @@ class SimLog:
     #: (K, Na, 3) disturbance estimate sent with step k (p's disturbance block) when the
     #: observer ran (``estimator.enabled``); None: zeros were sent.
     disturbance: np.ndarray | None = None
+    #: (K,) gradient evaluations of every step's solve (its work, independent of the
+    #: machine's speed; 0 for a step without an answer); None in older logs and for
+    #: controllers that do not report it.
+    grad_evaluations: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -124,6 +128,8 @@ class SimLog:
                 ],
                 dtype=float,
             ).reshape(k, -1, na, 3)
+        if kw.get("grad_evaluations") is not None:
+            kw["grad_evaluations"] = np.asarray(kw["grad_evaluations"], dtype=int)
         if kw.get("disturbance") is not None:
             kw["disturbance"] = np.asarray(kw["disturbance"], dtype=float).reshape(k, -1, 3)
         if kw.get("x_measured") is not None:

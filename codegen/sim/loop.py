@@ -162,6 +162,7 @@ def simulate(
     d_hat = np.zeros((na, 3))
     xs, xms, us, refs, delays, ds = [x.copy()], [x_meas.copy()], [], [], [], []
     solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
+    grads: list[int | None] = []
     preds: list[np.ndarray] = []
     t_wall = time.perf_counter()
     with _solver_scope(solver, crate_dir, threads) as sv:
@@ -197,6 +198,7 @@ def simulate(
             solve_ms.append(r.solve_time_ms if r is not None else 0.0)
             outer.append(int(r.num_outer_iterations) if r is not None else 0)
             inner.append(int(r.num_inner_iterations) if r is not None else 0)
+            grads.append(0 if r is None else r.num_gradient_evaluations)
             f_inf.append(_float_or_nan(r.f_inf_norm if r is not None else None))
             status.append(r.exit_status if r is not None else NO_ANSWER)
             recovered.append(step.recovered)
@@ -219,6 +221,7 @@ def simulate(
         roundtrip_ms=np.asarray(rt_ms, float),
         outer_iterations=np.asarray(outer, int),
         inner_iterations=np.asarray(inner, int),
+        grad_evaluations=None if None in grads else np.asarray(grads, int),
         f_inf=np.asarray(f_inf, float),
         exit_status=status,
         problem=spec.to_dict(),

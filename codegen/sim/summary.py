@@ -37,6 +37,18 @@ def _max_known(v: np.ndarray) -> float:
     return float(known.max()) if known.size else float(v.max())
 
 
+def _work(log: SimLog) -> dict[str, Any]:
+    """Gradient evaluations per step (mean, max and the step of the max), when logged."""
+    g = log.grad_evaluations
+    if g is None or not g.size:
+        return {}
+    return {
+        "mean_grad_evaluations": float(g.mean()),
+        "max_grad_evaluations": int(g.max()),
+        "max_work_step": int(np.argmax(g)),
+    }
+
+
 def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
     """All figures of merit of a run as a JSON-ready dict (distances m, times s / ms)."""
     spec = spec or log.spec()
@@ -122,6 +134,7 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "mean_outer_iterations": float(log.outer_iterations.mean()) if st.size else 0.0,
         "max_outer_iterations": int(log.outer_iterations.max()) if st.size else 0,
         "mean_inner_iterations": float(log.inner_iterations.mean()) if st.size else 0.0,
+        **_work(log),
         "max_f_inf": _max_known(log.f_inf) if st.size else 0.0,
         "exit_status": dict(sorted(Counter(log.exit_status).items())),
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
@@ -229,6 +242,14 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
             f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}",
         )
     )
+    if sol.get("mean_grad_evaluations") is not None:
+        rows.append(
+            (
+                "work per step",
+                f"gradient evaluations mean {sol['mean_grad_evaluations']:.1f}, max "
+                f"{sol['max_grad_evaluations']} (step {sol['max_work_step']})",
+            )
+        )
     rows.append(("exit status", ", ".join(f"{k} {v}" for k, v in sol["exit_status"].items())))
     if sol.get("recovered_steps"):
         rows.append(

@@ -213,7 +213,7 @@ class EstimatorSpec(_Spec):
 
 #: With `solver.threads` unset, a solver uses 2 threads from this many agents (on a machine with
 #: 2 cores or more), else 1: measured in docs/performance.md ("Threads").
-AUTO_THREADS_MIN_AGENTS = 20
+AUTO_THREADS_MIN_AGENTS = 40
 
 
 @dataclass(frozen=True)
@@ -231,7 +231,7 @@ class SolverSpec(_Spec):
     infeasibility_tolerance: float = 1e-3  # on ||F||_inf
     lbfgs_memory: int = 10
     max_time_ms: float | None = 50.0  # per solve; None: no limit
-    threads: int | None = None  # threads per solver; None: by size (2 from 20 agents, else 1)
+    threads: int | None = None  # threads per solver; None: by size (2 from 40 agents, else 1)
     scaling: str = "none"  # "none" | "normalized"
     warm_start_duals: bool = False  # carry multipliers and penalty to the next solve
     # Declare a penalised term unreachable when a penalty increase shrank it by less than this

@@ -260,6 +260,9 @@ class Solution:
     violations: dict[str, float] | None
     initial_guess_source: str | None
     num_unreachable: int | None
+    #: The solve's work: cost-and-gradient and cost-only evaluations (machine-independent).
+    num_gradient_evaluations: int | None
+    num_cost_evaluations: int | None
     u0: Any = field(repr=False)
     inputs: Any = field(repr=False)
     round_trip_ms: float
@@ -1103,6 +1106,8 @@ class Solver:
             violations=r.get("violations"),
             initial_guess_source=r.get("initial_guess_source"),
             num_unreachable=r.get("num_unreachable"),
+            num_gradient_evaluations=r.get("num_gradient_evaluations"),
+            num_cost_evaluations=r.get("num_cost_evaluations"),
             u0=u0,
             inputs=inputs,
             round_trip_ms=round_trip_ms,

@@ -2,9 +2,11 @@
 //!
 //! [`Pool::new`] starts `threads - 1` workers once; [`Pool::run`] runs one job on every lane
 //! (lane 0 on the calling thread, lane k on worker k) and returns when all lanes are done, so
-//! a job may borrow the caller's data. Nothing is allocated per run. Between runs a worker
-//! spins briefly (the next phase of a solve follows within microseconds), then yields, then
-//! parks until the next run, so an idle solver costs no CPU.
+//! a job may borrow the caller's data. Nothing is allocated per run. A waiting thread (a
+//! worker between runs, the caller at the end of a run) spins briefly, since the next phase of
+//! a solve follows within microseconds, then parks until it is woken: an idle solver costs no
+//! CPU, and a waiting thread never holds up the one it waits for when the scheduler puts both
+//! on one core (a client on the same machine, other processes).
 //!
 //! Results never depend on the number of lanes: callers give every lane a fixed share of
 //! the work and combine the lanes' results in a fixed order.
@@ -14,17 +16,17 @@ use std::marker::PhantomData;
 use std::panic::{self, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::thread::{self, JoinHandle};
+use std::thread::{self, JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
 /// The job of a run: called once per lane with the lane's index.
 type Job<'a> = dyn Fn(usize) + Sync + 'a;
 
-/// How long a waiting thread spins before it yields, and yields before it parks. The spin is
-/// short: when the scheduler puts two lanes on one core, a spinning lane holds up the one it
-/// waits for until it yields (measured: 2 - 13x slower solves at 2 agents with 200 us).
-const SPIN: Duration = Duration::from_micros(20);
-const YIELD: Duration = Duration::from_millis(2);
+/// How long a waiting thread spins before it parks. Short: when the scheduler puts two lanes
+/// on one core, a spinning lane holds up the one it waits for (measured with a spin of 200 us
+/// and a yield phase of 2 ms: solves 2 - 4x slower at 2 - 9 agents with the simulator on the
+/// same machine; `sched_yield` does not hand the core over reliably).
+const SPIN: Duration = Duration::from_micros(50);
 
 /// State shared by the caller and the workers.
 struct Shared {
@@ -40,6 +42,10 @@ struct Shared {
     stop: AtomicBool,
     /// Worker k is parked or about to park (the caller then unparks it).
     sleeping: Vec<AtomicBool>,
+    /// The caller of the current run, while it is parked or about to park waiting for the
+    /// workers (the last worker to finish then unparks it).
+    caller: UnsafeCell<Option<Thread>>,
+    caller_sleeping: AtomicBool,
 }
 
 // SAFETY: `job` is written only by the caller of `run` before it publishes a new epoch (release)
@@ -55,7 +61,7 @@ pub struct Pool {
     workers: Vec<JoinHandle<()>>,
 }
 
-/// Waits with backoff: spins, then yields, then (when `park` is given) parks.
+/// Waits with backoff: spins for [`SPIN`], then says it is time to park.
 struct Backoff {
     start: Option<Instant>,
     polls: u32,
@@ -69,7 +75,7 @@ impl Backoff {
         }
     }
 
-    /// One wait; returns true once the spin and yield phases are over (time to park).
+    /// One wait; returns true once the spin is over (time to park).
     fn wait(&mut self) -> bool {
         self.polls = self.polls.wrapping_add(1);
         if !self.polls.is_multiple_of(64) {
@@ -77,12 +83,8 @@ impl Backoff {
             return false;
         }
         let start = *self.start.get_or_insert_with(Instant::now);
-        let waited = start.elapsed();
-        if waited < SPIN {
+        if start.elapsed() < SPIN {
             std::hint::spin_loop();
-            false
-        } else if waited < SPIN + YIELD {
-            thread::yield_now();
             false
         } else {
             true
@@ -102,6 +104,8 @@ impl Pool {
             panicked: AtomicBool::new(false),
             stop: AtomicBool::new(false),
             sleeping: (0..workers).map(|_| AtomicBool::new(false)).collect(),
+            caller: UnsafeCell::new(None),
+            caller_sleeping: AtomicBool::new(false),
         });
         let mut pool = Pool {
             shared: Arc::clone(&shared),
@@ -137,6 +141,12 @@ impl Pool {
             let erased: *const Job<'static> =
                 std::mem::transmute::<&'a Job<'a>, &'static Job<'static>>(job);
             *sh.job.get() = Some(erased);
+            // A handle of this thread (a reference count, not an allocation) for the worker
+            // that finishes last; replaced only when another thread calls.
+            let caller = &mut *sh.caller.get();
+            if caller.as_ref().map(Thread::id) != Some(thread::current().id()) {
+                *caller = Some(thread::current());
+            }
         }
         sh.done.store(0, Ordering::Relaxed);
         sh.epoch.fetch_add(1, Ordering::SeqCst);
@@ -146,10 +156,15 @@ impl Pool {
             }
         }
         let mine = panic::catch_unwind(AssertUnwindSafe(|| job(0)));
+        let n = self.workers.len();
         let mut backoff = Backoff::new();
-        while sh.done.load(Ordering::Acquire) < self.workers.len() {
+        while sh.done.load(Ordering::Acquire) < n {
             if backoff.wait() {
-                thread::yield_now();
+                sh.caller_sleeping.store(true, Ordering::SeqCst);
+                if sh.done.load(Ordering::SeqCst) < n {
+                    thread::park();
+                }
+                sh.caller_sleeping.store(false, Ordering::SeqCst);
             }
         }
         // SAFETY: every worker is done with this run.
@@ -193,7 +208,16 @@ fn worker(sh: &Shared, k: usize) {
                 sh.panicked.store(true, Ordering::Relaxed);
             }
         }
-        sh.done.fetch_add(1, Ordering::Release);
+        // The caller's handle is read before `done` is published: after that the caller may
+        // return and start the next run, which may replace it.
+        // SAFETY: written by the caller before it published this run's epoch.
+        let caller = unsafe { (*sh.caller.get()).clone() };
+        let last = sh.done.fetch_add(1, Ordering::SeqCst) + 1 == sh.sleeping.len();
+        if last && sh.caller_sleeping.load(Ordering::SeqCst) {
+            if let Some(t) = caller {
+                t.unpark();
+            }
+        }
     }
 }
 
@@ -306,12 +330,49 @@ mod tests {
         let mut pool = Pool::new(2).unwrap();
         let n = AtomicU64::new(0);
         for _ in 0..3 {
-            thread::sleep(SPIN + YIELD + Duration::from_millis(5));
+            thread::sleep(SPIN + Duration::from_millis(5));
             pool.run(&|_| {
                 n.fetch_add(1, Ordering::Relaxed);
             });
         }
         assert_eq!(n.load(Ordering::Relaxed), 6);
+    }
+
+    #[test]
+    fn a_parked_caller_is_woken_by_the_last_worker() {
+        let mut pool = Pool::new(3).unwrap();
+        let n = AtomicU64::new(0);
+        for _ in 0..5 {
+            // The workers take far longer than the spin: the caller parks.
+            pool.run(&|lane| {
+                if lane > 0 {
+                    thread::sleep(SPIN * 20);
+                }
+                n.fetch_add(1, Ordering::Relaxed);
+            });
+        }
+        assert_eq!(n.load(Ordering::Relaxed), 15);
+    }
+
+    #[test]
+    fn runs_from_different_caller_threads() {
+        let pool = std::sync::Mutex::new(Pool::new(2).unwrap());
+        let n = AtomicU64::new(0);
+        thread::scope(|s| {
+            for _ in 0..3 {
+                s.spawn(|| {
+                    for _ in 0..50 {
+                        pool.lock().unwrap().run(&|lane| {
+                            if lane == 1 && n.load(Ordering::Relaxed) % 7 == 0 {
+                                thread::sleep(SPIN * 4);
+                            }
+                            n.fetch_add(1, Ordering::Relaxed);
+                        });
+                    }
+                });
+            }
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 300);
     }
 
     #[test]

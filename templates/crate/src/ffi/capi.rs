@@ -39,7 +39,8 @@ use std::time::Duration;
 /// `cnmpc_report.initial_guess_source`, `cnmpc_error_symbol`, `cnmpc_guess_source_name`.
 /// 4: p's disturbance block (NP grows by 3 NA), `cnmpc_assemble_parameter`'s `disturbance`,
 /// the observer `cnmpc_estimate`, `cnmpc_reset_estimator`, `cnmpc_set_disturbance`.
-/// 5: threads, `cnmpc_set_threads`, `cnmpc_threads`, `cnmpc_default_threads`.
+/// 5: threads, `cnmpc_set_threads`, `cnmpc_threads`, `cnmpc_default_threads`;
+/// `cnmpc_report.num_gradient_evaluations` and `num_cost_evaluations`.
 pub const CNMPC_ABI_VERSION: u32 = 5;
 
 /// Success.
@@ -120,6 +121,11 @@ pub struct CnmpcReport {
     pub violations: [f64; 3],
     /// One of the `CNMPC_SOURCE_*` constants: where the initial guess came from.
     pub initial_guess_source: i32,
+    /// Gradient evaluations (cost and gradient) of the solve: its work, independent of the
+    /// machine's speed.
+    pub num_gradient_evaluations: u64,
+    /// Cost-only evaluations (line search, Lipschitz estimates).
+    pub num_cost_evaluations: u64,
 }
 
 impl CnmpcReport {
@@ -138,6 +144,8 @@ impl CnmpcReport {
             solve_time_ms: r.solve_time.as_secs_f64() * 1e3,
             violations,
             initial_guess_source: source.code(),
+            num_gradient_evaluations: r.num_grad_evaluations as u64,
+            num_cost_evaluations: r.num_psi_evaluations as u64,
         }
     }
 }

@@ -408,6 +408,8 @@ pub fn encode_solution(out: &mut String, s: &SolveOutput<'_>) -> Result<(), json
     w.f64("solve_time_ms", r.solve_time.as_secs_f64() * 1e3)?;
     w.f64("penalty", r.penalty)?;
     w.usize("num_unreachable", r.num_unreachable);
+    w.usize("num_gradient_evaluations", r.num_grad_evaluations);
+    w.usize("num_cost_evaluations", r.num_psi_evaluations);
     w.f64_array("solution", s.solution)?;
     w.f64_array("lagrange_multipliers", s.multipliers)?;
     w.f64("cost", r.cost)?;
@@ -742,6 +744,8 @@ pub(crate) mod tests {
                 "solve_time_ms",
                 "penalty",
                 "num_unreachable",
+                "num_gradient_evaluations",
+                "num_cost_evaluations",
                 "solution",
                 "lagrange_multipliers",
                 "cost",
