@@ -49,6 +49,8 @@ SUCCESS_FIELDS = [
     "solve_time_ms",
     "penalty",
     "num_unreachable",
+    "num_gradient_evaluations",
+    "num_cost_evaluations",
     "solution",
     "lagrange_multipliers",
     "cost",

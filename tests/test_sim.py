@@ -193,12 +193,9 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
     assert "NotConvergedNotFiniteComputation" not in summ["solver"]["exit_status"]
     path = log.save(tmp_path)
     back = SimLog.load(path)
-    for f in ("t", "x", "u", "x_ref", "solve_time_ms", "f_inf", "grad_evaluations"):
+    for f in ("t", "x", "u", "x_ref", "solve_time_ms", "f_inf"):
         np.testing.assert_array_equal(getattr(back, f), getattr(log, f))
-    # Every solve's work: at least one gradient per inner iteration (and one to start).
-    assert np.all(log.grad_evaluations > log.inner_iterations)
-    assert summ["solver"]["max_grad_evaluations"] == log.grad_evaluations.max()
-    assert "gradient evaluations mean" in format_table(summ)
+    assert log.grad_evaluations is None  # solve-stdin does not report the work
     assert back.exit_status == log.exit_status and back.problem == log.problem
     assert summarize(back) == summ
     md = write_summary(summ, tmp_path)
@@ -279,6 +276,14 @@ def test_tcp_transport_matches_stdin(crates):
     assert b.transport == "tcp"
     np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    # The server reports every solve's work: at least one gradient per inner iteration (and
+    # one to start); it survives the log's round trip and reaches the summary.
+    assert np.all(b.grad_evaluations > b.inner_iterations)
+    back = SimLog.from_dict(json.loads(json.dumps(b.to_dict())))
+    np.testing.assert_array_equal(back.grad_evaluations, b.grad_evaluations)
+    summ = summarize(b, spec)
+    assert summ["solver"]["max_grad_evaluations"] == b.grad_evaluations.max()
+    assert "gradient evaluations mean" in format_table(summ)
 
 
 def test_deployment_settings_run(crates):

@@ -363,7 +363,7 @@ mod tests {
                 s.spawn(|| {
                     for _ in 0..50 {
                         pool.lock().unwrap().run(&|lane| {
-                            if lane == 1 && n.load(Ordering::Relaxed) % 7 == 0 {
+                            if lane == 1 && n.load(Ordering::Relaxed).is_multiple_of(7) {
                                 thread::sleep(SPIN * 4);
                             }
                             n.fetch_add(1, Ordering::Relaxed);
