@@ -446,15 +446,8 @@ impl MpcProblem {
                         [x, u, up, xt, ut, dist, lam_i, sc],
                         [&mut lam_x, &mut g_u, &mut g_up],
                     );
-                    let gj = unsafe { grad.part(u_off(j, i), NU) };
-                    for k in 0..NU {
-                        gj[k] += g_u[k];
-                    }
+                    unsafe { add_input_grads(grad, j, i, &g_u, &g_up) };
                     if j > 0 {
-                        let gp = unsafe { grad.part(u_off(j - 1, i), NU) };
-                        for k in 0..NU {
-                            gp[k] += g_up[k];
-                        }
                         let b = (j * NA + i) * 3;
                         for (lk, pg) in lam_x.iter_mut().zip(&pos_grad[b..b + 3]) {
                             *lk += pg;
@@ -521,16 +514,32 @@ fn rate_terms(d: &Data, lane: &mut Lane, z: &[f64], i: usize, r: &RateSinks, phi
             r.c,
         );
         if let Some(gr) = r.grad {
-            let gj = unsafe { gr.part(u_off(j, i), NU) };
-            for k in 0..NU {
-                gj[k] += g_u[k];
-            }
-            if j > 0 {
-                let gp = unsafe { gr.part(u_off(j - 1, i), NU) };
-                for k in 0..NU {
-                    gp[k] += g_up[k];
-                }
-            }
+            unsafe { add_input_grads(gr, j, i, &g_u, &g_up) };
+        }
+    }
+}
+
+/// Adds the gradient w.r.t. agent i's input at step j (`g_u`) and w.r.t. its previous input
+/// (`g_up`: the input of step j - 1; for j = 0 it is u_prev, a parameter) to `grad`.
+///
+/// # Safety
+/// No other lane may touch agent i's entries of `grad` meanwhile (inside a run: agent i's lane).
+#[inline]
+unsafe fn add_input_grads(
+    grad: Lanes<'_, f64>,
+    j: usize,
+    i: usize,
+    g_u: &[f64; NU],
+    g_up: &[f64; NU],
+) {
+    let gj = unsafe { grad.part(u_off(j, i), NU) };
+    for k in 0..NU {
+        gj[k] += g_u[k];
+    }
+    if j > 0 {
+        let gp = unsafe { grad.part(u_off(j - 1, i), NU) };
+        for k in 0..NU {
+            gp[k] += g_up[k];
         }
     }
 }
