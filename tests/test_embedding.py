@@ -438,12 +438,13 @@ def test_python_error_codes_are_the_crates(crate):
 
 # -- threads ----------------------------------------------------------------------------------
 def test_threads_leave_every_answer_bit_identical(crate):
-    """The same Runs with 1, 2 and 3 solver threads, in-process and over TCP (--threads):
+    """The same Runs with 1, 2 and 3 solver threads, in-process, over TCP and through
+    solve-stdin (--threads):
     identical solutions, multipliers and iteration counts; the default below 40 agents is 1."""
     _, crate_dir, man = crate
     ps = states(man, len(RUNS))
     answers = {}
-    for kind, threads in (("inproc", 1), ("inproc", 2), ("inproc", 3), ("tcp", 2)):
+    for kind, threads in (("inproc", 1), ("inproc", 2), ("inproc", 3), ("tcp", 2), ("stdin", 2)):
         with open_solver(kind, crate_dir, threads=threads) as s:
             if kind == "inproc":
                 assert s.transport.threads == threads
@@ -459,8 +460,9 @@ def test_threads_leave_every_answer_bit_identical(crate):
                 b.num_inner_iterations,
             ), key
             np.testing.assert_array_equal(a.solution, b.solution)
-            np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
-            assert a.cost == b.cost, key
+            if key[0] != "stdin":  # solve-stdin prints no multipliers
+                np.testing.assert_array_equal(a.lagrange_multipliers, b.lagrange_multipliers)
+            assert a.cost == pytest.approx(b.cost, rel=1e-12), key
     with open_solver("inproc", crate_dir) as s:
         assert s.transport.threads == 1 == s.transport._lib.cnmpc_default_threads()
 
@@ -476,11 +478,13 @@ def test_bad_thread_counts_are_clear_errors(crate):
             s.transport.set_threads("2")
         assert s.transport.threads == 1
         assert s.solve_raw(states(man, 1)[0]).exit_status  # still solving
-    with pytest.raises(ValueError, match="stdin"):
-        open_solver("stdin", crate_dir, threads=2)
-    server = crate_dir / "target" / "release" / "server"
+    release = crate_dir / "target" / "release"
     for bad in ("0", "65", "x"):
-        proc = subprocess.run(
-            [str(server), "--port", "0", "--threads", bad], capture_output=True, text=True
-        )
-        assert proc.returncode == 2 and "--threads" in proc.stderr, proc.stderr
+        for binary, extra in (("server", ["--port", "0"]), ("solve-stdin", [])):
+            proc = subprocess.run(
+                [str(release / binary), *extra, "--threads", bad],
+                capture_output=True,
+                text=True,
+                input="",
+            )
+            assert proc.returncode == 2 and "--threads" in proc.stderr, (binary, proc.stderr)

@@ -44,10 +44,8 @@ def open_solver(kind: str, crate_dir: str | os.PathLike, **kw: Any) -> Solver:
     """A Solver on the crate built in `crate_dir`, reached through transport `kind` (one of
     :data:`TRANSPORTS`). `kw` go to the transport: ``Solver.start`` options for tcp /
     tcp-oneshot, ``max_time_ms`` for inproc, ``no_time_limit`` for stdin; ``threads`` (the
-    solver's threads; None: the build's default) for tcp, tcp-oneshot and inproc. Close it
-    (or use ``with``) to stop a server or subprocess it started."""
-    if kind == "stdin" and kw.get("threads") is not None:
-        raise ValueError("threads: the stdin transport runs the build's default threads")
+    solver's threads; None: the build's default) for every kind. Close it (or use ``with``)
+    to stop a server or subprocess it started."""
     kw = {k: v for k, v in kw.items() if not (k == "threads" and v is None)}
     if kind == "tcp":
         return Solver.start(crate_dir, **kw)

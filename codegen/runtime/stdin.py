@@ -55,12 +55,18 @@ def _stop(proc: subprocess.Popen, stderr: Any) -> None:
 class StdinTransport:
     """`solve-stdin` of a built crate behind the Transport protocol (see the module docstring).
 
-    `no_time_limit`: run the binary with ``--no-time-limit``.
+    `no_time_limit`: run the binary with ``--no-time-limit``; `threads`: with ``--threads``
+    (None: the build's default).
     """
 
     name = "stdin"
 
-    def __init__(self, crate_dir: str | os.PathLike, no_time_limit: bool = False):
+    def __init__(
+        self,
+        crate_dir: str | os.PathLike,
+        no_time_limit: bool = False,
+        threads: int | None = None,
+    ):
         self.crate_dir = Path(crate_dir)
         self.manifest = read_manifest(self.crate_dir)
         exe = binary_path(self.crate_dir, self.manifest, "solve-stdin")
@@ -70,6 +76,8 @@ class StdinTransport:
                 f"PROBLEM.yaml --out {crate_dir})"
             )
         self._args = [str(exe)] + (["--no-time-limit"] if no_time_limit else [])
+        if threads is not None:
+            self._args += ["--threads", str(int(threads))]
         self._n_z = self.manifest.data["n_z"]
         self._lock = threading.Lock()
         self._closed = False

@@ -7,7 +7,8 @@
 //! a cold start (`cold_start`: the cold-start guess or the line's guess, zero multipliers).
 //! Writes one line per request:
 //! `OK status outer inner norm_fpr f_inf f2 cost penalty solve_time_s v_obs v_sep v_rate z...`
-//! or `ERR code message`. `--no-time-limit` disables the time limit of the settings.
+//! or `ERR code message`. `--no-time-limit` disables the time limit of the settings;
+//! `--threads N` solves on N threads (1 to 64; the answers do not depend on it).
 //!
 //! `--eval` instead reads `p z c` (NP + NZ + 1 numbers) and writes
 //! `EVAL psi psi_value_only cost grad[NZ] F[NF]`: the crate's own evaluation of psi = l + c |F|^2, for checking
@@ -22,7 +23,7 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.iter().any(|a| a == "--help" || a == "-h") {
         println!(
-            "usage: solve-stdin [--cold] [--no-time-limit] [--eval]\n\
+            "usage: solve-stdin [--cold] [--no-time-limit] [--threads N] [--eval]\n\
              each stdin line: {} parameter values [+ {} initial-guess values]",
             dims::NP,
             dims::NZ
@@ -39,6 +40,15 @@ fn main() {
         let mut s = *solver.settings();
         s.max_time = None;
         if let Err(e) = solver.set_settings(&s) {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    }
+    if let Some(k) = args.iter().position(|a| a == "--threads") {
+        let n = args.get(k + 1).and_then(|v| v.parse::<usize>().ok());
+        if let Err(e) = n.map_or(Err("--threads needs a number".to_string()), |n| {
+            solver.set_threads(n).map_err(|e| format!("--threads: {e}"))
+        }) {
             eprintln!("error: {e}");
             std::process::exit(2);
         }
