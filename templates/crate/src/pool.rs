@@ -144,8 +144,9 @@ impl Pool {
             // A handle of this thread (a reference count, not an allocation) for the worker
             // that finishes last; replaced only when another thread calls.
             let caller = &mut *sh.caller.get();
-            if caller.as_ref().map(Thread::id) != Some(thread::current().id()) {
-                *caller = Some(thread::current());
+            let me = thread::current();
+            if caller.as_ref().map(Thread::id) != Some(me.id()) {
+                *caller = Some(me);
             }
         }
         sh.done.store(0, Ordering::Relaxed);
