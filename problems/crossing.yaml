@@ -20,6 +20,7 @@ solver:
 separation:
   margin: 0.1              # plan with r_safety + 0.1 m against plant noise
   vertical_margin: 0.1     # and with L + 0.1 m: pairs passing one above the other (the paper: 0)
+  recovery: null           # fixed margins; 0.5: adaptive (opt-in, docs/solver.md "Adaptive margins")
 
 obstacles:
   capacity: 1              # one (unused) obstacle slot, so the solver can take one at run time

@@ -52,6 +52,11 @@ separation:
                            # plant noise; the paper: 0.0. m
   vertical_margin: 0.1     # back-off of the vertical edge (plans with L + vertical_margin)
                            # for pairs passing one above the other; the paper: 0.0. m
+  recovery: null           # null = fixed margins. 0.5 = adaptive margins (opt-in): a pair the
+                           # noise pushed inside the planning cylinder wins the margins back at
+                           # this share of the vehicles' best effort, and pairs whose set-points
+                           # lie inside the margins keep slack. Fewer unconverged steps, better
+                           # formation tracking, but less safety margin (docs/solver.md)
 
 obstacles:
   capacity: 1              # obstacle slots in the run-time parameter (fixed at build time)

@@ -18,6 +18,7 @@ agents: 4                  # any Na: the layout is generated for it (--set agent
 separation:
   margin: 0.1              # plan with r_safety + 0.1 m against plant noise (the paper: 0)
   vertical_margin: 0.1     # and with L + 0.1 m: pairs passing one above the other (the paper: 0)
+  recovery: null           # fixed margins; 0.5: adaptive (opt-in, docs/solver.md "Adaptive margins")
 
 obstacles:
   capacity: 4              # cylinder slots; a family's cylinder count is clipped to this

@@ -7,7 +7,26 @@ import pytest
 
 from codegen.backend.manifest import binary_path
 from codegen.spec.layout import Layout
+from codegen.symbolic.kernels import build_kernels
 from codegen.symbolic.ocp import build_ocp
+
+#: Adaptive margins on (the shipped margins with separation.recovery, opt-in).
+ADAPTIVE = (
+    "separation.margin=0.1",
+    "separation.vertical_margin=0.1",
+    "separation.recovery=0.5",
+)
+
+
+def pair_scales(spec, p):
+    """(s0, cap) of every pair at parameter p, from the kernels (NPAIRS x 2)."""
+    k = build_kernels(spec)
+    lay = Layout.from_spec(spec)
+    blk = lay.unpack_p(p)
+    x0, up, dist, xr = blk["x0"], blk["u_prev"], blk["disturbance"], blk["x_ref"]
+    coast = [k.coast(x0[i], up[i], dist[i]) for i in range(lay.agents)]
+    rows = [k.pair_scale(coast[i], coast[q], xr[i][:3], xr[q][:3]) for i, q in lay.pairs()]
+    return np.array([np.array(r).ravel() for r in rows])
 
 
 def crate_eval(res, p, z, c):
@@ -23,17 +42,19 @@ def crate_eval(res, p, z, c):
     return v[0], v[1], v[2], v[3 : 3 + n_z], v[3 + n_z :]
 
 
-def states(na, rng):
+def states(na, rng, spacing=0.2, ref_spacing=0.0):
     """Parameters where obstacle, pair and rate terms are all nonzero (agents close, inside
-    the cylinder's reach), plus an inactive obstacle slot."""
+    the cylinder's reach), plus an inactive obstacle slot. `spacing` / `ref_spacing`: of the
+    agents and of their set-points along y."""
     lay = Layout(na, 30, 2)
     x0 = np.zeros((na, 8))
     x0[:, 0] = 2.1 + rng.normal(0, 0.05, na)
-    x0[:, 1] = 0.2 * (np.arange(na) - (na - 1) / 2)
+    x0[:, 1] = spacing * (np.arange(na) - (na - 1) / 2)
     x0[:, 2] = 1.0 + rng.normal(0, 0.1, na)
     x0[:, 3] = 1.0
     xr = np.zeros((na, 8))
     xr[:, :3] = [6.0, 0.0, 1.0]
+    xr[:, 1] = ref_spacing * (np.arange(na) - (na - 1) / 2)
     up = np.tile([9.82, 0.1, -0.1], (na, 1))
     return lay.pack_p(x0, up, xr, [[3, 0, 1, 0.8, 10]])
 
@@ -44,6 +65,9 @@ def states(na, rng):
         (2, ()),
         (4, ()),
         (4, ("solver.scaling=normalized", "separation.margin=0.05", "obstacles.margin=0.1")),
+        # Adaptive margins with pairs inside the planning cylinder and set-points inside the
+        # margins: every pair has its own scale (s0, cap) and every state its own rho_j.
+        (4, ADAPTIVE),
     ],
 )
 def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
@@ -51,8 +75,13 @@ def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
     fns = build_ocp(spec).functions()
     rng = np.random.default_rng(na)
     lay = Layout(na, 30, 2)
+    adaptive = overrides == ADAPTIVE
     for trial in range(3):
-        p = states(na, rng)
+        p = states(na, rng, 0.44, 0.46) if adaptive else states(na, rng)
+        if adaptive:
+            scales = pair_scales(spec, p)
+            assert np.any((scales[:, 0] > 0.05) & (scales[:, 0] < 0.95)), scales
+            assert np.any((scales[:, 1] > 0.05) & (scales[:, 1] < 0.95)), scales
         z = np.tile([9.82, 0.0, 0.0], lay.n_z // 3) + rng.normal(0, 0.15, lay.n_z)
         c = [1.0, 100.0, 1e4][trial]
         psi, psi_only, cost, grad, f = crate_eval(res, p, z, c)

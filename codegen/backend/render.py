@@ -18,6 +18,7 @@ from codegen.backend.c_code import CSource
 from codegen.spec.layout import Layout
 from codegen.spec.models import AUTO_THREADS_MIN_AGENTS, ProblemSpec
 from codegen.symbolic.kernels import KERNEL_NAMES
+from codegen.symbolic.margins import coast_steps, recovery_curve
 
 KERNEL_DOCS = {
     "targets": "the offset-free state and input targets of one agent (from x_ref and d).",
@@ -25,6 +26,8 @@ KERNEL_DOCS = {
     "stage_adj": "adjoint of one stage (co-state, input gradients), given the sin / cos.",
     "term": "terminal cost and its gradient.",
     "obs": "one cylinder term, its penalty share and gradient.",
+    "coast": "one agent's first positions flown from x0 with u_prev held (adaptive margins).",
+    "pair_scale": "the margin scale (s0, cap) of one agent pair (adaptive margins).",
     "pair": "one agent-pair separation term, its penalty share and gradients.",
     "rate": "the four input-rate terms of one agent and step, penalty share and gradients.",
     "observer": "one disturbance-observer update of one agent (estimate, variance, innovation).",
@@ -60,6 +63,27 @@ def rust_float(v: float) -> str:
     """A Rust f64 literal."""
     text = repr(float(v))
     return text if any(ch in text for ch in ".eE") else text + ".0"
+
+
+def rust_array_const(head: str, items: list[str]) -> str:
+    """`head` (e.g. "pub const X: [f64; 3] = ") and the array literal of `items`, laid out as
+    rustfmt lays it out (width 100): one line if it fits, else one item per line when any item
+    is longer than 10 characters, else as many items per line as fit."""
+    one = f"{head}[{', '.join(items)}];"
+    if len(one) <= 100:
+        return one
+    if max(len(i) for i in items) > 10:
+        lines = [f"    {i}," for i in items]
+    else:
+        lines, line = [], ""
+        for i in items:
+            nxt = f"{line} {i}," if line else f"    {i},"
+            if len(nxt) > 100:
+                lines.append(line)
+                nxt = f"    {i},"
+            line = nxt
+        lines.append(line)
+    return head + "[\n" + "\n".join(lines) + "\n];"
 
 
 def rust_option_float(v: float | None) -> str:
@@ -107,6 +131,11 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "rate_max": [rust_float(v) for v in spec.inputs.rate_max],
         "r_pair": rust_float(spec.separation.planning_radius),
         "half_height": rust_float(spec.separation.planning_half_height),
+        "recovery_const": rust_array_const(
+            "pub const RECOVERY: [f64; N + 1] = ", [rust_float(v) for v in recovery_curve(spec)]
+        ),
+        "adaptive_margins": "false" if spec.separation.recovery is None else "true",
+        "coast_len": 3 * (coast_steps(spec) + 1),
         "obs_margin": rust_float(spec.obstacles.margin),
         "estimator": {"initial_variance": rust_float(spec.estimator.initial_std**2)},
         "solver": {

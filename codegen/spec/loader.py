@@ -668,6 +668,14 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         F_NONNEG,
         "Back-off added to the half-height L when planning (the cylinder's vertical edge), m.",
     ),
+    "separation.recovery": Leaf(
+        Nullable(Float(gt=0, le=1)),
+        "Adaptive margins (opt-in; docs/solver.md): a pair that noise pushed inside the"
+        " planning cylinder plans to win the margins back at this fraction of the vehicles'"
+        " best effort (never asked to beat its coast over the first states), and a pair whose"
+        " set-points lie inside the margins plans with 3/4 of the clearance they leave;"
+        " null: fixed margins.",
+    ),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(
         Int(ge=0), "Obstacle slots M in p (fixed at build time); an unused slot has r = 0."

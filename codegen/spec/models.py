@@ -172,6 +172,9 @@ class SeparationSpec(_Spec):
     half_height: float = 1.0
     margin: float = 0.0  # added to r_safety when planning, m
     vertical_margin: float = 0.0  # added to the half-height L when planning, m
+    #: adaptive margins (codegen.symbolic.margins): the fraction of the vehicles' best-effort
+    #: recovery a pair inside the planning cylinder plans with; None: fixed margins
+    recovery: float | None = None
 
     @property
     def planning_radius(self) -> float:

@@ -15,8 +15,20 @@ import casadi as ca
 from codegen.spec.layout import ND, NO, NRATE, NU, NX
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import attitude_trig_sx, euler_sx, steady_state_sx
+from codegen.symbolic.margins import coast_steps, coast_sx, pair_scale_sx, stage_scale_sx
 
-KERNEL_NAMES = ("targets", "stage_fwd", "stage_adj", "term", "obs", "pair", "rate", "observer")
+KERNEL_NAMES = (
+    "targets",
+    "stage_fwd",
+    "stage_adj",
+    "term",
+    "obs",
+    "coast",
+    "pair_scale",
+    "pair",
+    "rate",
+    "observer",
+)
 
 
 def pos(a) -> ca.SX:
@@ -33,6 +45,8 @@ class Kernels:
     stage_adj: ca.Function
     term: ca.Function
     obs: ca.Function
+    coast: ca.Function
+    pair_scale: ca.Function
     pair: ca.Function
     rate: ca.Function
     observer: ca.Function
@@ -67,10 +81,12 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
     return ca.if_else(r > 0, g, -1.0)
 
 
-def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
-    """Agent-agent separation constraint g <= 0; [g]_+ is docs/model.md's h."""
-    big_l = spec.separation.planning_half_height
-    rs = spec.separation.planning_radius
+def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec, s: ca.SX | float = 1.0) -> ca.SX:
+    """Agent-agent separation constraint g <= 0; [g]_+ is docs/model.md's h. ``s`` in [0, 1]
+    scales both planning margins (:mod:`codegen.symbolic.margins`; 1: the full margins)."""
+    sep = spec.separation
+    big_l = sep.half_height + s * sep.vertical_margin
+    rs = sep.r_safety + s * sep.margin
     dz = pi[2] - pl[2]
     g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2 - (pi[1] - pl[1]) ** 2)
     if spec.solver.scaling == "normalized":
@@ -202,13 +218,31 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
 
     pi = ca.SX.sym("pos_i", 3)
     pl = ca.SX.sym("pos_l", 3)
-    g_pair = pair_g(pi, pl, spec)
+    # Adaptive margins (codegen.symbolic.margins), once per solve: every agent's coast, then
+    # (s0, cap) of every pair; the pair term takes (s0, cap, rho_j).
+    coast = ca.Function(
+        "coast", [x, u_prev, d], [coast_sx(x, u_prev, d, spec)], ["x0", "u_prev", "d"], ["pos"]
+    )
+    n_coast = 3 * (coast_steps(spec) + 1)
+    ci_ = ca.SX.sym("coast_i", n_coast)
+    cl_ = ca.SX.sym("coast_l", n_coast)
+    ti = ca.SX.sym("tgt_i", 3)
+    tl = ca.SX.sym("tgt_l", 3)
+    pair_scale = ca.Function(
+        "pair_scale",
+        [ci_, cl_, ti, tl],
+        [pair_scale_sx(ci_, cl_, ti, tl, spec)],
+        ["coast_i", "coast_l", "tgt_i", "tgt_l"],
+        ["scale"],
+    )
+    scale = ca.SX.sym("scale", 3)  # (s0, cap, rho_j)
+    g_pair = pair_g(pi, pl, spec, stage_scale_sx(scale, spec))
     phi_pair = penalty_share(g_pair, y1, c)
     pair = ca.Function(
         "pair",
-        [pi, pl, y1, c],
+        [pi, pl, scale, y1, c],
         [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
-        ["pos_i", "pos_l", "y", "c"],
+        ["pos_i", "pos_l", "scale", "y", "c"],
         ["g", "phi", "g_i", "g_l"],
     )
 
@@ -222,7 +256,18 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["u", "u_prev", "y", "c"],
         ["g", "phi", "g_u", "g_uprev"],
     )
-    return Kernels(targets, stage_fwd, stage_adj, term, obs, pair, rate, observer_function(spec))
+    return Kernels(
+        targets,
+        stage_fwd,
+        stage_adj,
+        term,
+        obs,
+        coast,
+        pair_scale,
+        pair,
+        rate,
+        observer_function(spec),
+    )
 
 
 def observer_function(spec: ProblemSpec) -> ca.Function:

@@ -15,6 +15,7 @@ import casadi as ca
 from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import Kernels, build_kernels, pos
+from codegen.symbolic.margins import recovery_curve
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,14 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
     obstacles = [block("obstacles", s, NO) for s in range(m)]
     dist = [block("disturbance", i, ND) for i in range(na)]
     tgt = [k.targets(x_ref[i], dist[i]) for i in range(na)]  # (x_tgt, u_tgt) per agent
+    # Adaptive margins: (s0, cap) per pair, once; rho_j per predicted state.
+    # Adaptive margins: every agent's coast, (s0, cap) of every pair, rho_j per state.
+    coast = [k.coast(x0[i], u_prev0[i], dist[i]) for i in range(na)]
+    pair_scale = [
+        k.pair_scale(coast[i], coast[other], x_ref[i][:3], x_ref[other][:3])
+        for i, other in lay.pairs()
+    ]
+    rho = recovery_curve(spec)
 
     def u_at(j: int, i: int) -> ca.SX:
         o = lay.z_index(j, i, 0)
@@ -84,8 +93,9 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
             positions.append(xs[i][:3].T)
             for s in range(m):
                 f_obs.append(pos(k.obs(xs[i][:3], obstacles[s], 0, 1)[0]))
-        for i, other in lay.pairs():
-            f_sep.append(pos(k.pair(xs[i][:3], xs[other][:3], 0, 1)[0]))
+        for q, (i, other) in enumerate(lay.pairs()):
+            scale = ca.vertcat(pair_scale[q], rho[j + 1])
+            f_sep.append(pos(k.pair(xs[i][:3], xs[other][:3], scale, 0, 1)[0]))
     for i in range(na):
         cost += k.term(xs[i], tgt[i][0])[0]
     f = ca.vertcat(*f_obs, *f_sep, *f_rate)

@@ -39,6 +39,11 @@ struct Data {
     x_tgt: Vec<f64>,
     /// Offset-free input targets of every agent, NA x NU.
     u_tgt: Vec<f64>,
+    /// Adaptive margins ([`ADAPTIVE_MARGINS`]): every agent's coast (kernel `coast`: x0
+    /// flown with u_prev held), NA x COAST_LEN.
+    coast: Vec<f64>,
+    /// Adaptive margins: (s0, cap) of every pair (kernel `pair_scale`), NPAIRS x 2.
+    pair_scale: Vec<f64>,
 }
 
 /// The scratch of one lane (one thread): kernel work arrays and pair-screening state. Aligned
@@ -163,6 +168,8 @@ impl MpcProblem {
                 sweep: NA >= SWEEP_MIN_AGENTS,
                 x_tgt: vec![0.0; NA * NX],
                 u_tgt: vec![0.0; NA * NU],
+                coast: vec![0.0; NA * COAST_LEN],
+                pair_scale: vec![1.0; NPAIRS * 2],
             },
             lower,
             upper,
@@ -246,6 +253,35 @@ impl MpcProblem {
             if d.p[P_OBS + s * NO + 3] > 0.0 {
                 d.active.push(s);
             }
+        }
+        if ADAPTIVE_MARGINS {
+            self.set_margin_data();
+        }
+    }
+
+    /// Adaptive margins: the agents' coasts and the pairs' (s0, cap) for the parameter set.
+    fn set_margin_data(&mut self) {
+        let d = &mut self.data;
+        let ws = &mut self.lanes[0].ws;
+        for i in 0..NA {
+            ws.eval(
+                ffi::COAST.0,
+                [
+                    &d.p[P_X0 + i * NX..P_X0 + (i + 1) * NX],
+                    &d.p[P_UPREV + i * NU..P_UPREV + (i + 1) * NU],
+                    &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND],
+                ],
+                [&mut d.coast[i * COAST_LEN..(i + 1) * COAST_LEN]],
+            );
+        }
+        for (q, &(i, l)) in d.pair_agents.iter().enumerate() {
+            let coast = |a: usize| &d.coast[a * COAST_LEN..(a + 1) * COAST_LEN];
+            let tg = |a: usize| &d.p[P_XREF + a * NX..P_XREF + a * NX + 3];
+            ws.eval(
+                ffi::PAIR_SCALE.0,
+                [coast(i), coast(l), tg(i), tg(l)],
+                [&mut d.pair_scale[q * 2..q * 2 + 2]],
+            );
         }
     }
 
@@ -691,9 +727,14 @@ fn pair_term(
     let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
     let yy = [y[idx]];
     let ci = held_or(d.c_held[idx], c);
+    let scale = [
+        d.pair_scale[this * 2],
+        d.pair_scale[this * 2 + 1],
+        RECOVERY[j],
+    ];
     lane.ws.eval(
         ffi::PAIR.0,
-        [pi, pl, &yy, &[ci]],
+        [pi, pl, &scale, &yy, &[ci]],
         [&mut g, &mut phi, &mut g_i, &mut g_l],
     );
     lane.phis.push(phi[0]);
@@ -948,9 +989,14 @@ mod tests {
                 {
                     continue;
                 }
+                let scale = [
+                    m.data.pair_scale[this * 2],
+                    m.data.pair_scale[this * 2 + 1],
+                    RECOVERY[j],
+                ];
                 m.lanes[0].ws.eval(
                     ffi::PAIR.0,
-                    [&pi, &pl, &[yv], &[c]],
+                    [&pi, &pl, &scale, &[yv], &[c]],
                     [&mut g, &mut phi, &mut g_i, &mut g_l],
                 );
                 total += phi[0];

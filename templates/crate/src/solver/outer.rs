@@ -74,7 +74,8 @@ pub struct Settings {
     /// Largest penalty c (default infinity). A cap keeps the inner problems well conditioned
     /// when some constraint cannot be met (e.g. at the first predicted state, fixed by x0,
     /// after plant noise pushed agents inside a margin); once c is at the cap and ||F||_inf
-    /// stops decreasing, the outer loop ends (NotConvergedIterations).
+    /// stops decreasing (by less than [`CAP_PROGRESS`] in an inner problem), the outer loop
+    /// ends (NotConvergedIterations).
     pub max_penalty: f64,
     /// Declare a term unreachable when a penalty increase shrank it by less than this ratio
     /// (in (0, 1); default None = never, the paper's method). See the module docs.
@@ -504,6 +505,13 @@ fn initial_report(c: f64) -> Report {
     }
 }
 
+/// At the penalty cap the outer loop goes on while an inner problem shrinks ||F||_inf by at
+/// least this share: the multiplier updates still make progress at a fixed c. (Before, the
+/// test was the factor-4 decrease that raises c below the cap: on the formation at Na = 6 most
+/// NotConverged steps stopped after two outer iterations with ||F||_inf of 2-5e-3; with this
+/// test 50 instead of 68 of 300 steps ended NotConverged.)
+const CAP_PROGRESS: f64 = 0.1;
+
 /// Where the outer loop stands after an inner problem (for [`stop_status`]).
 struct Progress<'a> {
     rep: &'a PanocReport,
@@ -535,8 +543,7 @@ fn stop_status(
     }
     // At the penalty cap without progress, more outer iterations cannot help (some
     // constraint cannot be met): stop early.
-    let stalled =
-        p.c >= s.max_penalty && p.f_inf > s.sufficient_decrease_coefficient * p.prev_f_inf;
+    let stalled = p.c >= s.max_penalty && p.f_inf > (1.0 - CAP_PROGRESS) * p.prev_f_inf;
     if p.last || stalled {
         return Some(ExitStatus::NotConvergedIterations);
     }
