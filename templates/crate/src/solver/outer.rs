@@ -809,6 +809,35 @@ mod tests {
     }
 
     #[test]
+    fn at_the_cap_the_multipliers_keep_going_while_they_make_progress() {
+        // ALM at a fixed c on the half-plane: the violation shrinks by 1 / (1 + 2c) per outer
+        // iteration (1/3 at c = 1), less than the factor 4 that raises c, but steady progress:
+        // the loop must not stop at the cap, and converges to the constrained optimum.
+        let settings = Settings {
+            method: Method::AugmentedLagrangian,
+            initial_penalty: 1.0,
+            max_penalty: 1.0,
+            max_outer_iterations: 30,
+            infeasibility_tolerance: 1e-6,
+            tolerance: 1e-10,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+        let mut p = HalfPlane::new();
+        // From the unconstrained optimum (violation 2), so that the first inner problem makes
+        // progress too.
+        let mut z = [2.0, 1.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
+        assert_eq!(rep.penalty, 1.0);
+        // 2 / 3^k <= 1e-6 from k = 14 on.
+        assert!((12..=16).contains(&rep.num_outer_iterations), "{rep:?}");
+        assert!((z[0] - 1.0).abs() < 1e-5 && z[1].abs() < 1e-5, "{z:?}");
+    }
+
+    #[test]
     fn no_constraints_converges() {
         let settings = Settings {
             tolerance: 1e-10,
