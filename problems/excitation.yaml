@@ -58,6 +58,8 @@ separation:
                            # this share of the vehicles' best effort, and pairs whose set-points
                            # lie inside the margins keep slack. Fewer unconverged steps, better
                            # formation tracking, but less safety margin (docs/solver.md)
+  target_share: 1.0        # adaptive margins only: pairs whose set-points lie inside the
+                           # margins plan with this share of the clearance they leave
 
 obstacles:
   capacity: 0              # obstacle slots in the run-time parameter (fixed at build time)

@@ -7,19 +7,16 @@ import pytest
 from codegen.spec.loader import load_problem
 from codegen.symbolic.dynamics import euler_np
 from codegen.symbolic.kernels import build_kernels, pair_g
-from codegen.symbolic.margins import (
-    TARGET_SHARE,
-    best_effort_reach,
-    coast_steps,
-    recovery_curve,
-)
+from codegen.symbolic.margins import best_effort_reach, coast_steps, recovery_curve
 
 SHIPPED = "problems/formation.yaml"
+SHARE_KEY = "separation.target_share"
+TARGET_SHARE = 0.75
 
 
 @pytest.fixture(scope="module")
 def spec():
-    return load_problem(SHIPPED, ["agents=2", "separation.recovery=0.5"])
+    return load_problem(SHIPPED, ["agents=2", "separation.recovery=0.5", f"{SHARE_KEY}=0.75"])
 
 
 @pytest.fixture(scope="module")

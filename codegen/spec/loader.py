@@ -669,12 +669,18 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         "Back-off added to the half-height L when planning (the cylinder's vertical edge), m.",
     ),
     "separation.recovery": Leaf(
-        Nullable(Float(gt=0, le=1)),
+        Nullable(Float(gt=0)),
         "Adaptive margins (opt-in; docs/solver.md): a pair that noise pushed inside the"
         " planning cylinder plans to win the margins back at this fraction of the vehicles'"
         " best effort (never asked to beat its coast over the first states), and a pair whose"
-        " set-points lie inside the margins plans with 3/4 of the clearance they leave;"
-        " null: fixed margins.",
+        " set-points lie inside the margins plans with at most the clearance they leave"
+        " (separation.target_share of it); null: fixed margins.",
+    ),
+    "separation.target_share": Leaf(
+        Float(gt=0, le=1),
+        "Adaptive margins only: a pair whose set-points are closer than r_safety + margin plans"
+        " with this share of their clearance as its margin; below 1 the rest is slack at the"
+        " set-points (better tracking, less protection against noise).",
     ),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(

@@ -175,6 +175,9 @@ class SeparationSpec(_Spec):
     #: adaptive margins (codegen.symbolic.margins): the fraction of the vehicles' best-effort
     #: recovery a pair inside the planning cylinder plans with; None: fixed margins
     recovery: float | None = None
+    #: adaptive margins: a pair whose set-points are closer than the full planning cylinder
+    #: plans with this share of the clearance they leave (1: all of it, no slack)
+    target_share: float = 1.0
 
     @property
     def planning_radius(self) -> float:

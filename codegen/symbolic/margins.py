@@ -8,7 +8,7 @@ terms are infeasible and every solve fights them; and a pair whose set-points li
 margin (a formation whose spacing is below r_safety + margin) is held off set-points that meet
 the true constraint.
 
-``separation.recovery`` (a fraction) replaces the fixed margins by a scale s in [0, 1] of both
+``separation.recovery`` (a factor: 0.5 asks for half the best effort) replaces the fixed margins by a scale s in [0, 1] of both
 margins, per pair and predicted state j: s_j = min(cap, min(1, s0 + rho_j)), where
 
 - s0: the smallest scale whose cylinder the pair lies on while it *coasts* (the measured state
@@ -18,12 +18,12 @@ margins, per pair and predicted state j: s_j = min(cap, min(1, s0 + rho_j)), whe
   than the state already carries it, and from there it must win the margins back;
 - rho_j: the recovery curve, ``recovery`` times the margin the two vehicles can win back by
   state j at their best effort (both tilting apart at the rate limit, or thrusting apart),
-  from the model: the plan wins the margin back as fast as the inputs can, not faster;
-- cap: TARGET_SHARE times the scale whose cylinder the pair's set-points (x_ref) lie on:
-  margins never hold a pair off set-points that meet the true constraint, and such set-points
-  keep slack against the noise.
+  from the model: the plan wins the margin back at that share of what the inputs can do;
+- cap: ``separation.target_share`` times the scale whose cylinder the pair's set-points
+  (x_ref) lie on: margins never hold a pair off set-points that meet the true constraint
+  (and with a share below 1 such set-points keep slack against the noise).
 
-Without ``recovery`` (null, the paper's and the older design) s = 1 everywhere.
+Without ``recovery`` (null: the paper's design, and the shipped one) s = 1 everywhere.
 """
 
 from __future__ import annotations
@@ -35,12 +35,6 @@ from codegen.spec.layout import NX
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import euler_np, euler_sx
 
-#: The cap plans a pair whose set-points are closer than the full planning cylinder with this
-#: share of their clearance as margin: the rest is slack, so noise does not push such pairs
-#: onto their constraint at the set-points (0.475 m for set-points 0.5 m apart when
-#: r_safety = 0.4 m and margin = 0.1 m). Measured on the formation (docs/solver.md): 0.5
-#: tracked best but let pairs 3-6 cm inside r_safety, 1 (no slack) left the line buckling.
-TARGET_SHARE = 0.75
 #: The coast of s0 covers the leading states whose recovery rho_j is at most this.
 COAST_RHO = 0.05
 #: What a margin of 0 reads as in :func:`raw_scale` (outside for every s, or never).
@@ -148,7 +142,8 @@ def pair_scale_sx(
     for j in range(coast_steps(spec) + 1):
         at = slice(3 * j, 3 * j + 3)
         s0 = ca.fmin(s0, scale_of(coast_i[at], coast_l[at], spec))
-    cap = ca.fmin(ca.fmax(TARGET_SHARE * raw_scale(t_i, t_l, spec), 0.0), 1.0)
+    share = spec.separation.target_share
+    cap = ca.fmin(ca.fmax(share * raw_scale(t_i, t_l, spec), 0.0), 1.0)
     return ca.vertcat(s0, cap)
 
 
