@@ -8,8 +8,9 @@ terms are infeasible and every solve fights them; and a pair whose set-points li
 margin (a formation whose spacing is below r_safety + margin) is held off set-points that meet
 the true constraint.
 
-``separation.recovery`` (a factor: 0.5 asks for half the best effort) replaces the fixed margins by a scale s in [0, 1] of both
-margins, per pair and predicted state j: s_j = min(cap, min(1, s0 + rho_j)), where
+``separation.recovery`` (a factor: 0.5 asks for half the best effort) replaces the fixed
+margins by a scale s in [0, 1] of both margins, per pair and predicted state j:
+s_j = min(cap, min(1, s0 + rho_j)), where
 
 - s0: the smallest scale whose cylinder the pair lies on while it *coasts* (the measured state
   flown forward with the previous inputs held) over the first states j = 0..J0, where the
