@@ -211,6 +211,8 @@ def test_table_columns_and_figures_recomputed(local_run):
         "solve_ms_p99",
         "solve_ms_max",
         "steps_over_deadline",
+        "grad_evals_mean",
+        "grad_evals_max",
         "not_converged_share",
         "unreachable_share",
         "recovered_steps",
@@ -228,6 +230,8 @@ def test_table_columns_and_figures_recomputed(local_run):
         dist, _ = metrics.pair_distances(log.x[:, :, :3], 1.0)
         assert row["min_separation_m"] == pytest.approx(float(dist.min()), abs=1e-12)
         assert row["solve_ms_max"] == pytest.approx(float(np.max(log.solve_time_ms)))
+        assert row["grad_evals_max"] == float(np.max(log.grad_evaluations)) > 0
+        assert row["grad_evals_mean"] == pytest.approx(float(np.mean(log.grad_evaluations)))
         assert "cnmpc-gen" in json.loads(row["versions"])
 
 

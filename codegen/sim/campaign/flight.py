@@ -105,6 +105,8 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
     status = np.asarray(log.exit_status, dtype=object)
     k = max(len(status), 1)
     recovered = getattr(log, "recovered", None)
+    # The solves' work (machine-independent); None for controllers that do not report it.
+    grads = None if log.grad_evaluations is None else np.asarray(log.grad_evaluations, float)
     tail_mean = [a["mean_error_last_2s_m"] for a in s["tracking"]]
     tail_max = [a["max_error_last_2s_m"] for a in s["tracking"]]
     min_sep = _num(sep["min_distance_m"])
@@ -126,6 +128,12 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
         "solve_ms_p99": sol["p99_ms"],
         "solve_ms_max": sol["max_ms"],
         "steps_over_deadline": sol["steps_over_deadline"],
+        "grad_evals_mean": float(np.mean(grads))
+        if grads is not None and grads.size
+        else float("nan"),
+        "grad_evals_max": float(np.max(grads))
+        if grads is not None and grads.size
+        else float("nan"),
         "not_converged_share": float(sum(not str(x).startswith("Converged") for x in status) / k)
         if len(status)
         else 0.0,

@@ -50,6 +50,8 @@ SCHEMA = pa.schema(
         ("solve_ms_p99", _F),
         ("solve_ms_max", _F),
         ("steps_over_deadline", _I),
+        ("grad_evals_mean", _F),
+        ("grad_evals_max", _F),
         ("not_converged_share", _F),
         ("unreachable_share", _F),
         ("recovered_steps", _I),

@@ -74,8 +74,8 @@ pub struct Settings {
     /// Largest penalty c (default infinity). A cap keeps the inner problems well conditioned
     /// when some constraint cannot be met (e.g. at the first predicted state, fixed by x0,
     /// after plant noise pushed agents inside a margin); once c is at the cap and ||F||_inf
-    /// stops decreasing (by less than [`CAP_PROGRESS`] in an inner problem), the outer loop
-    /// ends (NotConvergedIterations).
+    /// stops decreasing (by less than 10 % near the tolerance, else by less than the factor
+    /// of the penalty update test), the outer loop ends (NotConvergedIterations).
     pub max_penalty: f64,
     /// Declare a term unreachable when a penalty increase shrank it by less than this ratio
     /// (in (0, 1); default None = never, the paper's method). See the module docs.
@@ -271,6 +271,7 @@ impl OuterSolver {
         let mut report = initial_report(c);
         self.reset_unreachable(problem);
         let mut prev_f_inf = self.initial_violation(problem, z);
+        let mut prev_stuck = false;
         // Whether c was increased before the current inner problem.
         let mut raised = false;
         for k in 0..s.max_outer_iterations {
@@ -304,11 +305,13 @@ impl OuterSolver {
                 f_inf,
                 prev_f_inf,
                 last,
+                prev_stuck,
             };
             if let Some(status) = stop_status(&s, &progress, &report, deadline) {
                 report.exit_status = status;
                 break;
             }
+            prev_stuck = progress.stuck(&s);
             (c, raised) = next_penalty(&s, c, feasible, f_inf, prev_f_inf);
             prev_f_inf = f_inf;
             tol = if feasible {
@@ -505,12 +508,16 @@ fn initial_report(c: f64) -> Report {
     }
 }
 
-/// At the penalty cap the outer loop goes on while an inner problem shrinks ||F||_inf by at
-/// least this share: the multiplier updates still make progress at a fixed c. (Before, the
-/// test was the factor-4 decrease that raises c below the cap: on the formation at Na = 6 most
-/// NotConverged steps stopped after two outer iterations with ||F||_inf of 2-5e-3; with this
-/// test 50 instead of 68 of 300 steps ended NotConverged.)
+/// At the penalty cap, near the tolerance ([`CAP_NEAR`]) and after an inner problem that
+/// converged, the outer loop goes on while ||F||_inf shrinks by at least this share: the
+/// multiplier updates still make progress at a fixed c. Elsewhere the cap keeps the factor-4
+/// test that raises c below it. (With the factor-4 test everywhere, steps at the cap with
+/// ||F||_inf of 2-5e-3 stopped NotConverged after two outer iterations; docs/solver.md has the
+/// campaign figures.)
 const CAP_PROGRESS: f64 = 0.1;
+/// "Near the tolerance" for [`CAP_PROGRESS`]: ||F||_inf at most this many infeasibility
+/// tolerances.
+const CAP_NEAR: f64 = 10.0;
 
 /// Where the outer loop stands after an inner problem (for [`stop_status`]).
 struct Progress<'a> {
@@ -523,6 +530,19 @@ struct Progress<'a> {
     prev_f_inf: f64,
     /// Whether this was the last allowed inner problem.
     last: bool,
+    /// Whether the previous inner problem was [`Progress::stuck`] too.
+    prev_stuck: bool,
+}
+
+impl Progress<'_> {
+    /// Feasible, at the final inner tolerance, and the inner problem still did not converge:
+    /// the next inner problem (same c, multipliers that barely move) would continue the same
+    /// minimisation.
+    fn stuck(&self, s: &Settings) -> bool {
+        self.f_inf <= s.infeasibility_tolerance
+            && self.tol <= s.tolerance
+            && self.rep.exit_status != ExitStatus::Converged
+    }
 }
 
 /// Whether the outer loop stops after this inner problem, and with which status.
@@ -543,8 +563,17 @@ fn stop_status(
     }
     // At the penalty cap without progress, more outer iterations cannot help (some
     // constraint cannot be met): stop early.
-    let stalled = p.c >= s.max_penalty && p.f_inf > (1.0 - CAP_PROGRESS) * p.prev_f_inf;
-    if p.last || stalled {
+    let near = p.f_inf <= CAP_NEAR * s.infeasibility_tolerance
+        && p.rep.exit_status == ExitStatus::Converged;
+    let needed = if near {
+        CAP_PROGRESS
+    } else {
+        1.0 - s.sufficient_decrease_coefficient
+    };
+    let stalled = p.c >= s.max_penalty && p.f_inf > (1.0 - needed) * p.prev_f_inf;
+    // Feasible but the inner problem did not converge twice in a row: a third run of the same
+    // minimisation is where single MPC steps spent 1,500 PANOC iterations (10 outer x 150).
+    if p.last || stalled || (p.prev_stuck && p.stuck(s)) {
         return Some(ExitStatus::NotConvergedIterations);
     }
     if deadline.is_some_and(|t| Instant::now() >= t) {
@@ -811,30 +840,77 @@ mod tests {
     #[test]
     fn at_the_cap_the_multipliers_keep_going_while_they_make_progress() {
         // ALM at a fixed c on the half-plane: the violation shrinks by 1 / (1 + 2c) per outer
-        // iteration (1/3 at c = 1), less than the factor 4 that raises c, but steady progress:
-        // the loop must not stop at the cap, and converges to the constrained optimum.
+        // iteration (1/3 at c = 1): 2, 2/3, 2/9, 2/27. Less than the factor 4 that raises c,
+        // but near the tolerance (within CAP_NEAR of it) that is progress enough: the loop
+        // must not stop at the cap (the old rule stopped after the first inner problem).
         let settings = Settings {
             method: Method::AugmentedLagrangian,
             initial_penalty: 1.0,
             max_penalty: 1.0,
             max_outer_iterations: 30,
-            infeasibility_tolerance: 1e-6,
+            infeasibility_tolerance: 0.1,
             tolerance: 1e-10,
             ..Settings::default()
         };
         let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
         let mut p = HalfPlane::new();
-        // From the unconstrained optimum (violation 2), so that the first inner problem makes
-        // progress too.
+        // From the unconstrained optimum (violation 2).
         let mut z = [2.0, 1.0];
         let rep = solver
             .solve(&mut p, &mut z, &SolveOptions::default())
             .unwrap();
         assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
         assert_eq!(rep.penalty, 1.0);
-        // 2 / 3^k <= 1e-6 from k = 14 on.
-        assert!((12..=16).contains(&rep.num_outer_iterations), "{rep:?}");
-        assert!((z[0] - 1.0).abs() < 1e-5 && z[1].abs() < 1e-5, "{z:?}");
+        assert_eq!(rep.num_outer_iterations, 3, "{rep:?}");
+        assert!((rep.f_inf_norm - 2.0 / 27.0).abs() < 1e-6, "{rep:?}");
+        // Far from the tolerance the factor-4 test stays: at 1e-3 the same run stops after
+        // the first inner problem (2/3 is not a quarter of 2).
+        let far = Settings {
+            infeasibility_tolerance: 1e-3,
+            ..settings
+        };
+        let mut solver = OuterSolver::new(2, 1, &far).unwrap();
+        let mut z = [2.0, 1.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(
+            rep.exit_status,
+            ExitStatus::NotConvergedIterations,
+            "{rep:?}"
+        );
+        assert_eq!(rep.num_outer_iterations, 1, "{rep:?}");
+    }
+
+    #[test]
+    fn feasible_but_unconverged_twice_stops() {
+        // No constraints (always feasible) and 5 PANOC iterations per inner problem, far too
+        // few for Rosenbrock at this tolerance: the loop stops after two such inner problems
+        // instead of running all ten.
+        let settings = Settings {
+            method: Method::AugmentedLagrangian,
+            max_outer_iterations: 10,
+            max_inner_iterations: 5,
+            tolerance: 1e-14,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 0, &settings).unwrap();
+        let mut p = Rosenbrock {
+            lo: [-2.0, -2.0],
+            hi: [2.0, 2.0],
+        };
+        let mut z = [-1.2, 1.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert_eq!(
+            rep.exit_status,
+            ExitStatus::NotConvergedIterations,
+            "{rep:?}"
+        );
+        assert_eq!(rep.num_outer_iterations, 2, "{rep:?}");
+        assert_eq!(rep.num_inner_iterations, 10, "{rep:?}");
+        assert!(in_box(&z, &p.lo, &p.hi));
     }
 
     #[test]
