@@ -63,7 +63,6 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
     obstacles = [block("obstacles", s, NO) for s in range(m)]
     dist = [block("disturbance", i, ND) for i in range(na)]
     tgt = [k.targets(x_ref[i], dist[i]) for i in range(na)]  # (x_tgt, u_tgt) per agent
-    # Adaptive margins: (s0, cap) per pair, once; rho_j per predicted state.
     # Adaptive margins: every agent's coast, (s0, cap) of every pair, rho_j per state.
     coast = [k.coast(x0[i], u_prev0[i], dist[i]) for i in range(na)]
     pair_scale = [

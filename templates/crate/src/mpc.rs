@@ -727,14 +727,9 @@ fn pair_term(
     let (mut g_i, mut g_l) = ([0.0; 3], [0.0; 3]);
     let yy = [y[idx]];
     let ci = held_or(d.c_held[idx], c);
-    let scale = [
-        d.pair_scale[this * 2],
-        d.pair_scale[this * 2 + 1],
-        RECOVERY[j],
-    ];
     lane.ws.eval(
         ffi::PAIR.0,
-        [pi, pl, &scale, &yy, &[ci]],
+        [pi, pl, &pair_scale(d, this, j), &yy, &[ci]],
         [&mut g, &mut phi, &mut g_i, &mut g_l],
     );
     lane.phis.push(phi[0]);
@@ -747,6 +742,17 @@ fn pair_term(
             pg[bl + k] += g_l[k];
         }
     }
+}
+
+/// The `scale` input of the pair kernel for pair `this` at predicted state `j`:
+/// (s0, cap, rho_j) of the adaptive margins (all 1 with fixed margins).
+#[inline(always)]
+fn pair_scale(d: &Data, this: usize, j: usize) -> [f64; 3] {
+    [
+        d.pair_scale[this * 2],
+        d.pair_scale[this * 2 + 1],
+        RECOVERY[j],
+    ]
 }
 
 /// Fill `lane.candidates` with every pair of the state with positions `xj` that may have a
@@ -989,14 +995,9 @@ mod tests {
                 {
                     continue;
                 }
-                let scale = [
-                    m.data.pair_scale[this * 2],
-                    m.data.pair_scale[this * 2 + 1],
-                    RECOVERY[j],
-                ];
                 m.lanes[0].ws.eval(
                     ffi::PAIR.0,
-                    [&pi, &pl, &scale, &[yv], &[c]],
+                    [&pi, &pl, &pair_scale(&m.data, this, j), &[yv], &[c]],
                     [&mut g, &mut phi, &mut g_i, &mut g_l],
                 );
                 total += phi[0];

@@ -565,12 +565,13 @@ fn stop_status(
     // constraint cannot be met): stop early.
     let near = p.f_inf <= CAP_NEAR * s.infeasibility_tolerance
         && p.rep.exit_status == ExitStatus::Converged;
-    let needed = if near {
-        CAP_PROGRESS
+    // The share of the previous ||F||_inf this inner problem had to get below.
+    let keep = if near {
+        1.0 - CAP_PROGRESS
     } else {
-        1.0 - s.sufficient_decrease_coefficient
+        s.sufficient_decrease_coefficient
     };
-    let stalled = p.c >= s.max_penalty && p.f_inf > (1.0 - needed) * p.prev_f_inf;
+    let stalled = p.c >= s.max_penalty && p.f_inf > keep * p.prev_f_inf;
     // Feasible but the inner problem did not converge twice in a row: a third run of the same
     // minimisation is where single MPC steps spent 1,500 PANOC iterations (10 outer x 150).
     if p.last || stalled || (p.prev_stuck && p.stuck(s)) {
