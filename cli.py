@@ -330,7 +330,8 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
 @click.option(
     "--baseline-margins",
     is_flag=True,
-    help="Give the IPOPT baseline the problem file's margins instead of 0.",
+    help="Give the IPOPT baseline the problem file's margins instead of 0 (separation and"
+    " obstacle; with soft margins their hard part and their cost).",
 )
 @click.option(
     "--plant",
@@ -450,7 +451,7 @@ def _fly(
         from codegen.verify.ipopt_controller import IpoptTransport
 
         margins = (
-            {"separation_margin": spec.separation.margin, "obstacle_margin": spec.obstacles.margin}
+            {"separation_margin": None, "obstacle_margin": spec.obstacles.margin}
             if baseline_margins
             else {}
         )

@@ -53,11 +53,18 @@ separation:
                            # plant noise; the paper: 0.0. m
   vertical_margin: 0.1     # back-off of the vertical edge (plans with L + vertical_margin)
                            # for pairs passing one above the other; the paper: 0.0. m
+  soft_weight: null        # null = hard margins. A number W = soft margins (opt-in, docs/solver.md):
+                           # only hard_share of the margins stays a hard constraint, the rest of
+                           # the planning cylinder costs W per metre of depth. Converges in the
+                           # dense formation, but PANOC can stop early at the price's steep
+                           # corner (a stale plan), so not shipped
+  hard_share: 0.4          # soft margins only: share of both margins kept as a hard constraint
+  soft_smoothing: 0.01     # soft margins only: depth (m) below which the price is quadratic
   recovery: null           # null = fixed margins. 0.5 = adaptive margins (opt-in): a pair the
                            # noise pushed inside the planning cylinder wins the margins back at
                            # this share of the vehicles' best effort, and pairs whose set-points
-                           # lie inside the margins keep slack. Fewer unconverged steps, better
-                           # formation tracking, but less safety margin (docs/solver.md)
+                           # lie inside the margins keep slack (docs/solver.md); not with
+                           # soft_weight
   target_share: 1.0        # adaptive margins only: pairs whose set-points lie inside the
                            # margins plan with this share of the clearance they leave
 

@@ -9,12 +9,22 @@ from codegen.backend.manifest import binary_path
 from codegen.spec.layout import Layout
 from codegen.symbolic.kernels import build_kernels
 from codegen.symbolic.ocp import build_ocp
+from codegen.verify import metrics
 
 #: Adaptive margins on (the shipped margins with separation.recovery, opt-in).
 ADAPTIVE = (
     "separation.margin=0.1",
     "separation.vertical_margin=0.1",
+    "separation.soft_weight=null",
     "separation.recovery=0.5",
+)
+
+
+#: Soft margins (the shipped design from 0.3.0): the pair kernel adds their Huber cost.
+SOFT = (
+    "separation.margin=0.1",
+    "separation.vertical_margin=0.1",
+    "separation.soft_weight=10000",
 )
 
 
@@ -68,6 +78,8 @@ def states(na, rng, spacing=0.2, ref_spacing=0.0):
         # Adaptive margins with pairs inside the planning cylinder and set-points inside the
         # margins: every pair has its own scale (s0, cap) and every state its own rho_j.
         (4, ADAPTIVE),
+        # Soft margins: pairs deep inside (the linear part), in the band and near its corner.
+        (4, SOFT),
     ],
 )
 def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
@@ -83,6 +95,9 @@ def test_psi_gradient_and_f_match_casadi(crates, na, overrides):
             assert np.any((scales[:, 0] > 0.05) & (scales[:, 0] < 0.95)), scales
             assert np.any((scales[:, 1] > 0.05) & (scales[:, 1] < 0.95)), scales
         z = np.tile([9.82, 0.0, 0.0], lay.n_z // 3) + rng.normal(0, 0.15, lay.n_z)
+        if overrides == SOFT:
+            pos = metrics.predicted_states(spec, p, z)[1:, :, :3]
+            assert metrics.soft_margin_cost(spec, pos) > 0
         c = [1.0, 100.0, 1e4][trial]
         psi, psi_only, cost, grad, f = crate_eval(res, p, z, c)
         psi_c, grad_c = fns["psi_grad"](z, p, c)

@@ -80,6 +80,7 @@ def test_cost_tracks_the_offset_free_targets():
     fn = build_ocp(spec).functions()["cost"]
     d = np.tile([0.4, -0.3, 0.1], (spec.agents, 1))
     x0 = np.zeros((spec.agents, NX))
+    x0[:, 1] = 0.6 * np.arange(spec.agents)  # apart: no separation (soft margin) cost
     x0[:, 2] = 1.0
     thrust, phi, theta = steady_state_np(d[0], spec.model)
     x0[:, 6:8] = phi, theta

@@ -16,7 +16,10 @@ TARGET_SHARE = 0.75
 
 @pytest.fixture(scope="module")
 def spec():
-    return load_problem(SHIPPED, ["agents=2", "separation.recovery=0.5", f"{SHARE_KEY}=0.75"])
+    return load_problem(
+        SHIPPED,
+        ["agents=2", "separation.soft_weight=null", "separation.recovery=0.5", f"{SHARE_KEY}=0.75"],
+    )
 
 
 @pytest.fixture(scope="module")

@@ -682,6 +682,25 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         " with this share of their clearance as its margin; below 1 the rest is slack at the"
         " set-points (better tracking, less protection against noise).",
     ),
+    "separation.soft_weight": Leaf(
+        Nullable(F_POS),
+        "Soft margins (docs/solver.md): only separation.hard_share of both margins is a hard"
+        " constraint; a pair inside the rest of the planning cylinder costs soft_weight per"
+        " metre of depth (smoothed below separation.soft_smoothing) at every predicted state:"
+        " an exact penalty, so the plan keeps the margins whenever it can, and where the noise"
+        " makes them unreachable the solve still converges. Opt-in: PANOC can stop early at"
+        " the price's steep corner (a stale plan). null: hard margins.",
+    ),
+    "separation.hard_share": Leaf(
+        Float(ge=0, le=1),
+        "Soft margins only: the share of separation.margin and separation.vertical_margin"
+        " that stays a hard constraint (0: the hard cylinder is the true one).",
+    ),
+    "separation.soft_smoothing": Leaf(
+        F_POS,
+        "Soft margins only: below this depth (m) their cost is soft_weight * depth^2 /"
+        " (2 soft_smoothing), beyond it soft_weight * (depth - soft_smoothing / 2).",
+    ),
     "obstacles": Section(ObstaclesSpec, "Cylinder obstacles (run-time parameters)."),
     "obstacles.capacity": Leaf(
         Int(ge=0), "Obstacle slots M in p (fixed at build time); an unused slot has r = 0."
@@ -1122,8 +1141,24 @@ def _check_wind(values: dict[str, Any], entries: dict[str, _Node], path: str, ct
     return ok
 
 
+def _check_separation(
+    values: dict[str, Any], entries: dict[str, _Node], path: str, ctx: _Ctx
+) -> bool:
+    """Soft margins and adaptive margins are two designs of the same margins: one at most."""
+    if values.get("soft_weight") is None or values.get("recovery") is None:
+        return True
+    ctx.add(
+        entries["recovery"],
+        f"{path}.recovery",
+        f"adaptive margins cannot be combined with soft margins ({path}.soft_weight);"
+        " set one of them to null",
+    )
+    return False
+
+
 _CHECKS: dict[str, Callable[[dict[str, Any], dict[str, _Node], str, _Ctx], bool]] = {
     "inputs": _check_inputs,
+    "separation": _check_separation,
     "scenario.plant.wind": _check_wind,
     "scenario": _check_scenario,
     "scenario.generator.random": _check_family,

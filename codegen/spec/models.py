@@ -178,6 +178,14 @@ class SeparationSpec(_Spec):
     #: adaptive margins: a pair whose set-points are closer than the full planning cylinder
     #: plans with this share of the clearance they leave (1: all of it, no slack)
     target_share: float = 1.0
+    #: soft margins (docs/solver.md): the weight of the cost on the margin band (the planning
+    #: cylinder minus the hard one); None: the margins are hard constraints
+    soft_weight: float | None = None
+    #: soft margins only: the share of both margins that stays a hard constraint
+    hard_share: float = 0.4
+    #: soft margins only: the depth (m) below which their cost is quadratic; linear beyond
+    #: (a smoothed exact penalty)
+    soft_smoothing: float = 0.01
 
     @property
     def planning_radius(self) -> float:
@@ -189,6 +197,21 @@ class SeparationSpec(_Spec):
         """L + vertical_margin: the half-height the controller plans with (the back-off of the
         cylinder's vertical edge, where the product form of h is flat)."""
         return self.half_height + self.vertical_margin
+
+    @property
+    def hard_scale(self) -> float:
+        """The share of both margins the hard separation constraint keeps: 1, or hard_share
+        with soft margins (the band out to the planning cylinder is a cost)."""
+        return 1.0 if self.soft_weight is None else self.hard_share
+
+    @property
+    def soft(self) -> bool:
+        """Soft margins with a band that is not empty (a margin beyond the hard share)."""
+        return (
+            self.soft_weight is not None
+            and self.hard_share < 1.0
+            and (self.margin > 0 or self.vertical_margin > 0)
+        )
 
 
 @dataclass(frozen=True)

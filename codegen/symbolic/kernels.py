@@ -81,17 +81,41 @@ def obstacle_g(p: ca.SX, o: ca.SX, spec: ProblemSpec) -> ca.SX:
     return ca.if_else(r > 0, g, -1.0)
 
 
-def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec, s: ca.SX | float = 1.0) -> ca.SX:
-    """Agent-agent separation constraint g <= 0; [g]_+ is docs/model.md's h. ``s`` in [0, 1]
-    scales both planning margins (:mod:`codegen.symbolic.margins`; 1: the full margins)."""
-    sep = spec.separation
-    big_l = sep.half_height + s * sep.vertical_margin
-    rs = sep.r_safety + s * sep.margin
+def _pair_cylinder(
+    pi: ca.SX, pl: ca.SX, rs: ca.SX | float, big_l: ca.SX | float, normalized: bool
+) -> ca.SX:
+    """[L - dz]_+ [L + dz]_+ (rs^2 - rho^2) for the cylinder (rs, L) (see :func:`pair_g`);
+    ``normalized``: divided by L^2 2 rs, about the depth inside the wall in metres."""
     dz = pi[2] - pl[2]
     g = pos(big_l - dz) * pos(big_l + dz) * (rs**2 - (pi[0] - pl[0]) ** 2 - (pi[1] - pl[1]) ** 2)
-    if spec.solver.scaling == "normalized":
-        g = g / (big_l**2 * 2 * rs)
-    return g
+    return g / (big_l**2 * 2 * rs) if normalized else g
+
+
+def pair_g(pi: ca.SX, pl: ca.SX, spec: ProblemSpec, s: ca.SX | float = 1.0) -> ca.SX:
+    """Agent-agent separation constraint g <= 0; [g]_+ is docs/model.md's h. ``s`` in [0, 1]
+    scales both planning margins (:mod:`codegen.symbolic.margins`; 1: the full margins); soft
+    margins (``separation.soft_weight``) keep ``hard_share`` of them in the constraint."""
+    sep = spec.separation
+    s = s * sep.hard_scale
+    big_l = sep.half_height + s * sep.vertical_margin
+    rs = sep.r_safety + s * sep.margin
+    return _pair_cylinder(pi, pl, rs, big_l, spec.solver.scaling == "normalized")
+
+
+def pair_soft_cost(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
+    """The soft margins' cost of one pair at one predicted state (0 with hard margins):
+    soft_weight times the Huber function of the depth d (normalized, about metres) inside the
+    full planning cylinder, d^2 / (2 eps) below eps = soft_smoothing, d - eps / 2 beyond. A
+    smoothed exact penalty: its slope is soft_weight, so the plan keeps the margins wherever
+    that is possible at a price below it, and a state the noise put inside them costs a
+    bounded amount instead of an infeasible constraint. A set-point on the band's outer edge
+    costs nothing."""
+    sep = spec.separation
+    if not sep.soft or sep.soft_weight is None:
+        return ca.SX(0)
+    g = pos(_pair_cylinder(pi, pl, sep.planning_radius, sep.planning_half_height, True))
+    eps = sep.soft_smoothing
+    return sep.soft_weight * ca.if_else(g < eps, g**2 / (2 * eps), g - eps / 2)
 
 
 def rate_g(u: ca.SX, u_prev: ca.SX, spec: ProblemSpec) -> ca.SX:
@@ -236,8 +260,9 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["scale"],
     )
     scale = ca.SX.sym("scale", 3)  # (s0, cap, rho_j)
-    g_pair = pair_g(pi, pl, spec, stage_scale_sx(scale, spec))
-    phi_pair = penalty_share(g_pair, y1, c)
+    s_pair = stage_scale_sx(scale, spec)
+    g_pair = pair_g(pi, pl, spec, s_pair)
+    phi_pair = penalty_share(g_pair, y1, c) + pair_soft_cost(pi, pl, spec)
     pair = ca.Function(
         "pair",
         [pi, pl, scale, y1, c],

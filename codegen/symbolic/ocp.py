@@ -14,7 +14,7 @@ import casadi as ca
 
 from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
-from codegen.symbolic.kernels import Kernels, build_kernels, pos
+from codegen.symbolic.kernels import Kernels, build_kernels, pair_soft_cost, pos
 from codegen.symbolic.margins import recovery_curve
 
 
@@ -95,6 +95,7 @@ def build_ocp(spec: ProblemSpec, kernels: Kernels | None = None) -> Ocp:
         for q, (i, other) in enumerate(lay.pairs()):
             scale = ca.vertcat(pair_scale[q], rho[j + 1])
             f_sep.append(pos(k.pair(xs[i][:3], xs[other][:3], scale, 0, 1)[0]))
+            cost += pair_soft_cost(xs[i][:3], xs[other][:3], spec)
     for i in range(na):
         cost += k.term(xs[i], tgt[i][0])[0]
     f = ca.vertcat(*f_obs, *f_sep, *f_rate)

@@ -44,7 +44,7 @@ import numpy as np
 from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import rollout_np
-from codegen.symbolic.kernels import build_kernels
+from codegen.symbolic.kernels import build_kernels, pair_soft_cost
 from codegen.symbolic.ocp import Ocp
 
 #: Default price of one unit of slack (constraint units: m^2, m or rad); see the module doc.
@@ -132,10 +132,10 @@ def _min_gap(dc: np.ndarray, dr: np.ndarray) -> np.ndarray:
 class IpoptReference:
     """IPOPT on the exact OCP of one problem, built once and reused for many parameters.
 
-    Margins default to the problem's own (what the crate plans with); pass 0 for the nominal
-    sets. `max_time_ms` None: no time limit. `ocp` only lends its kernels (the NLP is built in
-    multiple-shooting form from them). `blas_threads`: see :func:`limit_blas_threads` (None:
-    leave the BLAS as it is).
+    Margins default to the problem's own (what the crate plans with: the hard cylinder, and
+    with soft margins their cost); pass 0 for the nominal sets. `max_time_ms` None: no time
+    limit. `ocp` only lends its kernels (the NLP is built in multiple-shooting form from them).
+    `blas_threads`: see :func:`limit_blas_threads` (None: leave the BLAS as it is).
     """
 
     def __init__(
@@ -158,9 +158,16 @@ class IpoptReference:
         self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
         self._kernels = ocp.kernels if ocp is not None else build_kernels(spec)
         self._p = ca.SX.sym("p", self.layout.n_p)
-        self.r_safety = spec.separation.r_safety + (
-            spec.separation.margin if separation_margin is None else separation_margin
+        # The problem's own margins (None): the hard cylinder keeps hard_scale of both, and
+        # with soft margins the band out to the planning cylinder is priced in the cost as in
+        # the crate. A number: that radial margin alone, hard (0: the nominal set).
+        sep = spec.separation
+        own = separation_margin is None
+        self.r_safety = sep.r_safety + (
+            sep.hard_scale * sep.margin if separation_margin is None else separation_margin
         )
+        self.half_height = sep.half_height + (sep.hard_scale * sep.vertical_margin if own else 0.0)
+        self.soft = own and sep.soft
         self.obstacle_margin = spec.obstacles.margin if obstacle_margin is None else obstacle_margin
         self.slack_weight = float(slack_weight)
         self.screen = screen
@@ -209,6 +216,10 @@ class IpoptReference:
                 rate_rows.append(u_at(j, i)[1:3] - up[1:3])
         for i in range(na):
             cost += k.term(xs[:, (n - 1) * na + i], tgt[i][0])[0]
+        if self.soft:
+            for j in range(n):
+                for i, other in lay.pairs():
+                    cost += pair_soft_cost(xs[:3, j * na + i], xs[:3, j * na + other], spec)
         rate = ca.vertcat(*rate_rows)
         a = self._term_values(xs[:3, :].T)  # 3 x nt
         coll = ca.sum1(lam * a).T - s_c
@@ -268,7 +279,7 @@ class IpoptReference:
                             ca.if_else(r > 0, r_eff**2 - rho2, -1.0), ln / 2 - dz, ln / 2 + dz
                         )
                     )
-        big_l, rs2 = self.spec.separation.half_height, self.r_safety**2
+        big_l, rs2 = self.half_height, self.r_safety**2
         for j in range(n):
             for i, k in lay.pairs():
                 pi, pk = pos[j * na + i, :], pos[j * na + k, :]
@@ -304,7 +315,7 @@ class IpoptReference:
         if pairs:
             ii, kk = np.array(pairs).T
             d = pos[:, ii] - pos[:, kk]
-            big_l = spec.separation.half_height
+            big_l = self.half_height
             a_sep = np.stack(
                 [
                     self.r_safety**2 - d[..., 0] ** 2 - d[..., 1] ** 2,
@@ -339,7 +350,7 @@ class IpoptReference:
             ii, kk = np.array(pairs).T
             gp = _min_gap(c[:, ii] - c[:, kk], r[:, ii] + r[:, kk])
             keep_sep = (np.hypot(gp[..., 0], gp[..., 1]) < self.r_safety + SCREEN_BUFFER) & (
-                gp[..., 2] < spec.separation.half_height + SCREEN_BUFFER
+                gp[..., 2] < self.half_height + SCREEN_BUFFER
             )
         else:
             keep_sep = np.zeros((lay.horizon, 0), bool)

@@ -82,8 +82,9 @@ def _vector(name: str, value: Any, length: int, code: int) -> np.ndarray | dict:
 class IpoptTransport:
     """IPOPT on the exact OCP of `spec` behind the Transport protocol (see module docstring).
 
-    Margins are added to r_safety and to every active obstacle radius (0: the nominal sets).
-    The NLP is built once here; each Run only solves.
+    Margins are added to r_safety and to every active obstacle radius (0: the nominal sets);
+    ``separation_margin=None`` plans with the problem's own separation margins, as the crate
+    does (vertical and soft ones included). The NLP is built once here; each Run only solves.
     """
 
     name = "ipopt"
@@ -92,7 +93,7 @@ class IpoptTransport:
         self,
         spec: ProblemSpec,
         *,
-        separation_margin: float = 0.0,
+        separation_margin: float | None = 0.0,
         obstacle_margin: float = 0.0,
         slack_weight: float = SLACK_WEIGHT,
         tol: float = 1e-8,
@@ -104,7 +105,7 @@ class IpoptTransport:
             ("separation_margin", separation_margin),
             ("obstacle_margin", obstacle_margin),
         ):
-            if not (math.isfinite(v) and v >= 0):
+            if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{label} must be a finite number >= 0, got {v!r}")
         self.spec = spec
         self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)

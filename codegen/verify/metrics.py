@@ -42,7 +42,8 @@ def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndar
 
 
 def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
-    """l(z, p) of docs/model.md (the j = 0 state term included)."""
+    """l(z, p) of docs/model.md (the j = 0 state term included), with the soft margins' cost
+    when the problem has them."""
     lay = _layout(spec)
     blocks = lay.unpack_p(p)
     u = lay.z_to_inputs(z)
@@ -62,7 +63,35 @@ def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
         state
         + np.sum(np.asarray(w.Qu) * (u_ref - u) ** 2)
         + np.sum(np.asarray(w.Qdu) * (u - prev) ** 2)
+        + soft_margin_cost(spec, xs[1:, :, :3])
     )
+
+
+def soft_margin_cost(spec: ProblemSpec, positions: np.ndarray) -> float:
+    """The soft margins' part of the cost (``separation.soft_weight``; 0 with hard margins)
+    at predicted positions (N, Na, 3), j = 1..N: soft_weight times the Huber function of the
+    normalized depth of every pair inside the planning cylinder (docs/solver.md, "Soft
+    margins")."""
+    sep = spec.separation
+    if not sep.soft or sep.soft_weight is None:
+        return 0.0
+    pos = np.asarray(positions, float)
+    na = pos.shape[1]
+    rs, big_l = sep.planning_radius, sep.planning_half_height
+    total = 0.0
+    for i in range(na):
+        for k in range(i + 1, na):
+            d = pos[:, i] - pos[:, k]
+            g = (
+                np.maximum(big_l - d[:, 2], 0.0)
+                * np.maximum(big_l + d[:, 2], 0.0)
+                * (rs**2 - d[:, 0] ** 2 - d[:, 1] ** 2)
+                / (big_l**2 * 2 * rs)
+            )
+            d = np.maximum(g, 0.0)
+            eps = sep.soft_smoothing
+            total += float(np.sum(np.where(d < eps, d**2 / (2 * eps), d - eps / 2)))
+    return sep.soft_weight * total
 
 
 def obstacle_clearance(

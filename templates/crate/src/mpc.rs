@@ -510,8 +510,41 @@ impl MpcProblem {
         let (stage, term) = self.forward(z, true, false, Some(rate));
         self.penalty_total(&zeros, 1.0, false, Some(f), None);
         self.zeros = zeros;
-        (stage + term, family_max(f))
+        (stage + term + soft_margin_cost(&self.pos), family_max(f))
     }
+}
+
+/// The soft margins' part of the cost l(z) at the predicted positions `pos` (0 with hard
+/// margins): SOFT_WEIGHT times the Huber function of every pair's normalized depth inside the
+/// planning cylinder at j = 1..N, the term the pair kernel adds to its share (reported in the
+/// cost; tests compare it with the OCP's to 1e-12).
+fn soft_margin_cost(pos: &[f64]) -> f64 {
+    if SOFT_WEIGHT == 0.0 {
+        return 0.0;
+    }
+    let norm = HALF_HEIGHT * HALF_HEIGHT * 2.0 * R_PAIR;
+    let mut total = 0.0;
+    for j in 1..=N {
+        let xj = &pos[j * NA * 3..(j + 1) * NA * 3];
+        for i in 0..NA {
+            for l in i + 1..NA {
+                let dx = xj[i * 3] - xj[l * 3];
+                let dy = xj[i * 3 + 1] - xj[l * 3 + 1];
+                let dz = xj[i * 3 + 2] - xj[l * 3 + 2];
+                let g = (HALF_HEIGHT - dz).max(0.0)
+                    * (HALF_HEIGHT + dz).max(0.0)
+                    * (R_PAIR * R_PAIR - dx * dx - dy * dy)
+                    / norm;
+                let d = g.max(0.0);
+                total += if d < SOFT_SMOOTHING {
+                    d * d / (2.0 * SOFT_SMOOTHING)
+                } else {
+                    d - SOFT_SMOOTHING / 2.0
+                };
+            }
+        }
+    }
+    SOFT_WEIGHT * total
 }
 
 /// The rate terms of agent `i` at every step (on the inputs directly): shares into `phis`
