@@ -106,6 +106,13 @@ def _load(problem: str, overrides: tuple[str, ...], scenario: str | None = None)
         from codegen.spec.scenario_lookup import resolve_scenario
 
         spec = resolve_scenario(scenario, spec, problem, overrides=list(overrides))
+    if spec.separation.soft:
+        click.echo(
+            "warning: separation.soft_weight (soft margins) is experimental: PANOC can report"
+            " Converged before the optimum at the price's steep corner (docs/solver.md,"
+            ' "Soft margins")',
+            err=True,
+        )
     return spec
 
 

@@ -110,3 +110,14 @@ def test_every_command_is_registered():
         "serve",
     ):
         assert name in main.commands, name
+
+
+def test_soft_margins_warn_that_they_are_experimental():
+    """Opt-in soft margins print a warning on stderr (PANOC can stop early with them); the
+    shipped hard margins do not."""
+    args = ["validate", str(PROBLEMS / "formation.yaml")]
+    soft = CliRunner().invoke(main, [*args, "--set", "separation.soft_weight=1e4"])
+    assert soft.exit_code == 0, soft.output
+    assert "soft margins) is experimental" in soft.stderr
+    hard = CliRunner().invoke(main, args)
+    assert hard.exit_code == 0 and "experimental" not in hard.stderr
