@@ -135,11 +135,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "pub const RECOVERY: [f64; N + 1] = ", [rust_float(v) for v in recovery_curve(spec)]
         ),
         "adaptive_margins": "false" if spec.separation.recovery is None else "true",
-        "soft_weight": rust_float(
-            spec.separation.soft_weight
-            if spec.separation.soft and spec.separation.soft_weight
-            else 0.0
-        ),
+        "soft_weight": rust_float(spec.separation.soft_price),
         "soft_smoothing": rust_float(spec.separation.soft_smoothing),
         "coast_len": 3 * (coast_steps(spec) + 1),
         "obs_margin": rust_float(spec.obstacles.margin),

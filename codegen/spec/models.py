@@ -213,6 +213,12 @@ class SeparationSpec(_Spec):
             and (self.margin > 0 or self.vertical_margin > 0)
         )
 
+    @property
+    def soft_price(self) -> float:
+        """The soft margins' price per metre of depth: soft_weight when :attr:`soft`, else 0
+        (hard margins, or an empty band)."""
+        return self.soft_weight if self.soft and self.soft_weight is not None else 0.0
+
 
 @dataclass(frozen=True)
 class ObstaclesSpec(_Spec):

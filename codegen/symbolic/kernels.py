@@ -111,11 +111,11 @@ def pair_soft_cost(pi: ca.SX, pl: ca.SX, spec: ProblemSpec) -> ca.SX:
     bounded amount instead of an infeasible constraint. A set-point on the band's outer edge
     costs nothing."""
     sep = spec.separation
-    if not sep.soft or sep.soft_weight is None:
+    if sep.soft_price == 0.0:
         return ca.SX(0)
     g = pos(_pair_cylinder(pi, pl, sep.planning_radius, sep.planning_half_height, True))
     eps = sep.soft_smoothing
-    return sep.soft_weight * ca.if_else(g < eps, g**2 / (2 * eps), g - eps / 2)
+    return sep.soft_price * ca.if_else(g < eps, g**2 / (2 * eps), g - eps / 2)
 
 
 def rate_g(u: ca.SX, u_prev: ca.SX, spec: ProblemSpec) -> ca.SX:

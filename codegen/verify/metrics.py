@@ -73,7 +73,7 @@ def soft_margin_cost(spec: ProblemSpec, positions: np.ndarray) -> float:
     normalized depth of every pair inside the planning cylinder (docs/solver.md, "Soft
     margins")."""
     sep = spec.separation
-    if not sep.soft or sep.soft_weight is None:
+    if sep.soft_price == 0.0:
         return 0.0
     pos = np.asarray(positions, float)
     na = pos.shape[1]
@@ -91,7 +91,7 @@ def soft_margin_cost(spec: ProblemSpec, positions: np.ndarray) -> float:
             d = np.maximum(g, 0.0)
             eps = sep.soft_smoothing
             total += float(np.sum(np.where(d < eps, d**2 / (2 * eps), d - eps / 2)))
-    return sep.soft_weight * total
+    return sep.soft_price * total
 
 
 def obstacle_clearance(

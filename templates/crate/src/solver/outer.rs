@@ -611,6 +611,22 @@ mod tests {
         ((z[0] - 1.0).powi(2) + z[1].powi(2)).sqrt()
     }
 
+    /// Rosenbrock on [-2, hi[0]] x [-2, hi[1]] from the classic start (-1.2, 1): the report
+    /// and the final iterate.
+    fn solve_rosenbrock(settings: &Settings, hi: [f64; 2]) -> (Report, [f64; 2]) {
+        let mut solver = OuterSolver::new(2, 0, settings).unwrap();
+        let mut p = Rosenbrock {
+            lo: [-2.0, -2.0],
+            hi,
+        };
+        let mut z = [-1.2, 1.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        assert!(in_box(&z, &p.lo, &p.hi));
+        (rep, z)
+    }
+
     #[test]
     fn penalty_method_half_plane() {
         let settings = Settings {
@@ -895,15 +911,7 @@ mod tests {
             tolerance: 1e-14,
             ..Settings::default()
         };
-        let mut solver = OuterSolver::new(2, 0, &settings).unwrap();
-        let mut p = Rosenbrock {
-            lo: [-2.0, -2.0],
-            hi: [2.0, 2.0],
-        };
-        let mut z = [-1.2, 1.0];
-        let rep = solver
-            .solve(&mut p, &mut z, &SolveOptions::default())
-            .unwrap();
+        let (rep, _) = solve_rosenbrock(&settings, [2.0, 2.0]);
         assert_eq!(
             rep.exit_status,
             ExitStatus::NotConvergedIterations,
@@ -911,7 +919,6 @@ mod tests {
         );
         assert_eq!(rep.num_outer_iterations, 2, "{rep:?}");
         assert_eq!(rep.num_inner_iterations, 10, "{rep:?}");
-        assert!(in_box(&z, &p.lo, &p.hi));
     }
 
     #[test]
@@ -920,15 +927,7 @@ mod tests {
             tolerance: 1e-10,
             ..Settings::default()
         };
-        let mut solver = OuterSolver::new(2, 0, &settings).unwrap();
-        let mut p = Rosenbrock {
-            lo: [-2.0, -2.0],
-            hi: [0.5, 2.0],
-        };
-        let mut z = [-1.2, 1.0];
-        let rep = solver
-            .solve(&mut p, &mut z, &SolveOptions::default())
-            .unwrap();
+        let (rep, z) = solve_rosenbrock(&settings, [0.5, 2.0]);
         assert_eq!(rep.exit_status, ExitStatus::Converged);
         assert_eq!(rep.num_outer_iterations, 1);
         assert!((z[0] - 0.5).abs() < 1e-12 && (z[1] - 0.25).abs() < 1e-4);
