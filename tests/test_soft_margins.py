@@ -187,3 +187,37 @@ def test_ipopt_reference_plans_with_the_problems_own_margins():
     a_own = own.term_values_np(p, z)[-1]
     a_nom = nominal.term_values_np(p, z)[-1]
     assert a_own.min() > 0 and a_nom.min() < 0  # the term is active only with the margins
+
+
+#: A state of the noise-free formation (Na 4, soft margins): agents hovering 0.15 m above
+#: their set-points, pairs on the planning radius (docs/solver.md, "A stationarity test").
+_STUCK_X = [
+    [5.993, -0.757, 1.163, 0.008, -0.004, 0.042, 0.0002, 0.0002],
+    [5.929, -0.261, 1.145, -0.001, -0.006, 0.038, 0.0003, -0.0001],
+    [5.929, 0.261, 1.145, -0.001, 0.006, 0.038, -0.0003, -0.0001],
+    [5.993, 0.757, 1.163, 0.008, 0.004, 0.042, -0.0002, 0.0002],
+]
+
+
+@pytest.mark.crate
+def test_stationarity_tolerance_reaches_the_optimum_where_the_residual_test_stops(crates):
+    """Cold from this state OpEn's test stops at once (a tiny step size in the soft price's
+    corner): cost 1.4x IPOPT's. solver.stationarity_tolerance: 1 runs on to IPOPT's cost."""
+    base = ("agents=4", "solver.max_time_ms=null", *SOFT)
+    x0 = np.array(_STUCK_X)
+    xr = np.zeros((4, 8))
+    xr[:, 0], xr[:, 1], xr[:, 2] = 6.0, [-0.75, -0.25, 0.25, 0.75], 1.0
+    costs = {}
+    for extra in ("solver.stationarity_tolerance=null", "solver.stationarity_tolerance=1"):
+        spec, res = crates("formation.yaml", (*base, extra))
+        lay = Layout.from_spec(spec)
+        p = lay.pack_p(x0, np.tile(spec.u_ref, (4, 1)), xr, [[3, 0, 1, 0.8, 10]])
+        with open_solver("inproc", res.crate_dir) as solver:
+            ours = solver.solve_raw(p, cold_start=True)
+        assert ours.exit_status == "Converged", ours.exit_status
+        costs[extra] = metrics.cost(spec, p, np.asarray(ours.solution, float))
+    theirs = IpoptReference(spec).solve(p, cold_guess(res.manifest))
+    assert theirs.success and theirs.max_slack < 1e-6, theirs
+    c_ipopt = metrics.cost(spec, p, theirs.z)
+    assert costs["solver.stationarity_tolerance=null"] > 1.2 * c_ipopt, (costs, c_ipopt)
+    assert costs["solver.stationarity_tolerance=1"] <= 1.01 * c_ipopt, (costs, c_ipopt)

@@ -729,6 +729,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "solver.initial_tolerance": Leaf(
         Nullable(F_POS), "Tolerance of the first inner problem; null: solver.tolerance."
     ),
+    "solver.stationarity_tolerance": Leaf(
+        Nullable(F_POS),
+        "PANOC also needs ||r||_inf / gamma (the projected gradient) below this to stop; "
+        "null: ||r||_inf alone (OpEn's test).",
+    ),
     "solver.infeasibility_tolerance": Leaf(
         F_POS, "Outer loop stops when ||F(z)||_inf is below this."
     ),

@@ -263,6 +263,8 @@ class SolverSpec(_Spec):
     max_inner_iterations: int = 500
     tolerance: float = 1e-4  # PANOC fixed-point residual
     initial_tolerance: float | None = None  # first inner problem; None: same as tolerance
+    # PANOC also needs ||r||_inf / gamma below this to stop (docs/solver.md); None: off
+    stationarity_tolerance: float | None = None
     infeasibility_tolerance: float = 1e-3  # on ||F||_inf
     lbfgs_memory: int = 10
     max_time_ms: float | None = 50.0  # per solve; None: no limit

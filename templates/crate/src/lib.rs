@@ -59,6 +59,7 @@ pub const WHAT_PARAMETER: &str = solver::status::WHAT_PARAMETER;
 pub fn default_settings() -> Settings {
     Settings {
         tolerance: TOLERANCE,
+        stationarity_tolerance: STATIONARITY_TOLERANCE.unwrap_or(f64::INFINITY),
         max_inner_iterations: MAX_INNER_ITERATIONS,
         max_outer_iterations: MAX_OUTER_ITERATIONS,
         initial_penalty: INITIAL_PENALTY,

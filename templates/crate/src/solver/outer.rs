@@ -49,6 +49,9 @@ pub enum Method {
 pub struct Settings {
     /// Final inner tolerance on ||r||_inf (default 1e-4).
     pub tolerance: f64,
+    /// Every inner problem also needs ||r||_inf / gamma <= this to converge (default
+    /// infinity = off; see [`PanocSettings::stationarity_tolerance`]).
+    pub stationarity_tolerance: f64,
     /// PANOC iteration cap per inner problem (default 500).
     pub max_inner_iterations: usize,
     /// Number of inner problems at most (default 4, >= 1).
@@ -86,6 +89,7 @@ impl Default for Settings {
     fn default() -> Self {
         Settings {
             tolerance: 1e-4,
+            stationarity_tolerance: f64::INFINITY,
             max_inner_iterations: 500,
             max_outer_iterations: 4,
             initial_penalty: 10.0,
@@ -109,6 +113,10 @@ impl Settings {
         let bad = |what| Err(SolverError::InvalidSettings { what });
         if !(self.tolerance.is_finite() && self.tolerance > 0.0) {
             return bad("tolerance");
+        }
+        // Infinity is allowed (off); NaN and non-positive values are not.
+        if self.stationarity_tolerance.is_nan() || self.stationarity_tolerance <= 0.0 {
+            return bad("stationarity_tolerance");
         }
         if self.max_outer_iterations == 0 {
             return bad("max_outer_iterations");
@@ -277,6 +285,7 @@ impl OuterSolver {
         for k in 0..s.max_outer_iterations {
             let inner = PanocSettings {
                 tolerance: tol,
+                stationarity_tolerance: s.stationarity_tolerance,
                 max_iterations: s.max_inner_iterations,
             };
             let rep = panoc_solve(problem, &self.y, c, z, &mut self.cache, &inner, deadline)?;
@@ -1044,6 +1053,14 @@ mod tests {
             },
             Settings {
                 tolerance_update_factor: 2.0,
+                ..Settings::default()
+            },
+            Settings {
+                stationarity_tolerance: 0.0,
+                ..Settings::default()
+            },
+            Settings {
+                stationarity_tolerance: f64::NAN,
                 ..Settings::default()
             },
         ];

@@ -56,8 +56,13 @@ const STALL_BAND: f64 = 10.0;
 /// Settings of one PANOC run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PanocSettings {
-    /// Stop when ||r||_inf <= tolerance.
+    /// Stop when ||r||_inf <= tolerance (and the stationarity test below holds).
     pub tolerance: f64,
+    /// Also require ||r||_inf / gamma <= this (the size of the projected gradient step per
+    /// unit step size) before stopping; infinity = off (OpEn's test alone). With a tiny gamma
+    /// (a stiff problem: a large penalty, a steep price) ||r||_inf falls under any tolerance
+    /// while the gradient is still large; this test does not.
+    pub stationarity_tolerance: f64,
     /// Iteration cap.
     pub max_iterations: usize,
 }
@@ -566,7 +571,9 @@ pub fn panoc_solve<P: Problem>(
     let status = match engine.init(z) {
         Err(_) => ExitStatus::NotFiniteComputation,
         Ok(()) => loop {
-            if engine.norm_fpr() <= settings.tolerance {
+            if engine.norm_fpr() <= settings.tolerance
+                && engine.norm_fpr() <= settings.stationarity_tolerance * engine.gamma()
+            {
                 break ExitStatus::Converged;
             }
             if iterations >= settings.max_iterations {
@@ -609,6 +616,7 @@ mod tests {
     fn settings(tol: f64, iters: usize) -> PanocSettings {
         PanocSettings {
             tolerance: tol,
+            stationarity_tolerance: f64::INFINITY,
             max_iterations: iters,
         }
     }
@@ -685,6 +693,49 @@ mod tests {
             hi: [1.0, 2.0, 2.0],
         };
         (p, zs)
+    }
+
+    /// A stiff QP (curvature 1e6 along z0, 1 along z1) started at z0's optimum, 10 away along
+    /// z1: gamma ~ 1e-6, so ||r||_inf ~ 1e-5 passes a 1e-4 tolerance at once with a gradient of
+    /// 10. The stationarity test (||r||_inf / gamma <= 1e-3) runs on to the optimum.
+    #[test]
+    fn stationarity_test_goes_on_where_a_tiny_step_size_passes_the_residual_test() {
+        let stiff = || Qp {
+            q_mat: [[1e6, 0.0], [0.0, 1.0]],
+            q: [0.0, 0.0],
+            lo: [-5.0, -20.0],
+            hi: [5.0, 20.0],
+        };
+        let mut cache = PanocCache::new(2, 10);
+        let mut z = [0.0, 10.0];
+        let plain = panoc_solve(
+            &mut stiff(),
+            &[],
+            0.0,
+            &mut z,
+            &mut cache,
+            &settings(1e-4, 500),
+            None,
+        )
+        .unwrap();
+        assert_eq!(plain.exit_status, ExitStatus::Converged, "{plain:?}");
+        assert_eq!(plain.iterations, 0, "{plain:?}");
+        assert!(
+            (z[1] - 10.0).abs() < 1e-3,
+            "stopped where it started: {z:?}"
+        );
+
+        let mut z = [0.0, 10.0];
+        let strict = PanocSettings {
+            stationarity_tolerance: 1e-3,
+            ..settings(1e-4, 500)
+        };
+        let rep = panoc_solve(&mut stiff(), &[], 0.0, &mut z, &mut cache, &strict, None).unwrap();
+        assert_eq!(rep.exit_status, ExitStatus::Converged, "{rep:?}");
+        assert!(rep.iterations > 0, "{rep:?}");
+        assert!(rep.norm_fpr <= 1e-3 * rep.gamma, "{rep:?}");
+        // The gradient at the answer is below the stationarity tolerance (z1 = gradient).
+        assert!(z[0].abs() < 1e-8 && z[1].abs() < 1e-3, "{z:?}");
     }
 
     #[test]
