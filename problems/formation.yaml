@@ -82,6 +82,7 @@ solver:
   max_penalty: 1.0e6       # cap on c; null = none (the paper)
   max_outer_iterations: 10
   max_inner_iterations: 150    # PANOC iterations per inner problem (the paper: 500)
+  max_gradient_evaluations: null # work budget per solve (gradient evaluations); null = none
   tolerance: 1.0e-4            # PANOC fixed-point residual
   initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
   stationarity_tolerance: null # also need ||r||_inf / gamma below this to stop; null = off

@@ -89,3 +89,33 @@ def test_without_the_option_the_loop_runs_to_its_cap(crates, shipped):
     planning = spec.separation.r_safety + spec.separation.margin
     for sol in (plain, aside):
         assert np.all(distances(spec, p, sol.solution)[10:] >= planning - 2e-3)
+
+
+def test_gradient_budget_bounds_the_solve_and_changes_nothing_it_does_not_reach(crates, shipped):
+    """solver.max_gradient_evaluations (docs/solver.md, "A work budget"): a budget of half the
+    work this hard state takes ends the solve NotConvergedIterations within one PANOC iteration
+    (7 evaluations) of it, with a usable plan in the box; a budget equal to the work it takes
+    returns the same answer bit for bit."""
+    spec, res = shipped
+    p = parameter(spec)
+    with InProcessSolver(res.crate_dir) as s:
+        free = s.solve_raw(p)
+    work = free.num_gradient_evaluations
+    assert work > 60, free
+    for budget in (work // 2, work):
+        _, capped_res = crates(
+            "formation.yaml", (*BASE, f"solver.max_gradient_evaluations={budget}")
+        )
+        with InProcessSolver(capped_res.crate_dir) as s:
+            capped = s.solve_raw(p)
+        if budget == work:
+            assert capped.exit_status == free.exit_status
+            np.testing.assert_array_equal(capped.solution, free.solution)
+            assert capped.num_gradient_evaluations == work
+            continue
+        assert capped.exit_status == "NotConvergedIterations", capped
+        assert budget <= capped.num_gradient_evaluations < budget + 7, capped
+        z = np.asarray(capped.solution).reshape(-1, 3)
+        assert np.all(np.isfinite(z))
+        assert np.all(z >= np.asarray(spec.inputs.min) - 1e-12)
+        assert np.all(z <= np.asarray(spec.inputs.max) + 1e-12)

@@ -146,6 +146,11 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "stationarity_tolerance": rust_option_float(s.stationarity_tolerance),
             "max_inner_iterations": s.max_inner_iterations,
             "max_outer_iterations": s.max_outer_iterations,
+            "max_gradient_evaluations": (
+                "None"
+                if s.max_gradient_evaluations is None
+                else f"Some({s.max_gradient_evaluations})"
+            ),
             "initial_penalty": rust_float(s.initial_penalty),
             "max_penalty": rust_option_float(s.max_penalty),
             "penalty_update_factor": rust_float(s.penalty_update_factor),

@@ -725,6 +725,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         Int(ge=1), "Outer iterations (the paper: 4; 5 for the crossing)."
     ),
     "solver.max_inner_iterations": Leaf(Int(ge=1), "PANOC iterations per inner problem."),
+    "solver.max_gradient_evaluations": Leaf(
+        Nullable(Int(ge=1)),
+        "Work budget per solve in gradient evaluations (a deterministic bound, unlike "
+        "max_time_ms); null: none.",
+    ),
     "solver.tolerance": Leaf(F_POS, "PANOC tolerance on the fixed-point residual."),
     "solver.initial_tolerance": Leaf(
         Nullable(F_POS), "Tolerance of the first inner problem; null: solver.tolerance."

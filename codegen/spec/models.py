@@ -261,6 +261,8 @@ class SolverSpec(_Spec):
     max_penalty: float | None = None  # cap on c; None: no cap
     max_outer_iterations: int = 4
     max_inner_iterations: int = 500
+    # work budget per solve, gradient evaluations (docs/solver.md); None: none
+    max_gradient_evaluations: int | None = None
     tolerance: float = 1e-4  # PANOC fixed-point residual
     initial_tolerance: float | None = None  # first inner problem; None: same as tolerance
     # PANOC also needs ||r||_inf / gamma below this to stop (docs/solver.md); None: off

@@ -75,6 +75,7 @@ pub fn default_settings() -> Settings {
         initial_tolerance: INITIAL_TOLERANCE,
         max_penalty: MAX_PENALTY.unwrap_or(f64::INFINITY),
         unreachable_ratio: UNREACHABLE_RATIO,
+        max_gradient_evaluations: MAX_GRADIENT_EVALUATIONS,
         ..Settings::default()
     }
 }

@@ -83,6 +83,11 @@ pub struct Settings {
     /// Declare a term unreachable when a penalty increase shrank it by less than this ratio
     /// (in (0, 1); default None = never, the paper's method). See the module docs.
     pub unreachable_ratio: Option<f64>,
+    /// Work budget per solve in gradient evaluations (default None = none): a deterministic
+    /// bound on a solve's work, unlike `max_time`. An inner problem stops when the budget is
+    /// spent (at most one PANOC iteration past it) and the solve ends NotConvergedIterations
+    /// unless that inner problem converged to a feasible point.
+    pub max_gradient_evaluations: Option<usize>,
 }
 
 impl Default for Settings {
@@ -103,6 +108,7 @@ impl Default for Settings {
             sufficient_decrease_coefficient: 0.25,
             max_penalty: f64::INFINITY,
             unreachable_ratio: None,
+            max_gradient_evaluations: None,
         }
     }
 }
@@ -120,6 +126,9 @@ impl Settings {
         }
         if self.max_outer_iterations == 0 {
             return bad("max_outer_iterations");
+        }
+        if self.max_gradient_evaluations == Some(0) {
+            return bad("max_gradient_evaluations");
         }
         if !(self.initial_penalty.is_finite() && self.initial_penalty > 0.0) {
             return bad("initial_penalty");
@@ -287,6 +296,9 @@ impl OuterSolver {
                 tolerance: tol,
                 stationarity_tolerance: s.stationarity_tolerance,
                 max_iterations: s.max_inner_iterations,
+                max_gradient_evaluations: s.max_gradient_evaluations.map_or(usize::MAX, |b| {
+                    b.saturating_sub(report.num_grad_evaluations)
+                }),
             };
             let rep = panoc_solve(problem, &self.y, c, z, &mut self.cache, &inner, deadline)?;
             let finite = self.record_inner(problem, z, &rep, c, &mut report);
@@ -583,7 +595,10 @@ fn stop_status(
     let stalled = p.c >= s.max_penalty && p.f_inf > keep * p.prev_f_inf;
     // Feasible but the inner problem did not converge twice in a row: a third run of the same
     // minimisation is where single MPC steps spent 1,500 PANOC iterations (10 outer x 150).
-    if p.last || stalled || (p.prev_stuck && p.stuck(s)) {
+    let spent = s
+        .max_gradient_evaluations
+        .is_some_and(|b| report.num_grad_evaluations >= b);
+    if p.last || stalled || spent || (p.prev_stuck && p.stuck(s)) {
         return Some(ExitStatus::NotConvergedIterations);
     }
     if deadline.is_some_and(|t| Instant::now() >= t) {
@@ -612,6 +627,7 @@ fn next_penalty(s: &Settings, c: f64, feasible: bool, f_inf: f64, prev_f_inf: f6
 
 #[cfg(test)]
 mod tests {
+    use super::super::panoc::LS_MAX_TRIALS;
     use super::super::testutil::in_box;
     use super::super::testutil::{HalfPlane, HalfPlaneStuck, Poisoned, Restless, Rosenbrock};
     use super::*;
@@ -799,6 +815,50 @@ mod tests {
         assert_eq!(rep.num_outer_iterations, 2);
         assert_eq!(rep.penalty, 100.0);
         assert!(rep.f_inf_norm > 1e-3);
+    }
+
+    /// The budget counts over every inner problem of a solve: the solve stops within one
+    /// PANOC iteration of it, NotConvergedIterations, after fewer outer iterations; a budget
+    /// it does not reach changes nothing.
+    #[test]
+    fn gradient_budget_spans_the_outer_loop() {
+        let solve = |budget: Option<usize>| {
+            let settings = Settings {
+                max_outer_iterations: 8,
+                max_gradient_evaluations: budget,
+                ..Settings::default()
+            };
+            let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+            let mut z = [0.0, 0.0];
+            let rep = solver
+                .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
+                .unwrap();
+            (rep, z)
+        };
+        let (free, z_free) = solve(None);
+        assert!(free.num_outer_iterations >= 3, "{free:?}");
+        let (roomy, z_roomy) = solve(Some(free.num_grad_evaluations));
+        assert_eq!(
+            (roomy.exit_status, roomy.num_grad_evaluations, z_roomy),
+            (free.exit_status, free.num_grad_evaluations, z_free)
+        );
+        let budget = free.num_grad_evaluations / 2;
+        let (capped, z) = solve(Some(budget));
+        assert_eq!(
+            capped.exit_status,
+            ExitStatus::NotConvergedIterations,
+            "{capped:?}"
+        );
+        assert!(
+            capped.num_outer_iterations < free.num_outer_iterations,
+            "{capped:?}"
+        );
+        let used = capped.num_grad_evaluations;
+        assert!(
+            used >= budget && used < budget + LS_MAX_TRIALS + 1,
+            "{capped:?}"
+        );
+        assert!(z.iter().all(|v| v.is_finite()));
     }
 
     #[test]
@@ -1057,6 +1117,10 @@ mod tests {
             },
             Settings {
                 stationarity_tolerance: 0.0,
+                ..Settings::default()
+            },
+            Settings {
+                max_gradient_evaluations: Some(0),
                 ..Settings::default()
             },
             Settings {

@@ -29,7 +29,7 @@ const GAMMA_L_COEFF: f64 = 0.95;
 /// beta in sigma = beta (1 - gamma L) / (2 gamma).
 const LS_BETA: f64 = 0.05;
 /// Line-search trials tau = 1, 1/2, ..., 1/2^(LS_MAX_TRIALS - 1), then tau = 0.
-const LS_MAX_TRIALS: usize = 6;
+pub(crate) const LS_MAX_TRIALS: usize = 6;
 /// Relative slack of the Lipschitz check: absorbs rounding errors in psi.
 const LIPSCHITZ_REL_SLACK: f64 = 1e-6;
 /// Maximum L doublings in one Lipschitz check.
@@ -65,6 +65,10 @@ pub struct PanocSettings {
     pub stationarity_tolerance: f64,
     /// Iteration cap.
     pub max_iterations: usize,
+    /// Gradient evaluations this run may start (usize::MAX = no budget): checked before each
+    /// iteration, so a run ends at most one iteration's evaluations (2 + the line search's
+    /// trials) past it, NotConvergedIterations.
+    pub max_gradient_evaluations: usize,
 }
 
 /// Result of one PANOC run (the solution itself is written into the caller's z).
@@ -576,7 +580,9 @@ pub fn panoc_solve<P: Problem>(
             {
                 break ExitStatus::Converged;
             }
-            if iterations >= settings.max_iterations {
+            if iterations >= settings.max_iterations
+                || engine.cache.num_grad >= settings.max_gradient_evaluations
+            {
                 break ExitStatus::NotConvergedIterations;
             }
             if deadline.is_some_and(|t| Instant::now() >= t) {
@@ -618,6 +624,7 @@ mod tests {
             tolerance: tol,
             stationarity_tolerance: f64::INFINITY,
             max_iterations: iters,
+            max_gradient_evaluations: usize::MAX,
         }
     }
 
@@ -648,6 +655,54 @@ mod tests {
         // L-BFGS should need far fewer iterations than projected gradient.
         assert!(rep.iterations < 200, "{rep:?}");
         assert!(rep.num_grad <= 2 + rep.iterations * (LS_MAX_TRIALS + 1));
+    }
+
+    /// The gradient budget ends the run at the first iteration that starts with the budget
+    /// spent, NotConvergedIterations, at most one iteration's evaluations past it.
+    #[test]
+    fn gradient_budget_ends_the_run() {
+        let p = || Rosenbrock {
+            lo: [f64::NEG_INFINITY; 2],
+            hi: [f64::INFINITY; 2],
+        };
+        let mut cache = PanocCache::new(2, 10);
+        let mut z_free = [-1.2, 1.0];
+        let free = panoc_solve(
+            &mut p(),
+            &[],
+            0.0,
+            &mut z_free,
+            &mut cache,
+            &settings(1e-10, 2000),
+            None,
+        )
+        .unwrap();
+        assert!(free.num_grad > 30, "{free:?}");
+        for budget in [1, 10, 25] {
+            let capped = PanocSettings {
+                max_gradient_evaluations: budget,
+                ..settings(1e-10, 2000)
+            };
+            let mut z = [-1.2, 1.0];
+            let rep = panoc_solve(&mut p(), &[], 0.0, &mut z, &mut cache, &capped, None).unwrap();
+            assert_eq!(
+                rep.exit_status,
+                ExitStatus::NotConvergedIterations,
+                "{rep:?}"
+            );
+            assert!(rep.num_grad >= budget.min(2), "{rep:?}");
+            assert!(rep.num_grad < budget.max(2) + LS_MAX_TRIALS + 1, "{rep:?}");
+            assert!(z.iter().all(|v| v.is_finite()));
+        }
+        // A budget the run does not reach changes nothing, bit for bit.
+        let roomy = PanocSettings {
+            max_gradient_evaluations: free.num_grad,
+            ..settings(1e-10, 2000)
+        };
+        let mut z = [-1.2, 1.0];
+        let rep = panoc_solve(&mut p(), &[], 0.0, &mut z, &mut cache, &roomy, None).unwrap();
+        assert_eq!(rep, free);
+        assert_eq!(z, z_free);
     }
 
     #[test]
