@@ -558,6 +558,7 @@ def _fly(
     "other, and report the speed-up (default: the build's threads).",
 )
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
+@OVERRIDES
 def bench_cmd(
     agents: str,
     steps: int | None,
@@ -569,8 +570,10 @@ def bench_cmd(
     scenarios: tuple[str, ...],
     threads: str | None,
     no_plots: bool,
+    overrides: tuple[str, ...],
 ) -> None:
-    """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
+    """Reproduce the paper's timing table (formation scenario) for each Na, and beat it.
+    ``--set`` applies to every case, on top of its configuration (e.g. an opt-in setting)."""
     from codegen.sim.bench import (
         bench_cases,
         case_steps,
@@ -583,7 +586,11 @@ def bench_cmd(
 
     counts: list[int | None] = [None] if threads is None else list(parse_threads(threads))
     cases = bench_cases(
-        configs or ("paper", "default"), parse_agents(agents), scenarios or ("line",), counts
+        configs or ("paper", "default"),
+        parse_agents(agents),
+        scenarios or ("line",),
+        counts,
+        overrides,
     )
     rows = []
     for case in cases:
@@ -612,7 +619,7 @@ def bench_cmd(
             f"{u['speedup_mean']:.2f}x (means), {u['speedup_median_step']:.2f}x (median step), "
             f"identical flights: {'yes' if u['identical'] else 'NO'}"
         )
-    write_bench(rows, Path(out), seed, steps, plots=not no_plots)
+    write_bench(rows, Path(out), seed, steps, plots=not no_plots, overrides=overrides)
     click.echo(f"results: {Path(out) / 'bench.md'}")
 
 

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from codegen.errors import ProblemFileError
 from codegen.sim.bench import (
     CONFIGS,
     PAPER_TABLE,
@@ -15,6 +16,7 @@ from codegen.sim.bench import (
     parse_threads,
     run_bench,
     speedups,
+    to_markdown,
 )
 
 
@@ -155,3 +157,38 @@ def test_bench_reports_line_and_grid_side_by_side(tmp_path):
     ]
     md = (out / "bench.md").read_text()
     assert "## `default`" in md and "## `default, grid`" in md
+
+
+def test_bench_set_applies_to_every_case_and_bad_keys_are_named(tmp_path):
+    """`cnmpc-gen bench --set KEY=VALUE`: every case's problem takes the override on top of
+    its configuration; bench.md says so; a key the problem file does not take fails before
+    anything is built, naming it."""
+    cases = bench_cases(
+        ["paper", "default"],
+        [3],
+        ["line", "grid"],
+        overrides=["solver.max_gradient_evaluations=50"],
+    )
+    assert len(cases) == 4
+    for case in cases:
+        spec = case_spec(case)
+        assert spec.solver.max_gradient_evaluations == 50 and spec.agents == 3
+    assert case_spec(cases[0]).solver.method == "penalty"  # the configuration still applies
+    with pytest.raises(ProblemFileError, match="solver.max_gradient_evaluation"):
+        bench_cases(["default"], [3], overrides=["solver.max_gradient_evaluation=50"])
+    meta = {"date": "today", "machine": "this one", "seed_text": "seed 0"}
+    md = to_markdown([], {**meta, "overrides": ["solver.max_gradient_evaluations=50"]})
+    assert "`--set solver.max_gradient_evaluations=50`" in md
+
+
+def test_bench_cli_rejects_a_bad_set_with_exit_2(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    r = CliRunner().invoke(
+        main, ["bench", "--agents", "2", "--set", "solver.nope=1", "--out", str(tmp_path / "b")]
+    )
+    assert r.exit_code == 2, r.output
+    assert "solver.nope" in r.output
+    assert not (tmp_path / "b").exists()

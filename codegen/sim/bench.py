@@ -71,12 +71,14 @@ SCENARIOS = ("line", "grid")
 @dataclass(frozen=True)
 class BenchCase:
     """One (configuration, scenario, Na, threads) cell of the benchmark; `threads` None: the
-    build's default."""
+    build's default; `overrides`: the user's ``--set KEY=VALUE`` on top of the
+    configuration's (every case of a run has the same)."""
 
     config: str
     agents: int
     scenario: str = "line"
     threads: int | None = None
+    overrides: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
@@ -175,7 +177,12 @@ def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
 def case_spec(case: BenchCase):
     """The problem one case flies: the formation at Na agents with the case's settings, on the
     line or on ``problems/scenarios/grid.yaml``."""
-    overrides = [f"agents={case.agents}", "solver.max_time_ms=null", *CONFIGS[case.config]]
+    overrides = [
+        f"agents={case.agents}",
+        "solver.max_time_ms=null",
+        *CONFIGS[case.config],
+        *case.overrides,
+    ]
     spec = load_problem(PROBLEM, overrides)
     if case.scenario == "line":
         return spec
@@ -282,6 +289,9 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
         "paper's numbers were measured on other hardware.",
         "",
     ]
+    if meta.get("overrides"):
+        sets = " ".join(f"`--set {o}`" for o in meta["overrides"])
+        lines += [f"Every case with {sets} on top of its configuration.", ""]
     for config in dict.fromkeys(_label(r) for r in rows):
         lines += [
             f"## `{config}`",
@@ -460,29 +470,40 @@ def bench_cases(
     agents: Sequence[int],
     scenarios: Sequence[str] = ("line",),
     threads: Sequence[int | None] = (None,),
+    overrides: Sequence[str] = (),
 ) -> list[BenchCase]:
     """Every (configuration, scenario, Na, threads) cell in run order (the thread counts of
-    one flight one after the other, so that their speed-up is measured under the same load);
-    ValueError on an unknown configuration or scenario."""
+    one flight one after the other, so that their speed-up is measured under the same load),
+    each with the user's `overrides`; ValueError on an unknown configuration or scenario,
+    ProblemFileError (naming the key) on an override the problem file does not take."""
     for config in configs:
         if config not in CONFIGS:
             raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
     for scenario in scenarios:
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
-    return [
-        BenchCase(config, na, scenario, t)
+    cases = [
+        BenchCase(config, na, scenario, t, tuple(overrides))
         for config in configs
         for scenario in scenarios
         for na in agents
         for t in threads
     ]
+    for case in {c.flight: c for c in cases}.values():
+        case_spec(case)  # a bad --set fails here, before anything is built or flown
+    return cases
 
 
 def write_bench(
-    rows: Sequence[dict], out: Path, seed: int, steps: int | None, plots: bool = True
+    rows: Sequence[dict],
+    out: Path,
+    seed: int,
+    steps: int | None,
+    plots: bool = True,
+    overrides: Sequence[str] = (),
 ) -> list[Path]:
-    """bench.json, bench.md and (optionally) the figures in `out`; returns the paths."""
+    """bench.json, bench.md and (optionally) the figures in `out`; returns the paths.
+    `overrides`: the run's ``--set`` (recorded in both files)."""
     out.mkdir(parents=True, exist_ok=True)
     meta = {
         "date": time.strftime("%Y-%m-%d %H:%M"),
@@ -490,6 +511,7 @@ def write_bench(
         "seed_text": f"seed {seed}",
         "steps": steps,
         "machine": _machine(),
+        "overrides": list(overrides),
     }
     paths = [out / "bench.json", out / "bench.md"]
     paths[0].write_text(json.dumps({"meta": meta, "rows": list(rows)}, indent=2) + "\n")
@@ -511,14 +533,15 @@ def run_bench(
     plots: bool = True,
     scenarios: Sequence[str] = ("line",),
     threads: Sequence[int | None] = (None,),
+    overrides: Sequence[str] = (),
 ) -> list[dict]:
     """Run every (config, Na) case and write the results into `out` (no output of its own:
     the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
     rows = [
         run_case(case, steps, seed, crate_root, baseline_steps if baseline == "ipopt" else 0)
-        for case in bench_cases(configs, agents, scenarios, threads)
+        for case in bench_cases(configs, agents, scenarios, threads, overrides)
     ]
-    write_bench(rows, out, seed, steps, plots)
+    write_bench(rows, out, seed, steps, plots, overrides)
     return rows
 
 
