@@ -87,6 +87,7 @@ solver:
   tolerance: 1.0e-4            # PANOC fixed-point residual
   initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
   stationarity_tolerance: null # also need ||r||_inf / gamma below this to stop; null = off
+  cap_stationarity_tolerance: null # the same at the penalty cap only; null = off
   infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)

@@ -24,8 +24,8 @@ obstacles:
   capacity: 4              # cylinder slots; a family's cylinder count is clipped to this
   margin: 0.1              # plan with every radius + 0.1 m (the paper: 0), m
 
-# cnmpc-gen's recommended solver settings, as in formation.yaml (docs/solver.md); the paper's
-# are the schema defaults.
+# cnmpc-gen's recommended solver settings, as in formation.yaml (docs/solver.md), plus the
+# stationarity test at the penalty cap; the paper's are the schema defaults.
 solver:
   method: alm
   scaling: normalized
@@ -35,6 +35,10 @@ solver:
   max_inner_iterations: 150
   warm_start_duals: true
   unreachable_ratio: 0.9
+  # At c = max_penalty PANOC also needs ||r||_inf / gamma <= 100: 20-25 % fewer unconverged
+  # steps at the same work on these families; not in formation.yaml, where it doubles the
+  # work (docs/solver.md, "A stationarity test at the penalty cap").
+  cap_stationarity_tolerance: 100.0
 
 scenario:
   seed: 0                  # plant-noise seed (not the layout)

@@ -227,6 +227,10 @@ def test_line_generator_defaults_and_axis():
             "p.yaml:3: solver.max_gradient_evaluations: must be >= 1, got 0",
         ),
         (
+            "name: x\nsolver:\n  cap_stationarity_tolerance: 0\n",
+            "p.yaml:3: solver.cap_stationarity_tolerance: must be > 0, got 0.0",
+        ),
+        (
             "name: x\nsolver:\n  stationarity_tolerance: -1\n",
             "p.yaml:3: solver.stationarity_tolerance: must be > 0, got -1.0",
         ),
@@ -296,8 +300,8 @@ def test_unknown_keys_did_you_mean():
         "p.yaml:6: solver.qqq: unknown key 'qqq' (valid keys: method, initial_penalty, "
         "penalty_update_factor, max_penalty, max_outer_iterations, max_inner_iterations, "
         "max_gradient_evaluations, tolerance, initial_tolerance, stationarity_tolerance, "
-        "infeasibility_tolerance, lbfgs_memory, max_time_ms, threads, scaling, "
-        "warm_start_duals, unreachable_ratio)",
+        "cap_stationarity_tolerance, infeasibility_tolerance, lbfgs_memory, max_time_ms, "
+        "threads, scaling, warm_start_duals, unreachable_ratio)",
         "p.yaml:7: weights.qx: unknown key 'qx'; did you mean 'Qx'?",
     ]
 

@@ -412,7 +412,10 @@ def test_random_yaml_loads():
     spec = load_problem(RANDOM)
     formation = load_problem(PROBLEMS / "formation.yaml")
     assert spec.obstacles.capacity >= 4
-    assert spec.solver == formation.solver  # the recommended settings
+    # the recommended settings, plus the stationarity test at the penalty cap (docs/solver.md)
+    assert spec.solver.cap_stationarity_tolerance == 100.0
+    assert formation.solver.cap_stationarity_tolerance is None
+    assert dataclasses.replace(spec.solver, cap_stationarity_tolerance=None) == formation.solver
     assert spec.separation == formation.separation
     assert spec.obstacles.margin == formation.obstacles.margin
     sc = spec.scenario

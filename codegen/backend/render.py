@@ -144,6 +144,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
             "tolerance": rust_float(s.tolerance),
             "initial_tolerance": rust_option_float(s.initial_tolerance),
             "stationarity_tolerance": rust_option_float(s.stationarity_tolerance),
+            "cap_stationarity_tolerance": rust_option_float(s.cap_stationarity_tolerance),
             "max_inner_iterations": s.max_inner_iterations,
             "max_outer_iterations": s.max_outer_iterations,
             "max_gradient_evaluations": (

@@ -739,6 +739,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         "PANOC also needs ||r||_inf / gamma (the projected gradient) below this to stop; "
         "null: ||r||_inf alone (OpEn's test).",
     ),
+    "solver.cap_stationarity_tolerance": Leaf(
+        Nullable(F_POS),
+        "The same test for the inner problems at the penalty cap (c = max_penalty) only; "
+        "null: off.",
+    ),
     "solver.infeasibility_tolerance": Leaf(
         F_POS, "Outer loop stops when ||F(z)||_inf is below this."
     ),

@@ -267,6 +267,8 @@ class SolverSpec(_Spec):
     initial_tolerance: float | None = None  # first inner problem; None: same as tolerance
     # PANOC also needs ||r||_inf / gamma below this to stop (docs/solver.md); None: off
     stationarity_tolerance: float | None = None
+    # the same test for the inner problems at the penalty cap only; None: off
+    cap_stationarity_tolerance: float | None = None
     infeasibility_tolerance: float = 1e-3  # on ||F||_inf
     lbfgs_memory: int = 10
     max_time_ms: float | None = 50.0  # per solve; None: no limit

@@ -60,6 +60,7 @@ pub fn default_settings() -> Settings {
     Settings {
         tolerance: TOLERANCE,
         stationarity_tolerance: STATIONARITY_TOLERANCE.unwrap_or(f64::INFINITY),
+        cap_stationarity_tolerance: CAP_STATIONARITY_TOLERANCE.unwrap_or(f64::INFINITY),
         max_inner_iterations: MAX_INNER_ITERATIONS,
         max_outer_iterations: MAX_OUTER_ITERATIONS,
         initial_penalty: INITIAL_PENALTY,

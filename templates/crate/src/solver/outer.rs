@@ -52,6 +52,11 @@ pub struct Settings {
     /// Every inner problem also needs ||r||_inf / gamma <= this to converge (default
     /// infinity = off; see [`PanocSettings::stationarity_tolerance`]).
     pub stationarity_tolerance: f64,
+    /// Inner problems at the penalty cap (c >= `max_penalty`) need ||r||_inf / gamma <= this
+    /// (or `stationarity_tolerance` when smaller) to converge (default infinity = off). At the
+    /// cap only the multiplier updates make progress, and with gamma ~ 1 / c the residual
+    /// test alone ends those inner problems before they move the point.
+    pub cap_stationarity_tolerance: f64,
     /// PANOC iteration cap per inner problem (default 500).
     pub max_inner_iterations: usize,
     /// Number of inner problems at most (default 4, >= 1).
@@ -95,6 +100,7 @@ impl Default for Settings {
         Settings {
             tolerance: 1e-4,
             stationarity_tolerance: f64::INFINITY,
+            cap_stationarity_tolerance: f64::INFINITY,
             max_inner_iterations: 500,
             max_outer_iterations: 4,
             initial_penalty: 10.0,
@@ -123,6 +129,9 @@ impl Settings {
         // Infinity is allowed (off); NaN and non-positive values are not.
         if self.stationarity_tolerance.is_nan() || self.stationarity_tolerance <= 0.0 {
             return bad("stationarity_tolerance");
+        }
+        if self.cap_stationarity_tolerance.is_nan() || self.cap_stationarity_tolerance <= 0.0 {
+            return bad("cap_stationarity_tolerance");
         }
         if self.max_outer_iterations == 0 {
             return bad("max_outer_iterations");
@@ -294,7 +303,11 @@ impl OuterSolver {
         for k in 0..s.max_outer_iterations {
             let inner = PanocSettings {
                 tolerance: tol,
-                stationarity_tolerance: s.stationarity_tolerance,
+                stationarity_tolerance: if c >= s.max_penalty {
+                    s.stationarity_tolerance.min(s.cap_stationarity_tolerance)
+                } else {
+                    s.stationarity_tolerance
+                },
                 max_iterations: s.max_inner_iterations,
                 max_gradient_evaluations: s.max_gradient_evaluations.map_or(usize::MAX, |b| {
                     b.saturating_sub(report.num_grad_evaluations)
@@ -861,6 +874,40 @@ mod tests {
         assert!(z.iter().all(|v| v.is_finite()));
     }
 
+    /// At the penalty cap (here c = 1e5 from the start) gamma ~ 1 / (4 c): from (0, 0) the
+    /// residual test lets the solve "converge" on the constraint line 0.3 or more from the
+    /// optimum (1, 0), the cost gradient there still of order 1. `cap_stationarity_tolerance`
+    /// makes the inner problem at the cap run on to the optimum; below the cap it changes
+    /// nothing. (At c = 1e6 PANOC's stall test ends that valley walk first: the limit of a
+    /// first-order method at a large penalty, docs/solver.md.)
+    #[test]
+    fn cap_stationarity_runs_the_inner_problem_at_the_cap_to_the_optimum() {
+        let solve = |max_penalty: f64, cap_stat: f64| {
+            let settings = Settings {
+                initial_penalty: 1e5,
+                max_penalty,
+                cap_stationarity_tolerance: cap_stat,
+                ..Settings::default()
+            };
+            let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
+            let mut z = [0.0, 0.0];
+            let rep = solver
+                .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
+                .unwrap();
+            (rep, z)
+        };
+        let (plain, z) = solve(1e5, f64::INFINITY);
+        assert_eq!(plain.exit_status, ExitStatus::Converged, "{plain:?}");
+        assert!(dist_to_opt(&z) > 0.3, "{z:?}");
+        let (strict, z) = solve(1e5, 1e-3);
+        assert_eq!(strict.exit_status, ExitStatus::Converged, "{strict:?}");
+        assert!(dist_to_opt(&z) < 1e-3, "{z:?}");
+        // Below the cap (no cap at all) the setting is inert.
+        let (a, za) = solve(f64::INFINITY, f64::INFINITY);
+        let (b, zb) = solve(f64::INFINITY, 1e-3);
+        assert_eq!((a.num_grad_evaluations, za), (b.num_grad_evaluations, zb));
+    }
+
     #[test]
     fn time_limit() {
         let settings = Settings {
@@ -1121,6 +1168,10 @@ mod tests {
             },
             Settings {
                 max_gradient_evaluations: Some(0),
+                ..Settings::default()
+            },
+            Settings {
+                cap_stationarity_tolerance: -1.0,
                 ..Settings::default()
             },
             Settings {
