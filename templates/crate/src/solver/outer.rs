@@ -649,6 +649,16 @@ mod tests {
         ((z[0] - 1.0).powi(2) + z[1].powi(2)).sqrt()
     }
 
+    /// HalfPlane from (0, 0) with `settings`: the report and the final iterate.
+    fn solve_half_plane(settings: &Settings) -> (Report, [f64; 2]) {
+        let mut solver = OuterSolver::new(2, 1, settings).unwrap();
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
+            .unwrap();
+        (rep, z)
+    }
+
     /// Rosenbrock on [-2, hi[0]] x [-2, hi[1]] from the classic start (-1.2, 1): the report
     /// and the final iterate.
     fn solve_rosenbrock(settings: &Settings, hi: [f64; 2]) -> (Report, [f64; 2]) {
@@ -836,17 +846,11 @@ mod tests {
     #[test]
     fn gradient_budget_spans_the_outer_loop() {
         let solve = |budget: Option<usize>| {
-            let settings = Settings {
+            solve_half_plane(&Settings {
                 max_outer_iterations: 8,
                 max_gradient_evaluations: budget,
                 ..Settings::default()
-            };
-            let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
-            let mut z = [0.0, 0.0];
-            let rep = solver
-                .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
-                .unwrap();
-            (rep, z)
+            })
         };
         let (free, z_free) = solve(None);
         assert!(free.num_outer_iterations >= 3, "{free:?}");
@@ -883,18 +887,12 @@ mod tests {
     #[test]
     fn cap_stationarity_runs_the_inner_problem_at_the_cap_to_the_optimum() {
         let solve = |max_penalty: f64, cap_stat: f64| {
-            let settings = Settings {
+            solve_half_plane(&Settings {
                 initial_penalty: 1e5,
                 max_penalty,
                 cap_stationarity_tolerance: cap_stat,
                 ..Settings::default()
-            };
-            let mut solver = OuterSolver::new(2, 1, &settings).unwrap();
-            let mut z = [0.0, 0.0];
-            let rep = solver
-                .solve(&mut HalfPlane::new(), &mut z, &SolveOptions::default())
-                .unwrap();
-            (rep, z)
+            })
         };
         let (plain, z) = solve(1e5, f64::INFINITY);
         assert_eq!(plain.exit_status, ExitStatus::Converged, "{plain:?}");
