@@ -174,6 +174,8 @@ def test_bench_set_applies_to_every_case_and_bad_keys_are_named(tmp_path):
         spec = case_spec(case)
         assert spec.solver.max_gradient_evaluations == 50 and spec.agents == 3
     assert case_spec(cases[0]).solver.method == "penalty"  # the configuration still applies
+    with pytest.raises(ValueError, match="--set agents=9: the benchmark takes the agent"):
+        bench_cases(["default"], [3], overrides=["agents=9"])
     with pytest.raises(ProblemFileError, match="solver.max_gradient_evaluation"):
         bench_cases(["default"], [3], overrides=["solver.max_gradient_evaluation=50"])
     meta = {"date": "today", "machine": "this one", "seed_text": "seed 0"}

@@ -482,6 +482,9 @@ def bench_cases(
     for scenario in scenarios:
         if scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
+    for o in overrides:
+        if o.partition("=")[0].strip() == "agents":
+            raise ValueError(f"--set {o}: the benchmark takes the agent counts from --agents")
     cases = [
         BenchCase(config, na, scenario, t, tuple(overrides))
         for config in configs

@@ -66,8 +66,8 @@ pub struct PanocSettings {
     /// Iteration cap.
     pub max_iterations: usize,
     /// Gradient evaluations this run may start (usize::MAX = no budget): checked before each
-    /// iteration, so a run ends at most one iteration's evaluations (2 + the line search's
-    /// trials) past it, NotConvergedIterations.
+    /// iteration, so a run ends at most one iteration's evaluations (the line search's 6
+    /// trials and the fallback step) past it, NotConvergedIterations.
     pub max_gradient_evaluations: usize,
 }
 
