@@ -558,7 +558,14 @@ def _fly(
     "other, and report the speed-up (default: the build's threads).",
 )
 @click.option("--no-plots", is_flag=True, help="Skip the figures.")
-@OVERRIDES
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a key of the problem file in every case, on top of its configuration, "
+    "e.g. --set solver.max_gradient_evaluations=150 (the agent counts come from --agents).",
+)
 def bench_cmd(
     agents: str,
     steps: int | None,
@@ -572,8 +579,7 @@ def bench_cmd(
     no_plots: bool,
     overrides: tuple[str, ...],
 ) -> None:
-    """Reproduce the paper's timing table (formation scenario) for each Na, and beat it.
-    ``--set`` applies to every case, on top of its configuration (e.g. an opt-in setting)."""
+    """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
     from codegen.sim.bench import (
         bench_cases,
         case_steps,
