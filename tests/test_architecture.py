@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
 from conftest import ROOT
 
 PACKAGE = ROOT / "codegen"
@@ -138,3 +139,21 @@ def test_errors_defined_once():
                 ) and not node.name.startswith("_"):
                     others.append(f"{name}: class {node.name}")
     assert not others, "define these in codegen/errors.py:\n" + "\n".join(others)
+
+
+def test_pyproject_packages_list_every_python_package_and_template_folder():
+    """Every folder of codegen/ and templates/ is a package in pyproject.toml: setuptools
+    installs a folder's files only through a listed package and warns at every install
+    about an importable folder it was not told about."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    roots = {name: ROOT / path for name, path in config["package-dir"].items()}
+    expected = set()
+    for name, root in roots.items():
+        for folder in [root, *sorted(p for p in root.rglob("*") if p.is_dir())]:
+            if folder.name == "__pycache__" or "__pycache__" in folder.parts:
+                continue
+            expected.add(".".join([name, *folder.relative_to(root).parts]))
+    assert expected == listed, (sorted(expected - listed), sorted(listed - expected))
