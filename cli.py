@@ -927,6 +927,75 @@ def view_cmd(run_dir: str, no_open: bool) -> None:
         webbrowser.open(path.resolve().as_uri())
 
 
+# --------------------------------------------------------------------------- audit
+
+
+def _audit_logs(paths: tuple[str, ...]) -> list[Path]:
+    """Run folders from PATHs: a folder holding log.json, or a campaign folder (its kept
+    logs, logs/*/log.json)."""
+    from codegen.sim.log import LOG_NAME
+
+    found: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if (p / LOG_NAME).is_file():
+            found.append(p)
+            continue
+        kept = sorted(q.parent for q in (p / "logs").glob(f"*/{LOG_NAME}"))
+        if not kept:
+            raise BadInput(
+                f"{raw}: no {LOG_NAME} and no logs/*/{LOG_NAME} (a folder written by "
+                "cnmpc-gen simulate, or a campaign folder)"
+            )
+        found.extend(kept)
+    return found
+
+
+@main.command("audit")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option(
+    "--every",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Audit every K-th step (IPOPT costs 0.1-1 s per step).",
+)
+@click.option(
+    "--tolerance",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Violation above which a step's OCP is infeasible "
+    "(default: the flight's solver.infeasibility_tolerance).",
+)
+def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> None:
+    """Tell solver failures from infeasible problems: re-solve the steps of flights with the
+    exact optimum (IPOPT) at their own states and planning sets.
+
+    PATHS are run folders (log.json) or campaign folders (their kept logs). Writes audit.md and
+    audit.json into each run folder and prints the table of exit status against verdict,
+    pooled over all PATHS."""
+    from codegen.sim.audit import audit_log, audit_summary, format_audit, write_audit
+    from codegen.sim.log import SimLog
+
+    runs = _audit_logs(paths)
+    pooled = []
+    tol = tolerance
+    for run in runs:
+        log = SimLog.load(run)
+        with click.progressbar(
+            length=len(range(0, log.steps, every)), label=f"audit {run}", file=sys.stderr
+        ) as bar:
+            steps = audit_log(log, every, tolerance, lambda i, n: bar.update(1))
+        tol = log.spec().solver.infeasibility_tolerance if tolerance is None else tolerance
+        summary = audit_summary(steps, tol)
+        _, md = write_audit(steps, summary, run, str(run))
+        click.echo(f"audit: {md}", err=True)
+        pooled.extend(steps)
+    title = str(runs[0]) if len(runs) == 1 else f"{len(runs)} flights, pooled"
+    assert tol is not None
+    click.echo(format_audit(audit_summary(pooled, tol), title), nl=False)
+
+
 # --------------------------------------------------------------------------- serve
 
 

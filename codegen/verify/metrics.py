@@ -144,6 +144,36 @@ def separation_shortfall(positions: np.ndarray, r_safety: float, half_height: fl
     return max(float(r_safety - dist.min()), 0.0) if dist.size else 0.0
 
 
+def separation_depth(positions: np.ndarray, r_safety: float, half_height: float) -> np.ndarray:
+    """Per row of positions (T, Na, 3): how far the deepest pair is inside the finite
+    separation cylinder, min(r_safety - horizontal distance, half_height - |dz|), the distance
+    it must move to leave it (0 when no pair is inside). Unlike
+    :func:`separation_shortfall` (the horizontal shortfall, a conservative safety figure), a
+    pair passing one above the other just inside the vertical edge is only that far inside."""
+    pos = np.asarray(positions, float)
+    na = pos.shape[1]
+    if na < 2:
+        return np.zeros(pos.shape[0])
+    i, k = np.triu_indices(na, 1)
+    d = pos[:, i] - pos[:, k]
+    depth = np.minimum(r_safety - np.hypot(d[..., 0], d[..., 1]), half_height - np.abs(d[..., 2]))
+    return np.maximum(depth.max(axis=1), 0.0)
+
+
+def obstacle_depth(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Per row of positions (T, Na, 3): the deepest point's distance inside an active cylinder
+    (rows ox oy oz r l, radius grown by `margin`), min(radial, axial) depth; 0 outside all."""
+    pos = np.asarray(positions, float)
+    out = np.zeros(pos.shape[0])
+    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, 5):
+        if r <= 0:
+            continue
+        radial = r + margin - np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
+        axial = length / 2 - np.abs(pos[..., 2] - oz)
+        out = np.maximum(out, np.minimum(radial, axial).max(axis=1))
+    return out
+
+
 def rate_excess(inputs: np.ndarray, u_prev: np.ndarray, rate_max) -> float:
     """Largest |delta| - limit of phi_ref, theta_ref; inputs (T, Na, 3), u_prev (Na, 3)."""
     u = np.asarray(inputs, float)

@@ -1,0 +1,296 @@
+"""Which steps of a flight could converge at all: the exact optimum on the flight's own states.
+
+A step that ends ``NotConverged*`` or ``ConvergedUnreachable`` is a solver failure only if its
+OCP had a solution meeting the planning constraints. Plant noise often puts the measured state
+where none exists (a pair already inside the planning cylinder, whose first predicted
+positions no input can move), and then any solver must leave a violation. The audit tells the
+two apart: for every audited step of a closed-loop log it solves the OCP at the parameter the
+controller sent with IPOPT (:class:`codegen.verify.ipopt.IpoptReference`: the crate's own
+planning sets, i.e. the hard radii with their margins, finite cylinders, the half-height plus
+its vertical margin, and L1 slacks priced at ``SLACK_WEIGHT`` so that it always answers), and
+computes in NumPy, from the inputs IPOPT returns, how far that plan violates the planning sets.
+Above ``solver.infeasibility_tolerance`` the step's OCP is *infeasible*: the exact plan, a
+local minimiser of cost plus L1 violation warm-started like a controller (as any NMPC
+solver's answer is local), does not meet the sets.
+
+IPOPT is a local solver: when the log has the flight's own plans (``--log-predictions``) and
+one violates the sets less than IPOPT's, the verdict takes it (and the step is counted as
+``exact_beaten``). The report crosses the flight's exit statuses with that verdict.
+Adaptive margins (``separation.recovery``) plan per pair with sets IPOPT does not model:
+refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codegen.sim.bench import parameters_from_log
+from codegen.sim.log import SimLog
+from codegen.spec.layout import Layout
+from codegen.spec.models import ProblemSpec
+from codegen.verify import metrics
+from codegen.verify.ipopt import IpoptReference
+
+__all__ = [
+    "AUDIT_JSON",
+    "AUDIT_MD",
+    "FIXED_STATES",
+    "AuditStep",
+    "audit_log",
+    "audit_summary",
+    "format_audit",
+    "load_audit",
+    "plan_violations",
+    "write_audit",
+]
+
+AUDIT_JSON = "audit.json"
+AUDIT_MD = "audit.md"
+#: Predicted states j = 1..FIXED_STATES that no input can move by more than 0.3 mm (forward
+#: Euler: the position at j = 1 depends on x0 alone, at j = 2 on the thrust along the current
+#: tilt; docs/solver.md "Unreachable terms"). A violation there comes with the state.
+FIXED_STATES = 2
+_CONVERGED = "Converged"
+#: By how much (m) the flight's own plan must violate less than the exact one to count as
+#: better (IPOPT solves to 1e-6; the plans are compared at the positions only).
+_BEATEN = 1e-4
+
+
+@dataclass(frozen=True)
+class AuditStep:
+    """One audited step. Violations of the planning sets: depth inside a cylinder in metres
+    (the distance to leave it, radial or vertical), rate excess in radians."""
+
+    k: int
+    status: str  #: the flight's exit status at this step
+    exact_violation: float  #: the exact plan's largest violation, j = 1..N
+    exact_violation_late: float  #: the same over j > FIXED_STATES (inputs can act there)
+    exact_status: str  #: IPOPT's return status
+    exact_ms: float
+    plan_violation: float  #: the flight's own plan (separation and obstacles; NaN if unlogged)
+    #: the least of the two plans' violations above the tolerance: neither meets the sets
+    infeasible: bool
+    #: the flight's plan violates less than the exact one (IPOPT's local minimum is worse)
+    exact_beaten: bool = False
+
+
+def plan_violations(
+    spec: ProblemSpec, ref: IpoptReference, p: np.ndarray, z: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Per predicted state j = 1..N the depth of plan (p, z) inside ``ref``'s planning
+    cylinders (separation and obstacles; :func:`codegen.verify.metrics.separation_depth`),
+    and the largest rate excess after the first step."""
+    lay = ref.layout
+    blocks = lay.unpack_p(p)
+    xs = metrics.predicted_states(spec, p, z)[1:, :, :3]
+    per_j = _position_violations(xs, blocks["obstacles"], ref)
+    u = lay.z_to_inputs(z)
+    # The first step's rate limits are hard in the crate (part of its box): only later ones.
+    rate = metrics.rate_excess(u[1:], u[0], spec.inputs.rate_max) if len(u) > 1 else 0.0
+    return per_j, rate
+
+
+def _position_violations(xs: np.ndarray, obstacles: np.ndarray, ref: IpoptReference) -> np.ndarray:
+    """Per state of xs (N, Na, 3): the deepest pair or point inside a planning cylinder, as
+    the distance it must move to leave it (radial or vertical, whichever is shorter)."""
+    return np.maximum(
+        metrics.separation_depth(xs, ref.r_safety, ref.half_height),
+        metrics.obstacle_depth(xs, obstacles, ref.obstacle_margin),
+    )
+
+
+def audit_log(
+    log: SimLog,
+    every: int = 1,
+    tolerance: float | None = None,
+    progress: Any = None,
+) -> list[AuditStep]:
+    """Audit steps 0, every, 2 every, ... of ``log`` (see the module docstring).
+
+    IPOPT is warm-started from its previous answer shifted by ``every`` steps (hover first), as
+    an MPC controller would run it. ``tolerance``: the verdict's threshold (default the log's
+    ``solver.infeasibility_tolerance``). Raises ValueError for adaptive margins or a bad
+    ``every``."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    spec = log.spec()
+    if spec.separation.recovery is not None:
+        raise ValueError(
+            "separation.recovery: adaptive margins plan per pair with sets the exact solver "
+            "does not model; audit a flight with fixed or soft margins"
+        )
+    tol = spec.solver.infeasibility_tolerance if tolerance is None else float(tolerance)
+    if not tol > 0:
+        raise ValueError(f"tolerance must be > 0, got {tol}")
+    lay = Layout.from_spec(spec)
+    ref = IpoptReference(spec, tol=1e-6)
+    ps = parameters_from_log(log, lay)
+    na, n = spec.agents, spec.horizon.N
+    z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), n * na)
+    shift = min(every, n) * 3 * na
+    out = []
+    ks = range(0, log.steps, every)
+    for c, k in enumerate(ks):
+        r = ref.solve(ps[k], z)
+        per_j, rate = plan_violations(spec, ref, ps[k], r.z)
+        exact = max(float(per_j.max(initial=0.0)), rate)
+        late = max(float(per_j[FIXED_STATES:].max(initial=0.0)), rate)
+        own = float("nan")
+        if log.predictions is not None and np.all(np.isfinite(log.predictions[k])):
+            own = float(
+                _position_violations(log.predictions[k], log.obstacles, ref).max(initial=0.0)
+            )
+        beaten = bool(np.isfinite(own) and own < exact - _BEATEN)
+        out.append(
+            AuditStep(
+                k=k,
+                status=str(log.exit_status[k]),
+                exact_violation=exact,
+                exact_violation_late=late,
+                exact_status=r.status,
+                exact_ms=r.solve_time_ms,
+                plan_violation=own,
+                infeasible=min(exact, own if beaten else exact) > tol,
+                exact_beaten=beaten,
+            )
+        )
+        z = np.concatenate([r.z[shift:], np.tile(r.z[-3 * na :], min(every, n))])
+        if progress is not None:
+            progress(c + 1, len(ks))
+    return out
+
+
+def _share(n: int, total: int) -> float:
+    return n / total if total else float("nan")
+
+
+def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
+    """Pooled counts: exit status x verdict, and the shares the report quotes."""
+    total = len(steps)
+    table = Counter((s.status, s.infeasible) for s in steps)
+    feas = [s for s in steps if not s.infeasible]
+    failed = [s for s in feas if s.status != _CONVERGED]
+    infeas = [s for s in steps if s.infeasible]
+    fixed_only = [s for s in infeas if s.exact_violation_late <= tolerance]
+    converged_infeasible = [s for s in infeas if s.status == _CONVERGED]
+    excess = [
+        s.plan_violation - s.exact_violation
+        for s in infeas
+        if np.isfinite(s.plan_violation) and s.status != _CONVERGED
+    ]
+    return {
+        "steps": total,
+        "tolerance": tolerance,
+        "table": {
+            status: {
+                "feasible": table.get((status, False), 0),
+                "infeasible": table.get((status, True), 0),
+            }
+            for status in sorted({s.status for s in steps})
+        },
+        "infeasible_share": _share(len(infeas), total),
+        "infeasible_fixed_only_share": _share(len(fixed_only), total),
+        "failed_on_feasible_share": _share(len(failed), total),
+        "failed_on_feasible_of_feasible": _share(len(failed), len(feas)),
+        "converged_on_infeasible": len(converged_infeasible),
+        "exact_beaten": sum(s.exact_beaten for s in steps),
+        "exact_not_solved": sum(
+            s.exact_status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level") for s in steps
+        ),
+        "plan_excess_on_infeasible_median": float(np.median(excess)) if excess else float("nan"),
+        "plan_excess_on_infeasible_max": float(np.max(excess)) if excess else float("nan"),
+        "worst_exact_violation": max((s.exact_violation for s in steps), default=0.0),
+    }
+
+
+def _pct(v: float) -> str:
+    return "-" if not np.isfinite(v) else f"{100 * v:.1f} %"
+
+
+def _mm(v: float) -> str:
+    return "-" if not np.isfinite(v) else f"{1e3 * v:.1f} mm"
+
+
+def format_audit(s: dict[str, Any], title: str) -> str:
+    """The report (markdown) of :func:`audit_summary`."""
+    lines = [
+        f"# Audit: {title}",
+        "",
+        f"{s['steps']} steps re-solved by IPOPT at the flight's own states and planning sets; "
+        f"*infeasible* = the exact plan violates them by more than {s['tolerance']:g} "
+        "(the exact optimum does not meet them either).",
+        "",
+        "| exit status | feasible OCP | infeasible OCP |",
+        "|---|---|---|",
+    ]
+    for status, row in s["table"].items():
+        lines.append(f"| {status} | {row['feasible']} | {row['infeasible']} |")
+    lines += [
+        "",
+        f"- Infeasible steps: {_pct(s['infeasible_share'])} "
+        f"({_pct(s['infeasible_fixed_only_share'])} of all steps with the violation only at "
+        f"j <= {FIXED_STATES}, which no input can move).",
+        f"- Not converged on a feasible OCP (solver failures): "
+        f"{_pct(s['failed_on_feasible_share'])} of all steps, "
+        f"{_pct(s['failed_on_feasible_of_feasible'])} of the feasible ones.",
+        f"- Converged although the exact plan is infeasible: {s['converged_on_infeasible']}.",
+        f"- On infeasible steps not converged, the flight's plan violates the planning sets by "
+        f"{_mm(s['plan_excess_on_infeasible_median'])} more than the exact plan (median; "
+        f"largest {_mm(s['plan_excess_on_infeasible_max'])}; separation and obstacles, only "
+        "when the log has predictions).",
+        f"- Worst exact violation: {_mm(s['worst_exact_violation'])}. IPOPT did not report "
+        f"success on {s['exact_not_solved']} steps; on {s['exact_beaten']} the flight's own "
+        "plan violated less than IPOPT's (a worse local minimum; the verdict then takes the "
+        "flight's plan).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_audit(
+    steps: list[AuditStep], summary: dict[str, Any], out_dir: str | Path, title: str
+) -> tuple[Path, Path]:
+    """Write ``audit.json`` (steps and summary) and ``audit.md`` into out_dir, atomically."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {"summary": summary, "steps": [asdict(s) for s in steps]}
+    paths = []
+    for name, text in (
+        (AUDIT_JSON, json.dumps(_finite(data), allow_nan=False) + "\n"),
+        (AUDIT_MD, format_audit(summary, title)),
+    ):
+        path = out / name
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths[0], paths[1]
+
+
+def load_audit(path: str | Path) -> list[AuditStep]:
+    """The steps of an ``audit.json`` (the file or its folder), as :func:`audit_log` returned
+    them (null back to NaN)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / AUDIT_JSON
+    rows = json.loads(p.read_text())["steps"]
+    nan = float("nan")
+    return [AuditStep(**{k: nan if v is None else v for k, v in r.items()}) for r in rows]
+
+
+def _finite(v: Any) -> Any:
+    """v with non-finite floats as None (strict JSON)."""
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v

@@ -1,0 +1,189 @@
+"""The audit (codegen.sim.audit, `cnmpc-gen audit`): the exact optimum on a flight's own states
+tells solver failures from infeasible problems."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import PROBLEMS
+
+from cli import main
+from codegen.sim.audit import (
+    AUDIT_JSON,
+    AUDIT_MD,
+    AuditStep,
+    audit_log,
+    audit_summary,
+    format_audit,
+    load_audit,
+    plan_violations,
+)
+from codegen.sim.log import SimLog
+from codegen.sim.loop import effective_spec, simulate
+from codegen.spec.layout import NX, Layout
+from codegen.spec.loader import load_problem
+from codegen.verify import metrics
+from codegen.verify.ipopt import IpoptReference
+
+HOVER = (9.82, 0.0, 0.0)
+
+
+def _two_agents(gap: float, dz: float = 0.0):
+    """Formation problem with 2 agents hovering `gap` apart (dz vertically), its p and the
+    hover plan z, and the exact reference with the problem's own planning sets."""
+    spec = load_problem(PROBLEMS / "formation.yaml", ["agents=2"])
+    lay = Layout.from_spec(spec)
+    x0 = np.zeros((2, NX))
+    x0[:, 2] = 1.0
+    x0[1, 1], x0[1, 2] = gap, 1.0 + dz
+    p = lay.pack_p(x0, np.tile(HOVER, (2, 1)), x0, np.zeros((1, 5)))
+    # Hover thrust holds altitude up to the drag-free model: the plan stays where it starts.
+    z = np.tile(HOVER, lay.n_z // 3)
+    return spec, p, z, IpoptReference(spec)
+
+
+def test_plan_violations_measure_the_planning_sets():
+    # r_safety 0.4 + margin 0.1: a hover 0.45 m apart is 0.05 m inside at every state.
+    spec, p, z, ref = _two_agents(0.45)
+    per_j, rate = plan_violations(spec, ref, p, z)
+    assert per_j.shape == (spec.horizon.N,)
+    np.testing.assert_allclose(per_j, 0.05, atol=1e-9)
+    assert rate == 0.0
+    # Far apart: nothing. One above the other by 1.08 m: inside L + vertical margin (1.1 m),
+    # 0.02 m from its vertical edge (the shorter way out).
+    assert plan_violations(spec, ref, *_two_agents(0.6)[1:3])[0].max() == 0.0
+    spec, p, z, ref = _two_agents(0.45, dz=1.08)
+    assert plan_violations(spec, ref, p, z)[0].max() == pytest.approx(0.02, abs=1e-6)
+    assert plan_violations(spec, ref, *_two_agents(0.45, dz=1.12)[1:3])[0].max() == 0.0
+    # A rate step after the first input (whose limits are hard) counts.
+    z2 = z.copy()
+    z2[3 * 2 * 3 + 1] = 0.2  # phi_ref of agent 0 at step 3: +0.2 against 0.07 rad
+    assert plan_violations(spec, ref, p, z2)[1] == pytest.approx(0.2 - 0.07)
+
+
+def test_depths_are_the_way_out_of_finite_cylinders():
+    pos = np.array([[[0, 0, 1.0], [0.1, 0, 1.95], [5, 5, 1]]])  # pair 0-1: 0.3 / 0.05 inside
+    np.testing.assert_allclose(metrics.separation_depth(pos, 0.4, 1.0), [0.05])
+    assert metrics.separation_shortfall(pos, 0.4, 1.0) == pytest.approx(0.3)
+    # Agent 1 is 0.05 m inside radially and axially, agent 0 0.034 m radially.
+    obstacle = np.array([[0.1, 0.3, 1.0, 0.35, 2.0], [0, 0, 1, 0, 2]])  # the second inactive
+    np.testing.assert_allclose(metrics.obstacle_depth(pos, obstacle), [0.05])
+    r0 = 0.35 - np.hypot(0.1, 0.3)
+    np.testing.assert_allclose(metrics.obstacle_depth(pos[:, :1], obstacle), [r0])
+    np.testing.assert_allclose(metrics.obstacle_depth(pos, obstacle, margin=0.1), [r0 + 0.1])
+    assert metrics.obstacle_depth(pos[:, 2:], obstacle).tolist() == [0.0]
+    assert metrics.separation_depth(pos[:, :1], 0.4, 1.0).tolist() == [0.0]
+
+
+def _step(k, status, exact, late=None, plan=float("nan"), tol=1e-3):
+    late = exact if late is None else late
+    return AuditStep(k, status, exact, late, "Solve_Succeeded", 1.0, plan, exact > tol)
+
+
+def test_summary_crosses_status_and_verdict():
+    steps = [
+        _step(0, "Converged", 0.0),
+        _step(1, "Converged", 0.0),
+        _step(2, "NotConvergedIterations", 0.0),  # a solver failure
+        _step(3, "NotConvergedIterations", 0.02, plan=0.025),
+        _step(4, "ConvergedUnreachable", 0.01, late=0.0, plan=0.01),  # only j <= 2
+        _step(5, "Converged", 0.002),  # converged although infeasible
+    ]
+    s = audit_summary(steps, 1e-3)
+    assert s["table"]["Converged"] == {"feasible": 2, "infeasible": 1}
+    assert s["table"]["NotConvergedIterations"] == {"feasible": 1, "infeasible": 1}
+    assert s["infeasible_share"] == pytest.approx(3 / 6)
+    assert s["infeasible_fixed_only_share"] == pytest.approx(1 / 6)
+    assert s["failed_on_feasible_share"] == pytest.approx(1 / 6)
+    assert s["failed_on_feasible_of_feasible"] == pytest.approx(1 / 3)
+    assert s["converged_on_infeasible"] == 1
+    assert s["plan_excess_on_infeasible_max"] == pytest.approx(0.005)
+    assert s["plan_excess_on_infeasible_median"] == pytest.approx(0.0025)
+    text = format_audit(s, "t")
+    assert "| NotConvergedIterations | 1 | 1 |" in text
+    assert "16.7 % of all steps, 33.3 % of the feasible ones" in text
+
+
+@pytest.fixture(scope="module")
+def flown(crates, tmp_path_factory):
+    """A 40-step Na = 4 formation flight with its plans logged (the takeoff puts pairs inside
+    the planning cylinder: some steps are infeasible)."""
+    spec, res = crates("formation.yaml", ("solver.max_time_ms=null",))
+    log = simulate(
+        effective_spec(spec), res.crate_dir, "inproc", steps=40, seed=230, log_predictions=True
+    )
+    out = tmp_path_factory.mktemp("audit") / "run"
+    log.save(out)
+    return log, out
+
+
+def test_audit_of_a_flight(flown):
+    log, _ = flown
+    steps = audit_log(log, every=2)
+    assert [s.k for s in steps] == list(range(0, 40, 2))
+    tol = log.spec().solver.infeasibility_tolerance
+    assert any(s.infeasible for s in steps) and any(not s.infeasible for s in steps)
+    for s in steps:
+        assert s.status == log.exit_status[s.k]
+        assert not s.exact_beaten, s  # on this flight IPOPT's plans are never worse
+        assert s.exact_status == "Solve_Succeeded"
+        # The least violation: the crate's own plan is never better than the exact one ...
+        assert s.plan_violation >= s.exact_violation - 2e-4, s
+        # ... and a step the crate reports Converged has a feasible OCP.
+        if s.status == "Converged":
+            assert s.exact_violation <= 2 * tol, s
+        assert s.exact_violation_late <= s.exact_violation
+
+
+def test_a_better_flight_plan_overrides_a_worse_local_minimum(flown, monkeypatch):
+    # Make every exact plan look 5 cm deep: the flight's logged plans now beat it, and the
+    # verdict follows them.
+    import codegen.sim.audit as audit
+
+    real = audit.plan_violations
+    monkeypatch.setattr(audit, "plan_violations", lambda *a: (real(*a)[0] + 0.05, real(*a)[1]))
+    log, _ = flown
+    steps = audit_log(log, every=8)
+    tol = log.spec().solver.infeasibility_tolerance
+    assert all(s.exact_beaten for s in steps)
+    assert all(s.infeasible == (s.plan_violation > tol) for s in steps)
+    assert any(not s.infeasible for s in steps)
+    assert audit_summary(steps, tol)["exact_beaten"] == len(steps)
+
+
+def test_cli_writes_the_audit_and_pools(flown, tmp_path):
+    log, run = flown
+    r = CliRunner().invoke(main, ["audit", str(run), "--every", "10"])
+    assert r.exit_code == 0, r.output
+    assert "| exit status | feasible OCP | infeasible OCP |" in r.output
+    data = json.loads((run / AUDIT_JSON).read_text())
+    assert [s["k"] for s in data["steps"]] == [0, 10, 20, 30]
+    back = load_audit(run)
+    assert [s.k for s in back] == [0, 10, 20, 30]
+    assert audit_summary(back, 1e-3)["table"] == data["summary"]["table"]
+    assert (run / AUDIT_MD).read_text().startswith(f"# Audit: {run}")
+    # A campaign folder: its kept logs, pooled.
+    camp = tmp_path / "camp"
+    log.save(camp / "logs" / "a")
+    log.save(camp / "logs" / "b")
+    r = CliRunner().invoke(main, ["audit", str(camp), "--every", "20"])
+    assert r.exit_code == 0, r.output
+    assert "# Audit: 2 flights, pooled" in r.output and "4 steps re-solved" in r.output
+
+
+def test_cli_refuses_bad_input(flown, tmp_path):
+    log, run = flown
+    r = CliRunner().invoke(main, ["audit", str(tmp_path)])
+    assert r.exit_code == 2 and "no log.json" in r.output
+    r = CliRunner().invoke(main, ["audit", str(run), "--every", "0"])
+    assert r.exit_code == 2 and "--every" in r.output
+    d = log.to_dict()
+    d["problem"]["separation"]["recovery"] = 0.5
+    bad = tmp_path / "adaptive"
+    SimLog.from_dict(d).save(bad)
+    r = CliRunner().invoke(main, ["audit", str(bad)])
+    assert r.exit_code == 2 and "separation.recovery" in r.output
+    assert not (bad / AUDIT_JSON).exists()
