@@ -280,9 +280,10 @@ def load_audit(path: str | Path) -> list[AuditStep]:
     p = Path(path)
     if p.is_dir():
         p = p / AUDIT_JSON
-    rows = json.loads(p.read_text())["steps"]
+    rows: list[dict[str, Any]] = json.loads(p.read_text())["steps"]
     nan = float("nan")
-    return [AuditStep(**{k: nan if v is None else v for k, v in r.items()}) for r in rows]
+    fixed: list[dict[str, Any]] = [{k: nan if v is None else v for k, v in r.items()} for r in rows]
+    return [AuditStep(**r) for r in fixed]
 
 
 def _finite(v: Any) -> Any:
