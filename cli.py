@@ -958,7 +958,7 @@ def _audit_logs(paths: tuple[str, ...]) -> list[Path]:
     type=click.IntRange(min=1),
     default=1,
     show_default=True,
-    help="Audit every K-th step (IPOPT costs 0.1-1 s per step).",
+    help="Audit every K-th step (IPOPT costs 0.1-1 s per step at Na <= 9, about 70 s at 25).",
 )
 @click.option(
     "--tolerance",
