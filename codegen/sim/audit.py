@@ -147,7 +147,8 @@ def audit_log(
             own = float(
                 _position_violations(log.predictions[k], log.obstacles, ref).max(initial=0.0)
             )
-        beaten = bool(np.isfinite(own) and own < exact - _BEATEN)
+        # Only positions are logged: compare those, and keep the exact plan's rate excess.
+        beaten = bool(np.isfinite(own) and own < float(per_j.max(initial=0.0)) - _BEATEN)
         out.append(
             AuditStep(
                 k=k,
@@ -157,7 +158,7 @@ def audit_log(
                 exact_status=r.status,
                 exact_ms=r.solve_time_ms,
                 plan_violation=own,
-                infeasible=min(exact, own if beaten else exact) > tol,
+                infeasible=(max(own, rate) if beaten else exact) > tol,
                 exact_beaten=beaten,
             )
         )
