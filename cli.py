@@ -755,6 +755,12 @@ class FlightsFailed(CliError):
     is_flag=True,
     help="Keep solver.max_time_ms (default: off, so figures do not depend on the machine).",
 )
+@click.option(
+    "--log-predictions",
+    is_flag=True,
+    help="Also log every step's plans (kept logs get larger; the replay draws them and the "
+    "audit compares them with the exact optimum's).",
+)
 @click.option("--force", is_flag=True, help="Rerun flights already in the table.")
 @click.option("--retry-failed", is_flag=True, help="Rerun the failed flights of the table.")
 @click.option(
@@ -789,6 +795,7 @@ def campaign_cmd(
     workers: int | None,
     scheduler: str | None,
     keep_time_limit: bool,
+    log_predictions: bool,
     force: bool,
     retry_failed: bool,
     worst: int,
@@ -817,6 +824,7 @@ def campaign_cmd(
         baseline_share,
         steps,
         keep_time_limit,
+        log_predictions=log_predictions,
     )
     for note in camp.notes:
         click.echo(f"note: {note}", err=True)

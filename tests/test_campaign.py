@@ -432,3 +432,26 @@ def test_replay_command_reproduces_the_flight(local_run, tmp_path):
 def test_problem_file_error_names_the_file(tmp_path):
     with pytest.raises(ProblemFileError, match="agents"):
         plan_campaign(RANDOM, ("agents=zero",), "random:0", None, None)
+
+
+def test_log_predictions_keeps_the_plans_for_the_audit(crates_root, tmp_path):
+    """--log-predictions: the kept logs hold every step's plan, the flight is unchanged, and
+    the audit of the campaign folder compares those plans with the exact optimum's."""
+    from codegen.sim.audit import load_audit
+    from codegen.sim.log import SimLog
+
+    common = ("--scenarios", "random:1", "--agents", "3", "--steps", "6", "--workers", "1")
+    common += ("--crates", str(crates_root), "--worst", "1")
+    res = _cli(RANDOM, "--out", str(tmp_path / "plans"), *common, "--log-predictions")
+    assert res.exit_code == 0, res.output
+    assert _cli(RANDOM, "--out", str(tmp_path / "plain"), *common).exit_code == 0
+    assert _figures(tmp_path / "plans") == _figures(tmp_path / "plain")
+    (run,) = (tmp_path / "plans" / "logs").glob("*/log.json")
+    log = SimLog.load(run)
+    assert log.predictions is not None and log.predictions.shape[:1] == (6,)
+    (plain,) = (tmp_path / "plain" / "logs").glob("*/log.json")
+    assert SimLog.load(plain).predictions is None
+    r = CliRunner().invoke(main, ["audit", str(tmp_path / "plans"), "--every", "3"])
+    assert r.exit_code == 0, r.output
+    steps = load_audit(run.parent)
+    assert len(steps) == 2 and all(np.isfinite(s.plan_violation) for s in steps)

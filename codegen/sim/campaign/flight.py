@@ -203,7 +203,14 @@ def fly(flight: Flight, problem: str, blob: CrateBlob | None) -> FlightResult:
         solver, cdir = _open(flight, crate_dir)
         assert flight.spec is not None
         with solver:
-            log = simulate(flight.spec, cdir, solver, steps=flight.steps, seed=flight.key.seed)
+            log = simulate(
+                flight.spec,
+                cdir,
+                solver,
+                steps=flight.steps,
+                seed=flight.key.seed,
+                log_predictions=flight.log_predictions,
+            )
         row.update(figures(log, flight.spec), status="ok", error="")
         res = FlightResult(row, log)
     except Exception as e:  # noqa: BLE001 (a failed flight is a row, not a crash)

@@ -187,6 +187,8 @@ class Flight:
     flight_id: str
     r_safety: float
     error: str = ""
+    #: also log every step's predicted positions (kept logs: for the replay and the audit)
+    log_predictions: bool = False
 
 
 @dataclass
@@ -316,6 +318,7 @@ def plan_campaign(
     steps: int | None = None,
     keep_time_limit: bool = False,
     plant: str = "model",
+    log_predictions: bool = False,
 ) -> Campaign:
     """Validate and expand a campaign; raises ProblemFileError / ValueError (nothing written).
 
@@ -323,7 +326,8 @@ def plan_campaign(
     noise seed); ``grid``: ``KEY=LIST`` items; ``controller``: ``crate`` (the built solver)
     or ``ipopt`` (the exact baseline); ``baseline_share``: with ``crate``, the share of the
     flights also flown by ``ipopt``. The wall-clock limit is removed
-    (``solver.max_time_ms=null``) unless ``keep_time_limit``.
+    (``solver.max_time_ms=null``) unless ``keep_time_limit``. ``log_predictions``: every
+    flight also logs its plans (``simulate(log_predictions=True)``; no effect on the flight).
     """
     from codegen.backend.build import problem_hash
 
@@ -443,6 +447,7 @@ def plan_campaign(
                                 flight_id(key),
                                 sp.separation.r_safety,
                                 error,
+                                log_predictions,
                             )
                         )
     if baseline_share:
@@ -468,6 +473,7 @@ def plan_campaign(
                     flight_id(k),
                     f.r_safety,
                     f.error,
+                    f.log_predictions,
                 )
             )
     if not flights:
