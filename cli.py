@@ -938,27 +938,6 @@ def view_cmd(run_dir: str, no_open: bool) -> None:
 # --------------------------------------------------------------------------- audit
 
 
-def _audit_logs(paths: tuple[str, ...]) -> list[Path]:
-    """Run folders from PATHs: a folder holding log.json, or a campaign folder (its kept
-    logs, logs/*/log.json)."""
-    from codegen.sim.log import LOG_NAME
-
-    found: list[Path] = []
-    for raw in paths:
-        p = Path(raw)
-        if (p / LOG_NAME).is_file():
-            found.append(p)
-            continue
-        kept = sorted(q.parent for q in (p / "logs").glob(f"*/{LOG_NAME}"))
-        if not kept:
-            raise BadInput(
-                f"{raw}: no {LOG_NAME} and no logs/*/{LOG_NAME} (a folder written by "
-                "cnmpc-gen simulate, or a campaign folder)"
-            )
-        found.extend(kept)
-    return found
-
-
 @main.command("audit")
 @click.argument("paths", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option(
@@ -982,10 +961,17 @@ def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> No
     PATHS are run folders (log.json) or campaign folders (their kept logs). Writes audit.md and
     audit.json into each run folder and prints the table of exit status against verdict,
     pooled over all PATHS."""
-    from codegen.sim.audit import audit_log, audit_summary, format_audit, write_audit
+    from codegen.sim.audit import (
+        audit_log,
+        audit_summary,
+        find_runs,
+        format_audit,
+        verdict_tolerance,
+        write_audit,
+    )
     from codegen.sim.log import SimLog
 
-    runs = _audit_logs(paths)
+    runs = find_runs(paths)  # FileNotFoundError: exit 2
     pooled = []
     tol = tolerance
     for run in runs:
@@ -994,7 +980,7 @@ def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> No
             length=len(range(0, log.steps, every)), label=f"audit {run}", file=sys.stderr
         ) as bar:
             steps = audit_log(log, every, tolerance, lambda i, n: bar.update(1))
-        tol = log.spec().solver.infeasibility_tolerance if tolerance is None else tolerance
+        tol = verdict_tolerance(log.spec(), tolerance)
         summary = audit_summary(steps, tol)
         _, md = write_audit(steps, summary, run, str(run))
         click.echo(f"audit: {md}", err=True)

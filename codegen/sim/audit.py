@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from codegen.sim.bench import parameters_from_log
-from codegen.sim.log import SimLog
+from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
@@ -45,9 +46,11 @@ __all__ = [
     "AuditStep",
     "audit_log",
     "audit_summary",
+    "find_runs",
     "format_audit",
     "load_audit",
     "plan_violations",
+    "verdict_tolerance",
     "write_audit",
 ]
 
@@ -106,6 +109,33 @@ def _position_violations(xs: np.ndarray, obstacles: np.ndarray, ref: IpoptRefere
     )
 
 
+def find_runs(paths: Sequence[str | Path]) -> list[Path]:
+    """Run folders from paths: a folder holding log.json, or a campaign folder (its kept logs,
+    logs/*/log.json). Raises FileNotFoundError naming a path with neither."""
+    found: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if (p / LOG_NAME).is_file():
+            found.append(p)
+            continue
+        kept = sorted(q.parent for q in (p / "logs").glob(f"*/{LOG_NAME}"))
+        if not kept:
+            raise FileNotFoundError(
+                f"{raw}: no {LOG_NAME} and no logs/*/{LOG_NAME} (a folder written by "
+                "cnmpc-gen simulate, or a campaign folder)"
+            )
+        found.extend(kept)
+    return found
+
+
+def verdict_tolerance(spec: ProblemSpec, tolerance: float | None = None) -> float:
+    """The verdict's threshold: ``tolerance``, or the problem's infeasibility tolerance."""
+    tol = spec.solver.infeasibility_tolerance if tolerance is None else float(tolerance)
+    if not tol > 0:
+        raise ValueError(f"tolerance must be > 0, got {tol}")
+    return tol
+
+
 def audit_log(
     log: SimLog,
     every: int = 1,
@@ -126,9 +156,7 @@ def audit_log(
             "separation.recovery: adaptive margins plan per pair with sets the exact solver "
             "does not model; audit a flight with fixed or soft margins"
         )
-    tol = spec.solver.infeasibility_tolerance if tolerance is None else float(tolerance)
-    if not tol > 0:
-        raise ValueError(f"tolerance must be > 0, got {tol}")
+    tol = verdict_tolerance(spec, tolerance)
     lay = Layout.from_spec(spec)
     ref = IpoptReference(spec, tol=1e-6)
     ps = parameters_from_log(log, lay)
@@ -264,7 +292,7 @@ def write_audit(
     data = {"summary": summary, "steps": [asdict(s) for s in steps]}
     paths = []
     for name, text in (
-        (AUDIT_JSON, json.dumps(_finite(data), allow_nan=False) + "\n"),
+        (AUDIT_JSON, json.dumps(json_ready(data), allow_nan=False) + "\n"),
         (AUDIT_MD, format_audit(summary, title)),
     ):
         path = out / name
@@ -285,14 +313,3 @@ def load_audit(path: str | Path) -> list[AuditStep]:
     nan = float("nan")
     fixed: list[dict[str, Any]] = [{k: nan if v is None else v for k, v in r.items()} for r in rows]
     return [AuditStep(**r) for r in fixed]
-
-
-def _finite(v: Any) -> Any:
-    """v with non-finite floats as None (strict JSON)."""
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_finite(x) for x in v]
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    return v

@@ -103,7 +103,7 @@ class SimLog:
         d: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            d[f.name] = _json_ready(v.tolist()) if isinstance(v, np.ndarray) else v
+            d[f.name] = json_ready(v.tolist()) if isinstance(v, np.ndarray) else v
         return d
 
     @classmethod
@@ -186,10 +186,12 @@ def run_dir(
     return root / name
 
 
-def _json_ready(v: Any) -> Any:
-    """Nested lists with non-finite floats replaced by None (strict JSON)."""
+def json_ready(v: Any) -> Any:
+    """Nested lists and dicts with non-finite floats replaced by None (strict JSON)."""
+    if isinstance(v, dict):
+        return {k: json_ready(x) for k, x in v.items()}
     if isinstance(v, list):
-        return [_json_ready(x) for x in v]
+        return [json_ready(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
