@@ -10,6 +10,13 @@
 //!   z+ = z - (1 - tau) r + tau d, tau = 1, 1/2, ..., and tau = 0 (z+ = zbar) as fallback,
 //!   accepted when phi(z+) <= phi(z) - sigma ||r||^2, sigma = beta (1 - gamma L) / (2 gamma).
 //!
+//! Where the search starts (docs/performance.md, "Lever: line searches that start where the
+//! last one ended"): after a search that rejected every trial, the next ones try only tau = 1
+//! and 1/2 before the fallback, until one of them is accepted (a streak of failures costs 3
+//! gradients per iteration instead of LS_MAX_TRIALS + 1); after a search that accepted
+//! tau = 1/2^k, the next starts at 1/2^(k-1) (a run of iterations that the L-BFGS direction
+//! overshoots costs 2 gradients each instead of k + 1, and tau climbs back to 1 by halvings).
+//!
 //! Cost per iteration: one `psi_grad` per line-search trial (usually one: tau = 1 is accepted)
 //! plus one `psi` at the new zbar (the Lipschitz check), plus one `psi` per backtracking step.
 //! The gradient at the accepted point is reused by the next iteration. The tau = 0 fallback is
@@ -30,6 +37,11 @@ const GAMMA_L_COEFF: f64 = 0.95;
 const LS_BETA: f64 = 0.05;
 /// Line-search trials tau = 1, 1/2, ..., 1/2^(LS_MAX_TRIALS - 1), then tau = 0.
 pub(crate) const LS_MAX_TRIALS: usize = 6;
+/// Line searches in a row that rejected every trial before the next ones are short.
+const SHORT_SEARCH_AFTER: usize = 1;
+/// Trials (tau = 1, 1/2, ...) of a short search, before the fallback.
+const SHORT_SEARCH_TRIALS: usize = 2;
+const _: () = assert!(SHORT_SEARCH_TRIALS < LS_MAX_TRIALS);
 /// Relative slack of the Lipschitz check: absorbs rounding errors in psi.
 const LIPSCHITZ_REL_SLACK: f64 = 1e-6;
 /// Maximum L doublings in one Lipschitz check.
@@ -130,6 +142,8 @@ pub struct PanocCache {
     num_grad: usize,
     // Consecutive iterations whose line search rejected every trial.
     failed_searches: usize,
+    // The trial the last search accepted (tau = 1 / 2^index; 0 after a failure or a reset).
+    last_accepted: usize,
 }
 
 impl PanocCache {
@@ -165,6 +179,7 @@ impl PanocCache {
             num_psi: 0,
             num_grad: 0,
             failed_searches: 0,
+            last_accepted: 0,
         }
     }
 
@@ -219,6 +234,18 @@ fn fb_step(
         r_norm2: rr,
         r_inf: ri,
         finite: finite && gr.is_finite() && rr.is_finite(),
+    }
+}
+
+/// The trials of the next line search: (index of the first, tau = 1 / 2^index; how many).
+/// After SHORT_SEARCH_AFTER searches in a row rejected every trial, a short search from tau = 1;
+/// else from one halving above the trial the last search accepted, down to the last trial.
+fn search_trials(failed_searches: usize, last_accepted: usize) -> (usize, usize) {
+    if failed_searches >= SHORT_SEARCH_AFTER {
+        (0, SHORT_SEARCH_TRIALS)
+    } else {
+        let first = last_accepted.saturating_sub(1).min(LS_MAX_TRIALS - 1);
+        (first, LS_MAX_TRIALS - first)
     }
 }
 
@@ -328,6 +355,7 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
         cache.num_psi = 0;
         cache.num_grad = 0;
         cache.failed_searches = 0;
+        cache.last_accepted = 0;
         cache.z.copy_from_slice(z0);
         project(&mut cache.z, &cache.lower, &cache.upper);
         cache.best.copy_from_slice(&cache.z);
@@ -389,8 +417,9 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
             }
             let sigma = LS_BETA * (1.0 - cache.gamma * cache.lip) / (2.0 * cache.gamma);
             let threshold = cache.phi - sigma * cache.r_norm2;
-            let mut tau = 1.0;
-            for _ in 0..LS_MAX_TRIALS {
+            let (first, trials) = search_trials(cache.failed_searches, cache.last_accepted);
+            let mut tau = 0.5f64.powi(first as i32);
+            for trial in first..first + trials {
                 let one_m_tau = 1.0 - tau;
                 for i in 0..n {
                     cache.zt[i] = cache.z[i] - one_m_tau * cache.r[i] + tau * cache.d[i];
@@ -411,6 +440,7 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
                     );
                     let phi_t = fbe(psi_t, st.grad_dot_r, st.r_norm2, cache.gamma);
                     if st.finite && phi_t <= threshold {
+                        cache.last_accepted = trial;
                         accepted = true;
                         psi_new = psi_t;
                         pre = Some(st);
@@ -425,6 +455,7 @@ impl<'a, P: Problem> PanocEngine<'a, P> {
             cache.failed_searches = 0;
         } else {
             cache.failed_searches += 1;
+            cache.last_accepted = 0;
         }
         if !accepted {
             // tau = 0: z+ = zbar, accepted by construction.
@@ -936,6 +967,53 @@ mod tests {
         let rep = run(1e-6, 200);
         assert_eq!(rep.exit_status, ExitStatus::NotConvergedIterations);
         assert_eq!(rep.iterations, 200);
+    }
+
+    /// Drifting rejects every trial: the first iteration has no L-BFGS memory (the fallback
+    /// alone), the next SHORT_SEARCH_AFTER ones search in full, every later one is short
+    /// (SHORT_SEARCH_TRIALS trials) before the fallback.
+    #[test]
+    fn after_a_failed_search_the_next_ones_are_short() {
+        let mut p = Drifting::new();
+        let mut cache = PanocCache::new(2, 5);
+        let mut z = [1.0, 0.0];
+        let iters = 50;
+        let rep = panoc_solve(
+            &mut p,
+            &[],
+            0.0,
+            &mut z,
+            &mut cache,
+            &settings(1e-6, iters),
+            None,
+        )
+        .unwrap();
+        assert_eq!(rep.iterations, iters);
+        // init: the gradient and the finite-difference estimate; every search then falls back.
+        let full = SHORT_SEARCH_AFTER * (LS_MAX_TRIALS + 1);
+        let short = (iters - 1 - SHORT_SEARCH_AFTER) * (SHORT_SEARCH_TRIALS + 1);
+        assert_eq!(rep.num_grad, 2 + 1 + full + short, "{rep:?}");
+        assert_eq!(p.calls, rep.num_grad);
+    }
+
+    #[test]
+    fn a_search_starts_one_halving_above_the_last_accepted_trial() {
+        // Fresh, or after tau = 1 or 1/2: the full search.
+        assert_eq!(search_trials(0, 0), (0, LS_MAX_TRIALS));
+        assert_eq!(search_trials(0, 1), (0, LS_MAX_TRIALS));
+        // After tau = 1/4 .. 1/32: from twice that tau, down to the last trial.
+        for k in 2..LS_MAX_TRIALS {
+            assert_eq!(search_trials(0, k), (k - 1, LS_MAX_TRIALS - k + 1));
+        }
+        // After a failed search: short, from tau = 1.
+        assert_eq!(
+            search_trials(SHORT_SEARCH_AFTER, 0),
+            (0, SHORT_SEARCH_TRIALS)
+        );
+        assert_eq!(
+            search_trials(SHORT_SEARCH_AFTER + 3, 0),
+            (0, SHORT_SEARCH_TRIALS)
+        );
     }
 
     #[test]
