@@ -19,6 +19,7 @@ import click
 from codegen import __version__
 from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
 from codegen.runtime.client import FallbackExhaustedError
+from codegen.sim import BENCH_SCENARIOS
 
 EXIT_BAD_INPUT = 2
 EXIT_BUILD_FAILED = 3
@@ -545,9 +546,9 @@ def _fly(
     "--scenario",
     "scenarios",
     multiple=True,
-    type=click.Choice(["line", "grid"]),
-    help="The formation's line (default) and/or the same route as a 2-D grid "
-    "(problems/scenarios/grid.yaml); repeatable.",
+    type=click.Choice(BENCH_SCENARIOS),
+    help="The formation's line (default), the same route as a 2-D grid "
+    "(problems/scenarios/grid.yaml), the line 0.7 m apart (line_wide.yaml); repeatable.",
 )
 @click.option(
     "--threads",

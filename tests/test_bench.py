@@ -9,6 +9,7 @@ from codegen.errors import ProblemFileError
 from codegen.sim.bench import (
     CONFIGS,
     PAPER_TABLE,
+    SCENARIOS,
     BenchCase,
     bench_cases,
     case_spec,
@@ -135,6 +136,40 @@ def test_grid_cases_fly_the_grid_route():
     ]
     with pytest.raises(ValueError, match="unknown scenario 'ring'"):
         bench_cases(["default"], [4], ["ring"])
+
+
+@pytest.mark.parametrize("na", [2, 9, 25])
+def test_wide_line_is_the_formation_route_with_room_beyond_the_planning_radius(na):
+    """line_wide: the formation's start, take-off and route, only 0.7 m apart (0.2 m more than
+    the shipped planning radius r_safety + margin), at any Na."""
+    line, wide = (
+        case_spec(BenchCase("default", na)),
+        case_spec(BenchCase("default", na, "line_wide")),
+    )
+    s_line, s_wide = line.scenario, wide.scenario
+    for a, b in [(s_line.start, s_wide.start)] + [
+        (r.positions, q.positions)
+        for r, q in zip(s_line.references, s_wide.references, strict=True)
+    ]:
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(b[:, [0, 2]], a[:, [0, 2]])  # same x and height
+        np.testing.assert_allclose(b[:, 1], a[:, 1] * 0.7 / 0.5)  # centred line, wider
+    assert [r.at for r in s_wide.references] == [r.at for r in s_line.references]
+    assert s_wide.obstacles == s_line.obstacles and s_wide.duration == s_line.duration
+    gap = np.diff(np.asarray(s_wide.start)[:, 1]).min() if na > 1 else np.inf
+    planning = wide.separation.r_safety + wide.separation.margin
+    assert gap == pytest.approx(planning + 0.2)
+
+
+def test_cli_scenario_choices_are_the_bench_scenarios():
+    from click.testing import CliRunner
+
+    from cli import main
+
+    out = CliRunner().invoke(main, ["bench", "--scenario", "ring"])
+    assert out.exit_code == 2
+    for name in SCENARIOS:
+        assert f"'{name}'" in out.output
 
 
 @pytest.mark.crate

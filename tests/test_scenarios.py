@@ -310,10 +310,10 @@ def test_bad_names_and_seeds():
         "swap:-1": "--scenario swap:-1: the layout seed of 'swap:-1' must be an integer >= 0, "
         "got '-1' (e.g. swap:0)",
         "swap": "--scenario swap: no scenario file or name 'swap'; for the generated family use"
-        " swap:SEED (e.g. swap:0) (names: crossing, formation, grid, obstacle_course; "
-        "families: random:SEED, swap:SEED)",
+        " swap:SEED (e.g. swap:0) (names: crossing, formation, grid, line_wide, "
+        "obstacle_course; families: random:SEED, swap:SEED)",
         "nope": "--scenario nope: no scenario file or name 'nope' (names: crossing, "
-        "formation, grid, obstacle_course; families: random:SEED, swap:SEED)",
+        "formation, grid, line_wide, obstacle_course; families: random:SEED, swap:SEED)",
     }
     for name, message in expected.items():
         with pytest.raises(ProblemFileError) as exc:
@@ -438,7 +438,7 @@ def test_shipped_scenarios_match_the_problem_files(name):
 
 
 def test_named_scenario_on_another_problem():
-    assert scenario_names() == ["crossing", "formation", "grid", "obstacle_course"]
+    assert scenario_names() == ["crossing", "formation", "grid", "line_wide", "obstacle_course"]
     formation = load_problem(PROBLEMS / "formation.yaml")
     crossing = resolve_scenario("crossing", formation)
     assert crossing.scenario == load_problem(PROBLEMS / "crossing.yaml").scenario

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from codegen.backend.build import build
+from codegen.sim import BENCH_SCENARIOS
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
 from codegen.sim.summary import summarize
@@ -64,8 +65,8 @@ CONFIGS: dict[str, tuple[str, ...]] = {
 DEADLINE_MS = 50.0
 
 
-#: Scenarios a case can fly: the formation's line, or the same route as a 2-D grid.
-SCENARIOS = ("line", "grid")
+#: Scenarios a case can fly (codegen.sim.BENCH_SCENARIOS).
+SCENARIOS = BENCH_SCENARIOS
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,8 @@ def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
 
 def case_spec(case: BenchCase):
     """The problem one case flies: the formation at Na agents with the case's settings, on the
-    line or on ``problems/scenarios/grid.yaml``."""
+    line or on the shipped scenario file of that name (``problems/scenarios/grid.yaml``,
+    ``line_wide.yaml``)."""
     overrides = [
         f"agents={case.agents}",
         "solver.max_time_ms=null",
@@ -283,8 +285,9 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
     lines = [
         f"# cnmpc-gen bench ({meta['date']})",
         "",
-        f"Machine: {meta['machine']}. Formation route (line, or `grid`: the same route as a "
-        f"2-D block), {meta['seed_text']}; solve times "
+        f"Machine: {meta['machine']}. Formation route (line 0.5 m apart; `grid`: the same "
+        "route as a 2-D block; `line_wide`: the line 0.7 m apart), "
+        f"{meta['seed_text']}; solve times "
         "server-side, no time limit; violations recomputed in NumPy from the log. The "
         "paper's numbers were measured on other hardware.",
         "",
