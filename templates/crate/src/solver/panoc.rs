@@ -978,16 +978,8 @@ mod tests {
         let mut cache = PanocCache::new(2, 5);
         let mut z = [1.0, 0.0];
         let iters = 50;
-        let rep = panoc_solve(
-            &mut p,
-            &[],
-            0.0,
-            &mut z,
-            &mut cache,
-            &settings(1e-6, iters),
-            None,
-        )
-        .unwrap();
+        let s = settings(1e-6, iters);
+        let rep = panoc_solve(&mut p, &[], 0.0, &mut z, &mut cache, &s, None).unwrap();
         assert_eq!(rep.iterations, iters);
         // init: the gradient and the finite-difference estimate; every search then falls back.
         let full = SHORT_SEARCH_AFTER * (LS_MAX_TRIALS + 1);
