@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from codegen.errors import ProblemFileError
+from codegen.sim import BENCH_SCENARIOS
 from codegen.sim.bench import (
     CONFIGS,
     PAPER_TABLE,
-    SCENARIOS,
     BenchCase,
     bench_cases,
     case_spec,
@@ -168,7 +168,7 @@ def test_cli_scenario_choices_are_the_bench_scenarios():
 
     out = CliRunner().invoke(main, ["bench", "--scenario", "ring"])
     assert out.exit_code == 2
-    for name in SCENARIOS:
+    for name in BENCH_SCENARIOS:
         assert f"'{name}'" in out.output
 
 

@@ -65,10 +65,6 @@ CONFIGS: dict[str, tuple[str, ...]] = {
 DEADLINE_MS = 50.0
 
 
-#: Scenarios a case can fly (codegen.sim.BENCH_SCENARIOS).
-SCENARIOS = BENCH_SCENARIOS
-
-
 @dataclass(frozen=True)
 class BenchCase:
     """One (configuration, scenario, Na, threads) cell of the benchmark; `threads` None: the
@@ -483,8 +479,8 @@ def bench_cases(
         if config not in CONFIGS:
             raise ValueError(f"unknown configuration {config!r} (one of {', '.join(CONFIGS)})")
     for scenario in scenarios:
-        if scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
+        if scenario not in BENCH_SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(BENCH_SCENARIOS)})")
     for o in overrides:
         if o.partition("=")[0].strip() == "agents":
             raise ValueError(f"--set {o}: the benchmark takes the agent counts from --agents")

@@ -244,7 +244,7 @@ fn search_trials(failed_searches: usize, last_accepted: usize) -> (usize, usize)
     if failed_searches >= SHORT_SEARCH_AFTER {
         (0, SHORT_SEARCH_TRIALS)
     } else {
-        let first = last_accepted.saturating_sub(1).min(LS_MAX_TRIALS - 1);
+        let first = last_accepted.saturating_sub(1);
         (first, LS_MAX_TRIALS - first)
     }
 }
