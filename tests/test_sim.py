@@ -198,8 +198,28 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
     assert log.grad_evaluations is None  # solve-stdin does not report the work
     assert back.exit_status == log.exit_status and back.problem == log.problem
     assert summarize(back) == summ
+    assert back.fingerprint() == log.fingerprint()
     md = write_summary(summ, tmp_path)
     assert "min separation" in md.read_text() and "min separation" in format_table(summ)
+
+
+def test_fingerprint_covers_states_inputs_statuses_and_iterations(runs):
+    """A change of one state, input, status or iteration count changes the fingerprint."""
+    import copy
+
+    _, log, _ = runs[SCENARIOS[0]]
+    base = log.fingerprint()
+    for name in ("x", "u", "outer_iterations", "inner_iterations", "exit_status"):
+        other = copy.deepcopy(log)
+        value = getattr(other, name)
+        if name == "exit_status":
+            value[-1] = value[-1] + "?"
+        else:
+            value.flat[-1] += 1
+        assert other.fingerprint() != base, name
+    other = copy.deepcopy(log)
+    other.solve_time_ms = other.solve_time_ms + 1.0  # timing is not part of it
+    assert other.fingerprint() == base
 
 
 @pytest.mark.parametrize("name", SCENARIOS)

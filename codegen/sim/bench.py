@@ -10,7 +10,6 @@ shifted previous solution) and reports the time ratio.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import platform
 import time
@@ -125,11 +124,6 @@ def parse_threads(text: str) -> list[int]:
     return out
 
 
-def fingerprint(log: SimLog) -> str:
-    """A hash of the inputs flown: equal for bit-identical flights."""
-    return hashlib.sha256(np.ascontiguousarray(log.u, dtype=float).tobytes()).hexdigest()[:16]
-
-
 def _stats(values: np.ndarray) -> dict[str, float]:
     v = np.asarray(values, float)
     return {
@@ -219,7 +213,7 @@ def run_case(
         "label": case.label,
         "agents": case.agents,
         "threads": case.threads,
-        "fingerprint": fingerprint(log),
+        "fingerprint": log.fingerprint(),
         "solve_ms_steps": [float(v) for v in times],
         "steps": log.steps,
         "solve_ms": _stats(times),

@@ -5,6 +5,7 @@ Everything a summary, a figure or a replay needs; written atomically, read back 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -92,6 +93,20 @@ class SimLog:
     @property
     def agents(self) -> int:
         return int(self.x.shape[1])
+
+    def fingerprint(self) -> str:
+        """A hash of what was flown: true states, inputs, exit statuses and iteration counts
+        (outer, inner). Equal for bit-identical flights, whatever the transport or timing."""
+        h = hashlib.sha256()
+        for arr, dtype in (
+            (self.x, "<f8"),
+            (self.u, "<f8"),
+            (self.outer_iterations, "<i8"),
+            (self.inner_iterations, "<i8"),
+        ):
+            h.update(np.ascontiguousarray(arr, dtype=dtype).tobytes())
+        h.update("\n".join(self.exit_status).encode())
+        return h.hexdigest()[:16]
 
     def spec(self) -> ProblemSpec:
         """The problem that ran, validated again from the stored dict."""

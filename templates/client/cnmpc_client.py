@@ -40,6 +40,15 @@ except ImportError:  # pragma: no cover - exercised in a subprocess test
     _np = None
 
 __all__ = [
+    "CONVERGED",
+    "CONVERGED_UNREACHABLE",
+    "EXIT_STATUSES",
+    "NOT_CONVERGED_ITERATIONS",
+    "NOT_CONVERGED_NOT_FINITE",
+    "NOT_CONVERGED_OUT_OF_TIME",
+    "NO_ANSWER",
+    "USABLE_STATUSES",
+    "is_usable",
     "ERR_INITIAL_GUESS",
     "ERR_INVALID_ARGUMENT",
     "ERR_MULTIPLIERS",
@@ -107,6 +116,33 @@ ERR_PARAMETER = 3003
 def error_answer(code: int, message: str) -> dict:
     """An Error answer of the protocol (what a transport returns for a refused request)."""
     return {"type": "Error", "code": int(code), "message": message}
+
+
+# -- exit statuses ----------------------------------------------------------------------------
+#: The solver's exit statuses by their wire names (the crate's ExitStatus, src/solver/status.rs;
+#: a test checks this table against the crate's ``cnmpc_exit_status_name``), in code order.
+CONVERGED = "Converged"
+NOT_CONVERGED_ITERATIONS = "NotConvergedIterations"
+NOT_CONVERGED_OUT_OF_TIME = "NotConvergedOutOfTime"
+NOT_CONVERGED_NOT_FINITE = "NotConvergedNotFiniteComputation"
+CONVERGED_UNREACHABLE = "ConvergedUnreachable"
+EXIT_STATUSES = (
+    CONVERGED,
+    NOT_CONVERGED_ITERATIONS,
+    NOT_CONVERGED_OUT_OF_TIME,
+    NOT_CONVERGED_NOT_FINITE,
+    CONVERGED_UNREACHABLE,
+)
+#: Statuses whose plan is applied and replaces the warm start (converged on every term the
+#: inputs can still influence).
+USABLE_STATUSES = frozenset({CONVERGED, CONVERGED_UNREACHABLE})
+#: A step on which the solver gave no answer (Python only: flown on the fallback plan).
+NO_ANSWER = "NoAnswer"
+
+
+def is_usable(status: str) -> bool:
+    """True when a step with this exit status applies its plan (:data:`USABLE_STATUSES`)."""
+    return status in USABLE_STATUSES
 
 
 READY_PREFIX = "cnmpc-gen server "
@@ -270,14 +306,14 @@ class Solution:
     @property
     def converged(self) -> bool:
         """True when the solver reports `Converged`."""
-        return self.exit_status == "Converged"
+        return self.exit_status == CONVERGED
 
     @property
     def usable(self) -> bool:
         """True for `Converged` and `ConvergedUnreachable` (converged on every term the inputs
         can still influence; `num_unreachable` others, e.g. fixed by the measured state, stay
         violated)."""
-        return self.exit_status in ("Converged", "ConvergedUnreachable")
+        return is_usable(self.exit_status)
 
 
 def _vector(values: list[float]) -> Any:
