@@ -31,6 +31,7 @@ from codegen.spec.loader import (
     load_scenario,
     spec_from_dict,
 )
+from codegen.spec.loader import nodes as N
 
 PROBLEMS = ROOT / "problems"
 PROBLEM_FILES = sorted(PROBLEMS.glob("*.yaml"))
@@ -79,7 +80,7 @@ def test_schema_has_every_key_with_its_doc():
 
 
 def test_unknown_value_type_is_refused():
-    class Odd(L._Type):
+    class Odd(L.ValueType):
         def parse(self, node, path, ctx):
             return node
 
@@ -154,7 +155,7 @@ def test_shipped_scenario_validates_and_loader_agrees(path):
 def test_loader_reads_scalars_as_yaml_1_2(text):
     """PyYAML alone reads 1e-4 as a string, yes as true, 012 as 10 (YAML 1.1)."""
     expected = yaml12(f"v: {text}\n")["v"]
-    node = L._compose(f"v: {text}\n", "t.yaml", 0, L._Ctx()).value["v"]
+    node = N.compose(f"v: {text}\n", "t.yaml", 0, N.Ctx()).value["v"]
     got = node.value
     assert type(got) is type(expected), (text, got, expected)
     assert got == expected or (math.isnan(got) and math.isnan(expected))
@@ -164,7 +165,7 @@ def test_loader_reads_scalars_as_yaml_1_2(text):
 def test_loader_keeps_to_the_core_schema(text):
     """Strings in the YAML 1.2 core schema (and to editors); ruamel.yaml reads them as a
     number or a date (its extensions), so the schema check of such a value may differ."""
-    node = L._compose(f"v: {text}\n", "t.yaml", 0, L._Ctx()).value["v"]
+    node = N.compose(f"v: {text}\n", "t.yaml", 0, N.Ctx()).value["v"]
     assert (node.tag, node.value) == ("str", text)
 
 

@@ -25,6 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from codegen.spec import loader as L
+from codegen.spec.loader.checks import GENERATED
+from codegen.spec.loader.keys import CHILDREN, field_default, last, section_class
+from codegen.spec.loader.values import POINT
 
 __all__ = [
     "DRAFT",
@@ -54,7 +57,7 @@ def _bounds(gt: Any, ge: Any, lt: Any, le: Any) -> dict[str, Any]:
     return {k: v for k, v in named.items() if v is not None}
 
 
-def value_schema(t: L._Type) -> dict[str, Any]:
+def value_schema(t: L.ValueType) -> dict[str, Any]:
     """The JSON Schema of one leaf value type of the loader."""
     if isinstance(t, L.Nullable):
         return {"anyOf": [{"type": "null"}, value_schema(t.inner)]}
@@ -102,7 +105,7 @@ def value_schema(t: L._Type) -> dict[str, Any]:
             "anyOf": [
                 {
                     "type": "array",
-                    "items": value_schema(L._POINT),
+                    "items": value_schema(POINT),
                     "description": "One [x, y, z] per agent (as many as `agents`).",
                 },
                 {
@@ -135,11 +138,9 @@ def _json_value(v: Any) -> Any:
 
 
 def _required(schema_path: str) -> list[str]:
-    cls = L._section_class(schema_path)
+    cls = section_class(schema_path)
     return [
-        name
-        for name in L._CHILDREN[schema_path]
-        if L._field_default(cls, name) is dataclasses.MISSING
+        name for name in CHILDREN[schema_path] if field_default(cls, name) is dataclasses.MISSING
     ]
 
 
@@ -149,9 +150,7 @@ def _entry_schema(path: str, entry: L.Leaf | L.Section | L.Items, parent: str) -
         out = {"description": entry.doc, **value_schema(entry.type)}
     elif isinstance(entry, L.Section):
         # null is an empty section (all defaults), or no section when its default is None
-        nullable = L._field_default(
-            L._section_class(parent), L._last(path)
-        ) is None or not _required(path)
+        nullable = field_default(section_class(parent), last(path)) is None or not _required(path)
         out = _section(path, entry.doc, nullable)
     else:
         item = _section(path + "[]", entry.doc, nullable=not _required(path + "[]"))
@@ -162,7 +161,7 @@ def _entry_schema(path: str, entry: L.Leaf | L.Section | L.Items, parent: str) -
         }
         if entry.min_items:
             out["minItems"] = entry.min_items
-    default = L._field_default(L._section_class(parent), L._last(path))
+    default = field_default(section_class(parent), last(path))
     if default is not dataclasses.MISSING and not dataclasses.is_dataclass(default):
         out["default"] = _json_value(default)
     return out
@@ -172,7 +171,7 @@ def _section(schema_path: str, doc: str, nullable: bool) -> dict[str, Any]:
     """A mapping: its keys (no others), the required ones; nullable as the loader reads it."""
     props = {
         name: _entry_schema(full, entry, schema_path)
-        for name, (full, entry) in L._CHILDREN[schema_path].items()
+        for name, (full, entry) in CHILDREN[schema_path].items()
     }
     out: dict[str, Any] = {"type": ["object", "null"] if nullable else "object"}
     if doc:
@@ -180,7 +179,7 @@ def _section(schema_path: str, doc: str, nullable: bool) -> dict[str, Any]:
     out["properties"] = props
     out["additionalProperties"] = False
     required = _required(schema_path)
-    generated = [k for k in required if k in L._GENERATED] if schema_path == "scenario" else []
+    generated = [k for k in required if k in GENERATED] if schema_path == "scenario" else []
     if [k for k in required if k not in generated]:
         out["required"] = [k for k in required if k not in generated]
     if generated:  # a scenario naming generator.family gets these from the family

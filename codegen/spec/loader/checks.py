@@ -1,0 +1,188 @@
+"""Cross-field checks: what one key cannot say alone (min < max, the reference schedule,
+a scenario family generating its keys), run per section once its keys are parsed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from codegen.spec import scenarios as _families
+from codegen.spec.loader.keys import last
+from codegen.spec.loader.nodes import Ctx, Node, fmt, is_null
+from codegen.spec.models import GeneratorSpec, ReferenceChange
+
+
+def _check_inputs(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    lo, hi = values.get("min"), values.get("max")
+    if lo is None or hi is None:
+        return True
+    ok = True
+    blame = entries.get("min") or entries.get("max")
+    for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
+        if a >= b and blame is not None:
+            ctx.add(
+                blame, f"{path}.min[{k}]", f"must be < {path}.max[{k}] ({fmt(b)}), got {fmt(a)}"
+            )
+            ok = False
+    return ok
+
+
+def _number(node: Node | None) -> float | None:
+    """The value of a numeric scalar node, else None (no issue recorded)."""
+    if node is not None and node.kind == "scalar" and node.tag in ("int", "float"):
+        return float(node.value)
+    return None
+
+
+def _check_scenario(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    """Cross-key checks; they read the nodes, so they run even if some entries are invalid."""
+    ok = True
+    obs = entries.get("obstacles")
+    n_obs = len(obs.value) if obs is not None and obs.kind == "seq" else 0
+    if obs is not None and ctx.capacity is not None and n_obs > ctx.capacity:
+        ctx.add(
+            obs, f"{path}.obstacles", f"{n_obs} obstacles but obstacles.capacity is {ctx.capacity}"
+        )
+        ok = False
+    refs = entries.get("references")
+    if refs is not None and refs.kind == "seq":
+        prev: float | None = None
+        for i, el in enumerate(refs.value):
+            at_node = el.value.get("at") if el.kind == "map" else None
+            at = _number(at_node)
+            if at is None or at_node is None:
+                continue
+            if i == 0 and at != 0:
+                ctx.add(
+                    at_node,
+                    f"{path}.references[0].at",
+                    f"the first reference change must be at 0, got {fmt(at)}",
+                )
+                ok = False
+            if prev is not None and at <= prev:
+                ctx.add(
+                    at_node,
+                    f"{path}.references[{i}].at",
+                    f"must be later than the previous change (at {fmt(prev)}), got {fmt(at)}",
+                )
+                ok = False
+            prev = at
+    start = values.get("start")
+    if start:
+        seen: dict[tuple[float, ...], int] = {}
+        for i, p in enumerate(start):
+            if p in seen:
+                ctx.add(
+                    entries["start"],
+                    f"{path}.start",
+                    f"agents {seen[p]} and {i} start at the same position {list(p)}",
+                )
+                ok = False
+            seen.setdefault(p, i)
+    if names_generator(entries):
+        ok = _generate(values, entries, path, ctx) and ok
+    return ok
+
+
+GENERATED = ("duration", "start", "references", "obstacles")  # what a scenario family fills
+
+
+def names_generator(entries: dict[str, Node]) -> bool:
+    """Whether a scenario mapping's ``generator.family`` is given and not null."""
+    gen = entries.get("generator")
+    fam = gen.value.get("family") if gen is not None and gen.kind == "map" else None
+    return fam is not None and not is_null(fam)
+
+
+def _node_at(node: Node, keys: Sequence[str]) -> Node:
+    """The deepest node along ``keys`` below ``node`` (to blame a generator knob's line)."""
+    for key in keys:
+        if node.kind != "map" or key not in node.value:
+            break
+        node = node.value[key]
+    return node
+
+
+def _generate(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    """Fill the generated keys of a scenario from its family; given ones must match them."""
+    gen = values.get("generator")
+    needed = (ctx.agents, ctx.separation, ctx.obstacles)
+    if not isinstance(gen, GeneratorSpec) or gen.family is None or None in needed:
+        return False  # the reason has been reported where the value is
+    try:
+        lay = _families.layout(gen, *needed)  # type: ignore[arg-type]
+    except _families.ScenarioError as e:
+        keys = e.key.split(".")
+        ctx.add(_node_at(entries["generator"], keys[1:]), f"{path}.{e.key}", e.message)
+        return False
+    made = {
+        "duration": lay.duration,
+        "start": lay.start,
+        "references": (ReferenceChange(0.0, lay.targets),),
+        "obstacles": lay.cylinders,
+    }
+    ok = True
+    for key, value in made.items():
+        if key not in entries:
+            values[key] = value
+        elif key in values and values[key] != value:
+            ctx.add(
+                entries[key],
+                f"{path}.{key}",
+                f"is generated by scenario.generator "
+                f"({gen.name}); leave it out, or set scenario.generator.family: null to "
+                "give it explicitly",
+            )
+            ok = False
+    if values.get("description") is None:
+        values["description"] = lay.description
+    return ok
+
+
+def _check_family(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    """A family's knobs alone: every [min, max] range ordered."""
+    issues = _families.knob_issues(last(path), values)
+    for key, message in issues:
+        ctx.add(entries[key], f"{path}.{key}", message)
+    return not issues
+
+
+def _check_wind(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    lo, hi = values.get("min"), values.get("max")
+    if lo is None or hi is None:
+        return True
+    ok = True
+    blame = entries.get("max") or entries.get("min")
+    for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
+        if b < a and blame is not None:
+            ctx.add(
+                blame, f"{path}.max[{k}]", f"must be >= {path}.min[{k}] ({fmt(a)}), got {fmt(b)}"
+            )
+            ok = False
+    return ok
+
+
+def _check_separation(
+    values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx
+) -> bool:
+    """Soft margins and adaptive margins are two designs of the same margins: one at most."""
+    if values.get("soft_weight") is None or values.get("recovery") is None:
+        return True
+    ctx.add(
+        entries["recovery"],
+        f"{path}.recovery",
+        f"adaptive margins cannot be combined with soft margins ({path}.soft_weight);"
+        " set one of them to null",
+    )
+    return False
+
+
+CHECKS: dict[str, Callable[[dict[str, Any], dict[str, Node], str, Ctx], bool]] = {
+    "inputs": _check_inputs,
+    "separation": _check_separation,
+    "scenario.plant.wind": _check_wind,
+    "scenario": _check_scenario,
+    "scenario.generator.random": _check_family,
+    "scenario.generator.swap": _check_family,
+}
