@@ -173,22 +173,45 @@ def observer_sx(
 
 def build_kernels(spec: ProblemSpec) -> Kernels:
     """Create the kernel Functions of KERNEL_NAMES for `spec`."""
+    stage_fwd, stage_adj = _stage_kernels(spec)
+    coast, pair_scale = _margin_kernels(spec)
+    return Kernels(
+        targets=_targets_kernel(spec),
+        stage_fwd=stage_fwd,
+        stage_adj=stage_adj,
+        term=_terminal_kernel(spec),
+        obs=_obstacle_kernel(spec),
+        coast=coast,
+        pair_scale=pair_scale,
+        pair=_pair_kernel(spec),
+        rate=_rate_kernel(spec),
+        observer=observer_function(spec),
+    )
+
+
+def _targets_kernel(spec: ProblemSpec) -> ca.Function:
+    """`targets`: (x_ref, d) -> the offset-free (x_tgt, u_tgt). They depend on p only, so they
+    are evaluated once per agent and solve (the crate does it when the parameter is set), not in
+    every stage evaluation."""
+    x_ref = ca.SX.sym("x_ref", NX)
+    d = ca.SX.sym("d", ND)
+    u_ref0 = ca.DM(list(spec.inputs.resolved_reference(spec.model.g)))
+    x_tgt_expr, u_tgt_expr = offset_references(x_ref, u_ref0, d, spec)
+    return ca.Function(
+        "targets", [x_ref, d], [x_tgt_expr, u_tgt_expr], ["x_ref", "d"], ["x_tgt", "u_tgt"]
+    )
+
+
+def _stage_kernels(spec: ProblemSpec) -> tuple[ca.Function, ca.Function]:
+    """`stage_fwd` (the Euler step and the stage cost) and `stage_adj` (its adjoint)."""
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     u_prev = ca.SX.sym("u_prev", NU)
-    x_ref = ca.SX.sym("x_ref", NX)
     d = ca.SX.sym("d", ND)
     lam = ca.SX.sym("lam", NX)
-    w = spec.weights
-    u_ref0 = ca.DM(list(spec.inputs.resolved_reference(spec.model.g)))
-    # The offset-free targets depend on p only: evaluated once per agent and solve (the crate
-    # does it when the parameter is set), not in every stage evaluation.
-    x_tgt_expr, u_tgt_expr = offset_references(x_ref, u_ref0, d, spec)
-    targets = ca.Function(
-        "targets", [x_ref, d], [x_tgt_expr, u_tgt_expr], ["x_ref", "d"], ["x_tgt", "u_tgt"]
-    )
     x_tgt = ca.SX.sym("x_tgt", NX)
     u_tgt = ca.SX.sym("u_tgt", NU)
+    w = spec.weights
 
     x_next = euler_sx(x, u, spec.model, spec.horizon.ts, d)
     stage_cost = _quad(x_tgt - x, w.Qx) + _quad(u_tgt - u, w.Qu) + _quad(u - u_prev, w.Qdu)
@@ -220,19 +243,28 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["x", "u", "u_prev", "x_tgt", "u_tgt", "d", "lam", "trig"],
         ["lam_x", "g_u", "g_uprev"],
     )
+    return stage_fwd, stage_adj
 
-    term_cost = _quad(x_tgt - x, w.terminal)
-    term = ca.Function(
+
+def _terminal_kernel(spec: ProblemSpec) -> ca.Function:
+    """`term`: the terminal cost (weight spec.weights.terminal) and its gradient."""
+    x = ca.SX.sym("x", NX)
+    x_tgt = ca.SX.sym("x_tgt", NX)
+    term_cost = _quad(x_tgt - x, spec.weights.terminal)
+    return ca.Function(
         "term", [x, x_tgt], [term_cost, ca.gradient(term_cost, x)], ["x", "x_tgt"], ["l", "g_x"]
     )
 
+
+def _obstacle_kernel(spec: ProblemSpec) -> ca.Function:
+    """`obs`: one agent position against one cylinder (g, its penalty share, the gradient)."""
     c = ca.SX.sym("c")
     y1 = ca.SX.sym("y")
     p = ca.SX.sym("pos", 3)
     o = ca.SX.sym("obs", NO)
     g_obs = obstacle_g(p, o, spec)
     phi_obs = penalty_share(g_obs, y1, c)
-    obs = ca.Function(
+    return ca.Function(
         "obs",
         [p, o, y1, c],
         [g_obs, phi_obs, ca.gradient(phi_obs, p)],
@@ -240,10 +272,13 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["g", "phi", "g_pos"],
     )
 
-    pi = ca.SX.sym("pos_i", 3)
-    pl = ca.SX.sym("pos_l", 3)
-    # Adaptive margins (codegen.symbolic.margins), once per solve: every agent's coast, then
-    # (s0, cap) of every pair; the pair term takes (s0, cap, rho_j).
+
+def _margin_kernels(spec: ProblemSpec) -> tuple[ca.Function, ca.Function]:
+    """Adaptive margins (codegen.symbolic.margins), once per solve: `coast` (every agent's
+    coast) and `pair_scale` ((s0, cap) of every pair); the pair term takes (s0, cap, rho_j)."""
+    x = ca.SX.sym("x", NX)
+    u_prev = ca.SX.sym("u_prev", NU)
+    d = ca.SX.sym("d", ND)
     coast = ca.Function(
         "coast", [x, u_prev, d], [coast_sx(x, u_prev, d, spec)], ["x0", "u_prev", "d"], ["pos"]
     )
@@ -259,11 +294,21 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["coast_i", "coast_l", "tgt_i", "tgt_l"],
         ["scale"],
     )
+    return coast, pair_scale
+
+
+def _pair_kernel(spec: ProblemSpec) -> ca.Function:
+    """`pair`: two agents' positions against the separation cylinder scaled by (s0, cap,
+    rho_j), with the soft-margin cost and the gradients for both agents."""
+    c = ca.SX.sym("c")
+    y1 = ca.SX.sym("y")
+    pi = ca.SX.sym("pos_i", 3)
+    pl = ca.SX.sym("pos_l", 3)
     scale = ca.SX.sym("scale", 3)  # (s0, cap, rho_j)
     s_pair = stage_scale_sx(scale, spec)
     g_pair = pair_g(pi, pl, spec, s_pair)
     phi_pair = penalty_share(g_pair, y1, c) + pair_soft_cost(pi, pl, spec)
-    pair = ca.Function(
+    return ca.Function(
         "pair",
         [pi, pl, scale, y1, c],
         [g_pair, phi_pair, ca.gradient(phi_pair, pi), ca.gradient(phi_pair, pl)],
@@ -271,27 +316,21 @@ def build_kernels(spec: ProblemSpec) -> Kernels:
         ["g", "phi", "g_i", "g_l"],
     )
 
+
+def _rate_kernel(spec: ProblemSpec) -> ca.Function:
+    """`rate`: the input rate limits of one stage (g, penalty share, gradients)."""
+    u = ca.SX.sym("u", NU)
+    u_prev = ca.SX.sym("u_prev", NU)
+    c = ca.SX.sym("c")
     y4 = ca.SX.sym("y", NRATE)
     g_rate = rate_g(u, u_prev, spec)
     phi_rate = penalty_share(g_rate, y4, c)
-    rate = ca.Function(
+    return ca.Function(
         "rate",
         [u, u_prev, y4, c],
         [g_rate, phi_rate, ca.gradient(phi_rate, u), ca.gradient(phi_rate, u_prev)],
         ["u", "u_prev", "y", "c"],
         ["g", "phi", "g_u", "g_uprev"],
-    )
-    return Kernels(
-        targets,
-        stage_fwd,
-        stage_adj,
-        term,
-        obs,
-        coast,
-        pair_scale,
-        pair,
-        rate,
-        observer_function(spec),
     )
 
 
