@@ -158,10 +158,33 @@ class IpoptReference:
         self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
         self._kernels = ocp.kernels if ocp is not None else build_kernels(spec)
         self._p = ca.SX.sym("p", self.layout.n_p)
-        # The problem's own margins (None): the hard cylinder keeps hard_scale of both, and
-        # with soft margins the band out to the planning cylinder is priced in the cost as in
-        # the crate. A number: that radial margin alone, hard (0: the nominal set).
-        sep = spec.separation
+        self._set_margins(separation_margin, obstacle_margin)
+        self.slack_weight = float(slack_weight)
+        self.screen = screen
+        self._size_variables()
+        nlp = self._nlp()
+        opts: dict[str, Any] = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.tol": tol,
+            "ipopt.max_iter": max_iter,
+            "ipopt.sb": "yes",
+            "ipopt.constr_viol_tol": min(tol, 1e-8),
+        }
+        if max_time_ms is not None:
+            opts["ipopt.max_wall_time"] = max_time_ms / 1e3
+        if blas_threads is not None:
+            limit_blas_threads(blas_threads)
+        self._solver = ca.nlpsol("reference", "ipopt", nlp, opts)
+        self._set_bounds()
+
+    # -- construction -------------------------------------------------------------------------
+    def _set_margins(self, separation_margin: float | None, obstacle_margin: float | None) -> None:
+        """The sets planned against. The problem's own margins (None): the hard cylinder keeps
+        hard_scale of both, and with soft margins the band out to the planning cylinder is
+        priced in the cost as in the crate. A number: that radial margin alone, hard (0: the
+        nominal set)."""
+        spec, sep = self.spec, self.spec.separation
         own = separation_margin is None
         self.r_safety = sep.r_safety + (
             sep.hard_scale * sep.margin if separation_margin is None else separation_margin
@@ -169,29 +192,50 @@ class IpoptReference:
         self.half_height = sep.half_height + (sep.hard_scale * sep.vertical_margin if own else 0.0)
         self.soft = own and sep.soft
         self.obstacle_margin = spec.obstacles.margin if obstacle_margin is None else obstacle_margin
-        self.slack_weight = float(slack_weight)
-        self.screen = screen
+
+    def _size_variables(self) -> None:
+        """Term counts and the offsets of the blocks of the NLP variable w.
+
+        w = [z | states j = 1..N (multiple shooting) | lambda (3 per term) | collision
+        slacks | rate slacks]. The states are pinned by the dynamics equalities, so the
+        feasible set in z and the optimum are those of the single-shooting OCP; the Hessian
+        becomes banded, which makes each IPOPT iteration cheap.
+        """
         lay = self.layout
         na, n, m = lay.agents, lay.horizon, lay.capacity
         self.n_obs, self.n_sep = n * na * m, n * lay.n_pairs
         self.n_terms = self.n_obs + self.n_sep
         self.n_rate = n * na * 2
         nz, nt, nxs = lay.n_z, self.n_terms, n * na * NX
-        # w = [z | states j = 1..N (multiple shooting) | lambda (3 per term) | collision
-        # slacks | rate slacks]. The states are pinned by the dynamics equalities, so the
-        # feasible set in z and the optimum are those of the single-shooting OCP; the
-        # Hessian becomes banded, which makes each IPOPT iteration cheap.
         self._i_x, self._i_lam = nz, nz + nxs
         self._i_sc = self._i_lam + 3 * nt
         self._i_sr = self._i_sc + nt
         self.n_w = self._i_sr + self.n_rate
+        self.n_dyn = nxs
+
+    def _nlp(self) -> dict[str, ca.SX]:
+        """The NLP in w with parameter p: cost plus slack prices, and the constraints g =
+        [dynamics | collision inequalities | lambda simplex | rate - s_r | rate + s_r]."""
+        lay, nt = self.layout, self.n_terms
+        n, na = lay.horizon, lay.agents
         w = ca.SX.sym("w", self.n_w)
-        p = self._p
-        z = w[:nz]
+        z = w[: lay.n_z]
         xs = ca.reshape(w[self._i_x : self._i_lam], NX, n * na)  # column j * Na + i: step j+1
         lam = ca.reshape(w[self._i_lam : self._i_sc], 3, nt)
         s_c, s_r = w[self._i_sc : self._i_sr], w[self._i_sr :]
-        k = self._kernels
+        cost, dyn, rate = self._stage_terms(z, xs)
+        a = self._term_values(xs[:3, :].T)  # 3 x nt
+        coll = ca.sum1(lam * a).T - s_c
+        simplex = ca.sum1(lam).T
+        g = ca.vertcat(*dyn, coll, simplex, rate - s_r, rate + s_r)
+        f = cost + self.slack_weight * (ca.sum1(s_c) + ca.sum1(s_r))
+        return {"x": w, "p": self._p, "f": f, "g": g}
+
+    def _stage_terms(self, z: ca.SX, xs: ca.SX) -> tuple[Any, list[Any], ca.SX]:
+        """The OCP cost (stages, terminal, soft margins), the dynamics residuals of every
+        step and agent, and the rate rows u_j - u_{j-1} of [phi_ref, theta_ref]."""
+        lay, p, k, spec = self.layout, self._p, self._kernels, self.spec
+        na, n = lay.agents, lay.horizon
 
         def blk(name: str, i: int, width: int) -> ca.SX:
             b = lay.p_block(name)
@@ -220,27 +264,13 @@ class IpoptReference:
             for j in range(n):
                 for i, other in lay.pairs():
                     cost += pair_soft_cost(xs[:3, j * na + i], xs[:3, j * na + other], spec)
-        rate = ca.vertcat(*rate_rows)
-        a = self._term_values(xs[:3, :].T)  # 3 x nt
-        coll = ca.sum1(lam * a).T - s_c
-        simplex = ca.sum1(lam).T
-        g = ca.vertcat(*dyn, coll, simplex, rate - s_r, rate + s_r)
-        self.n_dyn = nxs
-        f = cost + self.slack_weight * (ca.sum1(s_c) + ca.sum1(s_r))
-        nlp = {"x": w, "p": p, "f": f, "g": g}
-        opts: dict[str, Any] = {
-            "ipopt.print_level": 0,
-            "print_time": False,
-            "ipopt.tol": tol,
-            "ipopt.max_iter": max_iter,
-            "ipopt.sb": "yes",
-            "ipopt.constr_viol_tol": min(tol, 1e-8),
-        }
-        if max_time_ms is not None:
-            opts["ipopt.max_wall_time"] = max_time_ms / 1e3
-        if blas_threads is not None:
-            limit_blas_threads(blas_threads)
-        self._solver = ca.nlpsol("reference", "ipopt", nlp, opts)
+        return cost, dyn, ca.vertcat(*rate_rows)
+
+    def _set_bounds(self) -> None:
+        """Bounds on g (equalities, one-sided inequalities, the simplex, the rate limits) and
+        on w (the input box on z; lambda in [0, 1]; slacks >= 0)."""
+        spec, nt, nxs = self.spec, self.n_terms, self.n_dyn
+        n, na = self.layout.horizon, self.layout.agents
         d = np.repeat(np.asarray(spec.inputs.rate_max, float)[None], n * na, axis=0).ravel()
         self._lbg = np.concatenate(
             [np.zeros(nxs), np.full(nt, -np.inf), np.ones(nt), np.full(self.n_rate, -np.inf), -d]
