@@ -286,6 +286,29 @@ def _swap_layout(
             f"narrower than level_gap + level_jitter = {_g(gap + k.level_jitter)}"
             " m, so the two levels do not fit in it",
         )
+    radius, ring = _swap_ring(rng, k, agents)
+    dz = _mm(gap + rng.uniform(-k.level_jitter, k.level_jitter))
+    low = _mm(rng.uniform(a0, a1 - dz))
+    high = _mm(low + dz)
+    n_high = agents // 2 + (agents % 2 if rng.coin() else 0)
+    levels = rng.shuffled([high] * n_high + [low] * (agents - n_high))
+    start = tuple((x, y, z) for (x, y), z in zip(ring, levels, strict=True))
+    targets = tuple((_mm(-x), _mm(-y), z) for x, y, z in start)
+    cyls = _swap_cylinders(rng, k, obs.capacity, radius, start + targets, seed)
+    duration = _auto_duration(k.duration, 2 * radius)
+    text = (
+        f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
+        f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
+        f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s"
+    )
+    return Layout(start, targets, tuple(cyls), duration, text)
+
+
+def _swap_ring(
+    rng: _Rng, k: SwapFamilySpec, agents: int
+) -> tuple[float, list[tuple[float, float]]]:
+    """The circle radius and the agents' (x, y) on it, evenly spread from a random angle and
+    at least ``k.spacing`` apart."""
     need = k.spacing / (2 * math.sin(math.pi / agents)) if agents > 1 else 0.0
     r_lo, r_hi = max(k.radius[0], need), k.radius[1]
     if r_lo > r_hi:
@@ -304,25 +327,28 @@ def _swap_layout(
             for i in range(agents)
         ]
         if all(_apart(p, ring[:i], k.spacing) for i, p in enumerate(ring)):
-            break
-    else:
-        raise ScenarioError(
-            "generator.swap.radius",
-            f"could not space {agents} agents "
-            f"{_g(k.spacing)} m apart on a circle of radius {_g(r_lo)} to "
-            f"{_g(r_hi)} m; widen radius",
-        )
-    dz = _mm(gap + rng.uniform(-k.level_jitter, k.level_jitter))
-    low = _mm(rng.uniform(a0, a1 - dz))
-    high = _mm(low + dz)
-    n_high = agents // 2 + (agents % 2 if rng.coin() else 0)
-    levels = rng.shuffled([high] * n_high + [low] * (agents - n_high))
-    start = tuple((x, y, z) for (x, y), z in zip(ring, levels, strict=True))
-    targets = tuple((_mm(-x), _mm(-y), z) for x, y, z in start)
-    points = start + targets
-    n_cyl = _cylinder_count(rng, k.cylinders, obs.capacity)
+            return radius, ring
+    raise ScenarioError(
+        "generator.swap.radius",
+        f"could not space {agents} agents "
+        f"{_g(k.spacing)} m apart on a circle of radius {_g(r_lo)} to "
+        f"{_g(r_hi)} m; widen radius",
+    )
+
+
+def _swap_cylinders(
+    rng: _Rng,
+    k: SwapFamilySpec,
+    capacity: int,
+    radius: float,
+    points: tuple[Vec3, ...],
+    seed: int,
+) -> list[Cylinder]:
+    """Cylinders between the centre and the circle, ``k.clearance`` clear of the centre and of
+    every start and target, ``k.spacing`` apart from each other."""
+    n_cyl = _cylinder_count(rng, k.cylinders, capacity)
     cyls: list[Cylinder] = []
-    z_mid = _mm((a0 + a1) / 2)
+    z_mid = _mm((k.altitude[0] + k.altitude[1]) / 2)
     for _ in range(_TRIES * max(n_cyl, 1)):
         if len(cyls) == n_cyl:
             break
@@ -353,13 +379,7 @@ def _swap_layout(
             f"seed {seed}); lower cylinder_radius or clearance, or widen "
             "cylinder_offset or radius",
         )
-    duration = _auto_duration(k.duration, 2 * radius)
-    text = (
-        f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
-        f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
-        f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s"
-    )
-    return Layout(start, targets, tuple(cyls), duration, text)
+    return cyls
 
 
 _LAYOUTS: dict[str, Any] = {"random": _random_layout, "swap": _swap_layout}
