@@ -1,4 +1,4 @@
-"""Campaigns (issue 12): the matrix and its errors, local and Dask runs with identical figures,
+"""Campaigns: the matrix and its errors, local and Dask runs with identical figures,
 resume, failed flights, the table and the report."""
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ ADAPTIVE = (
 )
 
 
-#: Soft margins (opt-in since 0.3.0): the pair kernel adds their Huber cost.
+#: Soft margins (opt-in): the pair kernel adds their Huber cost.
 SOFT = (
     "separation.margin=0.1",
     "separation.vertical_margin=0.1",

@@ -1,4 +1,4 @@
-"""Faults survived: a solver server that dies mid-flight (issue 11, item 5).
+"""Faults survived: a solver server that dies mid-flight.
 
 The client's FallbackPlan / ResilientController fly the shifted previous plan while the
 solver is lost and recover it (restart a server the client started, reconnect any other);

@@ -60,7 +60,7 @@ def test_flies_over_a_short_cylinder_without_detour(two):
     # Agent 0 at 2 m flies along y = 0 over a 1 m tall cylinder (top at 1 m); agent 1 is far.
     x0, xr = states(2, [[0.5, 0, 2], [0, 6, 1]], [[6, 0, 2], [0, 6, 1]], [[1.5, 0, 0], [0] * 3])
     short = hover_p(spec, x0, xr, [[3, 0, 0.5, 0.8, 1.0]])
-    tall = hover_p(spec, x0, xr, [[3, 0, 0.5, 0.8, 100.0]])  # the old infinite-cylinder view
+    tall = hover_p(spec, x0, xr, [[3, 0, 0.5, 0.8, 100.0]])  # as good as infinitely tall
     free = hover_p(spec, x0, xr)
     z_short = np.asarray(run(t, short, cold_start=True)["solution"])
     z_tall = np.asarray(run(t, tall, cold_start=True)["solution"])

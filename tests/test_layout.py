@@ -7,8 +7,8 @@ from codegen.spec.layout import NO, NU, NX, Layout
 
 
 def test_sizes_follow_the_model_doc():
-    """problem.md's layout, with the disturbance block (3 Na) appended after the obstacles
-    (docs/model.md, "Offset-free tracking")."""
+    """docs/model.md#layouts-the-wire-contract: z, p and F sizes, p's blocks in order (the
+    disturbance block, 3 Na, after the obstacles) and the pair order."""
     lay = Layout(agents=4, horizon=30, capacity=2)
     assert lay.n_z == 3 * 30 * 4
     assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5 + 4 * 3

@@ -1,4 +1,4 @@
-"""The plant seam (codegen/sim/plants.py): the model plant is the historic plant bit for bit,
+"""The plant seam (codegen/sim/plants.py): the model plant is Euler plus noise bit for bit,
 rotorpy's quadrotor is driven with the documented axes and signs, wind and delay act as
 documented, bad plant keys are problem-file errors, and short rotorpy closed loops stay safe
 and log the true and the measured states."""
@@ -40,7 +40,7 @@ def _spec(*overrides):
 
 
 def historic_plant_step(x, u, spec, rng, std):
-    """The plant as it was before the Plant seam (the reference ModelPlant must equal):
+    """The model plant written out by hand (the reference ModelPlant must equal):
     x(k+1) = Euler(x(k), u(k)) + w(k), w ~ N(0, diag(std^2)) drawn as (Na, 8) from rng."""
     return euler_np(x, u, spec.model, spec.horizon.ts) + rng.standard_normal(x.shape) * std
 
@@ -269,7 +269,7 @@ def formation(crates):
 
 
 def test_model_loop_log_reconstructs_the_historic_plant(formation):
-    """Every logged step is Euler + the seed's noise draws in order: the historic loop."""
+    """Every logged step is Euler + the seed's noise draws in order (docs/model.md's plant)."""
     spec, crate = formation
     log = simulate(spec, crate, "inproc", steps=30)
     assert log.x_measured is None and log.plant["name"] == "model"

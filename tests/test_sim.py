@@ -53,14 +53,13 @@ CROSSING_ROTATED = "scenario.start=" + json.dumps(
     ]
 )
 
-#: The mean tracking error over the last 2 s (worst agent) that each scenario meets today:
-#: a guard against regressions, not a target. The target is a paired comparison with the
-#: exact optimum (docs/quality.md, issue 11, still open for the formation). The formation's
-#: figure is chaotic in the solver's details (its spacing equals the planning radius, so the
-#: agents jostle): over noise seeds 0-9 at Na = 4 the worst agent spans 0.10-0.35 m; with the
-#: vertical back-off shipped (separation.vertical_margin 0.1) seed 0 moved from 0.147 to
-#: 0.204 m, while the agent-mean over seeds 1-8 went from 0.087-0.249 to 0.071-0.194 m
-#: (runs/q_form_AB in docs/quality.md).
+#: The mean tracking error over the last 2 s (worst agent) that each scenario meets: a guard
+#: against regressions, not a target. The target is a paired comparison with the exact
+#: optimum (docs/quality.md; not yet made for the formation). The formation's figure is
+#: chaotic in the solver's details (its spacing equals the planning radius, so the agents
+#: jostle): with separation.vertical_margin 0.1, over noise seeds 0-9 at Na = 4 the worst
+#: agent spans 0.10-0.35 m (seed 0: 0.204 m) and the agent-mean over seeds 1-8 spans
+#: 0.071-0.194 m (runs/q_form_AB in docs/quality.md).
 TRACKING_BOUND_M = {"formation": 0.25, "crossing": 0.1, "obstacle_course": 0.12}
 
 

@@ -5,7 +5,7 @@ obstacles (one parameter p, :meth:`codegen.spec.layout.Layout.pack_p`) to the so
 first input of the answer to the plant and records everything. The plant is a
 :class:`codegen.sim.plants.Plant` (``scenario.plant``, docs/plant.md): by default the
 forward-Euler model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian
-noise (problem.md, "Closed-loop simulation"), or rotorpy's quadrotor. The controller is sent
+noise (docs/model.md#closed-loop-simulation), or rotorpy's quadrotor. The controller is sent
 the plant's *measured* state (the seam where an estimator goes); the log keeps the true state
 too. The solver keeps its own warm start (the previous solution shifted by one step).
 

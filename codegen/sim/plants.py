@@ -9,7 +9,7 @@ and tracking figure be computed on the true state.
 Two plants (docs/plant.md):
 
 - :class:`ModelPlant`: the prediction model itself (forward Euler,
-  :func:`codegen.symbolic.dynamics.euler_np`); with ``noise="process"`` exactly the historic
+  :func:`codegen.symbolic.dynamics.euler_np`); with ``noise="process"`` exactly docs/model.md's
   plant (noise added to the state every step, the measurement is the state).
 - :class:`RotorpyPlant`: rotorpy's ``Multirotor`` (rigid body, rotor dynamics and drag, wind),
   one per agent, commanded through ``cmd_ctatt``; an optional extra (``pip install
@@ -115,7 +115,7 @@ def _euler_wind(x: np.ndarray, u: np.ndarray, m: ModelSpec, dt: float, wind: np.
 
 
 class ModelPlant:
-    """The prediction model as the plant. ``noise="process"`` is the historic plant:
+    """The prediction model as the plant. ``noise="process"`` is docs/model.md's plant:
     x(k+1) = Euler(x(k), u(k)) + w(k), w ~ N(0, diag(std^2)) drawn from ``rng``."""
 
     name = "model"

@@ -216,7 +216,7 @@ def _stage_kernels(spec: ProblemSpec) -> tuple[ca.Function, ca.Function]:
     x_next = euler_sx(x, u, spec.model, spec.horizon.ts, d)
     stage_cost = _quad(x_tgt - x, w.Qx) + _quad(u_tgt - u, w.Qu) + _quad(u - u_prev, w.Qdu)
     # The forward step also returns sin / cos of the attitude (computed for x_next anyway), so
-    # that the adjoint of the same stage does not evaluate them again (they were about a
+    # that the adjoint of the same stage does not evaluate them again (they cost about a
     # quarter of an evaluation's time).
     stage_fwd = ca.Function(
         "stage_fwd",
