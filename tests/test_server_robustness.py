@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 
@@ -294,3 +296,91 @@ def test_soak_rss_stays_constant(server, crate4, layout4):
     )
     assert growth < 2 * 2**20
     assert bad == 10
+
+
+# -- connection slots under load --------------------------------------------------------------
+#: Busy-loop processes beside the server (the machine has 2 cores) and how long they may spin.
+LOAD_PROCESSES = 3
+LOAD_SECONDS = 60.0
+SPIN = (
+    "import sys, time\n"
+    "end = time.monotonic() + float(sys.argv[1])\n"
+    "while time.monotonic() < end:\n"
+    "    pass\n"
+)
+GARBAGE = b"\x00\x01garbage"
+
+
+@pytest.fixture
+def cpu_load():
+    """LOAD_PROCESSES processes keeping every core busy for the test, killed after it."""
+    cmd = [sys.executable, "-c", SPIN, str(LOAD_SECONDS)]
+    procs = [subprocess.Popen(cmd) for _ in range(LOAD_PROCESSES)]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(10)
+
+
+def assert_served(addr, request: dict) -> dict:
+    """One one-shot call whose answer is not an error (in particular not 4002, busy)."""
+    r = call(addr, request)
+    assert r.get("type") != "Error", r
+    return r
+
+
+def burst(addr, requests: list[bytes]) -> list[bytes | Exception]:
+    """One one-shot client per request, all released at once; their answers (or errors)."""
+    barrier = threading.Barrier(len(requests))
+    answers: list[bytes | Exception] = []
+
+    def client(data: bytes) -> None:
+        try:
+            barrier.wait(30)
+            answers.append(one_shot(addr, data))
+        except Exception as e:  # noqa: BLE001 - reported by the caller
+            answers.append(e)
+
+    threads = [threading.Thread(target=client, args=(data,)) for data in requests]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not any(t.is_alive() for t in threads)
+    return answers
+
+
+def test_slots_are_free_right_after_errors_under_load(start_server, layout4, cpu_load):
+    """With one connection slot, a call made right after an error answer (garbage, too large)
+    is served: the slot is given back before the answer, not after the drain."""
+    srv = start_server("--max-connections", "1", "--max-request-bytes", "4096")
+    big = encode(run_request(parameter(layout4) * 10))
+    run = run_request(moving_parameter(layout4))
+    for k in range(300):
+        r = json.loads(one_shot(srv.addr, GARBAGE))
+        assert r["code"] == 1000 and "0x00" in r["message"], r
+        assert assert_served(srv.addr, {"Ping": k}) == {"Pong": k}
+        r = json.loads(one_shot(srv.addr, big))
+        assert r["code"] == 1000 and "too large" in r["message"], r
+        assert "solution" in assert_served(srv.addr, run)
+    assert all(p.poll() is None for p in cpu_load), "the load ended before the test"
+
+
+def test_slots_are_free_right_after_a_burst_under_load(start_server, layout4, cpu_load):
+    """8 one-shot clients at once (Pings, Runs and errors) on a server with 8 slots: every one
+    is served, and so is a call made right after all of them have ended."""
+    srv = start_server("--max-connections", "8")
+    run = run_request(moving_parameter(layout4))
+    kinds = [encode({"Ping": 1}), encode(run), GARBAGE, encode({"Run": {"parameter": [1.0]}})]
+    for k in range(50):
+        answers = burst(srv.addr, kinds * 2)
+        assert len(answers) == 8
+        for out in answers:
+            assert isinstance(out, bytes), out
+            assert json.loads(out).get("code") != 4002, out
+        assert assert_served(srv.addr, {"Ping": k}) == {"Pong": k}
+        assert "solution" in assert_served(srv.addr, run)
+    assert all(p.poll() is None for p in cpu_load), "the load ended before the test"

@@ -1,7 +1,9 @@
 //! The TCP server: listener, connections, framing, limits and concurrency (docs/protocol.md).
 //!
 //! * One thread per connection, at most [`Config::max_connections`] at once; beyond that a
-//!   connection gets error 4002 and is closed.
+//!   connection gets error 4002 and is closed. A connection gives its slot back as soon as it
+//!   is done, before its last answer is written or its socket closed, so a client that has
+//!   seen the end of a connection is never refused as busy.
 //! * Framing: a request ends when one complete top-level JSON object (or array) has been
 //!   received (a string-aware bracket scanner, so pretty-printed JSON works) or at EOF. Each
 //!   response is the JSON text followed by `"\n"`. After answering, the server keeps reading the
@@ -28,9 +30,10 @@ use std::time::{Duration, Instant};
 /// Default bound on simultaneous connections.
 pub const DEFAULT_MAX_CONNECTIONS: usize = 16;
 
-/// Threads answering "busy" (each lives at most [`LINGER`]) per connection slot; beyond
-/// that, connections are closed without an answer.
-const REJECTERS_PER_SLOT: usize = 4;
+/// Threads answering "busy" or draining a finished connection (each lives at most
+/// [`LINGER`] past its last write) per connection slot; beyond that, a busy connection is
+/// closed without an answer and a finished one without the drain.
+const CLOSERS_PER_SLOT: usize = 4;
 
 /// Largest accepted `max_request_bytes` (1 GiB).
 pub const MAX_REQUEST_BYTES_LIMIT: usize = 1 << 30;
@@ -86,7 +89,7 @@ struct Shared {
     config: Config,
     session: Mutex<Session>,
     active: AtomicUsize,
-    rejecting: AtomicUsize,
+    closing: AtomicUsize,
     stopping: AtomicBool,
     events: Mutex<mpsc::Sender<Event>>,
 }
@@ -118,7 +121,7 @@ impl Server {
             config,
             session: Mutex::new(session),
             active: AtomicUsize::new(0),
-            rejecting: AtomicUsize::new(0),
+            closing: AtomicUsize::new(0),
             stopping: AtomicBool::new(false),
             events: Mutex::new(tx),
         });
@@ -262,34 +265,42 @@ fn take_slot(
     }
 }
 
+/// A slot of [`Shared::closing`], if one is free.
+fn take_closing_slot(shared: &Arc<Shared>) -> Option<Slot> {
+    let limit = shared.config.max_connections * CLOSERS_PER_SLOT;
+    take_slot(shared, |s| &s.closing, limit)
+}
+
 /// Serves an accepted connection on its own thread, or rejects it when all slots are taken.
 fn dispatch(stream: TcpStream, shared: &Arc<Shared>) {
     let limit = shared.config.max_connections;
     if let Some(slot) = take_slot(shared, |s| &s.active, limit) {
         spawn_worker("cnmpc-conn", stream, slot, serve_connection);
-    } else if let Some(slot) = take_slot(shared, |s| &s.rejecting, limit * REJECTERS_PER_SLOT) {
+    } else if let Some(slot) = take_closing_slot(shared) {
         spawn_worker("cnmpc-busy", stream, slot, reject_busy);
     }
     // else: flooded; dropping the socket closes it.
 }
 
-fn spawn_worker(name: &str, stream: TcpStream, slot: Slot, work: fn(TcpStream, &Shared)) {
+/// Runs `work` on a new thread, which owns `slot` (given back however the work ends, panics
+/// included, or at once if the thread cannot be spawned).
+fn spawn_worker(name: &str, stream: TcpStream, slot: Slot, work: fn(TcpStream, &Shared, Slot)) {
     let spawned = thread::Builder::new().name(name.into()).spawn(move || {
         let shared = Arc::clone(&slot.shared);
-        let result = panic::catch_unwind(AssertUnwindSafe(|| work(stream, &shared)));
+        let result = panic::catch_unwind(AssertUnwindSafe(|| work(stream, &shared, slot)));
         if result.is_err() {
             log(format_args!(
                 "connection handler panicked (connection dropped)"
             ));
         }
-        drop(slot);
     });
     if let Err(e) = spawned {
         log(format_args!("cannot spawn a connection thread: {e}"));
     }
 }
 
-fn reject_busy(mut stream: TcpStream, shared: &Shared) {
+/// Answers 4002 and closes; the closing slot is held to the end (it bounds these threads).
+fn reject_busy(mut stream: TcpStream, shared: &Shared, _closing: Slot) {
     let _ = stream.set_write_timeout(Some(LINGER));
     let mut out = String::new();
     let msg = format!(
@@ -440,6 +451,10 @@ enum Frame {
 
 /// Per-connection state; the buffers are reused across requests.
 struct Connection<'a> {
+    /// The connection slot, given back by [`Connection::send_last`] before a last answer, else
+    /// dropped before `stream` (fields drop in order): a peer sees the end of the connection
+    /// only once the slot is free.
+    slot: Option<Slot>,
     stream: TcpStream,
     shared: &'a Shared,
     buf: Vec<u8>,
@@ -450,11 +465,12 @@ struct Connection<'a> {
     run: RunRequest,
 }
 
-fn serve_connection(stream: TcpStream, shared: &Shared) {
+fn serve_connection(stream: TcpStream, shared: &Shared, slot: Slot) {
     let timeout = shared.config.read_timeout;
     let _ = stream.set_nodelay(true);
     let _ = stream.set_write_timeout(Some(timeout));
     let mut conn = Connection {
+        slot: Some(slot),
         stream,
         shared,
         buf: Vec::new(),
@@ -484,29 +500,45 @@ impl Connection<'_> {
                     self.out.clear();
                     let code = ErrorCode::InvalidArgument.code();
                     protocol::encode_error(&mut self.out, code, &message);
-                    if self.send() {
-                        close_gracefully(&mut self.stream);
-                    }
-                    return;
+                    return self.send_last();
                 }
                 Frame::Request(len) => {
                     let after = self.answer(len);
                     self.buf.drain(..len);
                     self.scanner.reset();
-                    if !self.send() {
-                        return;
-                    }
-                    self.deadline = Instant::now() + self.shared.config.read_timeout;
                     match after {
-                        After::Continue => {}
-                        After::Close => return close_gracefully(&mut self.stream),
+                        After::Continue => {
+                            if !self.send() {
+                                return;
+                            }
+                            self.deadline = Instant::now() + self.shared.config.read_timeout;
+                        }
+                        After::Close => return self.send_last(),
                         After::Kill => {
-                            close_gracefully(&mut self.stream);
+                            self.send_last();
                             return send_event(self.shared, Event::Kill);
                         }
                     }
                 }
             }
+        }
+    }
+
+    /// Gives the connection slot back (nothing more will be read), then writes `self.out` as
+    /// the last answer and closes gracefully, draining under a closing slot when one is free
+    /// (else the socket is just closed after the answer).
+    fn send_last(&mut self) {
+        let closing = self
+            .slot
+            .take()
+            .and_then(|slot| take_closing_slot(&slot.shared));
+        if !self.send() {
+            return;
+        }
+        if closing.is_some() {
+            close_gracefully(&mut self.stream);
+        } else {
+            let _ = self.stream.shutdown(Shutdown::Write);
         }
     }
 
@@ -674,10 +706,21 @@ mod tests {
     }
 
     fn start(config: Config) -> SocketAddr {
+        start_shared(config).0
+    }
+
+    /// A running server's address and state (to look at its slot counters).
+    fn start_shared(config: Config) -> (SocketAddr, Arc<Shared>) {
         let server = Server::bind(config).unwrap();
         let addr = server.local_addr().unwrap();
+        let shared = Arc::clone(&server.shared);
         thread::spawn(move || server.run());
-        addr
+        (addr, shared)
+    }
+
+    /// Connection slots taken right now.
+    fn active(shared: &Shared) -> usize {
+        shared.active.load(Ordering::SeqCst)
     }
 
     fn test_config() -> Config {
@@ -779,20 +822,24 @@ mod tests {
         let mut config = test_config();
         config.max_request_bytes = 1000;
         config.read_timeout = Duration::from_millis(300);
-        let addr = start(config);
-        // Too large: error 1000, then closed (even though the client keeps sending).
-        let mut s = connect(addr);
+        let (addr, shared) = start_shared(config);
+        // Too large: error 1000, then closed (even though the client keeps the connection
+        // open). Each connection ended with an error has given its slot back by the time its
+        // client has read the answer and EOF.
+        let mut too_large = connect(addr);
         let big = format!("{{\"Run\": {{\"parameter\": [{}0]}}}}", "0,".repeat(2000));
-        let _ = s.write_all(big.as_bytes());
+        let _ = too_large.write_all(big.as_bytes());
         let mut out = String::new();
-        let _ = s.read_to_string(&mut out);
+        let _ = too_large.read_to_string(&mut out);
         assert!(out.contains("too large"), "{out}");
+        assert_eq!(active(&shared), 0);
         // Garbage first byte: error, closed.
         let out = one_shot(addr, b"\x00\x01garbage");
         assert!(
             out.contains("0x00") && code(&parse(&out)) == 1000.0,
             "{out}"
         );
+        assert_eq!(active(&shared), 0);
         // Bad UTF-8 inside a frame.
         let out = one_shot(addr, b"{\"Ping\": \"\xc3\x28\"}");
         assert!(out.contains("UTF-8"), "{out}");
@@ -800,14 +847,15 @@ mod tests {
         let deep = "[".repeat(500) + &"]".repeat(500);
         let out = one_shot(addr, deep.as_bytes());
         assert!(out.contains("nesting"), "{out}");
-        // A stalled client is dropped without an answer.
+        assert_eq!(active(&shared), 0);
+        // A stalled client is dropped without an answer: EOF (not the client's own 20 s read
+        // timeout, an error), and its slot is free by then.
         let mut s = connect(addr);
         s.write_all(b"{\"Ping\": ").unwrap();
-        let t0 = Instant::now();
         let mut out = String::new();
-        let _ = s.read_to_string(&mut out);
+        assert!(s.read_to_string(&mut out).is_ok());
         assert_eq!(out, "");
-        assert!(t0.elapsed() < Duration::from_secs(5));
+        assert_eq!(active(&shared), 0);
         // The server still works; a client vanishing mid-request does not hurt it.
         drop(connect(addr));
         assert_eq!(one_shot(addr, b"{\"Ping\": 5}"), "{\"Pong\":5}\n");
@@ -818,38 +866,38 @@ mod tests {
         let mut config = test_config();
         config.token = Some("s3cret".into());
         config.max_connections = 2;
-        let server = Server::bind(config).unwrap();
-        let addr = server.local_addr().unwrap();
-        let shared = Arc::clone(&server.shared);
-        thread::spawn(move || server.run());
+        let (addr, shared) = start_shared(config);
+        // Waits for the server threads to see connections open or close (no timing decides:
+        // the bound only ends a hung test).
         let active_becomes = |n: usize| {
             let t0 = Instant::now();
-            while shared.active.load(Ordering::SeqCst) != n {
-                assert!(t0.elapsed() < Duration::from_secs(5));
-                thread::sleep(Duration::from_millis(5));
+            while active(&shared) != n {
+                assert!(
+                    t0.elapsed() < Duration::from_secs(60),
+                    "{}",
+                    active(&shared)
+                );
+                thread::sleep(Duration::from_millis(1));
             }
         };
+        // A refused token closes the connection, its slot given back before the answer.
         let out = one_shot(addr, b"{\"Ping\": 1}");
         assert_eq!(code(&parse(&out)), 4001.0);
+        assert_eq!(active(&shared), 0);
         let out = one_shot(addr, b"{\"Ping\": 1, \"token\": \"s3cret\"}");
         assert_eq!(out, "{\"Pong\":1}\n");
+        assert_eq!(active(&shared), 0);
         // Two idle connections take both slots; the third is rejected with 4002.
-        active_becomes(0);
         let a = connect(addr);
         let b = connect(addr);
         active_becomes(2);
         let out = one_shot(addr, b"{\"Ping\": 1, \"token\": \"s3cret\"}");
         assert_eq!(code(&parse(&out)), 4002.0, "{out}");
+        // Once the server has seen them close, a new client is served.
         drop((a, b));
-        let t0 = Instant::now();
-        loop {
-            let out = one_shot(addr, b"{\"Ping\": 9, \"token\": \"s3cret\"}");
-            if out == "{\"Pong\":9}\n" {
-                break;
-            }
-            assert!(t0.elapsed() < Duration::from_secs(5), "{out}");
-            thread::sleep(Duration::from_millis(20));
-        }
+        active_becomes(0);
+        let out = one_shot(addr, b"{\"Ping\": 9, \"token\": \"s3cret\"}");
+        assert_eq!(out, "{\"Pong\":9}\n");
     }
 
     #[test]
