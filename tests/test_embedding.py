@@ -436,6 +436,33 @@ def test_python_error_codes_are_the_crates(crate):
     } == C.RUN_MEMBERS
 
 
+def test_python_exit_statuses_are_the_crates(crate):
+    """The client's exit-status table, in code order, is the crate's: `cnmpc_exit_status_name`
+    of the built library names code k as EXIT_STATUSES[k] and the code past the last as ""."""
+    from codegen.runtime.client import EXIT_STATUSES
+    from codegen.runtime.inproc import library_path
+
+    _, crate_dir, man = crate
+    lib = ctypes.CDLL(str(library_path(crate_dir, man.data)))
+    name = lib.cnmpc_exit_status_name
+    name.restype, name.argtypes = ctypes.c_char_p, [ctypes.c_int32]
+    names = [name(code).decode() for code in range(len(EXIT_STATUSES) + 1)]
+    assert names == [*EXIT_STATUSES, ""]
+
+
+def test_each_exit_status_name_is_written_once_in_the_crate():
+    """The crate's status.rs, outside its tests, writes each wire name as one string literal."""
+    import re
+
+    from codegen.backend.render import templates_root
+    from codegen.runtime.client import EXIT_STATUSES
+
+    text = (templates_root() / "crate" / "src" / "solver" / "status.rs").read_text()
+    code = text[: text.index("#[cfg(test)]")]
+    for name in EXIT_STATUSES:
+        assert len(re.findall(rf'"{name}(?:\\0)?"', code)) == 1, name
+
+
 # -- threads ----------------------------------------------------------------------------------
 def test_threads_leave_every_answer_bit_identical(crate):
     """The same Runs with 1, 2 and 3 solver threads, in-process, over TCP and through

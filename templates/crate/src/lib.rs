@@ -188,8 +188,8 @@ impl Solver {
     /// [`Solver::solve_with`], with the carried dual warm start used only if `carry_duals`.
     /// Without it (or on the first solve) missing multipliers are zeros and a missing penalty
     /// is the settings' initial penalty, and a solve that passes validation forgets the
-    /// carried duals (a solve whose status is not `NotFiniteComputation` then carries its
-    /// own, as always). Nothing changes when an error is returned.
+    /// carried duals (a solve whose status is not `NotConvergedNotFiniteComputation` then
+    /// carries its own, as always). Nothing changes when an error is returned.
     pub fn solve_from(
         &mut self,
         p: &[f64],
@@ -212,7 +212,7 @@ impl Solver {
         if !carry_duals {
             self.have_warm = false;
         }
-        if WARM_START_DUALS && report.exit_status != ExitStatus::NotFiniteComputation {
+        if WARM_START_DUALS && report.exit_status != ExitStatus::NotConvergedNotFiniteComputation {
             self.carry_duals(&report);
         }
         Ok(report)

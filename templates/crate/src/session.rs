@@ -243,7 +243,7 @@ impl Session {
             r.penalty,
         ];
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
-        r.exit_status != ExitStatus::NotFiniteComputation
+        r.exit_status != ExitStatus::NotConvergedNotFiniteComputation
             && finite(&scalars)
             && finite(&self.solver.family_violations())
             && finite(&self.z)

@@ -69,7 +69,8 @@ pub const CNMPC_STATUS_NOT_CONVERGED_ITERATIONS: i32 = ExitStatus::NotConvergedI
 /// [`CnmpcReport::exit_status`]: the time limit was reached.
 pub const CNMPC_STATUS_NOT_CONVERGED_OUT_OF_TIME: i32 = ExitStatus::NotConvergedOutOfTime as i32;
 /// [`CnmpcReport::exit_status`]: a computation became NaN or infinite.
-pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE: i32 = ExitStatus::NotFiniteComputation as i32;
+pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE_COMPUTATION: i32 =
+    ExitStatus::NotConvergedNotFiniteComputation as i32;
 /// [`CnmpcReport::exit_status`]: converged except for terms found unreachable
 /// ([`CnmpcReport::num_unreachable`]).
 pub const CNMPC_STATUS_CONVERGED_UNREACHABLE: i32 = ExitStatus::ConvergedUnreachable as i32;
@@ -562,10 +563,10 @@ pub unsafe extern "C" fn cnmpc_solve_with(
 /// * `cold_start` nonzero also allows a guess: then the guess with zero multipliers.
 /// * `report` (may be NULL) receives the statistics and `initial_guess_source`
 ///   (`CNMPC_SOURCE_*`).
-/// * A solve whose status is not `CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE` (and whose results are
-///   finite) becomes the previous solution. On error nothing changes: not `z`, not `report`,
-///   not the warm start (after a caught panic the solver is recreated and the warm start
-///   forgotten, error 2000).
+/// * A solve whose status is not `CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE_COMPUTATION` (and whose
+///   results are finite) becomes the previous solution. On error nothing changes: not `z`,
+///   not `report`, not the warm start (after a caught panic the solver is recreated and the
+///   warm start forgotten, error 2000).
 ///
 /// `z` may be the same buffer as `initial_guess` (it is read before `z` is written) and may
 /// overlap any input.
@@ -1461,27 +1462,42 @@ mod tests {
                 i64::from(e.code())
             );
         }
-        let status = [
-            ("CONVERGED", ExitStatus::Converged),
-            (
-                "NOT_CONVERGED_ITERATIONS",
-                ExitStatus::NotConvergedIterations,
-            ),
-            (
-                "NOT_CONVERGED_OUT_OF_TIME",
-                ExitStatus::NotConvergedOutOfTime,
-            ),
-            ("NOT_CONVERGED_NOT_FINITE", ExitStatus::NotFiniteComputation),
-            ("CONVERGED_UNREACHABLE", ExitStatus::ConvergedUnreachable),
-        ];
-        for (name, s) in status {
-            assert_eq!(define(&format!("CNMPC_STATUS_{name}")), i64::from(s.code()));
+        // Each status's constant is its wire name in upper snake case, and there is no other.
+        for s in ExitStatus::ALL {
+            let name = format!("CNMPC_STATUS_{}", upper_snake(s.as_str()));
+            assert_eq!(define(&name), i64::from(s.code()), "{name}");
         }
+        let statuses = text
+            .lines()
+            .filter(|l| l.starts_with("#define CNMPC_STATUS_"))
+            .count();
+        assert_eq!(statuses, ExitStatus::ALL.len());
         for g in GuessSource::ALL {
             let name = format!("CNMPC_SOURCE_{}", g.as_str().to_uppercase());
             assert_eq!(define(&name), i64::from(g.code()));
         }
         assert_eq!(define("CNMPC_OK"), i64::from(CNMPC_OK));
         assert_eq!(define("CNMPC_ABI_VERSION"), i64::from(CNMPC_ABI_VERSION));
+    }
+
+    /// `"NotConvergedOutOfTime"` -> `"NOT_CONVERGED_OUT_OF_TIME"`.
+    fn upper_snake(name: &str) -> String {
+        let mut out = String::new();
+        for (k, c) in name.chars().enumerate() {
+            if c.is_ascii_uppercase() && k > 0 {
+                out.push('_');
+            }
+            out.push(c.to_ascii_uppercase());
+        }
+        out
+    }
+
+    #[test]
+    fn upper_snake_case() {
+        assert_eq!(upper_snake("Converged"), "CONVERGED");
+        assert_eq!(
+            upper_snake("NotConvergedNotFiniteComputation"),
+            "NOT_CONVERGED_NOT_FINITE_COMPUTATION"
+        );
     }
 }

@@ -315,8 +315,8 @@ impl OuterSolver {
             };
             let rep = panoc_solve(problem, &self.y, c, z, &mut self.cache, &inner, deadline)?;
             let finite = self.record_inner(problem, z, &rep, c, &mut report);
-            if !finite || rep.exit_status == ExitStatus::NotFiniteComputation {
-                report.exit_status = ExitStatus::NotFiniteComputation;
+            if !finite || rep.exit_status == ExitStatus::NotConvergedNotFiniteComputation {
+                report.exit_status = ExitStatus::NotConvergedNotFiniteComputation;
                 break;
             }
             if rep.exit_status == ExitStatus::NotConvergedOutOfTime {
@@ -1070,7 +1070,10 @@ mod tests {
         let rep = solver
             .solve(&mut p, &mut z, &SolveOptions::default())
             .unwrap();
-        assert_eq!(rep.exit_status, ExitStatus::NotFiniteComputation);
+        assert_eq!(
+            rep.exit_status,
+            ExitStatus::NotConvergedNotFiniteComputation
+        );
         assert_eq!(rep.exit_status.as_str(), "NotConvergedNotFiniteComputation");
         assert_eq!(z, [1.0, -5.0]);
     }

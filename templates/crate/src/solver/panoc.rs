@@ -86,7 +86,8 @@ pub struct PanocSettings {
 /// Result of one PANOC run (the solution itself is written into the caller's z).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PanocReport {
-    /// Converged, NotConvergedIterations, NotConvergedOutOfTime or NotFiniteComputation.
+    /// Converged, NotConvergedIterations, NotConvergedOutOfTime or
+    /// NotConvergedNotFiniteComputation.
     pub exit_status: ExitStatus,
     /// Iterations performed.
     pub iterations: usize,
@@ -604,7 +605,7 @@ pub fn panoc_solve<P: Problem>(
     let mut engine = PanocEngine::new(problem, y, c, cache)?;
     let mut iterations = 0;
     let status = match engine.init(z) {
-        Err(_) => ExitStatus::NotFiniteComputation,
+        Err(_) => ExitStatus::NotConvergedNotFiniteComputation,
         Ok(()) => loop {
             if engine.norm_fpr() <= settings.tolerance
                 && engine.norm_fpr() <= settings.stationarity_tolerance * engine.gamma()
@@ -626,7 +627,7 @@ pub fn panoc_solve<P: Problem>(
             }
             iterations += 1;
             if engine.step().is_err() {
-                break ExitStatus::NotFiniteComputation;
+                break ExitStatus::NotConvergedNotFiniteComputation;
             }
         },
     };
@@ -1049,7 +1050,10 @@ mod tests {
             None,
         )
         .unwrap();
-        assert_eq!(rep.exit_status, ExitStatus::NotFiniteComputation);
+        assert_eq!(
+            rep.exit_status,
+            ExitStatus::NotConvergedNotFiniteComputation
+        );
         assert_eq!(z, [5.0, 0.0]); // the projected initial guess
     }
 

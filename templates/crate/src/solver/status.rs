@@ -21,7 +21,7 @@ pub enum ExitStatus {
     /// The deadline passed before convergence; the best iterate so far is returned.
     NotConvergedOutOfTime = 2,
     /// The cost, its gradient or F became NaN/infinite; the last finite best iterate is returned.
-    NotFiniteComputation = 3,
+    NotConvergedNotFiniteComputation = 3,
     /// Inner problem converged and every penalised term the decision variables can still
     /// influence is below the infeasibility tolerance; the others (`Report::num_unreachable`:
     /// terms a penalty increase did not reduce, such as constraints on predicted positions
@@ -36,7 +36,7 @@ impl ExitStatus {
         ExitStatus::Converged,
         ExitStatus::NotConvergedIterations,
         ExitStatus::NotConvergedOutOfTime,
-        ExitStatus::NotFiniteComputation,
+        ExitStatus::NotConvergedNotFiniteComputation,
         ExitStatus::ConvergedUnreachable,
     ];
 
@@ -47,7 +47,7 @@ impl ExitStatus {
             ExitStatus::ConvergedUnreachable => "ConvergedUnreachable\0",
             ExitStatus::NotConvergedIterations => "NotConvergedIterations\0",
             ExitStatus::NotConvergedOutOfTime => "NotConvergedOutOfTime\0",
-            ExitStatus::NotFiniteComputation => "NotConvergedNotFiniteComputation\0",
+            ExitStatus::NotConvergedNotFiniteComputation => "NotConvergedNotFiniteComputation\0",
         }
     }
 
@@ -399,7 +399,7 @@ mod tests {
             "NotConvergedOutOfTime"
         );
         assert_eq!(
-            ExitStatus::NotFiniteComputation.as_str(),
+            ExitStatus::NotConvergedNotFiniteComputation.as_str(),
             "NotConvergedNotFiniteComputation"
         );
         assert_eq!(ExitStatus::Converged.to_string(), "Converged");
