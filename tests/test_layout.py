@@ -1,9 +1,17 @@
 """The layouts of docs/model.md (the wire contract) and their use in manifest and crate."""
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
+from conftest import PROBLEMS
 
-from codegen.spec.layout import NO, NU, NX, Layout
+from codegen.backend.c_code import generate_c
+from codegen.backend.render import render_tree, view_model
+from codegen.spec.layout import ND, NO, NU, NX, Layout
+from codegen.spec.loader import load_problem
+from codegen.symbolic.kernels import build_kernels
 
 
 def test_sizes_follow_the_model_doc():
@@ -55,3 +63,27 @@ def test_pack_unpack_roundtrip_and_errors():
         lay.pack_p(x0, up, xr, np.zeros((1, 4)))
     with pytest.raises(ValueError, match="disturbance"):
         lay.pack_p(x0, up, xr, obs, np.zeros((2, 2)))
+
+
+def rendered_sizes(crate: Path) -> tuple[dict[str, int], dict[str, int], int]:
+    """NX, NU, NO, ND as dims.rs and the C header state them, and U_MIN's length in dims.rs."""
+    dims = (crate / "src" / "dims.rs").read_text()
+    header = (crate / "include" / "problem.h").read_text()
+    names = ("NX", "NU", "NO", "ND")
+    rust = {n: int(re.search(rf"^pub const {n}: usize = (\d+);$", dims, re.M)[1]) for n in names}
+    c = {n: int(re.search(rf"^#define CNMPC_{n} (\d+) ", header, re.M)[1]) for n in names}
+    u_min = int(re.search(r"^pub const U_MIN: \[f64; (\d+)\]", dims, re.M)[1])
+    return rust, c, u_min
+
+
+def test_rendered_sizes_are_the_layouts(tmp_path):
+    """The crate's per-agent and per-obstacle sizes come from layout.py through the view model:
+    the rendered dims.rs and header state layout.py's, and follow the view when it changes."""
+    spec = load_problem(PROBLEMS / "formation.yaml", ["agents=2"])
+    view = view_model(spec, generate_c(build_kernels(spec), "cnmpc_x"), "0" * 64)
+    render_tree("crate", tmp_path / "shipped", view)
+    ours = {"NX": NX, "NU": NU, "NO": NO, "ND": ND}
+    assert rendered_sizes(tmp_path / "shipped") == (ours, ours, NU)
+    other = {"NX": 9, "NU": 4, "NO": 6, "ND": 2}
+    render_tree("crate", tmp_path / "other", {**view, **{k.lower(): v for k, v in other.items()}})
+    assert rendered_sizes(tmp_path / "other") == (other, other, 4)

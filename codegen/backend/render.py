@@ -15,7 +15,16 @@ import jinja2
 
 from codegen import __version__
 from codegen.backend.c_code import CSource
-from codegen.spec.layout import Layout
+from codegen.spec.layout import (
+    INPUT_NAMES,
+    ND,
+    NO,
+    NU,
+    NX,
+    OBSTACLE_FIELDS,
+    STATE_NAMES,
+    Layout,
+)
 from codegen.spec.models import AUTO_THREADS_MIN_AGENTS, ProblemSpec
 from codegen.symbolic.kernels import KERNEL_NAMES
 from codegen.symbolic.margins import coast_steps, recovery_curve
@@ -119,6 +128,13 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "capacity": spec.obstacles.capacity,
         "ts": rust_float(spec.horizon.ts),
         "g": rust_float(spec.model.g),
+        "nx": NX,
+        "nu": NU,
+        "no": NO,
+        "nd": ND,
+        "state_names": list(STATE_NAMES),
+        "input_names": list(INPUT_NAMES),
+        "obstacle_fields": list(OBSTACLE_FIELDS),
         "n_pairs": lay.n_pairs,
         "n_z": lay.n_z,
         "n_p": lay.n_p,
