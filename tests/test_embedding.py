@@ -125,6 +125,65 @@ def test_c_example_demo_and_two_threads(crate, c_example):
     assert "two handles on two threads: identical to one thread" in out
 
 
+#: The ctypes type of each C type the header's report struct uses.
+C_TO_CTYPES = {
+    "int32_t": ctypes.c_int32,
+    "uint32_t": ctypes.c_uint32,
+    "uint64_t": ctypes.c_uint64,
+    "double": ctypes.c_double,
+}
+
+
+def header_report_fields(header: str) -> list[tuple[str, str, int | None]]:
+    """(name, C type, array length or None) of `cnmpc_report`'s fields, in header order."""
+    import re
+
+    body = re.search(r"typedef struct cnmpc_report \{(.*?)\} cnmpc_report;", header, re.S)
+    assert body, "no cnmpc_report in the header"
+    text = re.sub(r"/\*.*?\*/", "", body[1], flags=re.S)
+    fields = []
+    for decl in filter(None, (d.strip() for d in text.split(";"))):
+        m = re.fullmatch(r"(\w+)\s+(\w+)(?:\[(\d+)\])?", decl)
+        assert m, f"unexpected declaration in cnmpc_report: {decl!r}"
+        fields.append((m[2], m[1], int(m[3]) if m[3] else None))
+    return fields
+
+
+def test_ctypes_report_is_the_headers_field_by_field(crate, tmp_path):
+    """inproc's ctypes `_Report` has the header's `cnmpc_report` fields: the same names in the
+    same order, matching types, and the offsets and size a C compiler gives them."""
+    from codegen.runtime.inproc import _Report
+
+    spec, crate_dir, _ = crate
+    header = crate_dir / "include" / f"{spec.name}.h"
+    fields = header_report_fields(header.read_text())
+    assert [f[0] for f in _Report._fields_] == [name for name, _, _ in fields]
+    for (name, ctype), (_, c_type, length) in zip(_Report._fields_, fields, strict=True):
+        want = C_TO_CTYPES[c_type] if length is None else C_TO_CTYPES[c_type] * length
+        assert ctype is want or (
+            length is not None and (ctype._type_, ctype._length_) == (want._type_, length)
+        ), (name, ctype, c_type, length)
+    lines = [
+        f'    printf("{name} %zu\\n", offsetof(cnmpc_report, {name}));' for name, _, _ in fields
+    ]
+    program = tmp_path / "offsets.c"
+    program.write_text(
+        "#include <stddef.h>\n#include <stdio.h>\n"
+        f'#include "{header.name}"\n'
+        "int main(void) {\n"
+        + "\n".join(lines)
+        + '\n    printf("sizeof %zu\\n", sizeof(cnmpc_report));\n    return 0;\n}\n'
+    )
+    exe = tmp_path / "offsets"
+    run(
+        ["cc", "-std=c11", "-Wall", "-Werror", f"-I{header.parent}", str(program), "-o", str(exe)],
+        tmp_path,
+    )
+    measured = dict(line.split() for line in run([str(exe)], tmp_path).splitlines())
+    ours = {name: getattr(_Report, name).offset for name, _ in _Report._fields_}
+    assert {k: int(v) for k, v in measured.items()} == {**ours, "sizeof": ctypes.sizeof(_Report)}
+
+
 def test_c_example_matches_solve_stdin(crate, c_example):
     _, crate_dir, man = crate
     ps = states(man)
