@@ -2,8 +2,9 @@
 
 The command line maps them to exit codes (cli.py): problem-file and input errors -> 2,
 build failures -> 3. Errors of the solver itself (``SolverError`` with the crate's error code,
-connection errors) belong to the stdlib-only client, templates/client/cnmpc_client.py, which is
-vendored into crates and cannot import this package; ``codegen.runtime.client`` re-exports them.
+connection errors, fallback and server start failures) are defined by the stdlib-only client,
+``codegen.runtime.client``, which is vendored into crates and cannot import this package; they
+are re-exported here.
 """
 
 from __future__ import annotations
@@ -73,3 +74,31 @@ class PlantUnavailable(TransportUnavailable):
 
 class IdentificationError(ValueError):
     """A flight log cannot identify the model: names the column, row or parameter to blame."""
+
+
+# The client's own errors, imported last: importing the client runs codegen.runtime's
+# __init__, which imports the classes above from this module.
+from codegen.runtime.client.errors import (  # noqa: E402
+    FallbackExhaustedError,
+    ServerStartError,
+    SolverConnectionError,
+    SolverError,
+    SolverTimeoutError,
+)
+
+__all__ = [
+    "BuildError",
+    "CrossTargetError",
+    "FallbackExhaustedError",
+    "IdentificationError",
+    "InProcessError",
+    "Issue",
+    "PlantUnavailable",
+    "ProblemFileError",
+    "ScenarioError",
+    "ServerStartError",
+    "SolverConnectionError",
+    "SolverError",
+    "SolverTimeoutError",
+    "TransportUnavailable",
+]

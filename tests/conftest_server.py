@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides  # noqa: F401 (ROOT: kept name)
 
-from codegen.backend.manifest import Manifest, binary_path, read_manifest
+from codegen.backend.manifest import Manifest, binary_path
 from codegen.runtime import cold_guess
 from codegen.spec.layout import Layout
 
@@ -81,7 +81,7 @@ def crate4(crates) -> Path:
 
 @pytest.fixture(scope="session")
 def manifest4(crate4) -> Manifest:
-    return read_manifest(crate4)
+    return Manifest.load(crate4)
 
 
 @pytest.fixture(scope="session")
@@ -96,7 +96,7 @@ class ServerProcess:
     def __init__(
         self, crate_dir: Path, *args: str, env: dict | None = None, log_dir: Path | None = None
     ):
-        exe = binary_path(crate_dir, read_manifest(crate_dir), "server")
+        exe = binary_path(crate_dir, Manifest.load(crate_dir), "server")
         self.stderr_path = Path(log_dir or crate_dir) / f"server-{time.monotonic_ns()}.err"
         self._err = open(self.stderr_path, "wb")  # noqa: SIM115 (closed in stop())
         if env is None:  # never inherit a token from the caller's environment

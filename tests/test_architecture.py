@@ -7,6 +7,7 @@ verify -> sim; cli.py sits on top. These checks read the sources (ast), import n
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,9 +30,19 @@ def _sources() -> dict[str, Path]:
     return {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
 
 
+#: The client package: copied into every crate under another name (python/cnmpc_client/), so
+#: it imports its own modules relatively and nothing of codegen; it defines its own errors.
+CLIENT = "codegen.runtime.client"
+
+
+def _in_client(module: str) -> bool:
+    return module == CLIENT or module.startswith(CLIENT + ".")
+
+
 def _imports(path: Path) -> set[str]:
     """Every codegen module `path` imports (at any depth: lazy imports count too)."""
     out: set[str] = set()
+    name = _module_name(path)
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             if node.module.startswith("codegen"):
@@ -40,11 +51,19 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.Import):
             out.update(a.name for a in node.names if a.name.startswith("codegen"))
         elif isinstance(node, ast.ImportFrom) and node.level > 0:
-            raise AssertionError(f"{path}: relative import (use absolute codegen.* imports)")
+            if not _in_client(name):
+                raise AssertionError(f"{path}: relative import (use absolute codegen.* imports)")
+            package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+            base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+            module = f"{base}.{node.module}" if node.module else base
+            out.add(module)
+            out.update(f"{module}.{a.name}" for a in node.names)
     return out
 
 
 def _stage(module: str) -> int | None:
+    if _in_client(module):
+        return None  # imports nothing of codegen (test_client_stands_alone): any stage may use it
     parts = module.split(".")
     if len(parts) < 2:
         return None  # the package itself (__version__)
@@ -123,22 +142,80 @@ def test_user_interface_only_in_the_cli():
     assert not offenders, "\n".join(offenders)
 
 
+def _exception_classes(path: Path) -> list[str]:
+    """The public classes of `path` derived from an error or exception class."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ClassDef):
+            bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
+            bases |= {b.attr for b in node.bases if isinstance(b, ast.Attribute)}
+            if any(
+                b.endswith(("Error", "Exception")) or b in ("TransportUnavailable",) for b in bases
+            ) and not node.name.startswith("_"):
+                out.append(node.name)
+    return out
+
+
 def test_errors_defined_once():
-    """Every exception class of the library is defined in codegen/errors.py."""
-    others = []
+    """Every exception class of the library is defined in codegen/errors.py, except the
+    client's (it cannot import codegen), which codegen/errors.py re-exports."""
+    others, client = [], []
     for name, path in _sources().items():
         if name == "codegen.errors":
             continue
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ClassDef):
-                bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
-                bases |= {b.attr for b in node.bases if isinstance(b, ast.Attribute)}
-                if any(
-                    b.endswith(("Error", "Exception")) or b in ("TransportUnavailable",)
-                    for b in bases
-                ) and not node.name.startswith("_"):
-                    others.append(f"{name}: class {node.name}")
+        if _in_client(name):
+            client += _exception_classes(path)
+            continue
+        others += [f"{name}: class {c}" for c in _exception_classes(path)]
     assert not others, "define these in codegen/errors.py:\n" + "\n".join(others)
+    assert client, "the client defines no error class"
+    reexported = {
+        a.name
+        for node in ast.walk(ast.parse((PACKAGE / "errors.py").read_text()))
+        if isinstance(node, ast.ImportFrom) and node.module and _in_client(node.module)
+        for a in node.names
+    }
+    assert set(client) <= reexported, sorted(set(client) - reexported)
+
+
+def _guarded_by_import_error(tree: ast.Module) -> set[int]:
+    """ids of the nodes inside a ``try`` whose handlers catch ImportError."""
+    out: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Try) and any(
+            isinstance(h.type, ast.Name) and h.type.id in ("ImportError", "ModuleNotFoundError")
+            for h in node.handlers
+        ):
+            out.update(id(n) for stmt in node.body for n in ast.walk(stmt))
+    return out
+
+
+def test_client_stands_alone():
+    """The client imports only the standard library, its own modules (relatively: it is copied
+    into crates as python/cnmpc_client/) and numpy inside ``try ... except ImportError``."""
+    bad = []
+    modules = {n: p for n, p in _sources().items() if _in_client(n)}
+    assert f"{CLIENT}.solver" in modules
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text())
+        optional = _guarded_by_import_error(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level > 0:
+                if node.level > 1:
+                    bad.append(f"{name}:{node.lineno}: relative import out of the client")
+                continue
+            if isinstance(node, ast.Import):
+                tops = [a.name.partition(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                tops = [(node.module or "").partition(".")[0]]
+            else:
+                continue
+            for top in tops:
+                if top == "numpy" and id(node) in optional:
+                    continue
+                if top not in sys.stdlib_module_names:
+                    bad.append(f"{name}:{node.lineno}: imports {top}")
+    assert not bad, "the client must stand alone:\n" + "\n".join(bad)
 
 
 def test_pyproject_packages_list_every_python_package_and_template_folder():

@@ -13,7 +13,7 @@ from conftest import PROBLEMS
 
 from codegen.backend.build import BuildError, build, problem_hash
 from codegen.backend.c_code import generate_c
-from codegen.backend.manifest import read_manifest
+from codegen.backend.manifest import Manifest
 from codegen.backend.render import render_crate
 from codegen.spec.loader import load_problem
 from codegen.symbolic.kernels import build_kernels
@@ -79,13 +79,13 @@ def test_cached_rebuild_is_fast_and_force_rebuilds(tmp_path):
 def test_failed_build_leaves_previous_crate_intact(tmp_path, monkeypatch):
     spec = spec2()
     good = build(spec, tmp_path / "c")
-    before = read_manifest(good.crate_dir).data
+    before = Manifest.load(good.crate_dir).data
     monkeypatch.setenv("CC", "/nonexistent/cc")
     with pytest.raises(BuildError) as err:
         build(spec2("solver.max_outer_iterations=7"), tmp_path / "c")
     assert "could not run the C compiler" in err.value.details
     assert "TARGET_CC" in err.value.details
-    assert read_manifest(tmp_path / "c").data == before
+    assert Manifest.load(tmp_path / "c").data == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 

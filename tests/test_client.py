@@ -1,5 +1,5 @@
-"""The Python client (templates/client/cnmpc_client.py, as codegen.runtime.client) and
-codegen.runtime.serve."""
+"""The Python client (the package codegen.runtime.client, vendored into crates as
+python/cnmpc_client/) and codegen.runtime.serve."""
 
 from __future__ import annotations
 
@@ -33,7 +33,8 @@ from conftest_server import (  # noqa: E402
     parameter,
 )
 
-from codegen.backend.manifest import read_manifest  # noqa: E402
+from codegen.backend.manifest import Manifest  # noqa: E402
+from codegen.backend.render import CLIENT_PACKAGE, client_files  # noqa: E402
 from codegen.runtime import client as C  # noqa: E402
 from codegen.runtime.serve import serve  # noqa: E402
 
@@ -576,18 +577,21 @@ def test_tcp_transport_returns_error_answers_as_dicts():
 
 # -- vendored copy ----------------------------------------------------------------------------
 def test_crate_carries_the_client(crate4):
-    vendored = crate4 / "python" / "cnmpc_client.py"
-    assert vendored.read_bytes() == C.CLIENT_SOURCE.read_bytes()
+    """python/cnmpc_client/ is a byte copy of every module of the client package."""
+    vendored = crate4 / "python" / CLIENT_PACKAGE
+    ours = client_files()
+    assert "__init__.py" in {p.name for p in ours}
+    assert sorted(p.name for p in vendored.glob("*.py")) == [p.name for p in ours]
+    for p in ours:
+        assert (vendored / p.name).read_bytes() == p.read_bytes(), p.name
 
 
 VENDORED_SCRIPT = r"""
-import importlib.util, json, sys
+import json, sys
 sys.modules["numpy"] = None  # importing numpy now fails: the client must do without
-spec = importlib.util.spec_from_file_location("cnmpc_client", sys.argv[1])
-m = importlib.util.module_from_spec(spec)
-sys.modules["cnmpc_client"] = m
-spec.loader.exec_module(m)
-assert m._np is None
+sys.path.insert(0, sys.argv[1])  # the crate's python/ folder
+import cnmpc_client as m
+assert m.arrays.np is None and "codegen" not in sys.modules
 with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
     na = s.dims.agents
     x0 = [[0.0, 0.5 * (i - (na - 1) / 2), 1.0, 0.3, 0, 0, 0, 0] for i in range(na)]
@@ -596,13 +600,13 @@ with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
     assert type(sol.solution) is list and type(sol.u0[0]) is list
     print(json.dumps({"z": sol.solution, "u0": sol.u0, "inputs_shape":
                       [len(sol.inputs), len(sol.inputs[0]), len(sol.inputs[0][0])]}))
+assert "codegen" not in sys.modules  # the vendored copy stands alone
 """
 
 
 def test_vendored_client_runs_without_numpy(crate4, layout4):
-    vendored = crate4 / "python" / "cnmpc_client.py"
     out = subprocess.run(
-        [sys.executable, "-c", VENDORED_SCRIPT, str(vendored)],
+        [sys.executable, "-c", VENDORED_SCRIPT, str(crate4 / "python")],
         capture_output=True,
         text=True,
         timeout=60,
@@ -695,7 +699,7 @@ def test_round_trip_overhead_figures(crates_root, agents):
         C.Solver.start(crate) as s,
         C.Solver.connect(s.transport.host, s.transport.port, compat=True, crate_dir=crate) as one,
     ):
-        p = parameter(read_manifest(crate).layout)  # hovering at the reference: ~0.1 ms solve
+        p = parameter(Manifest.load(crate).layout)  # hovering at the reference: ~0.1 ms solve
         overhead(s, p, 200)
         persistent = overhead(s, p, 2000)
         oneshot = overhead(one, p, 500)

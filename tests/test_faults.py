@@ -18,10 +18,11 @@ import numpy as np
 import pytest
 
 from codegen.runtime import client as C
-from codegen.runtime.client import Solver, SolverConnectionError, impl
+from codegen.runtime.client import Solver, SolverConnectionError
 from codegen.sim.log import SimLog
 from codegen.sim.loop import NO_ANSWER, effective_spec, simulate
 from codegen.sim.summary import format_table, summarize
+from codegen.spec.layout import Layout
 from codegen.verify import metrics
 
 DETERMINISTIC = ("solver.max_time_ms=null",)
@@ -37,15 +38,15 @@ W = 3 * NA  # numbers per input
 
 
 def _manifest() -> dict:
-    blocks = [("x0", 0), ("u_prev", 8 * NA), ("x_ref", 11 * NA), ("obstacles", 19 * NA)]
+    lay = Layout(NA, N, 1)
     return {
         "agents": NA,
         "horizon": N,
         "obstacle_capacity": 1,
-        "n_z": N * W,
-        "n_p": 19 * NA + 5,
-        "n_f": 1,
-        "layout": {"p": [{"name": n, "offset": o} for n, o in blocks]},
+        "n_z": lay.n_z,
+        "n_p": lay.n_p,
+        "n_f": lay.n_f,
+        "layout": lay.as_dict(),
     }
 
 
@@ -102,7 +103,7 @@ def _input(plan: list[float], j: int) -> np.ndarray:
 
 
 def test_fallback_plan_shifts_and_runs_out():
-    plan = C.FallbackPlan(N, NA)
+    plan = C.FallbackPlan(N, NA, 3)
     with pytest.raises(C.FallbackExhaustedError, match="step 3: .*no plan to fall back on"):
         plan.fallback(3)
     z = _plan_of(7)
@@ -125,7 +126,7 @@ def test_fallback_plan_shifts_and_runs_out():
 def test_controller_flies_the_plan_recovers_and_guesses():
     t = FlakyTransport(fail={3, 4}, ping_failures=1)  # calls 3 and 4 lost, 1 Ping refused
     ctl = C.ResilientController(Solver(t, manifest=_manifest()), recover_timeout=0.2)
-    p = np.zeros(19 * NA + 5)
+    p = np.zeros(_manifest()["n_p"])
     steps = [ctl.solve_raw(p) for _ in range(7)]
     # Calls 0-2 answer (steps 0-2); call 3 (step 3) is lost and the first recovery Ping is
     # refused, a retry answers; call 4 (step 4, with the guess) is lost, recovered at once;
@@ -146,7 +147,7 @@ def test_controller_flies_the_plan_recovers_and_guesses():
 def test_controller_non_finite_answer_flies_the_plan_without_recovery():
     t = FlakyTransport(nan={1})
     ctl = C.ResilientController(Solver(t, manifest=_manifest()))
-    p = np.zeros(19 * NA + 5)
+    p = np.zeros(_manifest()["n_p"])
     steps = [ctl.solve_raw(p, step=k) for k in range(3)]
     assert [s.recovered for s in steps] == [False, True, False]
     assert steps[1].solution is not None and "non-finite" in steps[1].error
@@ -157,7 +158,7 @@ def test_controller_non_finite_answer_flies_the_plan_without_recovery():
 def test_controller_plan_runs_out_after_the_horizon():
     t = FlakyTransport(fail=set(range(2, 100)))  # every Run from call 2 on is lost
     ctl = C.ResilientController(Solver(t, manifest=_manifest()), recover_timeout=0.05)
-    p = np.zeros(19 * NA + 5)
+    p = np.zeros(_manifest()["n_p"])
     for k in range(2 + N - 1):  # steps 0, 1 solved; 2 .. N on the fallback
         assert ctl.solve_raw(p, step=k).recovered == (k >= 2)
     with pytest.raises(
@@ -219,16 +220,16 @@ def _fly(spec, crate, k_kill, steps=None, launch_failures=0, monkeypatch=None):
     sv = Solver.start(crate)
     rec = Recorder(sv)
     if launch_failures:
-        orig = impl.ServerProcess.launch
+        orig = C.ServerProcess.launch
         calls = []
 
         def launch(cls, *a, **kw):
             calls.append(1)
             if len(calls) <= launch_failures:
-                raise impl.ServerStartError(f"test: launch {len(calls)} refused")
+                raise C.ServerStartError(f"test: launch {len(calls)} refused")
             return orig(*a, **kw)
 
-        monkeypatch.setattr(impl.ServerProcess, "launch", classmethod(launch))
+        monkeypatch.setattr(C.ServerProcess, "launch", classmethod(launch))
     progress, pids = _kill_after(sv, k_kill)
     try:
         log = simulate(spec, crate, sv, steps=steps, progress=progress)
@@ -332,7 +333,7 @@ def test_reconnect_to_a_server_started_elsewhere(formation):
     """Solver.connect: the server dies and comes back on the same port; reconnect retries
     with backoff until it answers; with nobody coming back it gives up in time, clearly."""
     _, crate = formation
-    server = impl.ServerProcess.launch(crate, "127.0.0.1", None, None, (), time.monotonic() + 10)
+    server = C.ServerProcess.launch(crate, "127.0.0.1", None, None, (), time.monotonic() + 10)
     port = server.port
     sv = Solver.connect("127.0.0.1", port, crate_dir=crate, timeout=2.0)
     try:
@@ -345,7 +346,7 @@ def test_reconnect_to_a_server_started_elsewhere(formation):
         threading.Timer(
             0.3,
             lambda: back.append(
-                impl.ServerProcess.launch(crate, "127.0.0.1", port, None, (), time.monotonic() + 10)
+                C.ServerProcess.launch(crate, "127.0.0.1", port, None, (), time.monotonic() + 10)
             ),
         ).start()
         t0 = time.monotonic()

@@ -11,7 +11,7 @@ import numpy as np
 from conftest_server import ServerProcess
 from opengen.tcp import OptimizerTcpManager  # a dev (test-only) dependency
 
-from codegen.backend.manifest import read_manifest
+from codegen.backend.manifest import Manifest
 from codegen.sim.plants import noise_vector as noise_std
 from codegen.spec.layout import NU, NX, Layout
 from codegen.symbolic.dynamics import euler_np
@@ -57,7 +57,7 @@ def test_opengen_client_flies_the_native_closed_loop(crates, tmp_path):
     native_server = ServerProcess(res.crate_dir, log_dir=tmp_path)
     open_server = ServerProcess(res.crate_dir, log_dir=tmp_path)
     try:
-        with Solver.connect(*native_server.addr, manifest=read_manifest(res.crate_dir)) as s:
+        with Solver.connect(*native_server.addr, manifest=Manifest.load(res.crate_dir)) as s:
 
             def native(p, guess):
                 sol = s.solve_raw(p)  # the server's own warm start
@@ -90,7 +90,7 @@ def test_explicit_multipliers_replace_the_carried_duals(crates, tmp_path):
     """Guess only: the carried duals are used (the answer differs from a start with zero
     multipliers). Guess + multipliers: exactly a fresh server's answer (nothing carried)."""
     spec, res = crates("formation.yaml", OVERRIDES)
-    n_f = read_manifest(res.crate_dir).data["n_f"]
+    n_f = Manifest.load(res.crate_dir).data["n_f"]
     lay = Layout.from_spec(spec)
     sc = spec.scenario
     x0 = np.zeros((spec.agents, NX))

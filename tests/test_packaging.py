@@ -65,4 +65,4 @@ def test_non_editable_install_builds_a_crate(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (out / "target" / "release" / "server").is_file()
-    assert (out / "python" / "cnmpc_client.py").is_file()
+    assert (out / "python" / "cnmpc_client" / "__init__.py").is_file()

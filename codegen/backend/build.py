@@ -28,7 +28,6 @@ from codegen.backend.manifest import (
     Manifest,
     binary_path,
     make_manifest,
-    read_manifest,
 )
 from codegen.backend.render import crate_name, render_crate, symbol_prefix, templates_digest
 from codegen.backend.toolchain import CrossToolchain, cross_toolchain
@@ -94,7 +93,7 @@ def default_crate_dir(
 def is_cached(crate_dir: Path, digest: str) -> Manifest | None:
     """The manifest of an up-to-date complete build in crate_dir, else None."""
     try:
-        man = read_manifest(crate_dir)
+        man = Manifest.load(crate_dir)
     except (OSError, ValueError, KeyError):
         return None
     if man.problem_hash != digest:
@@ -182,7 +181,7 @@ def build(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return BuildResult(crate_dir, read_manifest(crate_dir), False, stages)
+    return BuildResult(crate_dir, Manifest.load(crate_dir), False, stages)
 
 
 def _rustc_used(tools: CrossToolchain | None) -> str:
@@ -193,7 +192,7 @@ def _refuse_other_target(crate_dir: Path, target: str | None, force: bool) -> No
     """BuildError when crate_dir holds a build for another target (unless `force`): a cross
     build must not silently replace a host build, nor the reverse."""
     try:
-        built_for = read_manifest(crate_dir).data.get("target")
+        built_for = Manifest.load(crate_dir).data.get("target")
     except (OSError, ValueError, KeyError):
         return
     if built_for != target and not force:

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
@@ -20,10 +22,29 @@ BINARIES = ("server", "solve-stdin")
 
 
 @dataclass(frozen=True)
-class Manifest:
-    """The parsed manifest; `data` is the whole JSON object."""
+class Manifest(Mapping[str, Any]):
+    """The parsed manifest; `data` is the whole JSON object, which the manifest also is as a
+    read-only mapping (so the client's ``Solver`` and ``cold_guess`` take either)."""
 
     data: dict
+
+    @classmethod
+    def load(cls, crate_dir: Path) -> Manifest:
+        """Read CRATE_DIR/manifest.json (OSError / ValueError when missing or broken)."""
+        data = json.loads((Path(crate_dir) / MANIFEST_NAME).read_text())
+        for key in ("name", "agents", "horizon", "n_z", "n_p", "problem_hash", "binaries"):
+            if key not in data:
+                raise ValueError(f"{crate_dir}/{MANIFEST_NAME}: missing key {key!r}")
+        return cls(data)
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.data)
+
+    def __len__(self) -> int:
+        return len(self.data)
 
     @property
     def name(self) -> str:
@@ -96,13 +117,4 @@ def make_manifest(
             "rustc": rustc,
         },
     }
-    return Manifest(data)
-
-
-def read_manifest(crate_dir: Path) -> Manifest:
-    """Read CRATE_DIR/manifest.json (OSError / ValueError when missing or broken)."""
-    data = json.loads((Path(crate_dir) / MANIFEST_NAME).read_text())
-    for key in ("name", "agents", "horizon", "n_z", "n_p", "problem_hash", "binaries"):
-        if key not in data:
-            raise ValueError(f"{crate_dir}/{MANIFEST_NAME}: missing key {key!r}")
     return Manifest(data)

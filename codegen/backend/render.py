@@ -49,12 +49,27 @@ def template_files(sub: str) -> list[Path]:
     )
 
 
+#: The name of the client package in a crate (python/cnmpc_client/).
+CLIENT_PACKAGE = "cnmpc_client"
+
+
+def client_files() -> list[Path]:
+    """The modules of the client package (codegen/runtime/client), which every crate carries
+    as python/cnmpc_client/; located by path, not imported (the client is a later stage)."""
+    root = Path(__file__).resolve().parent.parent / "runtime" / "client"
+    return sorted(root.glob("*.py"))
+
+
 def templates_digest() -> str:
-    """Hash of all template bytes: a new generator version or template invalidates caches."""
+    """Hash of all template bytes and of the client copied into crates: a new generator
+    version, template or client invalidates caches."""
     h = hashlib.sha256()
     root = templates_root()
     for p in template_files(""):
         h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    for p in client_files():
+        h.update(f"{CLIENT_PACKAGE}/{p.name}".encode())
         h.update(p.read_bytes())
     return h.hexdigest()
 
@@ -214,8 +229,12 @@ def render_crate(spec: ProblemSpec, csrc: CSource, problem_hash: str, dest: Path
     header = Path("include") / f"{spec.name}.h"
     (dest / "include" / "problem.h").rename(dest / header)
     written = [header if w == Path("include") / "problem.h" else w for w in written]
-    # The Python client, vendorable from the crate (one source: templates/client).
-    written += [Path("python") / p for p in render_tree("client", dest / "python", view)]
+    # The Python client, vendorable from the crate: a copy of the codegen.runtime.client package.
+    for src in client_files():
+        rel = Path("python") / CLIENT_PACKAGE / src.name
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        (dest / rel).write_bytes(src.read_bytes())
+        written.append(rel)
     cdir = dest / "c"
     cdir.mkdir(parents=True, exist_ok=True)
     for fname, text in csrc.files.items():

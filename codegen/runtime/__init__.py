@@ -29,15 +29,14 @@ __all__ = ["TRANSPORTS", "TransportUnavailable", "cold_guess", "open_solver"]
 TRANSPORTS = ("tcp", "tcp-oneshot", "inproc", "stdin")
 
 
-def cold_guess(manifest: Mapping | Any) -> np.ndarray:
+def cold_guess(manifest: Mapping[str, Any]) -> np.ndarray:
     """The crate's cold-start z (``cold_start`` of its lib.rs): the hover input reference
     (``inputs.reference``, default [g, 0, 0]) clamped into the input bounds, for every agent
-    and step. `manifest`: the manifest dict or a ``codegen.backend.manifest.Manifest``."""
-    data = manifest if isinstance(manifest, Mapping) else manifest.data
-    inputs = data["spec"]["inputs"]
-    ref = inputs["reference"] or [data["spec"]["model"]["g"], 0.0, 0.0]
+    and step. `manifest`: the manifest (a dict or a ``codegen.backend.manifest.Manifest``)."""
+    inputs = manifest["spec"]["inputs"]
+    ref = inputs["reference"] or [manifest["spec"]["model"]["g"], 0.0, 0.0]
     u = np.clip(np.asarray(ref, float), inputs["min"], inputs["max"])
-    return np.tile(u, data["n_z"] // 3)
+    return np.tile(u, manifest["n_z"] // len(u))
 
 
 def open_solver(kind: str, crate_dir: str | os.PathLike, **kw: Any) -> Solver:

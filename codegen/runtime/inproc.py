@@ -38,6 +38,7 @@ from codegen.runtime.client import (
     ERR_INVALID_ARGUMENT,
     ERR_MULTIPLIERS,
     ERR_PARAMETER,
+    RunAnswer,
     Solver,
     SolverConnectionError,
     SolverError,
@@ -365,25 +366,25 @@ class InProcessTransport:
             return error_answer(code, self._message())
         r = self._report
         obstacle, separation, rate = r.violations
-        return {
-            "exit_status": self._lib.cnmpc_exit_status_name(r.exit_status).decode(),
-            "num_outer_iterations": r.num_outer_iterations,
-            "num_inner_iterations": r.num_inner_iterations,
-            "last_problem_norm_fpr": r.last_problem_norm_fpr,
-            "delta_y_norm_over_c": r.delta_y_norm_over_c,
-            "f2_norm": r.f2_norm,
-            "f_inf_norm": r.f_inf_norm,
-            "solve_time_ms": r.solve_time_ms,
-            "penalty": r.penalty,
-            "num_unreachable": r.num_unreachable,
-            "num_gradient_evaluations": r.num_gradient_evaluations,
-            "num_cost_evaluations": r.num_cost_evaluations,
-            "solution": self._z.copy(),
-            "lagrange_multipliers": self._y.copy(),
-            "cost": r.cost,
-            "violations": {"obstacle": obstacle, "separation": separation, "rate": rate},
-            "initial_guess_source": source,
-        }
+        return RunAnswer(
+            exit_status=self._lib.cnmpc_exit_status_name(r.exit_status).decode(),
+            num_outer_iterations=r.num_outer_iterations,
+            num_inner_iterations=r.num_inner_iterations,
+            last_problem_norm_fpr=r.last_problem_norm_fpr,
+            delta_y_norm_over_c=r.delta_y_norm_over_c,
+            f2_norm=r.f2_norm,
+            f_inf_norm=r.f_inf_norm,
+            solve_time_ms=r.solve_time_ms,
+            penalty=r.penalty,
+            num_unreachable=r.num_unreachable,
+            num_gradient_evaluations=r.num_gradient_evaluations,
+            num_cost_evaluations=r.num_cost_evaluations,
+            solution=self._z.copy(),
+            lagrange_multipliers=self._y.copy(),
+            cost=r.cost,
+            violations={"obstacle": obstacle, "separation": separation, "rate": rate},
+            initial_guess_source=source,
+        ).to_dict()
 
     def _solve_next(self, run: dict, with_multipliers: bool) -> tuple[int, str]:
         """One MPC step through the crate's own warm-start policy (``cnmpc_solve_next``,

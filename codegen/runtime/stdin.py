@@ -24,10 +24,11 @@ import weakref
 from pathlib import Path
 from typing import Any
 
-from codegen.backend.manifest import binary_path, read_manifest
+from codegen.backend.manifest import Manifest, binary_path
 from codegen.runtime.client import (
     ERR_INVALID_ARGUMENT,
     RUN_MEMBERS,
+    RunAnswer,
     SolverConnectionError,
     error_answer,
 )
@@ -68,7 +69,7 @@ class StdinTransport:
         threads: int | None = None,
     ):
         self.crate_dir = Path(crate_dir)
-        self.manifest = read_manifest(self.crate_dir)
+        self.manifest = Manifest.load(self.crate_dir)
         exe = binary_path(self.crate_dir, self.manifest, "solve-stdin")
         if not exe.is_file():
             raise FileNotFoundError(
@@ -184,19 +185,19 @@ class StdinTransport:
         if tok[0] != "OK" or len(z) != self._n_z:
             raise SolverConnectionError(f"invalid answer from solve-stdin: {line[:200]!r}")
         self._has_previous = True
-        return {
-            "exit_status": tok[1],
-            "num_outer_iterations": int(tok[2]),
-            "num_inner_iterations": int(tok[3]),
-            "last_problem_norm_fpr": num[0],
-            "delta_y_norm_over_c": 0.0,  # not printed by solve-stdin
-            "f2_norm": num[2],
-            "f_inf_norm": num[1],
-            "solve_time_ms": num[5] * 1e3,
-            "penalty": num[4],
-            "solution": z,
-            "lagrange_multipliers": [],  # not printed by solve-stdin
-            "cost": num[3],
-            "violations": {"obstacle": num[6], "separation": num[7], "rate": num[8]},
-            "initial_guess_source": source,
-        }
+        return RunAnswer(
+            exit_status=tok[1],
+            num_outer_iterations=int(tok[2]),
+            num_inner_iterations=int(tok[3]),
+            last_problem_norm_fpr=num[0],
+            delta_y_norm_over_c=0.0,  # not printed by solve-stdin
+            f2_norm=num[2],
+            f_inf_norm=num[1],
+            solve_time_ms=num[5] * 1e3,
+            penalty=num[4],
+            solution=z,
+            lagrange_multipliers=[],  # not printed by solve-stdin
+            cost=num[3],
+            violations={"obstacle": num[6], "separation": num[7], "rate": num[8]},
+            initial_guess_source=source,
+        ).to_dict()

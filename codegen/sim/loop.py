@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from codegen import __version__
-from codegen.backend.manifest import Manifest, read_manifest
+from codegen.backend.manifest import Manifest
 from codegen.runtime import open_solver
 from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
 from codegen.runtime.estimator import DisturbanceEstimator
@@ -132,7 +132,7 @@ def simulate(
         man = Manifest(dict(solver.manifest))
     else:
         crate_dir = Path(crate_dir)
-        man = read_manifest(crate_dir)
+        man = Manifest.load(crate_dir)
     lay = Layout.from_spec(spec)
     if man.layout != lay:
         raise ValueError(f"{crate_dir} was built for {man.layout}, the problem needs {lay}")

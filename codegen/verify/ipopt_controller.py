@@ -31,11 +31,16 @@ from typing import Any
 import numpy as np
 
 from codegen.runtime.client import (
+    CONVERGED,
     ERR_INITIAL_GUESS,
     ERR_INVALID_ARGUMENT,
     ERR_MULTIPLIERS,
     ERR_PARAMETER,
+    NOT_CONVERGED_ITERATIONS,
+    NOT_CONVERGED_NOT_FINITE,
+    NOT_CONVERGED_OUT_OF_TIME,
     RUN_MEMBERS,
+    RunAnswer,
     SolverConnectionError,
     error_answer,
 )
@@ -52,12 +57,12 @@ _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 def exit_status(ipopt_status: str, finite: bool) -> str:
     """The server's exit status for an IPOPT return status (see the module docstring)."""
     if not finite:
-        return "NotConvergedNotFiniteComputation"
+        return NOT_CONVERGED_NOT_FINITE
     if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-        return "Converged"
+        return CONVERGED
     if ipopt_status in _OUT_OF_TIME:
-        return "NotConvergedOutOfTime"
-    return "NotConvergedIterations"
+        return NOT_CONVERGED_OUT_OF_TIME
+    return NOT_CONVERGED_ITERATIONS
 
 
 def _vector(name: str, value: Any, length: int, code: int) -> np.ndarray | dict:
@@ -235,23 +240,23 @@ class IpoptTransport:
             self._previous = z.copy()
         f = self.constraint_map(p, z)
         fam = {b.name: f[b.offset : b.stop] for b in lay.f_blocks}
-        return {
-            "exit_status": status,
-            "num_outer_iterations": 1,
-            "num_inner_iterations": res.iterations,
-            "last_problem_norm_fpr": res.inf_du if math.isfinite(res.inf_du) else 0.0,
-            "delta_y_norm_over_c": 0.0,
-            "f2_norm": float(np.linalg.norm(f)),
-            "f_inf_norm": float(np.max(f, initial=0.0)),
-            "solve_time_ms": res.solve_time_ms,
-            "penalty": self.reference.slack_weight,
-            "num_unreachable": res.num_active_slacks,
-            "solution": z.tolist(),
-            "lagrange_multipliers": [],
-            "cost": metrics.cost(self.spec, p, z),
-            "violations": {k: float(np.max(v, initial=0.0)) for k, v in fam.items()},
-            "initial_guess_source": source,
-        }
+        return RunAnswer(
+            exit_status=status,
+            num_outer_iterations=1,
+            num_inner_iterations=res.iterations,
+            last_problem_norm_fpr=res.inf_du if math.isfinite(res.inf_du) else 0.0,
+            delta_y_norm_over_c=0.0,
+            f2_norm=float(np.linalg.norm(f)),
+            f_inf_norm=float(np.max(f, initial=0.0)),
+            solve_time_ms=res.solve_time_ms,
+            penalty=self.reference.slack_weight,
+            num_unreachable=res.num_active_slacks,
+            solution=z.tolist(),
+            lagrange_multipliers=[],
+            cost=metrics.cost(self.spec, p, z),
+            violations={k: float(np.max(v, initial=0.0)) for k, v in fam.items()},
+            initial_guess_source=source,
+        ).to_dict()
 
     def constraint_map(self, p: np.ndarray, z: np.ndarray) -> np.ndarray:
         """F(z, p) >= 0 in plain NumPy: docs/model.md's h terms (this controller's radii), in the

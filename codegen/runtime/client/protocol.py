@@ -1,0 +1,92 @@
+"""The protocol's data (docs/protocol.md): error codes, the members of a Run, and the answer to a
+Run as one record that every transport builds and the :class:`~.solver.Solver` parses."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .errors import SolverConnectionError
+
+#: The members a Run request may carry (docs/protocol.md).
+RUN_MEMBERS = frozenset(
+    {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty", "cold_start"}
+)
+#: Error codes of the protocol, as in the crate's one table (ErrorCode, src/solver/status.rs,
+#: and the CNMPC_ERR_* of its C header; a test checks that they agree). Transports written in
+#: Python (in-process checks, solve-stdin, the IPOPT baseline) answer with these.
+ERR_INVALID_ARGUMENT = 1000
+ERR_INITIAL_GUESS = 1600
+ERR_MULTIPLIERS = 1700
+ERR_SOLVER = 2000
+ERR_PARAMETER = 3003
+
+
+def error_answer(code: int, message: str) -> dict:
+    """An Error answer of the protocol (what a transport returns for a refused request)."""
+    return {"type": "Error", "code": int(code), "message": message}
+
+
+#: The members of OpEn's answer to a Run, which every answer has.
+OPEN_FIELDS = (
+    "exit_status",
+    "num_outer_iterations",
+    "num_inner_iterations",
+    "last_problem_norm_fpr",
+    "delta_y_norm_over_c",
+    "solve_time_ms",
+    "penalty",
+    "solution",
+    "lagrange_multipliers",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunAnswer:
+    """The answer to a Run, its members in the crate server's order (src/net/protocol.rs).
+
+    The members of OpEn's answer (:data:`OPEN_FIELDS`) are always there. The crate's
+    extensions are None when a solver does not give them: a plain OpEn server gives none,
+    solve-stdin no `num_unreachable` and no evaluation counts, the IPOPT baseline no
+    evaluation counts. `solution` is z, `lagrange_multipliers` y (sequences or arrays).
+    """
+
+    exit_status: str
+    num_outer_iterations: int
+    num_inner_iterations: int
+    last_problem_norm_fpr: float
+    delta_y_norm_over_c: float
+    f2_norm: float | None = None
+    f_inf_norm: float | None = None
+    solve_time_ms: float
+    penalty: float
+    num_unreachable: int | None = None
+    #: The solve's work: cost-and-gradient and cost-only evaluations (machine-independent).
+    num_gradient_evaluations: int | None = None
+    num_cost_evaluations: int | None = None
+    solution: Any
+    lagrange_multipliers: Any
+    cost: float | None = None
+    violations: dict[str, float] | None = None
+    initial_guess_source: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The answer as the protocol's JSON object: every member of OpEn's answer, and each
+        extension that has a value."""
+        out: dict[str, Any] = {}
+        for f in fields(RunAnswer):
+            value = getattr(self, f.name)
+            if value is not None or f.name in OPEN_FIELDS:
+                out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, answer: Mapping[str, Any]) -> RunAnswer:
+        """The record of a decoded answer; SolverConnectionError when a member of OpEn's
+        answer is missing. Members this client does not know are ignored."""
+        missing = [k for k in OPEN_FIELDS if k not in answer]
+        if missing:
+            raise SolverConnectionError(f"invalid answer to Run: missing {missing}")
+        values: dict[str, Any] = {f.name: answer.get(f.name) for f in fields(RunAnswer)}
+        return cls(**values)

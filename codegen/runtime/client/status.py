@@ -1,0 +1,28 @@
+"""The solver's exit statuses: the one table of their wire names and which of them are usable."""
+
+from __future__ import annotations
+
+#: The solver's exit statuses by their wire names (the crate's ExitStatus, src/solver/status.rs;
+#: a test checks this table against the crate's ``cnmpc_exit_status_name``), in code order.
+CONVERGED = "Converged"
+NOT_CONVERGED_ITERATIONS = "NotConvergedIterations"
+NOT_CONVERGED_OUT_OF_TIME = "NotConvergedOutOfTime"
+NOT_CONVERGED_NOT_FINITE = "NotConvergedNotFiniteComputation"
+CONVERGED_UNREACHABLE = "ConvergedUnreachable"
+EXIT_STATUSES = (
+    CONVERGED,
+    NOT_CONVERGED_ITERATIONS,
+    NOT_CONVERGED_OUT_OF_TIME,
+    NOT_CONVERGED_NOT_FINITE,
+    CONVERGED_UNREACHABLE,
+)
+#: Statuses whose plan is applied and replaces the warm start (converged on every term the
+#: inputs can still influence).
+USABLE_STATUSES = frozenset({CONVERGED, CONVERGED_UNREACHABLE})
+#: A step on which the solver gave no answer (Python only: flown on the fallback plan).
+NO_ANSWER = "NoAnswer"
+
+
+def is_usable(status: str) -> bool:
+    """True when a step with this exit status applies its plan (:data:`USABLE_STATUSES`)."""
+    return status in USABLE_STATUSES
