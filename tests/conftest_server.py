@@ -7,6 +7,7 @@ Everything listens on 127.0.0.1 only; every wait is bounded.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import selectors
@@ -20,6 +21,7 @@ from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides  # noq
 
 from codegen.backend.manifest import Manifest, binary_path
 from codegen.runtime import cold_guess
+from codegen.runtime.client import RunAnswer
 from codegen.spec.layout import Layout
 
 FORMATION = PROBLEMS / "formation.yaml"
@@ -38,25 +40,8 @@ OPEN_FIELDS = [
     "lagrange_multipliers",
     "cost",
 ]
-SUCCESS_FIELDS = [
-    "exit_status",
-    "num_outer_iterations",
-    "num_inner_iterations",
-    "last_problem_norm_fpr",
-    "delta_y_norm_over_c",
-    "f2_norm",
-    "f_inf_norm",
-    "solve_time_ms",
-    "penalty",
-    "num_unreachable",
-    "num_gradient_evaluations",
-    "num_cost_evaluations",
-    "solution",
-    "lagrange_multipliers",
-    "cost",
-    "violations",
-    "initial_guess_source",
-]
+#: The members of the crate's answer to a Run, in order: the client's answer record's fields.
+SUCCESS_FIELDS = [f.name for f in dataclasses.fields(RunAnswer)]
 
 
 # -- crates -----------------------------------------------------------------------------------

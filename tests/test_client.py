@@ -4,6 +4,7 @@ python/cnmpc_client/) and codegen.runtime.serve."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import json
 import shutil
@@ -37,6 +38,7 @@ from codegen.backend.manifest import Manifest  # noqa: E402
 from codegen.backend.render import CLIENT_PACKAGE, client_files  # noqa: E402
 from codegen.runtime import client as C  # noqa: E402
 from codegen.runtime.serve import serve  # noqa: E402
+from codegen.spec.layout import Layout  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 
@@ -542,6 +544,42 @@ def test_custom_transport_with_manifest_checks_before_sending(manifest4, layout4
         C.Solver(Recorder(missing)).solve_raw([1.0])
     with pytest.raises(C.SolverConnectionError, match="invalid answer"):
         C.Solver(Recorder([1, 2])).ping()
+
+
+def test_run_answer_record_gives_back_the_answer():
+    """The answer record keeps OpEn's members and the extensions that have a value, in the
+    crate's order; the Solver's Solution carries every field of it."""
+    rec = C.RunAnswer.from_dict({**OPEN_ANSWER, "unknown": 1, "cost": 2.5})
+    assert rec.to_dict() == {**OPEN_ANSWER, "cost": 2.5}
+    names = [f.name for f in dataclasses.fields(C.RunAnswer)]
+    assert list(rec.to_dict()) == [k for k in names if k in rec.to_dict()]
+    assert rec.f_inf_norm is None and rec.num_unreachable is None
+    assert set(names) < {f.name for f in dataclasses.fields(C.Solution)}
+    with pytest.raises(C.SolverConnectionError, match=r"missing \['penalty'\]"):
+        C.RunAnswer.from_dict({k: v for k, v in OPEN_ANSWER.items() if k != "penalty"})
+
+
+def test_sizes_come_from_the_manifest_layout():
+    """Values per state, input, obstacle row and disturbance are read from the block shapes of
+    the manifest's layout (not assumed): a manifest stating other shapes changes them."""
+    lay = Layout(4, 30, 1)
+    data = {"agents": 4, "horizon": 30, "obstacle_capacity": 1, "layout": lay.as_dict()}
+    data.update(n_z=lay.n_z, n_p=lay.n_p, n_f=lay.n_f)
+    d = C.Dimensions.from_manifest(data)
+    assert (d.nx, d.nu, d.no, d.nd) == (8, 3, 5, 3)
+    for block in data["layout"]["p"]:
+        block["shape"][-1] += {"x0": 1, "u_prev": 1, "obstacles": 2, "disturbance": 3}.get(
+            block["name"], 0
+        )
+    other = C.Dimensions.from_manifest(data)
+    assert (other.nx, other.nu, other.no, other.nd) == (9, 4, 7, 6)
+    s = C.Solver(Recorder(), manifest=data)
+    with pytest.raises(ValueError, match=r"obstacles: expected rows of 7 values"):
+        s.pack_parameter(np.zeros((4, 9)), np.zeros((4, 4)), np.zeros((4, 9)), [[0.0] * 5])
+    with pytest.raises(ValueError, match=r"x0: expected shape \(4, 9\)"):
+        s.pack_parameter(np.zeros((4, 8)), np.zeros((4, 4)), np.zeros((4, 9)))
+    del data["layout"]["p"][-1]  # a build without the disturbance block
+    assert C.Dimensions.from_manifest(data).nd is None
 
 
 @pytest.mark.parametrize("kind", ["Ping", "Run", "Kill"])

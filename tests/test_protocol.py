@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 import time
@@ -25,6 +26,8 @@ from conftest_server import (  # noqa: E402
     shifted,
     wait_until,
 )
+
+from codegen.runtime.client import RunAnswer  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 
@@ -84,6 +87,16 @@ def test_run_success_fields(server, layout4):
     assert r["initial_guess_source"] == "cold"
     assert r["solve_time_ms"] > 0 and r["penalty"] > 0
     assert "Error" not in json.dumps(r)  # OpEn's client detects errors by that string
+
+
+def test_run_answer_is_the_client_record(server, layout4):
+    """The crate's answer to a Run has exactly the fields of the client's answer record, in
+    its order, and the record gives it back unchanged (what the Python transports send)."""
+    r = json.loads(one_shot(server.addr, encode(run_request(obstacle_parameter(layout4)))))
+    assert list(r) == [f.name for f in dataclasses.fields(RunAnswer)]
+    record = RunAnswer.from_dict(r)
+    assert record.to_dict() == r and list(record.to_dict()) == list(r)
+    assert None not in (getattr(record, f.name) for f in dataclasses.fields(RunAnswer))
 
 
 def test_open_framing_matches_persistent(server, layout4, manifest4):

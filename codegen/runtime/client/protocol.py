@@ -4,7 +4,7 @@ Run as one record that every transport builds and the :class:`~.solver.Solver` p
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from .errors import SolverConnectionError
@@ -28,8 +28,8 @@ def error_answer(code: int, message: str) -> dict:
     return {"type": "Error", "code": int(code), "message": message}
 
 
-#: The members of OpEn's answer to a Run, which every answer has.
-OPEN_FIELDS = (
+#: The members every answer to a Run must have (the others are optional: see RunAnswer).
+REQUIRED_FIELDS = (
     "exit_status",
     "num_outer_iterations",
     "num_inner_iterations",
@@ -46,8 +46,8 @@ OPEN_FIELDS = (
 class RunAnswer:
     """The answer to a Run, its members in the crate server's order (src/net/protocol.rs).
 
-    The members of OpEn's answer (:data:`OPEN_FIELDS`) are always there. The crate's
-    extensions are None when a solver does not give them: a plain OpEn server gives none,
+    The members of :data:`REQUIRED_FIELDS` are always there; the others are None when a solver
+    does not give them: a plain OpEn server gives none of the crate's extensions,
     solve-stdin no `num_unreachable` and no evaluation counts, the IPOPT baseline no
     evaluation counts. `solution` is z, `lagrange_multipliers` y (sequences or arrays).
     """
@@ -65,27 +65,27 @@ class RunAnswer:
     #: The solve's work: cost-and-gradient and cost-only evaluations (machine-independent).
     num_gradient_evaluations: int | None = None
     num_cost_evaluations: int | None = None
-    solution: Any
-    lagrange_multipliers: Any
+    solution: Any = field(repr=False)
+    lagrange_multipliers: Any = field(repr=False)
     cost: float | None = None
     violations: dict[str, float] | None = None
     initial_guess_source: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """The answer as the protocol's JSON object: every member of OpEn's answer, and each
-        extension that has a value."""
+        """The answer as the protocol's JSON object: the members of :data:`REQUIRED_FIELDS`, and
+        each other one that has a value."""
         out: dict[str, Any] = {}
         for f in fields(RunAnswer):
             value = getattr(self, f.name)
-            if value is not None or f.name in OPEN_FIELDS:
+            if value is not None or f.name in REQUIRED_FIELDS:
                 out[f.name] = value
         return out
 
     @classmethod
     def from_dict(cls, answer: Mapping[str, Any]) -> RunAnswer:
-        """The record of a decoded answer; SolverConnectionError when a member of OpEn's
-        answer is missing. Members this client does not know are ignored."""
-        missing = [k for k in OPEN_FIELDS if k not in answer]
+        """The record of a decoded answer; SolverConnectionError when a member of
+        :data:`REQUIRED_FIELDS` is missing. Members this client does not know are ignored."""
+        missing = [k for k in REQUIRED_FIELDS if k not in answer]
         if missing:
             raise SolverConnectionError(f"invalid answer to Run: missing {missing}")
         values: dict[str, Any] = {f.name: answer.get(f.name) for f in fields(RunAnswer)}
