@@ -7,6 +7,7 @@ Everything listens on 127.0.0.1 only; every wait is bounded.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import selectors
@@ -18,8 +19,9 @@ from pathlib import Path
 import pytest
 from support.crates import PROBLEMS, ROOT, cache_for, formation_overrides  # noqa: F401 (ROOT: kept name)
 
-from codegen.backend.manifest import Manifest, binary_path, read_manifest
+from codegen.backend.manifest import Manifest, binary_path
 from codegen.runtime import cold_guess
+from codegen.runtime.client import RunAnswer
 from codegen.spec.layout import Layout
 
 FORMATION = PROBLEMS / "formation.yaml"
@@ -38,25 +40,8 @@ OPEN_FIELDS = [
     "lagrange_multipliers",
     "cost",
 ]
-SUCCESS_FIELDS = [
-    "exit_status",
-    "num_outer_iterations",
-    "num_inner_iterations",
-    "last_problem_norm_fpr",
-    "delta_y_norm_over_c",
-    "f2_norm",
-    "f_inf_norm",
-    "solve_time_ms",
-    "penalty",
-    "num_unreachable",
-    "num_gradient_evaluations",
-    "num_cost_evaluations",
-    "solution",
-    "lagrange_multipliers",
-    "cost",
-    "violations",
-    "initial_guess_source",
-]
+#: The members of the crate's answer to a Run, in order: the client's answer record's fields.
+SUCCESS_FIELDS = [f.name for f in dataclasses.fields(RunAnswer)]
 
 
 # -- crates -----------------------------------------------------------------------------------
@@ -81,7 +66,7 @@ def crate4(crates) -> Path:
 
 @pytest.fixture(scope="session")
 def manifest4(crate4) -> Manifest:
-    return read_manifest(crate4)
+    return Manifest.load(crate4)
 
 
 @pytest.fixture(scope="session")
@@ -96,7 +81,7 @@ class ServerProcess:
     def __init__(
         self, crate_dir: Path, *args: str, env: dict | None = None, log_dir: Path | None = None
     ):
-        exe = binary_path(crate_dir, read_manifest(crate_dir), "server")
+        exe = binary_path(crate_dir, Manifest.load(crate_dir), "server")
         self.stderr_path = Path(log_dir or crate_dir) / f"server-{time.monotonic_ns()}.err"
         self._err = open(self.stderr_path, "wb")  # noqa: SIM115 (closed in stop())
         if env is None:  # never inherit a token from the caller's environment

@@ -1,9 +1,10 @@
-"""The Python client (templates/client/cnmpc_client.py, as codegen.runtime.client) and
-codegen.runtime.serve."""
+"""The Python client (the package codegen.runtime.client, vendored into crates as
+python/cnmpc_client/) and codegen.runtime.serve."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import json
 import shutil
@@ -33,9 +34,11 @@ from conftest_server import (  # noqa: E402
     parameter,
 )
 
-from codegen.backend.manifest import read_manifest  # noqa: E402
+from codegen.backend.manifest import Manifest  # noqa: E402
+from codegen.backend.render import CLIENT_PACKAGE, client_files  # noqa: E402
 from codegen.runtime import client as C  # noqa: E402
 from codegen.runtime.serve import serve  # noqa: E402
+from codegen.spec.layout import Layout  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
 
@@ -543,6 +546,42 @@ def test_custom_transport_with_manifest_checks_before_sending(manifest4, layout4
         C.Solver(Recorder([1, 2])).ping()
 
 
+def test_run_answer_record_gives_back_the_answer():
+    """The answer record keeps OpEn's members and the extensions that have a value, in the
+    crate's order; the Solver's Solution carries every field of it."""
+    rec = C.RunAnswer.from_dict({**OPEN_ANSWER, "unknown": 1, "cost": 2.5})
+    assert rec.to_dict() == {**OPEN_ANSWER, "cost": 2.5}
+    names = [f.name for f in dataclasses.fields(C.RunAnswer)]
+    assert list(rec.to_dict()) == [k for k in names if k in rec.to_dict()]
+    assert rec.f_inf_norm is None and rec.num_unreachable is None
+    assert set(names) < {f.name for f in dataclasses.fields(C.Solution)}
+    with pytest.raises(C.SolverConnectionError, match=r"missing \['penalty'\]"):
+        C.RunAnswer.from_dict({k: v for k, v in OPEN_ANSWER.items() if k != "penalty"})
+
+
+def test_sizes_come_from_the_manifest_layout():
+    """Values per state, input, obstacle row and disturbance are read from the block shapes of
+    the manifest's layout (not assumed): a manifest stating other shapes changes them."""
+    lay = Layout(4, 30, 1)
+    data = {"agents": 4, "horizon": 30, "obstacle_capacity": 1, "layout": lay.as_dict()}
+    data.update(n_z=lay.n_z, n_p=lay.n_p, n_f=lay.n_f)
+    d = C.Dimensions.from_manifest(data)
+    assert (d.nx, d.nu, d.no, d.nd) == (8, 3, 5, 3)
+    for block in data["layout"]["p"]:
+        block["shape"][-1] += {"x0": 1, "u_prev": 1, "obstacles": 2, "disturbance": 3}.get(
+            block["name"], 0
+        )
+    other = C.Dimensions.from_manifest(data)
+    assert (other.nx, other.nu, other.no, other.nd) == (9, 4, 7, 6)
+    s = C.Solver(Recorder(), manifest=data)
+    with pytest.raises(ValueError, match=r"obstacles: expected rows of 7 values"):
+        s.pack_parameter(np.zeros((4, 9)), np.zeros((4, 4)), np.zeros((4, 9)), [[0.0] * 5])
+    with pytest.raises(ValueError, match=r"x0: expected shape \(4, 9\)"):
+        s.pack_parameter(np.zeros((4, 8)), np.zeros((4, 4)), np.zeros((4, 9)))
+    del data["layout"]["p"][-1]  # a build without the disturbance block
+    assert C.Dimensions.from_manifest(data).nd is None
+
+
 @pytest.mark.parametrize("kind", ["Ping", "Run", "Kill"])
 def test_error_answers_become_solver_error_in_one_place(kind):
     """Transports return an Error answer as a dict; the Solver raises SolverError for it, for
@@ -576,18 +615,21 @@ def test_tcp_transport_returns_error_answers_as_dicts():
 
 # -- vendored copy ----------------------------------------------------------------------------
 def test_crate_carries_the_client(crate4):
-    vendored = crate4 / "python" / "cnmpc_client.py"
-    assert vendored.read_bytes() == C.CLIENT_SOURCE.read_bytes()
+    """python/cnmpc_client/ is a byte copy of every module of the client package."""
+    vendored = crate4 / "python" / CLIENT_PACKAGE
+    ours = client_files()
+    assert "__init__.py" in {p.name for p in ours}
+    assert sorted(p.name for p in vendored.glob("*.py")) == [p.name for p in ours]
+    for p in ours:
+        assert (vendored / p.name).read_bytes() == p.read_bytes(), p.name
 
 
 VENDORED_SCRIPT = r"""
-import importlib.util, json, sys
+import json, sys
 sys.modules["numpy"] = None  # importing numpy now fails: the client must do without
-spec = importlib.util.spec_from_file_location("cnmpc_client", sys.argv[1])
-m = importlib.util.module_from_spec(spec)
-sys.modules["cnmpc_client"] = m
-spec.loader.exec_module(m)
-assert m._np is None
+sys.path.insert(0, sys.argv[1])  # the crate's python/ folder
+import cnmpc_client as m
+assert m.arrays.np is None and "codegen" not in sys.modules
 with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
     na = s.dims.agents
     x0 = [[0.0, 0.5 * (i - (na - 1) / 2), 1.0, 0.3, 0, 0, 0, 0] for i in range(na)]
@@ -596,13 +638,13 @@ with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
     assert type(sol.solution) is list and type(sol.u0[0]) is list
     print(json.dumps({"z": sol.solution, "u0": sol.u0, "inputs_shape":
                       [len(sol.inputs), len(sol.inputs[0]), len(sol.inputs[0][0])]}))
+assert "codegen" not in sys.modules  # the vendored copy stands alone
 """
 
 
 def test_vendored_client_runs_without_numpy(crate4, layout4):
-    vendored = crate4 / "python" / "cnmpc_client.py"
     out = subprocess.run(
-        [sys.executable, "-c", VENDORED_SCRIPT, str(vendored)],
+        [sys.executable, "-c", VENDORED_SCRIPT, str(crate4 / "python")],
         capture_output=True,
         text=True,
         timeout=60,
@@ -695,7 +737,7 @@ def test_round_trip_overhead_figures(crates_root, agents):
         C.Solver.start(crate) as s,
         C.Solver.connect(s.transport.host, s.transport.port, compat=True, crate_dir=crate) as one,
     ):
-        p = parameter(read_manifest(crate).layout)  # hovering at the reference: ~0.1 ms solve
+        p = parameter(Manifest.load(crate).layout)  # hovering at the reference: ~0.1 ms solve
         overhead(s, p, 200)
         persistent = overhead(s, p, 2000)
         oneshot = overhead(one, p, 500)
