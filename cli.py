@@ -18,8 +18,8 @@ import click
 
 from codegen import __version__
 from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
+from codegen.experiments import BENCH_SCENARIOS
 from codegen.runtime.client import FallbackExhaustedError
-from codegen.sim import BENCH_SCENARIOS
 
 EXIT_BAD_INPUT = 2
 EXIT_BUILD_FAILED = 3
@@ -270,7 +270,7 @@ def keys_cmd(write_docs: str | None) -> None:
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
     from codegen.runtime import open_solver
-    from codegen.sim.snapshot import snapshot_parameter
+    from codegen.spec.snapshot import snapshot_parameter
 
     spec = _load(problem, overrides)
     res = _build(spec, out)
@@ -405,7 +405,7 @@ def simulate_cmd(
             out_dir,
         )
     if controller == "both":
-        from codegen.sim.compare import COMPARISON_MD, comparison_markdown
+        from codegen.report.compare import COMPARISON_MD, comparison_markdown
 
         md = comparison_markdown(
             summaries["crate"][0], summaries["ipopt"][0], "cnmpc-gen", "IPOPT (exact)"
@@ -429,10 +429,10 @@ def _fly(
     log_predictions: bool = False,
 ) -> dict:
     """One closed-loop run by `who` ("crate" or "ipopt"): log, summary, figures; the summary."""
+    from codegen.report.summary import format_table, summarize, write_summary
     from codegen.runtime import open_solver
     from codegen.runtime.client import Solver
     from codegen.sim.loop import simulate
-    from codegen.sim.summary import format_table, summarize, write_summary
 
     k = spec.scenario.num_steps(spec.horizon.ts) if steps is None else steps
     if who == "crate":
@@ -478,7 +478,7 @@ def _fly(
                 log_predictions=log_predictions,
             )
     log_path = log.save(out_dir)
-    from codegen.sim.replay import write_replay
+    from codegen.report.replay import write_replay
 
     try:
         click.echo(f"replay: {write_replay(log, out_dir)}")
@@ -494,7 +494,7 @@ def _fly(
     click.echo(f"log: {log_path}")
     click.echo(f"summary: {md}")
     if plots:
-        from codegen.sim.plots import plot_all
+        from codegen.report.plots import plot_all
 
         for path in plot_all(log, spec, out_dir):
             click.echo(f"figure: {path}")
@@ -581,7 +581,7 @@ def bench_cmd(
     overrides: tuple[str, ...],
 ) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
-    from codegen.sim.bench import (
+    from codegen.experiments.bench import (
         bench_cases,
         case_steps,
         parse_agents,
@@ -660,7 +660,7 @@ def bench_cmd(
 def identify_cmd(log: str, out: str, per_agent: bool, figure: str | None, g: float | None) -> None:
     """Fit tau_phi, tau_theta, K_phi, K_theta and damping to a flight LOG (a CSV with header
     t,agent,px,py,pz,vx,vy,vz,phi,theta,T,phi_ref,theta_ref or a simulation's log.json)."""
-    from codegen.sim.identify import identify
+    from codegen.identify.fit import identify
 
     model = identify(log, per_agent=per_agent, g=g)  # IdentificationError (ValueError): exit 2
     path = model.write(out)
@@ -805,14 +805,14 @@ def campaign_cmd(
     report_only: bool,
 ) -> None:
     """Fly PROBLEM over a matrix of scenarios, agent counts, seeds and settings in parallel."""
-    from codegen.sim.campaign.report import write_report
+    from codegen.experiments.campaign.report import write_report
 
     if report_only:
         click.echo(f"report: {write_report(out, worst)}")
         return
-    from codegen.sim.campaign.executor import open_executor
-    from codegen.sim.campaign.matrix import plan_campaign
-    from codegen.sim.campaign.run import DEFAULT_CRATES, run_campaign
+    from codegen.experiments.campaign.executor import open_executor
+    from codegen.experiments.campaign.matrix import plan_campaign
+    from codegen.experiments.campaign.run import DEFAULT_CRATES, run_campaign
 
     camp = plan_campaign(
         problem,
@@ -922,8 +922,8 @@ def view_cmd(run_dir: str, no_open: bool) -> None:
     """Regenerate RUN_DIR/replay.html (an interactive 3D replay) and open it in a browser."""
     import webbrowser
 
+    from codegen.report.replay import write_replay
     from codegen.sim.log import LOG_NAME, SimLog
-    from codegen.sim.replay import write_replay
 
     if not (Path(run_dir) / LOG_NAME).is_file():
         raise BadInput(f"{run_dir}: no {LOG_NAME} (a folder written by cnmpc-gen simulate)")
@@ -962,7 +962,7 @@ def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> No
     PATHS are run folders (log.json) or campaign folders (their kept logs). Writes audit.md and
     audit.json into each run folder and prints the table of exit status against verdict,
     pooled over all PATHS."""
-    from codegen.sim.audit import (
+    from codegen.experiments.audit import (
         audit_log,
         audit_summary,
         find_runs,

@@ -1,7 +1,8 @@
 """The package's shape: stages import only earlier stages, no cycles, no user interface.
 
 Data flows one way (docs/architecture.md): errors -> spec -> symbolic -> backend -> runtime ->
-verify -> sim; cli.py sits on top. These checks read the sources (ast), import nothing.
+verify -> sim -> identify -> report -> experiments; cli.py sits on top. These checks read the
+sources (ast), import nothing.
 """
 
 from __future__ import annotations
@@ -14,7 +15,10 @@ from conftest import ROOT
 
 PACKAGE = ROOT / "codegen"
 #: Stage order; a module may import modules of its own stage or of earlier ones only.
-STAGES = ("errors", "spec", "symbolic", "backend", "runtime", "verify", "sim")
+STAGES = (
+    "errors", "spec", "symbolic", "backend", "runtime", "verify", "sim", "identify", "report",
+    "experiments",
+)  # fmt: skip
 
 
 def _module_name(path: Path) -> str:

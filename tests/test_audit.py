@@ -1,5 +1,5 @@
-"""The audit (codegen.sim.audit, `cnmpc-gen audit`): the exact optimum on a flight's own states
-tells solver failures from infeasible problems."""
+"""The audit (codegen.experiments.audit, `cnmpc-gen audit`): the exact optimum on a flight's
+own states tells solver failures from infeasible problems."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from conftest import PROBLEMS
 
 from cli import main
-from codegen.sim.audit import (
+from codegen.experiments.audit import (
     AUDIT_JSON,
     AUDIT_MD,
     AuditStep,
@@ -141,7 +141,7 @@ def test_audit_of_a_flight(flown):
 def test_a_better_flight_plan_overrides_a_worse_local_minimum(flown, monkeypatch):
     # Make every exact plan look 5 cm deep: the flight's logged plans now beat it, and the
     # verdict follows them.
-    import codegen.sim.audit as audit
+    import codegen.experiments.audit as audit
 
     real = audit.plan_violations
     monkeypatch.setattr(audit, "plan_violations", lambda *a: (real(*a)[0] + 0.05, real(*a)[1]))

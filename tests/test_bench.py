@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from codegen.errors import ProblemFileError
-from codegen.sim import BENCH_SCENARIOS
-from codegen.sim.bench import (
+from codegen.experiments import BENCH_SCENARIOS
+from codegen.experiments.bench import (
     CONFIGS,
     PAPER_TABLE,
     BenchCase,

@@ -16,17 +16,17 @@ from conftest import PROBLEMS, ROOT
 
 from cli import main  # noqa: E402
 from codegen.errors import ProblemFileError
-from codegen.sim.campaign import results
-from codegen.sim.campaign.executor import LocalExecutor
-from codegen.sim.campaign.flight import CrateBlob, run_batch
-from codegen.sim.campaign.matrix import (
+from codegen.experiments.campaign import results
+from codegen.experiments.campaign.executor import LocalExecutor
+from codegen.experiments.campaign.flight import CrateBlob, run_batch
+from codegen.experiments.campaign.matrix import (
     baseline_flights,
     parse_grid,
     parse_int_list,
     parse_scenarios,
     plan_campaign,
 )
-from codegen.sim.campaign.run import FAILURE_NAME, run_campaign
+from codegen.experiments.campaign.run import FAILURE_NAME, run_campaign
 from codegen.sim.log import SimLog
 from codegen.verify import metrics
 
@@ -143,7 +143,7 @@ def test_a_flight_that_raises_in_the_worker_is_a_failed_row(tmp_path):
 def test_flights_solve_on_one_thread_each(monkeypatch, tmp_path):
     """Flights run side by side on the cores: each flight's solver gets one thread."""
     import codegen.runtime as runtime
-    from codegen.sim.campaign import flight as flight_mod
+    from codegen.experiments.campaign import flight as flight_mod
 
     seen = {}
 
@@ -437,7 +437,7 @@ def test_problem_file_error_names_the_file(tmp_path):
 def test_log_predictions_keeps_the_plans_for_the_audit(crates_root, tmp_path):
     """--log-predictions: the kept logs hold every step's plan, the flight is unchanged, and
     the audit of the campaign folder compares those plans with the exact optimum's."""
-    from codegen.sim.audit import load_audit
+    from codegen.experiments.audit import load_audit
     from codegen.sim.log import SimLog
 
     common = ("--scenarios", "random:1", "--agents", "3", "--steps", "6", "--workers", "1")

@@ -12,12 +12,12 @@ import pytest
 from conftest import PROBLEMS
 
 from codegen.errors import ProblemFileError
+from codegen.report.summary import format_table, summarize
 from codegen.runtime import open_solver
 from codegen.runtime.estimator import DisturbanceEstimator
 from codegen.runtime.inproc import InProcessTransport
 from codegen.sim.log import SimLog
 from codegen.sim.loop import effective_spec, simulate
-from codegen.sim.summary import format_table, summarize
 from codegen.spec.layout import NX, Layout
 from codegen.spec.loader import load_problem
 from codegen.symbolic.dynamics import (

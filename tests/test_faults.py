@@ -17,11 +17,11 @@ import time
 import numpy as np
 import pytest
 
+from codegen.report.summary import format_table, summarize
 from codegen.runtime import client as C
 from codegen.runtime.client import Solver, SolverConnectionError, impl
 from codegen.sim.log import SimLog
 from codegen.sim.loop import NO_ANSWER, effective_spec, simulate
-from codegen.sim.summary import format_table, summarize
 from codegen.verify import metrics
 
 DETERMINISTIC = ("solver.max_time_ms=null",)

@@ -1,4 +1,4 @@
-"""The interactive replay (codegen.sim.replay): its numbers, the page, and a real browser.
+"""The interactive replay (codegen.report.replay): its numbers, the page, and a real browser.
 
 The browser test drives Debian's chromium headless (WebGL through SwiftShader) over the
 DevTools protocol. Under CI (CI=true, or CNMPC_REQUIRE_BROWSER=1) a missing browser fails it.
@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from codegen.report.replay import REPLAY_NAME, replay_data, replay_html, write_replay
 from codegen.sim.log import SimLog
-from codegen.sim.replay import REPLAY_NAME, replay_data, replay_html, write_replay
 from codegen.spec.loader import load_problem
 
 K = 40  # steps of the synthetic flight (2 s at ts = 0.05)

@@ -20,11 +20,11 @@ from click.testing import CliRunner
 from conftest import PROBLEMS
 
 from cli import main
+from codegen.report.summary import format_table, summarize, write_summary
 from codegen.runtime.client import Solver, read_manifest
 from codegen.sim.log import SimLog, run_dir
 from codegen.sim.loop import effective_spec, simulate
 from codegen.sim.plants import ModelPlant, noise_vector
-from codegen.sim.summary import format_table, summarize, write_summary
 from codegen.spec.layout import NX
 from codegen.spec.loader import load_problem
 from codegen.symbolic.dynamics import euler_np
@@ -321,7 +321,7 @@ def test_deployment_settings_run(crates):
 
 def test_plots(runs, tmp_path):
     pytest.importorskip("matplotlib")
-    from codegen.sim.plots import FIGURES, plot_all
+    from codegen.report.plots import FIGURES, plot_all
 
     spec, log, _ = runs["obstacle_course"]
     paths = plot_all(log, spec, tmp_path)

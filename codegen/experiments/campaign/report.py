@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from codegen.sim.campaign import results
-from codegen.sim.campaign.run import FAILURE_NAME, worst_rows
+from codegen.experiments.campaign import results
+from codegen.experiments.campaign.run import FAILURE_NAME, worst_rows
 from codegen.sim.log import LOG_NAME
 
 REPORT_MD = "report.md"

@@ -4,7 +4,7 @@ A worker needs neither a Rust toolchain nor the source checkout: the crate's sha
 and manifest travel as a :class:`CrateBlob` (bytes keyed by the crate's content hash) and are
 unpacked once per worker into a temporary folder (:func:`materialize`); the flight uses the
 in-process transport (no server, no port). Every figure is recomputed in NumPy from the log
-(:func:`codegen.sim.summary.summarize`). A flight that raises becomes a ``failed`` row with
+(:func:`codegen.report.summary.summarize`). A flight that raises becomes a ``failed`` row with
 its error; the batch goes on.
 """
 
@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 
 from codegen.backend.manifest import MANIFEST_NAME
+from codegen.experiments.campaign.matrix import Flight
+from codegen.report.summary import summarize
 from codegen.runtime.client import read_manifest
-from codegen.sim.campaign.matrix import Flight
 from codegen.sim.log import SimLog
-from codegen.sim.summary import summarize
 
 
 @dataclass(frozen=True)

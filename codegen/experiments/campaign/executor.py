@@ -66,7 +66,7 @@ class LocalExecutor:
             "forkserver" if "forkserver" in methods else "spawn"
         )
         if self._ctx.get_start_method() == "forkserver":
-            self._ctx.set_forkserver_preload(["codegen.sim.campaign.flight"])
+            self._ctx.set_forkserver_preload(["codegen.experiments.campaign.flight"])
         self._pool: cf.ProcessPoolExecutor | None = None
 
     def _get_pool(self) -> cf.ProcessPoolExecutor:

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from codegen.backend.build import build
-from codegen.sim import BENCH_SCENARIOS
+from codegen.experiments import BENCH_SCENARIOS
+from codegen.report.summary import summarize
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
-from codegen.sim.summary import summarize
 from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
@@ -382,7 +382,7 @@ def thread_table(rows: Sequence[dict]) -> list[str]:
 
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
-    from codegen.sim.plots import pyplot
+    from codegen.report.plots import pyplot
 
     plt = pyplot()
     paths = []

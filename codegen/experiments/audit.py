@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.sim.bench import parameters_from_log
+from codegen.experiments.bench import parameters_from_log
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec

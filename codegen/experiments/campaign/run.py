@@ -19,10 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from codegen.sim.campaign import results
-from codegen.sim.campaign.executor import Executor
-from codegen.sim.campaign.flight import FlightResult, base_row, crate_blob, run_batch
-from codegen.sim.campaign.matrix import Campaign, Flight
+from codegen.experiments.campaign import results
+from codegen.experiments.campaign.executor import Executor
+from codegen.experiments.campaign.flight import FlightResult, base_row, crate_blob, run_batch
+from codegen.experiments.campaign.matrix import Campaign, Flight
 from codegen.sim.log import LOG_NAME, SimLog
 
 #: progress(done, failed, total) after every finished batch of this run.
@@ -131,7 +131,7 @@ def _write_failure(out_dir: Path, res: FlightResult) -> None:
 def _write_replay(log: SimLog, folder: Path) -> None:
     """replay.html next to a kept log, when plotly (the `view` extra) is installed."""
     try:
-        from codegen.sim.replay import write_replay
+        from codegen.report.replay import write_replay
 
         write_replay(log, folder)
     except ImportError:

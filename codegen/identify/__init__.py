@@ -1,0 +1,1 @@
+"""Offline identification of the prediction model's parameters from flight logs."""
