@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 
-from codegen.experiments.bench import parameters_from_log
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
@@ -159,7 +158,7 @@ def audit_log(
     tol = verdict_tolerance(spec, tolerance)
     lay = Layout.from_spec(spec)
     ref = IpoptReference(spec, tol=1e-6)
-    ps = parameters_from_log(log, lay)
+    ps = log.parameters(lay)
     na, n = spec.agents, spec.horizon.N
     z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), n * na)
     shift = min(every, n) * 3 * na

@@ -134,23 +134,12 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     }
 
 
-def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
-    """The parameter p the controller sent at every step of a closed-loop log."""
-    ps = []
-    x_sent = log.x if log.x_measured is None else log.x_measured
-    for k in range(log.steps):
-        u_prev = log.u_prev0 if k == 0 else log.u[k - 1]
-        d = None if log.disturbance is None else log.disturbance[k]
-        ps.append(layout.pack_p(x_sent[k], u_prev, log.x_ref[k], log.obstacles, d))
-    return ps
-
-
 def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
     """IPOPT on the first `steps` states of the log, warm-started from its own shifted
     previous solution (as an MPC controller would run it)."""
     lay = Layout.from_spec(spec)
     ref = IpoptReference(spec, tol=1e-6)
-    ps = parameters_from_log(log, lay)[:steps]
+    ps = log.parameters(lay)[:steps]
     z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), lay.n_z // 3)
     times, ok = [], 0
     for p in ps:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.spec.layout import NU, NX
+from codegen.spec.layout import NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 
 LOG_NAME = "log.json"
@@ -113,6 +113,17 @@ class SimLog:
         from codegen.spec.loader import spec_from_dict
 
         return spec_from_dict(self.problem, "<log>")
+
+    def parameters(self, layout: Layout) -> list[np.ndarray]:
+        """The parameter p the controller sent at every step (packed by ``layout``): the
+        measured states when logged, else the states, with the step's inputs before it."""
+        ps = []
+        x_sent = self.x if self.x_measured is None else self.x_measured
+        for k in range(self.steps):
+            u_prev = self.u_prev0 if k == 0 else self.u[k - 1]
+            d = None if self.disturbance is None else self.disturbance[k]
+            ps.append(layout.pack_p(x_sent[k], u_prev, self.x_ref[k], self.obstacles, d))
+        return ps
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {}
