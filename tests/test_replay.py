@@ -21,7 +21,13 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from codegen.report.replay import REPLAY_NAME, replay_data, replay_html, write_replay
+from codegen.report.replay import (
+    REPLAY_NAME,
+    page_template,
+    replay_data,
+    replay_html,
+    write_replay,
+)
 from codegen.sim.log import SimLog
 from codegen.spec.loader import load_problem
 
@@ -127,6 +133,18 @@ def test_page_is_self_contained(tmp_path):
     assert not re.search(r"<(script|link)[^>]+(src|href)=", text)  # nothing fetched
     m = re.search(r"const D = (\{.*?\});\n", text)
     assert json.loads(m[1])["agents"] == 4
+
+
+def test_page_is_the_template_with_its_markers_filled_once():
+    """The page comes from templates/replay/replay.html (package data); the title, data and
+    plotly.js go in in one pass, so a marker inside a value stays text."""
+    template = page_template()
+    assert template == (ROOT / "templates" / "replay" / "replay.html").read_text("utf-8")
+    assert set(re.findall(r"@([A-Z]+)@", template)) == {"TITLE", "DATA", "PLOTLY"}
+    text = replay_html(synthetic_log(), title="run @DATA@ <1>")
+    assert text.count("<title>run @DATA@ &lt;1&gt;</title>") == 1
+    assert text.count("const D = {") == 1
+    assert "@PLOTLY@" not in text and "@TITLE@" not in text
 
 
 def test_missing_plotly_gives_install_hint(monkeypatch):
