@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from codegen.runtime.client import CONVERGED
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
@@ -59,7 +60,6 @@ AUDIT_MD = "audit.md"
 #: Euler: the position at j = 1 depends on x0 alone, at j = 2 on the thrust along the current
 #: tilt; docs/solver.md "Unreachable terms"). A violation there comes with the state.
 FIXED_STATES = 2
-_CONVERGED = "Converged"
 #: By how much (m) the flight's own plan must violate less than the exact one to count as
 #: better (IPOPT solves to 1e-6; the plans are compared at the positions only).
 _BEATEN = 1e-4
@@ -204,14 +204,14 @@ def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
     total = len(steps)
     table = Counter((s.status, s.infeasible) for s in steps)
     feas = [s for s in steps if not s.infeasible]
-    failed = [s for s in feas if s.status != _CONVERGED]
+    failed = [s for s in feas if s.status != CONVERGED]
     infeas = [s for s in steps if s.infeasible]
     fixed_only = [s for s in infeas if s.exact_violation_late <= tolerance]
-    converged_infeasible = [s for s in infeas if s.status == _CONVERGED]
+    converged_infeasible = [s for s in infeas if s.status == CONVERGED]
     excess = [
         s.plan_violation - s.exact_violation
         for s in infeas
-        if np.isfinite(s.plan_violation) and s.status != _CONVERGED
+        if np.isfinite(s.plan_violation) and s.status != CONVERGED
     ]
     return {
         "steps": total,

@@ -22,6 +22,7 @@ import numpy as np
 from codegen.backend.build import build
 from codegen.experiments import BENCH_SCENARIOS
 from codegen.report.summary import summarize
+from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
 from codegen.spec import SHIPPED_PROBLEMS
@@ -254,8 +255,8 @@ def _grads(row: dict) -> str:
 
 def _status_counts(counts: dict[str, int]) -> str:
     """Steps ending Converged / ConvergedUnreachable / anything else."""
-    c = counts.get("Converged", 0)
-    u = counts.get("ConvergedUnreachable", 0)
+    c = counts.get(CONVERGED, 0)
+    u = counts.get(CONVERGED_UNREACHABLE, 0)
     return f"{c} / {u} / {sum(counts.values()) - c - u}"
 
 

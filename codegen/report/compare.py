@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from codegen.runtime.client import CONVERGED
+
 COMPARISON_MD = "comparison.md"
 
 
@@ -18,7 +20,7 @@ def _tail_error(s: dict[str, Any]) -> float:
 def _converged_share(s: dict[str, Any]) -> float:
     counts = s["solver"]["exit_status"]
     total = sum(counts.values())
-    return counts.get("Converged", 0) / total if total else 1.0
+    return counts.get(CONVERGED, 0) / total if total else 1.0
 
 
 def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str]]:
@@ -51,7 +53,7 @@ def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str
             f"{b['solver']['mean_ms']:.2f} / {b['solver']['max_ms']:.2f}",
         ),
         (
-            "steps Converged",
+            f"steps {CONVERGED}",
             f"{100 * _converged_share(a):.1f} %",
             f"{100 * _converged_share(b):.1f} %",
         ),

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from codegen.sim.log import SimLog
+from codegen.spec.layout import NO
 from codegen.verify.metrics import pair_distances
 
 REPLAY_NAME = "replay.html"
@@ -117,7 +118,7 @@ def replay_data(log: SimLog) -> dict[str, Any]:
     lo, hi = np.nanmin(pts, axis=0), np.nanmax(pts, axis=0)
     z_lo, z_hi = lo[2] - sep.half_height, hi[2] + sep.half_height
     obstacles = []
-    for ox, oy, oz, r, length in np.asarray(log.obstacles, float).reshape(-1, 5):
+    for ox, oy, oz, r, length in np.asarray(log.obstacles, float).reshape(-1, NO):
         if r <= 0:
             continue
         z0, z1 = max(oz - length / 2, z_lo), min(oz + length / 2, z_hi)

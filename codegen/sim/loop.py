@@ -33,7 +33,7 @@ from codegen.runtime.client import FallbackExhaustedError, ResilientController, 
 from codegen.runtime.estimator import DisturbanceEstimator
 from codegen.sim.log import SimLog
 from codegen.sim.plants import Plant, make_plant, with_plant
-from codegen.spec.layout import NU, NX, Layout
+from codegen.spec.layout import NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify.metrics import predicted_states
 
@@ -154,7 +154,7 @@ def simulate(
     x_meas = flown.measured(rng)
     hover = np.array([spec.model.g, 0.0, 0.0])
     u_prev = np.tile(hover, (na, 1))
-    obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
+    obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, NO)
 
     # The disturbance observer (estimator.enabled): updated from each new measurement, its
     # estimate goes into p's disturbance block; without it d = 0 (docs/model.md).

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from codegen.spec.layout import Layout
+from codegen.spec.layout import NO, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import rollout_np, steady_state_np
 
@@ -101,7 +101,7 @@ def obstacle_clearance(
     `margin`), shape (..., Na, n_obstacles): positive outside, inf where the point is above or
     below the cylinder or the obstacle is inactive (r = 0)."""
     pos = np.asarray(positions, float)
-    rows = np.asarray(obstacles, float).reshape(-1, 5)
+    rows = np.asarray(obstacles, float).reshape(-1, NO)
     out = np.full((*pos.shape[:-1], len(rows)), np.inf)
     for s, (ox, oy, oz, r, length) in enumerate(rows):
         if r <= 0:
@@ -165,7 +165,7 @@ def obstacle_depth(positions: np.ndarray, obstacles: np.ndarray, margin: float =
     (rows ox oy oz r l, radius grown by `margin`), min(radial, axial) depth; 0 outside all."""
     pos = np.asarray(positions, float)
     out = np.zeros(pos.shape[0])
-    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, 5):
+    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, NO):
         if r <= 0:
             continue
         radial = r + margin - np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)

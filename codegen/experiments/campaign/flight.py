@@ -25,7 +25,7 @@ import numpy as np
 from codegen.backend.manifest import MANIFEST_NAME
 from codegen.experiments.campaign.matrix import Flight
 from codegen.report.summary import summarize
-from codegen.runtime.client import read_manifest
+from codegen.runtime.client import CONVERGED_UNREACHABLE, is_usable, read_manifest
 from codegen.sim.log import SimLog
 
 
@@ -134,10 +134,10 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
         "grad_evals_max": float(np.max(grads))
         if grads is not None and grads.size
         else float("nan"),
-        "not_converged_share": float(sum(not str(x).startswith("Converged") for x in status) / k)
+        "not_converged_share": float(sum(not is_usable(str(x)) for x in status) / k)
         if len(status)
         else 0.0,
-        "unreachable_share": float(sum(x == "ConvergedUnreachable" for x in status) / k)
+        "unreachable_share": float(sum(x == CONVERGED_UNREACHABLE for x in status) / k)
         if len(status)
         else 0.0,
         "recovered_steps": int(np.sum(recovered)) if recovered is not None else 0,
