@@ -163,7 +163,7 @@ def replay_data(log: SimLog) -> dict[str, Any]:
 def page_template() -> str:
     """The replay page's template text (``templates/replay/replay.html``)."""
     folder, name = TEMPLATE
-    return resources.files("cnmpc_gen_templates").joinpath(folder, name).read_text("utf-8")
+    return (resources.files("cnmpc_gen_templates") / folder / name).read_text("utf-8")
 
 
 def replay_html(log: SimLog, title: str | None = None) -> str:

@@ -49,17 +49,14 @@ def _work(log: SimLog) -> dict[str, Any]:
     }
 
 
-def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
-    """All figures of merit of a run as a JSON-ready dict (distances m, times s / ms)."""
-    spec = spec or log.spec()
-    ts = spec.horizon.ts
-    deadline_ms = ts * 1e3
-    pos = log.x[:, :, :3]
+def _tracking(log: SimLog, pos: np.ndarray) -> list[dict[str, Any]]:
+    """Per agent: the final position error and, over the settle window, the mean and largest
+    error and the distance of the mean position to the reference."""
     refs = _state_refs(log)[:, :, :3]
     err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
     window = log.t >= log.t[-1] - SETTLE_WINDOW_S - 1e-9
     offset = np.linalg.norm((pos - refs)[window].mean(axis=0), axis=-1)  # (Na,)
-    agents = [
+    return [
         {
             "agent": i,
             "final_error_m": float(err[-1, i]),
@@ -70,6 +67,9 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         for i in range(log.agents)
     ]
 
+
+def _separation(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, Any]:
+    """The closest pair (within the half-height vertically) and the shortfall below r_safety."""
     r_s, half = spec.separation.r_safety, spec.separation.half_height
     sep: dict[str, Any] = {
         "r_safety_m": r_s,
@@ -87,7 +87,11 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
                 min_distance_m=float(dist[k, c]), pair=list(pairs[c]), time_s=float(log.t[k])
             )
         sep["shortfall_m"] = metrics.separation_shortfall(pos, r_s, half)
+    return sep
 
+
+def _obstacles(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, Any]:
+    """The deepest penetration and the smallest clearance (which agent, obstacle, when)."""
     obs: dict[str, Any] = {
         "count": int(np.sum(log.obstacles[:, 3] > 0)) if log.obstacles.size else 0,
         "margin_m": spec.obstacles.margin,
@@ -107,7 +111,11 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
                 obstacle=int(s),
                 time_s=float(log.t[k]),
             )
+    return obs
 
+
+def _inputs(log: SimLog, spec: ProblemSpec) -> dict[str, Any]:
+    """How far the applied inputs leave their bounds and rate limits."""
     inputs: dict[str, Any] = {
         "bounds_excess": 0.0,
         "rate_excess_rad": 0.0,
@@ -119,9 +127,13 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         prev = np.concatenate([log.u_prev0[None], log.u[:-1]])
         d = np.abs(log.u[..., 1:3] - prev[..., 1:3]) - np.asarray(spec.inputs.rate_max)
         inputs["rate_steps_over_1e-3"] = int(np.sum(np.any(d > 1e-3, axis=(1, 2))))
+    return inputs
 
+
+def _solver(log: SimLog, deadline_ms: float) -> dict[str, Any]:
+    """Solve and round-trip times, iterations, work, residuals and exit statuses."""
     st = log.solve_time_ms
-    solver: dict[str, Any] = {
+    return {
         "deadline_ms": deadline_ms,
         "mean_ms": float(st.mean()) if st.size else 0.0,
         "median_ms": float(np.median(st)) if st.size else 0.0,
@@ -139,14 +151,24 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "exit_status": dict(sorted(Counter(log.exit_status).items())),
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
-    estimator: dict[str, Any] | None = None
-    if log.disturbance is not None and log.steps:
-        last = log.disturbance[log.t[:-1] >= log.t[-2] - 2.0]  # estimates of the last 2 s
-        estimator = {
-            "final_m_s2": log.disturbance[-1].tolist(),
-            "mean_last_2s_m_s2": last.mean(axis=0).tolist(),
-            "max_abs_m_s2": float(np.abs(log.disturbance).max()),
-        }
+
+
+def _estimator(log: SimLog) -> dict[str, Any] | None:
+    """The disturbance estimates (final, mean of the last 2 s, largest), when logged."""
+    if log.disturbance is None or not log.steps:
+        return None
+    last = log.disturbance[log.t[:-1] >= log.t[-2] - 2.0]  # estimates of the last 2 s
+    return {
+        "final_m_s2": log.disturbance[-1].tolist(),
+        "mean_last_2s_m_s2": last.mean(axis=0).tolist(),
+        "max_abs_m_s2": float(np.abs(log.disturbance).max()),
+    }
+
+
+def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
+    """All figures of merit of a run as a JSON-ready dict (distances m, times s / ms)."""
+    spec = spec or log.spec()
+    pos = log.x[:, :, :3]
     return {
         "problem": spec.name,
         "agents": log.agents,
@@ -156,12 +178,12 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "transport": log.transport,
         "wall_time_s": log.wall_time_s,
         "noise": log.scenario.get("noise", {}),
-        "tracking": agents,
-        "separation": sep,
-        "obstacles": obs,
-        "inputs": inputs,
-        "solver": solver,
-        "estimator": estimator,
+        "tracking": _tracking(log, pos),
+        "separation": _separation(log, spec, pos),
+        "obstacles": _obstacles(log, spec, pos),
+        "inputs": _inputs(log, spec),
+        "solver": _solver(log, spec.horizon.ts * 1e3),
+        "estimator": _estimator(log),
     }
 
 

@@ -306,6 +306,186 @@ def ipopt_available() -> str | None:
     return None
 
 
+def _check_options(controller: str, plant: str, baseline_share: float, steps: int | None) -> None:
+    """ValueError naming the option for a controller, plant, share or step count not taken."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"--controller {controller}: one of {', '.join(CONTROLLERS)}")
+    if plant not in PLANTS:
+        raise ValueError(f"--plant {plant}: one of {', '.join(PLANTS)}")
+    if not (0.0 <= baseline_share <= 1.0):
+        raise ValueError(f"--baseline-share {baseline_share}: a share between 0 and 1")
+    if baseline_share and controller != "crate":
+        raise ValueError(
+            "--baseline-share needs --controller crate (it adds IPOPT flights "
+            "to the built solver's)"
+        )
+    if (controller == "ipopt" or baseline_share) and (why := ipopt_available()):
+        raise ValueError(f"--controller ipopt: {why}")
+    if steps is not None and steps < 0:
+        raise ValueError(f"--steps {steps}: must be >= 0")
+
+
+@dataclass
+class _Planner:
+    """One campaign's expansion: what all its flights share, and the crates found so far."""
+
+    problem_file: str
+    user: tuple[str, ...]  #: the user's overrides (and the lifted time limit)
+    axes: list[GridAxis]
+    seeds: list[int] | None  #: None: each scenario's own noise seed
+    controller: str
+    plant: str
+    steps: int | None
+    log_predictions: bool
+    crate_specs: dict[str, ProblemSpec] = field(default_factory=dict)  #: hash -> spec to build
+    #: (variant hash, agents, max outer iterations) -> crate content hash
+    crate_hashes: dict[tuple, str] = field(default_factory=dict)
+
+    def scenario_agents(
+        self, tokens: list[str], base: ProblemSpec, agent_counts: list[int], notes: list[str]
+    ) -> list[tuple[str, list[int]]]:
+        """The agent counts each scenario flies: a scenario with explicit starts fixes its
+        own (noted in ``notes`` when that overrides ``--agents``). Bad names raise."""
+        per_token: list[tuple[str, list[int]]] = []
+        for tok in tokens:
+            fixed = None
+            if tok == OWN_SCENARIO:
+                if base.scenario is None:
+                    raise ValueError(
+                        f"{self.problem_file}: no scenario section, so --scenarios "
+                        f"{OWN_SCENARIO} has nothing to fly (name a scenario)"
+                    )
+                fixed = _fixed_agents((_read_yaml(self.problem_file) or {}).get("scenario"))
+            else:
+                try:
+                    fam = parse_family(tok)
+                except ScenarioError as e:
+                    raise ProblemFileError([Issue(f"--scenarios {tok}", "", e.message)]) from None
+                if fam is None:
+                    path = _scenario_path(tok, self.problem_file)
+                    if path is None:
+                        # raises its clear error
+                        resolve_scenario(tok, base, self.problem_file, self.user)
+                        raise ValueError(f"--scenarios {tok}: no such scenario")
+                    fixed = _fixed_agents(_read_yaml(path))
+            if fixed is not None and agent_counts != [fixed]:
+                notes.append(
+                    f"scenario {tok} has a fixed agent count ({fixed}): --agents is "
+                    f"ignored for it, it flies with {fixed} agents"
+                )
+            per_token.append((tok, [fixed] if fixed is not None else agent_counts))
+        return per_token
+
+    def crate_hash(self, vhash: str, agents: int, eff: ProblemSpec) -> str:
+        """The content hash of the crate a flight of ``eff`` needs (computed once per
+        variant, agent count and outer-iteration cap; its spec kept for the build)."""
+        from codegen.backend.build import problem_hash
+
+        ck = (vhash, agents, eff.solver.max_outer_iterations)
+        if ck not in self.crate_hashes:
+            self.crate_hashes[ck] = problem_hash(eff)
+            self.crate_specs.setdefault(self.crate_hashes[ck], eff)
+        return self.crate_hashes[ck]
+
+    def variant_flights(
+        self, variant: Variant, per_token: list[tuple[str, list[int]]]
+    ) -> list[Flight]:
+        """Every flight of one grid point: scenarios x their agent counts x seeds."""
+        vo = self.user + variant.overrides
+        specs: dict[int, ProblemSpec] = {}
+        for na in sorted({n for _, ns in per_token for n in ns}):
+            try:
+                specs[na] = load_problem(self.problem_file, (*vo, f"agents={na}"))
+            except ProblemFileError as e:
+                raise _grid_error(e, variant, self.axes) from None
+        vhash = variant_hash(next(iter(specs.values())), self.steps)
+        replay_overrides = tuple(o for o in vo if not o.startswith("agents="))
+        flights: list[Flight] = []
+        for tok, counts in per_token:
+            for na in counts:
+                sp = specs[na]
+                error, fspec = "", None
+                try:
+                    fspec = (
+                        sp
+                        if tok == OWN_SCENARIO
+                        else resolve_scenario(tok, sp, self.problem_file, vo)
+                    )
+                except ProblemFileError as e:
+                    if parse_family(tok) is None:
+                        raise  # a scenario file that does not fit: bad input
+                    error = f"scenario {tok} for {na} agents: {e}"
+                fseeds = (
+                    self.seeds
+                    if self.seeds is not None
+                    else [(fspec or sp).scenario.seed if (fspec or sp).scenario else 0]
+                )
+                for seed in fseeds:
+                    key = FlightKey(vhash, tok, na, int(seed), self.controller, self.plant)
+                    eff = None if fspec is None else effective_spec(fspec)
+                    chash = None
+                    if eff is not None and self.controller == "crate":
+                        chash = self.crate_hash(vhash, na, eff)
+                    replay = replay_command(
+                        self.problem_file,
+                        tok,
+                        na,
+                        int(seed),
+                        replay_overrides,
+                        self.steps,
+                        self.controller,
+                    )
+                    flights.append(
+                        Flight(
+                            key,
+                            variant,
+                            eff,
+                            chash,
+                            self.steps,
+                            replay,
+                            flight_id(key),
+                            sp.separation.r_safety,
+                            error,
+                            self.log_predictions,
+                        )
+                    )
+        return flights
+
+    def baseline(self, flights: list[Flight], share: float) -> list[Flight]:
+        """The IPOPT twins of an evenly spread ``share`` of ``flights``."""
+        out = []
+        for i in baseline_flights(len(flights), share):
+            f = flights[i]
+            k = dataclasses.replace(f.key, controller="ipopt")
+            out.append(
+                Flight(
+                    k,
+                    f.variant,
+                    f.spec,
+                    None,
+                    f.steps,
+                    replay_command(
+                        self.problem_file,
+                        k.scenario,
+                        k.agents,
+                        k.seed,
+                        tuple(
+                            o
+                            for o in self.user + f.variant.overrides
+                            if not o.startswith("agents=")
+                        ),
+                        f.steps,
+                        "ipopt",
+                    ),
+                    flight_id(k),
+                    f.r_safety,
+                    f.error,
+                    f.log_predictions,
+                )
+            )
+        return out
+
+
 def plan_campaign(
     problem_file: str,
     overrides: Sequence[str] = (),
@@ -329,23 +509,7 @@ def plan_campaign(
     (``solver.max_time_ms=null``) unless ``keep_time_limit``. ``log_predictions``: every
     flight also logs its plans (``simulate(log_predictions=True)``; no effect on the flight).
     """
-    from codegen.backend.build import problem_hash
-
-    if controller not in CONTROLLERS:
-        raise ValueError(f"--controller {controller}: one of {', '.join(CONTROLLERS)}")
-    if plant not in PLANTS:
-        raise ValueError(f"--plant {plant}: one of {', '.join(PLANTS)}")
-    if not (0.0 <= baseline_share <= 1.0):
-        raise ValueError(f"--baseline-share {baseline_share}: a share between 0 and 1")
-    if baseline_share and controller != "crate":
-        raise ValueError(
-            "--baseline-share needs --controller crate (it adds IPOPT flights "
-            "to the built solver's)"
-        )
-    if (controller == "ipopt" or baseline_share) and (why := ipopt_available()):
-        raise ValueError(f"--controller ipopt: {why}")
-    if steps is not None and steps < 0:
-        raise ValueError(f"--steps {steps}: must be >= 0")
+    _check_options(controller, plant, baseline_share, steps)
     axes = parse_grid(grid)
     tokens = parse_scenarios(scenarios)
     user = tuple(overrides) + (() if keep_time_limit else (NO_TIME_LIMIT,))
@@ -361,127 +525,20 @@ def plan_campaign(
         Variant(tuple(zip([a.key for a in axes], vals, strict=True)))
         for vals in product(*(a.values for a in axes))
     ]
+    planner = _Planner(
+        problem_file, user, axes, seed_list, controller, plant, steps, log_predictions
+    )
     notes: list[str] = []
-
-    # The agent counts each scenario flies (a scenario with explicit starts fixes its own).
-    per_token: list[tuple[str, list[int]]] = []
-    for tok in tokens:
-        fixed = None
-        if tok == OWN_SCENARIO:
-            if base.scenario is None:
-                raise ValueError(
-                    f"{problem_file}: no scenario section, so --scenarios "
-                    f"{OWN_SCENARIO} has nothing to fly (name a scenario)"
-                )
-            fixed = _fixed_agents((_read_yaml(problem_file) or {}).get("scenario"))
-        else:
-            try:
-                fam = parse_family(tok)
-            except ScenarioError as e:
-                raise ProblemFileError([Issue(f"--scenarios {tok}", "", e.message)]) from None
-            if fam is None:
-                path = _scenario_path(tok, problem_file)
-                if path is None:
-                    resolve_scenario(tok, base, problem_file, user)  # raises its clear error
-                    raise ValueError(f"--scenarios {tok}: no such scenario")
-                fixed = _fixed_agents(_read_yaml(path))
-        if fixed is not None and agent_counts != [fixed]:
-            notes.append(
-                f"scenario {tok} has a fixed agent count ({fixed}): --agents is "
-                f"ignored for it, it flies with {fixed} agents"
-            )
-        per_token.append((tok, [fixed] if fixed is not None else agent_counts))
-
-    flights: list[Flight] = []
-    crate_specs: dict[str, ProblemSpec] = {}
-    crate_hash_of: dict[tuple, str] = {}
-    for variant in variants:
-        vo = user + variant.overrides
-        specs: dict[int, ProblemSpec] = {}
-        for na in sorted({n for _, ns in per_token for n in ns}):
-            try:
-                specs[na] = load_problem(problem_file, (*vo, f"agents={na}"))
-            except ProblemFileError as e:
-                raise _grid_error(e, variant, axes) from None
-        vhash = variant_hash(next(iter(specs.values())), steps)
-        replay_overrides = tuple(o for o in vo if not o.startswith("agents="))
-        for tok, counts in per_token:
-            for na in counts:
-                sp = specs[na]
-                error, fspec = "", None
-                try:
-                    fspec = (
-                        sp if tok == OWN_SCENARIO else resolve_scenario(tok, sp, problem_file, vo)
-                    )
-                except ProblemFileError as e:
-                    if parse_family(tok) is None:
-                        raise  # a scenario file that does not fit: bad input
-                    error = f"scenario {tok} for {na} agents: {e}"
-                fseeds = (
-                    seed_list
-                    if seed_list is not None
-                    else [(fspec or sp).scenario.seed if (fspec or sp).scenario else 0]
-                )
-                for seed in fseeds:
-                    ctrls = [controller]
-                    for ctrl in ctrls:
-                        key = FlightKey(vhash, tok, na, int(seed), ctrl, plant)
-                        eff = None if fspec is None else effective_spec(fspec)
-                        chash = None
-                        if eff is not None and ctrl == "crate":
-                            ck = (vhash, na, eff.solver.max_outer_iterations)
-                            if ck not in crate_hash_of:
-                                crate_hash_of[ck] = problem_hash(eff)
-                                crate_specs.setdefault(crate_hash_of[ck], eff)
-                            chash = crate_hash_of[ck]
-                        flights.append(
-                            Flight(
-                                key,
-                                variant,
-                                eff,
-                                chash,
-                                steps,
-                                replay_command(
-                                    problem_file, tok, na, int(seed), replay_overrides, steps, ctrl
-                                ),
-                                flight_id(key),
-                                sp.separation.r_safety,
-                                error,
-                                log_predictions,
-                            )
-                        )
+    per_token = planner.scenario_agents(tokens, base, agent_counts, notes)
+    flights = [f for variant in variants for f in planner.variant_flights(variant, per_token)]
     if baseline_share:
-        for i in baseline_flights(len(flights), baseline_share):
-            f = flights[i]
-            k = dataclasses.replace(f.key, controller="ipopt")
-            flights.append(
-                Flight(
-                    k,
-                    f.variant,
-                    f.spec,
-                    None,
-                    f.steps,
-                    replay_command(
-                        problem_file,
-                        k.scenario,
-                        k.agents,
-                        k.seed,
-                        tuple(o for o in user + f.variant.overrides if not o.startswith("agents=")),
-                        f.steps,
-                        "ipopt",
-                    ),
-                    flight_id(k),
-                    f.r_safety,
-                    f.error,
-                    f.log_predictions,
-                )
-            )
+        flights += planner.baseline(flights, baseline_share)
     if not flights:
         raise ValueError(
             "the campaign matrix is empty: no flights to fly (check --scenarios, "
             "--agents, --seeds and --grid)"
         )
-    return Campaign(str(problem_file), base.name, user, flights, notes, crate_specs)
+    return Campaign(str(problem_file), base.name, user, flights, notes, planner.crate_specs)
 
 
 def flight_id(key: FlightKey) -> str:

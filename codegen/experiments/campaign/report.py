@@ -17,6 +17,7 @@ import numpy as np
 
 from codegen.experiments.campaign import results
 from codegen.experiments.campaign.run import FAILURE_NAME, worst_rows
+from codegen.report.replay import REPLAY_NAME
 from codegen.sim.log import LOG_NAME
 
 REPORT_MD = "report.md"
@@ -160,12 +161,10 @@ def _baseline_table(rows: list[dict]) -> list[str]:
     return [*lines, ""]
 
 
-def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
-    """The report's Markdown (figures written into ``out_dir/report/``)."""
-    figs = out_dir / FIGURES
-    figs.mkdir(parents=True, exist_ok=True)
-    ok = [r for r in rows if r["status"] == "ok"]
-    failed = [r for r in rows if r["status"] != "ok"]
+def _counts_section(
+    rows: list[dict], ok: list[dict], failed: list[dict], out_dir: Path
+) -> list[str]:
+    """The title and the table of flights per variant, controller and agent count."""
     problems = sorted({r["problem"] for r in rows})
     lines = [
         f"# Campaign report: {', '.join(problems) or 'no flights'}",
@@ -183,7 +182,12 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
             f"{sum(r['status'] != 'ok' for r in rs)} | "
             f"{len({r['scenario'] for r in rs})} | {len({r['seed'] for r in rs})} |"
         )
-    lines += ["", "## Safety", ""]
+    return lines
+
+
+def _safety_section(ok: list[dict], figs: Path) -> list[str]:
+    """The CDF figures of separation and clearance, and the violation quantiles."""
+    lines = ["", "## Safety", ""]
     r_s = sorted({r["r_safety_m"] for r in ok if r["r_safety_m"] is not None})
     for col, label, fname, line in (
         (
@@ -216,7 +220,12 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
             + " / ".join(_q(ov, q) for q in QUANTILES)
             + " |"
         )
-    lines += ["", "## Solve times", ""]
+    return lines
+
+
+def _solve_section(ok: list[dict], figs: Path) -> list[str]:
+    """The solve-time figure (the crate's flights when there are any) and table."""
+    lines = ["", "## Solve times", ""]
     crate_ok = [r for r in ok if r["controller"] == "crate"] or ok
     if _solve_figure(crate_ok, figs / "solve_times.png") is not None:
         lines += [f"![solve-time percentiles per Na]({FIGURES}/solve_times.png)", ""]
@@ -241,8 +250,12 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
             f"{np.mean(_finite([r['unreachable_share'] for r in rs])):.2%} | "
             f"{sum(r['recovered_steps'] or 0 for r in rs)} |"
         )
-    lines += ["", *_baseline_table(ok)]
-    lines += [
+    return lines
+
+
+def _worst_section(rows: list[dict], out_dir: Path, worst: int) -> list[str]:
+    """The worst flights, with links to their kept logs and replays, and their commands."""
+    lines = [
         f"## The {worst} worst flights",
         "",
         "Ranked by the safety margin: the smaller of (min separation - r_safety) and the "
@@ -257,8 +270,8 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
     for i, r in enumerate(worst_list, 1):
         log = out_dir / results.LOGS / r["flight_id"] / LOG_NAME
         link = f"[log]({results.LOGS}/{r['flight_id']}/{LOG_NAME})" if log.is_file() else "-"
-        if (log.parent / "replay.html").is_file():
-            link += f", [replay]({results.LOGS}/{r['flight_id']}/replay.html)"
+        if (log.parent / REPLAY_NAME).is_file():
+            link += f", [replay]({results.LOGS}/{r['flight_id']}/{REPLAY_NAME})"
         lines.append(
             f"| {i} | {r['scenario']}, Na {r['agents']}, seed {r['seed']}, "
             f"{r['controller']} | {r['variant']} | {_f(r['safety_margin_m'])} | "
@@ -268,23 +281,47 @@ def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
     lines += [""]
     for i, r in enumerate(worst_list, 1):
         lines += [f"{i}. `{r['flight_id']}`:", "", "   ```bash", f"   {r['replay']}", "   ```", ""]
-    if failed:
+    return lines
+
+
+def _failed_section(failed: list[dict]) -> list[str]:
+    """Every failed flight with its error and the command that replays it."""
+    if not failed:
+        return []
+    lines = [
+        "## Failed flights",
+        "",
+        f"{len(failed)} flights could not complete; each has "
+        f"`{results.LOGS}/<flight>/{FAILURE_NAME}` (row and traceback).",
+        "",
+    ]
+    for r in sorted(failed, key=lambda r: r["flight_id"]):
         lines += [
-            "## Failed flights",
+            f"- `{r['flight_id']}`: {r['error']}",
             "",
-            f"{len(failed)} flights could not complete; each has "
-            f"`{results.LOGS}/<flight>/{FAILURE_NAME}` (row and traceback).",
+            "  ```bash",
+            f"  {r['replay']}",
+            "  ```",
             "",
         ]
-        for r in sorted(failed, key=lambda r: r["flight_id"]):
-            lines += [
-                f"- `{r['flight_id']}`: {r['error']}",
-                "",
-                "  ```bash",
-                f"  {r['replay']}",
-                "  ```",
-                "",
-            ]
+    return lines
+
+
+def report_markdown(rows: list[dict], out_dir: Path, worst: int = 10) -> str:
+    """The report's Markdown (figures written into ``out_dir/report/``)."""
+    figs = out_dir / FIGURES
+    figs.mkdir(parents=True, exist_ok=True)
+    ok = [r for r in rows if r["status"] == "ok"]
+    failed = [r for r in rows if r["status"] != "ok"]
+    lines = [
+        *_counts_section(rows, ok, failed, out_dir),
+        *_safety_section(ok, figs),
+        *_solve_section(ok, figs),
+        "",
+        *_baseline_table(ok),
+        *_worst_section(rows, out_dir, worst),
+        *_failed_section(failed),
+    ]
     return "\n".join(lines).rstrip() + "\n"
 
 
