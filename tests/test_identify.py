@@ -1,4 +1,4 @@
-"""Model identification from flight logs (codegen/identify/fit.py): recovers known parameters
+"""Model identification from flight logs (codegen/identify/): recovers known parameters
 from a synthetic log, writes a problem-file fragment the loader accepts, and refuses bad logs
 with an error naming the column, row or parameter."""
 
@@ -14,7 +14,8 @@ from click.testing import CliRunner
 from conftest import PROBLEMS
 
 from codegen.errors import IdentificationError
-from codegen.identify.fit import COLUMNS, identify, write_csv
+from codegen.identify.fit import identify
+from codegen.identify.samples import COLUMNS, write_csv
 from codegen.spec.loader import load_problem, spec_from_dict
 from codegen.spec.models import ModelSpec
 from codegen.symbolic.dynamics import euler_np
