@@ -8,6 +8,7 @@ sources (ast), import nothing.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -161,3 +162,93 @@ def test_pyproject_packages_list_every_python_package_and_template_folder():
                 continue
             expected.add(".".join([name, *folder.relative_to(root).parts]))
     assert expected == listed, (sorted(expected - listed), sorted(listed - expected))
+
+
+#: Largest module of codegen/ and largest package (the lines of its own modules, sub-packages
+#: counted apart), in physical lines as `wc -l` counts them.
+MAX_MODULE_LINES = 600
+MAX_PACKAGE_LINES = 2500
+#: The module list of docs/architecture.md (see _documented_paths).
+ARCHITECTURE_DOC = ROOT / "docs" / "architecture.md"
+
+
+def _lines(path: Path) -> int:
+    return len(path.read_text().splitlines())
+
+
+def test_no_module_over_the_size_limit():
+    big = {n: _lines(p) for n, p in _sources().items() if _lines(p) > MAX_MODULE_LINES}
+    assert not big, f"modules over {MAX_MODULE_LINES} lines (split them by job): {big}"
+
+
+def test_no_package_over_the_size_limit():
+    packages: dict[str, int] = {}
+    for path in _sources().values():
+        folder = path.parent.relative_to(ROOT).as_posix()
+        packages[folder] = packages.get(folder, 0) + _lines(path)
+    big = {k: v for k, v in packages.items() if v > MAX_PACKAGE_LINES}
+    assert not big, f"packages over {MAX_PACKAGE_LINES} lines of their own modules: {big}"
+
+
+def _module_path(path: Path) -> str:
+    """How docs/architecture.md names a module: its path below codegen/, a package by its
+    folder with a trailing slash (``sim/log.py``, ``experiments/campaign/``), the root
+    package as ``__init__.py``."""
+    rel = path.relative_to(PACKAGE).as_posix()
+    return rel[: -len("__init__.py")] if rel.endswith("/__init__.py") else rel
+
+
+def _documented_paths() -> list[str]:
+    """The modules docs/architecture.md names: every table row whose first cell is a module
+    or package path in backticks, ending in ``.py`` or ``/`` (``| `sim/log.py` | its job |``)."""
+    row = r"^\| `([\w/]+(?:\.py|/))` \|"
+    return re.findall(row, ARCHITECTURE_DOC.read_text(), flags=re.MULTILINE)
+
+
+def test_every_module_is_named_in_the_architecture_doc():
+    named = set(_documented_paths())
+    missing = sorted(_module_path(p) for p in _sources().values() if _module_path(p) not in named)
+    assert not missing, f"modules without a row in {ARCHITECTURE_DOC.name}: {missing}"
+
+
+def test_the_architecture_doc_names_only_modules_that_exist():
+    have = {_module_path(p) for p in _sources().values()}
+    listed = _documented_paths()
+    stale = sorted(p for p in listed if p not in have)
+    twice = sorted({p for p in listed if listed.count(p) > 1})
+    assert not stale and not twice, f"rows for no module: {stale}; rows repeated: {twice}"
+
+
+def test_no_module_uses_another_modules_private_names():
+    """An underscore name is its module's own: no `from codegen.x import _name`, no
+    `x._name` on an imported codegen module."""
+    mods = _sources()
+    bad = []
+    for name, path in mods.items():
+        tree = ast.parse(path.read_text())
+        aliases: dict[str, str] = {}  # local name -> the codegen module it is bound to
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                for a in node.names:
+                    full = f"{node.module}.{a.name}"
+                    if full in mods:
+                        aliases[a.asname or a.name] = full
+                    elif node.module in mods and node.module != name and _private(a.name):
+                        bad.append(f"{name}: from {node.module} import {a.name}")
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.asname and a.name in mods:
+                        aliases[a.asname] = a.name
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and _private(node.attr)
+                and isinstance(node.value, ast.Name)
+                and aliases.get(node.value.id, name) != name
+            ):
+                bad.append(f"{name}:{node.lineno}: {aliases[node.value.id]}.{node.attr}")
+    assert not bad, "private names used outside their module:\n" + "\n".join(sorted(set(bad)))
+
+
+def _private(attr: str) -> bool:
+    return attr.startswith("_") and not attr.startswith("__")
