@@ -1,4 +1,4 @@
-"""The interactive replay (codegen.sim.replay): its numbers, the page, and a real browser.
+"""The interactive replay (codegen.report.replay): its numbers, the page, and a real browser.
 
 The browser test drives Debian's chromium headless (WebGL through SwiftShader) over the
 DevTools protocol. Under CI (CI=true, or CNMPC_REQUIRE_BROWSER=1) a missing browser fails it.
@@ -21,8 +21,14 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from codegen.report.replay import (
+    REPLAY_NAME,
+    page_template,
+    replay_data,
+    replay_html,
+    write_replay,
+)
 from codegen.sim.log import SimLog
-from codegen.sim.replay import REPLAY_NAME, replay_data, replay_html, write_replay
 from codegen.spec.loader import load_problem
 
 K = 40  # steps of the synthetic flight (2 s at ts = 0.05)
@@ -127,6 +133,18 @@ def test_page_is_self_contained(tmp_path):
     assert not re.search(r"<(script|link)[^>]+(src|href)=", text)  # nothing fetched
     m = re.search(r"const D = (\{.*?\});\n", text)
     assert json.loads(m[1])["agents"] == 4
+
+
+def test_page_is_the_template_with_its_markers_filled_once():
+    """The page comes from templates/replay/replay.html (package data); the title, data and
+    plotly.js go in in one pass, so a marker inside a value stays text."""
+    template = page_template()
+    assert template == (ROOT / "templates" / "replay" / "replay.html").read_text("utf-8")
+    assert set(re.findall(r"@([A-Z]+)@", template)) == {"TITLE", "DATA", "PLOTLY"}
+    text = replay_html(synthetic_log(), title="run @DATA@ <1>")
+    assert text.count("<title>run @DATA@ &lt;1&gt;</title>") == 1
+    assert text.count("const D = {") == 1
+    assert "@PLOTLY@" not in text and "@TITLE@" not in text
 
 
 def test_missing_plotly_gives_install_hint(monkeypatch):

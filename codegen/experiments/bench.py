@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from codegen.backend.build import build
-from codegen.sim import BENCH_SCENARIOS
+from codegen.experiments import BENCH_SCENARIOS
+from codegen.report.summary import summarize
+from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
-from codegen.sim.summary import summarize
 from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
@@ -134,23 +135,12 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     }
 
 
-def parameters_from_log(log: SimLog, layout: Layout) -> list[np.ndarray]:
-    """The parameter p the controller sent at every step of a closed-loop log."""
-    ps = []
-    x_sent = log.x if log.x_measured is None else log.x_measured
-    for k in range(log.steps):
-        u_prev = log.u_prev0 if k == 0 else log.u[k - 1]
-        d = None if log.disturbance is None else log.disturbance[k]
-        ps.append(layout.pack_p(x_sent[k], u_prev, log.x_ref[k], log.obstacles, d))
-    return ps
-
-
 def ipopt_baseline(spec, log: SimLog, steps: int) -> dict[str, float]:
     """IPOPT on the first `steps` states of the log, warm-started from its own shifted
     previous solution (as an MPC controller would run it)."""
     lay = Layout.from_spec(spec)
     ref = IpoptReference(spec, tol=1e-6)
-    ps = parameters_from_log(log, lay)[:steps]
+    ps = log.parameters(lay)[:steps]
     z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), lay.n_z // 3)
     times, ok = [], 0
     for p in ps:
@@ -265,8 +255,8 @@ def _grads(row: dict) -> str:
 
 def _status_counts(counts: dict[str, int]) -> str:
     """Steps ending Converged / ConvergedUnreachable / anything else."""
-    c = counts.get("Converged", 0)
-    u = counts.get("ConvergedUnreachable", 0)
+    c = counts.get(CONVERGED, 0)
+    u = counts.get(CONVERGED_UNREACHABLE, 0)
     return f"{c} / {u} / {sum(counts.values()) - c - u}"
 
 
@@ -382,7 +372,7 @@ def thread_table(rows: Sequence[dict]) -> list[str]:
 
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
-    from codegen.sim.plots import pyplot
+    from codegen.report.plots import pyplot
 
     plt = pyplot()
     paths = []
