@@ -12,7 +12,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import click
 
@@ -20,6 +20,12 @@ from codegen import __version__
 from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
 from codegen.runtime.client import FallbackExhaustedError
 from codegen.sim import BENCH_SCENARIOS
+
+if TYPE_CHECKING:
+    from codegen.backend.build import BuildResult
+    from codegen.sim.campaign.matrix import Campaign
+    from codegen.sim.campaign.run import CampaignResult
+    from codegen.sim.pipeline import RunResult
 
 EXIT_BAD_INPUT = 2
 EXIT_BUILD_FAILED = 3
@@ -269,16 +275,13 @@ def keys_cmd(write_docs: str | None) -> None:
 )
 def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: float | None) -> None:
     """Build PROBLEM if needed and solve it once at a scenario state, printing the report."""
-    from codegen.runtime import open_solver
-    from codegen.sim.snapshot import snapshot_parameter
+    from codegen.sim.pipeline import solve_snapshot
 
     spec = _load(problem, overrides)
     res = _build(spec, out)
-    p, where = snapshot_parameter(spec, at)
-    with open_solver("stdin", res.crate_dir) as s:
-        cold = s.solve_raw(p, cold_start=True)
-        warm = s.solve_raw(p)
-    click.echo(f"solved at {where}")
+    snap = solve_snapshot(spec, res.crate_dir, at)
+    cold, warm = snap.cold, snap.warm
+    click.echo(f"solved at {snap.where}")
     for label, r in (("cold", cold), ("warm", warm)):
         click.echo(
             f"  {label}: {r.exit_status}, outer {r.num_outer_iterations}, inner "
@@ -371,134 +374,55 @@ def simulate_cmd(
     plant: str | None,
 ) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
-    from codegen.sim.log import run_dir
-    from codegen.sim.loop import effective_spec
+    from codegen.sim.pipeline import BOTH, flight_spec, fly, run_folders, write_comparison
 
-    spec = effective_spec(_load(problem, overrides, scenario))
-    if spec.scenario is None:
-        raise BadInput(f"{problem}: no scenario section (add one or pass --scenario)")
-    if plant is not None:
-        from codegen.sim.plants import with_plant
-
-        spec = with_plant(spec, plant)  # a bad name is a ValueError: exit 2
-    if out and controller == "both":
-        raise BadInput(
-            "--out names one folder; with --controller both the runs go to "
-            "their default folders (runs/<name>_<agents>[...][_ipopt])"
-        )
-    summaries = {}
-    for who in ["crate", "ipopt"] if controller == "both" else [controller]:
-        out_dir = Path(out) if out else run_dir(spec, scenario, seed, who, plant=plant)
-        summaries[who] = (
-            _fly(
-                spec,
-                who,
-                transport,
-                crate_dir,
-                steps,
-                seed,
-                out_dir,
-                baseline_margins,
-                not no_plots,
-                log_predictions,
-            ),
+    spec = flight_spec(_load(problem, overrides, scenario), plant, problem)  # ValueError: exit 2
+    runs = []
+    for who, out_dir in run_folders(spec, controller, out, scenario, seed, plant):
+        run = fly(
+            spec,
+            who,
             out_dir,
+            transport=transport,
+            crate_dir=crate_dir,
+            steps=steps,
+            seed=seed,
+            baseline_margins=baseline_margins,
+            plots=not no_plots,
+            log_predictions=log_predictions,
+            step_bar=_step_bar,
+            built=_crate_built,
         )
-    if controller == "both":
-        from codegen.sim.compare import COMPARISON_MD, comparison_markdown
-
-        md = comparison_markdown(
-            summaries["crate"][0], summaries["ipopt"][0], "cnmpc-gen", "IPOPT (exact)"
-        )
-        path = summaries["crate"][1] / COMPARISON_MD
-        path.write_text(md)
+        _show_run(run)
+        runs.append(run)
+    if controller == BOTH:
+        md, path = write_comparison(*runs)
         click.echo(md)
         click.echo(f"comparison: {path}")
 
 
-def _fly(
-    spec,
-    who: str,
-    transport: str,
-    crate_dir: str | None,
-    steps: int | None,
-    seed: int | None,
-    out_dir: Path,
-    baseline_margins: bool,
-    plots: bool,
-    log_predictions: bool = False,
-) -> dict:
-    """One closed-loop run by `who` ("crate" or "ipopt"): log, summary, figures; the summary."""
-    from codegen.runtime import open_solver
-    from codegen.runtime.client import Solver
-    from codegen.sim.loop import simulate
-    from codegen.sim.summary import format_table, summarize, write_summary
+def _crate_built(res: BuildResult, secs: float) -> None:
+    click.echo(f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in {secs:.1f} s)")
 
-    k = spec.scenario.num_steps(spec.horizon.ts) if steps is None else steps
-    if who == "crate":
-        t0 = time.perf_counter()
-        res = _build(spec, crate_dir, quiet=True)
-        click.echo(
-            f"crate: {res.crate_dir} ({'cached' if res.cached else 'built'} in "
-            f"{time.perf_counter() - t0:.1f} s)"
-        )
-        with (
-            open_solver(transport, res.crate_dir) as solver,
-            _step_bar(f"{spec.name} ({transport})", k) as bar,
-        ):
-            log = simulate(
-                spec,
-                res.crate_dir,
-                solver,
-                steps=steps,
-                seed=seed,
-                progress=bar,
-                log_predictions=log_predictions,
-            )
+
+def _show_run(run: RunResult) -> None:
+    """Print a flown run: its files and its summary table."""
+    from codegen.sim.summary import format_table
+
+    if run.replay_path is not None:
+        click.echo(f"replay: {run.replay_path}")
     else:
-        from codegen.verify.ipopt_controller import IpoptTransport
-
-        margins = (
-            {"separation_margin": None, "obstacle_margin": spec.obstacles.margin}
-            if baseline_margins
-            else {}
-        )
-        t = IpoptTransport(spec, **margins)
-        with (
-            Solver(t, manifest=t.manifest()) as solver,
-            _step_bar(f"{spec.name} (IPOPT)", k) as bar,
-        ):
-            log = simulate(
-                spec,
-                None,
-                solver,
-                steps=steps,
-                seed=seed,
-                progress=bar,
-                log_predictions=log_predictions,
-            )
-    log_path = log.save(out_dir)
-    from codegen.sim.replay import write_replay
-
-    try:
-        click.echo(f"replay: {write_replay(log, out_dir)}")
-    except ImportError as e:
-        click.echo(f"replay: skipped ({e})", err=True)
-    summ = summarize(log, spec)
-    md = write_summary(summ, out_dir)
-    click.echo(format_table(summ))
+        click.echo(f"replay: skipped ({run.replay_error})", err=True)
+    log = run.log
+    click.echo(format_table(run.summary))
     click.echo(
         f"simulated {log.steps} steps ({log.t[-1]:.2f} s) in {log.wall_time_s:.1f} s "
-        f"wall time, {who} via {log.transport}"
+        f"wall time, {run.controller} via {log.transport}"
     )
-    click.echo(f"log: {log_path}")
-    click.echo(f"summary: {md}")
-    if plots:
-        from codegen.sim.plots import plot_all
-
-        for path in plot_all(log, spec, out_dir):
-            click.echo(f"figure: {path}")
-    return summ
+    click.echo(f"log: {run.log_path}")
+    click.echo(f"summary: {run.summary_path}")
+    for path in run.figures:
+        click.echo(f"figure: {path}")
 
 
 # --------------------------------------------------------------------------- bench
@@ -810,9 +734,8 @@ def campaign_cmd(
     if report_only:
         click.echo(f"report: {write_report(out, worst)}")
         return
-    from codegen.sim.campaign.executor import open_executor
     from codegen.sim.campaign.matrix import plan_campaign
-    from codegen.sim.campaign.run import DEFAULT_CRATES, run_campaign
+    from codegen.sim.campaign.run import DEFAULT_CRATES
 
     camp = plan_campaign(
         problem,
@@ -829,43 +752,17 @@ def campaign_cmd(
     )
     for note in camp.notes:
         click.echo(f"note: {note}", err=True)
-    executor = open_executor(workers, scheduler)
-    try:
-
-        def built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
-            click.echo(
-                f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in {secs:.1f} s)",
-                err=True,
-            )
-
-        bar = click.progressbar(
-            length=len(camp.flights), label="flights", file=sys.stderr, show_pos=True, show_eta=True
-        )
-        state = {"done": 0}
-
-        def advance(done: int, failed: int, total: int) -> None:
-            if bar.length != total:
-                bar.length = total
-            bar.label = f"flights ({failed} failed)" if failed else "flights"
-            bar.update(done - state["done"])
-            state["done"] = done
-
-        click.echo(f"{len(camp.flights)} flights on {executor.description}", err=True)
-        with bar:
-            res = run_campaign(
-                camp,
-                out,
-                executor,
-                Path(crates) if crates else DEFAULT_CRATES,
-                force,
-                retry_failed,
-                worst,
-                batch_size,
-                advance,
-                built,
-            )
-    finally:
-        executor.close()
+    res = _fly_campaign(
+        camp,
+        out,
+        workers,
+        scheduler,
+        Path(crates) if crates else DEFAULT_CRATES,
+        force,
+        retry_failed,
+        worst,
+        batch_size,
+    )
     report = write_report(out, worst)
     click.echo(
         f"flew {res.ran} flights ({res.skipped} already in the table) in "
@@ -879,6 +776,69 @@ def campaign_cmd(
             f"{res.failed_in_table} of {res.total} flights failed (see "
             f"{report}, section 'Failed flights')"
         )
+
+
+def _fly_campaign(
+    camp: Campaign,
+    out: str,
+    workers: int | None,
+    scheduler: str | None,
+    crates: Path,
+    force: bool,
+    retry_failed: bool,
+    worst: int,
+    batch_size: int | None,
+) -> CampaignResult:
+    """Fly the planned campaign on local workers or a Dask cluster, with a progress bar over
+    the flights and a line per crate; the campaign's result."""
+    from codegen.sim.campaign.executor import open_executor
+    from codegen.sim.campaign.run import run_campaign
+
+    executor = open_executor(workers, scheduler)
+    try:
+        click.echo(f"{len(camp.flights)} flights on {executor.description}", err=True)
+        with _flights_bar(len(camp.flights)) as advance:
+            return run_campaign(
+                camp,
+                out,
+                executor,
+                crates,
+                force,
+                retry_failed,
+                worst,
+                batch_size,
+                advance,
+                _campaign_crate_built,
+            )
+    finally:
+        executor.close()
+
+
+def _campaign_crate_built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
+    click.echo(
+        f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in {secs:.1f} s)",
+        err=True,
+    )
+
+
+@contextlib.contextmanager
+def _flights_bar(total: int) -> Iterator[Callable[[int, int, int], None]]:
+    """A click progress bar over a campaign's flights (its failures in the label), as the
+    campaign's ``advance(done, failed, total)`` callback."""
+    bar = click.progressbar(
+        length=total, label="flights", file=sys.stderr, show_pos=True, show_eta=True
+    )
+    state = {"done": 0}
+
+    def advance(done: int, failed: int, total: int) -> None:
+        if bar.length != total:
+            bar.length = total
+        bar.label = f"flights ({failed} failed)" if failed else "flights"
+        bar.update(done - state["done"])
+        state["done"] = done
+
+    with bar:
+        yield advance
 
 
 # --------------------------------------------------------------------------- schema, view

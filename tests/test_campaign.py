@@ -142,7 +142,7 @@ def test_a_flight_that_raises_in_the_worker_is_a_failed_row(tmp_path):
 
 def test_flights_solve_on_one_thread_each(monkeypatch, tmp_path):
     """Flights run side by side on the cores: each flight's solver gets one thread."""
-    import codegen.runtime as runtime
+    import codegen.sim.controllers as controllers
     from codegen.sim.campaign import flight as flight_mod
 
     seen = {}
@@ -151,7 +151,7 @@ def test_flights_solve_on_one_thread_each(monkeypatch, tmp_path):
         seen.update(kind=kind, **kw)
         return object()
 
-    monkeypatch.setattr(runtime, "open_solver", fake_open)
+    monkeypatch.setattr(controllers, "open_solver", fake_open)
     camp = plan_campaign(RANDOM, (), "random:0", "3", None, steps=5)
     flight_mod._open(camp.flights[0], tmp_path)
     assert seen == {"kind": "inproc", "threads": 1} and flight_mod.FLIGHT_THREADS == 1

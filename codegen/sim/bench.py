@@ -21,6 +21,7 @@ import numpy as np
 
 from codegen.backend.build import build
 from codegen.sim import BENCH_SCENARIOS
+from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
 from codegen.sim.summary import summarize
@@ -202,9 +203,10 @@ def run_case(
     t0 = time.perf_counter()
     res = build(spec, crate_root / f"{case.config}_{case.agents}")
     build_s = time.perf_counter() - t0
-    log = simulate(
-        spec, res.crate_dir, "tcp", steps=steps, seed=seed, progress=progress, threads=case.threads
-    )
+    with open_controller(
+        spec, "crate", transport="tcp", crate_dir=res.crate_dir, threads=case.threads
+    ) as solver:
+        log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=progress)
     s = summarize(log, spec)
     times = np.asarray(log.solve_time_ms, float)
     row = {

@@ -1,6 +1,8 @@
 """The record of one closed-loop flight (:class:`SimLog`) and its file, ``log.json``.
 
 Everything a summary, a figure or a replay needs; written atomically, read back exactly.
+:class:`StepRecorder` collects a flight as it happens (the loop feeds it once per step) and
+builds the SimLog at the end.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from codegen.runtime.client import NO_ANSWER
 from codegen.spec.layout import NU, NX
 from codegen.spec.models import ProblemSpec
 
@@ -173,6 +176,159 @@ class SimLog:
         if p.is_dir():
             p = p / LOG_NAME
         return cls.from_dict(json.loads(p.read_text()))
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What one closed-loop step k produced (Na agents)."""
+
+    x: np.ndarray  # (Na, 8) true state after the step (at t[k+1])
+    x_measured: np.ndarray  # (Na, 8) state measured after the step
+    u: np.ndarray  # (Na, 3) input applied from t[k] to t[k+1]
+    x_ref: np.ndarray  # (Na, 8) reference the step was solved with
+    disturbance: np.ndarray  # (Na, 3) disturbance estimate sent with the step
+    roundtrip_ms: float  # wall time of the request, transport included
+    delay_s: float  # input delay the plant flew the step with
+    solve_time_ms: float  # as reported by the solver; 0 without an answer
+    outer_iterations: int
+    inner_iterations: int
+    grad_evaluations: int | None  # None: the controller does not report its work
+    f_inf: float  # ||F(z)||_inf at the solution; NaN when not reported
+    exit_status: str  # NO_ANSWER when the solver gave no answer
+    recovered: bool  # flown on the fallback plan
+    prediction: np.ndarray | None  # (N, Na, 3) the plan's positions, when logged
+
+
+def _float_or_nan(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+class StepRecorder:
+    """A flight's steps as they happen: the loop calls :meth:`record` once per step and
+    :meth:`finish` once, which builds the :class:`SimLog` (its arrays, shapes and dtypes)."""
+
+    def __init__(
+        self,
+        ts: float,
+        x0: np.ndarray,
+        x_measured0: np.ndarray,
+        u_prev0: np.ndarray,
+        obstacles: np.ndarray,
+        horizon: int,
+        predictions: bool = False,
+        disturbance: bool = False,
+    ):
+        """`x0`, `x_measured0`: the (Na, 8) true and measured states before the first step;
+        `u_prev0` the (Na, 3) input before it; `obstacles` the (n, 5) nominal rows sent;
+        `horizon` N (the plans' length); `predictions` / `disturbance`: whether the log keeps
+        the plans and the disturbance estimates."""
+        self.ts = ts
+        self.x0 = np.array(x0, dtype=float)
+        self.x_measured0 = np.array(x_measured0, dtype=float)
+        self.u_prev0 = np.array(u_prev0, dtype=float)
+        self.obstacles = obstacles
+        self.horizon = horizon
+        self.predictions = predictions
+        self.disturbance = disturbance
+        self.steps: list[StepRecord] = []
+
+    @property
+    def agents(self) -> int:
+        return int(self.x0.shape[0])
+
+    def record(
+        self,
+        *,
+        x: np.ndarray,
+        x_measured: np.ndarray,
+        u: np.ndarray,
+        x_ref: np.ndarray,
+        disturbance: np.ndarray,
+        roundtrip_ms: float,
+        delay_s: float,
+        answer: Any,
+        recovered: bool,
+        prediction: np.ndarray | None = None,
+    ) -> StepRecord:
+        """Record one step; `answer` is the solver's ``Solution`` or None (no answer: the step
+        flew the fallback plan). Arrays are copied."""
+        r = answer
+        step = StepRecord(
+            x=np.array(x, dtype=float),
+            x_measured=np.array(x_measured, dtype=float),
+            u=np.array(u, dtype=float),
+            x_ref=np.array(x_ref, dtype=float),
+            disturbance=np.array(disturbance, dtype=float),
+            roundtrip_ms=float(roundtrip_ms),
+            delay_s=delay_s,
+            solve_time_ms=r.solve_time_ms if r is not None else 0.0,
+            outer_iterations=int(r.num_outer_iterations) if r is not None else 0,
+            inner_iterations=int(r.num_inner_iterations) if r is not None else 0,
+            grad_evaluations=0 if r is None else r.num_gradient_evaluations,
+            f_inf=_float_or_nan(r.f_inf_norm if r is not None else None),
+            exit_status=r.exit_status if r is not None else NO_ANSWER,
+            recovered=bool(recovered),
+            prediction=prediction,
+        )
+        self.steps.append(step)
+        return step
+
+    def finish(
+        self,
+        *,
+        problem: dict,
+        scenario: dict,
+        seed: int,
+        transport: str,
+        versions: dict,
+        crate: dict,
+        wall_time_s: float,
+        plant: dict,
+    ) -> SimLog:
+        """The SimLog of the steps recorded; `plant` (the plant's description) gains
+        ``delays_s`` when any step flew with an input delay."""
+        st, k, na = self.steps, len(self.steps), self.agents
+        delays = [s.delay_s for s in st]
+        if any(delays):
+            plant["delays_s"] = delays
+        grads = [s.grad_evaluations for s in st]
+        x_true = np.stack([self.x0, *(s.x for s in st)])
+        x_seen = np.stack([self.x_measured0, *(s.x_measured for s in st)])
+        return SimLog(
+            t=np.arange(k + 1) * self.ts,
+            x=x_true,
+            u=np.asarray([s.u for s in st], float).reshape(k, na, NU),
+            x_ref=np.asarray([s.x_ref for s in st], float).reshape(k, na, NX),
+            u_prev0=self.u_prev0,
+            obstacles=self.obstacles,
+            solve_time_ms=np.asarray([s.solve_time_ms for s in st], float),
+            roundtrip_ms=np.asarray([s.roundtrip_ms for s in st], float),
+            outer_iterations=np.asarray([s.outer_iterations for s in st], int),
+            inner_iterations=np.asarray([s.inner_iterations for s in st], int),
+            grad_evaluations=None if None in grads else np.asarray(grads, int),
+            f_inf=np.asarray([s.f_inf for s in st], float),
+            exit_status=[s.exit_status for s in st],
+            problem=problem,
+            scenario=scenario,
+            seed=seed,
+            transport=transport,
+            versions=versions,
+            crate=crate,
+            wall_time_s=wall_time_s,
+            recovered=[s.recovered for s in st],
+            predictions=(
+                np.asarray([s.prediction for s in st], float).reshape(k, self.horizon, na, 3)
+                if self.predictions
+                else None
+            ),
+            x_measured=None if np.array_equal(x_seen, x_true) else x_seen,
+            plant=plant,
+            disturbance=(
+                np.asarray([s.disturbance for s in st], float).reshape(k, na, 3)
+                if self.disturbance
+                else None
+            ),
+        )
 
 
 def run_dir(

@@ -5,7 +5,7 @@ obstacles (one parameter p, :meth:`codegen.spec.layout.Layout.pack_p`) to the so
 first input of the answer to the plant and records everything. The plant is a
 :class:`codegen.sim.plants.Plant` (``scenario.plant``, docs/plant.md): by default the
 forward-Euler model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian
-noise (problem.md, "Closed-loop simulation"), or rotorpy's quadrotor. The controller is sent
+noise (docs/model.md, "Closed-loop simulation"), or rotorpy's quadrotor. The controller is sent
 the plant's *measured* state (the seam where an estimator goes); the log keeps the true state
 too. The solver keeps its own warm start (the previous solution shifted by one step).
 
@@ -16,11 +16,11 @@ ABI in process, or its ``solve-stdin`` binary; every answer is a ``Solution``.
 
 from __future__ import annotations
 
-import math
 import platform
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,17 +28,15 @@ import numpy as np
 
 from codegen import __version__
 from codegen.backend.manifest import Manifest, read_manifest
-from codegen.runtime import open_solver
-from codegen.runtime.client import FallbackExhaustedError, ResilientController, Solver
+from codegen.runtime.client import NO_ANSWER, FallbackExhaustedError, ResilientController, Solver
 from codegen.runtime.estimator import DisturbanceEstimator
-from codegen.sim.log import SimLog
+from codegen.sim.controllers import open_controller
+from codegen.sim.log import SimLog, StepRecorder
 from codegen.sim.plants import Plant, make_plant, with_plant
 from codegen.spec.layout import NU, NX, Layout
-from codegen.spec.models import ProblemSpec
+from codegen.spec.models import ProblemSpec, ScenarioSpec
 from codegen.verify.metrics import predicted_states
 
-#: exit_status of a step on which the solver gave no answer (flown on the fallback plan).
-NO_ANSWER = "NoAnswer"
 #: progress(step, steps, sim_time_s, last_solve_ms), called after every step.
 Progress = Callable[[int, int, float, float], None]
 
@@ -48,16 +46,16 @@ Progress = Callable[[int, int, float, float], None]
 
 @contextmanager
 def _solver_scope(
-    solver: Solver | str, crate_dir: Path | None, threads: int | None = None
+    spec: ProblemSpec, solver: Solver | str, crate_dir: Path | None, threads: int | None = None
 ) -> Iterator[Solver]:
-    """`solver` itself, or a Solver opened by kind name (with `threads`, None: the build's
-    default) and closed at the end."""
+    """`solver` itself, or the crate's Solver opened through transport `solver` (with
+    `threads`, None: the build's default) and closed at the end."""
     if not isinstance(solver, str):
         yield solver
         return
     if crate_dir is None:
         raise ValueError(f"solver {solver!r} needs a crate_dir")
-    s = open_solver(solver, crate_dir, **({} if threads is None else {"threads": threads}))
+    s = open_controller(spec, "crate", transport=solver, crate_dir=crate_dir, threads=threads)
     try:
         yield s
     finally:
@@ -70,10 +68,6 @@ def _controller(sv: Solver, lay: Layout, u_prev0: np.ndarray) -> Any:
     ctl = ResilientController(sv)
     ctl.plan.accept(np.tile(u_prev0.reshape(-1), lay.horizon), step=-1)
     return ctl
-
-
-def _float_or_nan(v: Any) -> float:
-    return math.nan if v is None else float(v)
 
 
 # --------------------------------------------------------------------------- the loop
@@ -97,6 +91,163 @@ def _versions(crate_versions: dict) -> dict:
     }
 
 
+@dataclass
+class _Flight:
+    """The loop's state between steps: what is fixed for the flight, and what step k left
+    (measured state, previous input, disturbance estimate) for step k + 1."""
+
+    spec: ProblemSpec
+    scenario: ScenarioSpec
+    layout: Layout
+    manifest: Manifest
+    crate_dir: Path | None
+    steps: int
+    seed: int
+    rng: np.random.Generator
+    plant: Plant
+    estimator: DisturbanceEstimator | None
+    obstacles: np.ndarray  # (n, 5) nominal rows
+    x_meas: np.ndarray  # (Na, 8) the state the next step is sent
+    u_prev: np.ndarray  # (Na, 3) the input applied last
+    d_hat: np.ndarray  # (Na, 3) the disturbance estimate the next step is sent
+    recorder: StepRecorder
+    log_predictions: bool
+
+
+def _manifest(solver: Solver | str, crate_dir: Path | None) -> Manifest:
+    """The manifest of the crate in `crate_dir`, or of `solver` when there is no crate (e.g.
+    the exact IPOPT baseline)."""
+    if crate_dir is not None:
+        return read_manifest(crate_dir)
+    if isinstance(solver, str) or solver.manifest is None:
+        raise ValueError("simulate() without crate_dir needs a Solver with a manifest")
+    return Manifest(dict(solver.manifest))
+
+
+def _setup(
+    spec: ProblemSpec,
+    crate_dir: Path | None,
+    solver: Solver | str,
+    steps: int | None,
+    seed: int | None,
+    plant: Plant | None,
+    log_predictions: bool,
+) -> _Flight:
+    """Check the controller against the spec, seed the noise, place the plant at the start."""
+    sc = spec.scenario
+    assert sc is not None
+    man = _manifest(solver, crate_dir)
+    lay = Layout.from_spec(spec)
+    if man.layout != lay:
+        raise ValueError(f"{crate_dir} was built for {man.layout}, the problem needs {lay}")
+    ts = spec.horizon.ts
+    k_max = sc.num_steps(ts) if steps is None else int(steps)
+    if k_max < 0:
+        raise ValueError(f"steps must be >= 0, got {k_max}")
+    seed = sc.seed if seed is None else int(seed)
+    rng = np.random.default_rng(seed)
+    na = spec.agents
+    if sc.plant.delay >= ts:
+        raise ValueError(f"scenario.plant.delay ({sc.plant.delay} s) must be < horizon.ts ({ts} s)")
+    flown = make_plant(spec, rng) if plant is None else plant
+
+    x = np.zeros((na, NX))
+    x[:, :3] = np.asarray(sc.start, float)
+    flown.reset(x)
+    x_meas = flown.measured(rng)
+    hover = np.tile(np.array([spec.model.g, 0.0, 0.0]), (na, 1))
+    obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
+    # The disturbance observer (estimator.enabled): updated from each new measurement, its
+    # estimate goes into p's disturbance block; without it d = 0 (docs/model.md).
+    estimator = DisturbanceEstimator(spec) if spec.estimator.enabled else None
+    recorder = StepRecorder(
+        ts,
+        x,
+        x_meas,
+        hover,
+        obstacles,
+        spec.horizon.N,
+        predictions=log_predictions,
+        disturbance=estimator is not None,
+    )
+    return _Flight(
+        spec=spec,
+        scenario=sc,
+        layout=lay,
+        manifest=man,
+        crate_dir=crate_dir,
+        steps=k_max,
+        seed=seed,
+        rng=rng,
+        plant=flown,
+        estimator=estimator,
+        obstacles=obstacles,
+        x_meas=x_meas,
+        u_prev=hover.copy(),
+        d_hat=np.zeros((na, 3)),
+        recorder=recorder,
+        log_predictions=log_predictions,
+    )
+
+
+def _step(fl: _Flight, ctl: Any, k: int) -> float:
+    """Fly step k: solve at the measured state, apply the first input for Ts, measure, update
+    the estimate, record. Returns the solve time the solver reported (ms)."""
+    spec, sc, na, ts = fl.spec, fl.scenario, fl.spec.agents, fl.spec.horizon.ts
+    x_ref = np.zeros((na, NX))
+    x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
+    d_sent = fl.d_hat
+    p = fl.layout.pack_p(fl.x_meas, fl.u_prev, x_ref, fl.obstacles, d_sent)
+    t0 = time.perf_counter()
+    try:
+        step = ctl.solve_raw(p, step=k)
+    except FallbackExhaustedError as e:
+        raise FallbackExhaustedError(
+            f"flight stopped at t = {k * ts:.2f} s: {e}", e.step, e.last_good_step, e.cause
+        ) from e
+    rt_ms = (time.perf_counter() - t0) * 1e3
+    u = np.asarray(step.u0, dtype=float).reshape(na, NU)
+    delay = sc.plant.delay + (rt_ms * 1e-3 if sc.plant.delay_solve else 0.0)
+    x = fl.plant.step(u, ts, delay)
+    x_before, fl.x_meas = fl.x_meas, fl.plant.measured(fl.rng)
+    if fl.estimator is not None:
+        fl.d_hat = fl.estimator.update(x_before, u, fl.x_meas)
+    fl.u_prev = u
+    r = step.solution
+    rec = fl.recorder.record(
+        x=x,
+        x_measured=fl.x_meas,
+        u=u,
+        x_ref=x_ref,
+        disturbance=d_sent,
+        roundtrip_ms=rt_ms,
+        delay_s=min(delay, ts),
+        answer=r,
+        recovered=step.recovered,
+        prediction=_plan_positions(spec, fl.layout, p, r) if fl.log_predictions else None,
+    )
+    return rec.solve_time_ms
+
+
+def _finish(fl: _Flight, transport: str, wall_time_s: float) -> SimLog:
+    """The flight's log: the recorded steps and what ran them."""
+    man = fl.manifest
+    return fl.recorder.finish(
+        problem=fl.spec.to_dict(),
+        scenario=fl.scenario.to_dict(),
+        seed=fl.seed,
+        transport=transport,
+        versions=_versions(man.data.get("versions", {})),
+        crate={
+            "crate_dir": None if fl.crate_dir is None else str(fl.crate_dir),
+            "problem_hash": man.data.get("problem_hash"),
+            "solver": man.data.get("solver", {}),
+        },
+        wall_time_s=wall_time_s,
+        plant=fl.plant.describe(),
+    )
+
+
 def simulate(
     spec: ProblemSpec,
     crate_dir: str | Path | None,
@@ -110,8 +261,10 @@ def simulate(
 ) -> SimLog:
     """Fly ``spec.scenario`` in closed loop against the crate built in ``crate_dir``.
 
-    ``solver``: a client ``Solver`` (any transport; it keeps its warm start), or a transport
-    kind of ``codegen.runtime.TRANSPORTS`` to open (and close) one.
+    ``solver``: a client ``Solver`` (any transport; it keeps its warm start; e.g. one of
+    :func:`codegen.sim.controllers.open_controller`), or a transport kind of
+    ``codegen.runtime.TRANSPORTS`` to open (and close) one on the crate.
+    ``crate_dir`` None: a controller without a crate (its Solver carries the manifest).
     ``steps``: controller steps (default: the scenario's duration / Ts); ``seed``: noise seed
     (default: ``scenario.seed``). ``log_predictions``: also record every step's predicted
     positions (the plan, for the replay). ``plant``: a :class:`codegen.sim.plants.Plant`, a
@@ -124,127 +277,25 @@ def simulate(
         raise ValueError(f"problem {spec.name!r} has no scenario section to simulate")
     if isinstance(plant, str):
         spec = with_plant(spec, plant)
-    sc = spec.scenario
-    assert sc is not None
-    if crate_dir is None:  # a controller without a crate (e.g. the exact IPOPT baseline)
-        if isinstance(solver, str) or solver.manifest is None:
-            raise ValueError("simulate() without crate_dir needs a Solver with a manifest")
-        man = Manifest(dict(solver.manifest))
-    else:
-        crate_dir = Path(crate_dir)
-        man = read_manifest(crate_dir)
-    lay = Layout.from_spec(spec)
-    if man.layout != lay:
-        raise ValueError(f"{crate_dir} was built for {man.layout}, the problem needs {lay}")
-    ts = spec.horizon.ts
-    k_max = sc.num_steps(ts) if steps is None else int(steps)
-    if k_max < 0:
-        raise ValueError(f"steps must be >= 0, got {k_max}")
-    seed = sc.seed if seed is None else int(seed)
-    rng = np.random.default_rng(seed)
-    na = spec.agents
-    fixed_delay, delay_solve = sc.plant.delay, sc.plant.delay_solve
-    if fixed_delay >= ts:
-        raise ValueError(f"scenario.plant.delay ({fixed_delay} s) must be < horizon.ts ({ts} s)")
-    flown = make_plant(spec, rng) if plant is None or isinstance(plant, str) else plant
-
-    x = np.zeros((na, NX))
-    x[:, :3] = np.asarray(sc.start, float)
-    flown.reset(x)
-    x_meas = flown.measured(rng)
-    hover = np.array([spec.model.g, 0.0, 0.0])
-    u_prev = np.tile(hover, (na, 1))
-    obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, 5)
-
-    # The disturbance observer (estimator.enabled): updated from each new measurement, its
-    # estimate goes into p's disturbance block; without it d = 0 (docs/model.md).
-    estimator = DisturbanceEstimator(spec) if spec.estimator.enabled else None
-    d_hat = np.zeros((na, 3))
-    xs, xms, us, refs, delays, ds = [x.copy()], [x_meas.copy()], [], [], [], []
-    solve_ms, rt_ms, outer, inner, f_inf, status, recovered = [], [], [], [], [], [], []
-    grads: list[int | None] = []
-    preds: list[np.ndarray] = []
-    t_wall = time.perf_counter()
-    with _solver_scope(solver, crate_dir, threads) as sv:
-        ctl = _controller(sv, lay, u_prev)
-        for k in range(k_max):
-            x_ref = np.zeros((na, NX))
-            x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
-            p = lay.pack_p(x_meas, u_prev, x_ref, obstacles, d_hat)
-            ds.append(d_hat)
-            t0 = time.perf_counter()
-            try:
-                step = ctl.solve_raw(p, step=k)
-            except FallbackExhaustedError as e:
-                raise FallbackExhaustedError(
-                    f"flight stopped at t = {k * ts:.2f} s: {e}", e.step, e.last_good_step, e.cause
-                ) from e
-            rt_ms.append((time.perf_counter() - t0) * 1e3)
-            u = np.asarray(step.u0, dtype=float).reshape(na, NU)
-            delay = fixed_delay + (rt_ms[-1] * 1e-3 if delay_solve else 0.0)
-            delays.append(min(delay, ts))
-            x = flown.step(u, ts, delay)
-            x_before, x_meas = x_meas, flown.measured(rng)
-            if estimator is not None:
-                d_hat = estimator.update(x_before, u, x_meas)
-            u_prev = u
-            xs.append(x.copy())
-            xms.append(x_meas.copy())
-            us.append(u.copy())
-            refs.append(x_ref)
-            r = step.solution
-            if log_predictions:
-                preds.append(_plan_positions(spec, lay, p, r))
-            solve_ms.append(r.solve_time_ms if r is not None else 0.0)
-            outer.append(int(r.num_outer_iterations) if r is not None else 0)
-            inner.append(int(r.num_inner_iterations) if r is not None else 0)
-            grads.append(0 if r is None else r.num_gradient_evaluations)
-            f_inf.append(_float_or_nan(r.f_inf_norm if r is not None else None))
-            status.append(r.exit_status if r is not None else NO_ANSWER)
-            recovered.append(step.recovered)
-            if progress is not None:
-                progress(k + 1, k_max, (k + 1) * ts, solve_ms[-1])
-        name = getattr(sv.transport, "name", type(sv.transport).__name__)
-    wall = time.perf_counter() - t_wall
-    x_true, x_seen = np.stack(xs), np.stack(xms)
-    plant_info = flown.describe()
-    if any(delays):
-        plant_info["delays_s"] = delays
-    return SimLog(
-        t=np.arange(k_max + 1) * ts,
-        x=x_true,
-        u=np.asarray(us, float).reshape(k_max, na, NU),
-        x_ref=np.asarray(refs, float).reshape(k_max, na, NX),
-        u_prev0=np.tile(hover, (na, 1)),
-        obstacles=obstacles,
-        solve_time_ms=np.asarray(solve_ms, float),
-        roundtrip_ms=np.asarray(rt_ms, float),
-        outer_iterations=np.asarray(outer, int),
-        inner_iterations=np.asarray(inner, int),
-        grad_evaluations=None if None in grads else np.asarray(grads, int),
-        f_inf=np.asarray(f_inf, float),
-        exit_status=status,
-        problem=spec.to_dict(),
-        scenario=sc.to_dict(),
-        seed=seed,
-        transport=str(name),
-        versions=_versions(man.data.get("versions", {})),
-        crate={
-            "crate_dir": None if crate_dir is None else str(crate_dir),
-            "problem_hash": man.data.get("problem_hash"),
-            "solver": man.data.get("solver", {}),
-        },
-        wall_time_s=wall,
-        recovered=recovered,
-        predictions=(
-            np.asarray(preds, float).reshape(k_max, spec.horizon.N, na, 3)
-            if log_predictions
-            else None
-        ),
-        x_measured=None if np.array_equal(x_seen, x_true) else x_seen,
-        plant=plant_info,
-        disturbance=None if estimator is None else np.asarray(ds, float).reshape(k_max, na, 3),
+    cdir = None if crate_dir is None else Path(crate_dir)
+    fl = _setup(
+        spec,
+        cdir,
+        solver,
+        steps,
+        seed,
+        None if isinstance(plant, str) else plant,
+        log_predictions,
     )
+    t_wall = time.perf_counter()
+    with _solver_scope(spec, solver, cdir, threads) as sv:
+        ctl = _controller(sv, fl.layout, fl.u_prev)
+        for k in range(fl.steps):
+            solve_ms = _step(fl, ctl, k)
+            if progress is not None:
+                progress(k + 1, fl.steps, (k + 1) * spec.horizon.ts, solve_ms)
+        name = getattr(sv.transport, "name", type(sv.transport).__name__)
+    return _finish(fl, str(name), time.perf_counter() - t_wall)
 
 
 def _plan_positions(spec: ProblemSpec, lay: Layout, p: np.ndarray, r: Any) -> np.ndarray:
@@ -255,4 +306,4 @@ def _plan_positions(spec: ProblemSpec, lay: Layout, p: np.ndarray, r: Any) -> np
     return predicted_states(spec, p, z)[1:, :, :3]
 
 
-__all__ = ["SimLog", "effective_spec", "simulate"]
+__all__ = ["NO_ANSWER", "SimLog", "effective_spec", "simulate"]

@@ -25,6 +25,7 @@ import numpy as np
 from codegen.backend.manifest import MANIFEST_NAME
 from codegen.runtime.client import read_manifest
 from codegen.sim.campaign.matrix import Flight
+from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
 from codegen.sim.summary import summarize
 
@@ -174,19 +175,19 @@ FLIGHT_THREADS = 1
 
 def _open(flight: Flight, crate_dir: Path | None):
     assert flight.spec is not None  # flights with a spec error never get here
-    if flight.key.controller == "ipopt":
-        from codegen.runtime.client import Solver
-        from codegen.verify.ipopt_controller import IpoptTransport
-
-        t = IpoptTransport(flight.spec)
-        return Solver(t, manifest=t.manifest()), None
-    from codegen.runtime import open_solver
-
-    if crate_dir is None:
+    crate = flight.key.controller == "crate"
+    if crate and crate_dir is None:
         raise RuntimeError("no crate was shipped with this flight")
     # One thread per flight: a campaign runs flights side by side on the cores (and the
     # flight does not depend on the thread count).
-    return open_solver("inproc", crate_dir, threads=FLIGHT_THREADS), crate_dir
+    solver = open_controller(
+        flight.spec,
+        flight.key.controller,
+        transport="inproc",
+        crate_dir=crate_dir,
+        threads=FLIGHT_THREADS,
+    )
+    return solver, crate_dir if crate else None
 
 
 def fly(flight: Flight, problem: str, blob: CrateBlob | None) -> FlightResult:
