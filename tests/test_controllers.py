@@ -17,7 +17,7 @@ from codegen.runtime import TRANSPORTS
 from codegen.runtime.client import NO_ANSWER, Solver, is_usable
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog, StepRecorder
-from codegen.sim.pipeline import flight_spec, fly
+from codegen.sim.pipeline import flight_spec, fly, write_comparison
 from codegen.sim.snapshot import snapshot_parameter
 from codegen.spec.loader import load_problem
 
@@ -227,6 +227,9 @@ def test_fly_ipopt_writes_the_run_folder_without_a_crate(tmp_path):
     names = {p.name for p in (tmp_path / "run").iterdir()}
     assert {"log.json", "summary.md", "summary.json"} <= names
     assert (run.replay_path is not None) == ("replay.html" in names)
+    md, path = write_comparison(run, run)  # `--controller both` puts it in the crate's folder
+    assert path == tmp_path / "run" / "comparison.md" and path.read_text() == md
+    assert "cnmpc-gen" in md and "IPOPT (exact)" in md
 
 
 def test_simulate_command_ipopt_prints_the_run(tmp_path):

@@ -331,7 +331,8 @@ def test_plots(runs, tmp_path):
 
 
 def test_simulate_command(crates, tmp_path):
-    """`cnmpc-gen simulate` (the CLI owns the orchestration): log, summary, table, exit 0."""
+    """`cnmpc-gen simulate` writes the run folder (log, summary, replay) and prints the table
+    and the files, in that order; exit 0."""
     _, crate = _spec_and_crate(crates, "crossing")  # the same problem: normally a cache hit
     args = [
         "simulate",
@@ -352,11 +353,12 @@ def test_simulate_command(crates, tmp_path):
     assert res.exit_code == 0, res.output
     log = SimLog.load(tmp_path / "run")
     assert log.steps == 30 and log.seed == 2 and log.transport == "stdin"
-    assert (tmp_path / "run" / "summary.md").is_file()
-    assert (tmp_path / "run" / "summary.json").is_file()
-    lines = res.output.splitlines()
-    assert any(line.startswith("log: ") for line in lines)
-    assert any(line.startswith("crate: ") for line in lines)
+    files = {p.name for p in (tmp_path / "run").iterdir()}
+    assert files == {"log.json", "summary.md", "summary.json", "replay.html"}
+    firsts = [line.split()[0] for line in res.stdout.splitlines()]
+    order = ["crate:", "replay:", "run", "simulated", "log:", "summary:"]
+    assert [w for w in firsts if w in order] == order
+    assert f"log: {tmp_path / 'run' / 'log.json'}" in res.stdout.splitlines()
 
 
 def test_simulate_bad_scenario_exit_2(tmp_path):

@@ -2,16 +2,18 @@
 
 Every Ts the loop sends the measured state, the previous input, the references and the
 obstacles (one parameter p, :meth:`codegen.spec.layout.Layout.pack_p`) to the solver, applies the
-first input of the answer to the plant and records everything. The plant is a
+first input of the answer to the plant and records the step (:class:`codegen.sim.log.StepRecorder`,
+which builds the log). The plant is a
 :class:`codegen.sim.plants.Plant` (``scenario.plant``, docs/plant.md): by default the
 forward-Euler model of :func:`codegen.symbolic.dynamics.euler_np` plus seeded IID Gaussian
 noise (docs/model.md, "Closed-loop simulation"), or rotorpy's quadrotor. The controller is sent
 the plant's *measured* state (the seam where an estimator goes); the log keeps the true state
 too. The solver keeps its own warm start (the previous solution shifted by one step).
 
-The loop talks to a client ``Solver`` (codegen.runtime.client) over any transport
-(``codegen.runtime.open_solver``): the crate's TCP server (the deployment path, default), its C
-ABI in process, or its ``solve-stdin`` binary; every answer is a ``Solution``.
+The loop talks to a client ``Solver`` (codegen.runtime.client) opened by
+:func:`codegen.sim.controllers.open_controller`: the crate over any transport (its TCP server,
+the deployment path and default; its C ABI in process; its ``solve-stdin`` binary) or the exact
+IPOPT baseline; every answer is a ``Solution``.
 """
 
 from __future__ import annotations
