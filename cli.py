@@ -123,9 +123,7 @@ def _load(problem: str, overrides: tuple[str, ...], scenario: str | None = None)
     return spec
 
 
-def _build(
-    spec, out: str | None, force: bool = False, target: str | None = None, quiet: bool = False
-):
+def _build(spec, out: str | None, force: bool = False, target: str | None = None):
     """Build (or reuse) the crate, printing each stage."""
     from codegen.backend.build import build
 
@@ -138,8 +136,7 @@ def _build(
     }
 
     def progress(stage: str, secs: float) -> None:
-        if not quiet:
-            click.echo(f"  {labels.get(stage, stage):<24} {secs:7.2f} s")
+        click.echo(f"  {labels.get(stage, stage):<24} {secs:7.2f} s")
 
     return build(spec, Path(out) if out else None, force=force, target=target, progress=progress)
 
