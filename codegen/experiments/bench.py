@@ -23,6 +23,7 @@ from codegen.backend.build import build
 from codegen.experiments import BENCH_SCENARIOS
 from codegen.report.summary import summarize
 from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
+from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
 from codegen.sim.loop import simulate
 from codegen.spec import SHIPPED_PROBLEMS
@@ -192,9 +193,10 @@ def run_case(
     t0 = time.perf_counter()
     res = build(spec, crate_root / f"{case.config}_{case.agents}")
     build_s = time.perf_counter() - t0
-    log = simulate(
-        spec, res.crate_dir, "tcp", steps=steps, seed=seed, progress=progress, threads=case.threads
-    )
+    with open_controller(
+        spec, "crate", transport="tcp", crate_dir=res.crate_dir, threads=case.threads
+    ) as solver:
+        log = simulate(spec, res.crate_dir, solver, steps=steps, seed=seed, progress=progress)
     s = summarize(log, spec)
     times = np.asarray(log.solve_time_ms, float)
     row = {
