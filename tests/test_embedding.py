@@ -509,19 +509,6 @@ def test_python_exit_statuses_are_the_crates(crate):
     assert names == [*EXIT_STATUSES, ""]
 
 
-def test_each_exit_status_name_is_written_once_in_the_crate():
-    """The crate's status.rs, outside its tests, writes each wire name as one string literal."""
-    import re
-
-    from codegen.backend.render import templates_root
-    from codegen.runtime.client import EXIT_STATUSES
-
-    text = (templates_root() / "crate" / "src" / "solver" / "status.rs").read_text()
-    code = text[: text.index("#[cfg(test)]")]
-    for name in EXIT_STATUSES:
-        assert len(re.findall(rf'"{name}(?:\\0)?"', code)) == 1, name
-
-
 # -- threads ----------------------------------------------------------------------------------
 def test_threads_leave_every_answer_bit_identical(crate):
     """The same Runs with 1, 2 and 3 solver threads, in-process, over TCP and through

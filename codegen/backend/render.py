@@ -70,11 +70,12 @@ def client_files() -> list[Path]:
 
 
 def templates_digest() -> str:
-    """Hash of all template bytes and of the client copied into crates: a new generator
-    version, template or client invalidates caches."""
+    """Hash of the crate's template bytes and of the client copied into crates: a new crate
+    template or client invalidates caches (other template folders, such as the replay page,
+    do not go into a crate)."""
     h = hashlib.sha256()
     root = templates_root()
-    for p in template_files(""):
+    for p in template_files("crate"):
         h.update(str(p.relative_to(root)).encode())
         h.update(p.read_bytes())
     for p in client_files():

@@ -44,7 +44,7 @@ DRAFT = "http://json-schema.org/draft-07/schema#"  # the draft editors support b
 PROBLEM_SCHEMA = "problem.schema.json"  # file names, next to the YAML files that use them
 SCENARIO_SCHEMA = "scenario.schema.json"
 _NOTE = (
-    "Generated from codegen/spec/loader.py SCHEMA by `cnmpc-gen schema`; do not edit by "
+    "Generated from codegen/spec/loader/keys.py SCHEMA by `cnmpc-gen schema`; do not edit by "
     "hand. The loader also runs cross-key checks this schema cannot express."
 )
 

@@ -37,7 +37,7 @@ from codegen.runtime.client import (
     ERR_MULTIPLIERS,
     ERR_PARAMETER,
     NOT_CONVERGED_ITERATIONS,
-    NOT_CONVERGED_NOT_FINITE,
+    NOT_CONVERGED_NOT_FINITE_COMPUTATION,
     NOT_CONVERGED_OUT_OF_TIME,
     RUN_MEMBERS,
     RunAnswer,
@@ -57,7 +57,7 @@ _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 def exit_status(ipopt_status: str, finite: bool) -> str:
     """The server's exit status for an IPOPT return status (see the module docstring)."""
     if not finite:
-        return NOT_CONVERGED_NOT_FINITE
+        return NOT_CONVERGED_NOT_FINITE_COMPUTATION
     if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
         return CONVERGED
     if ipopt_status in _OUT_OF_TIME:

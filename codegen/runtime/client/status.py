@@ -7,13 +7,13 @@ from __future__ import annotations
 CONVERGED = "Converged"
 NOT_CONVERGED_ITERATIONS = "NotConvergedIterations"
 NOT_CONVERGED_OUT_OF_TIME = "NotConvergedOutOfTime"
-NOT_CONVERGED_NOT_FINITE = "NotConvergedNotFiniteComputation"
+NOT_CONVERGED_NOT_FINITE_COMPUTATION = "NotConvergedNotFiniteComputation"
 CONVERGED_UNREACHABLE = "ConvergedUnreachable"
 EXIT_STATUSES = (
     CONVERGED,
     NOT_CONVERGED_ITERATIONS,
     NOT_CONVERGED_OUT_OF_TIME,
-    NOT_CONVERGED_NOT_FINITE,
+    NOT_CONVERGED_NOT_FINITE_COMPUTATION,
     CONVERGED_UNREACHABLE,
 )
 #: Statuses whose plan is applied and replaces the warm start (converged on every term the

@@ -59,7 +59,7 @@ def schema_markdown() -> str:
 
 
 DOCS_BEGIN = (
-    "<!-- BEGIN KEY TABLE: generated from codegen/spec/loader.py SCHEMA by "
+    "<!-- BEGIN KEY TABLE: generated from codegen/spec/loader/keys.py SCHEMA by "
     "`cnmpc-gen keys --write-docs docs/problem-file.md`; "
     "do not edit by hand -->"
 )
