@@ -23,8 +23,8 @@ from codegen.runtime.client import FallbackExhaustedError
 
 if TYPE_CHECKING:
     from codegen.backend.build import BuildResult
-    from codegen.experiments.campaign.matrix import Campaign
-    from codegen.experiments.campaign.run import CampaignResult
+    from codegen.experiments.audit import RunAudit
+    from codegen.experiments.bench import BenchCase
     from codegen.experiments.runs import RunResult
 
 EXIT_BAD_INPUT = 2
@@ -235,18 +235,16 @@ def validate_cmd(problem: str, overrides: tuple[str, ...], scenario: str | None)
 )
 def keys_cmd(write_docs: str | None) -> None:
     """Print the problem-file key table (Markdown), generated from the one schema."""
-    from codegen.spec.loader import schema_markdown, update_docs
+    from codegen.spec.loader import rewrite_docs, schema_markdown
 
     if write_docs is None:
         click.echo(schema_markdown())
         return
-    p = Path(write_docs)
     try:
-        text = p.read_text(encoding="utf-8")
-        p.write_text(update_docs(text), encoding="utf-8")
+        path = rewrite_docs(write_docs)
     except OSError as e:
         raise BadInput(f"{write_docs}: {e.strerror or e}") from e
-    click.echo(f"rewrote the key table in {p}")
+    click.echo(f"rewrote the key table in {path}")
 
 
 # --------------------------------------------------------------------------- solve
@@ -502,53 +500,42 @@ def bench_cmd(
     overrides: tuple[str, ...],
 ) -> None:
     """Reproduce the paper's timing table (formation scenario) for each Na, and beat it."""
-    from codegen.experiments.bench import (
-        bench_cases,
-        case_steps,
-        parse_agents,
-        parse_threads,
-        run_case,
-        speedups,
-        write_bench,
-    )
+    from codegen.experiments.bench import parse_agents, parse_threads, run_bench
 
     counts: list[int | None] = [None] if threads is None else list(parse_threads(threads))
-    cases = bench_cases(
-        configs or ("paper", "default"),
+    res = run_bench(
         parse_agents(agents),
-        scenarios or ("line",),
-        counts,
-        overrides,
+        steps,
+        seed,
+        baseline,
+        Path(out),
+        configs,
+        baseline_steps,
+        plots=not no_plots,
+        scenarios=scenarios,
+        threads=counts,
+        overrides=overrides,
+        step_bar=_step_bar,
+        row_done=_show_bench_row,
     )
-    rows = []
-    for case in cases:
-        label = f"{case.label} Na={case.agents}"
-        with _step_bar(label, case_steps(case, steps)) as bar:
-            row = run_case(
-                case,
-                steps,
-                seed,
-                Path("generated") / "bench",
-                baseline_steps if baseline == "ipopt" else 0,
-                bar,
-            )
-        t = row["solve_ms"]
-        click.echo(
-            f"{case.label:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
-            f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
-            f"{row['separation_violation_m']:.4f} m, obst. "
-            f"{row['obstacle_penetration_m']:.4f} m"
-        )
-        rows.append(row)
-    for u in speedups(rows):
+    for u in res.speedups:
         a, b = u["threads"]
         click.echo(
             f"{u['config']}, {u['scenario']} Na={u['agents']}: {a} -> {b} threads "
             f"{u['speedup_mean']:.2f}x (means), {u['speedup_median_step']:.2f}x (median step), "
             f"identical flights: {'yes' if u['identical'] else 'NO'}"
         )
-    write_bench(rows, Path(out), seed, steps, plots=not no_plots, overrides=overrides)
-    click.echo(f"results: {Path(out) / 'bench.md'}")
+    click.echo(f"results: {res.markdown}")
+
+
+def _show_bench_row(case: BenchCase, row: dict) -> None:
+    t = row["solve_ms"]
+    click.echo(
+        f"{case.label:8s} Na={case.agents:2d}: mean {t['mean']:.2f} ms, p99 "
+        f"{t['p99']:.2f}, max {t['max']:.2f}, sep. viol. "
+        f"{row['separation_violation_m']:.4f} m, obst. "
+        f"{row['obstacle_penetration_m']:.4f} m"
+    )
 
 
 # --------------------------------------------------------------------------- identify
@@ -732,7 +719,7 @@ def campaign_cmd(
         click.echo(f"report: {write_report(out, worst)}")
         return
     from codegen.experiments.campaign.matrix import plan_campaign
-    from codegen.experiments.campaign.run import DEFAULT_CRATES
+    from codegen.experiments.campaign.run import fly_campaign
 
     camp = plan_campaign(
         problem,
@@ -749,16 +736,18 @@ def campaign_cmd(
     )
     for note in camp.notes:
         click.echo(f"note: {note}", err=True)
-    res = _fly_campaign(
+    res = fly_campaign(
         camp,
         out,
         workers,
         scheduler,
-        Path(crates) if crates else DEFAULT_CRATES,
+        crates or None,
         force,
         retry_failed,
         worst,
         batch_size,
+        _flights_bar,
+        _campaign_crate_built,
     )
     report = write_report(out, worst)
     click.echo(
@@ -775,42 +764,6 @@ def campaign_cmd(
         )
 
 
-def _fly_campaign(
-    camp: Campaign,
-    out: str,
-    workers: int | None,
-    scheduler: str | None,
-    crates: Path,
-    force: bool,
-    retry_failed: bool,
-    worst: int,
-    batch_size: int | None,
-) -> CampaignResult:
-    """Fly the planned campaign on local workers or a Dask cluster, with a progress bar over
-    the flights and a line per crate; the campaign's result."""
-    from codegen.experiments.campaign.executor import open_executor
-    from codegen.experiments.campaign.run import run_campaign
-
-    executor = open_executor(workers, scheduler)
-    try:
-        click.echo(f"{len(camp.flights)} flights on {executor.description}", err=True)
-        with _flights_bar(len(camp.flights)) as advance:
-            return run_campaign(
-                camp,
-                out,
-                executor,
-                crates,
-                force,
-                retry_failed,
-                worst,
-                batch_size,
-                advance,
-                _campaign_crate_built,
-            )
-    finally:
-        executor.close()
-
-
 def _campaign_crate_built(i: int, n: int, crate_dir: Path, secs: float, cached: bool) -> None:
     click.echo(
         f"crate {i}/{n}: {crate_dir} ({'cached' if cached else 'built'} in {secs:.1f} s)",
@@ -819,9 +772,10 @@ def _campaign_crate_built(i: int, n: int, crate_dir: Path, secs: float, cached: 
 
 
 @contextlib.contextmanager
-def _flights_bar(total: int) -> Iterator[Callable[[int, int, int], None]]:
+def _flights_bar(total: int, where: str) -> Iterator[Callable[[int, int, int], None]]:
     """A click progress bar over a campaign's flights (its failures in the label), as the
-    campaign's ``advance(done, failed, total)`` callback."""
+    campaign's ``advance(done, failed, total)`` callback, after a line naming the executor."""
+    click.echo(f"{total} flights on {where}", err=True)
     bar = click.progressbar(
         length=total, label="flights", file=sys.stderr, show_pos=True, show_eta=True
     )
@@ -879,13 +833,10 @@ def view_cmd(run_dir: str, no_open: bool) -> None:
     """Regenerate RUN_DIR/replay.html (an interactive 3D replay) and open it in a browser."""
     import webbrowser
 
-    from codegen.report.replay import write_replay
-    from codegen.sim.log import LOG_NAME, SimLog
+    from codegen.report.replay import replay_run
 
-    if not (Path(run_dir) / LOG_NAME).is_file():
-        raise BadInput(f"{run_dir}: no {LOG_NAME} (a folder written by cnmpc-gen simulate)")
     try:
-        path = write_replay(SimLog.load(run_dir), run_dir)
+        path = replay_run(run_dir)  # FileNotFoundError: exit 2
     except ImportError as e:
         raise BadInput(str(e)) from e
     click.echo(f"replay: {path}")
@@ -919,33 +870,21 @@ def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> No
     PATHS are run folders (log.json) or campaign folders (their kept logs). Writes audit.md and
     audit.json into each run folder and prints the table of exit status against verdict,
     pooled over all PATHS."""
-    from codegen.experiments.audit import (
-        audit_log,
-        audit_summary,
-        find_runs,
-        format_audit,
-        verdict_tolerance,
-        write_audit,
-    )
-    from codegen.sim.log import SimLog
+    from codegen.experiments.audit import audit_runs
 
-    runs = find_runs(paths)  # FileNotFoundError: exit 2
-    pooled = []
-    tol = tolerance
-    for run in runs:
-        log = SimLog.load(run)
-        with click.progressbar(
-            length=len(range(0, log.steps, every)), label=f"audit {run}", file=sys.stderr
-        ) as bar:
-            steps = audit_log(log, every, tolerance, lambda i, n: bar.update(1))
-        tol = verdict_tolerance(log.spec(), tolerance)
-        summary = audit_summary(steps, tol)
-        _, md = write_audit(steps, summary, run, str(run))
-        click.echo(f"audit: {md}", err=True)
-        pooled.extend(steps)
-    title = str(runs[0]) if len(runs) == 1 else f"{len(runs)} flights, pooled"
-    assert tol is not None
-    click.echo(format_audit(audit_summary(pooled, tol), title), nl=False)
+    pooled = audit_runs(paths, every, tolerance, _audit_bar, _audit_written)  # exit 2 on bad input
+    click.echo(pooled.report(), nl=False)
+
+
+@contextlib.contextmanager
+def _audit_bar(run: Path, steps: int) -> Iterator[Callable[[int, int], None]]:
+    """A click progress bar over one run's audited steps, as the audit's progress callback."""
+    with click.progressbar(length=steps, label=f"audit {run}", file=sys.stderr) as bar:
+        yield lambda i, n: bar.update(1)
+
+
+def _audit_written(run: RunAudit) -> None:
+    click.echo(f"audit: {run.md_path}", err=True)
 
 
 # --------------------------------------------------------------------------- serve

@@ -3,6 +3,7 @@ own states tells solver failures from infeasible problems."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import numpy as np
@@ -16,6 +17,7 @@ from codegen.experiments.audit import (
     AUDIT_MD,
     AuditStep,
     audit_log,
+    audit_runs,
     audit_summary,
     format_audit,
     load_audit,
@@ -105,6 +107,96 @@ def test_summary_crosses_status_and_verdict():
     text = format_audit(s, "t")
     assert "| NotConvergedIterations | 1 | 1 |" in text
     assert "16.7 % of all steps, 33.3 % of the feasible ones" in text
+
+
+def _hover_log(statuses: list[str], tolerance: float) -> SimLog:
+    """A 2-agent formation log without a solver (hovering in place) whose steps end with
+    ``statuses``, its problem's infeasibility tolerance set to ``tolerance``."""
+    spec = load_problem(PROBLEMS / "formation.yaml", ["agents=2"])
+    k, na = len(statuses), spec.agents
+    problem = spec.to_dict()
+    problem["solver"]["infeasibility_tolerance"] = tolerance
+    return SimLog(
+        t=np.arange(k + 1) * spec.horizon.ts,
+        x=np.zeros((k + 1, na, NX)),
+        u=np.tile(HOVER, (k, na, 1)),
+        x_ref=np.zeros((k, na, NX)),
+        u_prev0=np.tile(HOVER, (na, 1)),
+        obstacles=np.zeros((0, 5)),
+        solve_time_ms=np.ones(k),
+        roundtrip_ms=np.ones(k),
+        outer_iterations=np.ones(k, int),
+        inner_iterations=np.ones(k, int),
+        f_inf=np.zeros(k),
+        exit_status=statuses,
+        problem=problem,
+        scenario=spec.scenario.to_dict(),
+        seed=0,
+        transport="synthetic",
+    )
+
+
+def test_audit_runs_writes_each_run_and_pools_their_steps(tmp_path, monkeypatch):
+    """Every run folder of the paths (a run, a campaign's kept logs) is audited in turn with
+    its bar and written into its folder; the pooled summary counts all their steps at the
+    given tolerance, else at the last run's own."""
+    import codegen.experiments.audit as audit
+
+    def fake_audit_log(log, every, tolerance, progress):
+        # A step is as infeasible as its index says: k cm deep.
+        ks = range(0, log.steps, every)
+        out = []
+        for c, k in enumerate(ks):
+            tol = audit.verdict_tolerance(log.spec(), tolerance)
+            out.append(_step(k, log.exit_status[k], 0.01 * k, tol=tol))
+            if progress is not None:
+                progress(c + 1, len(ks))
+        return out
+
+    monkeypatch.setattr(audit, "audit_log", fake_audit_log)
+    run = tmp_path / "run"
+    _hover_log(["Converged"] * 4, 0.015).save(run)
+    camp = tmp_path / "camp"
+    _hover_log(["NotConvergedIterations"] * 5, 0.025).save(camp / "logs" / "a")
+    _hover_log(["Converged"] * 3, 0.025).save(camp / "logs" / "b")
+    events: list[tuple] = []
+
+    def bar(path, steps):
+        events.append(("bar", path, steps))
+        return contextlib.nullcontext(lambda i, n: events.append(("step", i, n)))
+
+    res = audit_runs([run, camp], 2, None, bar, lambda r: events.append(("written", r.run)))
+    runs = [run, camp / "logs" / "a", camp / "logs" / "b"]
+    assert [r.run for r in res.runs] == runs
+    assert [e for e in events if e[0] != "step"] == [
+        e for r, n in zip(runs, (2, 3, 2), strict=True) for e in (("bar", r, n), ("written", r))
+    ]
+    assert events[1:3] == [("step", 1, 2), ("step", 2, 2)]
+    for r in res.runs:
+        assert r.md_path == r.run / AUDIT_MD and r.json_path == r.run / AUDIT_JSON
+        assert r.md_path.read_text().startswith(f"# Audit: {r.run}")
+        assert [s.k for s in load_audit(r.run)] == [s.k for s in r.steps]
+    assert res.runs[0].summary["tolerance"] == 0.015
+    assert res.runs[0].summary["table"]["Converged"] == {"feasible": 1, "infeasible": 1}
+    # Pooled: 7 steps with each run's verdicts (2 cm is infeasible in the first run only),
+    # quoted at the last run's tolerance.
+    s = res.summary
+    assert s["steps"] == 7 and s["tolerance"] == 0.025
+    assert s["table"] == {
+        "Converged": {"feasible": 3, "infeasible": 1},
+        "NotConvergedIterations": {"feasible": 2, "infeasible": 1},
+    }
+    assert res.title == "3 flights, pooled"
+    assert res.report() == format_audit(s, "3 flights, pooled")
+    one = audit_runs([run], 4, 1e-3)
+    assert one.title == str(run) and one.summary["tolerance"] == 1e-3
+    assert [st.k for st in one.runs[0].steps] == [0]
+    with pytest.raises(FileNotFoundError, match="no log.json"):
+        audit_runs([tmp_path / "nothing"])
+    with pytest.raises(ValueError, match="every must be >= 1"):
+        audit_runs([run], 0)
+    with pytest.raises(ValueError, match="no run folders"):
+        audit_runs([])
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,8 @@
 """`cnmpc-gen bench` on a short run: every figure is produced and consistent with the log."""
 
+import contextlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -71,6 +73,94 @@ def test_speedups_pair_the_thread_counts_of_one_flight():
     assert ups[0]["identical"] and not ups[1]["identical"]
 
 
+def _fake_row(case, steps):
+    """A bench row of the shape run_case returns, without a build or a flight."""
+    times = [1.0 + case.agents + (case.threads or 1)] * steps
+    stats = {"mean": times[0], "median": times[0], "p99": times[0], "max": times[0]}
+    return {
+        "config": case.config,
+        "scenario": case.scenario,
+        "label": case.label,
+        "agents": case.agents,
+        "threads": case.threads,
+        "fingerprint": f"fp{case.agents}",
+        "solve_ms_steps": times,
+        "steps": steps,
+        "solve_ms": stats,
+        "over_deadline": 0,
+        "outer": {"mean": 1.0, "max": 1},
+        "inner": {"mean": 10.0, "max": 10},
+        "grad_evaluations": None,
+        "separation_violation_m": 0.0,
+        "obstacle_penetration_m": 0.0,
+        "final_error_m": 0.01,
+        "build_s": 1.0,
+        "c_size_bytes": 2048,
+        "exit_status": {"Converged": steps},
+    }
+
+
+def test_run_bench_flies_each_case_in_its_bar_and_reports_each_row(tmp_path, monkeypatch):
+    """run_bench: every case in bench_cases' order inside step_bar(label, steps), its row
+    handed to row_done as it comes; the speed-ups of the thread counts and the files."""
+    import codegen.experiments.bench as bench
+
+    events: list[tuple] = []
+
+    def fake_run_case(case, steps, seed, crate_root, baseline_steps, progress):
+        events.append(("fly", case.label, case.agents, seed, crate_root, baseline_steps))
+        if progress is not None:
+            progress(1, steps, 0.0, 1.0)
+        return _fake_row(case, steps)
+
+    monkeypatch.setattr(bench, "run_case", fake_run_case)
+
+    def bar(label, steps):
+        events.append(("bar", label, steps))
+        return contextlib.nullcontext(lambda *a: events.append(("step", label)))
+
+    res = run_bench(
+        [2, 3],
+        steps=4,
+        seed=7,
+        baseline="ipopt",
+        out=tmp_path / "b",
+        configs=("default",),
+        baseline_steps=2,
+        crate_root=tmp_path / "crates",
+        plots=False,
+        threads=(1, 2),
+        step_bar=bar,
+        row_done=lambda case, row: events.append(("row", case.label, row["agents"])),
+    )
+    cases = [("default, 1 thread", 2), ("default, 2 threads", 2)]
+    cases += [("default, 1 thread", 3), ("default, 2 threads", 3)]
+    assert events == [
+        e
+        for label, na in cases
+        for e in (
+            ("bar", f"{label} Na={na}", 4),
+            ("fly", label, na, 7, tmp_path / "crates", 2),
+            ("step", f"{label} Na={na}"),
+            ("row", label, na),
+        )
+    ]
+    assert [(r["agents"], r["threads"]) for r in res.rows] == [(2, 1), (2, 2), (3, 1), (3, 2)]
+    assert [(u["agents"], u["threads"], u["identical"]) for u in res.speedups] == [
+        (2, (1, 2), True),
+        (3, (1, 2), True),
+    ]
+    assert res.paths == [tmp_path / "b" / "bench.json", tmp_path / "b" / "bench.md"]
+    assert res.markdown == tmp_path / "b" / "bench.md" and "## Threads" in res.markdown.read_text()
+    assert json.loads(res.paths[0].read_text())["rows"] == res.rows
+    # No configurations or scenarios named: all configurations, on the line; no bar given.
+    events.clear()
+    res = run_bench([2], 3, 0, None, tmp_path / "c", plots=False)
+    assert [e[1] for e in events] == list(CONFIGS)
+    assert all(e[4:] == (Path("generated") / "bench", 0) for e in events)
+    assert [r["scenario"] for r in res.rows] == ["line"] * len(CONFIGS)
+
+
 @pytest.mark.crate
 def test_bench_threads_fly_identical_flights(tmp_path):
     out = tmp_path / "bench"
@@ -84,7 +174,7 @@ def test_bench_threads_fly_identical_flights(tmp_path):
         crate_root=tmp_path / "crates",
         plots=False,
         threads=(1, 2),
-    )
+    ).rows
     assert [r["threads"] for r in rows] == [1, 2]
     assert rows[0]["fingerprint"] == rows[1]["fingerprint"]
     assert len(rows[0]["solve_ms_steps"]) == 12
@@ -104,7 +194,7 @@ def test_short_bench_writes_table_json_and_plots(tmp_path):
         out=out,
         baseline_steps=3,
         crate_root=tmp_path / "crates",
-    )
+    ).rows
     assert [r["config"] for r in rows] == list(CONFIGS)
     for r in rows:
         t = r["solve_ms"]
@@ -185,7 +275,7 @@ def test_bench_reports_line_and_grid_side_by_side(tmp_path):
         crate_root=tmp_path / "crates",
         plots=False,
         scenarios=("line", "grid"),
-    )
+    ).rows
     assert [(r["scenario"], r["label"]) for r in rows] == [
         ("line", "default"),
         ("grid", "default, grid"),

@@ -3,6 +3,7 @@ resume, failed flights, the table and the report."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import sys
@@ -155,6 +156,58 @@ def test_flights_solve_on_one_thread_each(monkeypatch, tmp_path):
     camp = plan_campaign(RANDOM, (), "random:0", "3", None, steps=5)
     flight_mod._open(camp.flights[0], tmp_path)
     assert seen == {"kind": "inproc", "threads": 1} and flight_mod.FLIGHT_THREADS == 1
+
+
+def test_fly_campaign_runs_inside_its_bar_and_always_closes_the_executor(monkeypatch, tmp_path):
+    """fly_campaign: the executor named by workers / scheduler, the flights' bar told its
+    description, run_campaign given the bar's callback (and the default crate root), the
+    executor closed also when the run fails."""
+    import codegen.experiments.campaign.run as run_mod
+
+    events: list[tuple] = []
+
+    class FakeExecutor:
+        description = "3 fake workers"
+
+        def close(self):
+            events.append(("close",))
+
+    def fake_open(workers, scheduler):
+        events.append(("open", workers, scheduler))
+        return FakeExecutor()
+
+    def fake_run(camp, out, ex, crates, force, retry, worst, size, progress, built):
+        events.append(("run", out, type(ex).__name__, crates, force, retry, worst, size))
+        if force:
+            raise KeyboardInterrupt
+        progress(1, 0, len(camp.flights))
+        built(1, 1, tmp_path, 0.5, True)
+        return "result"
+
+    monkeypatch.setattr(run_mod, "open_executor", fake_open)
+    monkeypatch.setattr(run_mod, "run_campaign", fake_run)
+    camp = plan_campaign(RANDOM, (), "random:0-1", "3", None, steps=5)
+
+    def bar(total, where):
+        events.append(("bar", total, where))
+        return contextlib.nullcontext(lambda *a: events.append(("progress", *a)))
+
+    built = lambda *a: events.append(("built", *a))  # noqa: E731
+    res = run_mod.fly_campaign(camp, "out", 2, None, None, False, True, 4, 8, bar, built)
+    assert res == "result"
+    assert events == [
+        ("open", 2, None),
+        ("bar", 2, "3 fake workers"),
+        ("run", "out", "FakeExecutor", run_mod.DEFAULT_CRATES, False, True, 4, 8),
+        ("progress", 1, 0, 2),
+        ("built", 1, 1, tmp_path, 0.5, True),
+        ("close",),
+    ]
+    events.clear()
+    with pytest.raises(KeyboardInterrupt):
+        run_mod.fly_campaign(camp, "out", None, "tcp://x:1", "crates", True, flights_bar=bar)
+    assert events[0] == ("open", None, "tcp://x:1") and events[-1] == ("close",)
+    assert events[2][3] == "crates"
 
 
 # --------------------------------------------------------------------------- running

@@ -20,6 +20,7 @@ from codegen.spec.loader import (
     load_problem_text,
     load_scenario,
     load_scenario_text,
+    rewrite_docs,
     schema_markdown,
     spec_from_dict,
     update_docs,
@@ -603,6 +604,26 @@ def test_docs_up_to_date():
     assert schema_markdown() in doc
     for path in SCHEMA:
         assert f"| `{path}` |" in doc
+
+
+def test_keys_write_docs_rewrites_the_table_between_the_markers(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+    from codegen.spec.loader import DOCS_BEGIN, DOCS_END
+
+    doc = tmp_path / "keys.md"
+    doc.write_text(f"# Keys\n\n{DOCS_BEGIN}\nstale\n{DOCS_END}\nafter\n")
+    assert rewrite_docs(doc) == doc
+    text = doc.read_text()
+    assert text == f"# Keys\n\n{DOCS_BEGIN}\n\n{schema_markdown()}\n{DOCS_END}\nafter\n"
+    doc.write_text(f"{DOCS_BEGIN}\n{DOCS_END}\n")
+    res = CliRunner().invoke(main, ["keys", "--write-docs", str(doc)])
+    assert res.exit_code == 0 and res.output == f"rewrote the key table in {doc}\n"
+    assert doc.read_text() == f"{DOCS_BEGIN}\n\n{schema_markdown()}\n{DOCS_END}\n"
+    res = CliRunner().invoke(main, ["keys", "--write-docs", str(tmp_path / "none.md")])
+    assert res.exit_code == 2
+    assert res.output == f"error: {tmp_path / 'none.md'}: No such file or directory\n"
 
 
 def test_unreachable_ratio_is_checked():

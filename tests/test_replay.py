@@ -26,6 +26,7 @@ from codegen.report.replay import (
     page_template,
     replay_data,
     replay_html,
+    replay_run,
     write_replay,
 )
 from codegen.sim.log import SimLog
@@ -145,6 +146,28 @@ def test_page_is_the_template_with_its_markers_filled_once():
     assert text.count("<title>run @DATA@ &lt;1&gt;</title>") == 1
     assert text.count("const D = {") == 1
     assert "@PLOTLY@" not in text and "@TITLE@" not in text
+
+
+def test_replay_run_and_view_write_the_page_of_a_run_folder(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    run = tmp_path / "run"
+    synthetic_log().save(run)
+    assert replay_run(run) == run / REPLAY_NAME
+    assert "const D = {" in (run / REPLAY_NAME).read_text()
+    (run / REPLAY_NAME).unlink()
+    res = CliRunner().invoke(main, ["view", str(run), "--no-open"])
+    assert res.exit_code == 0, res.output
+    assert res.output == f"replay: {run / REPLAY_NAME}\n" and (run / REPLAY_NAME).is_file()
+    with pytest.raises(FileNotFoundError, match="no log.json"):
+        replay_run(tmp_path)
+    res = CliRunner().invoke(main, ["view", str(tmp_path), "--no-open"])
+    assert res.exit_code == 2
+    assert res.output == (
+        f"error: {tmp_path}: no log.json (a folder written by cnmpc-gen simulate)\n"
+    )
 
 
 def test_missing_plotly_gives_install_hint(monkeypatch):

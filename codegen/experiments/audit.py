@@ -17,7 +17,8 @@ IPOPT is a local solver: when the log has the flight's own plans (``--log-predic
 one violates the sets less than IPOPT's, the verdict takes it (and the step is counted as
 ``exact_beaten``). The report crosses the flight's exit statuses with that verdict.
 Adaptive margins (``separation.recovery``) plan per pair with sets IPOPT does not model:
-refused.
+refused. :func:`audit_runs` audits several run folders and pools their steps, showing progress
+through callbacks only.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -43,8 +45,12 @@ __all__ = [
     "AUDIT_JSON",
     "AUDIT_MD",
     "FIXED_STATES",
+    "AuditBar",
     "AuditStep",
+    "PooledAudit",
+    "RunAudit",
     "audit_log",
+    "audit_runs",
     "audit_summary",
     "find_runs",
     "format_audit",
@@ -63,6 +69,11 @@ FIXED_STATES = 2
 #: By how much (m) the flight's own plan must violate less than the exact one to count as
 #: better (IPOPT solves to 1e-6; the plans are compared at the positions only).
 _BEATEN = 1e-4
+
+#: progress(done, total) after every audited step of one log.
+Progress = Callable[[int, int], None]
+#: audit_bar(run, steps): a context yielding :func:`audit_log`'s progress callback for one run.
+AuditBar = Callable[[Path, int], AbstractContextManager[Progress | None]]
 
 
 @dataclass(frozen=True)
@@ -135,11 +146,16 @@ def verdict_tolerance(spec: ProblemSpec, tolerance: float | None = None) -> floa
     return tol
 
 
+def _check_every(every: int) -> None:
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+
+
 def audit_log(
     log: SimLog,
     every: int = 1,
     tolerance: float | None = None,
-    progress: Any = None,
+    progress: Progress | None = None,
 ) -> list[AuditStep]:
     """Audit steps 0, every, 2 every, ... of ``log`` (see the module docstring).
 
@@ -147,8 +163,7 @@ def audit_log(
     an MPC controller would run it. ``tolerance``: the verdict's threshold (default the log's
     ``solver.infeasibility_tolerance``). Raises ValueError for adaptive margins or a bad
     ``every``."""
-    if every < 1:
-        raise ValueError(f"every must be >= 1, got {every}")
+    _check_every(every)
     spec = log.spec()
     if spec.separation.recovery is not None:
         raise ValueError(
@@ -300,6 +315,67 @@ def write_audit(
         os.replace(tmp, path)
         paths.append(path)
     return paths[0], paths[1]
+
+
+@dataclass(frozen=True)
+class RunAudit:
+    """The audit of one run folder, with the files written into it."""
+
+    run: Path
+    steps: list[AuditStep]
+    summary: dict[str, Any]  #: :func:`audit_summary` of its steps
+    json_path: Path
+    md_path: Path
+
+
+@dataclass(frozen=True)
+class PooledAudit:
+    """The audit of several runs: each run's, and their steps pooled into one summary."""
+
+    runs: list[RunAudit]
+    title: str  #: the run folder when there is one, else "<n> flights, pooled"
+    summary: dict[str, Any]
+
+    def report(self) -> str:
+        """The pooled report (markdown, :func:`format_audit`)."""
+        return format_audit(self.summary, self.title)
+
+
+def _no_bar(run: Path, steps: int) -> AbstractContextManager[Progress | None]:
+    return nullcontext(None)
+
+
+def audit_runs(
+    paths: Sequence[str | Path],
+    every: int = 1,
+    tolerance: float | None = None,
+    audit_bar: AuditBar | None = None,
+    written: Callable[[RunAudit], None] | None = None,
+) -> PooledAudit:
+    """Audit every run of ``paths`` (:func:`find_runs`) one after the other, write its
+    audit.json and audit.md into its folder (``written`` is called after each), and pool
+    all steps. The pooled verdict threshold is ``tolerance``, else the last run's own
+    infeasibility tolerance. Raises FileNotFoundError for a path without logs, ValueError
+    as :func:`audit_log` does or when ``paths`` is empty."""
+    _check_every(every)
+    runs = find_runs(paths)
+    if not runs:
+        raise ValueError("audit: no run folders given")
+    done: list[RunAudit] = []
+    tol = 0.0
+    for run in runs:
+        log = SimLog.load(run)
+        with (audit_bar or _no_bar)(run, len(range(0, log.steps, every))) as progress:
+            steps = audit_log(log, every, tolerance, progress)
+        tol = verdict_tolerance(log.spec(), tolerance)
+        summary = audit_summary(steps, tol)
+        json_path, md_path = write_audit(steps, summary, run, str(run))
+        done.append(RunAudit(run, steps, summary, json_path, md_path))
+        if written is not None:
+            written(done[-1])
+    title = str(runs[0]) if len(runs) == 1 else f"{len(runs)} flights, pooled"
+    pooled = [s for r in done for s in r.steps]
+    return PooledAudit(done, title, audit_summary(pooled, tol))
 
 
 def load_audit(path: str | Path) -> list[AuditStep]:

@@ -14,6 +14,7 @@ import json
 import platform
 import time
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,11 +22,12 @@ import numpy as np
 
 from codegen.backend.build import build
 from codegen.experiments import BENCH_SCENARIOS
+from codegen.experiments.runs import StepBar
 from codegen.report.summary import summarize
 from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
-from codegen.sim.loop import simulate
+from codegen.sim.loop import Progress, simulate
 from codegen.spec import SHIPPED_PROBLEMS
 from codegen.spec.layout import Layout
 from codegen.spec.loader import load_problem
@@ -186,7 +188,7 @@ def run_case(
     seed: int,
     crate_root: Path,
     baseline_steps: int,
-    progress: Callable | None = None,
+    progress: Progress | None = None,
 ) -> dict:
     """Build and fly one case; returns its row of figures."""
     spec = case_spec(case)
@@ -509,28 +511,55 @@ def write_bench(
     return paths
 
 
+@dataclass(frozen=True)
+class BenchRun:
+    """A benchmark run: one row per case in run order, the thread speed-ups
+    (:func:`speedups`) and the files written (bench.json, bench.md, then the figures)."""
+
+    rows: list[dict]
+    speedups: list[dict]
+    paths: list[Path]
+
+    @property
+    def markdown(self) -> Path:
+        """bench.md, the tables."""
+        return self.paths[1]
+
+
 def run_bench(
     agents: Sequence[int],
     steps: int | None,
     seed: int,
     baseline: str | None,
     out: Path,
-    configs: Sequence[str] = ("paper", "default"),
+    configs: Sequence[str] = (),
     baseline_steps: int = 60,
     crate_root: Path = Path("generated") / "bench",
     plots: bool = True,
-    scenarios: Sequence[str] = ("line",),
+    scenarios: Sequence[str] = (),
     threads: Sequence[int | None] = (None,),
     overrides: Sequence[str] = (),
-) -> list[dict]:
-    """Run every (config, Na) case and write the results into `out` (no output of its own:
-    the CLI drives :func:`bench_cases` / :func:`run_case` itself to show progress)."""
-    rows = [
-        run_case(case, steps, seed, crate_root, baseline_steps if baseline == "ipopt" else 0)
-        for case in bench_cases(configs, agents, scenarios, threads, overrides)
-    ]
-    write_bench(rows, out, seed, steps, plots, overrides)
-    return rows
+    step_bar: StepBar | None = None,
+    row_done: Callable[[BenchCase, dict], None] | None = None,
+) -> BenchRun:
+    """Fly every case of :func:`bench_cases` (``configs`` empty: all of CONFIGS;
+    ``scenarios`` empty: the line) and write the results into ``out`` (:func:`write_bench`).
+    Each case flies inside ``step_bar("<label> Na=<agents>", steps)``; ``row_done(case,
+    row)`` follows it. ``baseline`` "ipopt": also the IPOPT baseline on ``baseline_steps``
+    states per case."""
+    cases = bench_cases(
+        configs or tuple(CONFIGS), agents, scenarios or ("line",), threads, overrides
+    )
+    ipopt_steps = baseline_steps if baseline == "ipopt" else 0
+    rows = []
+    for case in cases:
+        label, k = f"{case.label} Na={case.agents}", case_steps(case, steps)
+        with step_bar(label, k) if step_bar else nullcontext() as progress:
+            row = run_case(case, steps, seed, crate_root, ipopt_steps, progress)
+        if row_done is not None:
+            row_done(case, row)
+        rows.append(row)
+    return BenchRun(rows, speedups(rows), write_bench(rows, out, seed, steps, plots, overrides))
 
 
 def _machine() -> str:

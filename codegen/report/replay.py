@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.sim.log import SimLog
+from codegen.sim.log import LOG_NAME, SimLog
 from codegen.spec.layout import NO
 from codegen.verify.metrics import pair_distances
 
@@ -188,3 +188,13 @@ def write_replay(log: SimLog, out_dir: str | Path, title: str | None = None) -> 
     tmp.write_text(replay_html(log, title), encoding="utf-8")
     tmp.replace(path)
     return path
+
+
+def replay_run(run_dir: str | Path) -> Path:
+    """Write the replay of the run folder ``run_dir`` (its log.json) into it; its path.
+    FileNotFoundError when the folder has no log, ImportError without plotly."""
+    if not (Path(run_dir) / LOG_NAME).is_file():
+        raise FileNotFoundError(
+            f"{run_dir}: no {LOG_NAME} (a folder written by cnmpc-gen simulate)"
+        )
+    return write_replay(SimLog.load(run_dir), run_dir)

@@ -15,12 +15,13 @@ import math
 import shutil
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from codegen.experiments.campaign import results
-from codegen.experiments.campaign.executor import Executor
+from codegen.experiments.campaign.executor import Executor, open_executor
 from codegen.experiments.campaign.flight import FlightResult, base_row, crate_blob, run_batch
 from codegen.experiments.campaign.matrix import Campaign, Flight
 from codegen.sim.log import LOG_NAME, SimLog
@@ -29,6 +30,9 @@ from codegen.sim.log import LOG_NAME, SimLog
 Progress = Callable[[int, int, int], None]
 #: build_progress(index, count, crate_dir, seconds, cached) after every crate.
 BuildProgress = Callable[[int, int, Path, float, bool], None]
+#: flights_bar(total, where): a context yielding the ``progress`` callback of one run; `where`
+#: is the executor's description, e.g. "2 local workers".
+FlightsBar = Callable[[int, str], AbstractContextManager[Progress | None]]
 DEFAULT_CRATES = Path("generated") / "crates"
 FAILURE_NAME = "failure.json"
 
@@ -272,14 +276,56 @@ def run_campaign(
     )
 
 
+def _no_bar(total: int, where: str) -> AbstractContextManager[Progress | None]:
+    return nullcontext(None)
+
+
+def fly_campaign(
+    campaign: Campaign,
+    out_dir: str | Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    crates_root: str | Path | None = None,
+    force: bool = False,
+    retry_failed: bool = False,
+    keep_worst: int = 10,
+    batch_size: int | None = None,
+    flights_bar: FlightsBar | None = None,
+    build_progress: BuildProgress | None = None,
+) -> CampaignResult:
+    """:func:`run_campaign` on ``workers`` local processes or the Dask cluster at
+    ``scheduler`` (:func:`open_executor`), inside ``flights_bar(flights, executor
+    description)``; the executor is closed afterwards, also on failure. ``crates_root``
+    None: DEFAULT_CRATES."""
+    executor = open_executor(workers, scheduler)
+    try:
+        with (flights_bar or _no_bar)(len(campaign.flights), executor.description) as progress:
+            return run_campaign(
+                campaign,
+                out_dir,
+                executor,
+                DEFAULT_CRATES if crates_root is None else crates_root,
+                force,
+                retry_failed,
+                keep_worst,
+                batch_size,
+                progress,
+                build_progress,
+            )
+    finally:
+        executor.close()
+
+
 __all__ = [
     "DEFAULT_CRATES",
     "FAILURE_NAME",
     "BuildProgress",
     "CampaignResult",
+    "FlightsBar",
     "Progress",
     "batches",
     "build_crates",
+    "fly_campaign",
     "pending_flights",
     "run_campaign",
     "worst_rows",

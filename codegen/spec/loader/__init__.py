@@ -31,7 +31,13 @@ from codegen.spec.loader.api import (
     spec_from_dict,
     validate_spec,
 )
-from codegen.spec.loader.docs import DOCS_BEGIN, DOCS_END, schema_markdown, update_docs
+from codegen.spec.loader.docs import (
+    DOCS_BEGIN,
+    DOCS_END,
+    rewrite_docs,
+    schema_markdown,
+    update_docs,
+)
 from codegen.spec.loader.keys import NAME_PATTERN, SCHEMA, Items, Leaf, Section
 from codegen.spec.loader.values import (
     Bool,
@@ -71,6 +77,7 @@ __all__ = [
     "load_problem_text",
     "load_scenario",
     "load_scenario_text",
+    "rewrite_docs",
     "scenario_from_dict",
     "schema_markdown",
     "spec_from_dict",

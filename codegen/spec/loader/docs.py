@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 from codegen.spec.loader.keys import (
@@ -70,3 +71,12 @@ def update_docs(text: str) -> str:
     """``text`` with the block between the key-table markers replaced by schema_markdown()."""
     start, end = text.index(DOCS_BEGIN), text.index(DOCS_END)
     return text[:start] + DOCS_BEGIN + "\n\n" + schema_markdown() + "\n" + text[end:]
+
+
+def rewrite_docs(path: str | Path) -> Path:
+    """Rewrite the key table between the markers of the Markdown file ``path`` in place
+    (:func:`update_docs`); its path. OSError when it cannot be read or written, ValueError
+    when it has no markers."""
+    p = Path(path)
+    p.write_text(update_docs(p.read_text(encoding="utf-8")), encoding="utf-8")
+    return p
