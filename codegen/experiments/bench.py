@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -374,39 +375,45 @@ def thread_table(rows: Sequence[dict]) -> list[str]:
     return lines
 
 
+def _series(rows: Sequence[dict]) -> list[tuple[str, str, list[dict], list[int]]]:
+    """(configuration label, line style, its rows, their agent counts), one per line drawn."""
+    out = []
+    for config, style in zip(
+        dict.fromkeys(_label(r) for r in rows), ("-", "--", "-.", ":"), strict=False
+    ):
+        rs = [r for r in rows if _label(r) == config]
+        out.append((config, style, rs, [r["agents"] for r in rs]))
+    return out
+
+
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     """Solve time (mean / p99 / max) and violations vs Na, per configuration."""
     from codegen.report.plots import pyplot
 
     plt = pyplot()
-    paths = []
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(
-        dict.fromkeys(_label(r) for r in rows), ("-", "--", "-.", ":"), strict=False
-    ):
-        rs = [r for r in rows if _label(r) == config]
-        na = [r["agents"] for r in rs]
+    for config, style, rs, na in _series(rows):
         for key, marker in (("mean", "o"), ("p99", "s"), ("max", "^")):
             ax.plot(
                 na, [r["solve_ms"][key] for r in rs], style, marker=marker, label=f"{config}: {key}"
             )
     pn = sorted(PAPER_TABLE)
-    ax.plot(
-        pn,
-        [PAPER_TABLE[n][0] for n in pn],
-        ":",
-        color="gray",
-        marker="o",
-        label="paper: mean (other hardware)",
-    )
-    ax.plot(
-        pn,
-        [PAPER_TABLE[n][1] for n in pn],
-        ":",
-        color="black",
-        marker="^",
-        label="paper: max (other hardware)",
-    )
+    for col, color, marker, what in ((0, "gray", "o", "mean"), (1, "black", "^", "max")):
+        ax.plot(
+            pn,
+            [PAPER_TABLE[n][col] for n in pn],
+            ":",
+            color=color,
+            marker=marker,
+            label=f"paper: {what} (other hardware)",
+        )
     ax.axhline(DEADLINE_MS, color="red", lw=0.8, label="Ts = 50 ms")
     ax.set_yscale("log")
     ax.set_xlabel("number of agents Na")
@@ -414,41 +421,22 @@ def plot_bench(rows: Sequence[dict], out: Path) -> list[Path]:
     ax.set_title("Solver time vs number of agents (formation scenario)")
     ax.legend(fontsize=7, ncol=2)
     ax.grid(True, which="both", alpha=0.3)
-    paths.append(out / "bench_time.png")
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths = [_save(plt, fig, out / "bench_time.png")]
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for config, style in zip(
-        dict.fromkeys(_label(r) for r in rows), ("-", "--", "-.", ":"), strict=False
-    ):
-        rs = [r for r in rows if _label(r) == config]
-        na = [r["agents"] for r in rs]
-        ax.plot(
-            na,
-            [r["separation_violation_m"] for r in rs],
-            style,
-            marker="o",
-            label=f"{config}: separation",
-        )
-        ax.plot(
-            na,
-            [r["obstacle_penetration_m"] for r in rs],
-            style,
-            marker="s",
-            label=f"{config}: obstacle",
-        )
+    for config, style, rs, na in _series(rows):
+        for key, marker, what in (
+            ("separation_violation_m", "o", "separation"),
+            ("obstacle_penetration_m", "s", "obstacle"),
+        ):
+            ax.plot(na, [r[key] for r in rs], style, marker=marker, label=f"{config}: {what}")
     ax.axhline(0.01, color="red", lw=0.8, label="target 0.01 m")
     ax.set_xlabel("number of agents Na")
     ax.set_ylabel("max violation [m]")
     ax.set_title("Constraint violation vs number of agents (closed loop, plant noise)")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    paths.append(out / "bench_violation.png")
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out / "bench_violation.png"))
     return paths
 
 

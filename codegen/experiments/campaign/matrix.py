@@ -41,14 +41,16 @@ NO_TIME_LIMIT = "solver.max_time_ms=null"
 # --------------------------------------------------------------------------- parsing
 
 
+def _parts(text: str | None) -> list[str]:
+    """The non-empty items of a comma list, stripped."""
+    return [part.strip() for part in (text or "").split(",") if part.strip()]
+
+
 def parse_int_list(text: str | None, what: str) -> list[int]:
     """``"2-9"``, ``"2,4,6"`` or ``"1-3,7"`` -> sorted distinct ints; ValueError naming
     ``what`` (e.g. ``--agents``) on anything else. ``""`` -> [] (an empty matrix)."""
     out: set[int] = set()
-    for part in (text or "").split(","):
-        part = part.strip()
-        if not part:
-            continue
+    for part in _parts(text):
         m = re.fullmatch(r"(\d+)\s*-\s*(\d+)|(\d+)", part)
         if m is None:
             raise ValueError(
@@ -69,10 +71,7 @@ def parse_scenarios(text: str | None) -> list[str]:
     """``--scenarios`` comma list -> tokens, with ``FAMILY:A-B`` expanded to ``FAMILY:A`` ..
     ``FAMILY:B``. ``problem`` is the problem's own scenario. Order kept, duplicates dropped."""
     out: list[str] = []
-    for part in (text or "").split(","):
-        part = part.strip()
-        if not part:
-            continue
+    for part in _parts(text):
         m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_-]*):(\d+)\s*-\s*(\d+)", part)
         if m is None:
             names = [part]
