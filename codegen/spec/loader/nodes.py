@@ -10,7 +10,7 @@ import difflib
 import math
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import yaml
@@ -86,21 +86,17 @@ _Yaml12Constructor.add_constructor(  # type: ignore[type-var]
 )
 
 
+@dataclass
 class Ctx:
     """Issue collector plus the values other sections depend on."""
 
-    def __init__(
-        self,
-        agents: int | None = None,
-        capacity: int | None = None,
-        separation: SeparationSpec | None = None,
-        obstacles: ObstaclesSpec | None = None,
-    ):
-        self.agents = agents
-        self.capacity = capacity
-        self.separation = separation  # scenario families need these two
-        self.obstacles = obstacles
-        self._issues: list[tuple[tuple[int, int], int, Issue]] = []
+    agents: int | None = None
+    capacity: int | None = None
+    separation: SeparationSpec | None = None  # scenario families need these two
+    obstacles: ObstaclesSpec | None = None
+    _issues: list[tuple[tuple[int, int], int, Issue]] = field(
+        default_factory=list, init=False, repr=False
+    )
 
     def add(self, where: Node | tuple[str, tuple[int, int]], path: str, message: str) -> None:
         loc, order = (where.loc, where.order) if isinstance(where, Node) else where

@@ -22,6 +22,20 @@ class ValueType(abc.ABC):
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
         """The converted value, or BAD after reporting the issue in ctx."""
 
+    @staticmethod
+    def _expect(node: Node, path: str, ctx: Ctx, fits: bool, expected: str) -> bool:
+        """Whether ``node`` is of the kind the type reads (``fits``); if not, reports
+        ``expected <expected>, got ...`` (a bad node was reported when it was read)."""
+        if node.kind == "bad":
+            return False
+        if not fits:
+            ctx.add(node, path, f"expected {expected}, got {describe(node)}")
+        return fits
+
+
+def _is_scalar(node: Node, *tags: str) -> bool:
+    return node.kind == "scalar" and node.tag in tags
+
 
 def _bounds_text(gt: Any, ge: Any, lt: Any, le: Any) -> str:
     parts = [
@@ -32,7 +46,11 @@ def _bounds_text(gt: Any, ge: Any, lt: Any, le: Any) -> str:
     return ", ".join(parts)
 
 
-def _check_bounds(v: float, gt: Any, ge: Any, lt: Any, le: Any) -> str | None:
+def _in_bounds(
+    v: float, bounds: tuple[Any, Any, Any, Any], node: Node, path: str, ctx: Ctx
+) -> bool:
+    """Whether ``v`` keeps the bounds (gt, ge, lt, le); if not, reports the first it breaks."""
+    gt, ge, lt, le = bounds
     for op, bound, ok in (
         (">", gt, lambda: v > gt),
         (">=", ge, lambda: v >= ge),
@@ -40,8 +58,9 @@ def _check_bounds(v: float, gt: Any, ge: Any, lt: Any, le: Any) -> str | None:
         ("<=", le, lambda: v <= le),
     ):
         if bound is not None and not ok():
-            return f"must be {op} {fmt(bound)}, got {fmt(v)}"
-    return None
+            ctx.add(node, path, f"must be {op} {fmt(bound)}, got {fmt(v)}")
+            return False
+    return True
 
 
 class Float(ValueType):
@@ -59,22 +78,13 @@ class Float(ValueType):
         self.name = f"float {b}" if b else "float"
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
+        if not self._expect(node, path, ctx, _is_scalar(node, "int", "float"), "a number"):
             return BAD
-        v: float | None = None
-        if node.kind == "scalar" and node.tag in ("int", "float"):
-            v = float(node.value)
-        if v is None:
-            ctx.add(node, path, f"expected a number, got {describe(node)}")
-            return BAD
+        v = float(node.value)
         if not math.isfinite(v):
             ctx.add(node, path, f"must be finite, got {node.raw}")
             return BAD
-        err = _check_bounds(v, *self.bounds)
-        if err:
-            ctx.add(node, path, err)
-            return BAD
-        return v
+        return v if _in_bounds(v, self.bounds, node, path, ctx) else BAD
 
 
 class Int(ValueType):
@@ -89,16 +99,9 @@ class Int(ValueType):
             self.name = f"int {b}" if b else "int"
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
+        if not self._expect(node, path, ctx, _is_scalar(node, "int"), "an integer"):
             return BAD
-        if not (node.kind == "scalar" and node.tag == "int"):
-            ctx.add(node, path, f"expected an integer, got {describe(node)}")
-            return BAD
-        err = _check_bounds(node.value, *self.bounds)
-        if err:
-            ctx.add(node, path, err)
-            return BAD
-        return int(node.value)
+        return int(node.value) if _in_bounds(node.value, self.bounds, node, path, ctx) else BAD
 
 
 class Str(ValueType):
@@ -109,10 +112,7 @@ class Str(ValueType):
         self.name = f"string matching `{pattern}`" if pattern else "non-empty string"
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
-            return BAD
-        if not (node.kind == "scalar" and node.tag == "str"):
-            ctx.add(node, path, f"expected a string, got {describe(node)}")
+        if not self._expect(node, path, ctx, _is_scalar(node, "str"), "a string"):
             return BAD
         s = node.value
         if self.pattern and not re.fullmatch(self.pattern, s):
@@ -136,10 +136,8 @@ class Choice(ValueType):
         self.name = "one of " + ", ".join(f"`{c}`" for c in choices)
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
-            return BAD
-        if not (node.kind == "scalar" and node.tag == "str"):
-            ctx.add(node, path, f"expected one of {', '.join(self.choices)}, got {describe(node)}")
+        expected = f"one of {', '.join(self.choices)}"
+        if not self._expect(node, path, ctx, _is_scalar(node, "str"), expected):
             return BAD
         if node.value not in self.choices:
             close = difflib.get_close_matches(node.value, self.choices, n=1, cutoff=0.5)
@@ -159,10 +157,8 @@ class IPAddress(ValueType):
     name = "IPv4 or IPv6 address"
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
-            return BAD
-        if node.kind != "scalar" or node.tag == "null":
-            ctx.add(node, path, f"expected an IP address, got {describe(node)}")
+        literal = node.kind == "scalar" and node.tag != "null"
+        if not self._expect(node, path, ctx, literal, "an IP address"):
             return BAD
         try:
             return str(ipaddress.ip_address(node.raw.strip()))
@@ -182,10 +178,7 @@ class Bool(ValueType):
     name = "bool"
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
-            return BAD
-        if not (node.kind == "scalar" and node.tag == "bool"):
-            ctx.add(node, path, f"expected true or false, got {describe(node)}")
+        if not self._expect(node, path, ctx, _is_scalar(node, "bool"), "true or false"):
             return BAD
         return bool(node.value)
 
@@ -210,10 +203,7 @@ class Vec(ValueType):
         self.name = f"{base}[{n}]" + (f", each {bounds}" if bounds else "")
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
-            return BAD
-        if node.kind != "seq":
-            ctx.add(node, path, f"expected a list of {self.n} values, got {describe(node)}")
+        if not self._expect(node, path, ctx, node.kind == "seq", f"a list of {self.n} values"):
             return BAD
         ok = True
         if len(node.value) != self.n:
@@ -243,7 +233,8 @@ class PositionsType(ValueType):
     _generators = {"line": (_parts, _LINE_DEFAULTS), "grid": (_grid_parts, _GRID_DEFAULTS)}
 
     def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
-        if node.kind == "bad":
+        expected = "a list of [x, y, z] positions or a {line: ...} / {grid: ...} generator"
+        if not self._expect(node, path, ctx, node.kind in ("seq", "map"), expected):
             return BAD
         if node.kind == "seq":
             points = [POINT.parse(el, f"{path}[{i}]", ctx) for i, el in enumerate(node.value)]
@@ -258,14 +249,6 @@ class PositionsType(ValueType):
             if ctx.agents is None or any(p is BAD for p in points):
                 return BAD
             return tuple(points)
-        if node.kind != "map":
-            ctx.add(
-                node,
-                path,
-                "expected a list of [x, y, z] positions or a {line: ...} / {grid: ...} "
-                f"generator, got {describe(node)}",
-            )
-            return BAD
         ok = True
         for key, child in node.value.items():
             if key not in self._generators:
