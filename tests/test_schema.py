@@ -32,6 +32,7 @@ from codegen.spec.loader import (
     spec_from_dict,
 )
 from codegen.spec.loader import nodes as N
+from codegen.spec.loader import values as V
 
 PROBLEMS = ROOT / "problems"
 PROBLEM_FILES = sorted(PROBLEMS.glob("*.yaml"))
@@ -80,7 +81,7 @@ def test_schema_has_every_key_with_its_doc():
 
 
 def test_unknown_value_type_is_refused():
-    class Odd(L.ValueType):
+    class Odd(V.ValueType):
         def parse(self, node, path, ctx):
             return node
 
@@ -192,10 +193,10 @@ def _leaf_cases() -> list[tuple[str, Any]]:
         if not isinstance(entry, L.Leaf):
             continue
         out.append((path, {"bogus": 1}))
-        t = entry.type.inner if isinstance(entry.type, L.Nullable) else entry.type
-        vec = t.n if isinstance(t, L.Vec) else None
-        item = t.item if isinstance(t, L.Vec) else t
-        if isinstance(item, (L.Float, L.Int)):
+        t = entry.type.inner if isinstance(entry.type, V.Nullable) else entry.type
+        vec = t.n if isinstance(t, V.Vec) else None
+        item = t.item if isinstance(t, V.Vec) else t
+        if isinstance(item, (V.Float, V.Int)):
             gt, ge, lt, le = item.bounds
             for bad in (gt, None if ge is None else ge - 1, lt, None if le is None else le + 1):
                 if bad is not None:

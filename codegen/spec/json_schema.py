@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from codegen.spec import loader as L
+from codegen.spec.loader import values as V
 from codegen.spec.loader.checks import GENERATED
 from codegen.spec.loader.keys import CHILDREN, field_default, last, section_class
-from codegen.spec.loader.values import POINT
 
 __all__ = [
     "DRAFT",
@@ -57,31 +57,31 @@ def _bounds(gt: Any, ge: Any, lt: Any, le: Any) -> dict[str, Any]:
     return {k: v for k, v in named.items() if v is not None}
 
 
-def value_schema(t: L.ValueType) -> dict[str, Any]:
+def value_schema(t: V.ValueType) -> dict[str, Any]:
     """The JSON Schema of one leaf value type of the loader."""
-    if isinstance(t, L.Nullable):
+    if isinstance(t, V.Nullable):
         return {"anyOf": [{"type": "null"}, value_schema(t.inner)]}
-    if isinstance(t, L.Float):
+    if isinstance(t, V.Float):
         return {"type": "number", **_bounds(*t.bounds)}
-    if isinstance(t, L.Int):
+    if isinstance(t, V.Int):
         return {"type": "integer", **_bounds(*t.bounds)}
-    if isinstance(t, L.Bool):
+    if isinstance(t, V.Bool):
         return {"type": "boolean"}
-    if isinstance(t, L.Choice):
+    if isinstance(t, V.Choice):
         return {"type": "string", "enum": list(t.choices)}
-    if isinstance(t, L.Str):
+    if isinstance(t, V.Str):
         out: dict[str, Any] = {"type": "string", "minLength": 1}
         if t.pattern:
             out["pattern"] = f"^(?:{t.pattern})$"
         return out
-    if isinstance(t, L.IPAddress):
+    if isinstance(t, V.IPAddress):
         return {"type": "string", "anyOf": [{"format": "ipv4"}, {"format": "ipv6"}]}
-    if isinstance(t, L.Vec):
+    if isinstance(t, V.Vec):
         out = {"type": "array", "items": value_schema(t.item), "minItems": t.n, "maxItems": t.n}
         if t.nonzero:
             out["not"] = {"items": {"const": 0}}  # not all zeros
         return out
-    if isinstance(t, L.PositionsType):
+    if isinstance(t, V.PositionsType):
         descriptions = {
             "line": "Agents on a line through `center` along `axis`, `spacing` apart, in agent "
             "order.",
@@ -105,7 +105,7 @@ def value_schema(t: L.ValueType) -> dict[str, Any]:
             "anyOf": [
                 {
                     "type": "array",
-                    "items": value_schema(POINT),
+                    "items": value_schema(V.POINT),
                     "description": "One [x, y, z] per agent (as many as `agents`).",
                 },
                 {

@@ -31,41 +31,16 @@ from codegen.spec.loader.api import (
     spec_from_dict,
     validate_spec,
 )
-from codegen.spec.loader.docs import DOCS_BEGIN, DOCS_END, schema_markdown, update_docs
-from codegen.spec.loader.keys import NAME_PATTERN, SCHEMA, Items, Leaf, Section
-from codegen.spec.loader.values import (
-    Bool,
-    Choice,
-    Float,
-    Int,
-    IPAddress,
-    Nullable,
-    PositionsType,
-    Str,
-    ValueType,
-    Vec,
-)
+from codegen.spec.loader.docs import schema_markdown, update_docs
+from codegen.spec.loader.keys import SCHEMA, Items, Leaf, Section
 
 __all__ = [
-    "DOCS_BEGIN",
-    "DOCS_END",
-    "NAME_PATTERN",
     "SCHEMA",
-    "Bool",
-    "Choice",
-    "Float",
-    "IPAddress",
-    "Int",
     "Issue",
     "Items",
     "Leaf",
-    "Nullable",
-    "PositionsType",
     "ProblemFileError",
     "Section",
-    "Str",
-    "ValueType",
-    "Vec",
     "apply_overrides",
     "load_problem",
     "load_problem_text",
