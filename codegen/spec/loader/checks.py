@@ -4,6 +4,7 @@ a scenario family generating its keys), run per section once its keys are parsed
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -12,20 +13,31 @@ from codegen.spec.loader.keys import last
 from codegen.spec.loader.nodes import Ctx, Node, fmt, is_null
 from codegen.spec.models import GeneratorSpec, ReferenceChange
 
+Check = Callable[[dict[str, Any], dict[str, Node], str, Ctx], bool]
+_HOLDS: dict[str, Callable[[Any, Any], bool]] = {"<": operator.lt, ">=": operator.ge}
 
-def _check_inputs(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
-    lo, hi = values.get("min"), values.get("max")
-    if lo is None or hi is None:
-        return True
-    ok = True
-    blame = entries.get("min") or entries.get("max")
-    for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
-        if a >= b and blame is not None:
-            ctx.add(
-                blame, f"{path}.min[{k}]", f"must be < {path}.max[{k}] ({fmt(b)}), got {fmt(a)}"
-            )
-            ok = False
-    return ok
+
+def _ordered(side: str, op: str) -> Check:
+    """A check that ``side[k] op other[k]`` for each k of the ``min`` and ``max`` vectors of a
+    section (``side``: "min" or "max"), blamed on ``side`` (on the other key if only it was
+    given)."""
+    other = "max" if side == "min" else "min"
+    holds = _HOLDS[op]
+
+    def check(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+        mine, theirs = values.get(side), values.get(other)
+        if mine is None or theirs is None:
+            return True
+        ok = True
+        blame = entries.get(side) or entries.get(other)
+        for k, (a, b) in enumerate(zip(mine, theirs, strict=True)):
+            if not holds(a, b) and blame is not None:
+                message = f"must be {op} {path}.{other}[{k}] ({fmt(b)}), got {fmt(a)}"
+                ctx.add(blame, f"{path}.{side}[{k}]", message)
+                ok = False
+        return ok
+
+    return check
 
 
 def _number(node: Node | None) -> float | None:
@@ -148,21 +160,6 @@ def _check_family(values: dict[str, Any], entries: dict[str, Node], path: str, c
     return not issues
 
 
-def _check_wind(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
-    lo, hi = values.get("min"), values.get("max")
-    if lo is None or hi is None:
-        return True
-    ok = True
-    blame = entries.get("max") or entries.get("min")
-    for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
-        if b < a and blame is not None:
-            ctx.add(
-                blame, f"{path}.max[{k}]", f"must be >= {path}.min[{k}] ({fmt(a)}), got {fmt(b)}"
-            )
-            ok = False
-    return ok
-
-
 def _check_separation(
     values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx
 ) -> bool:
@@ -178,10 +175,10 @@ def _check_separation(
     return False
 
 
-CHECKS: dict[str, Callable[[dict[str, Any], dict[str, Node], str, Ctx], bool]] = {
-    "inputs": _check_inputs,
+CHECKS: dict[str, Check] = {
+    "inputs": _ordered("min", "<"),
     "separation": _check_separation,
-    "scenario.plant.wind": _check_wind,
+    "scenario.plant.wind": _ordered("max", ">="),
     "scenario": _check_scenario,
     "scenario.generator.random": _check_family,
     "scenario.generator.swap": _check_family,
