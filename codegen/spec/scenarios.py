@@ -156,6 +156,22 @@ def _radii_text(cylinders: Sequence[Cylinder]) -> str:
     return f"{_plural(len(cylinders), 'cylinder')} (r {radii} m)"
 
 
+def _layout(
+    start: Positions,
+    targets: Positions,
+    cylinders: Sequence[Cylinder],
+    duration: float | None,
+    leg: float,
+    what: str,
+    *notes: str,
+) -> Layout:
+    """The layout, its duration the knob's or enough for the longest ``leg``; its description
+    says what it is, its cylinders, the ``notes`` and the duration."""
+    seconds = _auto_duration(duration, leg)
+    text = "; ".join([what, _radii_text(cylinders), *notes, f"{_g(seconds)} s"])
+    return Layout(start, targets, tuple(cylinders), seconds, text)
+
+
 def knob_issues(family: str, knobs: Mapping[str, Any]) -> list[tuple[str, str]]:
     """Problems of a family's knobs alone, as (knob name, message): every [min, max] ordered."""
     out = []
@@ -253,13 +269,11 @@ def _random_layout(
         if len(sets) == 2:
             start, targets = tuple(sets[0]), tuple(sets[1])
             leg = max(math.dist(a, b) for a, b in zip(start, targets, strict=True))
-            duration = _auto_duration(k.duration, leg)
-            text = (
+            what = (
                 f"random:{seed}: {_plural(agents, 'agent')} between random points in "
-                f"{area}, z [{_g(a0)}, {_g(a1)}] m, at least {_g(s)} m apart; "
-                f"{_radii_text(cyls)}; longest leg {leg:.1f} m; {_g(duration)} s"
+                f"{area}, z [{_g(a0)}, {_g(a1)}] m, at least {_g(s)} m apart"
             )
-            return Layout(start, targets, tuple(cyls), duration, text)
+            return _layout(start, targets, cyls, k.duration, leg, what, f"longest leg {leg:.1f} m")
     raise ScenarioError(
         "generator.random",
         f"could not place {_plural(agents, 'agent')} at "
@@ -295,13 +309,12 @@ def _swap_layout(
     start = tuple((x, y, z) for (x, y), z in zip(ring, levels, strict=True))
     targets = tuple((_mm(-x), _mm(-y), z) for x, y, z in start)
     cyls = _swap_cylinders(rng, k, obs.capacity, radius, start + targets, seed)
-    duration = _auto_duration(k.duration, 2 * radius)
-    text = (
+    what = (
         f"swap:{seed}: {_plural(agents, 'agent')} fly to their antipodes across a circle of "
         f"radius {_g(radius)} m on two levels, z {_g(low)} m ({agents - n_high}) and "
-        f"{_g(high)} m ({n_high}), dz {_g(dz)} m; {_radii_text(cyls)}; {_g(duration)} s"
+        f"{_g(high)} m ({n_high}), dz {_g(dz)} m"
     )
-    return Layout(start, targets, tuple(cyls), duration, text)
+    return _layout(start, targets, cyls, k.duration, 2 * radius, what)
 
 
 def _swap_ring(
