@@ -17,6 +17,9 @@ from codegen.spec.models import ProblemSpec
 from codegen.verify.metrics import obstacle_clearance, pair_distances
 
 DPI = 120
+#: the horizontal lines of a bound the flight must keep and of a solver setting
+_BOUND = {"color": "r", "ls": "--", "lw": 1}
+_SETTING = {"color": "0.5", "ls": ":", "lw": 1}
 
 
 def pyplot() -> Any:
@@ -226,7 +229,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         ax.plot(log.t, dist.min(axis=1), color="k", lw=1.8, label="min over pairs")
     ax.axhline(r_s, color="r", lw=1.5, label=f"r_safety = {r_s:g} m")
     if margin > 0:
-        ax.axhline(r_s + margin, color="r", ls="--", lw=1, label=f"planned {r_s + margin:g} m")
+        ax.axhline(r_s + margin, **_BOUND, label=f"planned {r_s + margin:g} m")
     ax.set_ylim(0, max(2.0, 3 * r_s))
     ax.set_ylabel("horizontal distance (m)")
     ax.set_title(_title(log, "pairwise distances"))
@@ -240,13 +243,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=f"agent {i}")
         ax.axhline(0, color="r", lw=1.5, label="cylinder surface")
         if spec.obstacles.margin > 0:
-            ax.axhline(
-                spec.obstacles.margin,
-                color="r",
-                ls="--",
-                lw=1,
-                label=f"margin {spec.obstacles.margin:g} m",
-            )
+            ax.axhline(spec.obstacles.margin, **_BOUND, label=f"margin {spec.obstacles.margin:g} m")
         ax.set_ylim(-0.1, 1.5)
         ax.set_ylabel("clearance to nearest\ncylinder (m)")
         ax.grid(alpha=0.3)
@@ -285,25 +282,16 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.legend(loc="upper right", fontsize=8, title=stats if st.size else None, title_fontsize=8)
     ax = axes[1]
     ax.step(t, log.outer_iterations, where="post", lw=0.9, color="C2")
-    ax.axhline(
-        log.crate.get("solver", {}).get("max_outer_iterations", spec.solver.max_outer_iterations),
-        color="0.5",
-        ls=":",
-        lw=1,
-        label="max",
-    )
+    built = log.crate.get("solver", {})  # the settings the crate was built with
+    max_outer = built.get("max_outer_iterations", spec.solver.max_outer_iterations)
+    ax.axhline(max_outer, **_SETTING, label="max")
     ax.set_ylabel("outer\niterations")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[2]
     ax.semilogy(t, np.maximum(log.f_inf, 1e-12), lw=0.9, color="C3")
-    ax.axhline(
-        spec.solver.infeasibility_tolerance,
-        color="0.5",
-        ls=":",
-        lw=1,
-        label=f"tolerance {spec.solver.infeasibility_tolerance:g}",
-    )
+    tol = spec.solver.infeasibility_tolerance
+    ax.axhline(tol, **_SETTING, label=f"tolerance {tol:g}")
     ax.set_ylim(bottom=1e-9)
     ax.set_ylabel("||F(z)||_inf")
     ax.set_xlabel("time (s)")
@@ -323,8 +311,8 @@ def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         for i in range(log.agents):
             ax.step(t, log.u[:, i, k], where="post", color=cols[i], lw=0.9, label=f"agent {i}")
         lo, hi = spec.inputs.min[k], spec.inputs.max[k]
-        ax.axhline(lo, color="r", ls="--", lw=1, label="bounds")
-        ax.axhline(hi, color="r", ls="--", lw=1)
+        ax.axhline(lo, **_BOUND, label="bounds")
+        ax.axhline(hi, **_BOUND)
         pad = 0.08 * (hi - lo)
         ax.set_ylim(lo - pad, hi + pad)
         ax.set_ylabel(names[k])
