@@ -144,6 +144,22 @@ def test_controller_flies_the_plan_recovers_and_guesses():
     assert ctl.plan.fallback_steps == 2 and ctl.recoveries == 2 and not ctl.lost
 
 
+def test_controller_solves_in_the_problems_terms():
+    """solve() sends the p that the solver packs from the same terms, at the step it is given."""
+    t = FlakyTransport()
+    sv = Solver(t, manifest=_manifest())
+    ctl = C.ResilientController(sv)
+    x0 = np.arange(NA * 8, dtype=float).reshape(NA, 8) / 10
+    u_prev, x_ref = np.full((NA, 3), 0.5), x0[:, :3] + 1
+    obs, d = [(1.0, 2.0, 0.0, 0.5, 3.0)], np.full((NA, 3), 0.25)
+    step = ctl.solve(x0, u_prev, x_ref, obs, disturbance=d, step=5)
+    assert step.step == 5 and not step.recovered
+    p = sv.pack_parameter(x0, u_prev, x_ref, obs, d)
+    assert t.runs[0]["parameter"] == list(p) and p.any()
+    with pytest.raises(ValueError, match="x0"):
+        ctl.solve(x0[:1], u_prev, x_ref)
+
+
 def test_controller_non_finite_answer_flies_the_plan_without_recovery():
     t = FlakyTransport(nan={1})
     ctl = C.ResilientController(Solver(t, manifest=_manifest()))

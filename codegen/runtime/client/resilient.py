@@ -155,19 +155,10 @@ class ResilientController:
         """True while the solver is unreachable (recovery failed or disabled)."""
         return self._lost is not None
 
-    def solve(
-        self,
-        x0: Any,
-        u_prev: Any,
-        x_ref: Any,
-        obstacles: Any = None,
-        *,
-        disturbance: Any = None,
-        step: int | None = None,
-    ) -> ControlStep:
-        """One step in the problem's terms (:meth:`Solver.solve`)."""
-        p = self.solver.pack_parameter(x0, u_prev, x_ref, obstacles, disturbance)
-        return self.solve_raw(p, step)
+    def solve(self, *terms: Any, step: int | None = None, **named: Any) -> ControlStep:
+        """One step in the problem's terms: x0, u_prev, x_ref, obstacles and disturbance, as
+        :meth:`Solver.pack_parameter` takes them."""
+        return self.solve_raw(self.solver.pack_parameter(*terms, **named), step)
 
     def solve_raw(self, p: Any, step: int | None = None) -> ControlStep:
         """One step with the flat parameter p; `step` None: one more than the last call's."""
