@@ -9,6 +9,7 @@ import socket
 import subprocess
 import threading
 import time
+from dataclasses import KW_ONLY, dataclass
 from typing import Protocol
 
 from .errors import SolverConnectionError, SolverTimeoutError
@@ -43,6 +44,7 @@ class _Stale(Exception):
     """The connection closed before any byte of the answer arrived."""
 
 
+@dataclass(eq=False, repr=False)
 class TcpTransport:
     """One persistent TCP connection (TCP_NODELAY), one JSON line per answer.
 
@@ -56,20 +58,17 @@ class TcpTransport:
     name = "tcp"
     mode = "persistent"
 
-    def __init__(
-        self,
-        host: str,
-        port: int,
-        *,
-        token: str | None = None,
-        timeout: float = DEFAULT_TIMEOUT,
-        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
-        server: ServerProcess | None = None,
-    ):
-        self.host, self.port = host, int(port)
-        self.token, self.timeout = token, float(timeout)
-        self.max_response_bytes = int(max_response_bytes)
-        self.server = server
+    host: str
+    port: int
+    _: KW_ONLY
+    token: str | None = None
+    timeout: float = DEFAULT_TIMEOUT
+    max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES
+    server: ServerProcess | None = None
+
+    def __post_init__(self) -> None:
+        self.port, self.timeout = int(self.port), float(self.timeout)
+        self.max_response_bytes = int(self.max_response_bytes)
         self._sock: socket.socket | None = None
         self._buf = bytearray()
         self._lock = threading.Lock()
