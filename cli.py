@@ -958,9 +958,10 @@ def audit_cmd(paths: tuple[str, ...], every: int, tolerance: float | None) -> No
 @click.option("--token", default=None, help="Require this token (or set CNMPC_SERVER_TOKEN).")
 def serve_cmd(crate_dir: str, ip: str | None, port: int | None, token: str | None) -> None:
     """Run CRATE_DIR's TCP server in the foreground (Ctrl-C stops it)."""
+    from codegen.runtime.client import server_command
     from codegen.runtime.serve import serve
 
-    raise SystemExit(serve(crate_dir, ip, port, token))
+    raise SystemExit(serve(*server_command(crate_dir, ip, port, token)))
 
 
 if __name__ == "__main__":

@@ -37,7 +37,6 @@ from conftest_server import (  # noqa: E402
 from codegen.backend.manifest import Manifest  # noqa: E402
 from codegen.backend.render import CLIENT_PACKAGE, client_files  # noqa: E402
 from codegen.runtime import client as C  # noqa: E402
-from codegen.runtime.serve import serve  # noqa: E402
 from codegen.spec.layout import Layout  # noqa: E402
 
 pytest_plugins = ["conftest_server"]
@@ -662,8 +661,10 @@ def test_vendored_client_runs_without_numpy(crate4, layout4):
 
 # -- serve ------------------------------------------------------------------------------------
 SERVE_SCRIPT = (
-    "import sys; from codegen.runtime.serve import serve; "
-    "sys.exit(serve(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, sys.argv[3:]))"
+    "import sys; from codegen.runtime.client import server_command; "
+    "from codegen.runtime.serve import serve; "
+    "sys.exit(serve(*server_command(sys.argv[1], '127.0.0.1', 0, sys.argv[2] or None, "
+    "sys.argv[3:])))"
 )
 
 
@@ -711,7 +712,7 @@ def test_serve_returns_the_exit_status(crate4, tmp_path):
     )
     assert bad.returncode == 2 and "--bogus" in bad.stderr
     with pytest.raises(FileNotFoundError, match="cnmpc-gen build"):
-        serve(tmp_path)
+        C.server_command(tmp_path)
 
 
 # -- figures ----------------------------------------------------------------------------------

@@ -2,34 +2,20 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import threading
-from collections.abc import Sequence
-from pathlib import Path
-
-from codegen.runtime.client import server_command
 
 FORWARDED = (signal.SIGINT, signal.SIGTERM)
 
 
-def serve(
-    crate_dir: str | os.PathLike,
-    ip: str | None = None,
-    port: int | None = None,
-    token: str | None = None,
-    args: Sequence[str] = (),
-) -> int:
-    """Run CRATE_DIR's server binary until it exits; returns its exit status.
+def serve(argv: list[str], env: dict[str, str]) -> int:
+    """Run a crate's server command (argv and environment, from the client's
+    :func:`~codegen.runtime.client.server_command`) until it exits; returns its exit status.
 
-    Never compiles: a missing build raises FileNotFoundError naming the build command.
-    None keeps the build's default (problem file `server:` section). The token is passed in
-    the environment (CNMPC_SERVER_TOKEN), not on the command line. SIGINT / SIGTERM received
-    here are forwarded to the server; a server stopped that way (or by a Kill request) gives
-    0, a server dying of another signal 128 + its number.
+    SIGINT / SIGTERM received here are forwarded to the server; a server stopped that way (or
+    by a Kill request) gives 0, a server dying of another signal 128 + its number.
     """
-    argv, env = server_command(Path(crate_dir), ip, port, token, args)
     proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL)
     forwarded: list[int] = []
 
