@@ -719,7 +719,7 @@ def campaign_cmd(
         click.echo(f"report: {write_report(out, worst)}")
         return
     from codegen.experiments.campaign.matrix import plan_campaign
-    from codegen.experiments.campaign.run import fly_campaign
+    from codegen.experiments.campaign.run import RunOptions, fly_campaign
 
     camp = plan_campaign(
         problem,
@@ -742,10 +742,7 @@ def campaign_cmd(
         workers,
         scheduler,
         crates or None,
-        force,
-        retry_failed,
-        worst,
-        batch_size,
+        RunOptions(force, retry_failed, worst, batch_size),
         _flights_bar,
         _campaign_crate_built,
     )
@@ -897,9 +894,10 @@ def _audit_written(run: RunAudit) -> None:
 @click.option("--token", default=None, help="Require this token (or set CNMPC_SERVER_TOKEN).")
 def serve_cmd(crate_dir: str, ip: str | None, port: int | None, token: str | None) -> None:
     """Run CRATE_DIR's TCP server in the foreground (Ctrl-C stops it)."""
+    from codegen.runtime.client import server_command
     from codegen.runtime.serve import serve
 
-    raise SystemExit(serve(crate_dir, ip, port, token))
+    raise SystemExit(serve(*server_command(crate_dir, ip, port, token)))
 
 
 if __name__ == "__main__":

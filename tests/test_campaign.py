@@ -176,9 +176,11 @@ def test_fly_campaign_runs_inside_its_bar_and_always_closes_the_executor(monkeyp
         events.append(("open", workers, scheduler))
         return FakeExecutor()
 
-    def fake_run(camp, out, ex, crates, force, retry, worst, size, progress, built):
-        events.append(("run", out, type(ex).__name__, crates, force, retry, worst, size))
-        if force:
+    def fake_run(camp, out, ex, crates, options, progress, built):
+        o = options
+        flags = (o.force, o.retry_failed, o.keep_worst, o.batch_size)
+        events.append(("run", out, type(ex).__name__, crates, *flags))
+        if o.force:
             raise KeyboardInterrupt
         progress(1, 0, len(camp.flights))
         built(1, 1, tmp_path, 0.5, True)
@@ -193,7 +195,8 @@ def test_fly_campaign_runs_inside_its_bar_and_always_closes_the_executor(monkeyp
         return contextlib.nullcontext(lambda *a: events.append(("progress", *a)))
 
     built = lambda *a: events.append(("built", *a))  # noqa: E731
-    res = run_mod.fly_campaign(camp, "out", 2, None, None, False, True, 4, 8, bar, built)
+    options = run_mod.RunOptions(False, True, 4, 8)
+    res = run_mod.fly_campaign(camp, "out", 2, None, None, options, bar, built)
     assert res == "result"
     assert events == [
         ("open", 2, None),
@@ -205,7 +208,9 @@ def test_fly_campaign_runs_inside_its_bar_and_always_closes_the_executor(monkeyp
     ]
     events.clear()
     with pytest.raises(KeyboardInterrupt):
-        run_mod.fly_campaign(camp, "out", None, "tcp://x:1", "crates", True, flights_bar=bar)
+        run_mod.fly_campaign(
+            camp, "out", None, "tcp://x:1", "crates", run_mod.RunOptions(True), flights_bar=bar
+        )
     assert events[0] == ("open", None, "tcp://x:1") and events[-1] == ("close",)
     assert events[2][3] == "crates"
 

@@ -177,22 +177,32 @@ def _lost(batch: list[Flight], problem: str, err: BaseException) -> list[FlightR
     return out
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How a campaign is flown: which flights (all with ``force``, failed rows again with
+    ``retry_failed``), how many worst logs are kept, and the flights per task (None: auto)."""
+
+    force: bool = False
+    retry_failed: bool = False
+    keep_worst: int = 10
+    batch_size: int | None = None
+
+
 def run_campaign(
     campaign: Campaign,
     out_dir: str | Path,
     executor: Executor,
     crates_root: str | Path = DEFAULT_CRATES,
-    force: bool = False,
-    retry_failed: bool = False,
-    keep_worst: int = 10,
-    batch_size: int | None = None,
+    options: RunOptions = RunOptions(),
     progress: Progress | None = None,
     build_progress: BuildProgress | None = None,
 ) -> CampaignResult:
-    """Fly the campaign's missing flights (all with ``force``) on ``executor`` into
+    """Fly the campaign's missing flights (all with ``options.force``) on ``executor`` into
     ``out_dir``; see the module docstring. Ctrl-C keeps every finished batch (and the worst
     logs so far)."""
     out_dir = Path(out_dir)
+    force, retry_failed = options.force, options.retry_failed
+    keep_worst, batch_size = options.keep_worst, options.batch_size
     todo = pending_flights(campaign, out_dir, force, retry_failed)
     crates = build_crates(campaign, todo, crates_root, build_progress)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -286,10 +296,7 @@ def fly_campaign(
     workers: int | None = None,
     scheduler: str | None = None,
     crates_root: str | Path | None = None,
-    force: bool = False,
-    retry_failed: bool = False,
-    keep_worst: int = 10,
-    batch_size: int | None = None,
+    options: RunOptions = RunOptions(),
     flights_bar: FlightsBar | None = None,
     build_progress: BuildProgress | None = None,
 ) -> CampaignResult:
@@ -305,10 +312,7 @@ def fly_campaign(
                 out_dir,
                 executor,
                 DEFAULT_CRATES if crates_root is None else crates_root,
-                force,
-                retry_failed,
-                keep_worst,
-                batch_size,
+                options,
                 progress,
                 build_progress,
             )
@@ -323,6 +327,7 @@ __all__ = [
     "CampaignResult",
     "FlightsBar",
     "Progress",
+    "RunOptions",
     "batches",
     "build_crates",
     "fly_campaign",
