@@ -1,1 +1,1 @@
-"""Templates of cnmpc-gen (package data): the Rust crate and the Python client."""
+"""Templates of cnmpc-gen (package data): the Rust crate and the replay page."""
