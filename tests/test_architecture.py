@@ -245,6 +245,9 @@ def test_pyproject_packages_list_every_python_package_and_template_folder():
 #: counted apart), in physical lines as `wc -l` counts them.
 MAX_MODULE_LINES = 600
 MAX_PACKAGE_LINES = 2500
+#: Longest function of codegen/ and cli.py (def line to last line): a longer one holds several
+#: steps, each of which deserves a name.
+MAX_FUNCTION_LINES = 100
 #: The module list of docs/architecture.md (see _documented_paths).
 ARCHITECTURE_DOC = ROOT / "docs" / "architecture.md"
 
@@ -256,6 +259,17 @@ def _lines(path: Path) -> int:
 def test_no_module_over_the_size_limit():
     big = {n: _lines(p) for n, p in _sources().items() if _lines(p) > MAX_MODULE_LINES}
     assert not big, f"modules over {MAX_MODULE_LINES} lines (split them by job): {big}"
+
+
+def test_no_function_over_the_size_limit():
+    long = []
+    for path in [*_sources().values(), ROOT / "cli.py"]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = (node.end_lineno or node.lineno) - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them):\n" + "\n".join(long)
 
 
 def test_no_package_over_the_size_limit():
