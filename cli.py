@@ -458,12 +458,10 @@ def _fly(
     else:
         from codegen.verify.ipopt_controller import IpoptTransport
 
-        margins = (
-            {"separation_margin": None, "obstacle_margin": spec.obstacles.margin}
-            if baseline_margins
-            else {}
-        )
-        t = IpoptTransport(spec, **margins)
+        if baseline_margins:
+            t = IpoptTransport(spec, separation_margin=None, obstacle_margin=spec.obstacles.margin)
+        else:
+            t = IpoptTransport(spec)
         with (
             Solver(t, manifest=t.manifest()) as solver,
             _step_bar(f"{spec.name} (IPOPT)", k) as bar,

@@ -5,10 +5,18 @@ in two tiers: those marked `crate` build or run a crate (cargo); the rest, the u
 (`-m "not crate"`), must not: a guard makes any build() in them fail with a clear message.
 A test gets the `crate` marker automatically when it uses a crate fixture (directly or
 through other fixtures); tests that build by themselves carry `pytest.mark.crate`.
+The run fails when the suite leaves a process behind (`_no_process_left_behind`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+import sys
+from multiprocessing import forkserver, resource_tracker
+
+import psutil
 import pytest
 from support.crates import PROBLEMS, ROOT, CrateCache, cache_for
 
@@ -77,6 +85,77 @@ def crates(crate_cache):
 def accurate():
     """The ACCURATE overrides (see above)."""
     return ACCURATE
+
+
+#: prctl option: orphaned descendants are reparented to this process instead of init, so the
+#: session-end check also sees what a killed child process left running (Linux only).
+PR_SET_CHILD_SUBREAPER = 36
+#: Seconds a process still shutting down at session end gets before it counts as left behind.
+LEFTOVER_GRACE_S = 5.0
+
+
+def become_subreaper() -> None:
+    """Make orphaned descendants this process's children (see PR_SET_CHILD_SUBREAPER)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+
+
+def _own_helpers() -> set[int]:
+    """multiprocessing's forkserver and resource tracker of this process: they end with it
+    (their own children, e.g. pool workers, are not exempt)."""
+    pids = (forkserver._forkserver._forkserver_pid, resource_tracker._resource_tracker._pid)
+    return {p for p in pids if p}
+
+
+def _running_descendants() -> list[psutil.Process]:
+    """Descendants of this process still running; zombies among its children are reaped."""
+    helpers = _own_helpers()
+    out = []
+    for proc in psutil.Process().children(recursive=True):
+        try:
+            if proc.status() == psutil.STATUS_ZOMBIE:
+                with contextlib.suppress(ChildProcessError):  # a grandchild's: not ours
+                    os.waitpid(proc.pid, os.WNOHANG)
+                continue
+        except psutil.NoSuchProcess:
+            continue
+        if proc.pid not in helpers:
+            out.append(proc)
+    return out
+
+
+def leftover_processes(grace_s: float = LEFTOVER_GRACE_S) -> list[psutil.Process]:
+    """The descendants still running after `grace_s` seconds for those shutting down."""
+    procs = _running_descendants()
+    if procs:
+        psutil.wait_procs(procs, timeout=grace_s)
+        procs = _running_descendants()
+    return procs
+
+
+def _describe(proc: psutil.Process) -> str:
+    try:
+        return f"pid {proc.pid} (parent {proc.ppid()}): {' '.join(proc.cmdline())[:300]}"
+    except psutil.Error:
+        return f"pid {proc.pid}: ended while listed"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_process_left_behind():
+    """Fails the run when processes started by the suite still run at its end: lists them,
+    then stops them."""
+    become_subreaper()
+    yield
+    left = leftover_processes()
+    if not left:
+        return
+    listing = "\n".join(_describe(p) for p in left)
+    for proc in left:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
+    psutil.wait_procs(left, timeout=5)
+    _running_descendants()  # reaps the zombies of the killed
+    pytest.fail(f"the test suite left {len(left)} process(es) running:\n{listing}", pytrace=False)
 
 
 __all__ = ["ACCURATE", "PROBLEMS", "ROOT"]

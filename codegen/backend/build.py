@@ -31,7 +31,7 @@ from codegen.backend.manifest import (
     read_manifest,
 )
 from codegen.backend.render import crate_name, render_crate, symbol_prefix, templates_digest
-from codegen.backend.toolchain import CrossToolchain, cross_toolchain
+from codegen.backend.toolchain import RUST_MIN_VERSION, CrossToolchain, cross_toolchain
 from codegen.errors import BuildError
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.kernels import build_kernels
@@ -57,7 +57,8 @@ def rustc_version() -> str:
         out = subprocess.run(["rustc", "--version"], capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError) as e:
         raise BuildError(
-            "rustc not found: install Rust (cargo and rustc >= 1.70) to build the generated crate"
+            f"rustc not found: install Rust (cargo and rustc >= {RUST_MIN_VERSION}) to build the "
+            "generated crate"
         ) from e
     return out.stdout.strip()
 

@@ -15,6 +15,7 @@ import jinja2
 
 from codegen import __version__
 from codegen.backend.c_code import CSource
+from codegen.backend.toolchain import RUST_MIN_VERSION
 from codegen.spec.layout import Layout
 from codegen.spec.models import AUTO_THREADS_MIN_AGENTS, ProblemSpec
 from codegen.symbolic.kernels import KERNEL_NAMES
@@ -114,6 +115,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "crate_name": crate_name(spec),
         "problem_hash": problem_hash,
         "generator_version": __version__,
+        "rust_version": RUST_MIN_VERSION,
         "agents": spec.agents,
         "horizon": spec.horizon.N,
         "capacity": spec.obstacles.capacity,

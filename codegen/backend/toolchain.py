@@ -22,6 +22,11 @@ from pathlib import Path
 
 from codegen.errors import CrossTargetError
 
+#: The oldest rustc and cargo the generated crate builds with: its Cargo.toml's `rust-version`,
+#: the README's Requirements line and .ci/run's version check (tests/test_ci.py compares them).
+#: 1.85 is Debian's rustc-web, which CI cross-builds with.
+RUST_MIN_VERSION = "1.85"
+
 #: Where Debian's rustc-web and cargo-web live (not first on PATH when rustup is installed).
 DEBIAN_RUSTC = "/usr/bin/rustc"
 

@@ -14,10 +14,12 @@ scheduler only calls :meth:`Executor.submit`, :meth:`Executor.wait_first`,
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
 import threading
 from collections.abc import Callable, Iterable
+from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
 
@@ -46,10 +48,19 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
-def _single_thread() -> None:
-    """Worker initializer: one BLAS/OpenMP thread per worker (one solver thread per flight)."""
+def _single_thread(alive: Connection) -> None:
+    """Worker initializer: one BLAS/OpenMP thread per worker (one solver thread per flight),
+    and an exit as soon as the campaign process is gone (``alive``, the read end of its pipe,
+    reaches its end): a killed campaign otherwise leaves workers waiting for tasks forever."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    threading.Thread(target=_exit_when_closed, args=(alive,), daemon=True).start()
+
+
+def _exit_when_closed(alive: Connection) -> None:
+    with contextlib.suppress(EOFError):
+        alive.recv()  # nothing is ever sent: returns only at the pipe's end
+    os._exit(1)
 
 
 class LocalExecutor:
@@ -68,13 +79,17 @@ class LocalExecutor:
         if self._ctx.get_start_method() == "forkserver":
             self._ctx.set_forkserver_preload(["codegen.sim.campaign.flight"])
         self._pool: cf.ProcessPoolExecutor | None = None
+        self._alive, self._alive_w = self._ctx.Pipe(duplex=False)  # this process holds _alive_w
 
     def _get_pool(self) -> cf.ProcessPoolExecutor:
         if self._pool is None or getattr(self._pool, "_broken", False):
             if self._pool is not None:
                 self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = cf.ProcessPoolExecutor(
-                self.slots, mp_context=self._ctx, initializer=_single_thread
+                self.slots,
+                mp_context=self._ctx,
+                initializer=_single_thread,
+                initargs=(self._alive,),
             )
         return self._pool
 
@@ -92,6 +107,8 @@ class LocalExecutor:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._alive.close()
+        self._alive_w.close()
 
 
 class DaskExecutor:

@@ -78,7 +78,7 @@ impl Backoff {
     /// One wait; returns true once the spin is over (time to park).
     fn wait(&mut self) -> bool {
         self.polls = self.polls.wrapping_add(1);
-        if !self.polls.is_multiple_of(64) {
+        if self.polls % 64 != 0 {
             std::hint::spin_loop();
             return false;
         }
@@ -364,7 +364,7 @@ mod tests {
                 s.spawn(|| {
                     for _ in 0..50 {
                         pool.lock().unwrap().run(&|lane| {
-                            if lane == 1 && n.load(Ordering::Relaxed).is_multiple_of(7) {
+                            if lane == 1 && n.load(Ordering::Relaxed) % 7 == 0 {
                                 thread::sleep(SPIN * 4);
                             }
                             n.fetch_add(1, Ordering::Relaxed);
