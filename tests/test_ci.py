@@ -83,18 +83,23 @@ def readme_commands() -> list[str]:
 # ----------------------------------------------------------------------------------- the lock
 
 
-def test_the_lock_pins_every_installed_distribution():
-    lock = pins(LOCK)
+def test_the_running_env_is_exactly_the_lock_or_the_floors():
+    """Every distribution installed here (the project and INSTALLER aside) is pinned at its
+    version by the lock, or, in .ci/run's floors step, by the floors; nothing pinned is
+    missing."""
     project = canonicalize_name(pyproject()["project"]["name"])
     installed = {canonicalize_name(d.metadata["Name"]): d.version for d in md.distributions()}
     installed.pop(project)
-    wrong = {
-        n: (v, lock.get(n)) for n, v in installed.items() if n not in INSTALLER and lock.get(n) != v
-    }
-    assert not wrong, f"installed version vs lock (refresh .ci/constraints.txt: README): {wrong}"
-    stale = set(lock) - set(installed) - INSTALLER
-    assert not stale, f"pinned in the lock but not installed by the dev install: {stale}"
-    assert set(lock) >= INSTALLER, "the lock pins pip, setuptools and wheel too"
+    diffs = {}
+    for path in (LOCK, FLOORS):
+        pinned = pins(path)
+        assert set(pinned) >= INSTALLER, f"{path.name} pins pip, setuptools and wheel too"
+        wrong = {n: (v, pinned.get(n)) for n, v in installed.items() if pinned.get(n) != v}
+        wrong.update({n: (None, pinned[n]) for n in set(pinned) - set(installed)})
+        diffs[path.name] = {n: d for n, d in wrong.items() if n not in INSTALLER}
+    assert not all(diffs.values()), (
+        f"installed vs pinned version (refresh the pinned files: README): {diffs}"
+    )
 
 
 def test_the_lock_keeps_the_type_checker_at_2_5_or_newer():

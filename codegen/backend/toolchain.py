@@ -24,7 +24,8 @@ from codegen.errors import CrossTargetError
 
 #: The oldest rustc and cargo the generated crate builds with: its Cargo.toml's `rust-version`,
 #: the README's Requirements line and .ci/run's version check (tests/test_ci.py compares them).
-#: 1.85 is Debian's rustc-web, which CI cross-builds with.
+#: All its targets build with 1.85 (Debian bookworm's rustc-web 1.85); clippy's incompatible_msrv
+#: finds no standard-library item newer than 1.77, but no compiler between was tried.
 RUST_MIN_VERSION = "1.85"
 
 #: Where Debian's rustc-web and cargo-web live (not first on PATH when rustup is installed).
