@@ -195,7 +195,7 @@ def _cargo_view() -> dict:
 WORKER_THEN_KILLED = textwrap.dedent(
     """
     import os, signal
-    from codegen.sim.campaign.executor import LocalExecutor
+    from codegen.experiments.campaign.executor import LocalExecutor
     ex = LocalExecutor(1)
     print(ex.submit(os.getpid).result(), flush=True)
     os.kill(os.getpid(), signal.SIGKILL)
@@ -237,7 +237,7 @@ LEAKS = {
     ),
 }
 NO_LEAK = (
-    "from codegen.sim.campaign.executor import LocalExecutor\n"
+    "from codegen.experiments.campaign.executor import LocalExecutor\n"
     "    ex = LocalExecutor(1)\n"
     "    assert ex.submit(os.getpid).result() != os.getpid()\n"
     "    ex.close()\n"
