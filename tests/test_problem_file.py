@@ -610,7 +610,7 @@ def test_keys_write_docs_rewrites_the_table_between_the_markers(tmp_path):
     from click.testing import CliRunner
 
     from cli import main
-    from codegen.spec.loader import DOCS_BEGIN, DOCS_END
+    from codegen.spec.loader.docs import DOCS_BEGIN, DOCS_END
 
     doc = tmp_path / "keys.md"
     doc.write_text(f"# Keys\n\n{DOCS_BEGIN}\nstale\n{DOCS_END}\nafter\n")
