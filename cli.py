@@ -20,6 +20,7 @@ from codegen import __version__
 from codegen.errors import BuildError, ProblemFileError, TransportUnavailable
 from codegen.experiments import BENCH_SCENARIOS
 from codegen.runtime.client import FallbackExhaustedError
+from codegen.sim.controllers import BOTH, CONTROLLERS
 
 if TYPE_CHECKING:
     from codegen.backend.build import BuildResult
@@ -326,7 +327,7 @@ def solve_cmd(problem: str, overrides: tuple[str, ...], out: str | None, at: flo
 )
 @click.option(
     "--controller",
-    type=click.Choice(["crate", "ipopt", "both"]),
+    type=click.Choice([*CONTROLLERS, BOTH]),
     default="crate",
     show_default=True,
     help="Who flies: the built solver, the exact IPOPT baseline on the same OCP "
@@ -369,7 +370,7 @@ def simulate_cmd(
     plant: str | None,
 ) -> None:
     """Fly PROBLEM's scenario in closed loop against the built solver; log, summary, figures."""
-    from codegen.experiments.runs import BOTH, flight_spec, fly, run_folders, write_comparison
+    from codegen.experiments.runs import flight_spec, fly, run_folders, write_comparison
 
     spec = flight_spec(_load(problem, overrides, scenario), plant, problem)  # ValueError: exit 2
     runs = []
@@ -633,7 +634,7 @@ class FlightsFailed(CliError):
 )
 @click.option(
     "--controller",
-    type=click.Choice(["crate", "ipopt"]),
+    type=click.Choice(CONTROLLERS),
     default="crate",
     show_default=True,
     help="The built solver, or the exact IPOPT baseline.",

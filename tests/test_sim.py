@@ -202,6 +202,22 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
     assert "min separation" in md.read_text() and "min separation" in format_table(summ)
 
 
+#: The fingerprints (SimLog.fingerprint) of the shipped scenarios flown with no time limit at
+#: the scenario's own noise seed. A change that alters these flights on purpose (the solver,
+#: the plant, the noise) updates this table in the same commit and says why; any other change
+#: must leave them as they are, whatever the transport (docs/simulation.md, "Fingerprints").
+PINNED_FINGERPRINTS = {
+    "formation": "d4d3c6c504ab26f7",
+    "crossing": "a2b76ad1e2e40e63",
+    "obstacle_course": "adac1b16a6e7ff3e",
+}
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_flights_keep_their_pinned_fingerprints(runs, name):
+    assert runs[name][1].fingerprint() == PINNED_FINGERPRINTS[name]
+
+
 def test_fingerprint_covers_states_inputs_statuses_and_iterations(runs):
     """A change of one state, input, status or iteration count changes the fingerprint."""
     import copy

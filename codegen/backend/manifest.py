@@ -13,10 +13,10 @@ import casadi as ca
 
 from codegen import __version__
 from codegen.backend.c_code import CSource
+from codegen.runtime.client.manifest import MANIFEST_NAME, read_manifest
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
 
-MANIFEST_NAME = "manifest.json"
 #: Binaries of the crate (cargo [[bin]] names) that a complete build has.
 BINARIES = ("server", "solve-stdin")
 
@@ -30,12 +30,9 @@ class Manifest(Mapping[str, Any]):
 
     @classmethod
     def load(cls, crate_dir: Path) -> Manifest:
-        """Read CRATE_DIR/manifest.json (OSError / ValueError when missing or broken)."""
-        data = json.loads((Path(crate_dir) / MANIFEST_NAME).read_text())
-        for key in ("name", "agents", "horizon", "n_z", "n_p", "problem_hash", "binaries"):
-            if key not in data:
-                raise ValueError(f"{crate_dir}/{MANIFEST_NAME}: missing key {key!r}")
-        return cls(data)
+        """Read CRATE_DIR/manifest.json with the client's reader (:func:`read_manifest`:
+        OSError / ValueError when missing or broken)."""
+        return cls(read_manifest(crate_dir))
 
     def __getitem__(self, key: str) -> Any:
         return self.data[key]

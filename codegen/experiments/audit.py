@@ -27,13 +27,14 @@ import json
 import os
 from collections import Counter
 from collections.abc import Callable, Sequence
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from codegen.experiments import no_bar
 from codegen.runtime.client import CONVERGED
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
@@ -341,10 +342,6 @@ class PooledAudit:
         return format_audit(self.summary, self.title)
 
 
-def _no_bar(run: Path, steps: int) -> AbstractContextManager[Progress | None]:
-    return nullcontext(None)
-
-
 def audit_runs(
     paths: Sequence[str | Path],
     every: int = 1,
@@ -365,7 +362,7 @@ def audit_runs(
     tol = 0.0
     for run in runs:
         log = SimLog.load(run)
-        with (audit_bar or _no_bar)(run, len(range(0, log.steps, every))) as progress:
+        with (audit_bar or no_bar)(run, len(range(0, log.steps, every))) as progress:
             steps = audit_log(log, every, tolerance, progress)
         tol = verdict_tolerance(log.spec(), tolerance)
         summary = audit_summary(steps, tol)

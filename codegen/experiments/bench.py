@@ -14,7 +14,6 @@ import json
 import platform
 import time
 from collections.abc import Callable, Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from codegen.backend.build import build
-from codegen.experiments import BENCH_SCENARIOS
+from codegen.experiments import BENCH_SCENARIOS, no_bar
 from codegen.experiments.runs import StepBar
 from codegen.report.summary import summarize
 from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
@@ -67,6 +66,8 @@ CONFIGS: dict[str, tuple[str, ...]] = {
     "default": (),
 }
 DEADLINE_MS = 50.0
+#: The benchmark's files: the rows as JSON, the tables as Markdown.
+BENCH_JSON, BENCH_MD = "bench.json", "bench.md"
 
 
 @dataclass(frozen=True)
@@ -491,7 +492,7 @@ def write_bench(
         "machine": _machine(),
         "overrides": list(overrides),
     }
-    paths = [out / "bench.json", out / "bench.md"]
+    paths = [out / BENCH_JSON, out / BENCH_MD]
     paths[0].write_text(json.dumps({"meta": meta, "rows": list(rows)}, indent=2) + "\n")
     paths[1].write_text(to_markdown(rows, meta) + "\n")
     if plots:
@@ -511,7 +512,7 @@ class BenchRun:
     @property
     def markdown(self) -> Path:
         """bench.md, the tables."""
-        return self.paths[1]
+        return next(p for p in self.paths if p.name == BENCH_MD)
 
 
 def run_bench(
@@ -542,7 +543,7 @@ def run_bench(
     rows = []
     for case in cases:
         label, k = f"{case.label} Na={case.agents}", case_steps(case, steps)
-        with step_bar(label, k) if step_bar else nullcontext() as progress:
+        with (step_bar or no_bar)(label, k) as progress:
             row = run_case(case, steps, seed, crate_root, ipopt_steps, progress)
         if row_done is not None:
             row_done(case, row)

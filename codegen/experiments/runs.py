@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from codegen.backend.build import BuildResult, build
+from codegen.experiments import no_bar
 from codegen.report.compare import COMPARISON_MD, comparison_markdown
 from codegen.report.summary import summarize, write_summary
-from codegen.sim.controllers import open_controller
+from codegen.sim.controllers import BOTH, CONTROLLERS, open_controller
 from codegen.sim.log import SimLog, run_dir
 from codegen.sim.loop import Progress, effective_spec, simulate
 from codegen.sim.plants import with_plant
@@ -32,9 +33,6 @@ from codegen.spec.snapshot import snapshot_parameter
 StepBar = Callable[[str, int], AbstractContextManager[Progress | None]]
 #: built(result, seconds): called once the crate is built (or found in the cache).
 Built = Callable[[BuildResult, float], None]
-
-#: What ``--controller`` may name: one controller, or both with the same noise.
-BOTH = "both"
 
 
 @dataclass
@@ -83,12 +81,8 @@ def run_folders(
         )
     return [
         (who, Path(out) if out else run_dir(spec, scenario, seed, who, plant=plant))
-        for who in (["crate", "ipopt"] if controller == BOTH else [controller])
+        for who in (CONTROLLERS if controller == BOTH else [controller])
     ]
-
-
-def _no_bar(label: str, steps: int) -> AbstractContextManager[Progress | None]:
-    return nullcontext(None)
 
 
 def fly(
@@ -128,7 +122,7 @@ def fly(
             crate_dir=cdir,
             baseline_margins=baseline_margins,
         ) as solver,
-        (step_bar or _no_bar)(label, k) as progress,
+        (step_bar or no_bar)(label, k) as progress,
     ):
         log = simulate(
             spec,

@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from codegen.errors import IdentificationError
-from codegen.identify.samples import STATES, Flight, read_csv, read_log
+from codegen.identify.samples import Flight, read_csv, read_log
+from codegen.spec.layout import STATE_NAMES
 from codegen.spec.models import ModelSpec
 
 PARAMETERS = ("tau_phi", "tau_theta", "K_phi", "K_theta", "Ax", "Ay", "Az")
@@ -113,7 +114,7 @@ class IdentifiedModel:
         names = ["vx", "vy", "vz", "phi", "theta"]
         fig, axes = plt.subplots(len(names), 1, figsize=(8, 9), sharex=True)
         for ax, name in zip(axes, names, strict=True):
-            j = STATES.index(name)
+            j = STATE_NAMES.index(name)
             ax.plot(fl.t[1:n], fl.x[1:n, j], "k-", lw=1, label="measured")
             ax.plot(fl.t[1:n], pred[: n - 1, j], "r--", lw=1, label="predicted (one step)")
             ax.set_ylabel(name)
@@ -262,7 +263,8 @@ def fit_flights(flights: list[Flight], g: float, label: str = "") -> Fit:
     )
     pred = np.concatenate([_predict(f, model, g) for f in flights])
     rmse = {
-        name: float(np.sqrt(np.mean((pred[:, j] - xn[:, j]) ** 2))) for j, name in enumerate(STATES)
+        name: float(np.sqrt(np.mean((pred[:, j] - xn[:, j]) ** 2)))
+        for j, name in enumerate(STATE_NAMES)
     }
     order = ("vx", "vy", "vz", "phi", "theta")
     return Fit(model, rmse, {k: r2[k] for k in order}, se, n)

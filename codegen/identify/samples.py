@@ -17,12 +17,11 @@ import numpy as np
 
 from codegen.errors import IdentificationError
 from codegen.sim.log import LOG_NAME
+from codegen.spec.layout import INPUT_NAMES, STATE_NAMES
 from codegen.spec.models import ModelSpec
 
 #: the CSV header (one row per agent per sample; a row's input acts from t to the next sample)
-COLUMNS = ("t", "agent", "px", "py", "pz", "vx", "vy", "vz", "phi", "theta", "T", "phi_ref",
-           "theta_ref")  # fmt: skip
-STATES = COLUMNS[2:10]
+COLUMNS = ("t", "agent", *STATE_NAMES, *INPUT_NAMES)
 
 
 @dataclass
@@ -126,7 +125,7 @@ def read_log(path: str | Path) -> tuple[list[Flight], float]:
     flights = []
     for a in range(x.shape[1]):
         fl = Flight(a, t, x[:, a, :], u[:, a, :])
-        for j, name in enumerate(STATES):
+        for j, name in enumerate(STATE_NAMES):
             bad = np.flatnonzero(~np.isfinite(fl.x[:, j]))
             if bad.size:
                 raise IdentificationError(
@@ -154,4 +153,4 @@ def write_csv(path: str | Path, t: np.ndarray, x: np.ndarray, u: np.ndarray) -> 
     return out
 
 
-__all__ = ["COLUMNS", "STATES", "Flight", "read_csv", "read_log", "write_csv"]
+__all__ = ["COLUMNS", "Flight", "read_csv", "read_log", "write_csv"]

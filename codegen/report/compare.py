@@ -24,7 +24,7 @@ def _converged_share(s: dict[str, Any]) -> float:
 
 
 def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str]]:
-    """(quantity, value of a, value of b) for the summaries `a` and `b` (sim.summary)."""
+    """(quantity, value of a, value of b) for the summaries `a` and `b` (codegen.report.summary)."""
 
     def mm(v: float | None) -> str:
         return "-" if v is None else f"{v:.4f}"

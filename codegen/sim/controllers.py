@@ -16,8 +16,10 @@ from codegen.spec.models import ProblemSpec
 
 #: The controllers :func:`open_controller` knows.
 CONTROLLERS = ("crate", "ipopt")
+#: What ``simulate --controller`` may name besides one controller: both, with the same noise.
+BOTH = "both"
 
-__all__ = ["CONTROLLERS", "TRANSPORTS", "open_controller"]
+__all__ = ["BOTH", "CONTROLLERS", "TRANSPORTS", "open_controller"]
 
 
 def open_controller(

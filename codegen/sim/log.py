@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from codegen.runtime.client import NO_ANSWER
-from codegen.spec.layout import NU, NX, Layout
+from codegen.spec.layout import ND, NU, NX, Layout
 from codegen.spec.models import ProblemSpec
 
 LOG_NAME = "log.json"
@@ -296,12 +296,12 @@ class StepRecorder:
         wall_time_s: float,
         plant: dict,
     ) -> SimLog:
-        """The SimLog of the steps recorded; `plant` (the plant's description) gains
-        ``delays_s`` when any step flew with an input delay."""
+        """The SimLog of the steps recorded; the log's `plant` (a copy of the plant's
+        description) gains ``delays_s`` when any step flew with an input delay."""
         st, k, na = self.steps, len(self.steps), self.agents
         delays = [s.delay_s for s in st]
         if any(delays):
-            plant["delays_s"] = delays
+            plant = {**plant, "delays_s": delays}
         grads = [s.grad_evaluations for s in st]
         x_true = np.stack([self.x0, *(s.x for s in st)])
         x_seen = np.stack([self.x_measured0, *(s.x_measured for s in st)])
@@ -335,7 +335,7 @@ class StepRecorder:
             x_measured=None if np.array_equal(x_seen, x_true) else x_seen,
             plant=plant,
             disturbance=(
-                np.asarray([s.disturbance for s in st], float).reshape(k, na, 3)
+                np.asarray([s.disturbance for s in st], float).reshape(k, na, ND)
                 if self.disturbance
                 else None
             ),

@@ -35,7 +35,7 @@ from codegen.runtime.estimator import DisturbanceEstimator
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog, StepRecorder
 from codegen.sim.plants import Plant, make_plant, with_plant
-from codegen.spec.layout import NO, NU, NX, Layout
+from codegen.spec.layout import ND, NO, NU, NX, Layout
 from codegen.spec.models import ProblemSpec, ScenarioSpec
 from codegen.verify.metrics import predicted_states
 
@@ -186,7 +186,7 @@ def _setup(
         obstacles=obstacles,
         x_meas=x_meas,
         u_prev=hover.copy(),
-        d_hat=np.zeros((na, 3)),
+        d_hat=np.zeros((na, ND)),
         recorder=recorder,
         log_predictions=log_predictions,
     )

@@ -25,6 +25,7 @@ from typing import Any
 import yaml
 
 from codegen.errors import Issue, ProblemFileError, ScenarioError
+from codegen.sim.controllers import CONTROLLERS
 from codegen.sim.loop import effective_spec
 from codegen.spec.loader import load_problem
 from codegen.spec.models import ProblemSpec
@@ -33,7 +34,6 @@ from codegen.spec.scenarios import SHIPPED_SCENARIOS, parse_family
 
 #: ``--scenarios`` token naming the problem file's own scenario section.
 OWN_SCENARIO = "problem"
-CONTROLLERS = ("crate", "ipopt")
 PLANTS = ("model",)
 NO_TIME_LIMIT = "solver.max_time_ms=null"
 
@@ -549,7 +549,6 @@ def flight_id(key: FlightKey) -> str:
 
 
 __all__ = [
-    "CONTROLLERS",
     "NO_TIME_LIMIT",
     "OWN_SCENARIO",
     "PLANTS",

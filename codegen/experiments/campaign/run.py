@@ -15,11 +15,12 @@ import math
 import shutil
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from codegen.experiments import no_bar
 from codegen.experiments.campaign import results
 from codegen.experiments.campaign.executor import Executor, open_executor
 from codegen.experiments.campaign.flight import FlightResult, base_row, crate_blob, run_batch
@@ -286,10 +287,6 @@ def run_campaign(
     )
 
 
-def _no_bar(total: int, where: str) -> AbstractContextManager[Progress | None]:
-    return nullcontext(None)
-
-
 def fly_campaign(
     campaign: Campaign,
     out_dir: str | Path,
@@ -306,7 +303,7 @@ def fly_campaign(
     None: DEFAULT_CRATES."""
     executor = open_executor(workers, scheduler)
     try:
-        with (flights_bar or _no_bar)(len(campaign.flights), executor.description) as progress:
+        with (flights_bar or no_bar)(len(campaign.flights), executor.description) as progress:
             return run_campaign(
                 campaign,
                 out_dir,

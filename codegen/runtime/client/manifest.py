@@ -14,10 +14,14 @@ from typing import Any
 TOKEN_ENV = "CNMPC_SERVER_TOKEN"
 BUILD_HINT = "build the crate first: cnmpc-gen build PROBLEM.yaml --out {crate}"
 MANIFEST_NAME = "manifest.json"
+#: Keys every manifest of a built crate has (codegen.backend.manifest writes it).
+MANIFEST_KEYS = ("name", "agents", "horizon", "n_z", "n_p", "problem_hash", "binaries")
 
 
 def read_manifest(crate_dir: str | os.PathLike) -> dict:
-    """CRATE_DIR/manifest.json as a dict; FileNotFoundError naming the build command."""
+    """CRATE_DIR/manifest.json as a dict; FileNotFoundError naming the build command,
+    ValueError when it is not a manifest (broken JSON, a key of :data:`MANIFEST_KEYS`
+    missing)."""
     path = Path(crate_dir) / MANIFEST_NAME
     try:
         text = path.read_text()
@@ -27,8 +31,11 @@ def read_manifest(crate_dir: str | os.PathLike) -> dict:
             + BUILD_HINT.format(crate=crate_dir)
         ) from None
     data = json.loads(text)
-    if not isinstance(data, dict) or "agents" not in data:
+    if not isinstance(data, dict):
         raise ValueError(f"{path}: not a cnmpc-gen manifest")
+    for key in MANIFEST_KEYS:
+        if key not in data:
+            raise ValueError(f"{path}: missing key {key!r}")
     return data
 
 

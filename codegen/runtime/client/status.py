@@ -16,8 +16,8 @@ EXIT_STATUSES = (
     NOT_CONVERGED_NOT_FINITE_COMPUTATION,
     CONVERGED_UNREACHABLE,
 )
-#: Statuses whose plan is applied and replaces the warm start (converged on every term the
-#: inputs can still influence).
+#: The statuses that count as converged: every term the inputs can still influence is met
+#: (a client's Solution.usable; campaigns count the other steps as not converged).
 USABLE_STATUSES = frozenset({CONVERGED, CONVERGED_UNREACHABLE})
 #: A step on which the solver gave no answer (Python only: flown on the fallback plan).
 NO_ANSWER = "NoAnswer"
