@@ -8,6 +8,7 @@ codegen.backend.toolchain.RUST_MIN_VERSION.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata as md
 import os
 import re
@@ -27,7 +28,7 @@ from packaging.utils import canonicalize_name
 from packaging.version import Version
 
 from codegen.backend.render import render_tree
-from codegen.backend.toolchain import RUST_MIN_VERSION
+from codegen.backend.toolchain import RUST_MIN_VERSION, rust_version_report, tool_version
 
 CI = ROOT / ".ci"
 LOCK = CI / "constraints.txt"
@@ -37,6 +38,11 @@ FLOORS = CI / "floors.txt"
 #: checked here; .ci/run upgrades them through the lock (test_ci_installs_only_through_the_pins).
 INSTALLER = frozenset({"pip", "setuptools", "wheel"})
 PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==(\S+)$")
+#: The exact-environment check runs under CI (which sets CI=true) and under .ci/run (which sets
+#: CNMPC_REQUIRE_LOCK=1); a developer's venv may hold packages the lock does not pin.
+EXACT_ENV = (
+    os.environ.get("CI", "").lower() == "true" or os.environ.get("CNMPC_REQUIRE_LOCK") == "1"
+)
 
 
 def pins(path) -> dict[str, str]:
@@ -86,7 +92,13 @@ def readme_commands() -> list[str]:
 def test_the_running_env_is_exactly_the_lock_or_the_floors():
     """Every distribution installed here (the project and INSTALLER aside) is pinned at its
     version by the lock, or, in .ci/run's floors step, by the floors; nothing pinned is
-    missing."""
+    missing. Checked only under CI (CI=true, or CNMPC_REQUIRE_LOCK=1 as .ci/run sets), where
+    it never skips; elsewhere it is reported as skipped."""
+    if not EXACT_ENV:
+        pytest.skip(
+            "the installed environment is compared with the lock only under CI (CI=true or "
+            "CNMPC_REQUIRE_LOCK=1): a development venv may hold packages the lock does not pin"
+        )
     project = canonicalize_name(pyproject()["project"]["name"])
     installed = {canonicalize_name(d.metadata["Name"]): d.version for d in md.distributions()}
     installed.pop(project)
@@ -104,6 +116,10 @@ def test_the_running_env_is_exactly_the_lock_or_the_floors():
 
 def test_the_lock_keeps_the_type_checker_at_2_5_or_newer():
     assert Version(pins(LOCK)["mypy"]) >= Version("2.5.0")
+
+
+def test_ci_requires_the_exact_environment():
+    assert "export CNMPC_REQUIRE_LOCK=1" in ci_commands()
 
 
 def test_ci_installs_only_through_the_pins():
@@ -155,6 +171,10 @@ def test_the_floors_are_pyprojects_lower_bounds_with_the_whole_dev_install():
     assert set(floors) == set(pins(LOCK))
     ci = ci_commands()
     assert "\"$floors/bin/python\" -m pytest -q -m 'not crate' -p no:cacheprovider" in ci
+    # The floors venv's temporary folder goes on any exit, a failing step's included.
+    made = ci.index('floors_dir="$(mktemp -d)"')
+    assert ci[made + 1] == "trap 'rm -rf \"$floors_dir\"' EXIT", ci[made : made + 2]
+    assert ci[made + 2] == 'floors="$floors_dir/floors-venv"'
 
 
 def test_requires_python_and_the_tool_targets_are_3_11():
@@ -175,7 +195,86 @@ def test_rust_version_is_the_readmes_minimum(tmp_path):
     readme = (ROOT / "README.md").read_text()
     (stated,) = re.findall(r"rustc \(>= ([0-9.]+)\)", readme)
     assert stated == RUST_MIN_VERSION
-    assert "RUST_MIN_VERSION" in (CI / "run").read_text()
+
+
+def test_tool_version_reads_the_version_lines():
+    assert tool_version("rustc 1.85.0 (4d91de4e4 2025-02-17)") == (1, 85)
+    assert tool_version("cargo 1.96.0-nightly (abcdef 2026-05-01)") == (1, 96)
+    assert tool_version("rustc 1.100.0") > tool_version("rustc 1.85.0")
+    for bad in ("rustc", "rustc (unknown)", ""):
+        with pytest.raises(ValueError):
+            tool_version(bad)
+
+
+def _fake_versions(rustc: str, debian: str | None = None):
+    """`run` and `which` for rust_version_report: rustc and cargo on PATH at `rustc`, Debian's
+    at `debian` (None: not installed)."""
+    lines = {
+        "rustc --version": f"rustc {rustc} (fake)",
+        "cargo --version": f"cargo {rustc} (fake)",
+        "cargo clippy --version": "clippy 0.1.99 (fake)",
+        "cargo fmt --version": "rustfmt 1.8.0-stable (fake)",
+        "/usr/bin/rustc --version": f"rustc {debian} (debian)",
+        "/usr/bin/cargo --version": f"cargo {debian} (debian)",
+    }
+
+    def which(tool: str) -> str | None:
+        return tool if debian is not None and tool.startswith("/usr/bin/") else None
+
+    return (lambda argv: lines[" ".join(argv)]), which
+
+
+def test_rust_version_report_passes_the_minimum_and_shows_clippy_and_fmt():
+    report = rust_version_report(*_fake_versions(f"{RUST_MIN_VERSION}.0"))
+    assert report.too_old == [] and report.failure() is None
+    assert report.lines == [
+        f"rustc: rustc {RUST_MIN_VERSION}.0 (fake)",
+        f"cargo: cargo {RUST_MIN_VERSION}.0 (fake)",
+        "cargo clippy: clippy 0.1.99 (fake)",
+        "cargo fmt: rustfmt 1.8.0-stable (fake)",
+    ]
+
+
+def test_rust_version_report_names_each_tool_older_than_the_minimum():
+    major, minor = tool_version(f"rustc {RUST_MIN_VERSION}")
+    old = f"{major}.{minor - 1}.9"
+    report = rust_version_report(*_fake_versions("1.95.0", debian=old))
+    assert report.lines[2:4] == [
+        f"/usr/bin/rustc: rustc {old} (debian)",
+        f"/usr/bin/cargo: cargo {old} (debian)",
+    ]
+    assert report.too_old == [
+        f"/usr/bin/rustc (rustc {old} (debian))",
+        f"/usr/bin/cargo (cargo {old} (debian))",
+    ]
+    failure = report.failure()
+    assert failure is not None and f">= {RUST_MIN_VERSION}" in failure
+    assert failure.endswith(
+        f"too old: /usr/bin/rustc (rustc {old} (debian)), /usr/bin/cargo (cargo {old} (debian))"
+    )
+
+
+def test_ci_fails_on_a_rustc_older_than_the_minimum(tmp_path):
+    """.ci/run's version check itself (its heredoc), with rustc and cargo on PATH too old."""
+    script = re.search(r"^python - <<'EOF'\n(.*?)^EOF$", (CI / "run").read_text(), re.S | re.M)
+    assert script and "rust_version_report()" in script[1], "no Rust version check in .ci/run"
+    major, minor = tool_version(f"rustc {RUST_MIN_VERSION}")
+    old = f"{major}.{minor - 1}.0"
+    for tool, body in {
+        "rustc": f'echo "rustc {old} (fake)"',
+        "cargo": f'case "$1" in clippy) echo "clippy 0.1.0";; fmt) echo "rustfmt 1.0.0";; '
+        f'*) echo "cargo {old} (fake)";; esac',
+    }.items():
+        (tmp_path / tool).write_text(f"#!/bin/sh\n{body}\n")
+        (tmp_path / tool).chmod(0o755)
+    env = {**os.environ, "PATH": f"{tmp_path}{os.pathsep}{os.environ['PATH']}"}
+    run = subprocess.run(
+        [sys.executable, "-"], input=script[1], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert run.returncode == 1, run.stdout + run.stderr
+    assert f"rustc: rustc {old} (fake)\ncargo: cargo {old} (fake)\n" in run.stdout
+    assert "cargo clippy: clippy 0.1.0\ncargo fmt: rustfmt 1.0.0\n" in run.stdout
+    assert f"too old: rustc (rustc {old} (fake)), cargo (cargo {old} (fake))" in run.stderr
 
 
 def _cargo_view() -> dict:
@@ -194,39 +293,63 @@ def _cargo_view() -> dict:
 
 WORKER_THEN_KILLED = textwrap.dedent(
     """
-    import os, signal
+    import os, signal, sys
     from codegen.experiments.campaign.executor import LocalExecutor
     ex = LocalExecutor(1)
     print(ex.submit(os.getpid).result(), flush=True)
+    sys.stdin.read()  # the test holds the worker (a psutil.Process) before it may go
     os.kill(os.getpid(), signal.SIGKILL)
     """
 )
 
 
-def _gone(pid: int, timeout_s: float) -> bool:
+def _gone(proc: psutil.Process, timeout_s: float) -> bool:
+    """True once `proc` has ended (a zombie counts; a reused PID is not `proc`), checked at
+    least once and then until `timeout_s` has passed."""
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    while True:
         try:
-            if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE:
+            if not proc.is_running() or proc.status() == psutil.STATUS_ZOMBIE:
                 return True
         except psutil.NoSuchProcess:
             return True
+        if time.monotonic() >= end:
+            return False
         time.sleep(0.1)
-    return False
+
+
+def test_gone_checks_once_even_without_time():
+    assert not _gone(psutil.Process(), 0)
+    done = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc = psutil.Process(done.pid)
+    done.wait(30)
+    assert _gone(proc, 0)
 
 
 def test_a_killed_campaign_process_takes_its_workers_with_it():
     proc = subprocess.Popen(
-        [sys.executable, "-c", WORKER_THEN_KILLED], cwd=ROOT, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", WORKER_THEN_KILLED],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
     )
-    worker = int(proc.stdout.readline())
-    assert proc.wait(30) == -signal.SIGKILL
     try:
-        assert _gone(worker, 10), "the pool worker outlived its campaign process"
+        worker = psutil.Process(int(proc.stdout.readline()))  # alive: its pool waits on stdin
+        proc.stdin.close()
+        assert proc.wait(30) == -signal.SIGKILL
+        try:
+            assert _gone(worker, 10), "the pool worker outlived its campaign process"
+        finally:
+            if not _gone(worker, 0):
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    worker.kill()  # psutil refuses a PID that another process now holds
     finally:
-        if not _gone(worker, 0):
-            os.kill(worker, signal.SIGKILL)
+        proc.stdin.close()
         proc.stdout.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
 
 
 LEAKS = {

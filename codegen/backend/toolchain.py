@@ -7,7 +7,8 @@ Debian's ``rustc-web`` in /usr/bin, or ``RUSTC`` when set -- and the environment
 the exact install commands of both routes (rustup online; Debian packages offline). Values the
 user has set (``TARGET_CC``, ``CC_<triple>``, ``AR_<triple>``, ``CARGO_TARGET_<TRIPLE>_LINKER``,
 ``RUSTC``, ``CARGO``) win and are only checked. :func:`qemu_runner` gives the qemu-user command
-that runs a cross-built program on this machine (docs/embedding.md).
+that runs a cross-built program on this machine (docs/embedding.md). :func:`rust_version_report`
+is .ci/run's check that every rustc and cargo it uses is at least :data:`RUST_MIN_VERSION`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -351,12 +352,74 @@ def qemu_runner(target: str) -> list[str] | None:
     return [info.qemu, "-L", str(sysroot), "-E", f"LD_LIBRARY_PATH={sysroot / 'lib'}"]
 
 
+def tool_version(text: str) -> tuple[int, int]:
+    """(major, minor) of a ``--version`` line: ``rustc 1.85.0 (4d91de4e4 2025-02-17)``,
+    ``cargo 1.96.0-nightly (...)``; ValueError when its second word is no version."""
+    words = text.split()
+    if len(words) < 2:
+        raise ValueError(f"not a version line: {text!r}")
+    parts = words[1].split("-")[0].split(".")[:2]
+    if len(parts) < 2:
+        raise ValueError(f"not a version line: {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+@dataclass(frozen=True)
+class RustVersionReport:
+    """What .ci/run prints about its Rust tools, and those older than RUST_MIN_VERSION."""
+
+    lines: list[str]  # `<tool>: <its --version line>`, one per tool checked or shown
+    too_old: list[str]  # `<tool> (<its --version line>)`
+
+    def failure(self) -> str | None:
+        """The message that fails the run, or None when every rustc and cargo is new enough."""
+        if not self.too_old:
+            return None
+        return (
+            f"CI needs rustc and cargo >= {RUST_MIN_VERSION} (the generated crate's "
+            f"rust-version); too old: {', '.join(self.too_old)}"
+        )
+
+
+def _version_line(argv: Sequence[str]) -> str:
+    out = subprocess.run(list(argv), capture_output=True, text=True, check=True).stdout
+    return out.strip()
+
+
+def rust_version_report(
+    run: Callable[[Sequence[str]], str] = _version_line,
+    which: Callable[[str], str | None] = shutil.which,
+) -> RustVersionReport:
+    """The versions of rustc and cargo on PATH and of Debian's (when installed), each compared
+    with RUST_MIN_VERSION, and those of cargo clippy and cargo fmt (shown only).
+
+    `run` gives a command's ``--version`` line (a failing command raises), `which` finds
+    Debian's tools; both are replaceable so that the comparison is testable without them.
+    """
+    need = tool_version(f"rustc {RUST_MIN_VERSION}")
+    debian_cargo = DEBIAN_RUSTC.replace("rustc", "cargo")
+    tools = [["rustc", "--version"], ["cargo", "--version"]]
+    tools += [[t, "--version"] for t in (DEBIAN_RUSTC, debian_cargo) if which(t)]
+    lines: list[str] = []
+    too_old: list[str] = []
+    for argv in tools:
+        text = run(argv)
+        lines.append(f"{argv[0]}: {text}")
+        if tool_version(text) < need:
+            too_old.append(f"{argv[0]} ({text})")
+    for argv in (["cargo", "clippy", "--version"], ["cargo", "fmt", "--version"]):
+        lines.append(f"{' '.join(argv[:2])}: {run(argv)}")
+    return RustVersionReport(lines, too_old)
+
+
 __all__ = [
     "DEBIAN_RUSTC",
     "KNOWN_TARGETS",
+    "RUST_MIN_VERSION",
     "CrossTargetError",
     "CrossToolchain",
     "RustToolchain",
+    "RustVersionReport",
     "TargetInfo",
     "check_target",
     "cross_toolchain",
@@ -367,5 +430,7 @@ __all__ = [
     "linker_key",
     "qemu_runner",
     "rust_target_installed",
+    "rust_version_report",
     "rustc_candidates",
+    "tool_version",
 ]
