@@ -299,11 +299,14 @@ def test_soak_rss_stays_constant(server, crate4, layout4):
 
 
 # -- connection slots under load --------------------------------------------------------------
-#: Busy-loop processes beside the server (the machine has 2 cores) and how long they may spin.
+#: Busy-loop processes beside the server (the machine has 2 cores).
 LOAD_PROCESSES = 3
-LOAD_SECONDS = 60.0
+#: A safety net only (the fixture kills the spinners): a spinner left behind ends by itself.
+LOAD_CAP_SECONDS = 600.0
+#: Says it runs, then spins until killed or the cap (exit status 0).
 SPIN = (
     "import sys, time\n"
+    "print('spinning', flush=True)\n"
     "end = time.monotonic() + float(sys.argv[1])\n"
     "while time.monotonic() < end:\n"
     "    pass\n"
@@ -313,16 +316,26 @@ GARBAGE = b"\x00\x01garbage"
 
 @pytest.fixture
 def cpu_load():
-    """LOAD_PROCESSES processes keeping every core busy for the test, killed after it."""
-    cmd = [sys.executable, "-c", SPIN, str(LOAD_SECONDS)]
-    procs = [subprocess.Popen(cmd) for _ in range(LOAD_PROCESSES)]
+    """LOAD_PROCESSES processes keeping every core busy for the test, killed after it; each has
+    started spinning before the test begins."""
+    cmd = [sys.executable, "-c", SPIN, str(LOAD_CAP_SECONDS)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE) for _ in range(LOAD_PROCESSES)]
     try:
+        for p in procs:
+            assert p.stdout is not None and p.stdout.readline() == b"spinning\n"
         yield procs
     finally:
         for p in procs:
             p.kill()
         for p in procs:
             p.wait(10)
+            if p.stdout is not None:
+                p.stdout.close()
+
+
+def load_held(procs: list[subprocess.Popen]) -> bool:
+    """Whether no spinner has failed: each still spins or has run to its cap."""
+    return all(p.poll() in (None, 0) for p in procs)
 
 
 def assert_served(addr, request: dict) -> dict:
@@ -366,7 +379,7 @@ def test_slots_are_free_right_after_errors_under_load(start_server, layout4, cpu
         r = json.loads(one_shot(srv.addr, big))
         assert r["code"] == 1000 and "too large" in r["message"], r
         assert "solution" in assert_served(srv.addr, run)
-    assert all(p.poll() is None for p in cpu_load), "the load ended before the test"
+    assert load_held(cpu_load), "a load process failed during the test"
 
 
 def test_slots_are_free_right_after_a_burst_under_load(start_server, layout4, cpu_load):
@@ -383,4 +396,4 @@ def test_slots_are_free_right_after_a_burst_under_load(start_server, layout4, cp
             assert json.loads(out).get("code") != 4002, out
         assert assert_served(srv.addr, {"Ping": k}) == {"Pong": k}
         assert "solution" in assert_served(srv.addr, run)
-    assert all(p.poll() is None for p in cpu_load), "the load ended before the test"
+    assert load_held(cpu_load), "a load process failed during the test"

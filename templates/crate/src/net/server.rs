@@ -3,7 +3,14 @@
 //! * One thread per connection, at most [`Config::max_connections`] at once; beyond that a
 //!   connection gets error 4002 and is closed. A connection gives its slot back as soon as it
 //!   is done, before its last answer is written or its socket closed, so a client that has
-//!   seen the end of a connection is never refused as busy.
+//!   seen the end of a connection is never refused as busy (unless every closing slot is taken,
+//!   see below).
+//! * Threads are bounded: every connection thread holds a slot for its whole life. A served
+//!   connection holds one of [`Config::max_connections`] connection slots; it trades it for
+//!   one of `max_connections * CLOSERS_PER_SLOT` closing slots to write its last answer and
+//!   drain, and keeps its connection slot through that close when no closing slot is free. A
+//!   "busy" answer is written under a closing slot, or not at all. So at most
+//!   `max_connections * (1 + CLOSERS_PER_SLOT)` connection threads exist at once.
 //! * Framing: a request ends when one complete top-level JSON object (or array) has been
 //!   received (a string-aware bracket scanner, so pretty-printed JSON works) or at EOF. Each
 //!   response is the JSON text followed by `"\n"`. After answering, the server keeps reading the
@@ -32,7 +39,7 @@ pub const DEFAULT_MAX_CONNECTIONS: usize = 16;
 
 /// Threads answering "busy" or draining a finished connection (each lives at most
 /// [`LINGER`] past its last write) per connection slot; beyond that, a busy connection is
-/// closed without an answer and a finished one without the drain.
+/// closed without an answer and a finished one drains under its connection slot.
 const CLOSERS_PER_SLOT: usize = 4;
 
 /// Largest accepted `max_request_bytes` (1 GiB).
@@ -451,9 +458,8 @@ enum Frame {
 
 /// Per-connection state; the buffers are reused across requests.
 struct Connection<'a> {
-    /// The connection slot, given back by [`Connection::send_last`] before a last answer, else
-    /// dropped before `stream` (fields drop in order): a peer sees the end of the connection
-    /// only once the slot is free.
+    /// The connection slot, given back by [`Connection::send_last`] before a last answer when
+    /// a closing slot is free, else dropped before `stream` (fields drop in order).
     slot: Option<Slot>,
     stream: TcpStream,
     shared: &'a Shared,
@@ -500,7 +506,8 @@ impl Connection<'_> {
                     self.out.clear();
                     let code = ErrorCode::InvalidArgument.code();
                     protocol::encode_error(&mut self.out, code, &message);
-                    return self.send_last();
+                    self.send_last();
+                    return;
                 }
                 Frame::Request(len) => {
                     let after = self.answer(len);
@@ -513,10 +520,15 @@ impl Connection<'_> {
                             }
                             self.deadline = Instant::now() + self.shared.config.read_timeout;
                         }
-                        After::Close => return self.send_last(),
-                        After::Kill => {
+                        After::Close => {
                             self.send_last();
-                            return send_event(self.shared, Event::Kill);
+                            return;
+                        }
+                        After::Kill => {
+                            if self.send_last() {
+                                send_event(self.shared, Event::Kill);
+                            }
+                            return;
                         }
                     }
                 }
@@ -524,22 +536,23 @@ impl Connection<'_> {
         }
     }
 
-    /// Gives the connection slot back (nothing more will be read), then writes `self.out` as
-    /// the last answer and closes gracefully, draining under a closing slot when one is free
-    /// (else the socket is just closed after the answer).
-    fn send_last(&mut self) {
+    /// Writes `self.out` as the last answer and closes gracefully (false, without the close:
+    /// the write failed). Nothing more will be read, so the connection slot is given back
+    /// first when a closing slot is free to hold this thread instead; else the connection
+    /// slot is kept to the end (every thread holds a slot: that bounds them).
+    fn send_last(&mut self) -> bool {
         let closing = self
             .slot
-            .take()
+            .as_ref()
             .and_then(|slot| take_closing_slot(&slot.shared));
-        if !self.send() {
-            return;
-        }
         if closing.is_some() {
-            close_gracefully(&mut self.stream);
-        } else {
-            let _ = self.stream.shutdown(Shutdown::Write);
+            self.slot = None;
         }
+        if !self.send() {
+            return false;
+        }
+        close_gracefully(&mut self.stream);
+        true
     }
 
     /// Parses and executes `buf[..len]`, leaving the response in `self.out`.
@@ -907,6 +920,60 @@ mod tests {
         let handle = thread::spawn(move || server.run());
         assert_eq!(one_shot(addr, b"{\"Kill\": 1}"), "{\"Killed\":1}\n");
         assert!(handle.join().unwrap().is_ok());
+    }
+
+    /// A Kill whose answer cannot be written does not stop the server; one that is answered
+    /// does.
+    #[test]
+    fn kill_stops_only_once_acknowledged() {
+        for writable in [false, true] {
+            let server = Server::bind(test_config()).unwrap();
+            let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+            let mut client = connect(listener.local_addr().unwrap());
+            client.write_all(b"{\"Kill\": 1}").unwrap();
+            let (stream, _) = listener.accept().unwrap();
+            if !writable {
+                stream.shutdown(Shutdown::Write).unwrap();
+            }
+            let slot = take_slot(&server.shared, |s| &s.active, 1).unwrap();
+            serve_connection(stream, &server.shared, slot);
+            let stopped = matches!(server.events.try_recv(), Ok(Event::Kill));
+            assert_eq!(stopped, writable);
+        }
+    }
+
+    /// With every closing slot taken, a last answer is still delivered whole and the
+    /// connection ends with EOF and no reset (the unread input is drained, not dropped).
+    #[test]
+    fn last_answer_is_delivered_without_a_closing_slot() {
+        let mut config = test_config();
+        config.max_request_bytes = 1000;
+        config.max_connections = 1;
+        let (addr, shared) = start_shared(config);
+        shared.closing.store(CLOSERS_PER_SLOT, Ordering::SeqCst);
+        let expected = "{\"type\":\"Error\",\"code\":1000,\"message\":\"invalid request: \
+                        request too large (more than 1000 bytes)\"}\n";
+        for _ in 0..20 {
+            let mut s = connect(addr);
+            let big = format!("{{\"Run\": {{\"parameter\": [{}0]}}}}", "0,".repeat(2000));
+            s.write_all(big.as_bytes()).unwrap();
+            let mut out = String::new();
+            let read = s.read_to_string(&mut out);
+            assert!(read.is_ok(), "{read:?} after {out:?}");
+            assert_eq!(out, expected);
+            assert!(s.take_error().unwrap().is_none(), "reset");
+            assert_eq!(shared.closing.load(Ordering::SeqCst), CLOSERS_PER_SLOT);
+            // The connection slot is given back once the server has seen this client close
+            // (no timing decides: the bound only ends a hung test).
+            drop(s);
+            let t0 = Instant::now();
+            while active(&shared) != 0 {
+                assert!(t0.elapsed() < Duration::from_secs(60));
+                thread::sleep(Duration::from_millis(1));
+            }
+        }
+        shared.closing.store(0, Ordering::SeqCst);
+        assert_eq!(one_shot(addr, b"{\"Ping\": 3}"), "{\"Pong\":3}\n");
     }
 
     #[test]
