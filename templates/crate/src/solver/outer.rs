@@ -534,6 +534,8 @@ fn initial_report(c: f64) -> Report {
         f2_norm: 0.0,
         f_inf_norm: 0.0,
         num_unreachable: 0,
+        num_violated: 0,
+        max_depth: 0.0,
         cost: f64::NAN,
         penalty: c,
         solve_time: Duration::ZERO,

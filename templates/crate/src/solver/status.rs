@@ -28,16 +28,22 @@ pub enum ExitStatus {
     /// fixed by the measured state) remain violated, as little as the penalty could make them.
     /// Only with `Settings::unreachable_ratio`.
     ConvergedUnreachable = 4,
+    /// No plan meets the constraints from this state: the solve established that the
+    /// violation stopped shrinking above the infeasibility tolerance, and the returned z is the
+    /// least-violating plan it found (`Report::num_violated`, `Report::max_depth` and
+    /// `Report::f_inf_norm` give the violation left). Usable like a converged solve.
+    Infeasible = 5,
 }
 
 impl ExitStatus {
     /// Every status, in the order of their codes.
-    pub const ALL: [ExitStatus; 5] = [
+    pub const ALL: [ExitStatus; 6] = [
         ExitStatus::Converged,
         ExitStatus::NotConvergedIterations,
         ExitStatus::NotConvergedOutOfTime,
         ExitStatus::NotConvergedNotFiniteComputation,
         ExitStatus::ConvergedUnreachable,
+        ExitStatus::Infeasible,
     ];
 
     /// OpEn's name followed by a NUL byte: the one place the names are written.
@@ -48,6 +54,7 @@ impl ExitStatus {
             ExitStatus::NotConvergedIterations => "NotConvergedIterations\0",
             ExitStatus::NotConvergedOutOfTime => "NotConvergedOutOfTime\0",
             ExitStatus::NotConvergedNotFiniteComputation => "NotConvergedNotFiniteComputation\0",
+            ExitStatus::Infeasible => "Infeasible\0",
         }
     }
 
@@ -106,6 +113,12 @@ pub struct Report {
     /// Penalised terms found unreachable and left violated (see
     /// [`ExitStatus::ConvergedUnreachable`]; 0 unless `Settings::unreachable_ratio` is set).
     pub num_unreachable: usize,
+    /// Penalised terms whose violation depth (`Problem::depths`: metres inside a cylinder,
+    /// radians of rate excess) exceeds the infeasibility tolerance at the returned z, the
+    /// unreachable ones included.
+    pub num_violated: usize,
+    /// The largest violation depth at the returned z over all terms (0 when every term is met).
+    pub max_depth: f64,
     /// Penalty parameter c of the last inner problem.
     pub penalty: f64,
     /// Wall-clock time of the solve.
