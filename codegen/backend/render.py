@@ -165,6 +165,14 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "rate_max": [rust_float(v) for v in spec.inputs.rate_max],
         "r_pair": rust_float(spec.separation.planning_radius),
         "half_height": rust_float(spec.separation.planning_half_height),
+        "depth_set": {
+            "r_safety": rust_float(spec.separation.r_safety),
+            "margin": rust_float(spec.separation.hard_scale * spec.separation.margin),
+            "half_height": rust_float(spec.separation.half_height),
+            "vertical_margin": rust_float(
+                spec.separation.hard_scale * spec.separation.vertical_margin
+            ),
+        },
         "recovery_const": rust_array_const(
             "pub const RECOVERY: [f64; N + 1] = ", [rust_float(v) for v in recovery_curve(spec)]
         ),

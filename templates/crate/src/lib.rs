@@ -221,10 +221,14 @@ impl Solver {
     /// Keeps the multipliers (shifted by one step) and the penalty of `report`'s solve for the
     /// next one.
     fn carry_duals(&mut self, report: &Report) {
-        // Multipliers of unreachable terms are not estimates of anything: drop them.
+        // Multipliers of unreachable terms, and of the terms an infeasible solve left violated,
+        // are not estimates of anything: drop them.
         self.y_warm.copy_from_slice(self.outer.multipliers());
-        for (y, &u) in self.y_warm.iter_mut().zip(self.outer.unreachable()) {
-            if u {
+        let tol = self.outer.settings().infeasibility_tolerance;
+        let infeasible = report.exit_status == ExitStatus::Infeasible;
+        let terms = self.outer.unreachable().iter().zip(self.outer.depths());
+        for (y, (&u, &depth)) in self.y_warm.iter_mut().zip(terms) {
+            if u || (infeasible && depth > tol) {
                 *y = 0.0;
             }
         }

@@ -21,6 +21,10 @@ use crate::kernels::{padded, Workspace};
 use crate::pool::{share, Lanes, Pool};
 use crate::solver::{Problem, SolverError};
 
+/// Predicted states j = 1..FIXED_STATES whose positions the inputs cannot move by more than
+/// a fraction of a millimetre ([`Problem::fixed_terms`]).
+pub const FIXED_STATES: usize = 2;
+
 /// Largest number of threads a solver accepts.
 pub const MAX_THREADS: usize = 64;
 
@@ -914,6 +918,46 @@ fn held_or(held: f64, c: f64) -> f64 {
     }
 }
 
+/// [`Problem::depths`] of the MPC problem at predicted positions `pos`, (N + 1) x NA x 3:
+/// only terms with F > 0 can be inside their set (F = \[g\]_+, g > 0 exactly inside), so the
+/// loop over F costs a comparison per term and geometry for the violated ones only.
+fn violation_depths(d: &Data, pos: &[f64], f: &[f64], depth: &mut [f64]) {
+    depth.iter_mut().for_each(|v| *v = 0.0);
+    let at = |j: usize, i: usize| &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
+    for (k, &fk) in f[F_OBS..F_SEP].iter().enumerate() {
+        if fk > 0.0 {
+            let (j, i, s) = (k / (NA * M) + 1, (k / M) % NA, k % M);
+            let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
+            let x = at(j, i);
+            let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
+            let axial = 0.5 * o[4] - (x[2] - o[2]).abs();
+            depth[F_OBS + k] = radial.min(axial).max(0.0);
+        }
+    }
+    for (k, &fk) in f[F_SEP..F_RATE].iter().enumerate() {
+        if fk > 0.0 {
+            let (j, q) = (k / NPAIRS + 1, k % NPAIRS);
+            let (i, l) = d.pair_agents[q];
+            let s = pair_margin_scale(d, q, j);
+            let (a, b) = (at(j, i), at(j, l));
+            let radial = DEPTH_R_SAFETY + s * DEPTH_MARGIN - (a[0] - b[0]).hypot(a[1] - b[1]);
+            let vertical = DEPTH_HALF_HEIGHT + s * DEPTH_VERTICAL_MARGIN - (a[2] - b[2]).abs();
+            depth[F_SEP + k] = radial.min(vertical).max(0.0);
+        }
+    }
+    depth[F_RATE..].copy_from_slice(&f[F_RATE..]);
+}
+
+/// The share s_j of both margins that pair `q` plans with at predicted state `j`:
+/// min(cap, min(1, s0 + rho_j)) with adaptive margins (the pair kernel's scale), else 1.
+fn pair_margin_scale(d: &Data, q: usize, j: usize) -> f64 {
+    if !ADAPTIVE_MARGINS {
+        return 1.0;
+    }
+    let [s0, cap, rho] = pair_scale(d, q, j);
+    cap.min((s0 + rho).min(1.0))
+}
+
 /// Largest value of each constraint family of F: obstacle, separation, rate.
 pub fn family_max(f: &[f64]) -> [f64; 3] {
     let m = |s: &[f64]| s.iter().fold(0.0f64, |a, &b| a.max(b));
@@ -968,6 +1012,27 @@ impl Problem for MpcProblem {
 
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
         self.evaluate(z, f).0
+    }
+
+    /// Depths from the predicted positions of the last evaluation (the one of `constraints` at
+    /// this z): a nonzero obstacle or pair term is a point inside its cylinder, whose depth is
+    /// min(radial, vertical) distance to leave it; a rate term is its excess in radians.
+    fn depths(&mut self, _z: &[f64], f: &[f64], depth: &mut [f64]) {
+        violation_depths(&self.data, &self.pos, f, depth);
+    }
+
+    /// Obstacle and pair terms at j <= [`FIXED_STATES`]: the position at j = 1 is x0's alone
+    /// (forward Euler), at j = 2 the inputs move it by ts^2 times the thrust along the
+    /// current tilt (0.3 mm across the thrust box at ts = 0.05 s and a 0.1 rad tilt).
+    fn fixed_terms(&self, fixed: &mut [bool]) {
+        fixed.iter_mut().for_each(|f| *f = false);
+        let fixed_states = FIXED_STATES.min(N);
+        fixed[F_OBS..F_OBS + fixed_states * NA * M]
+            .iter_mut()
+            .for_each(|f| *f = true);
+        fixed[F_SEP..F_SEP + fixed_states * NPAIRS]
+            .iter_mut()
+            .for_each(|f| *f = true);
     }
 
     /// Obstacle and separation terms use their held penalty; rate terms (one kernel call for

@@ -34,6 +34,21 @@ pub trait Problem {
     fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64;
     /// Writes F(z) into `f` (length n_f), returns l(z) (cost without penalty).
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64;
+    /// The violation depth of every term at `z` into `depth` (length n_f): how far the term
+    /// is from being met, in the units the infeasibility tolerance is stated in (for the MPC
+    /// problem metres inside a cylinder, radians of rate excess); 0 when met. Called right
+    /// after [`Problem::constraints`] at the same `z`, with the `f` it wrote. The default
+    /// takes F itself as the depth.
+    fn depths(&mut self, z: &[f64], f: &[f64], depth: &mut [f64]) {
+        let _ = z;
+        depth.copy_from_slice(f);
+    }
+    /// Marks in `fixed` (length n_f) the terms that z can move by a negligible amount at most
+    /// (for the MPC problem: obstacle and pair terms at predicted states fixed by the measured
+    /// state), so that a violated one is evidence of infeasibility. The default marks none.
+    fn fixed_terms(&self, fixed: &mut [bool]) {
+        fixed.iter_mut().for_each(|f| *f = false);
+    }
     /// Penalty per term for the terms the outer loop declared unreachable: `c_held[i] > 0`
     /// replaces c for term i in psi, its gradient and the multiplier update (0: use c), so an
     /// unreachable term keeps the pull it had instead of one that grows with c. The default

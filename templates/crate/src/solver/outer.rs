@@ -197,9 +197,15 @@ pub struct OuterSolver {
     cache: PanocCache,
     f: Vec<f64>,
     f_prev: Vec<f64>,
+    /// Violation depth of every term at the last inner solution (`Problem::depths`), and at
+    /// the one before.
+    depth: Vec<f64>,
+    depth_prev: Vec<f64>,
     y: Vec<f64>,
     y_prev: Vec<f64>,
     unreachable: Vec<bool>,
+    /// Per term: fixed by the problem's data, whatever z (`Problem::fixed_terms`).
+    fixed: Vec<bool>,
     c_held: Vec<f64>,
 }
 
@@ -217,9 +223,12 @@ impl OuterSolver {
             cache: PanocCache::new(n, settings.lbfgs_memory),
             f: vec![0.0; n_f],
             f_prev: vec![0.0; n_f],
+            depth: vec![0.0; n_f],
+            depth_prev: vec![0.0; n_f],
             y: vec![0.0; n_f],
             y_prev: vec![0.0; n_f],
             unreachable: vec![false; n_f],
+            fixed: vec![false; n_f],
             c_held: vec![0.0; n_f],
         })
     }
@@ -262,6 +271,12 @@ impl OuterSolver {
         &self.unreachable
     }
 
+    /// The violation depth of every term at the z returned by the last solve
+    /// (`Problem::depths`).
+    pub fn depths(&self) -> &[f64] {
+        &self.depth
+    }
+
     /// F(z) at the z returned by the last solve.
     pub fn constraint_values(&self) -> &[f64] {
         &self.f
@@ -296,10 +311,13 @@ impl OuterSolver {
             .map_or(s.tolerance, |t| t.max(s.tolerance));
         let mut report = initial_report(c);
         self.reset_unreachable(problem);
+        problem.fixed_terms(&mut self.fixed);
         let mut prev_f_inf = self.initial_violation(problem, z);
         let mut prev_stuck = false;
         // Whether c was increased before the current inner problem.
         let mut raised = false;
+        // Whether this solve has established that no plan meets the constraints.
+        let mut infeasible = false;
         for k in 0..s.max_outer_iterations {
             let inner = PanocSettings {
                 tolerance: tol,
@@ -320,7 +338,11 @@ impl OuterSolver {
                 break;
             }
             if rep.exit_status == ExitStatus::NotConvergedOutOfTime {
-                report.exit_status = ExitStatus::NotConvergedOutOfTime;
+                report.exit_status = if infeasible {
+                    ExitStatus::Infeasible
+                } else {
+                    ExitStatus::NotConvergedOutOfTime
+                };
                 break;
             }
             let (f_inf, newly) = self.feasibility(raised, c, &mut report, &mut prev_f_inf);
@@ -340,9 +362,20 @@ impl OuterSolver {
                 prev_f_inf,
                 last,
                 prev_stuck,
+                raised,
+                infeasible: false,
+            };
+            infeasible |= k > 0 && progress.stopped_moving(&s) && self.evidence(&progress);
+            let progress = Progress {
+                infeasible,
+                ..progress
             };
             if let Some(status) = stop_status(&s, &progress, &report, deadline) {
-                report.exit_status = status;
+                report.exit_status = if infeasible && !status.is_converged_like() {
+                    ExitStatus::Infeasible
+                } else {
+                    status
+                };
                 break;
             }
             prev_stuck = progress.stuck(&s);
@@ -356,6 +389,29 @@ impl OuterSolver {
         }
         report.solve_time = start.elapsed();
         Ok(report)
+    }
+
+    /// Whether a violation that stopped moving is infeasibility rather than a stalled inner
+    /// solver: a term the inputs cannot move is violated (declared unreachable, or fixed by
+    /// the initial state: `Problem::fixed_terms`), or the reachable violation `f_inf` is
+    /// deeper than [`INFEASIBLE_DEPTH`] infeasibility tolerances. (A stall without either was,
+    /// on the audited formation, the penalty method stopping short of a feasible plan that
+    /// IPOPT reached from the same point: those end NotConvergedIterations.)
+    fn evidence(&self, p: &Progress<'_>) -> bool {
+        let s = &self.settings;
+        let tol = s.infeasibility_tolerance;
+        // The pure penalty method at its cap stalls short of a feasible plan (its violation
+        // is bounded below by ~1/c): depth alone is evidence only after a raise, or for the
+        // augmented Lagrangian, whose multipliers keep pushing at the cap.
+        let pushed = p.raised || s.method == Method::AugmentedLagrangian;
+        if pushed && p.f_inf > INFEASIBLE_DEPTH * tol {
+            return true;
+        }
+        let held = self.unreachable.iter().zip(&self.fixed);
+        self.depth
+            .iter()
+            .zip(held)
+            .any(|(&d, (&u, &x))| d > tol && (u || x))
     }
 
     /// Clears the unreachable marks (and the held penalties) of the previous solve.
@@ -375,7 +431,8 @@ impl OuterSolver {
             return f64::INFINITY;
         }
         problem.constraints(z, &mut self.f_prev);
-        self.f_prev.iter().fold(0.0f64, |a, &b| a.max(b.abs()))
+        problem.depths(z, &self.f_prev, &mut self.depth_prev);
+        self.depth_prev.iter().fold(0.0f64, |a, &b| a.max(b))
     }
 
     /// Adds an inner problem's counts to `report`, evaluates F at its solution into `self.f`
@@ -404,6 +461,10 @@ impl OuterSolver {
         let f2 = f2.sqrt();
         report.f2_norm = f2;
         report.f_inf_norm = f_all;
+        problem.depths(z, &self.f, &mut self.depth);
+        let tol = self.settings.infeasibility_tolerance;
+        report.max_depth = self.depth.iter().fold(0.0f64, |a, &b| a.max(b));
+        report.num_violated = self.depth.iter().filter(|&&d| d > tol).count();
         report.cost.is_finite() && f2.is_finite()
     }
 
@@ -442,12 +503,14 @@ impl OuterSolver {
         let mut count = 0;
         let mut newly = false;
         let held = self.c_held.iter_mut();
-        for (((u, &fi), &fp), ch) in self
+        let depths = self.depth.iter().zip(&self.depth_prev);
+        for ((((u, &fi), &fp), ch), (&di, &dp)) in self
             .unreachable
             .iter_mut()
             .zip(&self.f)
             .zip(&self.f_prev)
             .zip(held)
+            .zip(depths)
         {
             // Only a term clearly violated (10 x the tolerance) before and after the increase:
             // a term that has just become active has not been pushed on yet, and near the
@@ -460,10 +523,10 @@ impl OuterSolver {
                 }
             }
             if *u {
-                count += usize::from(fi > tol);
+                count += usize::from(di > tol);
             } else {
-                now = now.max(fi.abs());
-                before = before.max(fp.abs());
+                now = now.max(di);
+                before = before.max(dp);
             }
         }
         if prev.is_finite() {
@@ -471,6 +534,7 @@ impl OuterSolver {
         }
         report.num_unreachable = count;
         self.f_prev.copy_from_slice(&self.f);
+        self.depth_prev.copy_from_slice(&self.depth);
         (now, newly)
     }
 
@@ -554,6 +618,13 @@ const CAP_PROGRESS: f64 = 0.1;
 /// "Near the tolerance" for [`CAP_PROGRESS`]: ||F||_inf at most this many infeasibility
 /// tolerances.
 const CAP_NEAR: f64 = 10.0;
+/// A penalty increase that shrinks the violation of the reachable terms by less than this
+/// share of it has stopped moving it: the solve is infeasible.
+const INFEASIBLE_STALL: f64 = 0.9;
+/// A violation that stopped moving deeper than this many infeasibility tolerances is taken as
+/// infeasibility even without a violated fixed or unreachable term ([`OuterSolver::evidence`]).
+const INFEASIBLE_DEPTH: f64 = 5.0;
+const STOP_WHEN_INFEASIBLE: bool = true;
 
 /// Where the outer loop stands after an inner problem (for [`stop_status`]).
 struct Progress<'a> {
@@ -568,9 +639,35 @@ struct Progress<'a> {
     last: bool,
     /// Whether the previous inner problem was [`Progress::stuck`] too.
     prev_stuck: bool,
+    /// Whether c was raised before this inner problem.
+    raised: bool,
+    /// Whether the solve has established infeasibility ([`OuterSolver::evidence`]).
+    infeasible: bool,
 }
 
 impl Progress<'_> {
+    /// Infeasible, and the last outer update no longer moves the violation: at the penalty
+    /// cap it shrank by less than the cap's stall test asks, or a penalty increase shrank it
+    /// by less than [`INFEASIBLE_STALL`].
+    fn stopped_moving(&self, s: &Settings) -> bool {
+        if self.f_inf <= s.infeasibility_tolerance || !self.prev_f_inf.is_finite() {
+            return false;
+        }
+        let at_cap = self.c >= s.max_penalty && self.f_inf > self.keep(s) * self.prev_f_inf;
+        at_cap || (self.raised && self.f_inf > INFEASIBLE_STALL * self.prev_f_inf)
+    }
+
+    /// The share of the previous violation this inner problem had to get below at the cap.
+    fn keep(&self, s: &Settings) -> f64 {
+        let near = self.f_inf <= CAP_NEAR * s.infeasibility_tolerance
+            && self.rep.exit_status == ExitStatus::Converged;
+        if near {
+            1.0 - CAP_PROGRESS
+        } else {
+            s.sufficient_decrease_coefficient
+        }
+    }
+
     /// Feasible, at the final inner tolerance, and the inner problem still did not converge:
     /// the next inner problem (same c, multipliers that barely move) would continue the same
     /// minimisation.
@@ -597,17 +694,12 @@ fn stop_status(
             ExitStatus::ConvergedUnreachable
         });
     }
+    if p.infeasible && STOP_WHEN_INFEASIBLE {
+        return Some(ExitStatus::Infeasible);
+    }
     // At the penalty cap without progress, more outer iterations cannot help (some
     // constraint cannot be met): stop early.
-    let near = p.f_inf <= CAP_NEAR * s.infeasibility_tolerance
-        && p.rep.exit_status == ExitStatus::Converged;
-    // The share of the previous ||F||_inf this inner problem had to get below.
-    let keep = if near {
-        1.0 - CAP_PROGRESS
-    } else {
-        s.sufficient_decrease_coefficient
-    };
-    let stalled = p.c >= s.max_penalty && p.f_inf > keep * p.prev_f_inf;
+    let stalled = p.c >= s.max_penalty && p.f_inf > p.keep(s) * p.prev_f_inf;
     // Feasible but the inner problem did not converge twice in a row: a third run of the same
     // minimisation is where single MPC steps spent 1,500 PANOC iterations (10 outer x 150).
     let spent = s
