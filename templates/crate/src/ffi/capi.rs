@@ -41,7 +41,8 @@ use std::time::Duration;
 /// the observer `cnmpc_estimate`, `cnmpc_reset_estimator`, `cnmpc_set_disturbance`.
 /// 5: threads, `cnmpc_set_threads`, `cnmpc_threads`, `cnmpc_default_threads`;
 /// `cnmpc_report.num_gradient_evaluations` and `num_cost_evaluations`.
-pub const CNMPC_ABI_VERSION: u32 = 5;
+/// 6: `CNMPC_STATUS_INFEASIBLE`, `cnmpc_report.num_violated` and `max_depth`.
+pub const CNMPC_ABI_VERSION: u32 = 6;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;
@@ -74,6 +75,10 @@ pub const CNMPC_STATUS_NOT_CONVERGED_NOT_FINITE_COMPUTATION: i32 =
 /// [`CnmpcReport::exit_status`]: converged except for terms found unreachable
 /// ([`CnmpcReport::num_unreachable`]).
 pub const CNMPC_STATUS_CONVERGED_UNREACHABLE: i32 = ExitStatus::ConvergedUnreachable as i32;
+/// [`CnmpcReport::exit_status`]: no plan meets the constraints from this state; the solution is
+/// the least-violating plan found ([`CnmpcReport::num_violated`], [`CnmpcReport::max_depth`]).
+/// Usable like a converged solve.
+pub const CNMPC_STATUS_INFEASIBLE: i32 = ExitStatus::Infeasible as i32;
 
 /// [`CnmpcReport::initial_guess_source`]: the caller's guess (always for `cnmpc_solve[_with]`).
 pub const CNMPC_SOURCE_CLIENT: i32 = GuessSource::Client as i32;
@@ -127,6 +132,12 @@ pub struct CnmpcReport {
     pub num_gradient_evaluations: u64,
     /// Cost-only evaluations (line search, Lipschitz estimates).
     pub num_cost_evaluations: u64,
+    /// Penalised terms whose violation depth exceeds the infeasibility tolerance at the
+    /// solution (the unreachable ones included).
+    pub num_violated: u32,
+    /// The largest violation depth at the solution: metres inside a cylinder, radians of rate
+    /// excess (0 when every term is met).
+    pub max_depth: f64,
 }
 
 impl CnmpcReport {
@@ -147,6 +158,8 @@ impl CnmpcReport {
             initial_guess_source: source.code(),
             num_gradient_evaluations: r.num_grad_evaluations as u64,
             num_cost_evaluations: r.num_psi_evaluations as u64,
+            num_violated: u32::try_from(r.num_violated).unwrap_or(u32::MAX),
+            max_depth: r.max_depth,
         }
     }
 }
@@ -1243,6 +1256,37 @@ mod tests {
         assert_eq!(cnmpc_report_size(), std::mem::size_of::<CnmpcReport>());
     }
 
+    /// The C report carries an Infeasible report's status and violation left.
+    #[test]
+    fn report_carries_the_violation_left() {
+        let r = Report {
+            exit_status: ExitStatus::Infeasible,
+            num_outer_iterations: 2,
+            num_inner_iterations: 9,
+            last_problem_norm_fpr: 1e-7,
+            delta_y_norm_over_c: 0.0,
+            f2_norm: 0.3,
+            f_inf_norm: 0.2,
+            cost: 4.0,
+            num_unreachable: 0,
+            num_violated: 3,
+            max_depth: 0.0625,
+            penalty: 1e3,
+            solve_time: Duration::from_millis(2),
+            num_psi_evaluations: 5,
+            num_grad_evaluations: 11,
+        };
+        let c = CnmpcReport::new(&r, [0.0, 0.2, 0.0], GuessSource::Warm);
+        assert_eq!(c.exit_status, CNMPC_STATUS_INFEASIBLE);
+        assert_eq!((c.num_violated, c.max_depth), (3, 0.0625));
+        let many = Report {
+            num_violated: usize::MAX,
+            ..r
+        };
+        let c = CnmpcReport::new(&many, [0.0; 3], GuessSource::Warm);
+        assert_eq!(c.num_violated, u32::MAX);
+    }
+
     fn text(p: *const c_char) -> String {
         // SAFETY: the library's static strings are NUL-terminated.
         unsafe { CStr::from_ptr(p) }.to_string_lossy().into_owned()
@@ -1262,6 +1306,14 @@ mod tests {
             assert_eq!(text(cnmpc_exit_status_name(s.code())), s.as_str());
         }
         assert_eq!(text(cnmpc_exit_status_name(-1)), "");
+        assert_eq!(
+            text(cnmpc_exit_status_name(CNMPC_STATUS_INFEASIBLE)),
+            "Infeasible"
+        );
+        assert_eq!(
+            text(cnmpc_exit_status_name(CNMPC_STATUS_INFEASIBLE + 1)),
+            ""
+        );
         for g in GuessSource::ALL {
             assert_eq!(text(cnmpc_guess_source_name(g.code())), g.as_str());
         }

@@ -408,6 +408,8 @@ pub fn encode_solution(out: &mut String, s: &SolveOutput<'_>) -> Result<(), json
     w.f64("solve_time_ms", r.solve_time.as_secs_f64() * 1e3)?;
     w.f64("penalty", r.penalty)?;
     w.usize("num_unreachable", r.num_unreachable);
+    w.usize("num_violated", r.num_violated);
+    w.f64("max_depth", r.max_depth)?;
     w.usize("num_gradient_evaluations", r.num_grad_evaluations);
     w.usize("num_cost_evaluations", r.num_psi_evaluations);
     w.f64_array("solution", s.solution)?;
@@ -744,6 +746,8 @@ pub(crate) mod tests {
                 "solve_time_ms",
                 "penalty",
                 "num_unreachable",
+                "num_violated",
+                "max_depth",
                 "num_gradient_evaluations",
                 "num_cost_evaluations",
                 "solution",
@@ -794,5 +798,54 @@ pub(crate) mod tests {
             v.get("initial_guess_source").unwrap().as_str(),
             Some("cold")
         );
+    }
+
+    /// An Infeasible report's status and violation left reach the answer as they are.
+    #[test]
+    fn infeasible_answer_carries_the_violation_left() {
+        let report = Report {
+            exit_status: crate::ExitStatus::Infeasible,
+            num_outer_iterations: 3,
+            num_inner_iterations: 40,
+            last_problem_norm_fpr: 1e-6,
+            delta_y_norm_over_c: 0.0,
+            f2_norm: 0.5,
+            f_inf_norm: 0.25,
+            cost: 1.5,
+            num_unreachable: 1,
+            num_violated: 4,
+            max_depth: 0.125,
+            penalty: 1e4,
+            solve_time: std::time::Duration::from_micros(1500),
+            num_psi_evaluations: 7,
+            num_grad_evaluations: 50,
+        };
+        let (z, y) = (vec![0.5; dims::NZ], vec![0.0; dims::NF]);
+        let output = SolveOutput {
+            report: &report,
+            solution: &z,
+            multipliers: &y,
+            violations: [0.0, 0.125, 0.0],
+            source: GuessSource::Warm,
+        };
+        let mut out = String::new();
+        encode_solution(&mut out, &output).unwrap();
+        let v = json::parse(out.as_bytes()).unwrap();
+        assert_eq!(v.get("exit_status").unwrap().as_str(), Some("Infeasible"));
+        assert_eq!(v.get("num_unreachable").unwrap().as_f64(), Some(1.0));
+        assert_eq!(v.get("num_violated").unwrap().as_f64(), Some(4.0));
+        assert_eq!(v.get("max_depth").unwrap().as_f64(), Some(0.125));
+        assert_eq!(v.get("f_inf_norm").unwrap().as_f64(), Some(0.25));
+        // A non-finite depth is refused like every other number (the caller answers 2000).
+        let bad = Report {
+            max_depth: f64::NAN,
+            ..report
+        };
+        let output = SolveOutput {
+            report: &bad,
+            ..output
+        };
+        out.clear();
+        assert!(encode_solution(&mut out, &output).is_err());
     }
 }

@@ -421,12 +421,17 @@ mod tests {
             "ConvergedUnreachable"
         );
         assert!(!ExitStatus::ConvergedUnreachable.is_converged());
+        assert_eq!(ExitStatus::Infeasible.as_str(), "Infeasible");
+        assert_eq!(ExitStatus::Infeasible.code(), 5);
+        assert_eq!(ExitStatus::from_code(5), Some(ExitStatus::Infeasible));
+        assert!(!ExitStatus::Infeasible.is_converged());
         for (k, s) in ExitStatus::ALL.into_iter().enumerate() {
             assert_eq!(s.code(), k as i32);
             assert_eq!(ExitStatus::from_code(s.code()), Some(s));
             assert_eq!(s.as_c_str().to_str(), Ok(s.as_str()));
         }
-        assert_eq!(ExitStatus::from_code(5), None);
+        assert_eq!(ExitStatus::from_code(ExitStatus::ALL.len() as i32), None);
+        assert_eq!(ExitStatus::from_code(-1), None);
     }
 
     #[test]
