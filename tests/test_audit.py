@@ -66,6 +66,28 @@ def test_plan_violations_measure_the_planning_sets():
     assert plan_violations(spec, ref, p, z2)[1] == pytest.approx(0.2 - 0.07)
 
 
+def test_plan_depths_count_the_violated_terms():
+    """The one measure behind plan_violations: every term's depth, and how many exceed a
+    tolerance."""
+    spec, p, z, ref = _two_agents(0.45)
+    d = metrics.plan_depths(spec, ref, p, z)
+    n = spec.horizon.N
+    assert d.positions.shape == (n, 1) and d.rate.shape == (n - 1, 2, 2)
+    assert d.max() == pytest.approx(0.05) and d.num_violated(1e-3) == n
+    assert d.num_violated(0.06) == 0
+    z2 = z.copy()
+    z2[3 * 2 * 3 + 1] = 0.2  # a rate step of agent 0 at step 3 (and back at step 4)
+    d2 = metrics.plan_depths(spec, ref, p, z2)
+    assert np.count_nonzero(d2.rate > 1e-3) == 2 and d2.max() == pytest.approx(0.2 - 0.07)
+    assert d2.num_violated(1e-3) == np.count_nonzero(d2.positions > 1e-3) + 2
+    # An active obstacle adds a column per agent.
+    lay = Layout.from_spec(spec)
+    blocks = lay.unpack_p(p)
+    p3 = lay.pack_p(blocks["x0"], blocks["u_prev"], blocks["x_ref"], [[0, 0.45, 1, 0.3, 2]])
+    d3 = metrics.plan_depths(spec, ref, p3, z)
+    assert d3.positions.shape == (n, 3) and d3.num_violated(1e-3) == 2 * n
+
+
 def test_depths_are_the_way_out_of_finite_cylinders():
     pos = np.array([[[0, 0, 1.0], [0.1, 0, 1.95], [5, 5, 1]]])  # pair 0-1: 0.3 / 0.05 inside
     np.testing.assert_allclose(metrics.separation_depth(pos, 0.4, 1.0), [0.05])

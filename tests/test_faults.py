@@ -62,8 +62,9 @@ class FlakyTransport:
 
     name = "flaky"
 
-    def __init__(self, fail=(), nan=(), ping_failures=0):
+    def __init__(self, fail=(), nan=(), ping_failures=0, status=None):
         self.fail, self.nan, self.ping_failures = set(fail), set(nan), ping_failures
+        self.status = dict(status or {})  # call -> exit status (default Converged)
         self.runs: list[dict] = []
         self.pings = 0
         self._refuse = 0
@@ -82,13 +83,16 @@ class FlakyTransport:
             raise SolverConnectionError(f"fake: run {call} lost")
         z = [float("nan")] * (N * W) if call in self.nan else _plan_of(call)
         return {
-            "exit_status": "Converged",
+            "exit_status": self.status.get(call, "Converged"),
             "num_outer_iterations": 1,
             "num_inner_iterations": 1,
             "last_problem_norm_fpr": 0.0,
             "delta_y_norm_over_c": 0.0,
             "solve_time_ms": 0.1,
             "penalty": 1.0,
+            "num_unreachable": 0,
+            "num_violated": 2 if call in self.status else 0,
+            "max_depth": 0.05 if call in self.status else 0.0,
             "solution": z,
             "lagrange_multipliers": [],
             "initial_guess_source": "client" if "initial_guess" in request["Run"] else "warm",
@@ -169,6 +173,22 @@ def test_controller_non_finite_answer_flies_the_plan_without_recovery():
     assert steps[1].solution is not None and "non-finite" in steps[1].error
     np.testing.assert_array_equal(steps[1].u0, _input(_plan_of(0), 1))
     assert steps[1].recovery is None and t.pings == 0 and "initial_guess" not in t.runs[2]
+
+
+def test_controller_applies_an_infeasible_plan_like_a_converged_one():
+    """An Infeasible answer is usable: its plan is applied and becomes the fallback plan; its
+    violation left reaches the step's Solution."""
+    t = FlakyTransport(status={1: C.INFEASIBLE}, fail={2})
+    ctl = C.ResilientController(Solver(t, manifest=_manifest()), recover_timeout=0.2)
+    p = np.zeros(_manifest()["n_p"])
+    steps = [ctl.solve_raw(p, step=k) for k in range(3)]
+    assert [s.recovered for s in steps] == [False, False, True]
+    sol = steps[1].solution
+    assert sol is not None and sol.exit_status == "Infeasible" and sol.usable
+    assert not sol.converged and (sol.num_violated, sol.max_depth) == (2, 0.05)
+    np.testing.assert_array_equal(steps[1].u0, _input(_plan_of(1), 0))
+    np.testing.assert_array_equal(steps[2].u0, _input(_plan_of(1), 1))  # its plan, shifted
+    assert ctl.plan.last_good_step == 1
 
 
 def test_controller_plan_runs_out_after_the_horizon():

@@ -178,12 +178,39 @@ def test_infeasible_start_still_answers(two):
     p = hover_p(spec, x0, xr)
     a = run(t, p, cold_start=True)
     z = np.asarray(a["solution"])
-    assert np.all(np.isfinite(z)) and a["exit_status"] != "NotConvergedNotFiniteComputation"
+    assert np.all(np.isfinite(z)) and a["exit_status"] == "Infeasible"
     assert a["num_unreachable"] > 0 and a["violations"]["separation"] > 0
+    assert a["num_violated"] > 0 and a["max_depth"] > spec.solver.infeasibility_tolerance
     assert metrics.bounds_excess(z.reshape(-1, 2, 3), spec.inputs.min, spec.inputs.max) == 0
     xs = metrics.predicted_states(spec, p, z)[..., :3]
     rho = np.hypot(*(xs[:, 0, :2] - xs[:, 1, :2]).T)
     assert rho[-1] >= spec.separation.r_safety - TOL  # it gets out as fast as it can
+
+
+def test_infeasible_inside_the_planning_margin_at_j1():
+    """With the problem's own planning sets (r_safety 0.4 + margin 0.1), two agents hovering
+    0.45 m apart are 0.05 m inside at j = 1, which no input can move: Infeasible, the violation
+    left measured as the audit does (metrics.plan_depths). 0.6 m apart: Converged, nothing left."""
+    spec = load_problem("problems/formation.yaml", ["agents=2"])
+    t = IpoptTransport(spec, separation_margin=None)
+    tol = spec.solver.infeasibility_tolerance
+    for gap, status in ((0.45, "Infeasible"), (0.6, "Converged")):
+        x0, xr = states(2, [[0, 0, 1], [0, gap, 1]], [[0, 0, 1], [0, gap, 1]])
+        p = hover_p(spec, x0, xr)
+        a = run(t, p, cold_start=True)
+        z = np.asarray(a["solution"])
+        depths = metrics.plan_depths(spec, t.reference, p, z)
+        assert a["exit_status"] == status, (gap, a["max_depth"])
+        assert a["max_depth"] == depths.max() and a["num_violated"] == depths.num_violated(tol)
+        if status == "Infeasible":
+            assert depths.per_state()[0] == pytest.approx(0.05, abs=1e-6)  # j = 1, fixed by x0
+            assert a["num_violated"] >= 1 and a["max_depth"] > tol
+        else:
+            assert a["num_violated"] == 0 and a["max_depth"] <= tol
+    s = Solver(t, manifest=t.manifest())  # the client's Solution carries it and may apply it
+    sol = s.solve_raw(hover_p(spec, *states(2, [[0, 0, 1], [0, 0.45, 1]], [[0, 0, 1]] * 2)))
+    assert sol.exit_status == "Infeasible" and sol.usable and not sol.converged
+    assert sol.num_violated >= 1 and sol.max_depth > tol
 
 
 # -- (e) closed loop through the Solver ----------------------------------------------------------
@@ -251,6 +278,9 @@ def test_warm_start_shifts_and_protocol(two):
     assert exit_status("Maximum_Iterations_Exceeded", True) == "NotConvergedIterations"
     assert exit_status("Maximum_WallTime_Exceeded", True) == "NotConvergedOutOfTime"
     assert exit_status("Solved_To_Acceptable_Level", True) == "Converged"
+    assert exit_status("Solve_Succeeded", True, infeasible=True) == "Infeasible"
+    assert exit_status("Maximum_Iterations_Exceeded", True, True) == "NotConvergedIterations"
+    assert exit_status("Solve_Succeeded", False, True) == "NotConvergedNotFiniteComputation"
     assert exit_status("Restoration_Failed", False) == "NotConvergedNotFiniteComputation"
 
 

@@ -41,6 +41,7 @@ from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 from codegen.verify.ipopt import IpoptReference
+from codegen.verify.metrics import plan_violations
 
 __all__ = [
     "AUDIT_JSON",
@@ -95,29 +96,10 @@ class AuditStep:
     exact_beaten: bool = False
 
 
-def plan_violations(
-    spec: ProblemSpec, ref: IpoptReference, p: np.ndarray, z: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """Per predicted state j = 1..N the depth of plan (p, z) inside ``ref``'s planning
-    cylinders (separation and obstacles; :func:`codegen.verify.metrics.separation_depth`),
-    and the largest rate excess after the first step."""
-    lay = ref.layout
-    blocks = lay.unpack_p(p)
-    xs = metrics.predicted_states(spec, p, z)[1:, :, :3]
-    per_j = _position_violations(xs, blocks["obstacles"], ref)
-    u = lay.z_to_inputs(z)
-    # The first step's rate limits are hard in the crate (part of its box): only later ones.
-    rate = metrics.rate_excess(u[1:], u[0], spec.inputs.rate_max) if len(u) > 1 else 0.0
-    return per_j, rate
-
-
 def _position_violations(xs: np.ndarray, obstacles: np.ndarray, ref: IpoptReference) -> np.ndarray:
     """Per state of xs (N, Na, 3): the deepest pair or point inside a planning cylinder, as
     the distance it must move to leave it (radial or vertical, whichever is shorter)."""
-    return np.maximum(
-        metrics.separation_depth(xs, ref.r_safety, ref.half_height),
-        metrics.obstacle_depth(xs, obstacles, ref.obstacle_margin),
-    )
+    return metrics.position_depths(xs, obstacles, ref).max(axis=1, initial=0.0)
 
 
 def find_runs(paths: Sequence[str | Path]) -> list[Path]:

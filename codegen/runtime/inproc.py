@@ -51,7 +51,7 @@ __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTranspo
 #: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header). Older crates are
 #: refused with a message to rebuild them: the warm-start policy lives only in the crate
 #: (``cnmpc_solve_next``), so no older policy is kept here.
-ABI_VERSION = 5
+ABI_VERSION = 6
 
 
 class _Report(ctypes.Structure):
@@ -73,6 +73,8 @@ class _Report(ctypes.Structure):
         ("initial_guess_source", c_int32),
         ("num_gradient_evaluations", c_uint64),
         ("num_cost_evaluations", c_uint64),
+        ("num_violated", c_uint32),
+        ("max_depth", c_double),
     ]
 
 
@@ -377,6 +379,8 @@ class InProcessTransport:
             solve_time_ms=r.solve_time_ms,
             penalty=r.penalty,
             num_unreachable=r.num_unreachable,
+            num_violated=r.num_violated,
+            max_depth=r.max_depth,
             num_gradient_evaluations=r.num_gradient_evaluations,
             num_cost_evaluations=r.num_cost_evaluations,
             solution=self._z.copy(),

@@ -8,13 +8,17 @@ start: without ``initial_guess`` the previous solution shifted by one step (last
 repeated), the hover guess on the first call and after ``cold_start``.
 
 Answer fields are the server's, computed as follows: ``exit_status`` from IPOPT's return status
-(Solve_Succeeded and Solved_To_Acceptable_Level -> Converged, Maximum_Iterations_Exceeded ->
+(Solve_Succeeded and Solved_To_Acceptable_Level -> Converged, or Infeasible when the plan lies
+deeper than ``solver.infeasibility_tolerance`` inside this controller's planning sets, measured
+as the audit measures it (:func:`codegen.verify.metrics.plan_depths`: no plan meets the sets
+from this state, the one returned is IPOPT's least-violating), Maximum_Iterations_Exceeded ->
 NotConvergedIterations, time limits -> NotConvergedOutOfTime, any other status ->
 NotConvergedIterations with IPOPT's finite last iterate, NotConvergedNotFiniteComputation with
 the initial guess when that iterate is not finite); ``num_outer_iterations`` 1;
 ``num_inner_iterations`` IPOPT's iterations; ``last_problem_norm_fpr`` IPOPT's final dual
 infeasibility; ``delta_y_norm_over_c`` 0; ``penalty`` the slack weight; ``num_unreachable`` the
-slacks above 1e-6 (terms the solve could not satisfy). ``cost``, ``f2_norm``, ``f_inf_norm``
+slacks above 1e-6 (terms the solve could not satisfy); ``num_violated`` and ``max_depth`` the
+terms of that measure deeper than the tolerance and the deepest one. ``cost``, ``f2_norm``, ``f_inf_norm``
 and ``violations`` are recomputed in NumPy from the returned inputs (Euler rollout): F holds
 docs/model.md's h terms (unscaled, with this controller's margins) in the layout's order.
 ``lagrange_multipliers`` is ``[]``. ``initial_lagrange_multipliers`` and ``initial_penalty``
@@ -36,6 +40,7 @@ from codegen.runtime.client import (
     ERR_INVALID_ARGUMENT,
     ERR_MULTIPLIERS,
     ERR_PARAMETER,
+    INFEASIBLE,
     NOT_CONVERGED_ITERATIONS,
     NOT_CONVERGED_NOT_FINITE_COMPUTATION,
     NOT_CONVERGED_OUT_OF_TIME,
@@ -54,12 +59,13 @@ __all__ = ["IpoptTransport", "exit_status"]
 _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 
 
-def exit_status(ipopt_status: str, finite: bool) -> str:
-    """The server's exit status for an IPOPT return status (see the module docstring)."""
+def exit_status(ipopt_status: str, finite: bool, infeasible: bool = False) -> str:
+    """The server's exit status for an IPOPT return status (see the module docstring);
+    `infeasible`: the plan violates the planning sets by more than the tolerance."""
     if not finite:
         return NOT_CONVERGED_NOT_FINITE_COMPUTATION
     if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-        return CONVERGED
+        return INFEASIBLE if infeasible else CONVERGED
     if ipopt_status in _OUT_OF_TIME:
         return NOT_CONVERGED_OUT_OF_TIME
     return NOT_CONVERGED_ITERATIONS
@@ -235,7 +241,9 @@ class IpoptTransport:
             if finite
             else np.clip(guess, self.reference._lbx[: lay.n_z], self.reference._ubx[: lay.n_z])
         )
-        status = exit_status(res.status, finite)
+        tol = self.spec.solver.infeasibility_tolerance
+        depths = metrics.plan_depths(self.spec, self.reference, p, z)
+        status = exit_status(res.status, finite, depths.max() > tol)
         if finite:
             self._previous = z.copy()
         f = self.constraint_map(p, z)
@@ -251,6 +259,8 @@ class IpoptTransport:
             solve_time_ms=res.solve_time_ms,
             penalty=self.reference.slack_weight,
             num_unreachable=res.num_active_slacks,
+            num_violated=depths.num_violated(tol),
+            max_depth=depths.max(),
             solution=z.tolist(),
             lagrange_multipliers=[],
             cost=metrics.cost(self.spec, p, z),

@@ -7,6 +7,7 @@ code cannot hide behind its own numbers. Distances are in metres, angles in radi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -206,3 +207,90 @@ def violations(
         rate=rate_excess(u, blocks["u_prev"], spec.inputs.rate_max),
         bounds=bounds_excess(u, spec.inputs.min, spec.inputs.max),
     )
+
+
+class PlanningSets(Protocol):
+    """The sets a plan is judged against (an :class:`codegen.verify.ipopt.IpoptReference` is
+    one): the separation cylinder's radius and half-height, the obstacles' radial margin."""
+
+    r_safety: float
+    half_height: float
+    obstacle_margin: float
+
+
+@dataclass(frozen=True)
+class PlanDepths:
+    """How deep every planning-constraint term of a plan lies inside its set (0 when met):
+    `positions` (N, terms) per predicted state j = 1..N, each pair's depth inside the
+    separation cylinder then each (agent, active obstacle)'s inside its cylinder, in metres
+    (the distance to leave it, radial or vertical, whichever is shorter); `rate` (N-1, Na, 2)
+    the excess of |delta phi_ref|, |delta theta_ref| over their limits after the first step (whose
+    limits are hard in the crate: part of its box), in radians."""
+
+    positions: np.ndarray
+    rate: np.ndarray
+
+    def per_state(self) -> np.ndarray:
+        """Per predicted state j = 1..N, the deepest position term (N,)."""
+        return self.positions.max(axis=1, initial=0.0)
+
+    def rate_max(self) -> float:
+        """The largest rate excess (0 when every rate term is met)."""
+        return float(self.rate.max(initial=0.0))
+
+    def max(self) -> float:
+        """The largest depth over all terms (the violation left; 0 when every term is met)."""
+        return max(float(self.positions.max(initial=0.0)), self.rate_max())
+
+    def num_violated(self, tolerance: float) -> int:
+        """How many terms lie deeper than `tolerance`."""
+        return int(np.count_nonzero(self.positions > tolerance)) + int(
+            np.count_nonzero(self.rate > tolerance)
+        )
+
+
+def position_depths(positions: np.ndarray, obstacles: np.ndarray, sets: PlanningSets) -> np.ndarray:
+    """Per row of positions (T, Na, 3) the depth of every position term inside the planning
+    sets (T, terms): each pair i < k inside the separation cylinder, then each (agent, active
+    obstacle), min(radial, vertical) depth, 0 outside (see :class:`PlanDepths`)."""
+    pos = np.asarray(positions, float)
+    t, na = pos.shape[0], pos.shape[1]
+    cols = [np.zeros((t, 0))]
+    if na >= 2:
+        i, k = np.triu_indices(na, 1)
+        d = pos[:, i] - pos[:, k]
+        cols.append(
+            np.minimum(
+                sets.r_safety - np.hypot(d[..., 0], d[..., 1]), sets.half_height - np.abs(d[..., 2])
+            )
+        )
+    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, NO):
+        if r <= 0:
+            continue
+        radial = r + sets.obstacle_margin - np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
+        cols.append(np.minimum(radial, length / 2 - np.abs(pos[..., 2] - oz)))
+    return np.maximum(np.concatenate(cols, axis=1), 0.0)
+
+
+def plan_depths(spec: ProblemSpec, sets: PlanningSets, p: np.ndarray, z: np.ndarray) -> PlanDepths:
+    """Every planning-constraint term's depth for plan (p, z) (:class:`PlanDepths`): the one
+    measure of a plan's violation of the planning sets (the audit's verdict, the IPOPT
+    controller's Infeasible)."""
+    lay = _layout(spec)
+    xs = predicted_states(spec, p, z)[1:, :, :3]
+    u = lay.z_to_inputs(z)
+    d = np.abs(u[1:, :, 1:3] - u[:-1, :, 1:3]) - np.asarray(spec.inputs.rate_max, float)
+    return PlanDepths(
+        positions=position_depths(xs, lay.unpack_p(p)["obstacles"], sets),
+        rate=np.maximum(d, 0.0),
+    )
+
+
+def plan_violations(
+    spec: ProblemSpec, sets: PlanningSets, p: np.ndarray, z: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Per predicted state j = 1..N the depth of plan (p, z) inside the planning cylinders
+    (separation and obstacles), and the largest rate excess after the first step
+    (:func:`plan_depths`)."""
+    depths = plan_depths(spec, sets, p, z)
+    return depths.per_state(), depths.rate_max()

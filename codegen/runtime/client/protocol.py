@@ -48,8 +48,8 @@ class RunAnswer:
 
     The members of :data:`REQUIRED_FIELDS` are always there; the others are None when a solver
     does not give them: a plain OpEn server gives none of the crate's extensions,
-    solve-stdin no `num_unreachable` and no evaluation counts, the IPOPT baseline no
-    evaluation counts. `solution` is z, `lagrange_multipliers` y (sequences or arrays).
+    solve-stdin no `num_unreachable`, `num_violated`, `max_depth` and no evaluation counts, the
+    IPOPT baseline no evaluation counts. `solution` is z, `lagrange_multipliers` y (sequences or arrays).
     """
 
     exit_status: str
@@ -62,6 +62,10 @@ class RunAnswer:
     solve_time_ms: float
     penalty: float
     num_unreachable: int | None = None
+    #: The violation left: terms deeper than the infeasibility tolerance, and the worst depth
+    #: (metres inside a cylinder, radians of rate excess; 0 when every term is met).
+    num_violated: int | None = None
+    max_depth: float | None = None
     #: The solve's work: cost-and-gradient and cost-only evaluations (machine-independent).
     num_gradient_evaluations: int | None = None
     num_cost_evaluations: int | None = None

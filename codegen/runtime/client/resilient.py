@@ -119,7 +119,9 @@ class ResilientController:
     """A :class:`Solver` that survives losing its server: one step per control period.
 
     Each :meth:`solve_raw` / :meth:`solve` returns a :class:`ControlStep`. A finite answer is
-    applied and becomes the :class:`FallbackPlan`. When the solver gives no answer
+    applied and becomes the :class:`FallbackPlan`, whatever its status: an ``Infeasible`` one
+    too (no plan meets the planning constraints from this state; it is the least-violating plan
+    found, like a converged one it replaces the warm start). When the solver gives no answer
     (SolverConnectionError: the server died, hung past the timeout or the network broke) or a
     non-finite one, the step flies the shifted plan's input, and a lost solver is recovered at
     once (:meth:`Solver.recover`: restart a server the Solver started, else reconnect; tried

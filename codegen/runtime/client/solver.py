@@ -48,9 +48,11 @@ class Solution(RunAnswer):
 
     @property
     def usable(self) -> bool:
-        """True for `Converged` and `ConvergedUnreachable` (converged on every term the inputs
-        can still influence; `num_unreachable` others, e.g. fixed by the measured state, stay
-        violated)."""
+        """True when the plan is to be applied (and replaces the warm start): `Converged`,
+        `ConvergedUnreachable` (converged on every term the inputs can still influence;
+        `num_unreachable` others, e.g. fixed by the measured state, stay violated) and
+        `Infeasible` (no plan meets the planning constraints from this state; this is the
+        least-violating one found, `num_violated` terms left up to `max_depth` deep)."""
         return is_usable(self.exit_status)
 
 
