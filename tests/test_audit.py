@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS
+from support.logs import hover_log
 
 from cli import main
 from codegen.experiments.audit import (
@@ -129,33 +130,47 @@ def test_summary_crosses_status_and_verdict():
     text = format_audit(s, "t")
     assert "| NotConvergedIterations | 1 | 1 |" in text
     assert "16.7 % of all steps, 33.3 % of the feasible ones" in text
+    # Agreement: Converged on 2 of 3 feasible steps; ConvergedUnreachable on 1 of 3 infeasible.
+    assert s["agreement"] == pytest.approx({"feasible": 2 / 3, "infeasible": 1 / 3})
+    assert "| agreeing with the verdict | 66.7 % | 33.3 % |" in text
+
+
+def test_infeasible_status_agrees_with_an_infeasible_verdict():
+    """Infeasible is its own row; with ConvergedUnreachable it agrees with an infeasible
+    verdict, and on a feasible OCP it is a wrong verdict (a solver failure)."""
+    steps = [
+        _step(0, "Converged", 0.0),
+        _step(1, "Infeasible", 0.0),  # wrong: the exact plan meets the sets
+        _step(2, "Infeasible", 0.03),
+        _step(3, "Infeasible", 0.02, plan=0.021),
+        _step(4, "ConvergedUnreachable", 0.01, late=0.0),
+        _step(5, "NotConvergedIterations", 0.02),
+    ]
+    s = audit_summary(steps, 1e-3)
+    assert list(s["table"]) == [
+        "Converged",
+        "NotConvergedIterations",
+        "ConvergedUnreachable",
+        "Infeasible",
+    ]
+    assert s["table"]["Infeasible"] == {"feasible": 1, "infeasible": 2}
+    assert s["agreement"] == pytest.approx({"feasible": 1 / 2, "infeasible": 3 / 4})
+    assert s["failed_on_feasible_share"] == pytest.approx(1 / 6)
+    assert s["converged_on_infeasible"] == 0
+    text = format_audit(s, "t")
+    assert "| Infeasible | 1 | 2 |" in text
+    assert "| agreeing with the verdict | 50.0 % | 75.0 % |" in text
+    # No step of a verdict: no share.
+    assert audit_summary(steps[:1], 1e-3)["agreement"]["feasible"] == 1.0
+    assert "| agreeing with the verdict | 100.0 % | - |" in format_audit(
+        audit_summary(steps[:1], 1e-3), "t"
+    )
 
 
 def _hover_log(statuses: list[str], tolerance: float) -> SimLog:
     """A 2-agent formation log without a solver (hovering in place) whose steps end with
     ``statuses``, its problem's infeasibility tolerance set to ``tolerance``."""
-    spec = load_problem(PROBLEMS / "formation.yaml", ["agents=2"])
-    k, na = len(statuses), spec.agents
-    problem = spec.to_dict()
-    problem["solver"]["infeasibility_tolerance"] = tolerance
-    return SimLog(
-        t=np.arange(k + 1) * spec.horizon.ts,
-        x=np.zeros((k + 1, na, NX)),
-        u=np.tile(HOVER, (k, na, 1)),
-        x_ref=np.zeros((k, na, NX)),
-        u_prev0=np.tile(HOVER, (na, 1)),
-        obstacles=np.zeros((0, 5)),
-        solve_time_ms=np.ones(k),
-        roundtrip_ms=np.ones(k),
-        outer_iterations=np.ones(k, int),
-        inner_iterations=np.ones(k, int),
-        f_inf=np.zeros(k),
-        exit_status=statuses,
-        problem=problem,
-        scenario=spec.scenario.to_dict(),
-        seed=0,
-        transport="synthetic",
-    )
+    return hover_log(statuses, tolerance)
 
 
 def test_audit_runs_writes_each_run_and_pools_their_steps(tmp_path, monkeypatch):

@@ -100,6 +100,24 @@ def _fake_row(case, steps):
     }
 
 
+def test_status_column_shows_infeasible_apart_from_not_converged():
+    """C / U / I / other: Infeasible has its own count and is not counted as not converged."""
+    row = _fake_row(BenchCase("default", 4), 10)
+    row["exit_status"] = {
+        "Converged": 5,
+        "ConvergedUnreachable": 1,
+        "Infeasible": 3,
+        "NotConvergedIterations": 1,
+    }
+    meta = {"date": "today", "machine": "test", "seed_text": "seed 0"}
+    md = to_markdown([row], meta)
+    assert "| status C / U / I / other (not converged) |" in md
+    header = next(line for line in md.splitlines() if line.startswith("| Na |"))
+    cells = next(line for line in md.splitlines() if line.startswith("| 4 |"))
+    assert header.count("|") == cells.count("|") == 18  # one cell per column
+    assert "| 5 / 1 / 3 / 1 (10.0%) |" in md
+
+
 def test_run_bench_flies_each_case_in_its_bar_and_reports_each_row(tmp_path, monkeypatch):
     """run_bench: every case in bench_cases' order inside step_bar(label, steps), its row
     handed to row_done as it comes; the speed-ups of the thread counts and the files."""

@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS, ROOT
+from support.logs import hover_log
 
 from cli import main  # noqa: E402
 from codegen.errors import ProblemFileError
@@ -513,3 +514,50 @@ def test_log_predictions_keeps_the_plans_for_the_audit(crates_root, tmp_path):
     assert r.exit_code == 0, r.output
     steps = load_audit(run.parent)
     assert len(steps) == 2 and all(np.isfinite(s.plan_violation) for s in steps)
+
+
+def test_infeasible_steps_have_their_share_and_are_not_failures(tmp_path):
+    """A flight's Infeasible steps: their own share (infeasible_share), not counted as not
+    converged; the report's solve table has a column for them."""
+    from codegen.experiments.campaign.flight import figures
+    from codegen.experiments.campaign.report import report_markdown
+
+    statuses = ["Converged"] * 4 + ["Infeasible"] * 3 + ["ConvergedUnreachable"]
+    statuses += ["NotConvergedIterations", "NoAnswer"]
+    log = hover_log(statuses)
+    f = figures(log, log.spec())
+    assert f["infeasible_share"] == pytest.approx(0.3)
+    assert f["unreachable_share"] == pytest.approx(0.1)
+    assert f["not_converged_share"] == pytest.approx(0.2)
+    assert "infeasible_share" in results.SCHEMA.names
+    names = results.SCHEMA.names
+    assert names.index("infeasible_share") == names.index("unreachable_share") + 1
+    row = {name: None for name in names}
+    row.update(
+        f,
+        problem="formation",
+        variant="v",
+        controller="crate",
+        agents=2,
+        status="ok",
+        scenario="s",
+        seed=0,
+        flight_id="f0",
+        replay="cnmpc-gen simulate ...",
+    )
+    table = results.to_table([row])
+    assert table.column("infeasible_share").to_pylist() == [pytest.approx(0.3)]
+
+    def solve_row(rows):
+        lines = report_markdown(results.to_table(rows).to_pylist(), tmp_path, worst=1)
+        lines = lines.splitlines()
+        at = next(i for i, line in enumerate(lines) if "| not converged |" in line)
+        cells = [c.strip() for c in lines[at].strip("|").split("|")]
+        values = [c.strip() for c in lines[at + 2].strip("|").split("|")]
+        return dict(zip(cells, values, strict=True))
+
+    values = solve_row([row])
+    assert values["infeasible"] == "30.00%" and values["not converged"] == "20.00%"
+    assert values["unreachable"] == "10.00%"
+    # Rows written before the column existed: no share, not an error.
+    assert solve_row([{**row, "infeasible_share": None}])["infeasible"] == "-"

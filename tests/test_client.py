@@ -553,6 +553,15 @@ def test_run_answer_record_gives_back_the_answer():
     names = [f.name for f in dataclasses.fields(C.RunAnswer)]
     assert list(rec.to_dict()) == [k for k in names if k in rec.to_dict()]
     assert rec.f_inf_norm is None and rec.num_unreachable is None
+    assert rec.num_violated is None and rec.max_depth is None  # a plain OpEn server's answer
+    at = names.index("num_unreachable")
+    assert names[at + 1 : at + 3] == ["num_violated", "max_depth"]  # the crate's order
+    infeasible = C.RunAnswer.from_dict(
+        {**OPEN_ANSWER, "exit_status": C.INFEASIBLE, "num_violated": 3, "max_depth": 0.04}
+    )
+    assert (infeasible.num_violated, infeasible.max_depth) == (3, 0.04)
+    assert C.is_usable(infeasible.exit_status) and C.INFEASIBLE in C.USABLE_STATUSES
+    assert C.EXIT_STATUSES.index(C.INFEASIBLE) == 5  # its code
     assert set(names) < {f.name for f in dataclasses.fields(C.Solution)}
     with pytest.raises(C.SolverConnectionError, match=r"missing \['penalty'\]"):
         C.RunAnswer.from_dict({k: v for k, v in OPEN_ANSWER.items() if k != "penalty"})

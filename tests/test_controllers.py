@@ -11,9 +11,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS
+from support.logs import hover_log
 
 from cli import main
 from codegen.experiments.runs import flight_spec, fly, write_comparison
+from codegen.report.compare import comparison_rows
+from codegen.report.summary import summarize
 from codegen.runtime import TRANSPORTS
 from codegen.runtime.client import NO_ANSWER, Solver, is_usable
 from codegen.sim.controllers import open_controller
@@ -256,3 +259,11 @@ def test_simulate_both_controllers_refuses_one_out_folder(tmp_path):
     res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "run")])
     assert res.exit_code == 2
     assert "--out names one folder" in res.output and not (tmp_path / "run").exists()
+
+
+def test_comparison_shows_each_runs_infeasible_share():
+    a = summarize(hover_log(["Converged", "Infeasible", "Infeasible", "Converged"]))
+    b = summarize(hover_log(["Converged"] * 3 + ["NotConvergedIterations"]))
+    rows = {q: (va, vb) for q, va, vb in comparison_rows(a, b)}
+    assert rows["steps Converged"] == ("50.0 %", "75.0 %")
+    assert rows["steps Infeasible"] == ("50.0 %", "0.0 %")

@@ -76,9 +76,14 @@ def test_run_success_fields(server, layout4):
     assert r["exit_status"] in (
         "Converged",
         "ConvergedUnreachable",
+        "Infeasible",
         "NotConvergedIterations",
         "NotConvergedOutOfTime",
     )
+    # The violation left: terms deeper than the tolerance and the worst depth.
+    assert isinstance(r["num_violated"], int) and r["num_violated"] >= 0
+    assert isinstance(r["max_depth"], (int, float)) and r["max_depth"] >= 0
+    assert list(r)[list(r).index("num_unreachable") + 1 :][:2] == ["num_violated", "max_depth"]
     assert isinstance(r["num_outer_iterations"], int) and r["num_outer_iterations"] >= 1
     assert isinstance(r["num_inner_iterations"], int) and r["num_inner_iterations"] > 0
     assert len(r["solution"]) == layout4.n_z

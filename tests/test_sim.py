@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS
+from support.logs import hover_log
 
 from cli import main
 from codegen.report.summary import format_table, summarize, write_summary
@@ -424,3 +425,33 @@ def test_log_predictions_are_the_plans(crates, tmp_path):
     assert SimLog.load(tmp_path).predictions is not None
     plain = simulate(spec, crate, "inproc", steps=3)
     assert plain.predictions is None and "predictions" in plain.to_dict()
+
+
+def test_summary_counts_infeasible_as_its_own_status():
+    """The summary's statuses in code order with their shares; Infeasible (usable) is not
+    counted as not converged, a step without an answer is."""
+    statuses = ["Infeasible", "Converged", "Converged", "Infeasible", "NoAnswer"]
+    statuses += ["NotConvergedOutOfTime", "ConvergedUnreachable", "Converged"]
+    sol = summarize(hover_log(statuses))["solver"]
+    assert sol["exit_status"] == {
+        "Converged": 3,
+        "NotConvergedOutOfTime": 1,
+        "ConvergedUnreachable": 1,
+        "Infeasible": 2,
+        "NoAnswer": 1,
+    }
+    assert list(sol["exit_status"]) == list(sol["exit_status_share"])
+    assert list(sol["exit_status"])[:4] == [
+        "Converged",
+        "NotConvergedOutOfTime",
+        "ConvergedUnreachable",
+        "Infeasible",
+    ]
+    assert sol["exit_status_share"]["Infeasible"] == pytest.approx(0.25)
+    assert sol["not_converged_share"] == pytest.approx(0.25)
+    row = next(
+        line
+        for line in format_table(summarize(hover_log(statuses))).splitlines()
+        if line.startswith("exit status")
+    )
+    assert "Infeasible 2 (25.0%)" in row and row.endswith("; not converged 25.0%")

@@ -1,7 +1,7 @@
 """Which steps of a flight could converge at all: the exact optimum on the flight's own states.
 
-A step that ends ``NotConverged*`` or ``ConvergedUnreachable`` is a solver failure only if its
-OCP had a solution meeting the planning constraints. Plant noise often puts the measured state
+A step that ends ``NotConverged*``, ``ConvergedUnreachable`` or ``Infeasible`` is a solver failure
+only if its OCP had a solution meeting the planning constraints. Plant noise often puts the measured state
 where none exists (a pair already inside the planning cylinder, whose first predicted
 positions no input can move), and then any solver must leave a violation. The audit tells the
 two apart: for every audited step of a closed-loop log it solves the OCP at the parameter the
@@ -15,7 +15,9 @@ solver's answer is local), does not meet the sets.
 
 IPOPT is a local solver: when the log has the flight's own plans (``--log-predictions``) and
 one violates the sets less than IPOPT's, the verdict takes it (and the step is counted as
-``exact_beaten``). The report crosses the flight's exit statuses with that verdict.
+``exact_beaten``). The report crosses the flight's exit statuses with that verdict and gives,
+per verdict, the share of steps whose status agrees with it (:data:`AGREES`: ``Converged`` on a
+feasible OCP; ``Infeasible`` or ``ConvergedUnreachable`` on an infeasible one).
 Adaptive margins (``separation.recovery``) plan per pair with sets IPOPT does not model:
 refused. :func:`audit_runs` audits several run folders and pools their steps, showing progress
 through callbacks only.
@@ -35,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from codegen.experiments import no_bar
-from codegen.runtime.client import CONVERGED
+from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE, EXIT_STATUSES, INFEASIBLE
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
@@ -44,6 +46,7 @@ from codegen.verify.ipopt import IpoptReference
 from codegen.verify.metrics import plan_violations
 
 __all__ = [
+    "AGREES",
     "AUDIT_JSON",
     "AUDIT_MD",
     "FIXED_STATES",
@@ -68,6 +71,10 @@ AUDIT_MD = "audit.md"
 #: Euler: the position at j = 1 depends on x0 alone, at j = 2 on the thrust along the current
 #: tilt; docs/solver.md "Unreachable terms"). A violation there comes with the state.
 FIXED_STATES = 2
+#: The exit statuses that agree with each verdict (infeasible: True): a feasible OCP should end
+#: Converged; on an infeasible one the solver should say so (Infeasible) or leave only terms it
+#: cannot influence violated (ConvergedUnreachable).
+AGREES = {False: frozenset({CONVERGED}), True: frozenset({INFEASIBLE, CONVERGED_UNREACHABLE})}
 #: By how much (m) the flight's own plan must violate less than the exact one to count as
 #: better (IPOPT solves to 1e-6; the plans are compared at the positions only).
 _BEATEN = 1e-4
@@ -197,8 +204,14 @@ def _share(n: int, total: int) -> float:
     return n / total if total else float("nan")
 
 
+def _status_order(status: str) -> tuple[int, str]:
+    """The solver's statuses in code order, then any other (NoAnswer) by name."""
+    return (EXIT_STATUSES.index(status), "") if status in EXIT_STATUSES else (99, status)
+
+
 def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
-    """Pooled counts: exit status x verdict, and the shares the report quotes."""
+    """Pooled counts: exit status x verdict, the share of each verdict's steps whose status
+    agrees with it (:data:`AGREES`), and the shares the report quotes."""
     total = len(steps)
     table = Counter((s.status, s.infeasible) for s in steps)
     feas = [s for s in steps if not s.infeasible]
@@ -219,7 +232,11 @@ def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
                 "feasible": table.get((status, False), 0),
                 "infeasible": table.get((status, True), 0),
             }
-            for status in sorted({s.status for s in steps})
+            for status in sorted({s.status for s in steps}, key=_status_order)
+        },
+        "agreement": {
+            "feasible": _share(sum(s.status in AGREES[False] for s in feas), len(feas)),
+            "infeasible": _share(sum(s.status in AGREES[True] for s in infeas), len(infeas)),
         },
         "infeasible_share": _share(len(infeas), total),
         "infeasible_fixed_only_share": _share(len(fixed_only), total),
@@ -258,16 +275,22 @@ def format_audit(s: dict[str, Any], title: str) -> str:
     ]
     for status, row in s["table"].items():
         lines.append(f"| {status} | {row['feasible']} | {row['infeasible']} |")
+    agree = s["agreement"]
     lines += [
+        f"| agreeing with the verdict | {_pct(agree['feasible'])} "
+        f"| {_pct(agree['infeasible'])} |",
+        "",
+        "Agreeing: Converged on a feasible OCP; Infeasible or ConvergedUnreachable on an "
+        "infeasible one (the share of that column's steps).",
         "",
         f"- Infeasible steps: {_pct(s['infeasible_share'])} "
         f"({_pct(s['infeasible_fixed_only_share'])} of all steps with the violation only at "
         f"j <= {FIXED_STATES}, which no input can move).",
-        f"- Not converged on a feasible OCP (solver failures): "
+        f"- Not Converged on a feasible OCP (solver failures, a wrong Infeasible included): "
         f"{_pct(s['failed_on_feasible_share'])} of all steps, "
         f"{_pct(s['failed_on_feasible_of_feasible'])} of the feasible ones.",
         f"- Converged although the exact plan is infeasible: {s['converged_on_infeasible']}.",
-        f"- On infeasible steps not converged, the flight's plan violates the planning sets by "
+        f"- On infeasible steps not Converged, the flight's plan violates the planning sets by "
         f"{_mm(s['plan_excess_on_infeasible_median'])} more than the exact plan (median; "
         f"largest {_mm(s['plan_excess_on_infeasible_max'])}; separation and obstacles, only "
         "when the log has predictions).",

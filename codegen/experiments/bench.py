@@ -24,7 +24,7 @@ from codegen.backend.build import build
 from codegen.experiments import BENCH_SCENARIOS, no_bar
 from codegen.experiments.runs import StepBar
 from codegen.report.summary import summarize
-from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE
+from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE, INFEASIBLE
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
 from codegen.sim.loop import Progress, simulate
@@ -260,10 +260,14 @@ def _grads(row: dict) -> str:
 
 
 def _status_counts(counts: dict[str, int]) -> str:
-    """Steps ending Converged / ConvergedUnreachable / anything else."""
+    """Steps ending Converged / ConvergedUnreachable / Infeasible / anything else (not
+    converged), and the share not converged."""
     c = counts.get(CONVERGED, 0)
     u = counts.get(CONVERGED_UNREACHABLE, 0)
-    return f"{c} / {u} / {sum(counts.values()) - c - u}"
+    i = counts.get(INFEASIBLE, 0)
+    total = sum(counts.values())
+    other = total - c - u - i
+    return f"{c} / {u} / {i} / {other} ({other / total if total else 0.0:.1%})"
 
 
 def to_markdown(rows: Sequence[dict], meta: dict) -> str:
@@ -287,7 +291,8 @@ def to_markdown(rows: Sequence[dict], meta: dict) -> str:
             "",
             "| Na | mean ms | median | p99 | max | > 50 ms | outer mean/max | inner "
             "mean/max | gradients mean/max | sep. viol. m | obst. pen. m | err. last 2 s m | "
-            "paper mean/max ms | IPOPT mean ms (ratio) | build s | C kB | status C / U / other |",
+            "paper mean/max ms | IPOPT mean ms (ratio) | build s | C kB | status C / U / I / "
+            "other (not converged) |",
             "|" + "---|" * 17,
         ]
         for r in (r for r in rows if _label(r) == config):

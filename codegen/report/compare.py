@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.runtime.client import CONVERGED
+from codegen.runtime.client import CONVERGED, INFEASIBLE
 
 COMPARISON_MD = "comparison.md"
 
@@ -17,10 +17,11 @@ def _tail_error(s: dict[str, Any]) -> float:
     return float(np.mean([a["mean_error_last_2s_m"] for a in s["tracking"]]))
 
 
-def _converged_share(s: dict[str, Any]) -> float:
+def _status_share(s: dict[str, Any], status: str) -> float:
+    """The share of the run's steps ending `status` (a run without steps: all Converged)."""
     counts = s["solver"]["exit_status"]
     total = sum(counts.values())
-    return counts.get(CONVERGED, 0) / total if total else 1.0
+    return counts.get(status, 0) / total if total else float(status == CONVERGED)
 
 
 def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str]]:
@@ -52,10 +53,13 @@ def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str
             f"{a['solver']['mean_ms']:.2f} / {a['solver']['max_ms']:.2f}",
             f"{b['solver']['mean_ms']:.2f} / {b['solver']['max_ms']:.2f}",
         ),
-        (
-            f"steps {CONVERGED}",
-            f"{100 * _converged_share(a):.1f} %",
-            f"{100 * _converged_share(b):.1f} %",
+        *(
+            (
+                f"steps {status}",
+                f"{100 * _status_share(a, status):.1f} %",
+                f"{100 * _status_share(b, status):.1f} %",
+            )
+            for status in (CONVERGED, INFEASIBLE)
         ),
     ]
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from codegen.runtime.client import EXIT_STATUSES, is_usable
 from codegen.sim.log import SimLog
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
@@ -130,6 +131,20 @@ def _inputs(log: SimLog, spec: ProblemSpec) -> dict[str, Any]:
     return inputs
 
 
+def _statuses(log: SimLog) -> dict[str, Any]:
+    """Steps per exit status (the solver's in code order, then NoAnswer), their shares, and
+    the share not converged: of steps without a usable status (Converged,
+    ConvergedUnreachable, Infeasible; a step without an answer is not converged either)."""
+    counts = Counter(log.exit_status)
+    order = [s for s in EXIT_STATUSES if s in counts] + sorted(set(counts) - set(EXIT_STATUSES))
+    k = len(log.exit_status)
+    return {
+        "exit_status": {s: counts[s] for s in order},
+        "exit_status_share": {s: counts[s] / k for s in order},
+        "not_converged_share": sum(not is_usable(s) for s in log.exit_status) / k if k else 0.0,
+    }
+
+
 def _solver(log: SimLog, deadline_ms: float) -> dict[str, Any]:
     """Solve and round-trip times, iterations, work, residuals and exit statuses."""
     st = log.solve_time_ms
@@ -148,7 +163,7 @@ def _solver(log: SimLog, deadline_ms: float) -> dict[str, Any]:
         "mean_inner_iterations": float(log.inner_iterations.mean()) if st.size else 0.0,
         **_work(log),
         "max_f_inf": _max_known(log.f_inf) if st.size else 0.0,
-        "exit_status": dict(sorted(Counter(log.exit_status).items())),
+        **_statuses(log),
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
 
@@ -272,7 +287,14 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                 f"{sol['max_grad_evaluations']} (step {sol['max_work_step']})",
             )
         )
-    rows.append(("exit status", ", ".join(f"{k} {v}" for k, v in sol["exit_status"].items())))
+    share = sol.get("exit_status_share", {})
+    statuses = ", ".join(
+        f"{k} {v}" + (f" ({share[k]:.1%})" if k in share else "")
+        for k, v in sol["exit_status"].items()
+    )
+    if "not_converged_share" in sol:
+        statuses += f"; not converged {sol['not_converged_share']:.1%}"
+    rows.append(("exit status", statuses))
     if sol.get("recovered_steps"):
         rows.append(
             (

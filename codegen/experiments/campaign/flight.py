@@ -25,7 +25,7 @@ import numpy as np
 from codegen.backend.manifest import MANIFEST_NAME
 from codegen.experiments.campaign.matrix import Flight
 from codegen.report.summary import summarize
-from codegen.runtime.client import CONVERGED_UNREACHABLE, is_usable, read_manifest
+from codegen.runtime.client import CONVERGED_UNREACHABLE, INFEASIBLE, is_usable, read_manifest
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog
 
@@ -139,6 +139,9 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
         if len(status)
         else 0.0,
         "unreachable_share": float(sum(x == CONVERGED_UNREACHABLE for x in status) / k)
+        if len(status)
+        else 0.0,
+        "infeasible_share": float(sum(x == INFEASIBLE for x in status) / k)
         if len(status)
         else 0.0,
         "recovered_steps": int(np.sum(recovered)) if recovered is not None else 0,

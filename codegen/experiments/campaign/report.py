@@ -30,6 +30,13 @@ def _finite(vals: list[Any]) -> np.ndarray:
     return a[np.isfinite(a)]
 
 
+def _mean_share(vals: Any) -> str:
+    """The mean of the known shares, as a percentage ("-" when none is known, e.g. a column
+    that older rows lack)."""
+    a = _finite(list(vals))
+    return "-" if a.size == 0 else f"{np.mean(a):.2%}"
+
+
 def _q(a: np.ndarray, q: float) -> str:
     return "-" if a.size == 0 else f"{np.quantile(a, q):.4f}"
 
@@ -231,12 +238,16 @@ def _solve_section(ok: list[dict], figs: Path) -> list[str]:
         lines += [f"![solve-time percentiles per Na]({FIGURES}/solve_times.png)", ""]
     lines += [
         "Per flight: the mean, p99 and max of its solve times; here their percentiles "
-        "over the flights.",
+        "over the flights. Not converged: the mean share of steps whose status is not usable "
+        "(neither Converged, ConvergedUnreachable nor Infeasible); unreachable, infeasible: "
+        "of steps ending ConvergedUnreachable (terms fixed by the state left violated), "
+        "Infeasible (no plan meets the planning constraints from the state; the "
+        "least-violating one is flown).",
         "",
         "| variant | controller | Na | mean: p50 / p99 (ms) | p99: p50 / p99 (ms) | "
         "max: p50 / max (ms) | steps over deadline | not converged | unreachable | "
-        "recovered steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "infeasible | recovered steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (v, c, na), rs in _groups(ok, "variant", "controller", "agents").items():
         mean, p99, mx = (
@@ -246,8 +257,9 @@ def _solve_section(ok: list[dict], figs: Path) -> list[str]:
             f"| {v} | {c} | {na} | {_q(mean, 0.5)} / {_q(mean, 0.99)} | "
             f"{_q(p99, 0.5)} / {_q(p99, 0.99)} | {_q(mx, 0.5)} / {_q(mx, 1.0)} | "
             f"{sum(r['steps_over_deadline'] or 0 for r in rs)} | "
-            f"{np.mean(_finite([r['not_converged_share'] for r in rs])):.2%} | "
-            f"{np.mean(_finite([r['unreachable_share'] for r in rs])):.2%} | "
+            f"{_mean_share(r['not_converged_share'] for r in rs)} | "
+            f"{_mean_share(r['unreachable_share'] for r in rs)} | "
+            f"{_mean_share(r.get('infeasible_share') for r in rs)} | "
             f"{sum(r['recovered_steps'] or 0 for r in rs)} |"
         )
     return lines

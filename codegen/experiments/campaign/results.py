@@ -54,6 +54,7 @@ SCHEMA = pa.schema(
         ("grad_evals_max", _F),
         ("not_converged_share", _F),
         ("unreachable_share", _F),
+        ("infeasible_share", _F),
         ("recovered_steps", _I),
         ("wall_s", _F),
         ("sim_s", _F),
