@@ -1,17 +1,17 @@
 """Which steps of a flight could converge at all: the exact optimum on the flight's own states.
 
-A step that ends ``NotConverged*``, ``ConvergedUnreachable`` or ``Infeasible`` is a solver failure
-only if its OCP had a solution meeting the planning constraints. Plant noise often puts the measured state
-where none exists (a pair already inside the planning cylinder, whose first predicted
-positions no input can move), and then any solver must leave a violation. The audit tells the
-two apart: for every audited step of a closed-loop log it solves the OCP at the parameter the
-controller sent with IPOPT (:class:`codegen.verify.ipopt.IpoptReference`: the crate's own
-planning sets, i.e. the hard radii with their margins, finite cylinders, the half-height plus
-its vertical margin, and L1 slacks priced at ``SLACK_WEIGHT`` so that it always answers), and
-computes in NumPy, from the inputs IPOPT returns, how far that plan violates the planning sets.
-Above ``solver.infeasibility_tolerance`` the step's OCP is *infeasible*: the exact plan, a
-local minimiser of cost plus L1 violation warm-started like a controller (as any NMPC
-solver's answer is local), does not meet the sets.
+A step that ends ``NotConverged*``, ``ConvergedUnreachable`` or ``Infeasible`` is a solver
+failure only if its OCP had a solution meeting the planning constraints. Plant noise often puts
+the measured state where none exists (a pair already inside the planning cylinder, whose first
+predicted positions no input can move), and then any solver must leave a violation. The audit
+tells the two apart: for every audited step of a closed-loop log it solves the OCP at the
+parameter the controller sent with IPOPT (:class:`codegen.verify.ipopt.IpoptReference`: the
+crate's own planning sets, i.e. the hard radii with their margins, finite cylinders, the
+half-height plus its vertical margin, and L1 slacks priced at ``SLACK_WEIGHT`` so that it always
+answers), and computes in NumPy, from the inputs IPOPT returns, how far that plan violates the
+planning sets. Above ``solver.infeasibility_tolerance`` the step's OCP is *infeasible*: the
+exact plan, a local minimiser of cost plus L1 violation warm-started like a controller (as any
+NMPC solver's answer is local), does not meet the sets.
 
 IPOPT is a local solver: when the log has the flight's own plans (``--log-predictions``) and
 one violates the sets less than IPOPT's, the verdict takes it (and the step is counted as
@@ -277,8 +277,7 @@ def format_audit(s: dict[str, Any], title: str) -> str:
         lines.append(f"| {status} | {row['feasible']} | {row['infeasible']} |")
     agree = s["agreement"]
     lines += [
-        f"| agreeing with the verdict | {_pct(agree['feasible'])} "
-        f"| {_pct(agree['infeasible'])} |",
+        f"| agreeing with the verdict | {_pct(agree['feasible'])} | {_pct(agree['infeasible'])} |",
         "",
         "Agreeing: Converged on a feasible OCP; Infeasible or ConvergedUnreachable on an "
         "infeasible one (the share of that column's steps).",

@@ -18,12 +18,12 @@ the initial guess when that iterate is not finite); ``num_outer_iterations`` 1;
 ``num_inner_iterations`` IPOPT's iterations; ``last_problem_norm_fpr`` IPOPT's final dual
 infeasibility; ``delta_y_norm_over_c`` 0; ``penalty`` the slack weight; ``num_unreachable`` the
 slacks above 1e-6 (terms the solve could not satisfy); ``num_violated`` and ``max_depth`` the
-terms of that measure deeper than the tolerance and the deepest one. ``cost``, ``f2_norm``, ``f_inf_norm``
-and ``violations`` are recomputed in NumPy from the returned inputs (Euler rollout): F holds
-docs/model.md's h terms (unscaled, with this controller's margins) in the layout's order.
-``lagrange_multipliers`` is ``[]``. ``initial_lagrange_multipliers`` and ``initial_penalty``
-are accepted (length-checked) and ignored; the request ``timeout`` does not apply (use
-``max_time_ms``).
+terms of that measure deeper than the tolerance and the deepest one. ``cost``, ``f2_norm``,
+``f_inf_norm`` and ``violations`` are recomputed in NumPy from the returned inputs (Euler
+rollout): F holds docs/model.md's h terms (unscaled, with this controller's margins) in the
+layout's order. ``lagrange_multipliers`` is ``[]``. ``initial_lagrange_multipliers`` and
+``initial_penalty`` are accepted (length-checked) and ignored; the request ``timeout`` does not
+apply (use ``max_time_ms``).
 """
 
 from __future__ import annotations

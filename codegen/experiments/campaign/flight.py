@@ -141,9 +141,7 @@ def figures(log: SimLog, spec: Any) -> dict[str, Any]:
         "unreachable_share": float(sum(x == CONVERGED_UNREACHABLE for x in status) / k)
         if len(status)
         else 0.0,
-        "infeasible_share": float(sum(x == INFEASIBLE for x in status) / k)
-        if len(status)
-        else 0.0,
+        "infeasible_share": float(sum(x == INFEASIBLE for x in status) / k) if len(status) else 0.0,
         "recovered_steps": int(np.sum(recovered)) if recovered is not None else 0,
         "sim_s": float(log.wall_time_s),
         "transport": log.transport,
