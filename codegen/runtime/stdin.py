@@ -7,11 +7,11 @@ which checks arguments, raises ``SolverError`` for error answers and returns ``S
 
 The line format is documented at the top of templates/crate/src/bin/solve_stdin.rs. The answer
 has the server's fields, except: `lagrange_multipliers` is ``[]`` and `delta_y_norm_over_c` is
-``0.0`` (solve-stdin does not print them), `num_unreachable` is absent (the Solution gets None);
-`initial_guess_source` is derived here the way the binary chooses its guess; `cold_start` restarts
-the process (solve-stdin has no per-line cold start). A Run with
-`initial_lagrange_multipliers` or `initial_penalty` is refused (error 1000): the binary cannot
-take them. The request `timeout` does not apply (the solver's time limit bounds a solve).
+``0.0`` (solve-stdin does not print them), `num_unreachable`, `num_violated` and `max_depth` are
+absent (the Solution gets None); `initial_guess_source` is derived here the way the binary
+chooses its guess; `cold_start` restarts the process (solve-stdin has no per-line cold start). A
+Run with `initial_lagrange_multipliers` or `initial_penalty` is refused (error 1000): the binary
+cannot take them. The request `timeout` does not apply (the solver's time limit bounds a solve).
 """
 
 from __future__ import annotations

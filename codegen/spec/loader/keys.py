@@ -200,7 +200,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
         "null: off.",
     ),
     "solver.infeasibility_tolerance": Leaf(
-        F_POS, "Outer loop stops when ||F(z)||_inf is below this."
+        F_POS,
+        "Outer loop stops when ||F(z)||_inf is below this. A planning constraint is met when "
+        "its depth, in metres inside a cylinder or radians of rate excess, is at most this "
+        "value; the solver reports Infeasible when it establishes that no plan gets every "
+        "term within it.",
     ),
     "solver.lbfgs_memory": Leaf(Int(ge=1), "L-BFGS memory."),
     "solver.max_time_ms": Leaf(
