@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import PROBLEMS
+from support.logs import hover_log
 
 from cli import main
 from codegen.experiments.audit import (
@@ -66,6 +67,28 @@ def test_plan_violations_measure_the_planning_sets():
     assert plan_violations(spec, ref, p, z2)[1] == pytest.approx(0.2 - 0.07)
 
 
+def test_plan_depths_count_the_violated_terms():
+    """The one measure behind plan_violations: every term's depth, and how many exceed a
+    tolerance."""
+    spec, p, z, ref = _two_agents(0.45)
+    d = metrics.plan_depths(spec, ref, p, z)
+    n = spec.horizon.N
+    assert d.positions.shape == (n, 1) and d.rate.shape == (n - 1, 2, 2)
+    assert d.max() == pytest.approx(0.05) and d.num_violated(1e-3) == n
+    assert d.num_violated(0.06) == 0
+    z2 = z.copy()
+    z2[3 * 2 * 3 + 1] = 0.2  # a rate step of agent 0 at step 3 (and back at step 4)
+    d2 = metrics.plan_depths(spec, ref, p, z2)
+    assert np.count_nonzero(d2.rate > 1e-3) == 2 and d2.max() == pytest.approx(0.2 - 0.07)
+    assert d2.num_violated(1e-3) == np.count_nonzero(d2.positions > 1e-3) + 2
+    # An active obstacle adds a column per agent.
+    lay = Layout.from_spec(spec)
+    blocks = lay.unpack_p(p)
+    p3 = lay.pack_p(blocks["x0"], blocks["u_prev"], blocks["x_ref"], [[0, 0.45, 1, 0.3, 2]])
+    d3 = metrics.plan_depths(spec, ref, p3, z)
+    assert d3.positions.shape == (n, 3) and d3.num_violated(1e-3) == 2 * n
+
+
 def test_depths_are_the_way_out_of_finite_cylinders():
     pos = np.array([[[0, 0, 1.0], [0.1, 0, 1.95], [5, 5, 1]]])  # pair 0-1: 0.3 / 0.05 inside
     np.testing.assert_allclose(metrics.separation_depth(pos, 0.4, 1.0), [0.05])
@@ -107,33 +130,47 @@ def test_summary_crosses_status_and_verdict():
     text = format_audit(s, "t")
     assert "| NotConvergedIterations | 1 | 1 |" in text
     assert "16.7 % of all steps, 33.3 % of the feasible ones" in text
+    # Agreement: Converged on 2 of 3 feasible steps; ConvergedUnreachable on 1 of 3 infeasible.
+    assert s["agreement"] == pytest.approx({"feasible": 2 / 3, "infeasible": 1 / 3})
+    assert "| agreeing with the verdict | 66.7 % | 33.3 % |" in text
+
+
+def test_infeasible_status_agrees_with_an_infeasible_verdict():
+    """Infeasible is its own row; with ConvergedUnreachable it agrees with an infeasible
+    verdict, and on a feasible OCP it is a wrong verdict (a solver failure)."""
+    steps = [
+        _step(0, "Converged", 0.0),
+        _step(1, "Infeasible", 0.0),  # wrong: the exact plan meets the sets
+        _step(2, "Infeasible", 0.03),
+        _step(3, "Infeasible", 0.02, plan=0.021),
+        _step(4, "ConvergedUnreachable", 0.01, late=0.0),
+        _step(5, "NotConvergedIterations", 0.02),
+    ]
+    s = audit_summary(steps, 1e-3)
+    assert list(s["table"]) == [
+        "Converged",
+        "NotConvergedIterations",
+        "ConvergedUnreachable",
+        "Infeasible",
+    ]
+    assert s["table"]["Infeasible"] == {"feasible": 1, "infeasible": 2}
+    assert s["agreement"] == pytest.approx({"feasible": 1 / 2, "infeasible": 3 / 4})
+    assert s["failed_on_feasible_share"] == pytest.approx(1 / 6)
+    assert s["converged_on_infeasible"] == 0
+    text = format_audit(s, "t")
+    assert "| Infeasible | 1 | 2 |" in text
+    assert "| agreeing with the verdict | 50.0 % | 75.0 % |" in text
+    # No step of a verdict: no share.
+    assert audit_summary(steps[:1], 1e-3)["agreement"]["feasible"] == 1.0
+    assert "| agreeing with the verdict | 100.0 % | - |" in format_audit(
+        audit_summary(steps[:1], 1e-3), "t"
+    )
 
 
 def _hover_log(statuses: list[str], tolerance: float) -> SimLog:
     """A 2-agent formation log without a solver (hovering in place) whose steps end with
     ``statuses``, its problem's infeasibility tolerance set to ``tolerance``."""
-    spec = load_problem(PROBLEMS / "formation.yaml", ["agents=2"])
-    k, na = len(statuses), spec.agents
-    problem = spec.to_dict()
-    problem["solver"]["infeasibility_tolerance"] = tolerance
-    return SimLog(
-        t=np.arange(k + 1) * spec.horizon.ts,
-        x=np.zeros((k + 1, na, NX)),
-        u=np.tile(HOVER, (k, na, 1)),
-        x_ref=np.zeros((k, na, NX)),
-        u_prev0=np.tile(HOVER, (na, 1)),
-        obstacles=np.zeros((0, 5)),
-        solve_time_ms=np.ones(k),
-        roundtrip_ms=np.ones(k),
-        outer_iterations=np.ones(k, int),
-        inner_iterations=np.ones(k, int),
-        f_inf=np.zeros(k),
-        exit_status=statuses,
-        problem=problem,
-        scenario=spec.scenario.to_dict(),
-        seed=0,
-        transport="synthetic",
-    )
+    return hover_log(statuses, tolerance)
 
 
 def test_audit_runs_writes_each_run_and_pools_their_steps(tmp_path, monkeypatch):

@@ -1,21 +1,23 @@
 """Which steps of a flight could converge at all: the exact optimum on the flight's own states.
 
-A step that ends ``NotConverged*`` or ``ConvergedUnreachable`` is a solver failure only if its
-OCP had a solution meeting the planning constraints. Plant noise often puts the measured state
-where none exists (a pair already inside the planning cylinder, whose first predicted
-positions no input can move), and then any solver must leave a violation. The audit tells the
-two apart: for every audited step of a closed-loop log it solves the OCP at the parameter the
-controller sent with IPOPT (:class:`codegen.verify.ipopt.IpoptReference`: the crate's own
-planning sets, i.e. the hard radii with their margins, finite cylinders, the half-height plus
-its vertical margin, and L1 slacks priced at ``SLACK_WEIGHT`` so that it always answers), and
-computes in NumPy, from the inputs IPOPT returns, how far that plan violates the planning sets.
-Above ``solver.infeasibility_tolerance`` the step's OCP is *infeasible*: the exact plan, a
-local minimiser of cost plus L1 violation warm-started like a controller (as any NMPC
-solver's answer is local), does not meet the sets.
+A step that ends ``NotConverged*``, ``ConvergedUnreachable`` or ``Infeasible`` is a solver
+failure only if its OCP had a solution meeting the planning constraints. Plant noise often puts
+the measured state where none exists (a pair already inside the planning cylinder, whose first
+predicted positions no input can move), and then any solver must leave a violation. The audit
+tells the two apart: for every audited step of a closed-loop log it solves the OCP at the
+parameter the controller sent with IPOPT (:class:`codegen.verify.ipopt.IpoptReference`: the
+crate's own planning sets, i.e. the hard radii with their margins, finite cylinders, the
+half-height plus its vertical margin, and L1 slacks priced at ``SLACK_WEIGHT`` so that it always
+answers), and computes in NumPy, from the inputs IPOPT returns, how far that plan violates the
+planning sets. Above ``solver.infeasibility_tolerance`` the step's OCP is *infeasible*: the
+exact plan, a local minimiser of cost plus L1 violation warm-started like a controller (as any
+NMPC solver's answer is local), does not meet the sets.
 
 IPOPT is a local solver: when the log has the flight's own plans (``--log-predictions``) and
 one violates the sets less than IPOPT's, the verdict takes it (and the step is counted as
-``exact_beaten``). The report crosses the flight's exit statuses with that verdict.
+``exact_beaten``). The report crosses the flight's exit statuses with that verdict and gives,
+per verdict, the share of steps whose status agrees with it (:data:`AGREES`: ``Converged`` on a
+feasible OCP; ``Infeasible`` or ``ConvergedUnreachable`` on an infeasible one).
 Adaptive margins (``separation.recovery``) plan per pair with sets IPOPT does not model:
 refused. :func:`audit_runs` audits several run folders and pools their steps, showing progress
 through callbacks only.
@@ -35,14 +37,16 @@ from typing import Any
 import numpy as np
 
 from codegen.experiments import no_bar
-from codegen.runtime.client import CONVERGED
+from codegen.runtime.client import CONVERGED, CONVERGED_UNREACHABLE, EXIT_STATUSES, INFEASIBLE
 from codegen.sim.log import LOG_NAME, SimLog, json_ready
 from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 from codegen.verify.ipopt import IpoptReference
+from codegen.verify.metrics import plan_violations
 
 __all__ = [
+    "AGREES",
     "AUDIT_JSON",
     "AUDIT_MD",
     "FIXED_STATES",
@@ -67,6 +71,10 @@ AUDIT_MD = "audit.md"
 #: Euler: the position at j = 1 depends on x0 alone, at j = 2 on the thrust along the current
 #: tilt; docs/solver.md "Unreachable terms"). A violation there comes with the state.
 FIXED_STATES = 2
+#: The exit statuses that agree with each verdict (infeasible: True): a feasible OCP should end
+#: Converged; on an infeasible one the solver should say so (Infeasible) or leave only terms it
+#: cannot influence violated (ConvergedUnreachable).
+AGREES = {False: frozenset({CONVERGED}), True: frozenset({INFEASIBLE, CONVERGED_UNREACHABLE})}
 #: By how much (m) the flight's own plan must violate less than the exact one to count as
 #: better (IPOPT solves to 1e-6; the plans are compared at the positions only).
 _BEATEN = 1e-4
@@ -95,29 +103,10 @@ class AuditStep:
     exact_beaten: bool = False
 
 
-def plan_violations(
-    spec: ProblemSpec, ref: IpoptReference, p: np.ndarray, z: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """Per predicted state j = 1..N the depth of plan (p, z) inside ``ref``'s planning
-    cylinders (separation and obstacles; :func:`codegen.verify.metrics.separation_depth`),
-    and the largest rate excess after the first step."""
-    lay = ref.layout
-    blocks = lay.unpack_p(p)
-    xs = metrics.predicted_states(spec, p, z)[1:, :, :3]
-    per_j = _position_violations(xs, blocks["obstacles"], ref)
-    u = lay.z_to_inputs(z)
-    # The first step's rate limits are hard in the crate (part of its box): only later ones.
-    rate = metrics.rate_excess(u[1:], u[0], spec.inputs.rate_max) if len(u) > 1 else 0.0
-    return per_j, rate
-
-
 def _position_violations(xs: np.ndarray, obstacles: np.ndarray, ref: IpoptReference) -> np.ndarray:
     """Per state of xs (N, Na, 3): the deepest pair or point inside a planning cylinder, as
     the distance it must move to leave it (radial or vertical, whichever is shorter)."""
-    return np.maximum(
-        metrics.separation_depth(xs, ref.r_safety, ref.half_height),
-        metrics.obstacle_depth(xs, obstacles, ref.obstacle_margin),
-    )
+    return metrics.position_depths(xs, obstacles, ref).max(axis=1, initial=0.0)
 
 
 def find_runs(paths: Sequence[str | Path]) -> list[Path]:
@@ -215,8 +204,14 @@ def _share(n: int, total: int) -> float:
     return n / total if total else float("nan")
 
 
+def _status_order(status: str) -> tuple[int, str]:
+    """The solver's statuses in code order, then any other (NoAnswer) by name."""
+    return (EXIT_STATUSES.index(status), "") if status in EXIT_STATUSES else (99, status)
+
+
 def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
-    """Pooled counts: exit status x verdict, and the shares the report quotes."""
+    """Pooled counts: exit status x verdict, the share of each verdict's steps whose status
+    agrees with it (:data:`AGREES`), and the shares the report quotes."""
     total = len(steps)
     table = Counter((s.status, s.infeasible) for s in steps)
     feas = [s for s in steps if not s.infeasible]
@@ -237,7 +232,11 @@ def audit_summary(steps: list[AuditStep], tolerance: float) -> dict[str, Any]:
                 "feasible": table.get((status, False), 0),
                 "infeasible": table.get((status, True), 0),
             }
-            for status in sorted({s.status for s in steps})
+            for status in sorted({s.status for s in steps}, key=_status_order)
+        },
+        "agreement": {
+            "feasible": _share(sum(s.status in AGREES[False] for s in feas), len(feas)),
+            "infeasible": _share(sum(s.status in AGREES[True] for s in infeas), len(infeas)),
         },
         "infeasible_share": _share(len(infeas), total),
         "infeasible_fixed_only_share": _share(len(fixed_only), total),
@@ -276,16 +275,21 @@ def format_audit(s: dict[str, Any], title: str) -> str:
     ]
     for status, row in s["table"].items():
         lines.append(f"| {status} | {row['feasible']} | {row['infeasible']} |")
+    agree = s["agreement"]
     lines += [
+        f"| agreeing with the verdict | {_pct(agree['feasible'])} | {_pct(agree['infeasible'])} |",
+        "",
+        "Agreeing: Converged on a feasible OCP; Infeasible or ConvergedUnreachable on an "
+        "infeasible one (the share of that column's steps).",
         "",
         f"- Infeasible steps: {_pct(s['infeasible_share'])} "
         f"({_pct(s['infeasible_fixed_only_share'])} of all steps with the violation only at "
         f"j <= {FIXED_STATES}, which no input can move).",
-        f"- Not converged on a feasible OCP (solver failures): "
+        f"- Not Converged on a feasible OCP (solver failures, a wrong Infeasible included): "
         f"{_pct(s['failed_on_feasible_share'])} of all steps, "
         f"{_pct(s['failed_on_feasible_of_feasible'])} of the feasible ones.",
         f"- Converged although the exact plan is infeasible: {s['converged_on_infeasible']}.",
-        f"- On infeasible steps not converged, the flight's plan violates the planning sets by "
+        f"- On infeasible steps not Converged, the flight's plan violates the planning sets by "
         f"{_mm(s['plan_excess_on_infeasible_median'])} more than the exact plan (median; "
         f"largest {_mm(s['plan_excess_on_infeasible_max'])}; separation and obstacles, only "
         "when the log has predictions).",
