@@ -924,14 +924,18 @@ fn held_or(held: f64, c: f64) -> f64 {
 fn violation_depths(d: &Data, pos: &[f64], f: &[f64], depth: &mut [f64]) {
     depth.iter_mut().for_each(|v| *v = 0.0);
     let at = |j: usize, i: usize| &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
-    for (k, &fk) in f[F_OBS..F_SEP].iter().enumerate() {
-        if fk > 0.0 {
-            let (j, i, s) = (k / (NA * M) + 1, (k / M) % NA, k % M);
-            let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
-            let x = at(j, i);
-            let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
-            let axial = 0.5 * o[4] - (x[2] - o[2]).abs();
-            depth[F_OBS + k] = radial.min(axial).max(0.0);
+    for &s in &d.active {
+        let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
+        for j in 1..=N {
+            for i in 0..NA {
+                let idx = F_OBS + ((j - 1) * NA + i) * M + s;
+                if f[idx] > 0.0 {
+                    let x = at(j, i);
+                    let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
+                    let axial = 0.5 * o[4] - (x[2] - o[2]).abs();
+                    depth[idx] = radial.min(axial).max(0.0);
+                }
+            }
         }
     }
     for (k, &fk) in f[F_SEP..F_RATE].iter().enumerate() {

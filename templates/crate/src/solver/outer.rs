@@ -841,7 +841,10 @@ mod tests {
                 max_outer_iterations: 10,
                 ..Settings::default()
             };
-            // Without the option the stuck term keeps the loop going and c growing.
+            // Without the option the stuck term (0.5 whatever z) stops moving after the first
+            // penalty increase, 500 tolerances deep: the solve ends Infeasible there, with the
+            // violation left in the report, instead of running the ladder to the last outer
+            // iteration.
             let mut plain = OuterSolver::new(2, 2, &base).unwrap();
             let mut p = HalfPlaneStuck {
                 inner: HalfPlane::new(),
@@ -850,14 +853,15 @@ mod tests {
             let rep = plain
                 .solve(&mut p, &mut z, &SolveOptions::default())
                 .unwrap();
-            assert_eq!(
-                rep.exit_status,
-                ExitStatus::NotConvergedIterations,
-                "{rep:?}"
-            );
-            assert_eq!(rep.num_outer_iterations, 10);
+            assert_eq!(rep.exit_status, ExitStatus::Infeasible, "{rep:?}");
+            assert_eq!(rep.num_outer_iterations, 2, "{rep:?}");
             assert_eq!(rep.num_unreachable, 0);
-            assert!(rep.penalty >= 1e6, "{rep:?}");
+            // The stuck term, and for the pure penalty method the half-plane term too (its
+            // violation is 2 / (1 + 2c) at c = 100).
+            assert!(rep.num_violated >= 1, "{rep:?}");
+            assert!((plain.depths()[1] - 0.5).abs() < 1e-3, "{rep:?}");
+            assert!((rep.max_depth - 0.5).abs() < 1e-3, "{rep:?}");
+            assert!(rep.penalty <= 100.0, "{rep:?}");
             assert!(plain.unreachable().iter().all(|&u| !u));
 
             let settings = Settings {
