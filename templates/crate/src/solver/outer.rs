@@ -3,8 +3,8 @@
 //! warm-started from the previous solution.
 //!
 //! Penalty method: y stays fixed (zeros unless the caller provides multipliers); after each
-//! inner problem, stop if ||F(z)||_inf <= infeasibility_tolerance (and the inner problem
-//! converged at the final tolerance), otherwise c <- c * penalty_update_factor.
+//! inner problem, stop if every reachable term is met (and the inner problem converged at the
+//! final tolerance), otherwise c <- c * penalty_update_factor.
 //!
 //! Augmented Lagrangian: after each inner problem y <- y + 2 c F(z) (the minimiser of
 //! l + y'F + c||F||^2 satisfies grad l + (y + 2cF)' grad F = 0, so y + 2cF estimates the
@@ -20,6 +20,14 @@
 //! the feasibility test or the penalty update, so one such term cannot drive c to 1e10 and
 //! make every inner problem ill-conditioned. The solve then ends `ConvergedUnreachable` when
 //! everything else converged.
+//!
+//! Feasibility is judged on the terms' violation depths (`Problem::depths`: for the MPC
+//! problem metres inside a cylinder, radians of rate excess), "met" meaning at most the
+//! infeasibility tolerance. Infeasible: when a penalty increase (or the cap's stall test) shows
+//! that the depth of the reachable terms stopped moving, and there is evidence that this is not
+//! a stalled inner solver (a violated term fixed by the data, `Problem::fixed_terms`, or
+//! declared unreachable, or a depth beyond `INFEASIBLE_DEPTH` tolerances), the solve stops
+//! with `ExitStatus::Infeasible` and that inner problem's plan, the least-violating one found.
 //!
 //! Tolerance schedule (optional): inner tolerance starts at `initial_tolerance` and is
 //! multiplied by `tolerance_update_factor` per outer iteration, never below `tolerance`. When an
@@ -316,8 +324,6 @@ impl OuterSolver {
         let mut prev_stuck = false;
         // Whether c was increased before the current inner problem.
         let mut raised = false;
-        // Whether this solve has established that no plan meets the constraints.
-        let mut infeasible = false;
         for k in 0..s.max_outer_iterations {
             let inner = PanocSettings {
                 tolerance: tol,
@@ -338,11 +344,7 @@ impl OuterSolver {
                 break;
             }
             if rep.exit_status == ExitStatus::NotConvergedOutOfTime {
-                report.exit_status = if infeasible {
-                    ExitStatus::Infeasible
-                } else {
-                    ExitStatus::NotConvergedOutOfTime
-                };
+                report.exit_status = ExitStatus::NotConvergedOutOfTime;
                 break;
             }
             let (f_inf, newly) = self.feasibility(raised, c, &mut report, &mut prev_f_inf);
@@ -365,17 +367,12 @@ impl OuterSolver {
                 raised,
                 infeasible: false,
             };
-            infeasible |= k > 0 && progress.stopped_moving(&s) && self.evidence(&progress);
             let progress = Progress {
-                infeasible,
+                infeasible: k > 0 && progress.stopped_moving(&s) && self.evidence(&progress),
                 ..progress
             };
             if let Some(status) = stop_status(&s, &progress, &report, deadline) {
-                report.exit_status = if infeasible && !status.is_converged_like() {
-                    ExitStatus::Infeasible
-                } else {
-                    status
-                };
+                report.exit_status = status;
                 break;
             }
             prev_stuck = progress.stuck(&s);
@@ -624,7 +621,6 @@ const INFEASIBLE_STALL: f64 = 0.9;
 /// A violation that stopped moving deeper than this many infeasibility tolerances is taken as
 /// infeasibility even without a violated fixed or unreachable term ([`OuterSolver::evidence`]).
 const INFEASIBLE_DEPTH: f64 = 5.0;
-const STOP_WHEN_INFEASIBLE: bool = true;
 
 /// Where the outer loop stands after an inner problem (for [`stop_status`]).
 struct Progress<'a> {
@@ -641,7 +637,8 @@ struct Progress<'a> {
     prev_stuck: bool,
     /// Whether c was raised before this inner problem.
     raised: bool,
-    /// Whether the solve has established infeasibility ([`OuterSolver::evidence`]).
+    /// Whether this inner problem established infeasibility: the violation stopped moving and
+    /// [`OuterSolver::evidence`] says it is not a stalled inner solver.
     infeasible: bool,
 }
 
@@ -694,7 +691,8 @@ fn stop_status(
             ExitStatus::ConvergedUnreachable
         });
     }
-    if p.infeasible && STOP_WHEN_INFEASIBLE {
+    // Infeasibility established: this inner problem's plan is the least-violating one found.
+    if p.infeasible {
         return Some(ExitStatus::Infeasible);
     }
     // At the penalty cap without progress, more outer iterations cannot help (some
@@ -846,9 +844,7 @@ mod tests {
             // violation left in the report, instead of running the ladder to the last outer
             // iteration.
             let mut plain = OuterSolver::new(2, 2, &base).unwrap();
-            let mut p = HalfPlaneStuck {
-                inner: HalfPlane::new(),
-            };
+            let mut p = HalfPlaneStuck::new();
             let mut z = [0.0, 0.0];
             let rep = plain
                 .solve(&mut p, &mut z, &SolveOptions::default())
@@ -1038,6 +1034,51 @@ mod tests {
         assert_eq!(rep.num_inner_iterations, 0);
         assert_eq!(rep.num_outer_iterations, 1);
         assert!(in_box(&z, &p.lo, &p.hi));
+    }
+
+    /// ALM with the stuck term at `level`, marked fixed or not: the report.
+    fn solve_stuck(level: f64, fixed: bool) -> (Report, OuterSolver) {
+        let settings = Settings {
+            method: Method::AugmentedLagrangian,
+            max_outer_iterations: 10,
+            ..Settings::default()
+        };
+        let mut solver = OuterSolver::new(2, 2, &settings).unwrap();
+        let mut p = HalfPlaneStuck::with(level, fixed);
+        let mut z = [0.0, 0.0];
+        let rep = solver
+            .solve(&mut p, &mut z, &SolveOptions::default())
+            .unwrap();
+        (rep, solver)
+    }
+
+    #[test]
+    fn infeasible_needs_evidence_besides_the_stall() {
+        // 3 tolerances deep and stuck: the stall alone (a penalty increase that no longer
+        // moves it) is what a stalled inner solver also shows, so without evidence the solve
+        // runs on and ends NotConvergedIterations, as before.
+        let (rep, _) = solve_stuck(3e-3, false);
+        assert_eq!(
+            rep.exit_status,
+            ExitStatus::NotConvergedIterations,
+            "{rep:?}"
+        );
+        assert_eq!(rep.num_outer_iterations, 10, "{rep:?}");
+        assert_eq!(rep.num_violated, 1, "{rep:?}");
+        // The same term reported fixed (the MPC problem's j <= 2 terms): infeasible, and the
+        // solve stops as soon as a penalty increase showed the stall.
+        let (rep, solver) = solve_stuck(3e-3, true);
+        assert_eq!(rep.exit_status, ExitStatus::Infeasible, "{rep:?}");
+        // (The augmented Lagrangian raises c only on insufficient decrease.)
+        assert!(rep.num_outer_iterations <= 4, "{rep:?}");
+        assert_eq!(rep.num_violated, 1, "{rep:?}");
+        assert!((rep.max_depth - 3e-3).abs() < 1e-3, "{rep:?}");
+        // The reachable half-plane term is met: the plan is the least-violating one.
+        assert!(solver.depths()[0] <= 1e-3, "{:?}", solver.depths());
+        // Deeper than 5 tolerances: the depth is the evidence, fixed or not.
+        let (rep, _) = solve_stuck(0.02, false);
+        assert_eq!(rep.exit_status, ExitStatus::Infeasible, "{rep:?}");
+        assert!(rep.num_outer_iterations <= 4, "{rep:?}");
     }
 
     #[test]

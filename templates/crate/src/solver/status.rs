@@ -78,14 +78,6 @@ impl ExitStatus {
         ExitStatus::ALL.into_iter().find(|s| s.code() == code)
     }
 
-    /// True for [`ExitStatus::Converged`] and [`ExitStatus::ConvergedUnreachable`].
-    pub fn is_converged_like(&self) -> bool {
-        matches!(
-            self,
-            ExitStatus::Converged | ExitStatus::ConvergedUnreachable
-        )
-    }
-
     /// True only for [`ExitStatus::Converged`].
     pub fn is_converged(&self) -> bool {
         matches!(self, ExitStatus::Converged)

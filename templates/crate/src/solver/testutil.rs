@@ -290,17 +290,31 @@ pub fn in_box(z: &[f64], lo: &[f64], hi: &[f64]) -> bool {
         .all(|(v, (l, h))| v.is_finite() && *v >= *l && *v <= *h)
 }
 
-/// [`HalfPlane`] plus a second penalised term F_2 = 0.5 + 1e-4 z1 that the decision variables
+/// [`HalfPlane`] plus a second penalised term F_2 = level + 1e-4 z1 that the decision variables
 /// can hardly move (like a constraint on a predicted position the measured state fixes): it
-/// stays in [0.4995, 0.5005] on the box, so the problem is infeasible.
+/// stays within 5e-4 of `level` on the box, so the problem is infeasible. `fixed` reports it
+/// through `Problem::fixed_terms`.
 pub struct HalfPlaneStuck {
     pub inner: HalfPlane,
+    pub level: f64,
+    pub fixed: bool,
 }
 
 impl HalfPlaneStuck {
     pub const SLOPE: f64 = 1e-4;
-    fn stuck(z: &[f64]) -> f64 {
-        0.5 + Self::SLOPE * z[0]
+    /// The stuck term at 0.5, not marked fixed.
+    pub fn new() -> Self {
+        Self::with(0.5, false)
+    }
+    pub fn with(level: f64, fixed: bool) -> Self {
+        HalfPlaneStuck {
+            inner: HalfPlane::new(),
+            level,
+            fixed,
+        }
+    }
+    fn stuck(&self, z: &[f64]) -> f64 {
+        self.level + Self::SLOPE * z[0]
     }
 }
 
@@ -319,16 +333,20 @@ impl Problem for HalfPlaneStuck {
     }
     fn psi_grad(&mut self, z: &[f64], y: &[f64], c: f64, g: &mut [f64]) -> f64 {
         let v = self.inner.psi_grad(z, &y[..1], c, g);
-        let s = Self::stuck(z);
+        let s = self.stuck(z);
         g[0] += (y[1] + 2.0 * c * s) * Self::SLOPE;
         v + y[1] * s + c * s * s
     }
     fn psi(&mut self, z: &[f64], y: &[f64], c: f64) -> f64 {
-        let s = Self::stuck(z);
+        let s = self.stuck(z);
         self.inner.psi(z, &y[..1], c) + y[1] * s + c * s * s
     }
     fn constraints(&mut self, z: &[f64], f: &mut [f64]) -> f64 {
-        f[1] = Self::stuck(z);
+        f[1] = self.stuck(z);
         self.inner.constraints(z, &mut f[..1])
+    }
+    fn fixed_terms(&self, fixed: &mut [bool]) {
+        fixed[0] = false;
+        fixed[1] = self.fixed;
     }
 }
