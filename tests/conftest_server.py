@@ -282,6 +282,25 @@ def obstacle_parameter(layout: Layout) -> list[float]:
     return parameter(layout, (2.0, 0.0, 0.0), (1.0, 0.0, 1.0, 0.8, 10.0))
 
 
+#: A formation crate whose solves can end Infeasible: 2 agents, no time limit (deterministic),
+#: no unreachable-term detection (with it the terms a state fixes are set aside and the solve
+#: ends ConvergedUnreachable; tests/test_unreachable.py builds the same crate).
+INFEASIBLE_OVERRIDES = ("agents=2", "solver.max_time_ms=null", "solver.unreachable_ratio=null")
+#: Gaps (m) of pair_parameter: 0.08 m inside the planning radius r_safety + margin = 0.5 m at
+#: j = 1, where x0 fixes the positions (no plan meets the sets); 0.5 m outside it (feasible).
+INSIDE_GAP, FEASIBLE_GAP = 0.42, 1.0
+
+
+def pair_parameter(layout: Layout, gap: float):
+    """p: two agents at rest `gap` apart along y at 1 m, hover inputs, references = start."""
+    import numpy as np
+
+    x0 = np.zeros((layout.agents, 8))
+    x0[:, 1] = gap * np.arange(layout.agents)
+    x0[:, 2] = 1.0
+    return layout.pack_p(x0, hover_inputs(layout), x0.copy(), None)
+
+
 def cold(manifest: Manifest) -> list[float]:
     """The server's cold-start guess (hover, clamped), as z."""
     return cold_guess(manifest).tolist()

@@ -238,7 +238,7 @@ def _host_stdin(host, target, ps, *args, z0=None, guessed=None) -> list[dict]:
         env={**os.environ, **HOST_LIBM_ENV[target]},
     )
     assert proc.returncode == 0, proc.stderr
-    return _parse(proc.stdout, 7, 13)
+    return _parse(proc.stdout, 7, 16)
 
 
 def _parse(out: str, cost_col: int, z_col: int) -> list[dict]:
@@ -298,7 +298,7 @@ def test_solve_stdin_under_qemu_agrees_with_the_host(cross_crates, host, target)
     _, host_man = host
     ps = states(host_man)
     ref = _host_stdin(host, target, ps, "--cold")
-    got = _parse(_stdin(exe, qemu_runner(target), ps, "--cold", "--no-time-limit"), 7, 13)
+    got = _parse(_stdin(exe, qemu_runner(target), ps, "--cold", "--no-time-limit"), 7, 16)
     assert_agree(ref, got)
 
 

@@ -295,7 +295,7 @@ RUNS = [{}, {}, {"cold_start": True}, {}, {"guess": True}, {}]
 def test_every_transport_answers_as_inproc(crate, kind):
     """The same Runs (cold, warm, warm, cold_start, client guess, warm) through tcp,
     tcp-oneshot and stdin give the in-process answers: identical z, iteration counts, status,
-    guess source and cost (no time limit, so every solve is deterministic)."""
+    guess source, cost and violation left (no time limit, so every solve is deterministic)."""
     _, crate_dir, man = crate
     ps = states(man, len(RUNS))
     z0 = cold_guess(man) * 1.001
@@ -321,6 +321,11 @@ def test_every_transport_answers_as_inproc(crate, kind):
         np.testing.assert_array_equal(a.solution, b.solution)
         assert a.cost == pytest.approx(b.cost, rel=1e-12)
         assert a.f_inf_norm == pytest.approx(b.f_inf_norm, rel=1e-12, abs=1e-300)
+        assert (a.num_unreachable, a.num_violated, a.max_depth) == (
+            b.num_unreachable,
+            b.num_violated,
+            b.max_depth,
+        )
         if kind != "stdin":  # solve-stdin does not print the work counters
             assert a.num_gradient_evaluations > a.num_inner_iterations
             assert (a.num_gradient_evaluations, a.num_cost_evaluations) == (

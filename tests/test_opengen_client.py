@@ -7,15 +7,19 @@ loop flown through opengen's ``OptimizerTcpManager`` is the native client's, bit
 
 from __future__ import annotations
 
-import json
-import socket
-import threading
-
 import numpy as np
-from conftest_server import ServerProcess, encode, one_shot, parameter, run_request
+from conftest_server import (
+    FEASIBLE_GAP,
+    INFEASIBLE_OVERRIDES,
+    INSIDE_GAP,
+    ServerProcess,
+    pair_parameter,
+)
 from opengen.tcp import OptimizerTcpManager  # a dev (test-only) dependency
 
 from codegen.backend.manifest import Manifest
+from codegen.runtime import open_solver
+from codegen.runtime.client import CONVERGED, INFEASIBLE
 from codegen.sim.plants import noise_vector as noise_std
 from codegen.spec.layout import NU, NX, Layout
 from codegen.symbolic.dynamics import euler_np
@@ -125,48 +129,33 @@ def test_explicit_multipliers_replace_the_carried_duals(crates, tmp_path):
     assert carried.solution != replaced.solution
 
 
-def _answer_once(answer: bytes) -> tuple[tuple[str, int], threading.Thread]:
-    """A one-shot server speaking OpEn's framing: reads one request to EOF, sends `answer`."""
-    listener = socket.create_server(("127.0.0.1", 0))
-    listener.settimeout(20)
-
-    def serve():
-        with listener:
-            conn, _ = listener.accept()
-            with conn:
-                while conn.recv(65536):
-                    pass
-                conn.sendall(answer)
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    return listener.getsockname()[:2], t
-
-
-def test_opengen_client_reads_an_infeasible_answer(crates, tmp_path):
-    """The crate's own answer (num_violated and max_depth included), its status Infeasible:
-    OpEn's client takes it as a solution, the crate's members as attributes."""
-    spec, res = crates("formation.yaml", OVERRIDES)
-    p = parameter(Layout.from_spec(spec))
-    server = ServerProcess(res.crate_dir, log_dir=tmp_path)
-    try:
-        raw = one_shot(server.addr, encode(run_request(p)))
-    finally:
-        server.stop()
-    answer = json.loads(raw)
-    assert {"num_violated", "max_depth"} <= set(answer)
-    status = answer["exit_status"]
-    infeasible = raw.replace(f'"exit_status":"{status}"'.encode(), b'"exit_status":"Infeasible"')
-    infeasible = infeasible.replace(
-        b'"max_depth":' + json.dumps(answer["max_depth"]).encode(), b'"max_depth":0.05'
-    )
-    assert json.loads(infeasible)["max_depth"] == 0.05
-    addr, t = _answer_once(infeasible)
-    resp = OptimizerTcpManager(ip=addr[0], port=addr[1]).call(p, buffer_len=1 << 16)
-    t.join(20)
-    assert resp.is_ok(), resp.get()
-    st = resp.get()
-    assert st.exit_status == "Infeasible" and st.solution == answer["solution"]
-    assert st.num_inner_iterations == answer["num_inner_iterations"] and st.cost == answer["cost"]
-    assert st.__dict__["__num_violated"] == answer["num_violated"]
-    assert st.__dict__["__max_depth"] == 0.05
+def test_opengen_client_reads_a_real_infeasible_answer(crates, tmp_path):
+    """A real Infeasible answer of the real server (two agents inside the planning margin at
+    j = 1, tests/test_infeasible.py): OpEn's client takes it as a solution, the crate's
+    members as attributes; status, num_violated, max_depth and the plan are the in-process
+    answer's, bit for bit. A feasible state converges with nothing left, the same way."""
+    spec, res = crates("formation.yaml", INFEASIBLE_OVERRIDES)
+    lay = Layout.from_spec(spec)
+    for gap, status in ((INSIDE_GAP, INFEASIBLE), (FEASIBLE_GAP, CONVERGED)):
+        p = [float(v) for v in pair_parameter(lay, gap)]
+        with open_solver("inproc", res.crate_dir) as s:
+            ref = s.solve_raw(p)
+        server = ServerProcess(res.crate_dir, log_dir=tmp_path)
+        try:
+            resp = OptimizerTcpManager(ip=server.addr[0], port=server.addr[1]).call(
+                p, buffer_len=1 << 16
+            )
+        finally:
+            server.stop()
+        assert resp.is_ok(), resp.get()
+        st = resp.get()
+        assert st.exit_status == ref.exit_status == status
+        assert st.solution == list(ref.solution)
+        assert st.num_inner_iterations == ref.num_inner_iterations and st.cost == ref.cost
+        assert st.__dict__["__num_violated"] == ref.num_violated
+        assert st.__dict__["__max_depth"] == ref.max_depth
+        assert st.__dict__["__num_unreachable"] == ref.num_unreachable
+        if status == INFEASIBLE:
+            assert ref.num_violated >= 1 and ref.max_depth > spec.solver.infeasibility_tolerance
+        else:
+            assert (ref.num_violated, ref.max_depth) == (0, 0.0)

@@ -5,13 +5,14 @@ writing one line per Run to one long-lived `solve-stdin` process, so warm starts
 in a controller. Plug it into the client's ``Solver`` (or ``open_solver("stdin", crate_dir)``),
 which checks arguments, raises ``SolverError`` for error answers and returns ``Solution``.
 
-The line format is documented at the top of templates/crate/src/bin/solve_stdin.rs. The answer
-has the server's fields, except: `lagrange_multipliers` is ``[]`` and `delta_y_norm_over_c` is
-``0.0`` (solve-stdin does not print them), `num_unreachable`, `num_violated` and `max_depth` are
-absent (the Solution gets None); `initial_guess_source` is derived here the way the binary
-chooses its guess; `cold_start` restarts the process (solve-stdin has no per-line cold start). A
-Run with `initial_lagrange_multipliers` or `initial_penalty` is refused (error 1000): the binary
-cannot take them. The request `timeout` does not apply (the solver's time limit bounds a solve).
+The line format is documented at the top of templates/crate/src/bin/solve_stdin.rs (and in
+docs/protocol.md, "solve-stdin"). The answer has the server's fields, except:
+`lagrange_multipliers` is ``[]`` and `delta_y_norm_over_c` is ``0.0`` (solve-stdin does not
+print them), the work counters are absent (the Solution gets None); `initial_guess_source` is
+derived here the way the binary chooses its guess; `cold_start` restarts the process
+(solve-stdin has no per-line cold start). A Run with `initial_lagrange_multipliers` or
+`initial_penalty` is refused (error 1000): the binary cannot take them. The request
+`timeout` does not apply (the solver's time limit bounds a solve).
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ from codegen.runtime.client import (
 )
 
 __all__ = ["StdinTransport"]
+
+#: The numbers of an OK line after `OK status outer inner`: norm_fpr f_inf f2 cost penalty
+#: solve_time_s v_obs v_sep v_rate num_unreachable num_violated max_depth, then z.
+_Z_COLUMN = 12
 
 
 def _stop(proc: subprocess.Popen, stderr: Any) -> None:
@@ -180,9 +185,13 @@ class StdinTransport:
         tok = line.split()
         if tok[0] == "ERR":
             return error_answer(int(tok[1]), " ".join(tok[2:]))
-        num = [float(t) for t in tok[4:]]
-        z = num[9:]
-        if tok[0] != "OK" or len(z) != self._n_z:
+        try:
+            num = [float(t) for t in tok[4:]]
+            counts = [int(t) for t in tok[13:15]]  # num_unreachable, num_violated
+        except ValueError:
+            num, counts = [], []
+        z = num[_Z_COLUMN:]
+        if tok[0] != "OK" or len(z) != self._n_z or len(counts) != 2:
             raise SolverConnectionError(f"invalid answer from solve-stdin: {line[:200]!r}")
         self._has_previous = True
         return RunAnswer(
@@ -200,4 +209,7 @@ class StdinTransport:
             cost=num[3],
             violations={"obstacle": num[6], "separation": num[7], "rate": num[8]},
             initial_guess_source=source,
+            num_unreachable=counts[0],
+            num_violated=counts[1],
+            max_depth=num[11],
         ).to_dict()

@@ -48,9 +48,8 @@ class RunAnswer:
 
     The members of :data:`REQUIRED_FIELDS` are always there; the others are None when a solver
     does not give them: a plain OpEn server gives none of the crate's extensions,
-    solve-stdin no `num_unreachable`, `num_violated`, `max_depth` and no evaluation counts, the
-    IPOPT baseline no evaluation counts. `solution` is z, `lagrange_multipliers` y (sequences
-    or arrays).
+    solve-stdin and the IPOPT baseline no evaluation counts. `solution` is z,
+    `lagrange_multipliers` y (sequences or arrays).
     """
 
     exit_status: str

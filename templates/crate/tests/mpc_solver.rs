@@ -1,9 +1,12 @@
 //! Integration tests of the generated solver on its own problem: no allocation while solving
 //! (raw solves, session steps, the C ABI), two solvers in one process on two threads, errors
-//! instead of panics.
+//! instead of panics, the Infeasible status and the duals it carries.
 
 use cnmpc_solver::ffi::capi;
-use cnmpc_solver::{cold_start, dims::*, params, shift_warm_start, Solver, SolverError};
+use cnmpc_solver::mpc::MpcProblem;
+use cnmpc_solver::solver::Problem;
+use cnmpc_solver::{cold_start, dims::*, params, shift_multipliers, shift_warm_start};
+use cnmpc_solver::{ExitStatus, Report, Solver, SolverError};
 use cnmpc_solver::{GuessSource, NextStart, Session};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -229,4 +232,127 @@ fn multipliers_shift_per_family() {
             assert_eq!(y[stop - step..stop], y[stop - 2 * step..stop - step]);
         }
     }
+}
+
+/// Agents 0 and 1 hovering `gap` apart along y at 1 m, at rest, with hover inputs and their
+/// own positions as references; the others 2 m apart beyond them; no obstacle.
+fn pair_parameter(gap: f64) -> Vec<f64> {
+    let mut x0 = vec![0.0; NA * NX];
+    let mut up = vec![0.0; NA * NU];
+    for i in 0..NA {
+        let y = if i == 0 {
+            0.0
+        } else {
+            gap + 2.0 * (i as f64 - 1.0)
+        };
+        x0[i * NX + 1] = y;
+        x0[i * NX + 2] = 1.0;
+        up[i * NU..(i + 1) * NU].copy_from_slice(&U_REF);
+    }
+    let mut p = vec![0.0; NP];
+    assert!(params::assemble(&mut p, &x0, &up, &x0, &[], None));
+    p
+}
+
+/// A solver without a time limit (deterministic) and without unreachable-term detection (so
+/// the fixed terms at j <= 2 stay in the feasibility test and the solve can end Infeasible).
+fn plain_solver() -> Solver {
+    let mut solver = Solver::new();
+    let mut s = *solver.settings();
+    s.max_time = None;
+    s.unreachable_ratio = None;
+    solver.set_settings(&s).unwrap();
+    solver
+}
+
+/// A cold-started solve of `p` by `solver`: the report and z.
+fn cold_solve(solver: &mut Solver, p: &[f64]) -> (Report, Vec<f64>) {
+    let mut z = vec![0.0; NZ];
+    cold_start(&mut z);
+    let r = solver.solve(p, &mut z).unwrap();
+    (r, z)
+}
+
+/// The depth of every term at (p, z), by the crate's own problem (`Problem::depths`).
+fn term_depths(p: &[f64], z: &[f64]) -> Vec<f64> {
+    let mut problem = MpcProblem::new();
+    problem.set_parameter(p);
+    let (mut f, mut depth) = (vec![0.0; NF], vec![0.0; NF]);
+    problem.constraints(z, &mut f);
+    problem.depths(z, &f, &mut depth);
+    depth
+}
+
+#[test]
+fn inside_the_planning_margin_at_j1_is_infeasible() {
+    if NA < 2 {
+        return; // no pair
+    }
+    let planning = DEPTH_R_SAFETY + DEPTH_MARGIN;
+    let tol = INFEASIBILITY_TOLERANCE;
+    // 0.08 m inside at j = 1 (fixed by x0): no plan meets the planning sets.
+    let p = pair_parameter(planning - 0.08);
+    let (r, z) = cold_solve(&mut plain_solver(), &p);
+    assert_eq!(r.exit_status, ExitStatus::Infeasible, "{r:?}");
+    assert!(!r.exit_status.is_converged_like());
+    assert!(r.num_violated >= 1 && r.max_depth > tol, "{r:?}");
+    let depth = term_depths(&p, &z);
+    assert_eq!(r.max_depth, depth.iter().fold(0.0f64, |a, &b| a.max(b)));
+    assert_eq!(r.num_violated, depth.iter().filter(|&&d| d > tol).count());
+    assert!((r.max_depth - 0.08).abs() < 1e-9, "{r:?}"); // the pair at j = 1, fixed by x0
+    assert!(z.iter().all(|v| v.is_finite()));
+    // 0.5 m outside the planning radius: feasible, nothing left.
+    let (r, _) = cold_solve(&mut plain_solver(), &pair_parameter(planning + 0.5));
+    assert_eq!(r.exit_status, ExitStatus::Converged, "{r:?}");
+    assert_eq!((r.num_violated, r.max_depth), (0, 0.0), "{r:?}");
+}
+
+#[test]
+fn an_infeasible_solve_carries_no_multiplier_of_a_violated_term() {
+    if NA < 2 || !WARM_START_DUALS {
+        return; // no pair, or nothing carried
+    }
+    let p = pair_parameter(DEPTH_R_SAFETY + DEPTH_MARGIN - 0.08);
+    let mut solver = plain_solver();
+    let (r, mut z) = cold_solve(&mut solver, &p);
+    assert_eq!(r.exit_status, ExitStatus::Infeasible, "{r:?}");
+    assert!(solver.has_dual_warm_start());
+    // What the next solve must start from: the last multipliers, those of the terms left
+    // deeper than the tolerance dropped, shifted by one step; the penalty divided once.
+    let depth = term_depths(&p, &z);
+    let violated = |k: usize| depth[k] > INFEASIBILITY_TOLERANCE;
+    let y_last = solver.multipliers().to_vec();
+    assert!(
+        (0..NF).any(|k| violated(k) && y_last[k] > 0.0),
+        "the test needs a violated term with a multiplier"
+    );
+    let mut kept: Vec<f64> = (0..NF)
+        .map(|k| if violated(k) { 0.0 } else { y_last[k] })
+        .collect();
+    let mut all = y_last.clone();
+    shift_multipliers(&mut kept);
+    shift_multipliers(&mut all);
+    let s = *solver.settings();
+    let c = (r.penalty / s.penalty_update_factor).max(s.initial_penalty);
+    shift_warm_start(&mut z);
+    let solve_from = |y: &[f64]| {
+        let mut zz = z.clone();
+        let r = plain_solver()
+            .solve_with(&p, &mut zz, Some(c), Some(y))
+            .unwrap();
+        (r.exit_status, r.num_inner_iterations, zz)
+    };
+    let (expected, undropped) = (solve_from(&kept), solve_from(&all));
+    let mut z_next = z.clone();
+    let next = solver.solve(&p, &mut z_next).unwrap();
+    let carried = (next.exit_status, next.num_inner_iterations, z_next);
+    // (assert! rather than assert_eq!: a failure would print three z vectors)
+    assert!(
+        carried == expected,
+        "the carried duals are not the dropped ones"
+    );
+    assert!(
+        carried != undropped,
+        "dropping the violated terms' multipliers changed nothing"
+    );
 }

@@ -6,8 +6,9 @@
 //! the first line); a guess keeps the carried multipliers and penalty. `--cold` makes every line
 //! a cold start (`cold_start`: the cold-start guess or the line's guess, zero multipliers).
 //! Writes one line per request:
-//! `OK status outer inner norm_fpr f_inf f2 cost penalty solve_time_s v_obs v_sep v_rate z...`
-//! or `ERR code message`. `--no-time-limit` disables the time limit of the settings;
+//! `OK status outer inner norm_fpr f_inf f2 cost penalty solve_time_s v_obs v_sep v_rate
+//! num_unreachable num_violated max_depth z...` (the TCP answer's members of those names; see
+//! cnmpc-gen's docs/protocol.md, "solve-stdin") or `ERR code message`. `--no-time-limit` disables the time limit of the settings;
 //! `--threads N` solves on N threads (1 to 64; the answers do not depend on it).
 //!
 //! `--eval` instead reads `p z c` (NP + NZ + 1 numbers) and writes
@@ -95,7 +96,7 @@ fn main() {
                     let r = step.report;
                     let v = session.solver().family_violations();
                     let mut s = format!(
-                        "OK {} {} {} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e}",
+                        "OK {} {} {} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {:e} {} {} {:e}",
                         r.exit_status.as_str(),
                         r.num_outer_iterations,
                         r.num_inner_iterations,
@@ -107,7 +108,10 @@ fn main() {
                         r.solve_time.as_secs_f64(),
                         v[0],
                         v[1],
-                        v[2]
+                        v[2],
+                        r.num_unreachable,
+                        r.num_violated,
+                        r.max_depth
                     );
                     for x in session.solution() {
                         s.push(' ');
