@@ -16,9 +16,9 @@ from support.logs import hover_log
 from cli import main
 from codegen.experiments.runs import flight_spec, fly, write_comparison
 from codegen.report.compare import comparison_rows
-from codegen.report.summary import summarize
+from codegen.report.summary import format_table, summarize, to_markdown
 from codegen.runtime import TRANSPORTS
-from codegen.runtime.client import NO_ANSWER, Solver, is_usable
+from codegen.runtime.client import INFEASIBLE, NO_ANSWER, Solver, is_usable
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog, StepRecorder
 from codegen.spec.loader import load_problem
@@ -76,14 +76,22 @@ def test_open_controller_refuses_what_it_cannot_open():
 # --------------------------------------------------------------------------- the recorder
 
 
-def _answer(k: int, grads: int | None = 7) -> SimpleNamespace:
+def _answer(
+    k: int,
+    grads: int | None = 7,
+    depth: float | None = 0.0,
+    violated: int | None = 0,
+    status: str = "Converged",
+) -> SimpleNamespace:
     return SimpleNamespace(
         solve_time_ms=0.5 + k,
         num_outer_iterations=2,
         num_inner_iterations=10 + k,
         num_gradient_evaluations=grads,
         f_inf_norm=None if k == 0 else 1e-3,
-        exit_status="Converged",
+        max_depth=depth,
+        num_violated=violated,
+        exit_status=status,
     )
 
 
@@ -149,6 +157,8 @@ def test_recorder_builds_the_log_arrays_with_their_shapes_and_dtypes():
         "outer_iterations": (k,),
         "inner_iterations": (k,),
         "grad_evaluations": (k,),
+        "max_depth": (k,),
+        "num_violated": (k,),
         "f_inf": (k,),
         "predictions": (k, 4, na, 3),
         "disturbance": (k, na, 3),
@@ -156,7 +166,12 @@ def test_recorder_builds_the_log_arrays_with_their_shapes_and_dtypes():
     for name, shape in shapes.items():
         arr = getattr(log, name)
         assert arr.shape == shape, name
-        int_valued = name in ("outer_iterations", "inner_iterations", "grad_evaluations")
+        int_valued = name in (
+            "outer_iterations",
+            "inner_iterations",
+            "grad_evaluations",
+            "num_violated",
+        )
         assert arr.dtype == (np.int_ if int_valued else np.float64), name
     np.testing.assert_array_equal(log.x[0], 0.0)
     np.testing.assert_array_equal(log.x[3], 3.0)
@@ -189,11 +204,12 @@ def test_recorder_leaves_out_what_the_flight_did_not_have():
             disturbance=np.zeros((2, 3)),
             roundtrip_ms=1.0,
             delay_s=0.01,
-            answer=_answer(k, grads=None),
+            answer=_answer(k, grads=None, depth=None, violated=None),
             recovered=False,
         )
     log = _finish(rec)
     assert log.grad_evaluations is None and log.predictions is None
+    assert log.max_depth is None and log.num_violated is None  # e.g. a plain OpEn server
     assert log.disturbance is None and log.x_measured is None
     assert log.plant == {"name": "model", "delays_s": [0.01, 0.01]}
 
@@ -203,6 +219,33 @@ def test_recorder_of_zero_steps():
     assert log.steps == 0 and log.t.shape == (1,) and log.x.shape == (1, 2, 8)
     assert log.u.shape == (0, 2, 3) and log.x_ref.shape == (0, 2, 8)
     assert log.predictions.shape == (0, 4, 2, 3) and log.grad_evaluations.shape == (0,)
+    assert log.max_depth.shape == (0,) and log.num_violated.shape == (0,)
+
+
+def test_recorder_logs_the_violation_left_outside_the_fingerprint():
+    """Per step the answer's max_depth and num_violated (NaN and 0 for a step without an
+    answer), through log.json; they are not part of the fingerprint, and a log.json written
+    before them loads with None."""
+    rec = _recorder()
+    _feed(rec, [_answer(0), None, _answer(2, depth=0.08, violated=18, status=INFEASIBLE)])
+    log = _finish(rec)
+    np.testing.assert_array_equal(log.max_depth, [0.0, np.nan, 0.08])
+    np.testing.assert_array_equal(log.num_violated, [0, 0, 18])
+    d = json.loads(json.dumps(log.to_dict(), allow_nan=False))
+    assert d["max_depth"] == [0.0, None, 0.08] and d["num_violated"] == [0, 0, 18]
+    back = SimLog.from_dict(d)
+    np.testing.assert_array_equal(back.max_depth, log.max_depth)
+    np.testing.assert_array_equal(back.num_violated, log.num_violated)
+    assert back.num_violated.dtype == np.int_
+    base = log.fingerprint()
+    assert back.fingerprint() == base
+    other = SimLog.from_dict(d)
+    other.max_depth, other.num_violated = other.max_depth + 1.0, other.num_violated + 1
+    assert other.fingerprint() == base
+    older = {k: v for k, v in d.items() if k not in ("max_depth", "num_violated")}
+    old = SimLog.from_dict(older)
+    assert old.max_depth is None and old.num_violated is None
+    assert old.fingerprint() == base
 
 
 # --------------------------------------------------------------------------- a run
@@ -267,3 +310,27 @@ def test_comparison_shows_each_runs_infeasible_share():
     rows = {q: (va, vb) for q, va, vb in comparison_rows(a, b)}
     assert rows["steps Converged"] == ("50.0 %", "75.0 %")
     assert rows["steps Infeasible"] == ("50.0 %", "0.0 %")
+
+
+def test_summary_gives_the_violation_left_by_the_infeasible_steps():
+    """Median and max of the answers' max_depth over the Infeasible steps (in mm in the
+    table), the step of the max and the most terms violated; nothing without an Infeasible
+    step or without logged depths."""
+    log = hover_log(["Converged", INFEASIBLE, INFEASIBLE, INFEASIBLE, NO_ANSWER])
+    log.max_depth = np.array([0.5, 0.02, 0.08, 0.03, np.nan])  # 0.5: not an Infeasible step
+    log.num_violated = np.array([0, 3, 18, 5, 0])
+    s = summarize(log)
+    sol = s["solver"]
+    assert sol["infeasible_median_depth_m"] == pytest.approx(0.03)
+    assert (sol["infeasible_max_depth_m"], sol["infeasible_max_depth_step"]) == (0.08, 2)
+    assert sol["infeasible_max_violated"] == 18
+    row = next(line for line in format_table(s).splitlines() if line.startswith("violation left"))
+    assert "3 Infeasible steps, the solver's max_depth: median 30.0 mm, max 80.0 mm" in row
+    assert "(step 2;" in row and row.endswith("up to 18 terms violated")
+    assert "| violation left | 3 Infeasible steps" in to_markdown(s)
+    assert json.loads(json.dumps(s, allow_nan=False))["solver"] == sol
+    feasible = hover_log(["Converged"] * 2)
+    feasible.max_depth, feasible.num_violated = np.zeros(2), np.zeros(2, int)
+    for quiet in (feasible, hover_log([INFEASIBLE])):  # no Infeasible step; no depths logged
+        assert "infeasible_max_depth_m" not in summarize(quiet)["solver"]
+        assert "violation left" not in format_table(summarize(quiet))

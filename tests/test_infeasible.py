@@ -8,19 +8,28 @@ the depths recomputed in NumPy from the returned inputs (codegen.verify.metrics.
 independent of the solver's report), and the plan against IPOPT's exact one on the crate's own
 planning sets (as the audit judges a flight). 1 m apart the same crate converges with nothing
 left. Status and the two members are then the same through every transport
-(codegen.runtime.TRANSPORTS); OpEn's client is in tests/test_opengen_client.py.
+(codegen.runtime.TRANSPORTS; OpEn's client: tests/test_opengen_client.py), and a closed loop
+started inside the margin logs them per step (SimLog.max_depth, num_violated) and summarizes
+the violation its Infeasible steps left.
 """
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from conftest import PROBLEMS
 from conftest_server import FEASIBLE_GAP, INFEASIBLE_OVERRIDES, INSIDE_GAP, pair_parameter
 
 from codegen.experiments.audit import FIXED_STATES
+from codegen.report.summary import format_table, summarize
 from codegen.runtime import TRANSPORTS, open_solver
 from codegen.runtime.client import CONVERGED, INFEASIBLE
+from codegen.sim.log import SimLog
+from codegen.sim.loop import effective_spec, simulate
 from codegen.spec.layout import Layout
+from codegen.spec.loader import load_problem
 from codegen.verify import metrics
 from codegen.verify.ipopt import IpoptReference
 
@@ -93,3 +102,32 @@ def test_every_transport_carries_the_status_and_the_violation_left(plain, kind):
         )
         assert isinstance(a.num_violated, int) and isinstance(a.max_depth, float)
         np.testing.assert_array_equal(a.solution, ref.solution)
+
+
+def test_a_flight_started_inside_the_margin_logs_the_violation_left(plain):
+    """The formation scenario started with the pair 0.42 m apart at 1 m: the first steps end
+    Infeasible, later ones converge; every step's max_depth and num_violated are in the log
+    (the same through the C ABI and solve-stdin, like the flight), survive log.json, and the
+    summary gives the Infeasible steps' violation left."""
+    start = "scenario.start=" + json.dumps([[0.0, 0.0, 1.0], [0.0, INSIDE_GAP, 1.0]])
+    spec = effective_spec(load_problem(PROBLEMS / "formation.yaml", [*INFEASIBLE_OVERRIDES, start]))
+    _, crate_dir, _ = plain
+    logs = {kind: simulate(spec, crate_dir, kind, steps=12) for kind in ("inproc", "stdin")}
+    log = logs["inproc"]
+    assert log.fingerprint() == logs["stdin"].fingerprint()
+    for other in logs.values():
+        np.testing.assert_array_equal(other.max_depth, log.max_depth)
+        np.testing.assert_array_equal(other.num_violated, log.num_violated)
+    tol = spec.solver.infeasibility_tolerance
+    infeasible = np.array([s == INFEASIBLE for s in log.exit_status])
+    assert log.exit_status[0] == INFEASIBLE and CONVERGED in log.exit_status
+    assert log.max_depth[0] == pytest.approx(0.08, abs=1e-9)
+    assert np.all(log.max_depth[infeasible] > tol) and np.all(log.num_violated[infeasible] >= 1)
+    converged = np.array([s == CONVERGED for s in log.exit_status])
+    assert np.all(log.max_depth[converged] <= tol) and np.all(log.num_violated[converged] == 0)
+    back = SimLog.from_dict(json.loads(json.dumps(log.to_dict(), allow_nan=False)))
+    np.testing.assert_array_equal(back.max_depth, log.max_depth)
+    sol = summarize(back, spec)["solver"]
+    assert sol["infeasible_max_depth_m"] == log.max_depth[infeasible].max()
+    assert sol["infeasible_median_depth_m"] == float(np.median(log.max_depth[infeasible]))
+    assert "violation left" in format_table(summarize(back, spec))

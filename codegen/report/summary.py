@@ -1,5 +1,6 @@
 """Summary of a closed-loop run, recomputed in NumPy from the log (never from solver reports
-of constraint values): tracking errors, separation, obstacle clearance, input limits, solve
+of constraint values, except in the solver's own figures: its ||F||_inf and the violation its
+Infeasible steps left): tracking errors, separation, obstacle clearance, input limits, solve
 times. As a dict (:func:`summarize`), a terminal table (:func:`format_table`) and a Markdown
 file (:func:`write_summary`).
 """
@@ -13,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from codegen.runtime.client import EXIT_STATUSES, is_usable
+from codegen.runtime.client import EXIT_STATUSES, INFEASIBLE, is_usable
 from codegen.sim.log import SimLog
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
@@ -47,6 +48,25 @@ def _work(log: SimLog) -> dict[str, Any]:
         "mean_grad_evaluations": float(g.mean()),
         "max_grad_evaluations": int(g.max()),
         "max_work_step": int(np.argmax(g)),
+    }
+
+
+def _violation_left(log: SimLog) -> dict[str, Any]:
+    """Over the Infeasible steps, the violation their plans left as the answers report it
+    (`max_depth`: m inside a planning cylinder, rad of rate excess; `num_violated`): median
+    and max depth, the step of the max, the most terms violated. Empty when the log has no
+    depths (older logs, controllers that do not report them) or no Infeasible step."""
+    if log.max_depth is None or log.num_violated is None:
+        return {}
+    ks = np.array([k for k, st in enumerate(log.exit_status) if st == INFEASIBLE], int)
+    if not ks.size:
+        return {}
+    depth = log.max_depth[ks]
+    return {
+        "infeasible_median_depth_m": float(np.median(depth)),
+        "infeasible_max_depth_m": float(depth.max()),
+        "infeasible_max_depth_step": int(ks[np.argmax(depth)]),
+        "infeasible_max_violated": int(log.num_violated[ks].max()),
     }
 
 
@@ -164,6 +184,7 @@ def _solver(log: SimLog, deadline_ms: float) -> dict[str, Any]:
         **_work(log),
         "max_f_inf": _max_known(log.f_inf) if st.size else 0.0,
         **_statuses(log),
+        **_violation_left(log),
         "recovered_steps": int(sum(bool(v) for v in log.recovered)),
     }
 
@@ -204,6 +225,64 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
 
 def _f(v: Any, fmt: str = ".3f", unit: str = "") -> str:
     return "-" if v is None else f"{v:{fmt}}{unit}"
+
+
+def _solver_rows(sol: dict[str, Any]) -> list[tuple[str, str]]:
+    """The table rows of the solver's figures (times, iterations, work, statuses, the
+    violation left, faults)."""
+    rows: list[tuple[str, str]] = []
+    rows.append(
+        (
+            "solve time",
+            f"mean {sol['mean_ms']:.2f}, median {sol['median_ms']:.2f}, "
+            f"p99 {sol['p99_ms']:.2f}, max {sol['max_ms']:.2f} ms; "
+            f"{sol['steps_over_deadline']} steps over {sol['deadline_ms']:g} ms",
+        )
+    )
+    rows.append(
+        (
+            "iterations",
+            f"outer mean {sol['mean_outer_iterations']:.2f} (max "
+            f"{sol['max_outer_iterations']}), inner mean "
+            f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}",
+        )
+    )
+    if sol.get("mean_grad_evaluations") is not None:
+        rows.append(
+            (
+                "work per step",
+                f"gradient evaluations mean {sol['mean_grad_evaluations']:.1f}, max "
+                f"{sol['max_grad_evaluations']} (step {sol['max_work_step']})",
+            )
+        )
+    share = sol.get("exit_status_share", {})
+    statuses = ", ".join(
+        f"{k} {v}" + (f" ({share[k]:.1%})" if k in share else "")
+        for k, v in sol["exit_status"].items()
+    )
+    if "not_converged_share" in sol:
+        statuses += f"; not converged {sol['not_converged_share']:.1%}"
+    rows.append(("exit status", statuses))
+    if sol.get("infeasible_max_depth_m") is not None:
+        rows.append(
+            (
+                "violation left",
+                f"{sol['exit_status'].get(INFEASIBLE, 0)} {INFEASIBLE} steps, the solver's "
+                f"max_depth: median {1e3 * sol['infeasible_median_depth_m']:.1f} mm, max "
+                f"{1e3 * sol['infeasible_max_depth_m']:.1f} mm (step "
+                f"{sol['infeasible_max_depth_step']}; mrad for a rate term), up to "
+                f"{sol['infeasible_max_violated']} terms violated",
+            )
+        )
+    if sol.get("recovered_steps"):
+        rows.append(
+            (
+                "faults",
+                f"{sol['recovered_steps']} steps flown on the fallback plan "
+                "(no usable answer from the solver)",
+            )
+        )
+    return rows
 
 
 def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
@@ -263,46 +342,7 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
             "> 1e-3)",
         )
     )
-    rows.append(
-        (
-            "solve time",
-            f"mean {sol['mean_ms']:.2f}, median {sol['median_ms']:.2f}, "
-            f"p99 {sol['p99_ms']:.2f}, max {sol['max_ms']:.2f} ms; "
-            f"{sol['steps_over_deadline']} steps over {sol['deadline_ms']:g} ms",
-        )
-    )
-    rows.append(
-        (
-            "iterations",
-            f"outer mean {sol['mean_outer_iterations']:.2f} (max "
-            f"{sol['max_outer_iterations']}), inner mean "
-            f"{sol['mean_inner_iterations']:.1f}; max ||F||_inf {sol['max_f_inf']:.2e}",
-        )
-    )
-    if sol.get("mean_grad_evaluations") is not None:
-        rows.append(
-            (
-                "work per step",
-                f"gradient evaluations mean {sol['mean_grad_evaluations']:.1f}, max "
-                f"{sol['max_grad_evaluations']} (step {sol['max_work_step']})",
-            )
-        )
-    share = sol.get("exit_status_share", {})
-    statuses = ", ".join(
-        f"{k} {v}" + (f" ({share[k]:.1%})" if k in share else "")
-        for k, v in sol["exit_status"].items()
-    )
-    if "not_converged_share" in sol:
-        statuses += f"; not converged {sol['not_converged_share']:.1%}"
-    rows.append(("exit status", statuses))
-    if sol.get("recovered_steps"):
-        rows.append(
-            (
-                "faults",
-                f"{sol['recovered_steps']} steps flown on the fallback plan "
-                "(no usable answer from the solver)",
-            )
-        )
+    rows += _solver_rows(sol)
     return rows
 
 

@@ -88,6 +88,13 @@ class SimLog:
     #: machine's speed; 0 for a step without an answer); None in older logs and for
     #: controllers that do not report it.
     grad_evaluations: np.ndarray | None = None
+    #: (K,) the violation every step's plan left, as its answer reports it (protocol.md): the
+    #: worst depth inside the planning sets (`max_depth`: m inside a cylinder, rad of rate
+    #: excess; NaN for a step without an answer) and the number of terms deeper than the
+    #: infeasibility tolerance (`num_violated`; 0 without an answer). None in older logs and
+    #: for controllers that do not report them. Not part of :meth:`fingerprint`.
+    max_depth: np.ndarray | None = None
+    num_violated: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -157,8 +164,11 @@ class SimLog:
                 ],
                 dtype=float,
             ).reshape(k, -1, na, 3)
-        if kw.get("grad_evaluations") is not None:
-            kw["grad_evaluations"] = np.asarray(kw["grad_evaluations"], dtype=int)
+        for name, dtype in (("grad_evaluations", int), ("num_violated", int)):
+            if kw.get(name) is not None:
+                kw[name] = np.asarray(kw[name], dtype=dtype)
+        if kw.get("max_depth") is not None:  # null (NaN: a step without an answer) -> NaN
+            kw["max_depth"] = np.asarray(kw["max_depth"], dtype=float)
         if kw.get("disturbance") is not None:
             kw["disturbance"] = np.asarray(kw["disturbance"], dtype=float).reshape(k, -1, 3)
         if kw.get("x_measured") is not None:
@@ -204,6 +214,8 @@ class StepRecord:
     outer_iterations: int
     inner_iterations: int
     grad_evaluations: int | None  # None: the controller does not report its work
+    max_depth: float | None  # the answer's; NaN without an answer, None: not reported
+    num_violated: int | None  # the answer's; 0 without an answer, None: not reported
     f_inf: float  # ||F(z)||_inf at the solution; NaN when not reported
     exit_status: str  # NO_ANSWER when the solver gave no answer
     recovered: bool  # flown on the fallback plan
@@ -212,6 +224,19 @@ class StepRecord:
 
 def _float_or_nan(v: Any) -> float:
     return math.nan if v is None else float(v)
+
+
+def _float_or_none(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+def _int_or_none(v: Any) -> int | None:
+    return None if v is None else int(v)
+
+
+def _column(values: list[Any], dtype: type) -> np.ndarray | None:
+    """The per-step values as an array; None when any step's is None (not reported)."""
+    return None if any(v is None for v in values) else np.asarray(values, dtype)
 
 
 class StepRecorder:
@@ -276,6 +301,8 @@ class StepRecorder:
             outer_iterations=int(r.num_outer_iterations) if r is not None else 0,
             inner_iterations=int(r.num_inner_iterations) if r is not None else 0,
             grad_evaluations=0 if r is None else r.num_gradient_evaluations,
+            max_depth=math.nan if r is None else _float_or_none(r.max_depth),
+            num_violated=0 if r is None else _int_or_none(r.num_violated),
             f_inf=_float_or_nan(r.f_inf_norm if r is not None else None),
             exit_status=r.exit_status if r is not None else NO_ANSWER,
             recovered=bool(recovered),
@@ -302,7 +329,6 @@ class StepRecorder:
         delays = [s.delay_s for s in st]
         if any(delays):
             plant = {**plant, "delays_s": delays}
-        grads = [s.grad_evaluations for s in st]
         x_true = np.stack([self.x0, *(s.x for s in st)])
         x_seen = np.stack([self.x_measured0, *(s.x_measured for s in st)])
         return SimLog(
@@ -316,7 +342,9 @@ class StepRecorder:
             roundtrip_ms=np.asarray([s.roundtrip_ms for s in st], float),
             outer_iterations=np.asarray([s.outer_iterations for s in st], int),
             inner_iterations=np.asarray([s.inner_iterations for s in st], int),
-            grad_evaluations=None if None in grads else np.asarray(grads, int),
+            grad_evaluations=_column([s.grad_evaluations for s in st], int),
+            max_depth=_column([s.max_depth for s in st], float),
+            num_violated=_column([s.num_violated for s in st], int),
             f_inf=np.asarray([s.f_inf for s in st], float),
             exit_status=[s.exit_status for s in st],
             problem=problem,
