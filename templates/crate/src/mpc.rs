@@ -938,15 +938,17 @@ fn violation_depths(d: &Data, pos: &[f64], f: &[f64], depth: &mut [f64]) {
             }
         }
     }
-    for (k, &fk) in f[F_SEP..F_RATE].iter().enumerate() {
-        if fk > 0.0 {
-            let (j, q) = (k / NPAIRS + 1, k % NPAIRS);
-            let (i, l) = d.pair_agents[q];
+    for j in 1..=N {
+        for (q, &(i, l)) in d.pair_agents.iter().enumerate() {
+            let idx = F_SEP + (j - 1) * NPAIRS + q;
+            if f[idx] <= 0.0 {
+                continue;
+            }
             let s = pair_margin_scale(d, q, j);
             let (a, b) = (at(j, i), at(j, l));
             let radial = DEPTH_R_SAFETY + s * DEPTH_MARGIN - (a[0] - b[0]).hypot(a[1] - b[1]);
             let vertical = DEPTH_HALF_HEIGHT + s * DEPTH_VERTICAL_MARGIN - (a[2] - b[2]).abs();
-            depth[F_SEP + k] = radial.min(vertical).max(0.0);
+            depth[idx] = radial.min(vertical).max(0.0);
         }
     }
     depth[F_RATE..].copy_from_slice(&f[F_RATE..]);
