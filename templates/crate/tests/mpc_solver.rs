@@ -294,7 +294,6 @@ fn inside_the_planning_margin_at_j1_is_infeasible() {
     let p = pair_parameter(planning - 0.08);
     let (r, z) = cold_solve(&mut plain_solver(), &p);
     assert_eq!(r.exit_status, ExitStatus::Infeasible, "{r:?}");
-    assert!(!r.exit_status.is_converged_like());
     assert!(r.num_violated >= 1 && r.max_depth > tol, "{r:?}");
     let depth = term_depths(&p, &z);
     assert_eq!(r.max_depth, depth.iter().fold(0.0f64, |a, &b| a.max(b)));

@@ -209,6 +209,9 @@ pub struct OuterSolver {
     /// the one before.
     depth: Vec<f64>,
     depth_prev: Vec<f64>,
+    /// Sum of the reachable terms' depths after the last inner problem, and before it over the
+    /// same terms.
+    depth_sums: [f64; 2],
     y: Vec<f64>,
     y_prev: Vec<f64>,
     unreachable: Vec<bool>,
@@ -233,6 +236,7 @@ impl OuterSolver {
             f_prev: vec![0.0; n_f],
             depth: vec![0.0; n_f],
             depth_prev: vec![0.0; n_f],
+            depth_sums: [0.0; 2],
             y: vec![0.0; n_f],
             y_prev: vec![0.0; n_f],
             unreachable: vec![false; n_f],
@@ -365,6 +369,7 @@ impl OuterSolver {
                 last,
                 prev_stuck,
                 raised,
+                depth_sums: self.depth_sums,
                 infeasible: false,
             };
             let progress = Progress {
@@ -497,6 +502,7 @@ impl OuterSolver {
         let ratio = self.settings.unreachable_ratio;
         let mut now = 0.0f64;
         let mut before = 0.0f64;
+        let (mut sum_now, mut sum_before) = (0.0, 0.0);
         let mut count = 0;
         let mut newly = false;
         let held = self.c_held.iter_mut();
@@ -524,6 +530,8 @@ impl OuterSolver {
             } else {
                 now = now.max(di);
                 before = before.max(dp);
+                sum_now += di;
+                sum_before += dp;
             }
         }
         if prev.is_finite() {
@@ -532,6 +540,7 @@ impl OuterSolver {
         report.num_unreachable = count;
         self.f_prev.copy_from_slice(&self.f);
         self.depth_prev.copy_from_slice(&self.depth);
+        self.depth_sums = [sum_now, sum_before];
         (now, newly)
     }
 
@@ -637,6 +646,8 @@ struct Progress<'a> {
     prev_stuck: bool,
     /// Whether c was raised before this inner problem.
     raised: bool,
+    /// The sum of the reachable terms' depths now and before this inner problem.
+    depth_sums: [f64; 2],
     /// Whether this inner problem established infeasibility: the violation stopped moving and
     /// [`OuterSolver::evidence`] says it is not a stalled inner solver.
     infeasible: bool,
@@ -651,7 +662,12 @@ impl Progress<'_> {
             return false;
         }
         let at_cap = self.c >= s.max_penalty && self.f_inf > self.keep(s) * self.prev_f_inf;
-        at_cap || (self.raised && self.f_inf > INFEASIBLE_STALL * self.prev_f_inf)
+        // Both the worst depth and the sum: a worst term the inputs can hardly move (at
+        // j = 3) must not end the solve while the other violated terms still shrink.
+        let [sum, prev_sum] = self.depth_sums;
+        let raise_stalled =
+            self.f_inf > INFEASIBLE_STALL * self.prev_f_inf && sum > INFEASIBLE_STALL * prev_sum;
+        at_cap || (self.raised && raise_stalled)
     }
 
     /// The share of the previous violation this inner problem had to get below at the cap.
@@ -839,8 +855,8 @@ mod tests {
                 max_outer_iterations: 10,
                 ..Settings::default()
             };
-            // Without the option the stuck term (0.5 whatever z) stops moving after the first
-            // penalty increase, 500 tolerances deep: the solve ends Infeasible there, with the
+            // Without the option the stuck term (0.5 whatever z) stops moving after a penalty
+            // increase, 500 tolerances deep: the solve ends Infeasible there, with the
             // violation left in the report, instead of running the ladder to the last outer
             // iteration.
             let mut plain = OuterSolver::new(2, 2, &base).unwrap();
@@ -850,7 +866,7 @@ mod tests {
                 .solve(&mut p, &mut z, &SolveOptions::default())
                 .unwrap();
             assert_eq!(rep.exit_status, ExitStatus::Infeasible, "{rep:?}");
-            assert_eq!(rep.num_outer_iterations, 2, "{rep:?}");
+            assert!(rep.num_outer_iterations <= 4, "{rep:?}");
             assert_eq!(rep.num_unreachable, 0);
             // The stuck term, and for the pure penalty method the half-plane term too (its
             // violation is 2 / (1 + 2c) at c = 100).
