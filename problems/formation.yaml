@@ -110,7 +110,8 @@ estimator:
 server:
   ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces
   port: 8333
-  max_request_bytes: 1048576
+  max_request_bytes: null  # bytes; null = by size: room for a Run with p, a guess and
+                           # multipliers (1 MiB up to ~40 agents, 16.9 MB at 200)
   read_timeout_ms: 5000
   token: null              # shared secret clients must send; null = none
 

@@ -492,6 +492,7 @@ def test_python_error_codes_are_the_crates(crate):
         "initial_lagrange_multipliers",
         "initial_penalty",
         "cold_start",
+        "omit_multipliers",
     } == C.RUN_MEMBERS
 
 

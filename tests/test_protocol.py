@@ -94,6 +94,28 @@ def test_run_success_fields(server, layout4):
     assert "Error" not in json.dumps(r)  # OpEn's client detects errors by that string
 
 
+def test_omit_multipliers_leaves_them_out_of_the_answer(server, layout4, crate4, manifest4):
+    """`"omit_multipliers": true` answers `"lagrange_multipliers": []` (NF numbers fewer: 627,000
+    at 200 agents); the server still carries them, so the next answer has them all. The
+    in-process transport and the client's Solver do the same; the manifest records the
+    request limit in force (by size: 1 MiB at 4 agents)."""
+    from codegen.runtime import open_solver
+
+    with Conn(server.addr) as c:
+        r = c.request(run_request(obstacle_parameter(layout4), omit_multipliers=True))
+        assert list(r) == SUCCESS_FIELDS and r["lagrange_multipliers"] == []
+        assert len(r["solution"]) == layout4.n_z
+        r = c.request(run_request(obstacle_parameter(layout4), omit_multipliers=None))
+        assert len(r["lagrange_multipliers"]) == layout4.n_f
+        assert r["initial_guess_source"] == "warm"
+    for kind in ("tcp", "inproc"):
+        with open_solver(kind, crate4) as s:
+            p = obstacle_parameter(layout4)
+            assert len(s.solve_raw(p, multipliers=False).lagrange_multipliers) == 0
+            assert len(s.solve_raw(p).lagrange_multipliers) == layout4.n_f
+    assert manifest4["server"]["max_request_bytes"] == 1 << 20
+
+
 def test_run_answer_is_the_client_record(server, layout4):
     """The crate's answer to a Run has exactly the fields of the client's answer record, in
     its order, and the record gives it back unchanged (what the Python transports send)."""

@@ -163,6 +163,9 @@ def test_oversize_request(start_server, layout4):
         r = json.loads(c.line())
         stop.set()
         assert r["code"] == 1000 and "too large" in r["message"]
+        # It names the limit and both ways to raise it.
+        for text in ("more than 4096 bytes", "server.max_request_bytes", "--max-request-bytes"):
+            assert text in r["message"], r["message"]
         assert c.at_eof()
         t.join(10)
     # Leading whitespace does not count, a request under the limit is served.

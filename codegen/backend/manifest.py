@@ -96,7 +96,12 @@ def make_manifest(
         "obstacle_capacity": spec.obstacles.capacity,
         "layout": lay.as_dict(),
         "solver": spec.to_dict()["solver"],
-        "server": {**spec.to_dict()["server"], "binary": str(rel / "server")},
+        "server": {
+            **spec.to_dict()["server"],
+            # the limit in force (a null server.max_request_bytes: by size)
+            "max_request_bytes": lay.max_request_bytes(spec.server.max_request_bytes),
+            "binary": str(rel / "server"),
+        },
         "binaries": {b: str(rel / b) for b in BINARIES},
         "libraries": {
             "cdylib": str(rel / "libcnmpc_solver.so"),

@@ -209,7 +209,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "server": {
             "ip": srv.ip,
             "port": srv.port,
-            "max_request_bytes": srv.max_request_bytes,
+            "max_request_bytes": lay.max_request_bytes(srv.max_request_bytes),
             "read_timeout_ms": srv.read_timeout_ms,
             "token": "None" if srv.token is None else f"Some({rust_str(srv.token)})",
         },

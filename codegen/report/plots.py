@@ -36,6 +36,16 @@ def pyplot() -> Any:
     return plt
 
 
+#: Most agents a legend names one by one; beyond, it keeps the bounds and settings only (200
+#: agent entries cost most of a figure's time and would cover the plot).
+LEGEND_AGENTS = 20
+
+
+def _agent(i: int, n: int) -> str | None:
+    """Agent i's legend label among n agents (None beyond :data:`LEGEND_AGENTS`)."""
+    return f"agent {i}" if n <= LEGEND_AGENTS else None
+
+
 def _colors(n: int) -> list:
     plt = pyplot()
     cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
@@ -100,7 +110,7 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             shade=True,
         )
     for i in range(log.agents):
-        ax.plot(*pos[:, i].T, color=cols[i], lw=1.6, label=f"agent {i}")
+        ax.plot(*pos[:, i].T, color=cols[i], lw=1.6, label=_agent(i, log.agents))
         ax.scatter(*pos[0, i], color=cols[i], marker="o", s=25)
         ax.scatter(*goals[i], color=cols[i], marker="x", s=40)
     span = hi - lo
@@ -116,7 +126,8 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.set_zlabel("z (m)")
     note = f"; z stretched x{stretch:.1f}" if stretch > 1.05 else ""
     ax.set_title(_title(log, f"3D paths (o start, x goal; grey: cylinders{note})"))
-    ax.legend(loc="upper left", fontsize=8, ncols=2)
+    if log.agents <= LEGEND_AGENTS:
+        ax.legend(loc="upper left", fontsize=8, ncols=2)
     return _save(fig, path)
 
 
@@ -155,7 +166,7 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
                 )
             )
     for i in range(log.agents):
-        ax.plot(pos[:, i, 0], pos[:, i, 1], color=cols[i], lw=1.4, label=f"agent {i}")
+        ax.plot(pos[:, i, 0], pos[:, i, 1], color=cols[i], lw=1.4, label=_agent(i, log.agents))
         ax.plot(*pos[0, i, :2], "o", color=cols[i], ms=5)
         if log.steps:
             ax.plot(*log.x_ref[-1, i, :2], "x", color=cols[i], ms=8, mew=2)
@@ -220,9 +231,13 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     )
     ax = axes[0, 0]
     r_s, margin = spec.separation.r_safety, spec.separation.margin
+    top = max(2.0, 3 * r_s)
     if log.agents > 1:
         dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
-        for c, (i, k) in enumerate(pairs):
+        # Only pairs that come into view: at 200 agents, 400 of the 19,900 (the others would
+        # be drawn above the axes, at a cost of seconds).
+        for c in np.flatnonzero(dist.min(axis=0) < top):
+            i, k = pairs[c]
             ax.plot(
                 log.t, dist[:, c], lw=0.9, alpha=0.7, label=f"{i}-{k}" if len(pairs) <= 10 else None
             )
@@ -230,7 +245,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.axhline(r_s, color="r", lw=1.5, label=f"r_safety = {r_s:g} m")
     if margin > 0:
         ax.axhline(r_s + margin, **_BOUND, label=f"planned {r_s + margin:g} m")
-    ax.set_ylim(0, max(2.0, 3 * r_s))
+    ax.set_ylim(0, top)
     ax.set_ylabel("horizontal distance (m)")
     ax.set_title(_title(log, "pairwise distances"))
     ax.grid(alpha=0.3)
@@ -240,7 +255,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         clr = obstacle_clearance(log.x[:, :, :3], log.obstacles).min(axis=2)
         cols = _colors(log.agents)
         for i in range(log.agents):
-            ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=f"agent {i}")
+            ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=_agent(i, log.agents))
         ax.axhline(0, color="r", lw=1.5, label="cylinder surface")
         if spec.obstacles.margin > 0:
             ax.axhline(spec.obstacles.margin, **_BOUND, label=f"margin {spec.obstacles.margin:g} m")
@@ -309,7 +324,9 @@ def plot_inputs(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     t = log.t[:-1]
     for k, ax in enumerate(axes):
         for i in range(log.agents):
-            ax.step(t, log.u[:, i, k], where="post", color=cols[i], lw=0.9, label=f"agent {i}")
+            ax.step(
+                t, log.u[:, i, k], where="post", color=cols[i], lw=0.9, label=_agent(i, log.agents)
+            )
         lo, hi = spec.inputs.min[k], spec.inputs.max[k]
         ax.axhline(lo, **_BOUND, label="bounds")
         ax.axhline(hi, **_BOUND)
@@ -340,12 +357,13 @@ def plot_tracking(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     refs = np.concatenate([log.x_ref, log.x_ref[-1:]]) if log.steps else log.x
     for k, ax in enumerate(axes):
         for i in range(log.agents):
-            ax.plot(log.t, log.x[:, i, k], color=cols[i], lw=1.1, label=f"agent {i}")
+            ax.plot(log.t, log.x[:, i, k], color=cols[i], lw=1.1, label=_agent(i, log.agents))
             ax.step(log.t, refs[:, i, k], where="post", color=cols[i], lw=0.8, ls="--")
         ax.set_ylabel(f"{'xyz'[k]} (m)")
         ax.grid(alpha=0.3)
     axes[0].set_title(_title(log, "positions (solid) and references (dashed)"))
-    axes[0].legend(loc="best", fontsize=8, ncols=min(log.agents, 6))
+    if log.agents <= LEGEND_AGENTS:
+        axes[0].legend(loc="best", fontsize=8, ncols=min(log.agents, 6))
     axes[-1].set_xlabel("time (s)")
     return _save(fig, path)
 

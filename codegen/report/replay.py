@@ -61,8 +61,16 @@ def _num(v: float) -> float | None:
 
 
 def _nested(a: np.ndarray) -> Any:
-    """Nested lists with finite numbers rounded and the rest as null (strict JSON)."""
-    return [_nested(x) for x in a] if a.ndim else _num(float(a))
+    """Nested lists with finite numbers rounded and the rest as null (strict JSON): each
+    number as :func:`_num` makes it, in one pass over the flat values (a 200-agent flight with
+    predictions has 5.4 M of them)."""
+    a = np.asarray(a, float)
+    vals = [round(v, _DIGITS) if math.isfinite(v) else None for v in a.ravel().tolist()]
+    if a.ndim == 0:
+        return vals[0]
+    out = np.empty(len(vals), dtype=object)
+    out[:] = vals
+    return out.reshape(a.shape).tolist()
 
 
 def _cylinder_mesh(ox: float, oy: float, z0: float, z1: float, r: float) -> dict[str, Any]:

@@ -362,7 +362,8 @@ class InProcessTransport:
         if y0 is not None:
             self._y0[:] = y0
         code, source = self._solve_next(run, y0 is not None)
-        if code == 0:
+        omit = bool(run.get("omit_multipliers"))  # the answer leaves them out (protocol.md)
+        if code == 0 and not omit:
             code = self._lib.cnmpc_multipliers(self._handle, _ptr(self._y), self._y.size)
         if code != 0:
             return error_answer(code, self._message())
@@ -384,7 +385,7 @@ class InProcessTransport:
             num_gradient_evaluations=r.num_gradient_evaluations,
             num_cost_evaluations=r.num_cost_evaluations,
             solution=self._z.copy(),
-            lagrange_multipliers=self._y.copy(),
+            lagrange_multipliers=np.zeros(0) if omit else self._y.copy(),
             cost=r.cost,
             violations={"obstacle": obstacle, "separation": separation, "rate": rate},
             initial_guess_source=source,

@@ -132,7 +132,7 @@ class SimLog:
         d: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            d[f.name] = json_ready(v.tolist()) if isinstance(v, np.ndarray) else v
+            d[f.name] = _json_array(v) if isinstance(v, np.ndarray) else v
         return d
 
     @classmethod
@@ -150,13 +150,8 @@ class SimLog:
         kw["recovered"] = [bool(v) for v in kw.get("recovered", [False] * k)]
         if kw.get("predictions") is not None:
             na = kw["u_prev0"].shape[0]
-            kw["predictions"] = np.asarray(
-                [
-                    [[[math.nan if c is None else c for c in pt] for pt in row] for row in step]
-                    for step in kw["predictions"]
-                ],
-                dtype=float,
-            ).reshape(k, -1, na, 3)
+            # null (a step without a plan) becomes NaN: numpy converts None so for dtype float
+            kw["predictions"] = np.asarray(kw["predictions"], dtype=float).reshape(k, -1, na, 3)
         if kw.get("grad_evaluations") is not None:
             kw["grad_evaluations"] = np.asarray(kw["grad_evaluations"], dtype=int)
         if kw.get("disturbance") is not None:
@@ -366,6 +361,19 @@ def run_dir(
     if plant and plant != "model":
         name += "_" + "".join(ch if ch.isalnum() else "-" for ch in plant)
     return root / name
+
+
+def _json_array(v: np.ndarray) -> Any:
+    """An array as nested lists for strict JSON, non-finite floats as None: :func:`json_ready`
+    of ``v.tolist()``, vectorised (a 200-agent log with predictions has 5.4 M numbers)."""
+    if v.dtype.kind != "f":
+        return json_ready(v.tolist())
+    bad = ~np.isfinite(v)
+    if not bad.any():
+        return v.tolist()
+    out = v.astype(object)
+    out[bad] = None
+    return out.tolist()
 
 
 def json_ready(v: Any) -> Any:

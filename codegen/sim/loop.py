@@ -66,8 +66,10 @@ def _solver_scope(
 
 def _controller(sv: Solver, lay: Layout, u_prev0: np.ndarray) -> Any:
     """The client's ResilientController on `sv`, its fallback plan seeded with hovering (the
-    input before the first step) so that a first step without an answer holds it."""
-    ctl = ResilientController(sv)
+    input before the first step) so that a first step without an answer holds it. Answers
+    come without multipliers: the loop never reads them (the solver carries its own), and at
+    scale they are most of an answer's bytes (docs/performance.md, "Past the paper")."""
+    ctl = ResilientController(sv, multipliers=False)
     ctl.plan.accept(np.tile(u_prev0.reshape(-1), lay.horizon), step=-1)
     return ctl
 

@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from codegen.runtime.client.protocol import default_max_request_bytes
+
 if TYPE_CHECKING:
     from codegen.spec.models import ProblemSpec
 
@@ -84,6 +86,14 @@ class Layout:
     @property
     def n_f(self) -> int:
         return self.n_f_obstacle + self.n_f_separation + self.n_f_rate
+
+    def max_request_bytes(self, configured: int | None = None) -> int:
+        """The server's request limit: `configured` (``server.max_request_bytes``), or for
+        None the room a Run carrying p, an initial guess and initial multipliers at full
+        precision needs (at least 1 MiB; 16.9 MB at 200 agents)."""
+        if configured is not None:
+            return int(configured)
+        return default_max_request_bytes(self.n_p, self.n_z, self.n_f)
 
     # -- blocks -----------------------------------------------------------------------------
     @property

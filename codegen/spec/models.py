@@ -286,7 +286,8 @@ class ServerSpec(_Spec):
 
     ip: str = "127.0.0.1"
     port: int = 8333
-    max_request_bytes: int = 1048576
+    # None: by size, room for the largest Run of the build (Layout.max_request_bytes)
+    max_request_bytes: int | None = None
     read_timeout_ms: int = 5000
     token: str | None = None  # shared secret clients must send; None: none required
 

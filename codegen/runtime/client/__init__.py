@@ -41,10 +41,13 @@ from .protocol import (
     ERR_SOLVER,
     RUN_MEMBERS,
     RunAnswer,
+    default_max_request_bytes,
     error_answer,
+    run_answer_bytes,
+    run_request_bytes,
 )
 from .resilient import ControlStep, FallbackPlan, ResilientController
-from .solver import Solution, Solver
+from .solver import Solution, Solver, answer_limit
 from .status import (
     CONVERGED,
     CONVERGED_UNREACHABLE,
@@ -83,7 +86,10 @@ __all__ = [
     "ERR_SOLVER",
     "RUN_MEMBERS",
     "RunAnswer",
+    "default_max_request_bytes",
     "error_answer",
+    "run_answer_bytes",
+    "run_request_bytes",
     "ControlStep",
     "DEFAULT_MAX_RESPONSE_BYTES",
     "DEFAULT_TIMEOUT",
@@ -102,6 +108,7 @@ __all__ = [
     "TOKEN_ENV",
     "TcpTransport",
     "Transport",
+    "answer_limit",
     "read_manifest",
     "server_binary",
     "server_command",

@@ -11,8 +11,45 @@ from .errors import SolverConnectionError
 
 #: The members a Run request may carry (docs/protocol.md).
 RUN_MEMBERS = frozenset(
-    {"parameter", "initial_guess", "initial_lagrange_multipliers", "initial_penalty", "cold_start"}
+    {
+        "parameter",
+        "initial_guess",
+        "initial_lagrange_multipliers",
+        "initial_penalty",
+        "cold_start",
+        "omit_multipliers",
+    }
 )
+
+#: Most bytes one number takes on the wire: 24 characters ("-1.2345678901234567e-308", the
+#: longest shortest-round-trip text of an f64) and a separator ", " (json.dumps' default).
+NUMBER_BYTES = 26
+#: Room for everything around the vectors: member names, the scalars, a token, whitespace.
+ENVELOPE_BYTES = 4096
+#: The floor of a derived request limit (the server's fixed default before it was derived).
+MIN_REQUEST_BYTES = 1 << 20
+#: The ceiling the server accepts for its request limit (MAX_REQUEST_BYTES_LIMIT, server.rs).
+MAX_REQUEST_BYTES_LIMIT = 1 << 30
+
+
+def run_request_bytes(n_p: int, n_z: int, n_f: int) -> int:
+    """The largest Run a build of these sizes takes: p, an initial guess and initial
+    multipliers, every number at full precision (docs/performance.md, "Past the paper")."""
+    return NUMBER_BYTES * (n_p + n_z + n_f) + ENVELOPE_BYTES
+
+
+def run_answer_bytes(n_z: int, n_f: int) -> int:
+    """The largest answer to a Run: the solution and the multipliers at full precision."""
+    return NUMBER_BYTES * (n_z + n_f) + ENVELOPE_BYTES
+
+
+def default_max_request_bytes(n_p: int, n_z: int, n_f: int) -> int:
+    """``server.max_request_bytes: null``: room for :func:`run_request_bytes`, rounded up to
+    a KiB, at least :data:`MIN_REQUEST_BYTES`, at most :data:`MAX_REQUEST_BYTES_LIMIT`."""
+    need = -(-run_request_bytes(n_p, n_z, n_f) // 1024) * 1024
+    return min(max(need, MIN_REQUEST_BYTES), MAX_REQUEST_BYTES_LIMIT)
+
+
 #: Error codes of the protocol, as in the crate's one table (ErrorCode, src/solver/status.rs,
 #: and the CNMPC_ERR_* of its C header; a test checks that they agree). Transports written in
 #: Python (in-process checks, solve-stdin, the IPOPT baseline) answer with these.

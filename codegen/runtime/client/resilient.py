@@ -142,8 +142,10 @@ class ResilientController:
         plan: FallbackPlan | None = None,
         recover: bool = True,
         recover_timeout: float = 5.0,
+        multipliers: bool = True,
     ):
         d = solver._dims()
+        self.multipliers = multipliers  # False: answers without them (Solver.solve_raw)
         self.solver = solver
         self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents, d.nu)
         self.recover, self.recover_timeout = recover, float(recover_timeout)
@@ -173,7 +175,7 @@ class ResilientController:
                 return self._fallback(k, self._lost, None, recovery)
         guess = self.plan.guess(k) if self._send_guess else None
         try:
-            sol = self.solver.solve_raw(p, initial_guess=guess)
+            sol = self.solver.solve_raw(p, initial_guess=guess, multipliers=self.multipliers)
         except SolverConnectionError as e:
             self._lost = e
             out = self._fallback(k, e, None, None)  # raises first when the plan has run out

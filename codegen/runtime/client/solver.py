@@ -16,7 +16,7 @@ from .arrays import check_finite, check_penalty, checked, flatten, np, reshape, 
 from .errors import ServerStartError, SolverConnectionError, SolverError
 from .manifest import Dimensions, read_manifest
 from .process import ServerProcess
-from .protocol import RunAnswer
+from .protocol import RunAnswer, run_answer_bytes
 from .status import CONVERGED, is_usable
 from .transport import (
     DEFAULT_MAX_RESPONSE_BYTES,
@@ -25,6 +25,16 @@ from .transport import (
     TcpTransport,
     Transport,
 )
+
+
+def answer_limit(manifest: Mapping[str, Any] | None) -> int:
+    """The default `max_response_bytes` of a Solver on a crate with this manifest: room for
+    its largest answer (:func:`~.protocol.run_answer_bytes`), at least
+    :data:`~.transport.DEFAULT_MAX_RESPONSE_BYTES` (also without a manifest)."""
+    if manifest is None:
+        return DEFAULT_MAX_RESPONSE_BYTES
+    need = run_answer_bytes(int(manifest["n_z"]), int(manifest["n_f"]))
+    return max(DEFAULT_MAX_RESPONSE_BYTES, need)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,17 +95,17 @@ class Solver:
         *,
         manifest: Mapping[str, Any] | None = None,
         crate_dir: str | os.PathLike | None = None,
-        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+        max_response_bytes: int | None = None,
     ) -> Solver:
         """A running server. `manifest` or `crate_dir` gives the dimensions (see the class).
         In persistent mode the connection is opened now (errors surface here); `compat=True`
-        speaks OpEn's one-shot framing (:class:`OneShotTcpTransport`)."""
+        speaks OpEn's one-shot framing (:class:`OneShotTcpTransport`). `max_response_bytes`
+        None: :func:`answer_limit` of the manifest."""
         if manifest is None and crate_dir is not None:
             manifest = read_manifest(crate_dir)
         kind = OneShotTcpTransport if compat else TcpTransport
-        transport = kind(
-            host, port, token=token, timeout=timeout, max_response_bytes=max_response_bytes
-        )
+        limit = answer_limit(manifest) if max_response_bytes is None else max_response_bytes
+        transport = kind(host, port, token=token, timeout=timeout, max_response_bytes=limit)
         transport.open()
         return cls(transport, manifest=manifest)
 
@@ -111,7 +121,7 @@ class Solver:
         compat: bool = False,
         timeout: float = DEFAULT_TIMEOUT,
         server_args: Sequence[str] = (),
-        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
+        max_response_bytes: int | None = None,
         threads: int | None = None,
     ) -> Solver:
         """Run the crate's server binary (never builds) and connect to it.
@@ -121,7 +131,7 @@ class Solver:
         Ping answers; :meth:`close` (or leaving the ``with`` block) stops the server. `server_args`
         are extra options of the binary, e.g. ``["--read-timeout-ms", "1000"]``. `threads`:
         the server's solver threads (``--threads``; None: the build's default); the answers
-        do not depend on it.
+        do not depend on it. `max_response_bytes` None: :func:`answer_limit` of the crate.
         """
         if crate_dir is None:
             crate_dir = Path(__file__).resolve().parent.parent.parent
@@ -138,7 +148,9 @@ class Solver:
                     server.port,
                     token=token,
                     timeout=timeout,
-                    max_response_bytes=max_response_bytes,
+                    max_response_bytes=(
+                        answer_limit(man) if max_response_bytes is None else max_response_bytes
+                    ),
                     server=server,
                 ),
                 manifest=man,
@@ -275,12 +287,16 @@ class Solver:
         cold_start: bool = False,
         initial_lagrange_multipliers: Any = None,
         initial_penalty: float | None = None,
+        multipliers: bool = True,
     ) -> Solution:
         """Solve in the problem's terms (see :meth:`pack_parameter`).
 
         x_ref rows of 3 values are positions: velocity and attitude references are then 0.
         Missing obstacle rows are inactive (all zero). `initial_guess` (z, shape (N, Na, 3)
         or (3 N Na,)) or None for the server's warm start; `cold_start` forgets it.
+        `multipliers=False`: the answer leaves them out (``omit_multipliers``; the
+        Solution's `lagrange_multipliers` is empty): at scale they are most of its bytes,
+        and the server carries them for its warm start anyway.
         """
         d = self._dims()
         p = self._pack(x0, u_prev, x_ref, obstacles, disturbance)
@@ -288,7 +304,9 @@ class Solver:
         if initial_guess is not None:
             shape = (d.horizon, d.agents, d.nu)
             guess = checked("initial_guess", initial_guess, shape, (d.n_z,))[1]
-        return self._solve(p, guess, initial_lagrange_multipliers, initial_penalty, cold_start)
+        return self._solve(
+            p, guess, initial_lagrange_multipliers, initial_penalty, cold_start, multipliers
+        )
 
     def solve_raw(
         self,
@@ -297,8 +315,10 @@ class Solver:
         initial_lagrange_multipliers: Any = None,
         initial_penalty: float | None = None,
         cold_start: bool = False,
+        multipliers: bool = True,
     ) -> Solution:
-        """Solve with a flat parameter p (layout of docs/protocol.md), OpEn style."""
+        """Solve with a flat parameter p (layout of docs/protocol.md), OpEn style
+        (`multipliers`: as in :meth:`solve`)."""
         d = self.dims
         shp, p = checked("p", p)
         want = (d.n_p,) if d else (len(p),)
@@ -307,7 +327,9 @@ class Solver:
         guess = None
         if initial_guess is not None:
             guess = checked("initial_guess", initial_guess, *([(d.n_z,)] if d else []))[1]
-        return self._solve(p, guess, initial_lagrange_multipliers, initial_penalty, cold_start)
+        return self._solve(
+            p, guess, initial_lagrange_multipliers, initial_penalty, cold_start, multipliers
+        )
 
     # -- internals: packing -------------------------------------------------------------------
     def _dims(self) -> Dimensions:
@@ -379,6 +401,7 @@ class Solver:
         multipliers: Any,
         initial_penalty: float | None,
         cold_start: bool,
+        want_multipliers: bool = True,
     ) -> Solution:
         if cold_start and guess is not None:
             raise ValueError("cold_start=True contradicts an initial_guess")
@@ -395,6 +418,8 @@ class Solver:
             run["initial_penalty"] = c
         if cold_start:
             run["cold_start"] = True
+        if not want_multipliers:
+            run["omit_multipliers"] = True
         t0 = time.perf_counter()
         answer = self._call({"Run": run})
         rtt = (time.perf_counter() - t0) * 1e3

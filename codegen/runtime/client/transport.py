@@ -17,7 +17,8 @@ from .process import ServerProcess
 
 #: Seconds allowed for each call (connect + send + answer) unless told otherwise.
 DEFAULT_TIMEOUT = 10.0
-#: Largest answer accepted, in bytes (a solution of 9 agents is about 100 kB).
+#: Largest answer accepted, in bytes (a solution of 9 agents is about 100 kB); a Solver on a
+#: crate raises it to the crate's largest answer (``answer_limit``: from 201 agents on).
 DEFAULT_MAX_RESPONSE_BYTES = 16 << 20
 
 
@@ -241,7 +242,10 @@ class TcpTransport:
         if len(buf) > self.max_response_bytes:
             raise SolverConnectionError(
                 f"answer from {self._where()} is larger than "
-                f"max_response_bytes = {self.max_response_bytes}"
+                f"max_response_bytes = {self.max_response_bytes} (raise it: "
+                "Solver.start(..., max_response_bytes=N) or Solver.connect(..., "
+                "max_response_bytes=N); or leave the multipliers out of the answers: "
+                "solve(..., multipliers=False))"
             )
         left = deadline - time.monotonic()
         if left <= 0:

@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from codegen.runtime.client.protocol import MAX_REQUEST_BYTES_LIMIT
 from codegen.spec import scenarios as _families
 from codegen.spec.loader.values import (
     POINT,
@@ -249,7 +250,11 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),
-    "server.max_request_bytes": Leaf(Int(ge=1), "Largest accepted request, bytes."),
+    "server.max_request_bytes": Leaf(
+        Nullable(Int(ge=1, le=MAX_REQUEST_BYTES_LIMIT)),
+        "Largest accepted request, bytes; null: by size, room for a Run carrying p, an initial "
+        "guess and initial multipliers at full precision (26 bytes a number), at least 1 MiB.",
+    ),
     "server.read_timeout_ms": Leaf(Int(ge=1), "Read timeout per request, ms."),
     "server.token": Leaf(Nullable(Str()), "Shared secret clients must send; null: none."),
     "scenario": Section(ScenarioSpec, "Closed-loop simulation; null or absent: none."),

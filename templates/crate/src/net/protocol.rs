@@ -18,8 +18,8 @@ use crate::session::{GuessSource, NextStart, Session, Step};
 use crate::{ErrorCode, Report, SolverError};
 
 /// Fields allowed inside `Run`.
-const RUN_FIELDS: &str =
-    "parameter, initial_guess, initial_lagrange_multipliers, initial_penalty, cold_start";
+const RUN_FIELDS: &str = "parameter, initial_guess, initial_lagrange_multipliers, \
+     initial_penalty, cold_start, omit_multipliers";
 
 /// Largest magnitude accepted for the integer of `Ping`/`Kill` (exact in an f64).
 const MAX_SAFE_INTEGER: f64 = 9_007_199_254_740_992.0;
@@ -56,6 +56,7 @@ pub struct RunRequest {
     has_multipliers: bool,
     initial_penalty: Option<f64>,
     cold_start: bool,
+    omit_multipliers: bool,
 }
 
 impl RunRequest {
@@ -84,6 +85,13 @@ impl RunRequest {
         self.cold_start
     }
 
+    /// Whether the answer leaves out the multipliers (`"lagrange_multipliers": []`): at
+    /// scale they are most of the answer's bytes (NF numbers) and a client that lets the
+    /// server carry them (its warm start) does not read them.
+    pub fn omit_multipliers(&self) -> bool {
+        self.omit_multipliers
+    }
+
     /// The start of the session's next solve this request asks for.
     pub fn start(&self) -> NextStart<'_> {
         NextStart {
@@ -102,6 +110,7 @@ impl RunRequest {
         self.has_multipliers = false;
         self.initial_penalty = None;
         self.cold_start = false;
+        self.omit_multipliers = false;
     }
 }
 
@@ -232,6 +241,7 @@ fn parse_run(payload: &Value, run: &mut RunRequest) -> Result<(), ProtocolError>
             }
             "initial_penalty" => run.initial_penalty = read_penalty(value)?,
             "cold_start" => run.cold_start = read_optional_bool(key, value)?,
+            "omit_multipliers" => run.omit_multipliers = read_optional_bool(key, value)?,
             other => {
                 return Err(ProtocolError::invalid(format!(
                     "invalid request: unknown field {other:?} in Run (allowed: {RUN_FIELDS})"
@@ -428,12 +438,14 @@ pub fn encode_solution(out: &mut String, s: &SolveOutput<'_>) -> Result<(), json
 }
 
 impl<'a> SolveOutput<'a> {
-    /// The output of `step`, the last successful solve of `session`.
-    pub fn new(session: &'a Session, step: &'a Step) -> Self {
+    /// The output of `step`, the last successful solve of `session`; without the multipliers
+    /// (an empty array) when `omit_multipliers`.
+    pub fn new(session: &'a Session, step: &'a Step, omit_multipliers: bool) -> Self {
+        let multipliers = session.solver().multipliers();
         SolveOutput {
             report: &step.report,
             solution: session.solution(),
-            multipliers: session.solver().multipliers(),
+            multipliers: if omit_multipliers { &[] } else { multipliers },
             violations: session.solver().family_violations(),
             source: step.source,
         }
@@ -443,7 +455,13 @@ impl<'a> SolveOutput<'a> {
 /// Writes the answer of a `Run` executed by `session`: the solution, or error 2000 (or the
 /// solver error's code) with "problem solution failed: ..." (also when the solution cannot be
 /// encoded because of a non-finite value; such a solve never becomes the warm start).
-pub fn encode_run_result(out: &mut String, session: &Session, result: &Result<Step, SolverError>) {
+/// `omit_multipliers`: the request's [`RunRequest::omit_multipliers`].
+pub fn encode_run_result(
+    out: &mut String,
+    session: &Session,
+    result: &Result<Step, SolverError>,
+    omit_multipliers: bool,
+) {
     let step = match result {
         Ok(step) => step,
         Err(e) => {
@@ -452,7 +470,7 @@ pub fn encode_run_result(out: &mut String, session: &Session, result: &Result<St
         }
     };
     let start = out.len();
-    if let Err(e) = encode_solution(out, &SolveOutput::new(session, step)) {
+    if let Err(e) = encode_solution(out, &SolveOutput::new(session, step, omit_multipliers)) {
         out.truncate(start);
         let msg = format!("problem solution failed: internal error: {e}");
         encode_error(out, ErrorCode::Solver.code(), &msg);
@@ -719,8 +737,48 @@ pub(crate) mod tests {
         };
         let mut out = String::new();
         let result = state.solve_next(req.parameter(), &req.start());
-        encode_run_result(&mut out, state, &result);
+        encode_run_result(&mut out, state, &result, req.omit_multipliers());
         json::parse(out.as_bytes()).unwrap()
+    }
+
+    #[test]
+    fn omit_multipliers_leaves_them_out_of_the_answer_only() {
+        let count = |v: &Value| {
+            v.get("lagrange_multipliers")
+                .unwrap()
+                .as_array()
+                .unwrap()
+                .len()
+        };
+        let mut state = Session::new();
+        let v = solve(&mut state, &run_json(r#", "omit_multipliers": true"#));
+        assert_eq!(count(&v), 0);
+        assert_eq!(
+            v.get("solution").unwrap().as_array().unwrap().len(),
+            dims::NZ
+        );
+        // The next answer (warm) has them: the server carried them all along.
+        let v = solve(&mut state, &run_json(r#", "omit_multipliers": null"#));
+        assert_eq!(count(&v), dims::NF);
+        assert_eq!(
+            v.get("initial_guess_source").unwrap().as_str(),
+            Some("warm")
+        );
+        let v = solve(&mut state, &run_json(r#", "omit_multipliers": false"#));
+        assert_eq!(count(&v), dims::NF);
+        let e = parse_err(run_json(r#", "omit_multipliers": 1"#).as_bytes(), None);
+        assert!(
+            e.message.contains("\"omit_multipliers\" must be a boolean"),
+            "{}",
+            e.message
+        );
+        // The reused request forgets the flag.
+        let mut run = RunRequest::default();
+        let _ = parse_ok(&run_json(r#", "omit_multipliers": true"#), &mut run);
+        let Request::Run(r) = parse_ok(&run_json(""), &mut run) else {
+            panic!("not a Run")
+        };
+        assert!(!r.omit_multipliers());
     }
 
     #[test]

@@ -579,7 +579,12 @@ impl Connection<'_> {
             Ok(Request::Run(req)) => {
                 let mut session = lock_session(self.shared);
                 let result = session.solve_next(req.parameter(), &req.start());
-                protocol::encode_run_result(&mut self.out, &session, &result);
+                protocol::encode_run_result(
+                    &mut self.out,
+                    &session,
+                    &result,
+                    req.omit_multipliers(),
+                );
                 After::Continue
             }
         }
@@ -660,7 +665,9 @@ impl Connection<'_> {
 
 fn too_large(max: usize) -> Frame {
     Frame::Fatal(format!(
-        "invalid request: request too large (more than {max} bytes)"
+        "invalid request: request too large (more than {max} bytes, the server's \
+         max_request_bytes; raise server.max_request_bytes in the problem file and rebuild, \
+         or start the server with --max-request-bytes N)"
     ))
 }
 
@@ -845,6 +852,13 @@ mod tests {
         let mut out = String::new();
         let _ = too_large.read_to_string(&mut out);
         assert!(out.contains("too large"), "{out}");
+        // The message names the limit and how to raise it.
+        assert!(
+            out.contains("more than 1000 bytes")
+                && out.contains("server.max_request_bytes")
+                && out.contains("--max-request-bytes"),
+            "{out}"
+        );
         assert_eq!(active(&shared), 0);
         // Garbage first byte: error, closed.
         let out = one_shot(addr, b"\x00\x01garbage");
@@ -951,8 +965,13 @@ mod tests {
         config.max_connections = 1;
         let (addr, shared) = start_shared(config);
         shared.closing.store(CLOSERS_PER_SLOT, Ordering::SeqCst);
-        let expected = "{\"type\":\"Error\",\"code\":1000,\"message\":\"invalid request: \
-                        request too large (more than 1000 bytes)\"}\n";
+        let expected = format!(
+            "{{\"type\":\"Error\",\"code\":1000,\"message\":\"{}\"}}\n",
+            match too_large(1000) {
+                Frame::Fatal(m) => m,
+                _ => unreachable!(),
+            }
+        );
         for _ in 0..20 {
             let mut s = connect(addr);
             let big = format!("{{\"Run\": {{\"parameter\": [{}0]}}}}", "0,".repeat(2000));
@@ -989,7 +1008,7 @@ mod tests {
         {
             let mut session = lock_session(&shared);
             let result = session.solve_next(req.parameter(), &req.start());
-            protocol::encode_run_result(&mut out, &session, &result);
+            protocol::encode_run_result(&mut out, &session, &result, false);
         }
         assert!(lock_session(&shared).warm_start().is_some());
         let s2 = Arc::clone(&shared);
