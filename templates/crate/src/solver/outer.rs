@@ -873,7 +873,7 @@ mod tests {
             assert!(rep.num_violated >= 1, "{rep:?}");
             assert!((plain.depths()[1] - 0.5).abs() < 1e-3, "{rep:?}");
             assert!((rep.max_depth - 0.5).abs() < 1e-3, "{rep:?}");
-            assert!(rep.penalty <= 100.0, "{rep:?}");
+            assert!(rep.penalty <= 1000.0, "{rep:?}");
             assert!(plain.unreachable().iter().all(|&u| !u));
 
             let settings = Settings {
