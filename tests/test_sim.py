@@ -208,9 +208,9 @@ def test_scenario_completes_and_log_round_trips(runs, name, tmp_path):
 #: the plant, the noise) updates this table in the same commit and says why; any other change
 #: must leave them as they are, whatever the transport (docs/simulation.md, "Fingerprints").
 PINNED_FINGERPRINTS = {
-    "formation": "d4d3c6c504ab26f7",
-    "crossing": "a2b76ad1e2e40e63",
-    "obstacle_course": "adac1b16a6e7ff3e",
+    "formation": "24cba7fc3e6f2f8b",
+    "crossing": "1f8f2d58c4a9c2f4",
+    "obstacle_course": "a5b71aef53b02881",
 }
 
 

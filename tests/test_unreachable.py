@@ -72,7 +72,11 @@ def test_fixed_first_positions_are_set_aside(shipped):
     np.testing.assert_array_equal(tcp.solution, sol.solution)
 
 
-def test_without_the_option_the_loop_runs_to_its_cap(crates, shipped):
+def test_without_the_option_the_solve_ends_infeasible_before_the_cap(crates, shipped):
+    """Without unreachable_ratio the terms x0 fixes (j <= 2) are still violated when a penalty
+    increase stops moving the violation: that is infeasibility with evidence (docs/solver.md,
+    "When a step has no feasible plan"), so the solve ends Infeasible there instead of raising
+    c to the cap (which it did until 0.5.0, ending NotConvergedIterations)."""
     spec, res = crates("formation.yaml", (*BASE, "solver.unreachable_ratio=null"))
     assert spec.solver.unreachable_ratio is None
     p = parameter(spec)
@@ -80,12 +84,10 @@ def test_without_the_option_the_loop_runs_to_its_cap(crates, shipped):
         plain = s.solve_raw(p)
     with InProcessSolver(shipped[1].crate_dir) as s:
         aside = s.solve_raw(p)
-    assert plain.exit_status == "NotConvergedIterations", plain
+    assert plain.exit_status == "Infeasible", plain
     assert plain.num_unreachable == 0
-    assert plain.penalty == spec.solver.max_penalty
-    # The unreachable terms pull with a c grown to the cap and the reachable rate terms give
-    # way (held at the c of their freezing, they do not).
-    assert plain.violations["rate"] > 3 * aside.violations["rate"], (plain, aside)
+    assert plain.num_violated >= 1 and plain.max_depth > spec.solver.infeasibility_tolerance
+    assert plain.penalty < spec.solver.max_penalty, plain
     planning = spec.separation.r_safety + spec.separation.margin
     for sol in (plain, aside):
         assert np.all(distances(spec, p, sol.solution)[10:] >= planning - 2e-3)
