@@ -88,7 +88,7 @@ solver:
   initial_tolerance: null      # tolerance of the first inner problem; null = tolerance
   stationarity_tolerance: null # also need ||r||_inf / gamma below this to stop; null = off
   cap_stationarity_tolerance: null # the same at the penalty cap only; null = off
-  infeasibility_tolerance: 1.0e-3  # stop the outer loop when ||F(z)||_inf is below this
+  infeasibility_tolerance: 1.0e-3  # a term is met when its depth (m; rad of rate excess) is at most this
   lbfgs_memory: 10
   max_time_ms: 50.0        # per solve (= ts); null = no limit (honest benchmark max times)
   scaling: normalized      # none (the paper) | normalized (scale the constraint families alike)
