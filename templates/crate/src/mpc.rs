@@ -21,8 +21,8 @@ use crate::kernels::{padded, Workspace};
 use crate::pool::{share, Lanes, Pool};
 use crate::solver::{Problem, SolverError};
 
-/// Predicted states j = 1..FIXED_STATES whose positions the inputs cannot move by more than
-/// a fraction of a millimetre ([`Problem::fixed_terms`]).
+/// Predicted states j = 1..FIXED_STATES whose horizontal positions the inputs cannot move by
+/// more than a fraction of a millimetre ([`Problem::fixed_terms`]).
 pub const FIXED_STATES: usize = 2;
 
 /// Largest number of threads a solver accepts.
@@ -923,35 +923,76 @@ fn held_or(held: f64, c: f64) -> f64 {
 /// loop over F costs a comparison per term and geometry for the violated ones only.
 fn violation_depths(d: &Data, pos: &[f64], f: &[f64], depth: &mut [f64]) {
     depth.iter_mut().for_each(|v| *v = 0.0);
-    let at = |j: usize, i: usize| &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
     for &s in &d.active {
-        let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
         for j in 1..=N {
             for i in 0..NA {
                 let idx = F_OBS + ((j - 1) * NA + i) * M + s;
                 if f[idx] > 0.0 {
-                    let x = at(j, i);
-                    let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
-                    let axial = 0.5 * o[4] - (x[2] - o[2]).abs();
+                    let (radial, axial) = obstacle_depths(d, pos, j, i, s);
                     depth[idx] = radial.min(axial).max(0.0);
                 }
             }
         }
     }
     for j in 1..=N {
-        for (q, &(i, l)) in d.pair_agents.iter().enumerate() {
+        for q in 0..NPAIRS {
             let idx = F_SEP + (j - 1) * NPAIRS + q;
-            if f[idx] <= 0.0 {
-                continue;
+            if f[idx] > 0.0 {
+                let (radial, vertical) = pair_depths(d, pos, j, q);
+                depth[idx] = radial.min(vertical).max(0.0);
             }
-            let s = pair_margin_scale(d, q, j);
-            let (a, b) = (at(j, i), at(j, l));
-            let radial = DEPTH_R_SAFETY + s * DEPTH_MARGIN - (a[0] - b[0]).hypot(a[1] - b[1]);
-            let vertical = DEPTH_HALF_HEIGHT + s * DEPTH_VERTICAL_MARGIN - (a[2] - b[2]).abs();
-            depth[idx] = radial.min(vertical).max(0.0);
         }
     }
     depth[F_RATE..].copy_from_slice(&f[F_RATE..]);
+}
+
+/// How far agent `i` at predicted state `j` is inside obstacle slot `s`'s planning cylinder:
+/// (radial, axial) distance to leave it (negative: outside on that side).
+fn obstacle_depths(d: &Data, pos: &[f64], j: usize, i: usize, s: usize) -> (f64, f64) {
+    let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
+    let x = &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
+    let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
+    (radial, 0.5 * o[4] - (x[2] - o[2]).abs())
+}
+
+/// How far pair `q` at predicted state `j` is inside its planning cylinder: (radial,
+/// vertical) distance to leave it (negative: outside on that side).
+fn pair_depths(d: &Data, pos: &[f64], j: usize, q: usize) -> (f64, f64) {
+    let (i, l) = d.pair_agents[q];
+    let a = &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
+    let b = &pos[(j * NA + l) * 3..(j * NA + l) * 3 + 3];
+    let s = pair_margin_scale(d, q, j);
+    let radial = DEPTH_R_SAFETY + s * DEPTH_MARGIN - (a[0] - b[0]).hypot(a[1] - b[1]);
+    let vertical = DEPTH_HALF_HEIGHT + s * DEPTH_VERTICAL_MARGIN - (a[2] - b[2]).abs();
+    (radial, vertical)
+}
+
+/// [`Problem::fixed_terms`] of the MPC problem: the violated obstacle and pair terms at
+/// j <= [`FIXED_STATES`] whose depth the inputs cannot change. At j = 1 the position is x0's
+/// alone (forward Euler); at j = 2 the inputs move it horizontally by ts^2 times the thrust
+/// along the current tilt (0.3 mm across the thrust box at ts = 0.05 s and a 0.1 rad tilt) but
+/// vertically by ts^2 times the thrust range (21 mm with the shipped box), so there only a term
+/// whose depth is radial is fixed.
+fn fixed_violations(d: &Data, pos: &[f64], depth: &[f64], fixed: &mut [bool]) {
+    fixed.iter_mut().for_each(|f| *f = false);
+    for j in 1..=FIXED_STATES.min(N) {
+        for &s in &d.active {
+            for i in 0..NA {
+                let idx = F_OBS + ((j - 1) * NA + i) * M + s;
+                if depth[idx] > 0.0 {
+                    let (radial, axial) = obstacle_depths(d, pos, j, i, s);
+                    fixed[idx] = j == 1 || radial <= axial;
+                }
+            }
+        }
+        for q in 0..NPAIRS {
+            let idx = F_SEP + (j - 1) * NPAIRS + q;
+            if depth[idx] > 0.0 {
+                let (radial, vertical) = pair_depths(d, pos, j, q);
+                fixed[idx] = j == 1 || radial <= vertical;
+            }
+        }
+    }
 }
 
 /// The share s_j of both margins that pair `q` plans with at predicted state `j`:
@@ -1027,18 +1068,9 @@ impl Problem for MpcProblem {
         violation_depths(&self.data, &self.pos, f, depth);
     }
 
-    /// Obstacle and pair terms at j <= [`FIXED_STATES`]: the position at j = 1 is x0's alone
-    /// (forward Euler), at j = 2 the inputs move it by ts^2 times the thrust along the
-    /// current tilt (0.3 mm across the thrust box at ts = 0.05 s and a 0.1 rad tilt).
-    fn fixed_terms(&self, fixed: &mut [bool]) {
-        fixed.iter_mut().for_each(|f| *f = false);
-        let fixed_states = FIXED_STATES.min(N);
-        fixed[F_OBS..F_OBS + fixed_states * NA * M]
-            .iter_mut()
-            .for_each(|f| *f = true);
-        fixed[F_SEP..F_SEP + fixed_states * NPAIRS]
-            .iter_mut()
-            .for_each(|f| *f = true);
+    /// See [`fixed_violations`] (positions of the last evaluation, the one of `depths`).
+    fn fixed_terms(&self, depth: &[f64], fixed: &mut [bool]) {
+        fixed_violations(&self.data, &self.pos, depth, fixed);
     }
 
     /// Obstacle and separation terms use their held penalty; rate terms (one kernel call for

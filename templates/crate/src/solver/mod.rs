@@ -43,10 +43,13 @@ pub trait Problem {
         let _ = z;
         depth.copy_from_slice(f);
     }
-    /// Marks in `fixed` (length n_f) the terms that z can move by a negligible amount at most
-    /// (for the MPC problem: obstacle and pair terms at predicted states fixed by the measured
-    /// state), so that a violated one is evidence of infeasibility. The default marks none.
-    fn fixed_terms(&self, fixed: &mut [bool]) {
+    /// Marks in `fixed` (length n_f) the violated terms (depth > 0 in `depth`, as written by
+    /// [`Problem::depths`]) that z can change by a negligible amount at most at the point of
+    /// the last evaluation (for the MPC problem: terms at the first predicted states, which the
+    /// measured state fixes), so that one deeper than the tolerance is evidence of
+    /// infeasibility. Called right after [`Problem::depths`]. The default marks none.
+    fn fixed_terms(&self, depth: &[f64], fixed: &mut [bool]) {
+        let _ = depth;
         fixed.iter_mut().for_each(|f| *f = false);
     }
     /// Penalty per term for the terms the outer loop declared unreachable: `c_held[i] > 0`

@@ -215,7 +215,8 @@ pub struct OuterSolver {
     y: Vec<f64>,
     y_prev: Vec<f64>,
     unreachable: Vec<bool>,
-    /// Per term: fixed by the problem's data, whatever z (`Problem::fixed_terms`).
+    /// Per term: violated and fixed by the problem's data at the last inner solution
+    /// (`Problem::fixed_terms`).
     fixed: Vec<bool>,
     c_held: Vec<f64>,
 }
@@ -323,7 +324,6 @@ impl OuterSolver {
             .map_or(s.tolerance, |t| t.max(s.tolerance));
         let mut report = initial_report(c);
         self.reset_unreachable(problem);
-        problem.fixed_terms(&mut self.fixed);
         let mut prev_f_inf = self.initial_violation(problem, z);
         let mut prev_stuck = false;
         // Whether c was increased before the current inner problem.
@@ -464,6 +464,7 @@ impl OuterSolver {
         report.f2_norm = f2;
         report.f_inf_norm = f_all;
         problem.depths(z, &self.f, &mut self.depth);
+        problem.fixed_terms(&self.depth, &mut self.fixed);
         let tol = self.settings.infeasibility_tolerance;
         report.max_depth = self.depth.iter().fold(0.0f64, |a, &b| a.max(b));
         report.num_violated = self.depth.iter().filter(|&&d| d > tol).count();

@@ -345,8 +345,8 @@ impl Problem for HalfPlaneStuck {
         f[1] = self.stuck(z);
         self.inner.constraints(z, &mut f[..1])
     }
-    fn fixed_terms(&self, fixed: &mut [bool]) {
+    fn fixed_terms(&self, depth: &[f64], fixed: &mut [bool]) {
         fixed[0] = false;
-        fixed[1] = self.fixed;
+        fixed[1] = self.fixed && depth[1] > 0.0;
     }
 }
