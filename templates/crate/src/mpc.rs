@@ -1195,6 +1195,55 @@ mod tests {
         }
     }
 
+    /// Agents 0 and 1 at rest at (0, 0, 1) and (dx, 0, 1 + dz), the others far away, hover
+    /// inputs and no obstacles: the depths and fixed terms of pair (0, 1) at j = 1 and 2.
+    fn pair_fixed(dx: f64, dz: f64) -> ([f64; 2], [bool; 2]) {
+        let mut p = vec![0.0; NP];
+        for i in 0..NA {
+            let px = if i == 1 { dx } else { 10.0 * i as f64 };
+            let pz = if i == 1 { 1.0 + dz } else { 1.0 };
+            p[P_X0 + i * NX] = px;
+            p[P_X0 + i * NX + 2] = pz;
+            p[P_UPREV + i * NU] = G;
+            p[P_XREF + i * NX..P_XREF + i * NX + 3].copy_from_slice(&[px, 0.0, pz]);
+        }
+        let mut m = MpcProblem::new();
+        m.set_parameter(&p);
+        let mut z = vec![0.0; NZ];
+        for u in z.chunks_mut(NU) {
+            u.copy_from_slice(&[G, 0.0, 0.0]);
+        }
+        let (mut f, mut depth, mut fixed) = (vec![0.0; NF], vec![0.0; NF], vec![false; NF]);
+        m.constraints(&z, &mut f);
+        m.depths(&z, &f, &mut depth);
+        m.fixed_terms(&depth, &mut fixed);
+        let at = |j: usize| F_SEP + (j - 1) * NPAIRS;
+        ([depth[at(1)], depth[at(2)]], [fixed[at(1)], fixed[at(2)]])
+    }
+
+    #[test]
+    fn depths_and_fixed_terms_of_a_pair() {
+        if NA < 2 || N < 2 {
+            return;
+        }
+        // Side by side 0.1 m inside the planning radius: radial depth, fixed at j = 1 and 2.
+        let (depth, fixed) = pair_fixed(DEPTH_R_SAFETY + DEPTH_MARGIN - 0.1, 0.0);
+        assert!(
+            (depth[0] - 0.1).abs() < 1e-9 && (depth[1] - 0.1).abs() < 1e-6,
+            "{depth:?}"
+        );
+        assert_eq!(fixed, [true, true]);
+        // One above the other, 0.05 m inside the planning half-height: the depth is vertical,
+        // which the thrust moves at j = 2 (not fixed there), not at j = 1.
+        let (depth, fixed) = pair_fixed(0.0, DEPTH_HALF_HEIGHT + DEPTH_VERTICAL_MARGIN - 0.05);
+        assert!((depth[0] - 0.05).abs() < 1e-9, "{depth:?}");
+        assert_eq!(fixed, [true, false]);
+        // Apart: no depth, nothing fixed.
+        let (depth, fixed) = pair_fixed(2.0, 0.0);
+        assert_eq!(depth, [0.0, 0.0]);
+        assert_eq!(fixed, [false, false]);
+    }
+
     /// A parameter with the agents within a few separation radii of each other, some of the
     /// obstacles active, references and disturbances: every term family is exercised.
     fn crowded_parameter(rnd: &mut impl FnMut() -> f64) -> Vec<f64> {
