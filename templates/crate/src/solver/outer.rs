@@ -212,6 +212,8 @@ pub struct OuterSolver {
     /// Sum of the reachable terms' depths after the last inner problem, and before it over the
     /// same terms.
     depth_sums: [f64; 2],
+    /// The largest penalised value F over the reachable terms after the last inner problem.
+    f_reach: f64,
     y: Vec<f64>,
     y_prev: Vec<f64>,
     unreachable: Vec<bool>,
@@ -238,6 +240,7 @@ impl OuterSolver {
             depth: vec![0.0; n_f],
             depth_prev: vec![0.0; n_f],
             depth_sums: [0.0; 2],
+            f_reach: 0.0,
             y: vec![0.0; n_f],
             y_prev: vec![0.0; n_f],
             unreachable: vec![false; n_f],
@@ -395,18 +398,23 @@ impl OuterSolver {
 
     /// Whether a violation that stopped moving is infeasibility rather than a stalled inner
     /// solver: a term the inputs cannot move is violated (declared unreachable, or fixed by
-    /// the initial state: `Problem::fixed_terms`), or the reachable violation `f_inf` is
-    /// deeper than [`INFEASIBLE_DEPTH`] infeasibility tolerances. (A stall without either was,
-    /// on the audited formation, the penalty method stopping short of a feasible plan that
-    /// IPOPT reached from the same point: those end NotConvergedIterations.)
+    /// the initial state: `Problem::fixed_terms`), or the reachable violation is deeper than
+    /// [`INFEASIBLE_DEPTH`] infeasibility tolerances, in depth and in F alike. (A stall without
+    /// either was, on the audited formation, the penalty method stopping short of a feasible
+    /// plan that IPOPT reached from the same point: those end NotConvergedIterations.)
     fn evidence(&self, p: &Progress<'_>) -> bool {
         let s = &self.settings;
         let tol = s.infeasibility_tolerance;
         // The pure penalty method at its cap stalls short of a feasible plan (its violation
         // is bounded below by ~1/c): depth alone is evidence only after a raise, or for the
         // augmented Lagrangian, whose multipliers keep pushing at the cap.
+        // The penalised value must be as deep as the depth says: at the corner of a cylinder
+        // (near both its radius and its vertical edge) the product form's F is the product of
+        // two small depths, its gradient vanishes, and the penalty stalls on a plan that an
+        // exact solver moves out (swap:600-604: 5-50 mm deep, F below 1e-3, IPOPT 0).
         let pushed = p.raised || s.method == Method::AugmentedLagrangian;
-        if pushed && p.f_inf > INFEASIBLE_DEPTH * tol {
+        let deep = INFEASIBLE_DEPTH * tol;
+        if pushed && p.f_inf > deep && self.f_reach > deep {
             return true;
         }
         let held = self.unreachable.iter().zip(&self.fixed);
@@ -504,6 +512,7 @@ impl OuterSolver {
         let mut now = 0.0f64;
         let mut before = 0.0f64;
         let (mut sum_now, mut sum_before) = (0.0, 0.0);
+        let mut f_reach = 0.0f64;
         let mut count = 0;
         let mut newly = false;
         let held = self.c_held.iter_mut();
@@ -533,6 +542,7 @@ impl OuterSolver {
                 before = before.max(dp);
                 sum_now += di;
                 sum_before += dp;
+                f_reach = f_reach.max(fi);
             }
         }
         if prev.is_finite() {
@@ -542,6 +552,7 @@ impl OuterSolver {
         self.f_prev.copy_from_slice(&self.f);
         self.depth_prev.copy_from_slice(&self.depth);
         self.depth_sums = [sum_now, sum_before];
+        self.f_reach = f_reach;
         (now, newly)
     }
 
