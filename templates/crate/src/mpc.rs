@@ -1068,7 +1068,9 @@ impl Problem for MpcProblem {
         violation_depths(&self.data, &self.pos, f, depth);
     }
 
-    /// See [`fixed_violations`] (positions of the last evaluation, the one of `depths`).
+    /// The violated obstacle and pair terms at j <= [`FIXED_STATES`] whose depth the inputs
+    /// cannot change, at the positions of the last evaluation (the one of `depths`): at j = 1
+    /// every one, at j = 2 those whose depth is radial.
     fn fixed_terms(&self, depth: &[f64], fixed: &mut [bool]) {
         fixed_violations(&self.data, &self.pos, depth, fixed);
     }
