@@ -26,7 +26,7 @@
 //! infeasibility tolerance. Infeasible: when a penalty increase (or the cap's stall test) shows
 //! that the depth of the reachable terms stopped moving, and there is evidence that this is not
 //! a stalled inner solver (a violated term fixed by the data, `Problem::fixed_terms`, or
-//! declared unreachable, or a depth beyond `INFEASIBLE_DEPTH` tolerances), the solve stops
+//! declared unreachable, or a depth and F beyond `INFEASIBLE_DEPTH` tolerances), the solve stops
 //! with `ExitStatus::Infeasible` and that inner problem's plan, the least-violating one found.
 //!
 //! Tolerance schedule (optional): inner tolerance starts at `initial_tolerance` and is
@@ -209,16 +209,11 @@ pub struct OuterSolver {
     /// the one before.
     depth: Vec<f64>,
     depth_prev: Vec<f64>,
-    /// Sum of the reachable terms' depths after the last inner problem, and before it over the
-    /// same terms.
-    depth_sums: [f64; 2],
-    /// The largest penalised value F over the reachable terms after the last inner problem.
-    f_reach: f64,
     y: Vec<f64>,
     y_prev: Vec<f64>,
     unreachable: Vec<bool>,
     /// Per term: violated and fixed by the problem's data at the last inner solution
-    /// (`Problem::fixed_terms`).
+    /// (`Problem::fixed_terms`; filled only when a stall asks for evidence).
     fixed: Vec<bool>,
     c_held: Vec<f64>,
 }
@@ -239,8 +234,6 @@ impl OuterSolver {
             f_prev: vec![0.0; n_f],
             depth: vec![0.0; n_f],
             depth_prev: vec![0.0; n_f],
-            depth_sums: [0.0; 2],
-            f_reach: 0.0,
             y: vec![0.0; n_f],
             y_prev: vec![0.0; n_f],
             unreachable: vec![false; n_f],
@@ -354,8 +347,9 @@ impl OuterSolver {
                 report.exit_status = ExitStatus::NotConvergedOutOfTime;
                 break;
             }
-            let (f_inf, newly) = self.feasibility(raised, c, &mut report, &mut prev_f_inf);
-            if newly {
+            let reach = self.feasibility(raised, c, &mut report, &mut prev_f_inf);
+            let f_inf = reach.worst;
+            if reach.newly {
                 problem.hold_penalties(&self.c_held);
             }
             if s.method == Method::AugmentedLagrangian {
@@ -372,11 +366,16 @@ impl OuterSolver {
                 last,
                 prev_stuck,
                 raised,
-                depth_sums: self.depth_sums,
+                depth_sums: reach.sums,
+                f_reach: reach.f_max,
                 infeasible: false,
             };
+            let stopped = k > 0 && progress.stopped_moving(&s);
+            if stopped {
+                problem.fixed_terms(&self.depth, &mut self.fixed);
+            }
             let progress = Progress {
-                infeasible: k > 0 && progress.stopped_moving(&s) && self.evidence(&progress),
+                infeasible: stopped && self.evidence(&progress),
                 ..progress
             };
             if let Some(status) = stop_status(&s, &progress, &report, deadline) {
@@ -414,7 +413,7 @@ impl OuterSolver {
         // exact solver moves out (swap:600-604: 5-50 mm deep, F below 1e-3, IPOPT 0).
         let pushed = p.raised || s.method == Method::AugmentedLagrangian;
         let deep = INFEASIBLE_DEPTH * tol;
-        if pushed && p.f_inf > deep && self.f_reach > deep {
+        if pushed && p.f_inf > deep && p.f_reach > deep {
             return true;
         }
         let held = self.unreachable.iter().zip(&self.fixed);
@@ -472,7 +471,6 @@ impl OuterSolver {
         report.f2_norm = f2;
         report.f_inf_norm = f_all;
         problem.depths(z, &self.f, &mut self.depth);
-        problem.fixed_terms(&self.depth, &mut self.fixed);
         let tol = self.settings.infeasibility_tolerance;
         report.max_depth = self.depth.iter().fold(0.0f64, |a, &b| a.max(b));
         report.num_violated = self.depth.iter().filter(|&&d| d > tol).count();
@@ -496,17 +494,17 @@ impl OuterSolver {
 
     /// After an inner problem (F in `self.f`, the previous one in `self.f_prev`): declares
     /// terms unreachable when the penalty was just raised and they did not shrink enough,
-    /// then returns ||F||_inf over the remaining terms and sets `prev` to the previous value
-    /// over the same terms (so the penalty update compares like with like). A term declared
-    /// unreachable keeps the penalty c it has now (`c_held`). Also returns whether any term
-    /// was newly declared.
+    /// then returns the worst depth over the remaining terms (with their sums and largest F,
+    /// [`Reachable`]) and sets `prev` to the previous worst depth over the same terms (so the
+    /// penalty update compares like with like). A term declared unreachable keeps the penalty c
+    /// it has now (`c_held`).
     fn feasibility(
         &mut self,
         raised: bool,
         c: f64,
         report: &mut Report,
         prev: &mut f64,
-    ) -> (f64, bool) {
+    ) -> Reachable {
         let tol = self.settings.infeasibility_tolerance;
         let ratio = self.settings.unreachable_ratio;
         let mut now = 0.0f64;
@@ -551,9 +549,12 @@ impl OuterSolver {
         report.num_unreachable = count;
         self.f_prev.copy_from_slice(&self.f);
         self.depth_prev.copy_from_slice(&self.depth);
-        self.depth_sums = [sum_now, sum_before];
-        self.f_reach = f_reach;
-        (now, newly)
+        Reachable {
+            worst: now,
+            sums: [sum_now, sum_before],
+            f_max: f_reach,
+            newly,
+        }
     }
 
     fn validate_inputs<P: Problem>(
@@ -636,6 +637,18 @@ const CAP_PROGRESS: f64 = 0.1;
 /// "Near the tolerance" for [`CAP_PROGRESS`]: ||F||_inf at most this many infeasibility
 /// tolerances.
 const CAP_NEAR: f64 = 10.0;
+/// The reachable terms (not declared unreachable) after an inner problem.
+struct Reachable {
+    /// Their worst depth.
+    worst: f64,
+    /// The sum of their depths now, and before this inner problem.
+    sums: [f64; 2],
+    /// Their largest penalised value F.
+    f_max: f64,
+    /// Whether a term was newly declared unreachable.
+    newly: bool,
+}
+
 /// A penalty increase that shrinks the violation of the reachable terms by less than this
 /// share of it has stopped moving it: the solve is infeasible.
 const INFEASIBLE_STALL: f64 = 0.9;
@@ -660,6 +673,8 @@ struct Progress<'a> {
     raised: bool,
     /// The sum of the reachable terms' depths now and before this inner problem.
     depth_sums: [f64; 2],
+    /// The largest penalised value F over the reachable terms.
+    f_reach: f64,
     /// Whether this inner problem established infeasibility: the violation stopped moving and
     /// [`OuterSolver::evidence`] says it is not a stalled inner solver.
     infeasible: bool,
@@ -667,8 +682,8 @@ struct Progress<'a> {
 
 impl Progress<'_> {
     /// Infeasible, and the last outer update no longer moves the violation: at the penalty
-    /// cap it shrank by less than the cap's stall test asks, or a penalty increase shrank it
-    /// by less than [`INFEASIBLE_STALL`].
+    /// cap it shrank by less than the cap's stall test asks, or a penalty increase shrank
+    /// neither its worst depth nor the sum of depths by the share [`INFEASIBLE_STALL`] leaves.
     fn stopped_moving(&self, s: &Settings) -> bool {
         if self.f_inf <= s.infeasibility_tolerance || !self.prev_f_inf.is_finite() {
             return false;
