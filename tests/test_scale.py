@@ -237,3 +237,30 @@ def test_log_with_predictions_round_trips_nan(tmp_path):
     assert back.predictions is not None
     np.testing.assert_array_equal(back.predictions, log.predictions)  # NaN where NaN
     assert np.isnan(back.f_inf).all()
+
+
+def test_solver_figure_draws_the_worst_depth_against_the_tolerance(tmp_path, monkeypatch):
+    """The tolerance bounds the terms' depths, so the solver figure draws each step's
+    max_depth under it when the log has them, and ||F||_inf (with its own label) when not."""
+    from matplotlib.axes import Axes
+
+    from codegen.report import plots
+
+    log = fake_log(3, 6, spacing=0.7)
+    labels: list[str] = []
+    real = Axes.set_ylabel
+    monkeypatch.setattr(
+        Axes, "set_ylabel", lambda ax, s, *a, **k: labels.append(s) or real(ax, s, *a, **k)
+    )
+    log.max_depth = None
+    plots.plot_solver(log, log.spec(), tmp_path / "f.png")
+    assert labels[-1] == "||F(z)||_inf"
+    drawn: list = []
+    real_semilogy = Axes.semilogy
+    monkeypatch.setattr(
+        Axes, "semilogy", lambda ax, *a, **k: drawn.append(a) or real_semilogy(ax, *a, **k)
+    )
+    log.max_depth = np.array([0.0, np.nan, 0.002, 0.0, 0.0, 0.03])
+    plots.plot_solver(log, log.spec(), tmp_path / "d.png")
+    assert labels[-1] == "worst depth (m, rad)"
+    np.testing.assert_array_equal(drawn[-1][1], [1e-12, 1e-12, 0.002, 1e-12, 1e-12, 0.03])

@@ -304,11 +304,15 @@ def plot_solver(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[2]
-    ax.semilogy(t, np.maximum(log.f_inf, 1e-12), lw=0.9, color="C3")
+    # The tolerance bounds the terms' depths ("met"); logs from solvers without depths show
+    # ||F||_inf, which the tolerance bounded until 0.6.0.
+    depth = log.max_depth is not None
+    shown = log.f_inf if log.max_depth is None else np.nan_to_num(log.max_depth, nan=0.0)
+    ax.semilogy(t, np.maximum(shown, 1e-12), lw=0.9, color="C3")
     tol = spec.solver.infeasibility_tolerance
     ax.axhline(tol, **_SETTING, label=f"tolerance {tol:g}")
     ax.set_ylim(bottom=1e-9)
-    ax.set_ylabel("||F(z)||_inf")
+    ax.set_ylabel("worst depth (m, rad)" if depth else "||F(z)||_inf")
     ax.set_xlabel("time (s)")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
