@@ -107,6 +107,9 @@ estimator:
   initial_std: 1.0         # std of d before the first update, m/s^2
   limit: 3.0               # |d| per axis is clamped to this, m/s^2
 
+reference:
+  kind: setpoint           # setpoint: one x_ref per agent | trajectory: a window per stage
+
 server:
   ip: 127.0.0.1            # IPv4/IPv6 literal to bind; 0.0.0.0 to listen on all interfaces
   port: 8333

@@ -57,7 +57,13 @@ class Manifest(Mapping[str, Any]):
 
     @property
     def layout(self) -> Layout:
-        return Layout(self.data["agents"], self.data["horizon"], self.data["obstacle_capacity"])
+        kind = self.data.get("layout", {}).get("reference", "setpoint")
+        return Layout(
+            self.data["agents"],
+            self.data["horizon"],
+            self.data["obstacle_capacity"],
+            kind == "trajectory",
+        )
 
     def write(self, crate_dir: Path) -> None:
         """Write atomically (temporary file + rename)."""

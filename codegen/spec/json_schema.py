@@ -81,6 +81,8 @@ def value_schema(t: V.ValueType) -> dict[str, Any]:
         if t.nonzero:
             out["not"] = {"items": {"const": 0}}  # not all zeros
         return out
+    if isinstance(t, V.Seq):
+        return {"type": "array", "items": value_schema(t.item), "minItems": t.min_items}
     if isinstance(t, V.PositionsType):
         descriptions = {
             "line": "Agents on a line through `center` along `axis`, `spacing` apart, in agent "

@@ -21,6 +21,7 @@ NU = 3  #: inputs per agent: T, phi_ref, theta_ref
 NO = 5  #: values per obstacle: ox, oy, oz, r, l
 ND = 3  #: disturbance values per agent: the acceleration offset d in v' (m/s^2)
 NRATE = 4  #: rate terms per agent and step
+NV = 2  #: velocity values per obstacle slot: vx, vy (m/s)
 STATE_NAMES = ("px", "py", "pz", "vx", "vy", "vz", "phi", "theta")
 INPUT_NAMES = ("T", "phi_ref", "theta_ref")
 OBSTACLE_FIELDS = ("ox", "oy", "oz", "r", "l")
@@ -51,16 +52,20 @@ class Block:
 
 @dataclass(frozen=True)
 class Layout:
-    """Dimensions and vector layouts for Na agents, horizon N and obstacle capacity M."""
+    """Dimensions and vector layouts for Na agents, horizon N and obstacle capacity M;
+    `trajectory`: p ends with a reference state per stage and agent (``reference.kind``)."""
 
     agents: int
     horizon: int
     capacity: int
+    trajectory: bool = False
 
     @classmethod
     def from_spec(cls, spec: ProblemSpec) -> Layout:
-        """The layout of a problem: its agents, horizon N and obstacle capacity."""
-        return cls(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+        """The layout of a problem: its agents, horizon N, obstacle capacity, reference kind."""
+        return cls(
+            spec.agents, spec.horizon.N, spec.obstacles.capacity, spec.reference.trajectory
+        )
 
     # -- dimensions -------------------------------------------------------------------------
     @property
@@ -105,7 +110,11 @@ class Layout:
             ("x_ref", (na, NX)),
             ("obstacles", (m, NO)),
             ("disturbance", (na, ND)),
+            ("obstacle_velocity", (m, NV)),
+            ("inactive", (na,)),
         )
+        if self.trajectory:
+            sizes += (("reference_trajectory", (self.horizon + 1, na, NX)),)
         blocks, off = [], 0
         for name, shape in sizes:
             length = int(np.prod(shape))
@@ -149,38 +158,73 @@ class Layout:
         return np.asarray(u, dtype=float).reshape(-1).copy()
 
     # -- p ----------------------------------------------------------------------------------
-    def pack_p(self, x0, u_prev, x_ref, obstacles=None, disturbance=None) -> np.ndarray:
-        """Assemble p from (Na,8), (Na,3), (Na,8) arrays, up to M obstacle rows and the
-        (Na,3) disturbance estimate (None: zeros, no offset).
+    def pack_p(
+        self,
+        x0,
+        u_prev,
+        x_ref,
+        obstacles=None,
+        disturbance=None,
+        *,
+        obstacle_velocity=None,
+        inactive=None,
+        reference_trajectory=None,
+    ) -> np.ndarray:
+        """Assemble p from (Na,8), (Na,3), (Na,8) arrays, up to M obstacle rows, the (Na,3)
+        disturbance estimate (None: zeros, no offset), up to M obstacle velocity rows
+        (vx, vy; None: still), the (Na,) inactive flags (None: all active) and, in a
+        trajectory layout, the (N+1, Na, 8) reference window (None: zeros).
 
-        Obstacle rows are (ox, oy, oz, r, l); missing rows are inactive (all zero).
-        Raises ValueError naming the argument on a shape mismatch.
+        Obstacle rows are (ox, oy, oz, r, l), or (ox, oy, oz, r, l, vx, vy) carrying their
+        velocity; missing rows are inactive (all zero). Raises ValueError naming the
+        argument on a shape mismatch or a bad value.
         """
         p = np.zeros(self.n_p)
         if disturbance is None:
             disturbance = np.zeros((self.agents, ND))
-        blocks = (("x0", x0), ("u_prev", u_prev), ("x_ref", x_ref), ("disturbance", disturbance))
+        blocks = [("x0", x0), ("u_prev", u_prev), ("x_ref", x_ref), ("disturbance", disturbance)]
+        if inactive is not None:
+            flags = np.asarray(inactive, dtype=float)
+            if flags.shape == (self.agents,) and not np.all((flags == 0) | (flags == 1)):
+                raise ValueError(f"inactive: values must be 0 or 1, got {flags.tolist()}")
+            blocks.append(("inactive", flags))
+        if reference_trajectory is not None:
+            if not self.trajectory:
+                raise ValueError(
+                    "reference_trajectory: this layout has no reference_trajectory block "
+                    "(reference.kind is setpoint)"
+                )
+            blocks.append(("reference_trajectory", reference_trajectory))
         for name, value in blocks:
             b = self.p_block(name)
             arr = np.asarray(value, dtype=float)
             if arr.shape != b.shape:
                 raise ValueError(f"{name}: expected shape {b.shape}, got {arr.shape}")
             p[b.offset : b.stop] = arr.reshape(-1)
+        rows = self._rows("obstacles", obstacles, (NO, NO + NV), "(ox, oy, oz, r, l[, vx, vy])")
         ob = self.p_block("obstacles")
-        rows = np.zeros((0, NO)) if obstacles is None else np.asarray(obstacles, dtype=float)
+        p[ob.offset : ob.offset + rows.shape[0] * NO] = rows[:, :NO].reshape(-1)
+        vel = rows[:, NO:] if rows.shape[1] > NO else np.zeros((rows.shape[0], NV))
+        if obstacle_velocity is not None:
+            if rows.shape[1] > NO:
+                raise ValueError("obstacle_velocity: given twice (7-value obstacle rows too)")
+            vel = self._rows("obstacle_velocity", obstacle_velocity, (NV,), "(vx, vy)")
+        vb = self.p_block("obstacle_velocity")
+        p[vb.offset : vb.offset + vel.size] = vel.reshape(-1)
+        return p
+
+    def _rows(self, name: str, value, widths: tuple[int, ...], fields: str) -> np.ndarray:
+        """Up to M rows of one of `widths` values as a 2-D array (None: no rows)."""
+        rows = np.zeros((0, widths[0])) if value is None else np.asarray(value, dtype=float)
         if rows.size == 0:
-            rows = rows.reshape(0, NO)
-        if rows.ndim != 2 or rows.shape[1] != NO:
-            raise ValueError(
-                f"obstacles: expected rows of {NO} values (ox, oy, oz, r, l), "
-                f"got shape {rows.shape}"
-            )
+            rows = rows.reshape(0, widths[0])
+        if rows.ndim != 2 or rows.shape[1] not in widths:
+            raise ValueError(f"{name}: expected rows of values {fields}, got shape {rows.shape}")
         if rows.shape[0] > self.capacity:
             raise ValueError(
-                f"obstacles: {rows.shape[0]} given, the capacity built is {self.capacity}"
+                f"{name}: {rows.shape[0]} given, the capacity built is {self.capacity}"
             )
-        p[ob.offset : ob.offset + rows.size] = rows.reshape(-1)
-        return p
+        return rows
 
     def unpack_p(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """Inverse of :meth:`pack_p`: block name -> array of the block's shape."""
@@ -200,6 +244,8 @@ class Layout:
             "f": [b.as_dict() for b in self.f_blocks],
             "states": list(STATE_NAMES),
             "obstacle_fields": list(OBSTACLE_FIELDS),
+            "obstacle_velocity_fields": ["vx", "vy"],
+            "reference": "trajectory" if self.trajectory else "setpoint",
             "disturbance_fields": ["dx", "dy", "dz"],
             "pairs": [list(pr) for pr in self.pairs()],
         }

@@ -317,9 +317,47 @@ class Cylinder(_Spec):
     radius: float
     height: float
 
+    velocity: tuple[float, float] = (0.0, 0.0)  # horizontal (vx, vy), m/s; (0, 0): still
+    motion: str = "constant"  # constant | random_turn (the true motion the plant flies)
+    turn_rate: float = 0.5  # random_turn: std of the heading's random walk, rad / sqrt(s)
+
     def as_param(self) -> tuple[float, float, float, float, float]:
         """The 5 values of its slot in p: ox, oy, oz, r, l."""
         return (*self.center, self.radius, self.height)
+
+    @property
+    def moving(self) -> bool:
+        """Whether the cylinder has a nonzero velocity."""
+        return self.velocity != (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class TrajectorySpec(_Spec):
+    """One agent's reference trajectory (``scenario.trajectories``): timed ``waypoints``
+    (t, x, y, z), linearly interpolated and held after the last; or a ``circle`` or
+    ``figure_eight`` about ``center`` of ``radius`` at ``speed`` from ``phase``
+    (``direction`` 1: counter-clockwise, -1: clockwise). The circle's angle is
+    phase + direction * speed / radius * t; the figure-eight (a lemniscate of Gerono) is
+    (x, y) = center + radius (sin a, sin a cos a) with the same angle a."""
+
+    kind: str  # waypoints | circle | figure_eight
+    waypoints: tuple[tuple[float, float, float, float], ...] = ()
+    center: Vec3 = (0.0, 0.0, 1.0)
+    radius: float = 1.0
+    speed: float = 1.0
+    phase: float = 0.0  # rad
+    direction: int = 1
+
+
+@dataclass(frozen=True)
+class EventSpec(_Spec):
+    """A scenario event (``scenario.events``): at time ``t`` agent ``agent`` leaves the
+    swarm, or joins it (again) at rest at ``position`` (None: where it left)."""
+
+    t: float
+    agent: int
+    action: str  # leave | join
+    position: Vec3 | None = None
 
 
 Range = tuple[float, float]  # [min, max]
@@ -423,6 +461,8 @@ class ScenarioSpec(_Spec):
     generator: GeneratorSpec | None = None  # the family that generated this scenario, if any
     description: str | None = None  # one line for logs and reports
     plant: PlantSpec = field(default_factory=PlantSpec)  # what the loop flies
+    trajectories: tuple[TrajectorySpec, ...] = ()  # none, or one per agent
+    events: tuple[EventSpec, ...] = ()  # sorted by t
 
     def num_steps(self, ts: float) -> int:
         """Number of controller steps in ``duration``."""
@@ -435,6 +475,19 @@ class ScenarioSpec(_Spec):
             if change.at <= t + 1e-9:
                 current = change.positions
         return current
+
+
+@dataclass(frozen=True)
+class ReferenceSpec(_Spec):
+    """What the cost tracks: ``setpoint`` (one x_ref per agent, the paper) or
+    ``trajectory`` (a reference state for every stage j = 0..N of every agent, p's
+    ``reference_trajectory`` block)."""
+
+    kind: str = "setpoint"  # setpoint | trajectory
+
+    @property
+    def trajectory(self) -> bool:
+        return self.kind == "trajectory"
 
 
 @dataclass(frozen=True)
@@ -451,6 +504,7 @@ class ProblemSpec(_Spec):
     obstacles: ObstaclesSpec = field(default_factory=ObstaclesSpec)
     solver: SolverSpec = field(default_factory=SolverSpec)
     estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
+    reference: ReferenceSpec = field(default_factory=ReferenceSpec)
     server: ServerSpec = field(default_factory=ServerSpec)
     scenario: ScenarioSpec | None = None
 

@@ -155,7 +155,7 @@ class IpoptReference:
         if slack_weight <= 0:
             raise ValueError(f"slack_weight must be > 0, got {slack_weight!r}")
         self.spec = spec
-        self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+        self.layout = Layout.from_spec(spec)
         self._kernels = ocp.kernels if ocp is not None else build_kernels(spec)
         self._p = ca.SX.sym("p", self.layout.n_p)
         self._set_margins(separation_margin, obstacle_margin)

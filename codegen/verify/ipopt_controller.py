@@ -119,7 +119,7 @@ class IpoptTransport:
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{label} must be a finite number >= 0, got {v!r}")
         self.spec = spec
-        self.layout = Layout(spec.agents, spec.horizon.N, spec.obstacles.capacity)
+        self.layout = Layout.from_spec(spec)
         self.reference = IpoptReference(
             spec,
             tol=tol,

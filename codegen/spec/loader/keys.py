@@ -21,6 +21,7 @@ from codegen.spec.loader.values import (
     IPAddress,
     Nullable,
     PositionsType,
+    Seq,
     Str,
     ValueType,
     Vec,
@@ -29,6 +30,7 @@ from codegen.spec.models import (
     AUTO_THREADS_MIN_AGENTS,
     Cylinder,
     EstimatorSpec,
+    EventSpec,
     GeneratorSpec,
     HorizonSpec,
     InputsSpec,
@@ -39,11 +41,13 @@ from codegen.spec.models import (
     ProblemSpec,
     RandomFamilySpec,
     ReferenceChange,
+    ReferenceSpec,
     ScenarioSpec,
     SeparationSpec,
     ServerSpec,
     SolverSpec,
     SwapFamilySpec,
+    TrajectorySpec,
     WeightsSpec,
     WindSpec,
 )
@@ -247,6 +251,13 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     ),
     "estimator.initial_std": Leaf(F_POS, "Std of d before the first update, m/s^2."),
     "estimator.limit": Leaf(F_POS, "Clamp of |d| per axis, m/s^2."),
+    "reference": Section(ReferenceSpec, "What the cost tracks (docs/model.md)."),
+    "reference.kind": Leaf(
+        Choice("setpoint", "trajectory"),
+        "`setpoint`: one reference state x_ref per agent (the paper); `trajectory`: a"
+        " reference state for every stage j = 0..N of every agent (p's"
+        " `reference_trajectory` block, sent every step).",
+    ),
     "server": Section(ServerSpec, "TCP server of the generated crate."),
     "server.ip": Leaf(IPAddress(), "Address to bind."),
     "server.port": Leaf(Int(ge=1, le=65535), "TCP port."),
@@ -278,6 +289,18 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario.obstacles[].center": Leaf(POINT, "Centre [ox, oy, oz], m."),
     "scenario.obstacles[].radius": Leaf(F_POS, "Radius r, m."),
     "scenario.obstacles[].height": Leaf(F_POS, "Height l, m (extends l/2 above and below oz)."),
+    "scenario.obstacles[].velocity": Leaf(
+        Vec(2, Float()), "Horizontal velocity [vx, vy], m/s; [0, 0]: still."
+    ),
+    "scenario.obstacles[].motion": Leaf(
+        Choice("constant", "random_turn"),
+        "How the cylinder truly moves: `constant` velocity, or `random_turn` (its speed kept,"
+        " its heading a seeded random walk) so that the truth differs from the"
+        " constant-velocity prediction.",
+    ),
+    "scenario.obstacles[].turn_rate": Leaf(
+        F_NONNEG, "random_turn: std of the heading's random walk, rad per sqrt(s)."
+    ),
     "scenario.outer_iterations": Leaf(
         Nullable(Int(ge=1)), "Overrides solver.max_outer_iterations in this run; null: no."
     ),
@@ -421,6 +444,39 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario.plant.wind.max": Leaf(POINT, "Ladder: highest level per axis (>= min), m/s."),
     "scenario.plant.wind.duration": Leaf(Vec(3, F_POS), "Ladder: time a level is held, s."),
     "scenario.plant.wind.steps": Leaf(Vec(3, Int(ge=1)), "Ladder: number of levels per axis."),
+    "scenario.trajectories": Items(
+        TrajectorySpec,
+        "Reference trajectories, one per agent in agent order (empty: `references` alone)."
+        " Each step the loop sends the window [t, t + N ts]: a trajectory build tracks it"
+        " stage by stage, a setpoint build is sent its first point as x_ref.",
+    ),
+    "scenario.trajectories[].kind": Leaf(
+        Choice("waypoints", "circle", "figure_eight"),
+        "`waypoints`: timed points, linearly interpolated, held after the last; `circle`,"
+        " `figure_eight` (a lemniscate of Gerono): generators about `center`.",
+    ),
+    "scenario.trajectories[].waypoints": Leaf(
+        Seq(Vec(4, Float())),
+        "waypoints: [t, x, y, z] rows, t increasing from 0, s and m.",
+    ),
+    "scenario.trajectories[].center": Leaf(POINT, "circle, figure_eight: centre, m."),
+    "scenario.trajectories[].radius": Leaf(F_POS, "circle, figure_eight: radius, m."),
+    "scenario.trajectories[].speed": Leaf(
+        F_NONNEG, "circle: speed, m/s; figure_eight: radius times its angular rate, m/s."
+    ),
+    "scenario.trajectories[].phase": Leaf(Float(), "Angle at t = 0, rad."),
+    "scenario.trajectories[].direction": Leaf(
+        Int(ge=-1, le=1), "1: counter-clockwise, -1: clockwise."
+    ),
+    "scenario.events": Items(
+        EventSpec, "Agents that leave and join the swarm during the flight, in time order."
+    ),
+    "scenario.events[].t": Leaf(F_NONNEG, "Time of the event, s."),
+    "scenario.events[].agent": Leaf(Int(ge=0), "The agent (0-based, < agents)."),
+    "scenario.events[].action": Leaf(Choice("leave", "join"), "`leave` or `join`."),
+    "scenario.events[].position": Leaf(
+        Nullable(POINT), "join: where the agent appears at rest; null: where it left."
+    ),
 }
 
 

@@ -218,6 +218,23 @@ class Vec(ValueType):
         return tuple(items)
 
 
+class Seq(ValueType):
+    """A list of any length (at least ``min_items``) of values of one type."""
+
+    def __init__(self, item: ValueType, min_items: int = 0):
+        self.item, self.min_items = item, min_items
+        self.name = f"list of {item.name}"
+
+    def parse(self, node: Node, path: str, ctx: Ctx) -> Any:
+        if not self._expect(node, path, ctx, node.kind == "seq", "a list"):
+            return BAD
+        if len(node.value) < self.min_items:
+            ctx.add(node, path, f"expected at least {self.min_items} items, got {len(node.value)}")
+            return BAD
+        items = [self.item.parse(el, f"{path}[{i}]", ctx) for i, el in enumerate(node.value)]
+        return BAD if any(v is BAD for v in items) else tuple(items)
+
+
 POINT = Vec(3, Float())
 _LINE_DEFAULTS = {"axis": (0.0, 1.0, 0.0), "spacing": 0.5}
 _GRID_DEFAULTS: dict[str, Any] = {"spacing": 0.5, "columns": None}
