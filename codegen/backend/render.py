@@ -158,6 +158,7 @@ def view_model(spec: ProblemSpec, csrc: CSource, problem_hash: str) -> dict:
         "n_p": lay.n_p,
         "n_f": lay.n_f,
         "p_offsets": {b.name: b.offset for b in lay.p_blocks},
+        "trajectory": lay.trajectory,
         "f_offsets": {b.name: b.offset for b in lay.f_blocks},
         "u_min": [rust_float(v) for v in spec.inputs.min],
         "u_max": [rust_float(v) for v in spec.inputs.max],

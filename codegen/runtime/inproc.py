@@ -51,7 +51,7 @@ __all__ = ["ABI_VERSION", "InProcessError", "InProcessSolver", "InProcessTranspo
 #: The C ABI version this binding speaks (CNMPC_ABI_VERSION of the header). Older crates are
 #: refused with a message to rebuild them: the warm-start policy lives only in the crate
 #: (``cnmpc_solve_next``), so no older policy is kept here.
-ABI_VERSION = 6
+ABI_VERSION = 7
 
 
 class _Report(ctypes.Structure):

@@ -63,9 +63,7 @@ class Layout:
     @classmethod
     def from_spec(cls, spec: ProblemSpec) -> Layout:
         """The layout of a problem: its agents, horizon N, obstacle capacity, reference kind."""
-        return cls(
-            spec.agents, spec.horizon.N, spec.obstacles.capacity, spec.reference.trajectory
-        )
+        return cls(spec.agents, spec.horizon.N, spec.obstacles.capacity, spec.reference.trajectory)
 
     # -- dimensions -------------------------------------------------------------------------
     @property
@@ -104,7 +102,7 @@ class Layout:
     @property
     def p_blocks(self) -> tuple[Block, ...]:
         na, m = self.agents, self.capacity
-        sizes = (
+        sizes: tuple[tuple[str, tuple[int, ...]], ...] = (
             ("x0", (na, NX)),
             ("u_prev", (na, NU)),
             ("x_ref", (na, NX)),

@@ -41,11 +41,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from codegen.spec.layout import ND, NO, NU, NX, Layout
+from codegen.spec.layout import ND, NO, NU, NV, NX, Layout
 from codegen.spec.models import ProblemSpec
 from codegen.symbolic.dynamics import rollout_np
 from codegen.symbolic.kernels import build_kernels, pair_soft_cost
 from codegen.symbolic.ocp import Ocp
+from codegen.verify.metrics import predicted_obstacles
 
 #: Default price of one unit of slack (constraint units: m^2, m or rad); see the module doc.
 SLACK_WEIGHT = 1e5
@@ -244,26 +245,40 @@ class IpoptReference:
         def u_at(j: int, i: int) -> ca.SX:
             return z[lay.z_index(j, i, 0) : lay.z_index(j, i, 0) + NU]
 
-        tgt = [k.targets(blk("x_ref", i, NX), blk("disturbance", i, ND)) for i in range(na)]
+        def ref(j: int, i: int) -> ca.SX:
+            if not lay.trajectory:
+                return blk("x_ref", i, NX)
+            o = lay.p_block("reference_trajectory").offset + (j * na + i) * NX
+            return p[o : o + NX]
+
+        # Per stage and agent: the offset-free targets of the stage's reference (a setpoint
+        # build has one reference for every stage).
+        tgt = [
+            [k.targets(ref(j, i), blk("disturbance", i, ND)) for i in range(na)]
+            for j in range(n + 1 if lay.trajectory else 1)
+        ]
+        act = [1 - blk("inactive", i, 1) for i in range(na)]  # an inactive agent costs nothing
         cost: Any = ca.SX(0)
         dyn: list[Any] = []
         rate_rows: list[Any] = []
         for j in range(n):
+            tj = tgt[j if lay.trajectory else 0]
             for i in range(na):
                 x = blk("x0", i, NX) if j == 0 else xs[:, (j - 1) * na + i]
                 up = blk("u_prev", i, NU) if j == 0 else u_at(j - 1, i)
                 x_next, l_stage, _ = k.stage_fwd(
-                    x, u_at(j, i), up, *tgt[i], blk("disturbance", i, ND)
+                    x, u_at(j, i), up, *tj[i], blk("disturbance", i, ND)
                 )
-                cost += l_stage
+                cost += act[i] * l_stage
                 dyn.append(xs[:, j * na + i] - x_next)
                 rate_rows.append(u_at(j, i)[1:3] - up[1:3])
         for i in range(na):
-            cost += k.term(xs[:, (n - 1) * na + i], tgt[i][0])[0]
+            cost += act[i] * k.term(xs[:, (n - 1) * na + i], tgt[-1][i][0])[0]
         if self.soft:
             for j in range(n):
                 for i, other in lay.pairs():
-                    cost += pair_soft_cost(xs[:3, j * na + i], xs[:3, j * na + other], spec)
+                    both = act[i] * act[other]
+                    cost += both * pair_soft_cost(xs[:3, j * na + i], xs[:3, j * na + other], spec)
         return cost, dyn, ca.vertcat(*rate_rows)
 
     def _set_bounds(self) -> None:
@@ -293,13 +308,16 @@ class IpoptReference:
         1..N): obstacle terms (j, i, s), then pairs (j, pair)."""
         lay, p = self.layout, self._p
         na, n, m = lay.agents, lay.horizon, lay.capacity
-        ob = lay.p_block("obstacles")
+        ob, vb = lay.p_block("obstacles"), lay.p_block("obstacle_velocity")
         cols = []
         for j in range(n):
+            dt = (j + 1) * self.spec.horizon.ts  # row j of pos is predicted state j + 1
             for i in range(na):
                 pi = pos[j * na + i, :]
                 for s in range(m):
                     ox, oy, oz, r, ln = (p[ob.offset + s * NO + q] for q in range(NO))
+                    ox = ox + p[vb.offset + s * NV] * dt
+                    oy = oy + p[vb.offset + s * NV + 1] * dt
                     r_eff = r + self.obstacle_margin
                     rho2 = (pi[0] - ox) ** 2 + (pi[1] - oy) ** 2
                     dz = pi[2] - oz
@@ -329,8 +347,8 @@ class IpoptReference:
         pos = rollout_np(
             blocks["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts, blocks["disturbance"]
         )[1:, :, :3]
-        obs = blocks["obstacles"]
-        ox, oy, oz, r, ln = (obs[:, q][None, None] for q in range(NO))
+        obs = predicted_obstacles(spec, p)[1:, None]  # (N, 1, M, 5)
+        ox, oy, oz, r, ln = (obs[..., q] for q in range(NO))
         rho2 = (pos[..., 0:1] - ox) ** 2 + (pos[..., 1:2] - oy) ** 2  # (N, Na, M)
         dz = pos[..., 2:3] - oz
         a_obs = np.stack(
@@ -366,21 +384,24 @@ class IpoptReference:
         blocks = lay.unpack_p(p)
         c, r = reach_boxes(spec, blocks["x0"])
         c, r = c[1:], r[1:]  # steps 1..N
-        obs = blocks["obstacles"]
-        ctr = obs[:, :3][None, None]  # (1, 1, M, 3)
-        gap = _min_gap(c[:, :, None] - ctr, r[:, :, None])  # (N, Na, M, 3)
-        r_eff = obs[:, 3] + self.obstacle_margin
+        obs = predicted_obstacles(spec, p)[1:, None]  # (N, 1, M, 5): centres at each step
+        gap = _min_gap(c[:, :, None] - obs[..., :3], r[:, :, None])  # (N, Na, M, 3)
+        r_eff = obs[..., 3] + self.obstacle_margin
+        active = blocks["inactive"] == 0  # an inactive agent has no term
         keep_obs = (
-            (obs[:, 3] > 0)[None, None]
+            (obs[..., 3] > 0)
+            & active[None, :, None]
             & (np.hypot(gap[..., 0], gap[..., 1]) < r_eff + SCREEN_BUFFER)
-            & (gap[..., 2] < obs[:, 4] / 2 + SCREEN_BUFFER)
+            & (gap[..., 2] < obs[..., 4] / 2 + SCREEN_BUFFER)
         )
         pairs = lay.pairs()
         if pairs:
             ii, kk = np.array(pairs).T
             gp = _min_gap(c[:, ii] - c[:, kk], r[:, ii] + r[:, kk])
-            keep_sep = (np.hypot(gp[..., 0], gp[..., 1]) < self.r_safety + SCREEN_BUFFER) & (
-                gp[..., 2] < self.half_height + SCREEN_BUFFER
+            keep_sep = (
+                (np.hypot(gp[..., 0], gp[..., 1]) < self.r_safety + SCREEN_BUFFER)
+                & (gp[..., 2] < self.half_height + SCREEN_BUFFER)
+                & (active[ii] & active[kk])[None]
             )
         else:
             keep_sep = np.zeros((lay.horizon, 0), bool)
@@ -413,16 +434,33 @@ class IpoptReference:
         return np.concatenate([z0, xs[1:].ravel(), lam.ravel(), s_c, s_r])
 
     # -- solving ------------------------------------------------------------------------------
+    def input_box(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The box on z at p: the input box, and hover on every stage of an inactive agent."""
+        lay = self.layout
+        lo = self._lbx[: lay.n_z].reshape(lay.horizon, lay.agents, NU).copy()
+        hi = self._ubx[: lay.n_z].reshape(lay.horizon, lay.agents, NU).copy()
+        off = lay.unpack_p(p)["inactive"] != 0
+        lo[:, off] = hi[:, off] = np.asarray(self.spec.u_ref)
+        return lo.ravel(), hi.ravel()
+
     def solve(self, p: np.ndarray, z0: np.ndarray) -> ReferenceResult:
         """Solve at parameter p from initial guess z0 (clipped into the box)."""
         p = np.asarray(p, float)
-        lbz, ubz = self._lbx[: self.layout.n_z], self._ubx[: self.layout.n_z]
+        lay = self.layout
+        lbz, ubz = self.input_box(p)
         z0 = np.clip(np.asarray(z0, float), lbz, ubz)
         keep = self.screen_terms(p)
         w0 = self.initial_point(p, z0, keep)
         lbx, ubx, ubg = self._lbx.copy(), self._ubx.copy(), self._ubg.copy()
+        lbx[: lay.n_z], ubx[: lay.n_z] = lbz, ubz
         lbg = self._lbg.copy()
         nt = self.n_terms
+        # An inactive agent has no rate term: its rows (rate - s_r, rate + s_r) are free.
+        off = np.flatnonzero(np.tile(lay.unpack_p(p)["inactive"] != 0, lay.horizon))
+        rows = (2 * off[:, None] + np.arange(2)).ravel()
+        r0 = self.n_dyn + 2 * nt
+        ubg[r0 + rows] = np.inf
+        lbg[r0 + self.n_rate + rows] = -np.inf
         drop = np.flatnonzero(~keep)
         lam_idx = (self._i_lam + 3 * drop[:, None] + np.arange(3)).ravel()
         lbx[lam_idx] = ubx[lam_idx] = w0[lam_idx]

@@ -33,13 +33,43 @@ def _layout(spec: ProblemSpec) -> Layout:
     return Layout.from_spec(spec)
 
 
-def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """(N+1, Na, 8) states predicted by the Euler model from p's x0 and z's inputs."""
+def predicted_obstacles(spec: ProblemSpec, p: np.ndarray) -> np.ndarray:
+    """(N+1, M, 5) obstacle rows at predicted states j = 0..N: each slot's centre moved by its
+    velocity (p's obstacle_velocity block) for j Ts, as the OCP predicts it (docs/model.md)."""
     lay = _layout(spec)
     blocks = lay.unpack_p(p)
-    return rollout_np(
+    rows = np.repeat(blocks["obstacles"][None], lay.horizon + 1, axis=0)
+    t = np.arange(lay.horizon + 1)[:, None] * spec.horizon.ts
+    rows[..., :2] += t[..., None] * blocks["obstacle_velocity"][None]
+    return rows
+
+
+def active_agents(spec: ProblemSpec, p: np.ndarray) -> np.ndarray:
+    """(Na,) True for every agent p's inactive block leaves active."""
+    return _layout(spec).unpack_p(p)["inactive"] == 0
+
+
+def stage_references(spec: ProblemSpec, p: np.ndarray) -> np.ndarray:
+    """(N+1, Na, 8) the reference of every stage j = 0..N: the trajectory window in a
+    trajectory build, else x_ref at every stage."""
+    lay = _layout(spec)
+    blocks = lay.unpack_p(p)
+    if lay.trajectory:
+        return blocks["reference_trajectory"].copy()
+    return np.repeat(blocks["x_ref"][None], lay.horizon + 1, axis=0)
+
+
+def predicted_states(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N+1, Na, 8) states predicted by the Euler model from p's x0 and z's inputs; an
+    inactive agent is not part of the plan: its states are x0 held (as the crate's)."""
+    lay = _layout(spec)
+    blocks = lay.unpack_p(p)
+    xs = rollout_np(
         blocks["x0"], lay.z_to_inputs(z), spec.model, spec.horizon.ts, blocks["disturbance"]
     )
+    off = blocks["inactive"] != 0
+    xs[:, off] = blocks["x0"][off]
+    return xs
 
 
 def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
@@ -52,19 +82,21 @@ def cost(spec: ProblemSpec, p: np.ndarray, z: np.ndarray) -> float:
     w, m = spec.weights, spec.model
     # Offset-free targets (docs/model.md): the attitude and input that hold still against d.
     ss = steady_state_np(blocks["disturbance"], m)  # (Na, 3): T, phi, theta
-    x_ref = blocks["x_ref"].copy()
-    x_ref[:, 6:8] += ss[:, 1:3]
+    x_ref = stage_references(spec, p)  # (N+1, Na, 8)
+    x_ref[..., 6:8] += ss[None, :, 1:3]
     u_ref = np.asarray(spec.u_ref)[None] + np.stack(
         [ss[:, 0] - m.g, ss[:, 1] / m.K_phi, ss[:, 2] / m.K_theta], axis=-1
     )
-    dx = x_ref[None] - xs
+    # An inactive agent has no term: its rows are left out of every sum.
+    on = active_agents(spec, p)
+    dx = (x_ref - xs)[:, on]
     state = np.sum(np.asarray(w.Qx) * dx[:-1] ** 2) + np.sum(np.asarray(w.terminal) * dx[-1] ** 2)
     prev = np.concatenate([blocks["u_prev"][None], u[:-1]])
     return float(
         state
-        + np.sum(np.asarray(w.Qu) * (u_ref - u) ** 2)
-        + np.sum(np.asarray(w.Qdu) * (u - prev) ** 2)
-        + soft_margin_cost(spec, xs[1:, :, :3])
+        + np.sum(np.asarray(w.Qu) * (u_ref - u)[:, on] ** 2)
+        + np.sum(np.asarray(w.Qdu) * (u - prev)[:, on] ** 2)
+        + soft_margin_cost(spec, xs[1:, on, :3])
     )
 
 
@@ -95,29 +127,47 @@ def soft_margin_cost(spec: ProblemSpec, positions: np.ndarray) -> float:
     return sep.soft_price * total
 
 
+def obstacle_rows(obstacles: np.ndarray, rows: int | None = None) -> np.ndarray:
+    """Obstacle rows (ox oy oz r l) as (M, 5), or per row of positions as (T, M, 5) when
+    `obstacles` is (T, M, 5) (moving obstacles: each time's true or predicted rows)."""
+    arr = np.asarray(obstacles, float)
+    if arr.ndim == 3:
+        if rows is not None and arr.shape[0] != rows:
+            raise ValueError(f"obstacles: {arr.shape[0]} rows of times for {rows} positions")
+        return arr[..., :NO]
+    return arr.reshape(-1, arr.shape[-1] if arr.size else NO)[:, :NO]
+
+
 def obstacle_clearance(
     positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
 ) -> np.ndarray:
     """Horizontal distance of positions (..., Na, 3) to every cylinder surface (radius grown by
     `margin`), shape (..., Na, n_obstacles): positive outside, inf where the point is above or
-    below the cylinder or the obstacle is inactive (r = 0)."""
+    below the cylinder or the obstacle is inactive (r = 0). `obstacles`: (M, 5) rows, or
+    (T, M, 5) rows per time for positions (T, Na, 3) (moving obstacles)."""
     pos = np.asarray(positions, float)
-    rows = np.asarray(obstacles, float).reshape(-1, NO)
-    out = np.full((*pos.shape[:-1], len(rows)), np.inf)
-    for s, (ox, oy, oz, r, length) in enumerate(rows):
-        if r <= 0:
-            continue
+    rows = obstacle_rows(obstacles, pos.shape[0] if pos.ndim == 3 else None)
+    per_t = rows.ndim == 3
+    out = np.full((*pos.shape[:-1], rows.shape[-2]), np.inf)
+    for s in range(rows.shape[-2]):
+        o = rows[:, s][:, None] if per_t else rows[s]
+        ox, oy, oz, r, length = (o[..., q] for q in range(NO))
         rho = np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
-        out[..., s] = np.where(np.abs(pos[..., 2] - oz) < length / 2, rho - (r + margin), np.inf)
+        inside = (np.abs(pos[..., 2] - oz) < length / 2) & (r > 0)
+        out[..., s] = np.where(inside, rho - (r + margin), np.inf)
     return out
 
 
 def obstacle_penetration(
     positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0
 ) -> float:
-    """Deepest penetration of positions (..., 3) into active cylinders (rows ox oy oz r l),
-    with radii grown by `margin`; 0 when none is entered."""
-    clr = obstacle_clearance(np.asarray(positions, float).reshape(-1, 1, 3), obstacles, margin)
+    """Deepest penetration of positions (..., 3) into active cylinders (rows ox oy oz r l,
+    or (T, M, 5) rows per time for positions (T, Na, 3)), with radii grown by `margin`; 0 when
+    none is entered."""
+    pos = np.asarray(positions, float)
+    if np.asarray(obstacles).ndim != 3:
+        pos = pos.reshape(-1, 1, 3)
+    clr = obstacle_clearance(pos, obstacles, margin)
     return max(float(-clr.min()), 0.0) if clr.size else 0.0
 
 
@@ -163,15 +213,18 @@ def separation_depth(positions: np.ndarray, r_safety: float, half_height: float)
 
 def obstacle_depth(positions: np.ndarray, obstacles: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """Per row of positions (T, Na, 3): the deepest point's distance inside an active cylinder
-    (rows ox oy oz r l, radius grown by `margin`), min(radial, axial) depth; 0 outside all."""
+    (rows ox oy oz r l, or (T, M, 5) rows per time; radius grown by `margin`), min(radial,
+    axial) depth; 0 outside all."""
     pos = np.asarray(positions, float)
+    rows = obstacle_rows(obstacles, pos.shape[0])
     out = np.zeros(pos.shape[0])
-    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, NO):
-        if r <= 0:
-            continue
+    for s in range(rows.shape[-2]):
+        o = rows[:, s][:, None] if rows.ndim == 3 else rows[s]
+        ox, oy, oz, r, length = (o[..., q] for q in range(NO))
         radial = r + margin - np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
         axial = length / 2 - np.abs(pos[..., 2] - oz)
-        out = np.maximum(out, np.minimum(radial, axial).max(axis=1))
+        depth = np.where(r > 0, np.minimum(radial, axial), 0.0)
+        out = np.maximum(out, depth.max(axis=1))
     return out
 
 
@@ -196,15 +249,16 @@ def violations(
     plans with (r_safety + margin, r + margin), otherwise the nominal radii."""
     lay = _layout(spec)
     blocks = lay.unpack_p(p)
-    xs = predicted_states(spec, p, z)[1:, :, :3]
+    on = active_agents(spec, p)  # an inactive agent has no term
+    xs = predicted_states(spec, p, z)[1:, on, :3]
     u = lay.z_to_inputs(z)
     r_s = spec.separation.r_safety + (spec.separation.margin if planning else 0.0)
     return Violations(
         obstacle=obstacle_penetration(
-            xs, blocks["obstacles"], spec.obstacles.margin if planning else 0.0
+            xs, predicted_obstacles(spec, p)[1:], spec.obstacles.margin if planning else 0.0
         ),
         separation=separation_shortfall(xs, r_s, spec.separation.half_height),
-        rate=rate_excess(u, blocks["u_prev"], spec.inputs.rate_max),
+        rate=rate_excess(u[:, on], blocks["u_prev"][on], spec.inputs.rate_max),
         bounds=bounds_excess(u, spec.inputs.min, spec.inputs.max),
     )
 
@@ -264,11 +318,15 @@ def position_depths(positions: np.ndarray, obstacles: np.ndarray, sets: Planning
                 sets.r_safety - np.hypot(d[..., 0], d[..., 1]), sets.half_height - np.abs(d[..., 2])
             )
         )
-    for ox, oy, oz, r, length in np.asarray(obstacles, float).reshape(-1, NO):
-        if r <= 0:
+    rows = obstacle_rows(obstacles, t)
+    for s in range(rows.shape[-2]):
+        o = rows[:, s][:, None] if rows.ndim == 3 else rows[s]
+        ox, oy, oz, r, length = (o[..., q] for q in range(NO))
+        if np.all(r <= 0):
             continue
         radial = r + sets.obstacle_margin - np.hypot(pos[..., 0] - ox, pos[..., 1] - oy)
-        cols.append(np.minimum(radial, length / 2 - np.abs(pos[..., 2] - oz)))
+        depth = np.minimum(radial, length / 2 - np.abs(pos[..., 2] - oz))
+        cols.append(np.where(r > 0, depth, 0.0) * np.ones((t, na)))
     return np.maximum(np.concatenate(cols, axis=1), 0.0)
 
 
@@ -277,11 +335,12 @@ def plan_depths(spec: ProblemSpec, sets: PlanningSets, p: np.ndarray, z: np.ndar
     measure of a plan's violation of the planning sets (the audit's verdict, the IPOPT
     controller's Infeasible)."""
     lay = _layout(spec)
-    xs = predicted_states(spec, p, z)[1:, :, :3]
-    u = lay.z_to_inputs(z)
+    on = active_agents(spec, p)  # an inactive agent has no term
+    xs = predicted_states(spec, p, z)[1:, on, :3]
+    u = lay.z_to_inputs(z)[:, on]
     d = np.abs(u[1:, :, 1:3] - u[:-1, :, 1:3]) - np.asarray(spec.inputs.rate_max, float)
     return PlanDepths(
-        positions=position_depths(xs, lay.unpack_p(p)["obstacles"], sets),
+        positions=position_depths(xs, predicted_obstacles(spec, p)[1:], sets),
         rate=np.maximum(d, 0.0),
     )
 

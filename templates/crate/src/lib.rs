@@ -106,6 +106,8 @@ pub struct Solver {
     y_warm: Vec<f64>,
     c_warm: f64,
     have_warm: bool,
+    /// The inactive flags of the last solve (all active before the first).
+    inactive: Vec<bool>,
 }
 
 impl Default for Solver {
@@ -138,6 +140,7 @@ impl Solver {
             y_warm: vec![0.0; NF],
             c_warm: settings.initial_penalty,
             have_warm: false,
+            inactive: vec![false; NA],
         })
     }
 
@@ -199,6 +202,7 @@ impl Solver {
         carry_duals: bool,
     ) -> Result<Report, SolverError> {
         check_parameter(p)?;
+        self.forget_agents_that_changed(p, z);
         self.problem.set_parameter(p);
         let warm = WARM_START_DUALS && self.have_warm && carry_duals;
         let opts = SolveOptions {
@@ -216,6 +220,40 @@ impl Solver {
             self.carry_duals(&report);
         }
         Ok(report)
+    }
+
+    /// An agent that leaves or joins (its inactive flag differs from the last solve's) starts
+    /// afresh: its inputs in the guess `z` become hover and the carried multipliers of its
+    /// terms (obstacle, pair, rate) zero; its previous plan and duals belong to another swarm.
+    fn forget_agents_that_changed(&mut self, p: &[f64], z: &mut [f64]) {
+        for i in 0..NA {
+            let off = p[P_INACTIVE + i] != 0.0;
+            if off == self.inactive[i] {
+                continue;
+            }
+            self.inactive[i] = off;
+            if z.len() == NZ {
+                for j in 0..N {
+                    let o = (j * NA + i) * NU;
+                    cold_start(&mut z[o..o + NU]);
+                }
+            }
+            for j in 0..N {
+                let obs = F_OBS + (j * NA + i) * M;
+                self.y_warm[obs..obs + M].iter_mut().for_each(|v| *v = 0.0);
+                let rate = F_RATE + (j * NA + i) * 4;
+                self.y_warm[rate..rate + 4]
+                    .iter_mut()
+                    .for_each(|v| *v = 0.0);
+                for l in 0..NA {
+                    if l != i {
+                        let (a, b) = (i.min(l), i.max(l));
+                        let q = a * (2 * NA - a - 1) / 2 + (b - a - 1);
+                        self.y_warm[F_SEP + j * NPAIRS + q] = 0.0;
+                    }
+                }
+            }
+        }
     }
 
     /// Keeps the multipliers (shifted by one step) and the penalty of `report`'s solve for the
@@ -271,10 +309,22 @@ impl Solver {
     }
 }
 
-/// Checks the length and finiteness of a parameter vector.
+/// Checks the length and finiteness of a parameter vector, and that every inactive flag is
+/// 0 or 1.
 pub fn check_parameter(p: &[f64]) -> Result<(), SolverError> {
     check_len(p.len(), NP, WHAT_PARAMETER)?;
-    check_finite(p, WHAT_PARAMETER)
+    check_finite(p, WHAT_PARAMETER)?;
+    match p[P_INACTIVE..P_INACTIVE + NA]
+        .iter()
+        .position(|&v| v != 0.0 && v != 1.0)
+    {
+        Some(i) => Err(SolverError::OutOfDomain {
+            what: WHAT_PARAMETER,
+            index: P_INACTIVE + i,
+            domain: "an inactive flag is 0 or 1",
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Shift a solution by one step for the next warm start: drops the first step and repeats
@@ -360,5 +410,82 @@ pub mod params {
             p[P_OBS + s * NO..P_OBS + (s + 1) * NO].copy_from_slice(row);
         }
         true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Index of pair (a, b), a < b, in the separation block of one step.
+    fn pair(a: usize, b: usize) -> usize {
+        a * (2 * NA - a - 1) / 2 + (b - a - 1)
+    }
+
+    /// Whether every carried multiplier of agent `who`'s terms is zero and every other one
+    /// is `other`.
+    fn duals_forgotten(y: &[f64], who: usize, other: f64) -> bool {
+        let mut ok = true;
+        for j in 0..N {
+            for i in 0..NA {
+                let mine = |v: f64| if i == who { v == 0.0 } else { v == other };
+                ok &= y[F_OBS + (j * NA + i) * M..][..M].iter().all(|&v| mine(v));
+                ok &= y[F_RATE + (j * NA + i) * 4..][..4].iter().all(|&v| mine(v));
+                for l in i + 1..NA {
+                    let v = y[F_SEP + j * NPAIRS + pair(i, l)];
+                    ok &= if i == who || l == who {
+                        v == 0.0
+                    } else {
+                        v == other
+                    };
+                }
+            }
+        }
+        ok
+    }
+
+    #[test]
+    fn an_agent_that_leaves_or_joins_starts_afresh() {
+        let mut s = Solver::new();
+        let mut hover = [0.0; NU];
+        cold_start(&mut hover);
+        let mut p = vec![0.0; NP];
+        let mut z = vec![7.0; NZ];
+        let who = NA - 1;
+        for (flag, what) in [(1.0, "leaves"), (0.0, "joins")] {
+            s.y_warm.iter_mut().for_each(|v| *v = 1.0);
+            z.iter_mut().for_each(|v| *v = 7.0);
+            p[P_INACTIVE + who] = flag;
+            s.forget_agents_that_changed(&p, &mut z);
+            for (k, &v) in z.iter().enumerate() {
+                let i = (k / NU) % NA;
+                let want = if i == who { hover[k % NU] } else { 7.0 };
+                assert_eq!(v, want, "{what}: z[{k}]");
+            }
+            assert!(duals_forgotten(&s.y_warm, who, 1.0), "{what}");
+            // The same flags again: nothing more is forgotten.
+            z.iter_mut().for_each(|v| *v = 7.0);
+            s.y_warm.iter_mut().for_each(|v| *v = 1.0);
+            s.forget_agents_that_changed(&p, &mut z);
+            assert!(z.iter().all(|&v| v == 7.0), "{what}: unchanged flags");
+            assert!(
+                s.y_warm.iter().all(|&v| v == 1.0),
+                "{what}: unchanged flags"
+            );
+        }
+    }
+
+    #[test]
+    fn inactive_flags_other_than_0_or_1_are_refused() {
+        let mut p = vec![0.0; NP];
+        assert!(check_parameter(&p).is_ok());
+        p[P_INACTIVE] = 1.0;
+        assert!(check_parameter(&p).is_ok());
+        for bad in [0.5, 2.0, -1.0] {
+            p[P_INACTIVE] = bad;
+            let e = check_parameter(&p).unwrap_err();
+            assert_eq!(e.code(), 3003);
+            assert!(e.to_string().contains("inactive flag"), "{e}");
+        }
     }
 }

@@ -8,6 +8,12 @@
 //! half-height), or a point outside an obstacle's radius or height, has a term that is exactly
 //! zero with a zero gradient, so skipping it is exact and the cost grows with the active pairs.
 //!
+//! A changing world: an obstacle's centre at predicted state j is its row moved by its velocity
+//! (p's obstacle_velocity block) for j TS; with [`TRAJECTORY`] stage j tracks row j of p's
+//! reference window; an inactive agent (p's inactive block) has no term at all and its inputs
+//! are boxed at hover, so its rollout, adjoint, rate, obstacle and pair terms are skipped (its
+//! predicted states are x0 held).
+//!
 //! Threads ([`MpcProblem::set_threads`]): the rollout, the rate terms and the adjoint sweep are
 //! independent per agent, and the obstacle and pair terms of a predicted state touch only that
 //! state's entries, so each lane of a thread pool (`pool.rs`) takes a fixed share of the agents
@@ -39,9 +45,12 @@ struct Data {
     pair_agents: Vec<(usize, usize)>,
     /// Screen pairs by sweep and prune (NA >= SWEEP_MIN_AGENTS), else scan them all.
     sweep: bool,
-    /// Offset-free state targets of every agent (kernel `targets` of x_ref and d), NA x NX.
+    /// Inactive agents (p's inactive block): no term, inputs at hover.
+    inactive: Vec<bool>,
+    /// Offset-free state targets (kernel `targets` of the reference and d) of every agent,
+    /// TGT_STAGES x NA x NX (one stage, or j = 0..N with [`TRAJECTORY`]).
     x_tgt: Vec<f64>,
-    /// Offset-free input targets of every agent, NA x NU.
+    /// Offset-free input targets, TGT_STAGES x NA x NU.
     u_tgt: Vec<f64>,
     /// Adaptive margins ([`ADAPTIVE_MARGINS`]): every agent's coast (kernel `coast`: x0
     /// flown with u_prev held), NA x COAST_LEN.
@@ -115,6 +124,25 @@ impl Default for MpcProblem {
     }
 }
 
+/// Stages with their own targets: every stage j = 0..N with [`TRAJECTORY`], else one.
+const TGT_STAGES: usize = if TRAJECTORY { N + 1 } else { 1 };
+
+/// Row of the targets of agent `i` at stage `j` in `Data::x_tgt` / `u_tgt`.
+#[inline(always)]
+fn tgt_row(j: usize, i: usize) -> usize {
+    if TRAJECTORY {
+        j * NA + i
+    } else {
+        i
+    }
+}
+
+/// The hover input clamped into the input box (what an inactive agent is held at).
+#[inline]
+fn hover(k: usize) -> f64 {
+    U_REF[k].clamp(U_MIN[k], U_MAX[k])
+}
+
 #[inline]
 fn u_off(j: usize, i: usize) -> usize {
     (j * NA + i) * NU
@@ -133,6 +161,29 @@ const SWEEP_MIN_AGENTS: usize = 16;
 #[inline]
 fn pair_index(i: usize, l: usize) -> usize {
     i * (2 * NA - i - 1) / 2 + (l - i - 1)
+}
+
+/// The reference state of agent `i` at stage `j`: row (j, i) of the window with
+/// [`TRAJECTORY`], else x_ref (every stage).
+#[inline]
+fn reference(p: &[f64], j: usize, i: usize) -> &[f64] {
+    let o = if TRAJECTORY {
+        P_TRAJ + (j * NA + i) * NX
+    } else {
+        P_XREF + i * NX
+    };
+    &p[o..o + NX]
+}
+
+/// Obstacle slot `s`'s row at predicted state `j`: its centre moved by its velocity for j TS.
+#[inline]
+fn obstacle_at(p: &[f64], s: usize, j: usize) -> [f64; NO] {
+    let mut row = [0.0; NO];
+    row.copy_from_slice(&p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
+    let dt = j as f64 * TS;
+    row[0] += p[P_OBSVEL + s * NV] * dt;
+    row[1] += p[P_OBSVEL + s * NV + 1] * dt;
+    row
 }
 
 /// Input `k`-block of agent `i` at step `j`, with u_{-1} = u_prev from p.
@@ -170,8 +221,9 @@ impl MpcProblem {
                     .flat_map(|i| (i + 1..NA).map(move |l| (i, l)))
                     .collect(),
                 sweep: NA >= SWEEP_MIN_AGENTS,
-                x_tgt: vec![0.0; NA * NX],
-                u_tgt: vec![0.0; NA * NU],
+                inactive: vec![false; NA],
+                x_tgt: vec![0.0; TGT_STAGES * NA * NX],
+                u_tgt: vec![0.0; TGT_STAGES * NA * NU],
                 coast: vec![0.0; NA * COAST_LEN],
                 pair_scale: vec![1.0; NPAIRS * 2],
             },
@@ -227,10 +279,31 @@ impl MpcProblem {
     /// the box Z (projected exactly) rather than penalised: the input applied now always obeys
     /// them. The box of step 0 is the input box intersected with u_prev +- rate limit (never
     /// empty: if u_prev lies outside the input box, the nearest bound is used).
+    ///
+    /// An inactive agent's inputs are boxed at hover on every step (step 0 included); an agent
+    /// that becomes active again gets the input box back.
     pub fn set_parameter(&mut self, p: &[f64]) {
         let d = &mut self.data;
         d.p.copy_from_slice(p);
         for i in 0..NA {
+            let off = d.p[P_INACTIVE + i] != 0.0;
+            if off != d.inactive[i] {
+                for j in 0..N {
+                    for k in 0..NU {
+                        let (lo, hi) = if off {
+                            (hover(k), hover(k))
+                        } else {
+                            (U_MIN[k], U_MAX[k])
+                        };
+                        self.lower[u_off(j, i) + k] = lo;
+                        self.upper[u_off(j, i) + k] = hi;
+                    }
+                }
+                d.inactive[i] = off;
+            }
+            if off {
+                continue;
+            }
             for (k, r) in [(1, RATE_MAX[0]), (2, RATE_MAX[1])] {
                 let up = d.p[P_UPREV + i * NU + k];
                 let lo = (up - r).max(U_MIN[k]).min(U_MAX[k]);
@@ -240,17 +313,20 @@ impl MpcProblem {
             }
         }
         let ws = &mut self.lanes[0].ws;
-        for i in 0..NA {
-            let xr = &d.p[P_XREF + i * NX..P_XREF + (i + 1) * NX];
-            let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
-            ws.eval(
-                ffi::TARGETS.0,
-                [xr, dist],
-                [
-                    &mut d.x_tgt[i * NX..(i + 1) * NX],
-                    &mut d.u_tgt[i * NU..(i + 1) * NU],
-                ],
-            );
+        for j in 0..TGT_STAGES {
+            for i in 0..NA {
+                let xr = reference(&d.p, j, i);
+                let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
+                let row = tgt_row(j, i);
+                ws.eval(
+                    ffi::TARGETS.0,
+                    [xr, dist],
+                    [
+                        &mut d.x_tgt[row * NX..(row + 1) * NX],
+                        &mut d.u_tgt[row * NU..(row + 1) * NU],
+                    ],
+                );
+            }
         }
         d.active.clear();
         for s in 0..M {
@@ -280,7 +356,8 @@ impl MpcProblem {
         }
         for (q, &(i, l)) in d.pair_agents.iter().enumerate() {
             let coast = |a: usize| &d.coast[a * COAST_LEN..(a + 1) * COAST_LEN];
-            let tg = |a: usize| &d.p[P_XREF + a * NX..P_XREF + a * NX + 3];
+            // The pairs' set-points: the references at the horizon's end.
+            let tg = |a: usize| &reference(&d.p, N, a)[..3];
             ws.eval(
                 ffi::PAIR_SCALE.0,
                 [coast(i), coast(l), tg(i), tg(l)],
@@ -331,9 +408,28 @@ impl MpcProblem {
                 unsafe { xs.part(x_off(0, i), NX) }.copy_from_slice(x0);
                 unsafe { pos.part(i * 3, 3) }.copy_from_slice(&x0[..3]);
                 let costs = unsafe { stage_l.part(i * N, N) };
+                if d.inactive[i] {
+                    // No term: x0 held, zero costs, zero co-state, zero rate shares.
+                    for j in 1..=N {
+                        unsafe { xs.part(x_off(j, i), NX) }.copy_from_slice(x0);
+                        unsafe { pos.part((j * NA + i) * 3, 3) }.copy_from_slice(&x0[..3]);
+                    }
+                    costs.iter_mut().for_each(|v| *v = 0.0);
+                    let t_i = unsafe { term_l.part(i, 1) };
+                    t_i[0] = 0.0;
+                    if seed {
+                        unsafe { lam.part(i * NX, NX) }
+                            .iter_mut()
+                            .for_each(|v| *v = 0.0);
+                    }
+                    if rate.is_some() {
+                        unsafe { rate_phi.part(i * N, N) }
+                            .iter_mut()
+                            .for_each(|v| *v = 0.0);
+                    }
+                    continue;
+                }
                 let trig_i = unsafe { trig.part(i * N * 4, N * 4) };
-                let xt = &d.x_tgt[i * NX..(i + 1) * NX];
-                let ut = &d.u_tgt[i * NU..(i + 1) * NU];
                 let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
                 let mut l = [0.0];
                 for (j, cost) in costs.iter_mut().enumerate() {
@@ -342,6 +438,7 @@ impl MpcProblem {
                     let u = &z[u_off(j, i)..u_off(j, i) + NU];
                     let up = u_prev_of(&d.p, z, j, i);
                     let sc = &mut trig_i[j * 4..(j + 1) * 4];
+                    let (xt, ut) = targets(d, j, i);
                     lane.ws
                         .eval(ffi::STAGE_FWD.0, [x, u, up, xt, ut, dist], [xn, &mut l, sc]);
                     *cost = l[0];
@@ -350,6 +447,7 @@ impl MpcProblem {
                 if terminal {
                     let mut g = [0.0; NX];
                     let x = unsafe { xs.part(x_off(N, i), NX) };
+                    let (xt, _) = targets(d, N, i);
                     lane.ws.eval(ffi::TERM.0, [x, xt], [&mut l, &mut g]);
                     let t_i = unsafe { term_l.part(i, 1) };
                     t_i[0] = l[0];
@@ -469,14 +567,16 @@ impl MpcProblem {
             let mut g_u = [0.0; NU];
             let mut g_up = [0.0; NU];
             for i in share(NA, lanes_n, t) {
+                if d.inactive[i] {
+                    continue; // no term: a zero gradient (its inputs are boxed at hover)
+                }
                 let lam_i = unsafe { lam.part(i * NX, NX) };
                 for k in 0..3 {
                     lam_i[k] += pos_grad[(N * NA + i) * 3 + k];
                 }
-                let xt = &d.x_tgt[i * NX..(i + 1) * NX];
-                let ut = &d.u_tgt[i * NU..(i + 1) * NU];
                 let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
                 for j in (0..N).rev() {
+                    let (xt, ut) = targets(d, j, i);
                     let x = &xs[x_off(j, i)..x_off(j, i) + NX];
                     let u = &z[u_off(j, i)..u_off(j, i) + NU];
                     let up = u_prev_of(&d.p, z, j, i);
@@ -514,15 +614,28 @@ impl MpcProblem {
         let (stage, term) = self.forward(z, true, false, Some(rate));
         self.penalty_total(&zeros, 1.0, false, Some(f), None);
         self.zeros = zeros;
-        (stage + term + soft_margin_cost(&self.pos), family_max(f))
+        (
+            stage + term + soft_margin_cost(&self.pos, &self.data.inactive),
+            family_max(f),
+        )
     }
+}
+
+/// The offset-free (state, input) targets of agent `i` at stage `j`.
+#[inline(always)]
+fn targets(d: &Data, j: usize, i: usize) -> (&[f64], &[f64]) {
+    let r = tgt_row(j, i);
+    (
+        &d.x_tgt[r * NX..(r + 1) * NX],
+        &d.u_tgt[r * NU..(r + 1) * NU],
+    )
 }
 
 /// The soft margins' part of the cost l(z) at the predicted positions `pos` (0 with hard
 /// margins): SOFT_WEIGHT times the Huber function of every pair's normalized depth inside the
 /// planning cylinder at j = 1..N, the term the pair kernel adds to its share (reported in the
 /// cost; tests compare it with the OCP's to 1e-12).
-fn soft_margin_cost(pos: &[f64]) -> f64 {
+fn soft_margin_cost(pos: &[f64], inactive: &[bool]) -> f64 {
     if SOFT_WEIGHT == 0.0 {
         return 0.0;
     }
@@ -532,6 +645,9 @@ fn soft_margin_cost(pos: &[f64]) -> f64 {
         let xj = &pos[j * NA * 3..(j + 1) * NA * 3];
         for i in 0..NA {
             for l in i + 1..NA {
+                if inactive[i] || inactive[l] {
+                    continue;
+                }
                 let dx = xj[i * 3] - xj[l * 3];
                 let dy = xj[i * 3 + 1] - xj[l * 3 + 1];
                 let dz = xj[i * 3 + 2] - xj[l * 3 + 2];
@@ -661,12 +777,14 @@ fn obstacle_terms(
 ) {
     let (mut g, mut phi) = ([0.0], [0.0]);
     let mut g_pos = [0.0; 3];
-    let mut obs_row = [0.0; NO];
     for &s in &d.active {
-        obs_row.copy_from_slice(&d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO]);
+        let obs_row = obstacle_at(&d.p, s, j);
         let r_eff = obs_row[3] + OBS_MARGIN;
         let half = 0.5 * obs_row[4];
         for i in 0..NA {
+            if d.inactive[i] {
+                continue;
+            }
             let idx = F_OBS + ((j - 1) * NA + i) * M + s;
             let px = &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
             let dx = px[0] - obs_row[0];
@@ -750,6 +868,9 @@ fn pair_term(
     c: f64,
     out: &mut StateSinks,
 ) {
+    if d.inactive[i] || d.inactive[l] {
+        return; // no term with an inactive agent
+    }
     let idx = F_SEP + (j - 1) * NPAIRS + this;
     let pi = &xj[i * 3..i * 3 + 3];
     let pl = &xj[l * 3..l * 3 + 3];
@@ -949,7 +1070,7 @@ fn violation_depths(d: &Data, pos: &[f64], f: &[f64], depth: &mut [f64]) {
 /// How far agent `i` at predicted state `j` is inside obstacle slot `s`'s planning cylinder:
 /// (radial, axial) distance to leave it (negative: outside on that side).
 fn obstacle_depths(d: &Data, pos: &[f64], j: usize, i: usize, s: usize) -> (f64, f64) {
-    let o = &d.p[P_OBS + s * NO..P_OBS + (s + 1) * NO];
+    let o = obstacle_at(&d.p, s, j);
     let x = &pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3];
     let radial = o[3] + OBS_MARGIN - (x[0] - o[0]).hypot(x[1] - o[1]);
     (radial, 0.5 * o[4] - (x[2] - o[2]).abs())

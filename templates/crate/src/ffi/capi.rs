@@ -42,7 +42,10 @@ use std::time::Duration;
 /// 5: threads, `cnmpc_set_threads`, `cnmpc_threads`, `cnmpc_default_threads`;
 /// `cnmpc_report.num_gradient_evaluations` and `num_cost_evaluations`.
 /// 6: `CNMPC_STATUS_INFEASIBLE`, `cnmpc_report.num_violated` and `max_depth`.
-pub const CNMPC_ABI_VERSION: u32 = 6;
+/// 7: p's obstacle_velocity (2 M), inactive (NA) and, in trajectory builds,
+/// reference_trajectory ((N + 1) NA NX) blocks (NP grows); `CNMPC_P_OBSVEL`,
+/// `CNMPC_P_INACTIVE`, `CNMPC_P_TRAJ`, `CNMPC_TRAJECTORY`.
+pub const CNMPC_ABI_VERSION: u32 = 7;
 
 /// Success.
 pub const CNMPC_OK: i32 = 0;

@@ -331,6 +331,15 @@ pub enum SolverError {
         /// First offending index.
         index: usize,
     },
+    /// An input value lies outside its domain (e.g. an inactive flag other than 0 or 1).
+    OutOfDomain {
+        /// Which input.
+        what: &'static str,
+        /// First offending index.
+        index: usize,
+        /// The domain, in words.
+        domain: &'static str,
+    },
     /// A setting (or solve option) is out of its valid range.
     InvalidSettings {
         /// Name of the offending setting.
@@ -353,9 +362,9 @@ impl SolverError {
     /// [`SolverError::code`] as an entry of the error table.
     pub fn error_code(&self) -> ErrorCode {
         match self {
-            SolverError::WrongDimension { what, .. } | SolverError::NotFinite { what, .. } => {
-                code_for(what)
-            }
+            SolverError::WrongDimension { what, .. }
+            | SolverError::NotFinite { what, .. }
+            | SolverError::OutOfDomain { what, .. } => code_for(what),
             SolverError::InvalidSettings { .. } => ErrorCode::InvalidArgument,
             SolverError::Internal { .. } => ErrorCode::Solver,
         }
@@ -388,6 +397,14 @@ impl fmt::Display for SolverError {
             SolverError::NotFinite { what, index } => {
                 write!(f, "non-finite value in {what} at index {index}")
             }
+            SolverError::OutOfDomain {
+                what,
+                index,
+                domain,
+            } => write!(
+                f,
+                "value out of its domain in {what} at index {index} ({domain})"
+            ),
             SolverError::InvalidSettings { what } => write!(f, "invalid solver setting: {what}"),
             SolverError::Internal { what } => write!(f, "internal error ({what})"),
         }
