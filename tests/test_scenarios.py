@@ -304,16 +304,17 @@ def test_bad_names_and_seeds():
     spec = load_problem(PROBLEMS / "formation.yaml")
     expected = {
         "rand:3": "--scenario rand:3: unknown scenario family 'rand'; did you mean "
-        "'random:3'? (known families: random:SEED, swap:SEED)",
+        "'random:3'? (known families: random:SEED, swap:SEED, intruder:SEED, track:SEED)",
         "random:x": "--scenario random:x: the layout seed of 'random:x' must be an integer >= "
         "0, got 'x' (e.g. random:0)",
         "swap:-1": "--scenario swap:-1: the layout seed of 'swap:-1' must be an integer >= 0, "
         "got '-1' (e.g. swap:0)",
         "swap": "--scenario swap: no scenario file or name 'swap'; for the generated family use"
         " swap:SEED (e.g. swap:0) (names: crossing, formation, grid, line_wide, "
-        "obstacle_course; families: random:SEED, swap:SEED)",
+        "obstacle_course; families: random:SEED, swap:SEED, intruder:SEED, track:SEED)",
         "nope": "--scenario nope: no scenario file or name 'nope' (names: crossing, "
-        "formation, grid, line_wide, obstacle_course; families: random:SEED, swap:SEED)",
+        "formation, grid, line_wide, obstacle_course; families: random:SEED, swap:SEED, "
+        "intruder:SEED, track:SEED)",
     }
     for name, message in expected.items():
         with pytest.raises(ProblemFileError) as exc:

@@ -396,13 +396,46 @@ class SwapFamilySpec(_Spec):
 
 
 @dataclass(frozen=True)
+class IntruderFamilySpec(_Spec):
+    """Knobs of the ``intruder:SEED`` family: the random family's starts and targets (its
+    area, band, spacing and clearance) with moving cylinders crossing the agents' routes."""
+
+    cylinders: tuple[int, int] = (1, 2)  # count range, clipped to obstacles.capacity
+    cylinder_radius: Range = (0.3, 0.6)  # m
+    cylinder_height: Range = (6.0, 10.0)  # m, centred on the middle of the random band
+    speed: Range = (0.5, 1.5)  # m/s
+    start_distance: float = 2.0  # least horizontal distance of a surface from a start at t=0, m
+    motion: str = "constant"  # constant | random_turn (Cylinder.motion)
+    turn_rate: float = 0.5  # random_turn: std of the heading's random walk, rad / sqrt(s)
+    duration: float | None = None  # s; None: 6 s + 1 s per metre of the longest leg
+
+
+@dataclass(frozen=True)
+class TrackFamilySpec(_Spec):
+    """Knobs of the ``track:SEED`` family: every agent on a circle or figure-eight, the paths
+    crossing."""
+
+    x: Range = (-1.5, 1.5)  # area of the trajectories' centres, m
+    y: Range = (-1.5, 1.5)
+    altitude: Range = (0.8, 1.6)  # band of the centres' altitudes, m
+    radius: Range = (1.0, 2.0)  # m
+    speed: Range = (0.5, 1.5)  # m/s
+    figure_eight: float = 0.5  # share of figure-eights (the others are circles)
+    spacing: float = 1.0  # least horizontal distance between two starts, m
+    duration: float | None = None  # s; None: 2 s + the longest lap, at most 20 s + 2 s
+
+
+@dataclass(frozen=True)
 class GeneratorSpec(_Spec):
     """A scenario family and its layout seed (not the noise seed), with every family's knobs."""
 
-    family: str | None = None  # "random" | "swap"; None: knobs only (for --scenario FAMILY:SEED)
+    #: "random" | "swap" | "intruder" | "track"; None: knobs only (for --scenario FAMILY:SEED)
+    family: str | None = None
     seed: int = 0  # layout seed
     random: RandomFamilySpec = field(default_factory=RandomFamilySpec)
     swap: SwapFamilySpec = field(default_factory=SwapFamilySpec)
+    intruder: IntruderFamilySpec = field(default_factory=IntruderFamilySpec)
+    track: TrackFamilySpec = field(default_factory=TrackFamilySpec)
 
     @property
     def name(self) -> str | None:

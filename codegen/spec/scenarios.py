@@ -1,7 +1,7 @@
 """Scenario families: deterministic generated scenarios, and ``--scenario NAME|FILE|FAMILY:SEED``.
 
-Two families, each a function of its layout seed and its knobs (``scenario.generator`` in the
-problem file, docs/simulation.md#scenario-families):
+Four families, each a function of its layout seed and its knobs (``scenario.generator`` in
+the problem file, docs/simulation.md#scenario-families):
 
 - ``random:SEED``: starts and targets drawn in an area at altitudes in a band, with a few
   vertical cylinders; every start and target at least ``spacing`` from the others (horizontally)
@@ -10,6 +10,9 @@ problem file, docs/simulation.md#scenario-families):
   centre, on two flight levels about ``separation.half_height`` apart: agents on one level meet
   head-on, agents on different levels pass one above the other at the edge of the separation
   cylinder; optionally a cylinder off the centre.
+- ``intruder:SEED`` and ``track:SEED`` (:mod:`codegen.spec.world_families`): the random
+  family's starts and targets with moving cylinders crossing the routes; every agent on a
+  circle or figure-eight, the paths crossing.
 
 The layout seed only picks the layout; the plant noise keeps its own seed (``scenario.seed``).
 The generators use :class:`random.Random` (whose stream Python keeps stable across versions)
@@ -23,10 +26,7 @@ spec always holds a concrete scenario that ``codegen.sim.loop`` flies unchanged.
 from __future__ import annotations
 
 import math
-import random
 import re
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from codegen.errors import ScenarioError
@@ -35,7 +35,6 @@ from codegen.spec.models import (
     Cylinder,
     GeneratorSpec,
     ObstaclesSpec,
-    Positions,
     ProblemSpec,
     RandomFamilySpec,
     ReferenceChange,
@@ -44,6 +43,21 @@ from codegen.spec.models import (
     SwapFamilySpec,
     Vec3,
 )
+from codegen.spec.scenario_tools import RESTARTS as _RESTARTS
+from codegen.spec.scenario_tools import TRIES as _TRIES
+from codegen.spec.scenario_tools import Layout, knob_issues
+from codegen.spec.scenario_tools import Rng as _Rng
+from codegen.spec.scenario_tools import apart as _apart
+from codegen.spec.scenario_tools import area_capacity as _area_capacity
+from codegen.spec.scenario_tools import check_knobs as _check
+from codegen.spec.scenario_tools import clear_of as _clear_of
+from codegen.spec.scenario_tools import cylinder_count as _cylinder_count
+from codegen.spec.scenario_tools import g as _g
+from codegen.spec.scenario_tools import make_layout as _layout
+from codegen.spec.scenario_tools import mm as _mm
+from codegen.spec.scenario_tools import plural as _plural
+from codegen.spec.scenario_tools import random_points as _random_points
+from codegen.spec.world_families import intruder_layout, track_layout
 
 __all__ = [
     "FAMILIES",
@@ -56,153 +70,9 @@ __all__ = [
     "parse_family",
 ]
 
-FAMILIES = ("random", "swap")
+FAMILIES = ("random", "swap", "intruder", "track")
 #: The shipped scenario files (``--scenario NAME``).
 SHIPPED_SCENARIOS = SHIPPED_PROBLEMS / "scenarios"
-
-_TRIES = 400  # draws per point or cylinder before a layout attempt is abandoned
-_RESTARTS = 25  # layout attempts before giving up
-_SETTLE_S, _S_PER_M = 6.0, 1.0  # automatic duration: 6 s + 1 s per metre of the longest leg
-_RANGES = {  # the [min, max] knobs of each family
-    "random": ("x", "y", "altitude", "cylinders", "cylinder_radius", "cylinder_height"),
-    "swap": (
-        "radius",
-        "altitude",
-        "cylinders",
-        "cylinder_radius",
-        "cylinder_height",
-        "cylinder_offset",
-    ),
-}
-
-
-@dataclass(frozen=True)
-class Layout:
-    """What a family generates: the rest of the scenario comes from the problem."""
-
-    start: Positions
-    targets: Positions  # the one reference, from t = 0
-    cylinders: tuple[Cylinder, ...]
-    duration: float
-    description: str
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-class _Rng:
-    """Uniform draws from random.Random's stable ``random()`` only (no version-dependent calls)."""
-
-    def __init__(self, family: str, seed: int):
-        self._r = random.Random(f"cnmpc-gen/{family}:{seed}")
-
-    def uniform(self, lo: float, hi: float) -> float:
-        return lo + (hi - lo) * self._r.random()
-
-    def integer(self, lo: int, hi: int) -> int:
-        """Uniform in lo..hi inclusive."""
-        return min(hi, lo + int(self._r.random() * (hi - lo + 1)))
-
-    def coin(self) -> bool:
-        return self.integer(0, 1) == 1
-
-    def shuffled(self, items: Sequence[Any]) -> list[Any]:
-        out = list(items)
-        for i in range(len(out) - 1, 0, -1):  # Fisher-Yates
-            j = self.integer(0, i)
-            out[i], out[j] = out[j], out[i]
-        return out
-
-
-def _mm(v: float) -> float:
-    """Rounded to the millimetre (and -0.0 made 0.0)."""
-    return round(v, 3) + 0.0
-
-
-def _g(v: float) -> str:
-    return f"{v:g}"
-
-
-def _auto_duration(knob: float | None, leg: float) -> float:
-    if knob is not None:
-        return float(knob)
-    return math.ceil((_SETTLE_S + _S_PER_M * leg) * 2.0) / 2.0
-
-
-def _clear_of(p: Sequence[float], cylinders: Sequence[Cylinder], clearance: float) -> bool:
-    return all(
-        math.hypot(p[0] - c.center[0], p[1] - c.center[1]) >= c.radius + clearance
-        for c in cylinders
-    )
-
-
-def _apart(p: Sequence[float], others: Sequence[Sequence[float]], spacing: float) -> bool:
-    return all(math.hypot(p[0] - q[0], p[1] - q[1]) >= spacing for q in others)
-
-
-def _cylinder_count(rng: _Rng, counts: Sequence[int], capacity: int) -> int:
-    lo, hi = min(counts[0], capacity), min(counts[1], capacity)
-    return rng.integer(lo, hi)
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" + ("" if n == 1 else "s")
-
-
-def _radii_text(cylinders: Sequence[Cylinder]) -> str:
-    if not cylinders:
-        return "no cylinders"
-    radii = ", ".join(_g(c.radius) for c in cylinders)
-    return f"{_plural(len(cylinders), 'cylinder')} (r {radii} m)"
-
-
-def _layout(
-    start: Positions,
-    targets: Positions,
-    cylinders: Sequence[Cylinder],
-    duration: float | None,
-    leg: float,
-    what: str,
-    *notes: str,
-) -> Layout:
-    """The layout, its duration the knob's or enough for the longest ``leg``; its description
-    says what it is, its cylinders, the ``notes`` and the duration."""
-    seconds = _auto_duration(duration, leg)
-    text = "; ".join([what, _radii_text(cylinders), *notes, f"{_g(seconds)} s"])
-    return Layout(start, targets, tuple(cylinders), seconds, text)
-
-
-def knob_issues(family: str, knobs: Mapping[str, Any]) -> list[tuple[str, str]]:
-    """Problems of a family's knobs alone, as (knob name, message): every [min, max] ordered."""
-    out = []
-    for key in _RANGES[family]:
-        v = knobs.get(key)
-        if v is not None and v[0] > v[1]:
-            out.append((key, f"must be [min, max] with min <= max, got [{_g(v[0])}, {_g(v[1])}]"))
-    return out
-
-
-def _check(
-    family: str, knobs: RandomFamilySpec | SwapFamilySpec, sep: SeparationSpec, obs: ObstaclesSpec
-) -> None:
-    """Raise ScenarioError for knobs that cannot work with this problem."""
-    where = f"generator.{family}"
-    for key, msg in knob_issues(family, knobs.to_dict()):
-        raise ScenarioError(f"{where}.{key}", msg)
-    if knobs.spacing < sep.planning_radius:
-        raise ScenarioError(
-            f"{where}.spacing",
-            f"{_g(knobs.spacing)} m is below the separation "
-            f"planning radius {_g(sep.planning_radius)} m (separation.r_safety "
-            "+ separation.margin): agents would start in violation",
-        )
-    if knobs.clearance < obs.margin:
-        raise ScenarioError(
-            f"{where}.clearance",
-            f"{_g(knobs.clearance)} m is below "
-            f"obstacles.margin {_g(obs.margin)} m: agents would start inside "
-            "a planned cylinder",
-        )
 
 
 # --------------------------------------------------------------------------- random
@@ -214,10 +84,8 @@ def _random_layout(
     _check("random", k, sep, obs)
     rng = _Rng("random", seed)
     (x0, x1), (y0, y1), (a0, a1) = k.x, k.y, k.altitude
-    width, depth, s = x1 - x0, y1 - y0, k.spacing
-    # Discs of radius s/2 around the points are disjoint and lie in the area grown by s/2:
-    # hexagonal packing bounds how many fit.
-    most = math.floor((width + s) * (depth + s) / (s * s * math.sqrt(3) / 2))
+    s = k.spacing
+    most = _area_capacity(k)
     area = f"x [{_g(x0)}, {_g(x1)}] m, y [{_g(y0)}, {_g(y1)}] m"
     if agents > most:
         raise ScenarioError(
@@ -227,13 +95,6 @@ def _random_layout(
             "x / y or lower spacing",
         )
     z_mid = _mm((a0 + a1) / 2)
-
-    def point(placed: list[Vec3], cyls: list[Cylinder]) -> Vec3 | None:
-        for _ in range(_TRIES):
-            p = (_mm(rng.uniform(x0, x1)), _mm(rng.uniform(y0, y1)), _mm(rng.uniform(a0, a1)))
-            if _apart(p, placed, s) and _clear_of(p, cyls, k.clearance):
-                return p
-        return None
 
     def cylinder(cyls: list[Cylinder]) -> Cylinder | None:
         for _ in range(_TRIES):
@@ -258,16 +119,9 @@ def _random_layout(
             cyls.append(c)
         if len(cyls) < n_cyl:
             continue
-        sets: list[list[Vec3]] = []
-        for _set in ("start", "target"):
-            placed: list[Vec3] = []
-            while len(placed) < agents and (p := point(placed, cyls)) is not None:
-                placed.append(p)
-            if len(placed) < agents:
-                break
-            sets.append(placed)
-        if len(sets) == 2:
-            start, targets = tuple(sets[0]), tuple(sets[1])
+        points = _random_points(rng, k, agents, cyls)
+        if points is not None:
+            start, targets = points
             leg = max(math.dist(a, b) for a, b in zip(start, targets, strict=True))
             what = (
                 f"random:{seed}: {_plural(agents, 'agent')} between random points in "
@@ -395,7 +249,12 @@ def _swap_cylinders(
     return cyls
 
 
-_LAYOUTS: dict[str, Any] = {"random": _random_layout, "swap": _swap_layout}
+_LAYOUTS: dict[str, Any] = {
+    "random": lambda gen, *a: _random_layout(gen.seed, gen.random, *a),
+    "swap": lambda gen, *a: _swap_layout(gen.seed, gen.swap, *a),
+    "intruder": lambda gen, *a: intruder_layout(gen.seed, gen.intruder, gen.random, *a),
+    "track": lambda gen, *a: track_layout(gen.seed, gen.track, *a),
+}
 
 
 # --------------------------------------------------------------------------- public API
@@ -412,8 +271,7 @@ def layout(
         )
     if agents < 1:
         raise ScenarioError("generator", f"needs at least one agent, got {agents}")
-    knobs = gen.random if gen.family == "random" else gen.swap
-    return _LAYOUTS[gen.family](gen.seed, knobs, agents, separation, obstacles)
+    return _LAYOUTS[gen.family](gen, agents, separation, obstacles)
 
 
 def generate(family: str, seed: int, spec: ProblemSpec) -> ScenarioSpec:
@@ -426,7 +284,7 @@ def generate(family: str, seed: int, spec: ProblemSpec) -> ScenarioSpec:
         )
     base = spec.scenario
     knobs = base.generator if base is not None and base.generator is not None else GeneratorSpec()
-    gen = GeneratorSpec(family, seed, knobs.random, knobs.swap)
+    gen = GeneratorSpec(family, seed, knobs.random, knobs.swap, knobs.intruder, knobs.track)
     lay = layout(gen, spec.agents, spec.separation, spec.obstacles)
     kept: dict[str, Any] = (
         {}
@@ -440,6 +298,7 @@ def generate(family: str, seed: int, spec: ProblemSpec) -> ScenarioSpec:
         obstacles=lay.cylinders,
         generator=gen,
         description=lay.description,
+        trajectories=lay.trajectories,
         **kept,
     )
 

@@ -128,12 +128,14 @@ def _generate(values: dict[str, Any], entries: dict[str, Node], path: str, ctx: 
         keys = e.key.split(".")
         ctx.add(_node_at(entries["generator"], keys[1:]), f"{path}.{e.key}", e.message)
         return False
-    made = {
+    made: dict[str, Any] = {
         "duration": lay.duration,
         "start": lay.start,
         "references": (ReferenceChange(0.0, lay.targets),),
         "obstacles": lay.cylinders,
     }
+    if lay.trajectories:
+        made["trajectories"] = lay.trajectories
     ok = True
     for key, value in made.items():
         if key not in entries:
@@ -182,4 +184,6 @@ CHECKS: dict[str, Check] = {
     "scenario": _check_scenario,
     "scenario.generator.random": _check_family,
     "scenario.generator.swap": _check_family,
+    "scenario.generator.intruder": _check_family,
+    "scenario.generator.track": _check_family,
 }

@@ -34,6 +34,7 @@ from codegen.spec.models import (
     GeneratorSpec,
     HorizonSpec,
     InputsSpec,
+    IntruderFamilySpec,
     ModelSpec,
     NoiseSpec,
     ObstaclesSpec,
@@ -47,6 +48,7 @@ from codegen.spec.models import (
     ServerSpec,
     SolverSpec,
     SwapFamilySpec,
+    TrackFamilySpec,
     TrajectorySpec,
     WeightsSpec,
     WindSpec,
@@ -312,8 +314,8 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     ),
     "scenario.generator.family": Leaf(
         Nullable(Choice(*_families.FAMILIES)),
-        "`random` or `swap`: generate the scenario (then leave "
-        "start, references, obstacles and duration out); null: "
+        "`random`, `swap`, `intruder` or `track`: generate the scenario (then leave "
+        "start, references, obstacles, duration and, for `track`, trajectories out); null: "
         "the knobs below only serve `--scenario FAMILY:SEED`.",
     ),
     "scenario.generator.seed": Leaf(
@@ -396,6 +398,62 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     ),
     "scenario.generator.swap.duration": Leaf(
         Nullable(F_POS), "Simulated time, s; null: 6 s + 1 s per metre of the diameter."
+    ),
+    "scenario.generator.intruder": Section(
+        IntruderFamilySpec,
+        "Knobs of `intruder:SEED`: the starts and targets of `random` (its x, y, altitude,"
+        " spacing and clearance) with moving cylinders crossing the agents' routes.",
+    ),
+    "scenario.generator.intruder.cylinders": Leaf(
+        _COUNTS, "Number of moving cylinders [min, max], clipped to obstacles.capacity."
+    ),
+    "scenario.generator.intruder.cylinder_radius": Leaf(_SIZES, "Cylinder radius range, m."),
+    "scenario.generator.intruder.cylinder_height": Leaf(
+        _SIZES, "Cylinder height range, m; centred on the middle of the random band."
+    ),
+    "scenario.generator.intruder.speed": Leaf(
+        _SIZES, "Cylinder speed range [min, max], m/s (constant velocity across a route)."
+    ),
+    "scenario.generator.intruder.start_distance": Leaf(
+        F_NONNEG,
+        "Least horizontal distance of every cylinder surface from every start at t = 0, m.",
+    ),
+    "scenario.generator.intruder.motion": Leaf(
+        Choice("constant", "random_turn"),
+        "The cylinders' true motion (scenario.obstacles[].motion): `constant` velocity, or"
+        " `random_turn` (heading a seeded random walk).",
+    ),
+    "scenario.generator.intruder.turn_rate": Leaf(
+        F_NONNEG, "random_turn: std of the heading's random walk, rad per sqrt(s)."
+    ),
+    "scenario.generator.intruder.duration": Leaf(
+        Nullable(F_POS),
+        "Simulated time, s; null: 6 s + 1 s per metre of the longest start-target leg.",
+    ),
+    "scenario.generator.track": Section(
+        TrackFamilySpec,
+        "Knobs of `track:SEED`: every agent on a circle or figure-eight trajectory, the"
+        " paths crossing.",
+    ),
+    "scenario.generator.track.x": Leaf(_RANGE, "x range [min, max] of the paths' centres, m."),
+    "scenario.generator.track.y": Leaf(_RANGE, "y range [min, max] of the paths' centres, m."),
+    "scenario.generator.track.altitude": Leaf(
+        _BAND, "Altitude band [min, max] of the paths (each flown level), m."
+    ),
+    "scenario.generator.track.radius": Leaf(_SIZES, "Path radius range, m."),
+    "scenario.generator.track.speed": Leaf(
+        _SIZES, "Speed range along the path, m/s (figure-eight: radius times angular rate)."
+    ),
+    "scenario.generator.track.figure_eight": Leaf(
+        Float(ge=0, le=1), "Share of figure-eights (drawn per agent; the others are circles)."
+    ),
+    "scenario.generator.track.spacing": Leaf(
+        F_POS,
+        "Least horizontal distance between two starts (the trajectories' t = 0 points; at"
+        " least the separation planning radius), m.",
+    ),
+    "scenario.generator.track.duration": Leaf(
+        Nullable(F_POS), "Simulated time, s; null: 2 s + the longest lap, at most 22 s."
     ),
     "scenario.description": Leaf(
         Nullable(Str()), "One line for logs and reports; null: none, or the generator's."
