@@ -24,6 +24,7 @@ import numpy as np
 
 from codegen.backend.manifest import MANIFEST_NAME
 from codegen.experiments.campaign.matrix import Flight
+from codegen.experiments.campaign.world import world_figures
 from codegen.report.summary import summarize
 from codegen.runtime.client import CONVERGED_UNREACHABLE, INFEASIBLE, is_usable, read_manifest
 from codegen.sim.controllers import open_controller
@@ -95,36 +96,20 @@ class FlightResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _num(v: Any) -> float:
-    return float("nan") if v is None else float(v)
-
-
 def figures(log: SimLog, spec: Any) -> dict[str, Any]:
-    """The row's figures of merit, from the log alone (NumPy)."""
+    """The row's figures of merit, from the log alone (NumPy): the solver's from the summary,
+    safety and tracking from :func:`codegen.experiments.campaign.world.world_figures`."""
     s = summarize(log, spec)
-    sep, obs, sol = s["separation"], s["obstacles"], s["solver"]
+    sol = s["solver"]
     status = np.asarray(log.exit_status, dtype=object)
     k = max(len(status), 1)
     recovered = getattr(log, "recovered", None)
     # The solves' work (machine-independent); None for controllers that do not report it.
     grads = None if log.grad_evaluations is None else np.asarray(log.grad_evaluations, float)
-    tail_mean = [a["mean_error_last_2s_m"] for a in s["tracking"]]
-    tail_max = [a["max_error_last_2s_m"] for a in s["tracking"]]
-    min_sep = _num(sep["min_distance_m"])
-    min_clr = _num(obs["min_clearance_m"])
-    margin = min(
-        min_sep - spec.separation.r_safety if np.isfinite(min_sep) else np.inf,
-        min_clr if np.isfinite(min_clr) else np.inf,
-    )
     return {
         "steps": log.steps,
-        "min_separation_m": min_sep,
-        "max_separation_violation_m": float(sep["shortfall_m"]),
-        "min_obstacle_clearance_m": min_clr,
-        "max_obstacle_penetration_m": float(obs["max_penetration_m"]),
-        "safety_margin_m": float(margin) if np.isfinite(margin) else float("nan"),
-        "tail_error_mean_m": float(np.mean(tail_mean)) if tail_mean else float("nan"),
-        "tail_error_max_m": float(np.max(tail_max)) if tail_max else float("nan"),
+        # active agents only, obstacles at their true positions, trajectory points (world.py)
+        **world_figures(log, spec),
         "solve_ms_mean": sol["mean_ms"],
         "solve_ms_p99": sol["p99_ms"],
         "solve_ms_max": sol["max_ms"],
