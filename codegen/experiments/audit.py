@@ -18,6 +18,11 @@ one violates the sets less than IPOPT's, the verdict takes it (and the step is c
 ``exact_beaten``). The report crosses the flight's exit statuses with that verdict and gives,
 per verdict, the share of steps whose status agrees with it (:data:`AGREES`: ``Converged`` on a
 feasible OCP; ``Infeasible`` or ``ConvergedUnreachable`` on an infeasible one).
+In a changing world the parameters are each step's as sent (:meth:`SimLog.parameters`:
+moving obstacles with their velocities, inactive flags, trajectory windows), so the exact
+plan sees what the controller saw; the flight's own plan is judged as the OCP predicts
+(obstacles advanced at their velocities, inactive agents left out), and the warm start
+drops an agent's inputs (hover) when it leaves or joins.
 Adaptive margins (``separation.recovery``) plan per pair with sets IPOPT does not model:
 refused. :func:`audit_runs` audits several run folders and pools their steps, showing progress
 through callbacks only.
@@ -43,6 +48,7 @@ from codegen.spec.layout import Layout
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 from codegen.verify.ipopt import IpoptReference
+from codegen.verify.ipopt_controller import hover_agents, inactive_flags
 from codegen.verify.metrics import plan_violations
 
 __all__ = [
@@ -103,10 +109,24 @@ class AuditStep:
     exact_beaten: bool = False
 
 
-def _position_violations(xs: np.ndarray, obstacles: np.ndarray, ref: IpoptReference) -> np.ndarray:
-    """Per state of xs (N, Na, 3): the deepest pair or point inside a planning cylinder, as
-    the distance it must move to leave it (radial or vertical, whichever is shorter)."""
-    return metrics.position_depths(xs, obstacles, ref).max(axis=1, initial=0.0)
+def _position_violations(
+    xs: np.ndarray, p: np.ndarray, lay: Layout, ts: float, ref: IpoptReference
+) -> np.ndarray:
+    """Per state j = 1..N of a plan's positions xs (N, Na, 3) sent with parameter p: the
+    deepest pair or point inside a planning cylinder, as the distance it must move to leave
+    it (radial or vertical, whichever is shorter). As the OCP predicts them: the active
+    agents only, obstacle s at (ox + vx j ts, oy + vy j ts) (p's obstacle_velocity)."""
+    blocks = lay.unpack_p(p)
+    xs = np.asarray(xs, float)[:, ~inactive_flags(lay, p)]
+    ob, vel = blocks["obstacles"], blocks["obstacle_velocity"]
+    if not np.any(vel):
+        return metrics.position_depths(xs, ob, ref).max(axis=1, initial=0.0)
+    out = np.zeros(len(xs))
+    for j in range(len(xs)):
+        rows = ob.copy()
+        rows[:, :2] += vel * (j + 1) * ts
+        out[j] = metrics.position_depths(xs[j : j + 1], rows, ref).max(initial=0.0)
+    return out
 
 
 def find_runs(paths: Sequence[str | Path]) -> list[Path]:
@@ -165,11 +185,17 @@ def audit_log(
     ref = IpoptReference(spec, tol=1e-6)
     ps = log.parameters(lay)
     na, n = spec.agents, spec.horizon.N
-    z = np.tile(np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max), n * na)
+    hover = np.clip(spec.u_ref, spec.inputs.min, spec.inputs.max)
+    z = np.tile(hover, n * na)
     shift = min(every, n) * 3 * na
+    ts = spec.horizon.ts
     out = []
     ks = range(0, log.steps, every)
+    flags = inactive_flags(lay, ps[0]) if ps else np.zeros(na, bool)
     for c, k in enumerate(ks):
+        now = inactive_flags(lay, ps[k])
+        z = hover_agents(z, lay, now != flags, hover)  # an agent that left or joined: hover
+        flags = now
         r = ref.solve(ps[k], z)
         per_j, rate = plan_violations(spec, ref, ps[k], r.z)
         exact = max(float(per_j.max(initial=0.0)), rate)
@@ -177,7 +203,7 @@ def audit_log(
         own = float("nan")
         if log.predictions is not None and np.all(np.isfinite(log.predictions[k])):
             own = float(
-                _position_violations(log.predictions[k], log.obstacles, ref).max(initial=0.0)
+                _position_violations(log.predictions[k], ps[k], lay, ts, ref).max(initial=0.0)
             )
         # Only positions are logged: compare those, and keep the exact plan's rate excess.
         beaten = bool(np.isfinite(own) and own < float(per_j.max(initial=0.0)) - _BEATEN)

@@ -5,7 +5,9 @@
 slacks), so ``Solver(IpoptTransport(spec), manifest=t.manifest())`` flies the exact optimum
 through the same client, simulator and logs as the crate. It keeps the crate server's warm
 start: without ``initial_guess`` the previous solution shifted by one step (last step
-repeated), the hover guess on the first call and after ``cold_start``.
+repeated), the hover guess on the first call and after ``cold_start``; an agent whose inactive
+flag (p's ``inactive`` block) changed since the last Run starts from hover on every stage
+(its warm start dropped, as the crate does when an agent leaves or joins).
 
 Answer fields are the server's, computed as follows: ``exit_status`` from IPOPT's return status
 (Solve_Succeeded and Solved_To_Acceptable_Level -> Converged, or Infeasible when the plan lies
@@ -54,7 +56,7 @@ from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 from codegen.verify.ipopt import SLACK_WEIGHT, IpoptReference, ReferenceResult
 
-__all__ = ["IpoptTransport", "exit_status"]
+__all__ = ["IpoptTransport", "exit_status", "hover_agents", "inactive_flags"]
 
 _OUT_OF_TIME = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 
@@ -69,6 +71,23 @@ def exit_status(ipopt_status: str, finite: bool, infeasible: bool = False) -> st
     if ipopt_status in _OUT_OF_TIME:
         return NOT_CONVERGED_OUT_OF_TIME
     return NOT_CONVERGED_ITERATIONS
+
+
+def inactive_flags(layout: Layout, p: np.ndarray) -> np.ndarray:
+    """(Na,) bool: the agents p marks inactive (its ``inactive`` block, flag 1)."""
+    return np.asarray(layout.unpack_p(p)["inactive"], float) > 0.5
+
+
+def hover_agents(
+    z: np.ndarray, layout: Layout, agents: np.ndarray, hover: np.ndarray
+) -> np.ndarray:
+    """z with every stage's inputs of the ``agents`` (a (Na,) bool mask) set to ``hover``
+    (3,): the warm start of an agent that left or joined is dropped (docs/model.md)."""
+    if not np.any(agents):
+        return z
+    u = layout.z_to_inputs(z).copy()
+    u[:, agents, :] = hover
+    return layout.inputs_to_z(u)
 
 
 def _vector(name: str, value: Any, length: int, code: int) -> np.ndarray | dict:
@@ -133,6 +152,7 @@ class IpoptTransport:
         u = np.clip(np.asarray(spec.u_ref, float), spec.inputs.min, spec.inputs.max)
         self._cold = np.tile(u, self.layout.n_z // NU)
         self._previous: np.ndarray | None = None
+        self._flags: np.ndarray | None = None  #: the inactive flags of the last Run
         self.last: ReferenceResult | None = None  #: IPOPT's result of the last Run
         self._lock = threading.Lock()
         self._closed = False
@@ -200,6 +220,7 @@ class IpoptTransport:
         p = _vector("parameter", run["parameter"], lay.n_p, ERR_PARAMETER)
         if isinstance(p, dict):
             return p
+        flags = inactive_flags(lay, p)
         guess, cold = run.get("initial_guess"), run.get("cold_start")
         if cold is not None and not isinstance(cold, bool):
             return error_answer(ERR_INVALID_ARGUMENT, '"cold_start" must be a boolean or null')
@@ -218,6 +239,8 @@ class IpoptTransport:
             k = lay.agents * NU
             guess = np.concatenate([self._previous[k:], self._previous[-k:]])
             source = "warm"
+            if self._flags is not None:  # an agent that left or joined starts from hover
+                guess = hover_agents(guess, lay, flags != self._flags, self._cold[:NU])
         if run.get("initial_lagrange_multipliers") is not None:
             y = _vector(
                 "initial_lagrange_multipliers",
@@ -235,6 +258,7 @@ class IpoptTransport:
                 ERR_INVALID_ARGUMENT, '"initial_penalty" must be a finite number > 0 or null'
             )
         res = self.last = self.reference.solve(p, guess)
+        self._flags = flags
         finite = bool(np.all(np.isfinite(res.z)))
         z = (
             res.z
