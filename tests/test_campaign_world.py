@@ -142,3 +142,32 @@ def test_refused_joins_counted():
     log = _log()
     log.refused_joins = [{"t": 1.0, "agent": 2}]  # type: ignore[attr-defined]
     assert world_figures(log, log.spec())["refused_joins"] == 1
+
+
+# --------------------------------------------------------------------------- a campaign
+
+
+def test_campaign_over_intruder_and_track_seeds(crates, tmp_path):
+    """intruder:0-1,track:0-1 expand and fly like the other families (the crate of
+    test_campaign's flights: random.yaml, Na 3), one row per flight in the Parquet table."""
+    from click.testing import CliRunner
+
+    from cli import main
+
+    out = tmp_path / "world"
+    args = ["campaign", str(PROBLEMS / "random.yaml"), "--out", str(out)]
+    args += ["--scenarios", "intruder:0-1,track:0-1", "--agents", "3", "--steps", "6"]
+    args += ["--workers", "1", "--crates", str(crates.root / "campaign"), "--worst", "4"]
+    res = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    rows = {r["scenario"]: r for r in results.read_rows(out)}
+    assert sorted(rows) == ["intruder:0", "intruder:1", "track:0", "track:1"]
+    for name, r in rows.items():
+        assert r["status"] == "ok" and r["steps"] == 6, (name, r["error"])
+        assert r["active_agents_min"] == 3 and r["refused_joins"] == 0
+        log = SimLog.load(out / results.LOGS / r["flight_id"])
+        assert r["min_separation_m"] == world_figures(log, log.spec())["min_separation_m"]
+        sc = log.spec().scenario
+        assert sc.generator.name == name
+        assert bool(sc.trajectories) == name.startswith("track")
+        assert any(c.moving for c in sc.obstacles) == name.startswith("intruder")
