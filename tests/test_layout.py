@@ -19,7 +19,7 @@ def test_sizes_follow_the_model_doc():
     disturbance block, 3 Na, after the obstacles) and the pair order."""
     lay = Layout(agents=4, horizon=30, capacity=2)
     assert lay.n_z == 3 * 30 * 4
-    assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5 + 4 * 3
+    assert lay.n_p == 4 * 8 + 4 * 3 + 4 * 8 + 2 * 5 + 4 * 3 + 2 * 2 + 4
     assert lay.n_f == 30 * 4 * 2 + 30 * 6 + 4 * 30 * 4
     assert [b.name for b in lay.p_blocks] == [
         "x0",
@@ -27,8 +27,15 @@ def test_sizes_follow_the_model_doc():
         "x_ref",
         "obstacles",
         "disturbance",
+        "obstacle_velocity",
+        "inactive",
     ]
-    assert [b.offset for b in lay.p_blocks] == [0, 32, 44, 76, 86]
+    assert [b.offset for b in lay.p_blocks] == [0, 32, 44, 76, 86, 98, 102]
+    # A trajectory build appends the window of (N + 1) Na reference states.
+    traj = Layout(agents=4, horizon=30, capacity=2, trajectory=True)
+    assert traj.p_blocks[:-1] == lay.p_blocks
+    assert traj.p_blocks[-1].name == "reference_trajectory"
+    assert traj.p_blocks[-1].offset == lay.n_p and traj.n_p == lay.n_p + 31 * 4 * 8
     assert lay.pairs()[:3] == [(0, 1), (0, 2), (0, 3)]
 
 
@@ -87,3 +94,39 @@ def test_rendered_sizes_are_the_layouts(tmp_path):
     other = {"NX": 9, "NU": 4, "NO": 6, "ND": 2}
     render_tree("crate", tmp_path / "other", {**view, **{k.lower(): v for k, v in other.items()}})
     assert rendered_sizes(tmp_path / "other") == (other, other, 4)
+
+
+def test_pack_the_changing_world_blocks():
+    """Velocities (as a block or as 7-value rows), inactive flags and the window land in their
+    blocks; zeros by default; bad values and shapes are refused naming the argument."""
+    lay = Layout(agents=2, horizon=3, capacity=2, trajectory=True)
+    x0, up, xr = np.ones((2, NX)), np.ones((2, NU)), np.ones((2, NX))
+    plain = lay.unpack_p(lay.pack_p(x0, up, xr, [[1, 2, 1, 0.5, 4]]))
+    assert np.all(plain["obstacle_velocity"] == 0) and np.all(plain["inactive"] == 0)
+    assert np.all(plain["reference_trajectory"] == 0)
+    rows7 = lay.unpack_p(lay.pack_p(x0, up, xr, [[1, 2, 1, 0.5, 4, -1.0, 0.5]]))
+    np.testing.assert_array_equal(rows7["obstacles"][0], [1, 2, 1, 0.5, 4])
+    np.testing.assert_array_equal(rows7["obstacle_velocity"], [[-1.0, 0.5], [0.0, 0.0]])
+    window = np.arange(4 * 2 * NX, dtype=float).reshape(4, 2, NX)
+    named = lay.unpack_p(
+        lay.pack_p(
+            x0,
+            up,
+            xr,
+            [[1, 2, 1, 0.5, 4]],
+            obstacle_velocity=[[-1.0, 0.5]],
+            inactive=[0, 1],
+            reference_trajectory=window,
+        )
+    )
+    np.testing.assert_array_equal(named["obstacle_velocity"], rows7["obstacle_velocity"])
+    np.testing.assert_array_equal(named["inactive"], [0, 1])
+    np.testing.assert_array_equal(named["reference_trajectory"], window)
+    with pytest.raises(ValueError, match="inactive"):
+        lay.pack_p(x0, up, xr, inactive=[0, 2])
+    with pytest.raises(ValueError, match="reference_trajectory"):
+        lay.pack_p(x0, up, xr, reference_trajectory=window[:-1])
+    with pytest.raises(ValueError, match="given twice"):
+        lay.pack_p(x0, up, xr, [[1, 2, 1, 0.5, 4, 1, 1]], obstacle_velocity=[[1, 1]])
+    with pytest.raises(ValueError, match="no reference_trajectory"):
+        Layout(2, 3, 2).pack_p(x0, up, xr, reference_trajectory=window)
