@@ -377,7 +377,9 @@ pub mod params {
 
     /// Write x0 (NA x NX), u_prev (NA x NU), x_ref (NA x NX), obstacle rows (at most M,
     /// each ox, oy, oz, r, l; missing rows are inactive) and the disturbance estimate
-    /// (NA x ND; `None`: zeros) into `p` (length NP).
+    /// (NA x ND; `None`: zeros) into `p` (length NP). Every later block gets zeros: still
+    /// obstacles, every agent active, a zero reference window; write velocities, inactive
+    /// flags or the window at [`P_OBSVEL`], [`P_INACTIVE`] and [`P_TRAJ`] afterwards.
     /// Returns false (and leaves `p` unchanged) when a length is wrong.
     pub fn assemble(
         p: &mut [f64],
@@ -406,6 +408,7 @@ pub mod params {
         p[P_UPREV..P_UPREV + NA * NU].copy_from_slice(u_prev);
         p[P_XREF..P_XREF + NA * NX].copy_from_slice(x_ref);
         p[P_OBS..P_OBS + M * NO].iter_mut().for_each(|v| *v = 0.0);
+        p[P_OBSVEL..].iter_mut().for_each(|v| *v = 0.0);
         for (s, row) in obstacles.iter().enumerate() {
             p[P_OBS + s * NO..P_OBS + (s + 1) * NO].copy_from_slice(row);
         }
