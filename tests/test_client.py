@@ -586,7 +586,8 @@ def test_sizes_come_from_the_manifest_layout():
         s.pack_parameter(np.zeros((4, 9)), np.zeros((4, 4)), np.zeros((4, 9)), [[0.0] * 5])
     with pytest.raises(ValueError, match=r"x0: expected shape \(4, 9\)"):
         s.pack_parameter(np.zeros((4, 8)), np.zeros((4, 4)), np.zeros((4, 9)))
-    del data["layout"]["p"][-1]  # a build without the disturbance block
+    # a build without the disturbance block
+    data["layout"]["p"] = [b for b in data["layout"]["p"] if b["name"] != "disturbance"]
     assert C.Dimensions.from_manifest(data).nd is None
 
 

@@ -80,7 +80,10 @@ def server_command(
 class Dimensions:
     """Sizes and parameter offsets of one build, from its manifest: the counts and offsets at
     its top level, the values per row from the shapes of the parameter blocks in `layout`
-    (x0 (Na, nx), u_prev (Na, nu), obstacles (M, no), disturbance (Na, nd))."""
+    (x0 (Na, nx), u_prev (Na, nu), obstacles (M, no), disturbance (Na, nd), obstacle_velocity
+    (M, nv)); `trajectory`: p has a reference_trajectory block (N+1, Na, nx); `ts` the
+    sampling time (s) and `g` the hover thrust (m/s^2) of the build, None when the manifest
+    does not say."""
 
     agents: int
     horizon: int
@@ -93,12 +96,17 @@ class Dimensions:
     nu: int  #: inputs per agent
     no: int  #: values per obstacle row (ox, oy, oz, r, l)
     nd: int | None  #: disturbance values per agent (None: the build has no disturbance block)
+    nv: int | None = None  #: velocity values per obstacle slot (None: no obstacle_velocity block)
+    trajectory: bool = False  #: p ends with a reference window (reference.kind: trajectory)
+    ts: float | None = None  #: sampling time Ts (s)
+    g: float | None = None  #: gravity, the hover thrust (inputs (g, 0, 0))
 
     @classmethod
     def from_manifest(cls, man: Mapping[str, Any]) -> Dimensions:
         blocks = man["layout"]["p"]
         shapes = {b["name"]: b["shape"] for b in blocks}
-        nd = shapes.get("disturbance")
+        nd, nv = shapes.get("disturbance"), shapes.get("obstacle_velocity")
+        g = ((man.get("spec") or {}).get("model") or {}).get("g")
         return cls(
             man["agents"],
             man["horizon"],
@@ -111,4 +119,8 @@ class Dimensions:
             nu=shapes["u_prev"][1],
             no=shapes["obstacles"][1],
             nd=None if nd is None else nd[1],
+            nv=None if nv is None else nv[1],
+            trajectory="reference_trajectory" in shapes,
+            ts=None if man.get("ts") is None else float(man["ts"]),
+            g=None if g is None else float(g),
         )

@@ -4,6 +4,7 @@ flies it while the server is recovered (:class:`ResilientController`)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,15 +27,23 @@ class FallbackPlan:
     :class:`FallbackExhaustedError` naming the step: N steps in a row without a solution, the
     flight cannot continue safely. Steps are the controller's own step numbers (any ints that
     grow by one per control period). `inputs`: values per agent and step (the crate's
-    ``Dimensions.nu``). Holds plain floats: no numpy needed.
+    ``Dimensions.nu``). `hover`: the input of an inactive agent ((g, 0, 0), the crate's
+    answer for it); with it, :meth:`fallback` holds hover for the agents its `inactive` flags
+    mark (an agent that left after the plan was solved), whatever the plan says for them.
+    Holds plain floats: no numpy needed.
     """
 
-    def __init__(self, horizon: int, agents: int, inputs: int):
+    def __init__(
+        self, horizon: int, agents: int, inputs: int, hover: Sequence[float] | None = None
+    ):
         if int(horizon) < 1 or int(agents) < 1 or int(inputs) < 1:
             raise ValueError(
                 f"horizon, agents and inputs must be >= 1, provided {horizon}, {agents}, {inputs}"
             )
         self.horizon, self.agents, self.inputs = int(horizon), int(agents), int(inputs)
+        self.hover = None if hover is None else [float(v) for v in hover]
+        if self.hover is not None and len(self.hover) != self.inputs:
+            raise ValueError(f"hover: expected {self.inputs} values, provided {len(self.hover)}")
         self.z: list[float] | None = None
         self.last_good_step: int | None = None
         self.fallback_steps = 0  # steps flown on the fallback, in all
@@ -63,9 +72,13 @@ class FallbackPlan:
         age = self.age(step)
         return 0 if age is None else max(0, min(self.horizon - age, self.horizon - 1))
 
-    def fallback(self, step: int, cause: BaseException | None = None) -> Any:
-        """Input (Na, 3) of the shifted plan for `step`; counts the step as flown on the
-        fallback. FallbackExhaustedError (chained from `cause`) when the plan has none."""
+    def fallback(
+        self, step: int, cause: BaseException | None = None, inactive: Sequence[float] = ()
+    ) -> Any:
+        """Input (Na, 3) of the shifted plan for `step`, with `hover` for the agents whose
+        flag in `inactive` (Na values, 1: inactive; empty: none) is set; counts the step as
+        flown on the fallback. FallbackExhaustedError (chained from `cause`) when the plan
+        has none."""
         age, z = self.age(step), self.z
         if age is None or z is None or not 1 <= age < self.horizon:
             why = (
@@ -81,7 +94,13 @@ class FallbackPlan:
                 msg += f"; last failure: {cause}"
             raise FallbackExhaustedError(msg, int(step), self.last_good_step, cause) from cause
         self.fallback_steps += 1
-        return self._rows(z[age * self.width : (age + 1) * self.width])
+        u = z[age * self.width : (age + 1) * self.width]
+        if self.hover is not None and any(inactive):
+            u = list(u)
+            for i, flag in enumerate(inactive):
+                if flag:
+                    u[i * self.inputs : (i + 1) * self.inputs] = self.hover
+        return self._rows(u)
 
     def guess(self, step: int) -> Any:
         """z for `step`: the plan shifted to start at `step`, its last input repeated to fill
@@ -147,7 +166,8 @@ class ResilientController:
         d = solver._dims()
         self.multipliers = multipliers  # False: answers without them (Solver.solve_raw)
         self.solver = solver
-        self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents, d.nu)
+        hover = None if d.g is None else [d.g] + [0.0] * (d.nu - 1)
+        self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents, d.nu, hover)
         self.recover, self.recover_timeout = recover, float(recover_timeout)
         self.recoveries = 0  # successful recoveries
         self._next_step = 0
@@ -160,7 +180,8 @@ class ResilientController:
         return self._lost is not None
 
     def solve(self, *terms: Any, step: int | None = None, **named: Any) -> ControlStep:
-        """One step in the problem's terms: x0, u_prev, x_ref, obstacles and disturbance, as
+        """One step in the problem's terms: x0, u_prev, x_ref, obstacles, disturbance and the
+        keywords obstacle_velocity, inactive, reference_trajectory, as
         :meth:`Solver.pack_parameter` takes them."""
         return self.solve_raw(self.solver.pack_parameter(*terms, **named), step)
 
@@ -172,23 +193,36 @@ class ResilientController:
         if self._lost is not None and self.recover:  # without recover: just try again
             recovery = self._recover(k)
             if self._lost is not None:
-                return self._fallback(k, self._lost, None, recovery)
+                return self._fallback(k, self._lost, None, recovery, p)
         guess = self.plan.guess(k) if self._send_guess else None
         try:
             sol = self.solver.solve_raw(p, initial_guess=guess, multipliers=self.multipliers)
         except SolverConnectionError as e:
             self._lost = e
-            out = self._fallback(k, e, None, None)  # raises first when the plan has run out
+            out = self._fallback(k, e, None, None, p)  # raises first when the plan has run out
             return ControlStep(k, out.u0, None, True, out.error, self._recover(k))
         self._send_guess = False
         z = sol.solution
         if len(z) == self.plan.horizon * self.plan.width and all(map(math.isfinite, z)):
             self.plan.accept(z, k)
             return ControlStep(k, sol.u0, sol, False, None, recovery)
-        return self._fallback(k, None, sol, recovery)
+        return self._fallback(k, None, sol, recovery, p)
+
+    def _inactive(self, p: Any) -> list[float]:
+        """The inactive flags of the request's p (empty: the build has no such block)."""
+        d = self.solver.dims
+        if d is None or "inactive" not in d.p_offsets:
+            return []
+        off = d.p_offsets["inactive"]
+        return checked("p", p, (d.n_p,))[1][off : off + d.agents]
 
     def _fallback(
-        self, k: int, error: BaseException | None, sol: Solution | None, recovery: str | None
+        self,
+        k: int,
+        error: BaseException | None,
+        sol: Solution | None,
+        recovery: str | None,
+        p: Any,
     ) -> ControlStep:
         if error is not None:
             why = f"no answer: {error}"
@@ -196,7 +230,7 @@ class ResilientController:
             assert sol is not None  # without an error the step has the solver's answer
             why = f"non-finite solution ({sol.exit_status})"
         cause = error if error is not None else RuntimeError(why)
-        u0 = self.plan.fallback(k, cause)
+        u0 = self.plan.fallback(k, cause, self._inactive(p))
         return ControlStep(k, u0, sol, True, why, recovery)
 
     def _recover(self, k: int) -> str | None:

@@ -12,9 +12,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .arrays import check_finite, check_penalty, checked, flatten, np, reshape, vector
+from .arrays import check_penalty, checked, np, reshape, vector
 from .errors import ServerStartError, SolverConnectionError, SolverError
 from .manifest import Dimensions, read_manifest
+from .parameter import pack
 from .process import ServerProcess
 from .protocol import RunAnswer, run_answer_bytes
 from .status import CONVERGED, is_usable
@@ -268,12 +269,37 @@ class Solver:
         self._call({"Kill": next(self._ids)}, expect_answer=False)
 
     def pack_parameter(
-        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any = None, disturbance: Any = None
+        self,
+        x0: Any,
+        u_prev: Any,
+        x_ref: Any,
+        obstacles: Any = None,
+        disturbance: Any = None,
+        *,
+        obstacle_velocity: Any = None,
+        inactive: Any = None,
+        reference_trajectory: Any = None,
     ) -> Any:
         """p from x0 (Na, 8), u_prev (Na, 3), x_ref (Na, 8) or (Na, 3), up to M obstacle
-        rows (ox, oy, oz, r, l) and the disturbance estimate (Na, 3) of an observer (None:
-        zeros); ValueError naming the argument on a bad shape or value."""
-        return vector(self._pack(x0, u_prev, x_ref, obstacles, disturbance))
+        rows (ox, oy, oz, r, l) or (ox, oy, oz, r, l, vx, vy), the disturbance estimate
+        (Na, 3) of an observer (None: zeros), up to M obstacle velocity rows (vx, vy; None:
+        still; not with 7-value rows), the inactive flags (Na values 0/1 or bools; None: all
+        active) and, in a trajectory build, the reference window (N+1, Na, 8) or positions
+        (N+1, Na, 3) (velocities by central differences over Ts; None: zeros; x_ref may then
+        be None: row N is sent). ValueError naming the argument on a bad shape or value."""
+        return vector(
+            pack(
+                self._dims(),
+                x0,
+                u_prev,
+                x_ref,
+                obstacles,
+                disturbance,
+                obstacle_velocity=obstacle_velocity,
+                inactive=inactive,
+                reference_trajectory=reference_trajectory,
+            )
+        )
 
     def solve(
         self,
@@ -283,6 +309,9 @@ class Solver:
         obstacles: Any = None,
         *,
         disturbance: Any = None,
+        obstacle_velocity: Any = None,
+        inactive: Any = None,
+        reference_trajectory: Any = None,
         initial_guess: Any = None,
         cold_start: bool = False,
         initial_lagrange_multipliers: Any = None,
@@ -299,7 +328,17 @@ class Solver:
         and the server carries them for its warm start anyway.
         """
         d = self._dims()
-        p = self._pack(x0, u_prev, x_ref, obstacles, disturbance)
+        p = pack(
+            d,
+            x0,
+            u_prev,
+            x_ref,
+            obstacles,
+            disturbance,
+            obstacle_velocity=obstacle_velocity,
+            inactive=inactive,
+            reference_trajectory=reference_trajectory,
+        )
         guess = None
         if initial_guess is not None:
             shape = (d.horizon, d.agents, d.nu)
@@ -339,60 +378,6 @@ class Solver:
                 "crate_dir= to Solver.connect(), or use solve_raw(p)"
             )
         return self.dims
-
-    def _pack(
-        self, x0: Any, u_prev: Any, x_ref: Any, obstacles: Any, disturbance: Any = None
-    ) -> list[float]:
-        d = self._dims()
-        na, m, nx, no = d.agents, d.capacity, d.nx, d.no
-        extra = sorted(set(d.p_offsets) - {"x0", "u_prev", "x_ref", "obstacles", "disturbance"})
-        if extra:
-            raise RuntimeError(
-                f"parameter blocks {extra} are unknown to this client: use "
-                "solve_raw(p) or the client vendored with the crate"
-            )
-        x0 = checked("x0", x0, (na, nx))[1]
-        u_prev = checked("u_prev", u_prev, (na, d.nu))[1]
-        shp, ref = checked("x_ref", x_ref, (na, nx), (na, 3))
-        if shp == (na, 3):
-            ref = [v for i in range(na) for v in ref[3 * i : 3 * i + 3] + [0.0] * (nx - 3)]
-        rows: list[float] = []
-        if obstacles is not None:
-            shp, rows = flatten("obstacles", obstacles)
-            if shp in ((0,), (0, no)):
-                shp, rows = (0, no), []
-            if len(shp) != 2 or shp[1] != no:
-                raise ValueError(
-                    f"obstacles: expected rows of {no} values (ox, oy, oz, r, l), "
-                    f"shape (k, {no}) with k <= {m}, provided {shp}"
-                )
-            if shp[0] > m:
-                raise ValueError(
-                    f"obstacles: {shp[0]} rows provided, the build has room for "
-                    f"{m} (obstacles.capacity)"
-                )
-            check_finite("obstacles", shp, rows)
-            for k in range(shp[0]):
-                r, h = rows[no * k + 3], rows[no * k + 4]
-                if r < 0 or h < 0:
-                    raise ValueError(
-                        f"obstacles[{k}]: radius and height must be >= 0, "
-                        f"provided r = {r!r}, l = {h!r}"
-                    )
-        blocks = [("x0", x0), ("u_prev", u_prev), ("x_ref", ref), ("obstacles", rows)]
-        if disturbance is not None:
-            if d.nd is None:
-                raise ValueError(
-                    "disturbance: this crate's parameter has no disturbance block (built by an "
-                    "older cnmpc-gen): rebuild it"
-                )
-            dist = checked("disturbance", disturbance, (na, d.nd))[1]
-            blocks.append(("disturbance", dist))
-        p = [0.0] * d.n_p
-        for name, vals in blocks:
-            off = d.p_offsets[name]
-            p[off : off + len(vals)] = vals
-        return p
 
     def _solve(
         self,
