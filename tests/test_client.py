@@ -42,6 +42,9 @@ from codegen.spec.layout import Layout  # noqa: E402
 pytest_plugins = ["conftest_server"]
 
 TOKEN = "tok-123"
+#: n_p of the 4-agent formation crate (x0 | u_prev | x_ref | 1 obstacle | disturbance |
+#: obstacle_velocity | inactive).
+NP4 = Layout(4, 30, 1).n_p
 
 
 @pytest.fixture
@@ -166,9 +169,9 @@ def test_typed_input_errors(manifest4, layout4, bad, fragments):
 @pytest.mark.parametrize(
     "p,fragments",
     [
-        (np.zeros(92), ["p", "(93,)", "(92,)"]),
-        (np.zeros((9, 9)), ["p", "(93,)", "(9, 9)"]),
-        ([0.0] * 3 + [float("nan")] + [0.0] * 89, ["p[3]", "nan"]),
+        (np.zeros(NP4 - 1), ["p", f"({NP4},)", f"({NP4 - 1},)"]),
+        (np.zeros((9, 9)), ["p", f"({NP4},)", "(9, 9)"]),
+        ([0.0] * 3 + [float("nan")] + [0.0] * (NP4 - 4), ["p[3]", "nan"]),
         ("abc", ["p", "expected numbers"]),
     ],
 )
@@ -184,7 +187,7 @@ def test_server_errors_raise_solver_error(server, layout4):
     with C.Solver.connect(*server.addr) as s:  # no manifest: lengths are the server's job
         p = parameter(layout4)
         for kwargs, code, text in [
-            (dict(p=p[:5]), 3003, "provided 5, expected 93"),
+            (dict(p=p[:5]), 3003, f"provided 5, expected {NP4}"),
             (dict(p=p, initial_guess=[9.8] * 7), 1600, "initial_guess"),
             (dict(p=p, initial_lagrange_multipliers=[0.0]), 1700, "multipliers"),
             (dict(p=[1e300] + p[1:]), 2000, "failed"),
@@ -532,8 +535,8 @@ def test_a_custom_transport_plugs_into_solver():
 def test_custom_transport_with_manifest_checks_before_sending(manifest4, layout4):
     t = Recorder()
     s = C.Solver(t, manifest=manifest4)
-    with pytest.raises(ValueError, match=r"p: expected shape \(93,\)"):
-        s.solve_raw([0.0] * 92)
+    with pytest.raises(ValueError, match=rf"p: expected shape \({NP4},\)"):
+        s.solve_raw([0.0] * (NP4 - 1))
     assert t.seen == []  # refused before the transport saw anything
     bad = Recorder(dict(OPEN_ANSWER))  # two values in solution, the build has 360
     with pytest.raises(C.SolverConnectionError, match="360"):

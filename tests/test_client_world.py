@@ -13,6 +13,8 @@ import pytest
 from codegen.runtime import client as C
 from codegen.spec.layout import NU, NX, Layout
 
+pytest_plugins = ["conftest_server"]
+
 NA, N, M, TS, G = 3, 6, 2, 0.05, 9.82
 
 
@@ -379,3 +381,153 @@ def test_requests_stay_plain_json():
     p = s.pack_parameter(x0, u_prev, x_ref, inactive=np.array([True, False, True]))
     text = json.dumps({"Run": {"parameter": [float(v) for v in p]}}, allow_nan=False)
     assert "true" not in text
+
+
+# -- a served crate honouring the blocks (crate tier) -----------------------------------------
+def hover_plan(lay: Layout, g: float) -> np.ndarray:
+    return np.tile([g, 0.0, 0.0], (lay.horizon, lay.agents, 1))
+
+
+@pytest.fixture
+def served(server, manifest4):
+    """The 4-agent formation crate's server and a typed client on it."""
+    with C.Solver.connect(*server.addr, manifest=manifest4) as s:
+        yield server, s
+
+
+def test_server_answers_hover_at_once_when_every_agent_is_inactive(served, layout4, manifest4):
+    server, s = served
+    g = manifest4["spec"]["model"]["g"]
+    x0, u_prev, ref, obs = _scene(layout4)
+    sol = s.solve(x0, u_prev, ref, obs, inactive=[True] * layout4.agents)
+    assert sol.usable and sol.num_inner_iterations == 0
+    np.testing.assert_array_equal(sol.inputs, hover_plan(layout4, g))
+    # Back to all active: a real solve again.
+    again = s.solve(x0, u_prev, ref, obs)
+    assert again.usable and again.num_inner_iterations > 0
+    assert not np.array_equal(again.inputs, hover_plan(layout4, g))
+
+
+def test_server_flies_hover_for_the_agent_that_left(served, layout4, manifest4, crate4):
+    """Agent 1 inactive: its whole plan is hover, the others still plan (not hover); the same
+    answer as a cold start of a fresh server on that p (the crate drops its warm start when
+    an agent leaves)."""
+    server, s = served
+    g = manifest4["spec"]["model"]["g"]
+    x0, u_prev, ref, obs = _scene(layout4)
+    s.solve(x0, u_prev, ref, obs)  # a warm start with every agent active
+    flags = [0, 1, 0, 0]
+    left = s.solve(x0, u_prev, ref, obs, obstacle_velocity=[[0.2, 0.0]], inactive=flags)
+    assert left.usable
+    np.testing.assert_array_equal(left.inputs[:, 1], hover_plan(layout4, g)[:, 1])
+    assert not np.array_equal(left.inputs[:, 0], hover_plan(layout4, g)[:, 0])
+    p = layout4.pack_p(
+        x0, u_prev, _expand(ref), obs, obstacle_velocity=[[0.2, 0.0]], inactive=flags
+    )
+    with C.Solver.start(crate4) as fresh:
+        cold = fresh.solve_raw(p, cold_start=True)
+    np.testing.assert_array_equal(left.solution, cold.solution)
+
+
+def test_bad_new_values_sent_raw_get_error_codes_and_the_server_serves_on(served, layout4, crate4):
+    """inactive = 2 (the typed client refuses it; sent raw): 3003, the parameter error.
+    A non-finite velocity cannot be written in JSON: 1000 on TCP (NaN / 1e400 tokens), 3003
+    through the C ABI. Nothing changes the server's state: the next Run is what it would have
+    been without the bad ones."""
+    from conftest_server import Conn
+
+    server, s = served
+    x0, u_prev, ref, obs = _scene(layout4)
+    good = layout4.pack_p(x0, u_prev, _expand(ref), obs)
+    first = s.solve_raw(good)
+    bad = good.copy()
+    bad[layout4.p_block("inactive").offset + 2] = 2.0
+    with pytest.raises(C.SolverError) as exc:
+        s.solve_raw(bad)
+    assert exc.value.code == 3003 and "parameter" in exc.value.message
+    vel = layout4.p_block("obstacle_velocity").offset
+    text = json.dumps({"Run": {"parameter": [float(v) for v in good]}})
+    items = text.split(", ")
+    with Conn(server.addr) as conn:
+        for token in ("NaN", "1e400", "-Infinity"):
+            raw = ", ".join(items[:vel] + [token] + items[vel + 1 :])  # element vel
+            conn.send(raw.encode())
+            answer = json.loads(conn.line())
+            assert answer.get("type") == "Error" and answer["code"] == 1000, answer
+        assert conn.request({"Ping": 5}) == {"Pong": 5}
+    from codegen.runtime import open_solver
+
+    with open_solver("inproc", crate4) as ip:
+        nan = good.copy()
+        nan[vel + 1] = float("nan")
+        answer = ip.transport.request({"Run": {"parameter": nan.tolist()}})
+        assert answer["type"] == "Error" and answer["code"] == 3003, answer
+        assert ip.solve_raw(good).usable  # serving on
+    assert s.ping() > 0
+    second = s.solve_raw(good)  # warm-started from `first`, as if nothing happened
+    assert second.initial_guess_source == "warm"
+    with C.Solver.start(crate4) as ref_server:
+        ref_first = ref_server.solve_raw(good)
+        ref_second = ref_server.solve_raw(good)
+    np.testing.assert_array_equal(first.solution, ref_first.solution)
+    np.testing.assert_array_equal(second.solution, ref_second.solution)
+
+
+def test_resilient_controller_on_a_killed_server_holds_hover_for_the_agent_that_left(
+    crate4, layout4, manifest4
+):
+    g = manifest4["spec"]["model"]["g"]
+    x0, u_prev, ref, obs = _scene(layout4)
+    s = C.Solver.start(crate4)
+    ctl = C.ResilientController(s, recover=False)
+    try:
+        first = ctl.solve(x0, u_prev, ref, obs, step=0)
+        assert not first.recovered
+        s.transport.server.stop()  # the server is gone
+        step = ctl.solve(x0, u_prev, ref, obs, inactive=[0, 0, 0, 1], step=1)
+        assert step.recovered
+        np.testing.assert_array_equal(step.u0[3], [g, 0.0, 0.0])
+        np.testing.assert_array_equal(step.u0[:3], first.solution.inputs[1][:3])
+    finally:
+        s.close()
+
+
+def test_trajectory_crate_takes_a_window_from_positions(crates):
+    """A trajectory build: the typed client's window from positions is numpy.gradient's window
+    sent raw (same answer), and the window matters (a zero window answers differently)."""
+    spec, res = crates(
+        "formation.yaml", ("agents=2", "reference.kind=trajectory", "solver.max_time_ms=null")
+    )
+    with C.Solver.start(res.crate_dir) as s:
+        lay = Layout.from_spec(spec)
+        assert lay.trajectory and s.dims.trajectory and s.dims.ts == spec.horizon.ts
+        x0 = np.zeros((2, NX))
+        x0[:, 1], x0[:, 2] = [-0.25, 0.25], 1.0
+        u_prev = np.tile([spec.model.g, 0.0, 0.0], (2, 1))
+        t = spec.horizon.ts * np.arange(lay.horizon + 1)
+        pos = x0[None, :, :3] + t[:, None, None] * np.array([0.5, 0.0, 0.0])
+        typed = s.solve(x0, u_prev, None, reference_trajectory=pos, cold_start=True)
+        full = np.concatenate(
+            [pos, np.gradient(pos, spec.horizon.ts, axis=0), np.zeros(pos.shape[:2] + (2,))], 2
+        )
+        raw = s.solve_raw(
+            lay.pack_p(x0, u_prev, full[-1], reference_trajectory=full), cold_start=True
+        )
+        np.testing.assert_array_equal(typed.solution, raw.solution)
+        zero = s.solve(x0, u_prev, x0, cold_start=True)  # window of zeros
+        assert typed.usable and not np.array_equal(zero.solution, typed.solution)
+
+
+def _scene(lay: Layout):
+    from conftest_server import hover_inputs, hover_state
+
+    x0 = hover_state(lay)
+    x0[:, 3] = 0.3
+    ref = x0[:, :3] + [2.0, 0.1, 0.0]
+    return x0, hover_inputs(lay), ref, [(1.0, 0.0, 1.0, 0.8, 10.0)]
+
+
+def _expand(ref3):
+    ref = np.zeros((ref3.shape[0], NX))
+    ref[:, :3] = ref3
+    return ref

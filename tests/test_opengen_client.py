@@ -159,3 +159,41 @@ def test_opengen_client_reads_a_real_infeasible_answer(crates, tmp_path):
             assert ref.num_violated >= 1 and ref.max_depth > spec.solver.infeasibility_tolerance
         else:
             assert (ref.num_violated, ref.max_depth) == (0, 0.0)
+
+
+def test_opengen_client_sends_the_world_blocks(crates, tmp_path):
+    """OpEn's client takes p flat: the longer p of a changing world (a moving obstacle, an
+    agent that left) goes through it unchanged, and its answer is the native client's, bit for
+    bit: the inactive agent's plan is hover."""
+    spec, res = crates("formation.yaml", OVERRIDES)
+    lay = Layout.from_spec(spec)
+    sc = spec.scenario
+    x0 = np.zeros((spec.agents, NX))
+    x0[:, :3] = np.asarray(sc.start, float)
+    x_ref = np.zeros((spec.agents, NX))
+    x_ref[:, :3] = np.asarray(sc.references[-1].positions, float)
+    u_prev = np.tile([spec.model.g, 0.0, 0.0], (spec.agents, 1))
+    inactive = np.zeros(spec.agents)
+    inactive[-1] = 1
+    obstacles = [list(c.as_param()) + [-0.3, 0.1] for c in sc.obstacles]
+    p = [float(v) for v in lay.pack_p(x0, u_prev, x_ref, obstacles, inactive=inactive)]
+    assert len(p) == lay.n_p == Manifest.load(res.crate_dir).data["n_p"]
+    a, b = (
+        ServerProcess(res.crate_dir, log_dir=tmp_path),
+        ServerProcess(res.crate_dir, log_dir=tmp_path),
+    )
+    try:
+        resp = OptimizerTcpManager(ip=a.addr[0], port=a.addr[1]).call(p, buffer_len=1 << 16)
+        from codegen.runtime.client import Solver
+
+        with Solver.connect(*b.addr, manifest=Manifest.load(res.crate_dir)) as s:
+            native = s.solve(x0, u_prev, x_ref, obstacles, inactive=inactive.astype(bool))
+    finally:
+        a.stop()
+        b.stop()
+    assert resp.is_ok(), resp.get()
+    st = resp.get()
+    assert st.solution == list(native.solution)
+    hover = np.tile([spec.model.g, 0.0, 0.0], (spec.horizon.N, 1))
+    np.testing.assert_array_equal(native.inputs[:, -1], hover)
+    assert not np.array_equal(native.inputs[:, 0], hover)
