@@ -646,7 +646,8 @@ with m.Solver.start() as s:  # crate_dir: the crate the file was vendored into
     na = s.dims.agents
     x0 = [[0.0, 0.5 * (i - (na - 1) / 2), 1.0, 0.3, 0, 0, 0, 0] for i in range(na)]
     sol = s.solve(x0, [[9.82, 0.01, 0]] * na, [[2.0, r[1] + 0.1, 1.0] for r in x0],
-                  [(1.0, 0.0, 1.0, 0.8, 10.0)], cold_start=True)
+                  [(1.0, 0.0, 1.0, 0.8, 10.0)], cold_start=True,
+                  obstacle_velocity=[(0.0, 0.0)], inactive=[False] * na)  # zeros: today's p
     assert type(sol.solution) is list and type(sol.u0[0]) is list
     print(json.dumps({"z": sol.solution, "u0": sol.u0, "inputs_shape":
                       [len(sol.inputs), len(sol.inputs[0]), len(sol.inputs[0][0])]}))

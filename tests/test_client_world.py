@@ -514,7 +514,7 @@ def test_trajectory_crate_takes_a_window_from_positions(crates):
             lay.pack_p(x0, u_prev, full[-1], reference_trajectory=full), cold_start=True
         )
         np.testing.assert_array_equal(typed.solution, raw.solution)
-        zero = s.solve(x0, u_prev, x0, cold_start=True)  # window of zeros
+        zero = s.solve(x0, u_prev, full[-1], cold_start=True)  # the same x_ref, window zeros
         assert typed.usable and not np.array_equal(zero.solution, typed.solution)
 
 
