@@ -137,6 +137,29 @@ def test_fuzz_persistent_fragments(shared_server, data):
     assert_alive(shared_server.addr)
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    flags=st.lists(
+        st.sampled_from([0.0, 1.0, 2.0, -1.0, 0.5, 1e-300, 1e300]), min_size=4, max_size=4
+    ),
+    velocity=st.floats(-1e300, 1e300, allow_nan=False),
+)
+def test_fuzz_world_blocks(shared_server, layout4, flags, velocity):
+    """Any inactive flags and obstacle velocity sent raw: flags of 0 / 1 only solve, others
+    get the parameter error 3003; never another code, and the server serves on."""
+    p = parameter(layout4)
+    off = layout4.p_block("inactive").offset
+    p[off : off + 4] = flags
+    p[layout4.p_block("obstacle_velocity").offset] = velocity
+    r = call(shared_server.addr, run_request(p, cold_start=True))
+    if set(flags) <= {0.0, 1.0}:
+        assert "solution" in r or r.get("code") == 2000, r
+    else:
+        assert r.get("type") == "Error" and r["code"] == 3003, r
+    if all(f == 1.0 for f in flags) and "solution" in r:
+        assert r["solution"] == [9.82, 0.0, 0.0] * (layout4.n_z // 3)  # hover, at once
+
+
 def test_alive_after_fuzzing(shared_server):
     assert_alive(shared_server.addr)
     assert shared_server.alive()
