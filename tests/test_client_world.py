@@ -315,11 +315,20 @@ def test_older_builds_and_unknown_blocks():
         C.Solver(Script(), manifest=data).pack_parameter(x0, u_prev, x_ref)
 
 
-def test_dimensions_read_ts_g_and_the_reference_kind():
-    d = C.Dimensions.from_manifest(manifest(Layout(NA, N, M, True)))
-    assert (d.ts, d.g, d.trajectory, d.nv) == (TS, G, True, 2)
+def test_dimensions_read_ts_hover_and_the_reference_kind():
+    """hover: the crate's cold-start input (codegen.runtime.cold_guess), the input reference
+    (default (g, 0, 0)) clamped into the input bounds."""
+    from codegen.runtime import cold_guess
+
+    lay = Layout(NA, N, M, True)
+    d = C.Dimensions.from_manifest(manifest(lay))
+    assert (d.ts, d.hover, d.trajectory, d.nv) == (TS, (G, 0.0, 0.0), True, 2)
+    inputs = {"reference": [12.0, 0.1, -0.2], "min": [0.0, -0.05, -0.5], "max": [11.0, 0.05, 0.5]}
+    data = manifest(lay) | {"spec": {"model": {"g": G}, "inputs": inputs}}
+    assert C.Dimensions.from_manifest(data).hover == (11.0, 0.05, -0.2)
+    assert C.Dimensions.from_manifest(data).hover == tuple(cold_guess(data)[:3])
     d = C.Dimensions.from_manifest(manifest(Layout(NA, N, M), ts=None) | {"spec": {}})
-    assert (d.ts, d.g, d.trajectory) == (None, None, False)
+    assert (d.ts, d.hover, d.trajectory) == (None, None, False)
 
 
 # -- the fallback plan ------------------------------------------------------------------------
@@ -409,24 +418,31 @@ def test_server_answers_hover_at_once_when_every_agent_is_inactive(served, layou
 
 
 def test_server_flies_hover_for_the_agent_that_left(served, layout4, manifest4, crate4):
-    """Agent 1 inactive: its whole plan is hover, the others still plan (not hover); the same
-    answer as a cold start of a fresh server on that p (the crate drops its warm start when
-    an agent leaves)."""
+    """Agent 1 leaves while an obstacle moves: its whole plan is hover, the others still plan
+    (not hover). The server forgets the agent's part of the warm start: the answer is that of
+    a fresh server given the previous plan shifted, agent 1's inputs in it hover."""
+    from conftest_server import shifted
+
     server, s = served
     g = manifest4["spec"]["model"]["g"]
     x0, u_prev, ref, obs = _scene(layout4)
-    s.solve(x0, u_prev, ref, obs)  # a warm start with every agent active
+    before = s.solve(x0, u_prev, ref, obs)  # a warm start with every agent active
     flags = [0, 1, 0, 0]
     left = s.solve(x0, u_prev, ref, obs, obstacle_velocity=[[0.2, 0.0]], inactive=flags)
-    assert left.usable
-    np.testing.assert_array_equal(left.inputs[:, 1], hover_plan(layout4, g)[:, 1])
-    assert not np.array_equal(left.inputs[:, 0], hover_plan(layout4, g)[:, 0])
+    assert left.usable and left.initial_guess_source == "warm"
+    hover = hover_plan(layout4, g)
+    np.testing.assert_array_equal(left.inputs[:, 1], hover[:, 1])
+    assert not np.array_equal(left.inputs[:, 0], hover[:, 0])
     p = layout4.pack_p(
         x0, u_prev, _expand(ref), obs, obstacle_velocity=[[0.2, 0.0]], inactive=flags
     )
+    guess = np.asarray(shifted(before.solution.tolist(), layout4.agents)).reshape(hover.shape)
+    guess[:, 1] = hover[:, 1]
     with C.Solver.start(crate4) as fresh:
-        cold = fresh.solve_raw(p, cold_start=True)
-    np.testing.assert_array_equal(left.solution, cold.solution)
+        first = fresh.solve_raw(layout4.pack_p(x0, u_prev, _expand(ref), obs))
+        np.testing.assert_array_equal(first.solution, before.solution)
+        again = fresh.solve_raw(p, initial_guess=guess.ravel())
+    np.testing.assert_array_equal(left.solution, again.solution)
 
 
 def test_bad_new_values_sent_raw_get_error_codes_and_the_server_serves_on(served, layout4, crate4):

@@ -4,6 +4,7 @@ of its problem (:class:`Dimensions`)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -82,8 +83,9 @@ class Dimensions:
     its top level, the values per row from the shapes of the parameter blocks in `layout`
     (x0 (Na, nx), u_prev (Na, nu), obstacles (M, no), disturbance (Na, nd), obstacle_velocity
     (M, nv)); `trajectory`: p has a reference_trajectory block (N+1, Na, nx); `ts` the
-    sampling time (s) and `g` the hover thrust (m/s^2) of the build, None when the manifest
-    does not say."""
+    sampling time (s) and `hover` the input an inactive agent is held at (the build's
+    ``inputs.reference``, default (g, 0, 0), clamped into the input bounds, as the crate's
+    cold start), None when the manifest does not say."""
 
     agents: int
     horizon: int
@@ -99,14 +101,13 @@ class Dimensions:
     nv: int | None = None  #: velocity values per obstacle slot (None: no obstacle_velocity block)
     trajectory: bool = False  #: p ends with a reference window (reference.kind: trajectory)
     ts: float | None = None  #: sampling time Ts (s)
-    g: float | None = None  #: gravity, the hover thrust (inputs (g, 0, 0))
+    hover: tuple[float, ...] | None = None  #: the hover input (see the class)
 
     @classmethod
     def from_manifest(cls, man: Mapping[str, Any]) -> Dimensions:
         blocks = man["layout"]["p"]
         shapes = {b["name"]: b["shape"] for b in blocks}
         nd, nv = shapes.get("disturbance"), shapes.get("obstacle_velocity")
-        g = ((man.get("spec") or {}).get("model") or {}).get("g")
         return cls(
             man["agents"],
             man["horizon"],
@@ -122,5 +123,19 @@ class Dimensions:
             nv=None if nv is None else nv[1],
             trajectory="reference_trajectory" in shapes,
             ts=None if man.get("ts") is None else float(man["ts"]),
-            g=None if g is None else float(g),
+            hover=hover_input(man),
         )
+
+
+def hover_input(man: Mapping[str, Any]) -> tuple[float, ...] | None:
+    """The crate's hover input from a manifest's spec: ``inputs.reference`` (None: (g, 0, 0))
+    clamped into ``inputs.min`` / ``inputs.max``; None without them."""
+    spec = man.get("spec") or {}
+    g = (spec.get("model") or {}).get("g")
+    inputs = spec.get("inputs") or {}
+    ref = inputs.get("reference") or (None if g is None else [g, 0.0, 0.0])
+    if ref is None:
+        return None
+    lo = inputs.get("min") or [-math.inf] * len(ref)
+    hi = inputs.get("max") or [math.inf] * len(ref)
+    return tuple(min(max(float(v), a), b) for v, a, b in zip(ref, lo, hi, strict=True))

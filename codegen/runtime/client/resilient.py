@@ -27,9 +27,10 @@ class FallbackPlan:
     :class:`FallbackExhaustedError` naming the step: N steps in a row without a solution, the
     flight cannot continue safely. Steps are the controller's own step numbers (any ints that
     grow by one per control period). `inputs`: values per agent and step (the crate's
-    ``Dimensions.nu``). `hover`: the input of an inactive agent ((g, 0, 0), the crate's
-    answer for it); with it, :meth:`fallback` holds hover for the agents its `inactive` flags
-    mark (an agent that left after the plan was solved), whatever the plan says for them.
+    ``Dimensions.nu``). `hover`: the input of an inactive agent (``Dimensions.hover``, the
+    crate's answer for it); with it, :meth:`fallback` holds hover for the agents its
+    `inactive` flags mark (an agent that left after the plan was solved), whatever the plan
+    says for them.
     Holds plain floats: no numpy needed.
     """
 
@@ -166,8 +167,7 @@ class ResilientController:
         d = solver._dims()
         self.multipliers = multipliers  # False: answers without them (Solver.solve_raw)
         self.solver = solver
-        hover = None if d.g is None else [d.g] + [0.0] * (d.nu - 1)
-        self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents, d.nu, hover)
+        self.plan = plan if plan is not None else FallbackPlan(d.horizon, d.agents, d.nu, d.hover)
         self.recover, self.recover_timeout = recover, float(recover_timeout)
         self.recoveries = 0  # successful recoveries
         self._next_step = 0
