@@ -195,7 +195,7 @@ BAD_REQUESTS = {
     "run not object": (lambda L: b'{"Run": [1, 2]}', 1000, "object"),
     "missing parameter": (lambda L: b'{"Run": {}}', 1000, '"parameter"'),
     "parameter type": (lambda L: b'{"Run": {"parameter": "p"}}', 1000, "array of numbers"),
-    "parameter item": (lambda L: encode(run_request(_p(L)[:-1] + ["x"])), 1000, "[92]"),
+    "parameter item": (lambda L: encode(run_request(_p(L)[:-1] + ["x"])), 1000, "[98]"),
     "null item": (lambda L: encode(run_request(_p(L)[:-1] + [None])), 1000, "finite"),
     "unknown field": (
         lambda L: encode(run_request(_p(L), initial_gues=None)),
@@ -215,7 +215,7 @@ BAD_REQUESTS = {
         1000,
         "initial_guess",
     ),
-    "p length": (lambda L: encode(run_request(_p(L, 5))), 3003, "provided 5, expected 93"),
+    "p length": (lambda L: encode(run_request(_p(L, 5))), 3003, "provided 5, expected 99"),
     "p before guess": (
         lambda L: encode(run_request(_p(L, 5), initial_guess=[1.0])),
         3003,
