@@ -400,6 +400,120 @@ def test_scenario_coincident_start():
     )
 
 
+# ------------------------------------------------------------ a changing world (issue 29)
+
+WORLD = (
+    SCEN.rstrip()
+    + """
+      obstacles:
+        - {center: [3, 0, 1], radius: 0.5, height: 4, velocity: [0.2, -0.1], motion: random_turn}
+      trajectories:
+        - kind: waypoints
+          waypoints: [[0, 0, 0, 1], [2, 1, 0, 1]]
+        - {kind: circle, center: [0, 0, 1], radius: 1.5, speed: 0.5, direction: -1}
+      events:
+        - {t: 1.0, agent: 0, action: leave}
+        - {t: 1.0, agent: 1, action: leave}
+        - {t: 2.5, agent: 0, action: join, position: [0, 2, 1]}
+        - {t: 3.0, agent: 1, action: join}
+    """
+)
+
+
+def test_world_keys_load():
+    sc = load_problem_text(textwrap.dedent(WORLD)).scenario
+    assert sc.obstacles[0].velocity == (0.2, -0.1) and sc.obstacles[0].motion == "random_turn"
+    assert sc.obstacle_prediction == "velocity"
+    assert [t.kind for t in sc.trajectories] == ["waypoints", "circle"]
+    assert sc.trajectories[0].waypoints == ((0, 0, 0, 1), (2, 1, 0, 1))
+    assert sc.trajectories[1].direction == -1
+    assert [(e.t, e.agent, e.action, e.position) for e in sc.events] == [
+        (1.0, 0, "leave", None),
+        (1.0, 1, "leave", None),
+        (2.5, 0, "join", (0.0, 2.0, 1.0)),
+        (3.0, 1, "join", None),
+    ]
+    assert load_problem_text(textwrap.dedent(SCEN)).scenario.events == ()
+
+
+def test_world_obstacle_prediction_key():
+    text = textwrap.dedent(WORLD).replace(
+        "  trajectories:", "  obstacle_prediction: still\n  trajectories:"
+    )
+    assert load_problem_text(text).scenario.obstacle_prediction == "still"
+    bad = text.replace("prediction: still", "prediction: stil")
+    assert "did you mean 'still'?" in one_issue(bad)
+
+
+def test_world_trajectory_count_must_match_agents():
+    text = textwrap.dedent(WORLD)
+    assert (
+        one_issue(
+            text,
+            [
+                "agents=3",
+                "scenario.start=[[0,0,0],[1,0,0],[2,0,0]]",
+                "scenario.references=[{at: 0, positions: [[0,0,1],[1,0,1],[2,0,1]]}]",
+            ],
+        )
+        == "p.yaml:11: scenario.trajectories: 2 trajectories for 3 agents: give none or exactly one per agent"
+    )
+
+
+def test_world_waypoints_ordered_from_zero():
+    text = textwrap.dedent(WORLD).replace(
+        "[[0, 0, 0, 1], [2, 1, 0, 1]]", "[[-1, 0, 0, 1], [2, 1, 0, 1], [2, 0, 0, 1]]"
+    )
+    assert issues_of(text) == [
+        "p.yaml:13: scenario.trajectories[0].waypoints[0][0]: must be >= 0, got -1",
+        "p.yaml:13: scenario.trajectories[0].waypoints[2][0]: waypoint times must increase"
+        " strictly: 2 after 2",
+    ]
+
+
+def test_world_waypoints_needed_direction_nonzero():
+    text = textwrap.dedent(WORLD).replace("      waypoints: [[0, 0, 0, 1], [2, 1, 0, 1]]\n", "")
+    text = text.replace("direction: -1", "direction: 0")
+    assert issues_of(text) == [
+        "p.yaml:12: scenario.trajectories[0].waypoints: kind waypoints needs at least one"
+        " [t, x, y, z] row",
+        "p.yaml:13: scenario.trajectories[1].direction: must be 1 or -1, got 0",
+    ]
+    empty = textwrap.dedent(WORLD).replace("[[0, 0, 0, 1], [2, 1, 0, 1]]", "[]")
+    assert one_issue(empty) == (
+        "p.yaml:13: scenario.trajectories[0].waypoints: kind waypoints needs at least one"
+        " [t, x, y, z] row"
+    )
+
+
+def test_world_events_checked():
+    text = textwrap.dedent(WORLD)
+    text = text.replace("{t: 1.0, agent: 1, action: leave}", "{t: 0.5, agent: 1, action: leave}")
+    text = text.replace("{t: 3.0, agent: 1, action: join}", "{t: 3.0, agent: 2, action: join}")
+    text += "    - {t: 4, agent: 0, action: join}\n"
+    assert issues_of(text) == [
+        "p.yaml:17: scenario.events[1].t: events must be in time order: 0.5 comes after 1.0",
+        "p.yaml:19: scenario.events[3].agent: agent 2 does not exist: there are 2 agents (0..1)",
+        "p.yaml:20: scenario.events[4].action: agent 0 cannot join: it is in the swarm (all"
+        " start active)",
+    ]
+    twice = textwrap.dedent(WORLD).replace(
+        "{t: 2.5, agent: 0, action: join, position: [0, 2, 1]}", "{t: 2.5, agent: 0, action: leave}"
+    )
+    assert one_issue(twice) == (
+        "p.yaml:18: scenario.events[2].action: agent 0 cannot leave: it is already out"
+    )
+
+
+@pytest.mark.parametrize("bad", [".inf", ".nan"])
+def test_world_obstacle_velocity_finite(bad):
+    text = textwrap.dedent(WORLD).replace("velocity: [0.2, -0.1]", f"velocity: [0.2, {bad}]")
+    assert (
+        one_issue(text)
+        == f"p.yaml:10: scenario.obstacles[0].velocity[1]: must be finite, got {bad}"
+    )
+
+
 def test_scenario_capacity_follows_overrides():
     path = PROBLEMS / "obstacle_course.yaml"
     with pytest.raises(ProblemFileError) as exc:

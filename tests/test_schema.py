@@ -204,11 +204,34 @@ def _leaf_cases() -> list[tuple[str, Any]]:
     return out
 
 
+#: Valid entries of the list keys formation.yaml leaves out (its flight has none), given the
+#: number of agents, so that a leaf of an entry can be mutated: the whole list must be valid.
+_ENTRIES = {
+    "trajectories": lambda na: [{"kind": "circle"} for _ in range(na)],
+    "events": lambda na: [{"t": 1.0, "agent": 0, "action": "leave"}],
+}
+
+
 def _put(doc: dict, path: str, value: Any) -> None:
-    parts = path.split(".")
+    parts, root = path.split("."), doc
     for part in parts[:-1]:
-        doc = doc[part[:-2]][0] if part.endswith("[]") else doc.setdefault(part, {})
+        if part.endswith("[]"):
+            name = part[:-2]
+            if not doc.get(name):
+                doc[name] = _ENTRIES[name](root["agents"])
+            doc = doc[name][0]
+        else:
+            doc = doc.setdefault(part, {})
     doc[parts[-1]] = value
+
+
+def test_mutation_entries_are_valid():
+    doc = yaml12((PROBLEMS / "formation.yaml").read_text())
+    for name, make in _ENTRIES.items():
+        doc["scenario"][name] = make(doc["agents"])
+    assert schema_errors("problem", doc) == []
+    spec = spec_from_dict(copy.deepcopy(doc), "<entries>")
+    assert spec.scenario is not None and len(spec.scenario.trajectories) == spec.agents
 
 
 @pytest.mark.parametrize("path, bad", _leaf_cases(), ids=str)
@@ -254,6 +277,42 @@ NOT_EXPRESSIBLE = {
         "test_scenario_coincident_start",
         "scenario.start",
     ): "two agents at the same start position (a check across list entries)",
+    (
+        "test_world_waypoints_ordered_from_zero",
+        "scenario.trajectories[0].waypoints[0][0]",
+    ): "the first waypoint time >= 0 (only the first row's t)",
+    (
+        "test_world_waypoints_ordered_from_zero",
+        "scenario.trajectories[0].waypoints[2][0]",
+    ): "waypoint times strictly increasing (a check across list entries)",
+    (
+        "test_world_waypoints_needed_direction_nonzero",
+        "scenario.trajectories[0].waypoints",
+    ): "kind waypoints needs rows (a check across keys: kind)",
+    (
+        "test_world_waypoints_needed_direction_nonzero",
+        "scenario.trajectories[1].direction",
+    ): "direction 1 or -1: the loader's int range -1..1 without 0",
+    (
+        "test_world_events_checked",
+        "scenario.events[1].t",
+    ): "events in time order (a check across list entries)",
+    (
+        "test_world_events_checked",
+        "scenario.events[3].agent",
+    ): "agent < agents (a check across keys)",
+    (
+        "test_world_events_checked",
+        "scenario.events[4].action",
+    ): "join only when out (the schedule replayed)",
+    (
+        "test_world_events_checked",
+        "scenario.events[2].action",
+    ): "leave only when in (the schedule replayed)",
+    (
+        "test_world_obstacle_velocity_finite",
+        "scenario.obstacles[0].velocity[1]",
+    ): ".inf and .nan: JSON has neither, and a JSON Schema number accepts what YAML reads",
 }
 _ISSUE = re.compile(r"^[^:]+:\d+: ([A-Za-z_][\w.\[\]]*): ")
 

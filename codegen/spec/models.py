@@ -496,6 +496,9 @@ class ScenarioSpec(_Spec):
     plant: PlantSpec = field(default_factory=PlantSpec)  # what the loop flies
     trajectories: tuple[TrajectorySpec, ...] = ()  # none, or one per agent
     events: tuple[EventSpec, ...] = ()  # sorted by t
+    #: what the controller is sent of the obstacles' motion: their ``velocity``, or ``still``
+    #: (zero velocities: to measure what the prediction buys)
+    obstacle_prediction: str = "velocity"
 
     def num_steps(self, ts: float) -> int:
         """Number of controller steps in ``duration``."""

@@ -92,8 +92,106 @@ def _check_scenario(values: dict[str, Any], entries: dict[str, Node], path: str,
                 )
                 ok = False
             seen.setdefault(p, i)
+    ok = _check_trajectory_count(entries, path, ctx) and ok
+    ok = _check_events(entries, path, ctx) and ok
     if names_generator(entries):
         ok = _generate(values, entries, path, ctx) and ok
+    return ok
+
+
+def _check_trajectory_count(entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    """``trajectories``: none, or exactly one per agent."""
+    node = entries.get("trajectories")
+    if node is None or node.kind != "seq" or ctx.agents is None:
+        return True
+    n = len(node.value)
+    if n in (0, ctx.agents):
+        return True
+    ctx.add(
+        node,
+        f"{path}.trajectories",
+        f"{n} trajectories for {ctx.agents} agents: give none or exactly one per agent",
+    )
+    return False
+
+
+def _check_events(entries: dict[str, Node], path: str, ctx: Ctx) -> bool:
+    """``events``: in time order, each naming an agent of the swarm that can do it (all start
+    active: only an active agent can leave, only one that is out can join)."""
+    node = entries.get("events")
+    if node is None or node.kind != "seq":
+        return True
+    ok, prev, prev_raw = True, None, ""
+    out: set[int] = set()
+    for i, el in enumerate(node.value):
+        if el.kind != "map":
+            continue
+        at = el.value.get("t")
+        t = _number(at)
+        if t is not None and at is not None:
+            if prev is not None and t < prev:
+                message = f"events must be in time order: {at.raw} comes after {prev_raw}"
+                ctx.add(at, f"{path}.events[{i}].t", message)
+                ok = False
+            prev, prev_raw = t, at.raw
+        a_node, act_node = el.value.get("agent"), el.value.get("action")
+        agent = _number(a_node) if a_node is not None and a_node.tag == "int" else None
+        action = act_node.value if act_node is not None and act_node.kind == "scalar" else None
+        if agent is None or a_node is None:
+            continue
+        a = int(agent)
+        if ctx.agents is not None and a >= ctx.agents:
+            message = (
+                f"agent {a} does not exist: there are {ctx.agents} agents (0..{ctx.agents - 1})"
+            )
+            ctx.add(a_node, f"{path}.events[{i}].agent", message)
+            ok = False
+            continue
+        if act_node is None or action not in ("leave", "join"):
+            continue
+        if (action == "leave") == (a in out):
+            state = "it is already out" if a in out else "it is in the swarm (all start active)"
+            ctx.add(act_node, f"{path}.events[{i}].action", f"agent {a} cannot {action}: {state}")
+            ok = False
+        elif action == "leave":
+            out.add(a)
+        else:
+            out.discard(a)
+    return ok
+
+
+def _check_trajectory(
+    values: dict[str, Any], entries: dict[str, Node], path: str, ctx: Ctx
+) -> bool:
+    """One trajectory: ``direction`` 1 or -1; a ``waypoints`` one needs rows, their times
+    strictly increasing from a t0 >= 0."""
+    ok = True
+    if values.get("direction") == 0:
+        ctx.add(entries["direction"], f"{path}.direction", "must be 1 or -1, got 0")
+        ok = False
+    wp = entries.get("waypoints")
+    if values.get("kind") != "waypoints":
+        return ok
+    rows = wp.value if wp is not None and wp.kind == "seq" else []
+    if wp is None or (wp.kind == "seq" and not rows):
+        where = wp if wp is not None else entries["kind"]
+        ctx.add(where, f"{path}.waypoints", "kind waypoints needs at least one [t, x, y, z] row")
+        return False
+    prev: float | None = None
+    prev_raw = ""
+    for j, row in enumerate(rows):
+        t_node = row.value[0] if row.kind == "seq" and row.value else None
+        t = _number(t_node)
+        if t is None or t_node is None:
+            continue
+        if j == 0 and t < 0:
+            ctx.add(t_node, f"{path}.waypoints[0][0]", f"must be >= 0, got {t_node.raw}")
+            ok = False
+        if prev is not None and t <= prev:
+            message = f"waypoint times must increase strictly: {t_node.raw} after {prev_raw}"
+            ctx.add(t_node, f"{path}.waypoints[{j}][0]", message)
+            ok = False
+        prev, prev_raw = t, t_node.raw
     return ok
 
 
@@ -182,6 +280,7 @@ CHECKS: dict[str, Check] = {
     "separation": _check_separation,
     "scenario.plant.wind": _ordered("max", ">="),
     "scenario": _check_scenario,
+    "scenario.trajectories[]": _check_trajectory,
     "scenario.generator.random": _check_family,
     "scenario.generator.swap": _check_family,
     "scenario.generator.intruder": _check_family,

@@ -535,6 +535,12 @@ SCHEMA: dict[str, Leaf | Section | Items] = {
     "scenario.events[].position": Leaf(
         Nullable(POINT), "join: where the agent appears at rest; null: where it left."
     ),
+    "scenario.obstacle_prediction": Leaf(
+        Choice("velocity", "still"),
+        "What the controller is sent of the obstacles' motion: `velocity` (their true"
+        " velocity at each step, predicted constant over the horizon) or `still` (zero"
+        " velocities: they are predicted standing, to measure what the prediction buys).",
+    ),
 }
 
 
