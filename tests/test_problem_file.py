@@ -456,7 +456,8 @@ def test_world_trajectory_count_must_match_agents():
                 "scenario.references=[{at: 0, positions: [[0,0,1],[1,0,1],[2,0,1]]}]",
             ],
         )
-        == "p.yaml:11: scenario.trajectories: 2 trajectories for 3 agents: give none or exactly one per agent"
+        == "p.yaml:11: scenario.trajectories: 2 trajectories for 3 agents: give none or"
+        " exactly one per agent"
     )
 
 
