@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from codegen.report.summary import obstacle_clearances, pair_distances, state_refs
 from codegen.sim.log import SimLog
 from codegen.spec.models import ProblemSpec
-from codegen.verify.metrics import obstacle_clearance, pair_distances
 
 DPI = 120
 #: the horizontal lines of a bound the flight must keep and of a solver setting
@@ -65,9 +65,30 @@ def _title(log: SimLog, what: str) -> str:
 def _closest_pair(log: SimLog, spec: ProblemSpec) -> tuple[int, tuple[int, int], float] | None:
     if log.agents < 2:
         return None
-    dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
+    dist, pairs = pair_distances(log, spec.separation.half_height)
     k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    if not np.isfinite(dist[k, c]):
+        return None
     return int(k), pairs[c], float(dist[k, c])
+
+
+def _positions(log: SimLog) -> np.ndarray:
+    """(K+1, Na, 3) positions, NaN where the agent is out of the swarm (its line breaks)."""
+    return np.where(log.active_mask()[..., None], log.x[:, :, :3], np.nan)
+
+
+def _obstacle_tracks(ax: Any, log: SimLog, z: float | None = None) -> None:
+    """The path of every moving obstacle's centre (dotted), at height z (None: top view)."""
+    rows = log.obstacle_rows()
+    for s in range(rows.shape[1]):
+        if rows[0, s, 3] <= 0 or np.all(rows[:, s, :2] == rows[0, s, :2]):
+            continue
+        xy = rows[:, s, :2]
+        label = "moving obstacle's centre" if s == 0 else None
+        if z is None:
+            ax.plot(xy[:, 0], xy[:, 1], ":", color="0.25", lw=1.2, label=label)
+        else:
+            ax.plot(xy[:, 0], xy[:, 1], np.full(len(xy), z), ":", color="0.25", lw=1.2)
 
 
 def _moving_instants(log: SimLog, count: int) -> np.ndarray:
@@ -84,34 +105,39 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     plt = pyplot()
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_subplot(projection="3d")
-    pos = log.x[:, :, :3]
+    pos = _positions(log)
     cols = _colors(log.agents)
-    goals = log.x_ref[-1, :, :3] if log.steps else pos[-1]
-    lo = np.minimum(pos.reshape(-1, 3).min(0), goals.min(0)) - 0.3
-    hi = np.maximum(pos.reshape(-1, 3).max(0), goals.max(0)) + 0.3
-    for ox, oy, _oz, r, _length in log.obstacles:
+    goals = state_refs(log, spec)[-1, :, :3]
+    lo = np.minimum(np.nanmin(pos.reshape(-1, 3), 0), goals.min(0)) - 0.3
+    hi = np.maximum(np.nanmax(pos.reshape(-1, 3), 0), goals.max(0)) + 0.3
+    rows = log.obstacle_rows()
+    for ox, oy, _oz, r, *_v in rows.reshape(-1, 7):
         if r <= 0:
             continue
         lo[:2] = np.minimum(lo[:2], [ox - r, oy - r])
         hi[:2] = np.maximum(hi[:2], [ox + r, oy + r])
     zlo, zhi = min(lo[2], 0.0), max(hi[2], 1.5)
-    for ox, oy, oz, r, length in log.obstacles:
-        if r <= 0:
-            continue
-        z0, z1 = max(oz - length / 2, zlo), min(oz + length / 2, zhi)
-        th, zz = np.meshgrid(np.linspace(0, 2 * np.pi, 48), np.linspace(z0, z1, 2))
-        ax.plot_surface(
-            ox + r * np.cos(th),
-            oy + r * np.sin(th),
-            zz,
-            color="0.55",
-            alpha=0.35,
-            linewidth=0,
-            shade=True,
-        )
+    moving = bool(np.any(rows[..., 5:7] != 0))
+    # the cylinders where they end (moving ones also faint where they start)
+    for alpha, at in ((0.35, rows[-1]), *(((0.12, rows[0]),) if moving else ())):
+        for ox, oy, oz, r, length, *_v in at:
+            if r <= 0:
+                continue
+            z0, z1 = max(oz - length / 2, zlo), min(oz + length / 2, zhi)
+            th, zz = np.meshgrid(np.linspace(0, 2 * np.pi, 48), np.linspace(z0, z1, 2))
+            ax.plot_surface(
+                ox + r * np.cos(th),
+                oy + r * np.sin(th),
+                zz,
+                color="0.55",
+                alpha=alpha,
+                linewidth=0,
+                shade=True,
+            )
+    _obstacle_tracks(ax, log, zlo)
     for i in range(log.agents):
         ax.plot(*pos[:, i].T, color=cols[i], lw=1.6, label=_agent(i, log.agents))
-        ax.scatter(*pos[0, i], color=cols[i], marker="o", s=25)
+        ax.scatter(*log.x[0, i, :3], color=cols[i], marker="o", s=25)
         ax.scatter(*goals[i], color=cols[i], marker="x", s=40)
     span = hi - lo
     span[2] = zhi - zlo
@@ -125,6 +151,7 @@ def plot_paths_3d(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     note = f"; z stretched x{stretch:.1f}" if stretch > 1.05 else ""
+    note += "; moving ones at the end, faint at the start" if moving else ""
     ax.set_title(_title(log, f"3D paths (o start, x goal; grey: cylinders{note})"))
     if log.agents <= LEGEND_AGENTS:
         ax.legend(loc="upper left", fontsize=8, ncols=2)
@@ -138,9 +165,16 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     from matplotlib.patches import Circle
 
     fig, ax = plt.subplots(figsize=(10, 7))
-    pos = log.x[:, :, :3]
+    pos = _positions(log)
     cols = _colors(log.agents)
-    for s, (ox, oy, _oz, r, _l) in enumerate(log.obstacles):
+    close = _closest_pair(log, spec)
+    rows = log.obstacle_rows()
+    at = rows[close[0] if close is not None else -1]  # moving: where they were then
+    for ox, oy, _oz, r, *_v in rows[0] if np.any(rows[..., 5:7] != 0) else ():
+        if r > 0:
+            ax.add_patch(Circle((ox, oy), r, fill=False, color="0.6", lw=0.8, ls=":"))
+    _obstacle_tracks(ax, log)
+    for s, (ox, oy, _oz, r, _l, *_v) in enumerate(at):
         if r <= 0:
             continue
         ax.add_patch(
@@ -167,11 +201,10 @@ def plot_top_view(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
             )
     for i in range(log.agents):
         ax.plot(pos[:, i, 0], pos[:, i, 1], color=cols[i], lw=1.4, label=_agent(i, log.agents))
-        ax.plot(*pos[0, i, :2], "o", color=cols[i], ms=5)
+        ax.plot(*log.x[0, i, :2], "o", color=cols[i], ms=5)
         if log.steps:
-            ax.plot(*log.x_ref[-1, i, :2], "x", color=cols[i], ms=8, mew=2)
+            ax.plot(*state_refs(log, spec)[-1, i, :2], "x", color=cols[i], ms=8, mew=2)
     half = spec.separation.r_safety / 2
-    close = _closest_pair(log, spec)
     instants = _moving_instants(log, 3)
     for k in instants:
         for i in range(log.agents):
@@ -226,6 +259,7 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     each agent's clearance to the nearest cylinder."""
     plt = pyplot()
     has_obs = bool(np.any(log.obstacles[:, 3] > 0)) if log.obstacles.size else False
+    out = not log.active_mask().all()
     fig, axes = plt.subplots(
         2 if has_obs else 1, 1, figsize=(10, 7 if has_obs else 4.5), sharex=True, squeeze=False
     )
@@ -233,10 +267,10 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     r_s, margin = spec.separation.r_safety, spec.separation.margin
     top = max(2.0, 3 * r_s)
     if log.agents > 1:
-        dist, pairs = pair_distances(log.x[:, :, :3], spec.separation.half_height)
+        dist, pairs = pair_distances(log, spec.separation.half_height)
         # Only pairs that come into view: at 200 agents, 400 of the 19,900 (the others would
         # be drawn above the axes, at a cost of seconds).
-        for c in np.flatnonzero(dist.min(axis=0) < top):
+        for c in np.flatnonzero(dist.min(axis=0, initial=np.inf) < top):
             i, k = pairs[c]
             ax.plot(
                 log.t, dist[:, c], lw=0.9, alpha=0.7, label=f"{i}-{k}" if len(pairs) <= 10 else None
@@ -247,12 +281,12 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         ax.axhline(r_s + margin, **_BOUND, label=f"planned {r_s + margin:g} m")
     ax.set_ylim(0, top)
     ax.set_ylabel("horizontal distance (m)")
-    ax.set_title(_title(log, "pairwise distances"))
+    ax.set_title(_title(log, "pairwise distances" + (" (agents in the swarm)" if out else "")))
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8, ncols=3)
     if has_obs:
         ax = axes[1, 0]
-        clr = obstacle_clearance(log.x[:, :, :3], log.obstacles).min(axis=2)
+        clr = obstacle_clearances(log).min(axis=2)
         cols = _colors(log.agents)
         for i in range(log.agents):
             ax.plot(log.t, clr[:, i], color=cols[i], lw=1.1, label=_agent(i, log.agents))
@@ -260,7 +294,10 @@ def plot_distances(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
         if spec.obstacles.margin > 0:
             ax.axhline(spec.obstacles.margin, **_BOUND, label=f"margin {spec.obstacles.margin:g} m")
         ax.set_ylim(-0.1, 1.5)
-        ax.set_ylabel("clearance to nearest\ncylinder (m)")
+        moving = bool(np.any(log.obstacle_rows()[..., 5:7] != 0))
+        ax.set_ylabel(
+            "clearance to nearest\ncylinder (m)" + ("\n(true position)" if moving else "")
+        )
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8, ncols=4)
     axes[-1, 0].set_xlabel("time (s)")
@@ -358,11 +395,17 @@ def plot_tracking(log: SimLog, spec: ProblemSpec, path: Path) -> Path:
     plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     cols = _colors(log.agents)
-    refs = np.concatenate([log.x_ref, log.x_ref[-1:]]) if log.steps else log.x
+    sc = spec.scenario
+    smooth = sc is not None and bool(sc.trajectories)
+    refs = state_refs(log, spec) if log.steps or smooth else log.x
+    pos = _positions(log)
     for k, ax in enumerate(axes):
         for i in range(log.agents):
-            ax.plot(log.t, log.x[:, i, k], color=cols[i], lw=1.1, label=_agent(i, log.agents))
-            ax.step(log.t, refs[:, i, k], where="post", color=cols[i], lw=0.8, ls="--")
+            ax.plot(log.t, pos[:, i, k], color=cols[i], lw=1.1, label=_agent(i, log.agents))
+            if smooth:
+                ax.plot(log.t, refs[:, i, k], color=cols[i], lw=0.8, ls="--")
+            else:
+                ax.step(log.t, refs[:, i, k], where="post", color=cols[i], lw=0.8, ls="--")
         ax.set_ylabel(f"{'xyz'[k]} (m)")
         ax.grid(alpha=0.3)
     axes[0].set_title(_title(log, "positions (solid) and references (dashed)"))

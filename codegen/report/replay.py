@@ -15,6 +15,11 @@ only: ``@TITLE@`` (escaped text), ``@DATA@`` (the JSON of :func:`replay_data`) a
 cylinder is drawn with radius r_safety / 2 and half-height half_height / 2: two cylinders
 overlap exactly when the pair violates the separation.
 
+A changing world (docs/simulation.md): moving obstacles move (``obstacle_shift``: every drawn
+obstacle's horizontal offset from where it started, per step); an agent out of the swarm is
+not drawn (its positions are null) and counts in no separation; the readout says how many
+agents are in the swarm and the last event.
+
 Predictions: a log with a ``predictions`` attribute of shape (K, N, Na, 3) (the positions of
 each step's predicted trajectory, :func:`codegen.verify.metrics.predicted_states`) is drawn
 as dashed lines.
@@ -32,9 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from codegen.report.summary import pair_distances, state_refs
 from codegen.sim.log import LOG_NAME, SimLog
-from codegen.spec.layout import NO
-from codegen.verify.metrics import pair_distances
 
 REPLAY_NAME = "replay.html"
 #: The page template: its folder and name in the package data.
@@ -101,18 +105,21 @@ def _cylinder_mesh(ox: float, oy: float, z0: float, z1: float, r: float) -> dict
 def replay_data(log: SimLog) -> dict[str, Any]:
     """Everything the page draws and reads out, as plain JSON data.
 
-    ``pos`` (K+1, Na, 3), ``ref`` (K+1, Na, 3; the last step repeats the last set-point),
+    ``pos`` (K+1, Na, 3; null while an agent is out of the swarm), ``ref`` (K+1, Na, 3: the
+    trajectory's point, or the set-point in force, the last repeated),
     ``min_sep`` / ``pair`` per step (null when no pair is within half_height vertically),
     ``solve_ms`` per step (null after the last solve), ``predictions`` (K+1, Na, N, 3) or
-    null, obstacle meshes clipped to the flight's altitude range.
+    null, obstacle meshes clipped to the flight's altitude range, ``obstacle_shift``
+    (K+1, meshes, 2) or null when none moves, ``active`` (agents in the swarm per step) or
+    null without events, ``events`` (step and message of each).
     """
     spec = log.spec()
     sep = spec.separation
-    pos = np.asarray(log.x[:, :, :3], float)
+    active = log.active_mask()
+    pos = np.where(active[..., None], np.asarray(log.x[:, :, :3], float), np.nan)
     k_steps, na = log.steps, log.agents
-    ref = np.asarray(log.x_ref[:, :, :3], float) if k_steps else pos[:1].copy()
-    ref = np.concatenate([ref, ref[-1:]]) if k_steps else ref
-    dist, pairs = pair_distances(pos, sep.half_height)
+    ref = state_refs(log, spec)[:, :, :3] if k_steps else pos[:1].copy()
+    dist, pairs = pair_distances(log, sep.half_height)
     min_sep: list[float | None] = []
     which: list[list[int] | None] = []
     for row in dist:
@@ -122,18 +129,22 @@ def replay_data(log: SimLog) -> dict[str, Any]:
         which.append(list(pairs[c]) if ok else None)
     solve = [_num(v) for v in log.solve_time_ms] + [None]
 
-    pts = np.concatenate([pos.reshape(-1, 3), ref.reshape(-1, 3)])
+    pts = np.concatenate([log.x[:, :, :3].reshape(-1, 3), ref.reshape(-1, 3)])
     lo, hi = np.nanmin(pts, axis=0), np.nanmax(pts, axis=0)
     z_lo, z_hi = lo[2] - sep.half_height, hi[2] + sep.half_height
-    obstacles = []
-    for ox, oy, oz, r, length in np.asarray(log.obstacles, float).reshape(-1, NO):
+    obstacles, drawn = [], []
+    rows = log.obstacle_rows()  # (K+1, M, 7) true rows
+    for s, (ox, oy, oz, r, length, *_v) in enumerate(rows[0]):
         if r <= 0:
             continue
         z0, z1 = max(oz - length / 2, z_lo), min(oz + length / 2, z_hi)
         if z1 > z0:
             obstacles.append(_cylinder_mesh(ox, oy, z0, z1, r))
-            lo[:2] = np.minimum(lo[:2], [ox - r, oy - r])
-            hi[:2] = np.maximum(hi[:2], [ox + r, oy + r])
+            drawn.append(s)
+            track = rows[:, s, :2]
+            lo[:2] = np.minimum(lo[:2], track.min(axis=0) - r)
+            hi[:2] = np.maximum(hi[:2], track.max(axis=0) + r)
+    shift = rows[:, drawn, :2] - rows[:1, drawn, :2]  # (K+1, drawn, 2)
     pad = sep.r_safety + 0.3
     box = [[_num(a - pad), _num(b + pad)] for a, b in zip(lo[:2], hi[:2], strict=True)]
     box.append([_num(z_lo), _num(z_hi)])
@@ -165,6 +176,9 @@ def replay_data(log: SimLog) -> dict[str, Any]:
         "box": box,
         "predictions": pred_data,
         "description": (log.scenario or {}).get("description") or "",
+        "obstacle_shift": _nested(shift) if shift.size and np.any(shift != 0) else None,
+        "active": active.sum(axis=1).tolist() if not active.all() or log.events else None,
+        "events": [{"step": int(e["step"]), "message": str(e["message"])} for e in log.events],
     }
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from codegen.runtime.client import EXIT_STATUSES, INFEASIBLE, is_usable
 from codegen.sim.log import SimLog
+from codegen.sim.world import trajectory_states
 from codegen.spec.models import ProblemSpec
 from codegen.verify import metrics
 
@@ -25,11 +26,49 @@ SUMMARY_JSON = "summary.json"
 SETTLE_WINDOW_S = 2.0
 
 
-def _state_refs(log: SimLog) -> np.ndarray:
-    """Reference in force at every recorded state (K+1, Na, 8); the last one is repeated."""
+def _state_refs(log: SimLog, spec: ProblemSpec | None = None) -> np.ndarray:
+    """Reference in force at every recorded state (K+1, Na, 8): with trajectories
+    (``scenario.trajectories``) every agent's trajectory at t[k], else the x_ref sent (the
+    last one repeated)."""
+    sc = spec.scenario if spec is not None else None
+    if sc is not None and sc.trajectories:
+        return np.stack([trajectory_states(sc.trajectories, float(t)) for t in log.t])
     if log.steps == 0:
         return np.zeros_like(log.x)
     return np.concatenate([log.x_ref, log.x_ref[-1:]])
+
+
+def state_refs(log: SimLog, spec: ProblemSpec | None = None) -> np.ndarray:
+    """:func:`_state_refs` for the figures: what every agent tracked at every state."""
+    return _state_refs(log, spec or log.spec())
+
+
+def pair_distances(log: SimLog, half_height: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """:func:`codegen.verify.metrics.pair_distances` of the logged states over the pairs of
+    agents in the swarm: inf where either agent is out at that state (docs/simulation.md,
+    "Events")."""
+    dist, pairs = metrics.pair_distances(log.x[:, :, :3], half_height)
+    active = log.active_mask()
+    if not active.all() and pairs:
+        i, k = np.array(pairs).T
+        dist = np.where(active[:, i] & active[:, k], dist, np.inf)
+    return dist, pairs
+
+
+def obstacle_clearances(log: SimLog) -> np.ndarray:
+    """(K+1, Na, M) horizontal clearance of every agent in the swarm to every obstacle's
+    surface at its TRUE position at t[k] (``SimLog.obstacle_rows``), nominal radii; inf
+    above or below an obstacle, for an inactive slot and for an agent out of the swarm."""
+    pos, rows = log.x[:, :, :3], log.obstacle_rows()
+    if rows.shape[1] == 0:
+        return np.full((*pos.shape[:2], 0), np.inf)
+    if np.all(rows == rows[:1]):  # standing obstacles: one call over the whole flight
+        clr = metrics.obstacle_clearance(pos, rows[0, :, :5])
+    else:
+        clr = np.stack(
+            [metrics.obstacle_clearance(p, r[:, :5]) for p, r in zip(pos, rows, strict=True)]
+        )
+    return np.where(log.active_mask()[..., None], clr, np.inf)
 
 
 def _max_known(v: np.ndarray) -> float:
@@ -70,27 +109,41 @@ def _violation_left(log: SimLog) -> dict[str, Any]:
     }
 
 
-def _tracking(log: SimLog, pos: np.ndarray) -> list[dict[str, Any]]:
+def _nan_or(v: np.ndarray, fn: Any) -> float | None:
+    """``fn`` over the finite values of ``v``, None when there are none."""
+    v = v[np.isfinite(v)]
+    return float(fn(v)) if v.size else None
+
+
+def _tracking(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> list[dict[str, Any]]:
     """Per agent: the final position error and, over the settle window, the mean and largest
-    error and the distance of the mean position to the reference."""
-    refs = _state_refs(log)[:, :, :3]
-    err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
+    error and the distance of the mean position to the reference; over the states at which
+    the agent is in the swarm (None when it is out all the time in question)."""
+    refs = _state_refs(log, spec)[:, :, :3]
+    active = log.active_mask()
+    dev = np.where(active[..., None], pos - refs, np.nan)
+    err = np.linalg.norm(dev, axis=-1)  # (K+1, Na)
     window = log.t >= log.t[-1] - SETTLE_WINDOW_S - 1e-9
-    offset = np.linalg.norm((pos - refs)[window].mean(axis=0), axis=-1)  # (Na,)
-    return [
-        {
-            "agent": i,
-            "final_error_m": float(err[-1, i]),
-            "mean_error_last_2s_m": float(err[window, i].mean()),
-            "max_error_last_2s_m": float(err[window, i].max()),
-            "offset_last_2s_m": float(offset[i]),
-        }
-        for i in range(log.agents)
-    ]
+    out = []
+    for i in range(log.agents):
+        w = dev[window, i]
+        w = w[np.all(np.isfinite(w), axis=1)]
+        final = err[-1, i]
+        out.append(
+            {
+                "agent": i,
+                "final_error_m": float(final) if np.isfinite(final) else None,
+                "mean_error_last_2s_m": _nan_or(err[window, i], np.mean),
+                "max_error_last_2s_m": _nan_or(err[window, i], np.max),
+                "offset_last_2s_m": float(np.linalg.norm(w.mean(axis=0))) if len(w) else None,
+            }
+        )
+    return out
 
 
-def _separation(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, Any]:
-    """The closest pair (within the half-height vertically) and the shortfall below r_safety."""
+def _separation(log: SimLog, spec: ProblemSpec) -> dict[str, Any]:
+    """The closest pair in the swarm (within the half-height vertically) and the shortfall
+    below r_safety."""
     r_s, half = spec.separation.r_safety, spec.separation.half_height
     sep: dict[str, Any] = {
         "r_safety_m": r_s,
@@ -101,29 +154,31 @@ def _separation(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, An
         "shortfall_m": 0.0,
     }
     if log.agents > 1:
-        dist, pairs = metrics.pair_distances(pos, half)
+        dist, pairs = pair_distances(log, half)
         k, c = np.unravel_index(int(np.argmin(dist)), dist.shape)
         if np.isfinite(dist[k, c]):
             sep.update(
                 min_distance_m=float(dist[k, c]), pair=list(pairs[c]), time_s=float(log.t[k])
             )
-        sep["shortfall_m"] = metrics.separation_shortfall(pos, r_s, half)
+        sep["shortfall_m"] = max(float(r_s - dist.min()), 0.0) if dist.size else 0.0
     return sep
 
 
-def _obstacles(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, Any]:
-    """The deepest penetration and the smallest clearance (which agent, obstacle, when)."""
+def _obstacles(log: SimLog, spec: ProblemSpec) -> dict[str, Any]:
+    """The deepest penetration and the smallest clearance (which agent, obstacle, when), at
+    the obstacles' true positions."""
+    clr = obstacle_clearances(log)
     obs: dict[str, Any] = {
         "count": int(np.sum(log.obstacles[:, 3] > 0)) if log.obstacles.size else 0,
+        "moving": bool(np.any(log.obstacle_rows()[..., 5:7] != 0)),
         "margin_m": spec.obstacles.margin,
-        "max_penetration_m": metrics.obstacle_penetration(pos, log.obstacles),
+        "max_penetration_m": max(float(-clr.min()), 0.0) if clr.size else 0.0,
         "min_clearance_m": None,
         "agent": None,
         "obstacle": None,
         "time_s": None,
     }
     if obs["count"]:
-        clr = metrics.obstacle_clearance(pos, log.obstacles)
         k, i, s = np.unravel_index(int(np.argmin(clr)), clr.shape)
         if np.isfinite(clr[k, i, s]):
             obs.update(
@@ -133,6 +188,16 @@ def _obstacles(log: SimLog, spec: ProblemSpec, pos: np.ndarray) -> dict[str, Any
                 time_s=float(log.t[k]),
             )
     return obs
+
+
+def _world(log: SimLog) -> dict[str, Any]:
+    """Who was in the swarm, and the events: every one's message, the refused joins."""
+    active = log.active_mask()
+    return {
+        "min_active_agents": int(active.sum(axis=1).min()),
+        "events": [e.get("message", "") for e in log.events],
+        "refused_joins": [e.get("message", "") for e in log.refused_joins],
+    }
 
 
 def _inputs(log: SimLog, spec: ProblemSpec) -> dict[str, Any]:
@@ -214,9 +279,10 @@ def summarize(log: SimLog, spec: ProblemSpec | None = None) -> dict[str, Any]:
         "transport": log.transport,
         "wall_time_s": log.wall_time_s,
         "noise": log.scenario.get("noise", {}),
-        "tracking": _tracking(log, pos),
-        "separation": _separation(log, spec, pos),
-        "obstacles": _obstacles(log, spec, pos),
+        "tracking": _tracking(log, spec, pos),
+        "separation": _separation(log, spec),
+        "obstacles": _obstacles(log, spec),
+        "world": _world(log),
         "inputs": _inputs(log, spec),
         "solver": _solver(log, spec.horizon.ts * 1e3),
         "estimator": _estimator(log),
@@ -299,9 +365,9 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         rows.append(
             (
                 f"agent {a['agent']} position error",
-                f"final {a['final_error_m']:.3f} m; last 2 s: mean "
-                f"{a['mean_error_last_2s_m']:.3f} m, offset of the mean position "
-                f"{a['offset_last_2s_m']:.3f} m",
+                f"final {_f(a['final_error_m'])} m; last 2 s: mean "
+                f"{_f(a['mean_error_last_2s_m'])} m, offset of the mean position "
+                f"{_f(a['offset_last_2s_m'])} m",
             )
         )
     if sep["min_distance_m"] is not None:
@@ -320,7 +386,18 @@ def _rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                 f"max penetration {obs['max_penetration_m']:.3f} m; min "
                 f"clearance {_f(obs['min_clearance_m'])} m (agent {obs['agent']}, "
                 f"obstacle {obs['obstacle']}, t = {_f(obs['time_s'], '.2f')} s); margin "
-                f"{obs['margin_m']:g} m",
+                f"{obs['margin_m']:g} m"
+                + ("; moving, at their true positions" if obs.get("moving") else ""),
+            )
+        )
+    world = s.get("world") or {}
+    if world.get("events"):
+        rows.append(
+            (
+                "events",
+                f"{len(world['events'])} ({len(world['refused_joins'])} joins refused), at "
+                f"least {world['min_active_agents']} agents in the swarm: "
+                + "; ".join(world["events"]),
             )
         )
     est = s.get("estimator")
@@ -368,16 +445,18 @@ def to_markdown(s: dict[str, Any]) -> str:
         "",
         "## Per agent",
         "",
-        "Position error = distance to the reference; the offset "
-        "is the distance of the mean position over the last 2 s to the reference.",
+        "Position error = distance to the reference (a trajectory's point at t); the offset "
+        "is the distance of the mean position over the last 2 s to the reference; over the "
+        "states at which the agent is in the swarm (- when it is out).",
         "",
         "| agent | final error (m) | mean error last 2 s (m) | max error last 2 s (m) | "
         "offset last 2 s (m) |",
         "|---|---|---|---|---|",
     ]
     lines += [
-        f"| {a['agent']} | {a['final_error_m']:.4f} | {a['mean_error_last_2s_m']:.4f} | "
-        f"{a['max_error_last_2s_m']:.4f} | {a['offset_last_2s_m']:.4f} |"
+        f"| {a['agent']} | {_f(a['final_error_m'], '.4f')} | "
+        f"{_f(a['mean_error_last_2s_m'], '.4f')} | "
+        f"{_f(a['max_error_last_2s_m'], '.4f')} | {_f(a['offset_last_2s_m'], '.4f')} |"
         for a in s["tracking"]
     ]
     return "\n".join(lines) + "\n"
@@ -393,4 +472,13 @@ def write_summary(s: dict[str, Any], out_dir: str | Path) -> Path:
     return md
 
 
-__all__ = ["SETTLE_WINDOW_S", "format_table", "summarize", "to_markdown", "write_summary"]
+__all__ = [
+    "SETTLE_WINDOW_S",
+    "format_table",
+    "obstacle_clearances",
+    "pair_distances",
+    "state_refs",
+    "summarize",
+    "to_markdown",
+    "write_summary",
+]

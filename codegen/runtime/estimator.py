@@ -35,6 +35,15 @@ class DisturbanceEstimator:
         self.variance = np.full((self.agents, ND), self._initial_variance)
         self.innovation = np.zeros((self.agents, ND))
 
+    def reset_agent(self, agent: int) -> None:
+        """Agent ``agent`` alone back to d = 0 and the initial variance (it joined the swarm,
+        or is out of it); the others keep their estimates."""
+        if not 0 <= agent < self.agents:
+            raise ValueError(f"agent: expected 0..{self.agents - 1}, got {agent}")
+        self.disturbance[agent] = 0.0
+        self.variance[agent] = self._initial_variance
+        self.innovation[agent] = 0.0
+
     def update(self, x_prev: np.ndarray, u: np.ndarray, x_meas: np.ndarray) -> np.ndarray:
         """One update from the previous measured state (Na, 8), the input applied since
         (Na, 3) and the state measured now (Na, 8); returns a copy of the new estimate.

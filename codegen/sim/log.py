@@ -95,6 +95,42 @@ class SimLog:
     #: for controllers that do not report them. Not part of :meth:`fingerprint`.
     max_depth: np.ndarray | None = None
     num_violated: np.ndarray | None = None
+    #: (K+1, M, 7) every obstacle's TRUE row (ox, oy, oz, r, l, vx, vy) at t[k]: where it
+    #: was when state x[k] was (moving obstacles: docs/simulation.md); None in older logs
+    #: (the obstacles stood at ``obstacles``).
+    obstacles_true: np.ndarray | None = None
+    #: (K, M, 7) the obstacle rows step k was sent (``scenario.obstacle_prediction``: still
+    #: sends zero velocities); None in older logs (``obstacles``, still).
+    obstacles_sent: np.ndarray | None = None
+    #: (K+1, Na) who was in the swarm at t[k] (step k's mask; p's inactive flags are its
+    #: negation); None in older logs (all active).
+    active: np.ndarray | None = None
+    #: (K, N+1, Na, 8) the reference window step k was sent (a trajectory build's
+    #: reference_trajectory block); None for a set-point build and in older logs.
+    reference_window: np.ndarray | None = None
+    #: every scenario event that happened, in order (codegen.sim.world.EventOutcome.to_dict:
+    #: step, t, agent, action, position, refused, message); [] in older logs.
+    events: list[dict] = field(default_factory=list)
+
+    @property
+    def refused_joins(self) -> list[dict]:
+        """The events of :attr:`events` that were joins refused (the agent stayed out)."""
+        return [e for e in self.events if e.get("refused")]
+
+    def active_mask(self) -> np.ndarray:
+        """(K+1, Na) bool: :attr:`active`, or all True for a log without it."""
+        if self.active is None:
+            return np.ones(self.x.shape[:2], dtype=bool)
+        return np.asarray(self.active, dtype=bool)
+
+    def obstacle_rows(self) -> np.ndarray:
+        """(K+1, M, 7) the obstacles' true rows at every t[k]: :attr:`obstacles_true`, or
+        the nominal rows standing still for a log without it."""
+        if self.obstacles_true is not None:
+            return self.obstacles_true
+        rows = np.zeros((self.obstacles.shape[0], 7))
+        rows[:, :5] = self.obstacles
+        return np.repeat(rows[None], self.x.shape[0], axis=0)
 
     @property
     def steps(self) -> int:
@@ -126,13 +162,27 @@ class SimLog:
 
     def parameters(self, layout: Layout) -> list[np.ndarray]:
         """The parameter p the controller sent at every step (packed by ``layout``): the
-        measured states when logged, else the states, with the step's inputs before it."""
+        measured states when logged, else the states, with the step's inputs before it, the
+        obstacle rows as sent, the inactive flags and the reference window (when logged)."""
         ps = []
         x_sent = self.x if self.x_measured is None else self.x_measured
         for k in range(self.steps):
             u_prev = self.u_prev0 if k == 0 else self.u[k - 1]
             d = None if self.disturbance is None else self.disturbance[k]
-            ps.append(layout.pack_p(x_sent[k], u_prev, self.x_ref[k], self.obstacles, d))
+            obs = self.obstacles if self.obstacles_sent is None else self.obstacles_sent[k]
+            off = None if self.active is None else (~self.active[k].astype(bool)).astype(float)
+            win = None if self.reference_window is None else self.reference_window[k]
+            ps.append(
+                layout.pack_p(
+                    x_sent[k],
+                    u_prev,
+                    self.x_ref[k],
+                    obs,
+                    d,
+                    inactive=off,
+                    reference_trajectory=win,
+                )
+            )
         return ps
 
     def to_dict(self) -> dict[str, Any]:
@@ -166,6 +216,18 @@ class SimLog:
             kw["max_depth"] = np.asarray(kw["max_depth"], dtype=float)
         if kw.get("disturbance") is not None:
             kw["disturbance"] = np.asarray(kw["disturbance"], dtype=float).reshape(k, -1, 3)
+        n_obs, na = kw["obstacles"].shape[0], kw["u_prev0"].shape[0]
+        world = {
+            "obstacles_true": (k + 1, n_obs, 7),
+            "obstacles_sent": (k, n_obs, 7),
+            "reference_window": (k, -1, na, NX),
+        }
+        for name, shape in world.items():
+            if kw.get(name) is not None:
+                kw[name] = np.asarray(kw[name], dtype=float).reshape(shape)
+        if kw.get("active") is not None:
+            kw["active"] = np.asarray(kw["active"], dtype=bool).reshape(k + 1, na)
+        kw["events"] = list(kw.get("events") or [])
         if kw.get("x_measured") is not None:
             xm = np.asarray(kw["x_measured"], dtype=float)
             kw["x_measured"] = xm.reshape(kw["x"].shape)
@@ -215,6 +277,10 @@ class StepRecord:
     exit_status: str  # NO_ANSWER when the solver gave no answer
     recovered: bool  # flown on the fallback plan
     prediction: np.ndarray | None  # (N, Na, 3) the plan's positions, when logged
+    obstacles_sent: np.ndarray  # (M, 7) the obstacle rows the step was sent
+    obstacles_true: np.ndarray  # (M, 7) the obstacles' true rows after the step (t[k+1])
+    active: np.ndarray  # (Na,) who is in the swarm after the step (t[k+1])
+    window: np.ndarray | None  # (N+1, Na, 8) the reference window sent (trajectory builds)
 
 
 def _float_or_nan(v: Any) -> float:
@@ -248,11 +314,14 @@ class StepRecorder:
         horizon: int,
         predictions: bool = False,
         disturbance: bool = False,
+        obstacles_true: np.ndarray | None = None,
+        active: np.ndarray | None = None,
     ):
         """`x0`, `x_measured0`: the (Na, 8) true and measured states before the first step;
         `u_prev0` the (Na, 3) input before it; `obstacles` the (n, 5) nominal rows sent;
         `horizon` N (the plans' length); `predictions` / `disturbance`: whether the log keeps
-        the plans and the disturbance estimates."""
+        the plans and the disturbance estimates; `obstacles_true` the (n, 7) true rows and
+        `active` the (Na,) mask before the first step (None: `obstacles` still, all in)."""
         self.ts = ts
         self.x0 = np.array(x0, dtype=float)
         self.x_measured0 = np.array(x_measured0, dtype=float)
@@ -261,6 +330,12 @@ class StepRecorder:
         self.horizon = horizon
         self.predictions = predictions
         self.disturbance = disturbance
+        na, n_obs = self.x0.shape[0], np.asarray(obstacles).reshape(-1, 5).shape[0]
+        if obstacles_true is None:
+            obstacles_true = np.zeros((n_obs, 7))
+            obstacles_true[:, :5] = np.asarray(obstacles, float).reshape(-1, 5)
+        self.obstacles_true0 = np.array(obstacles_true, float).reshape(n_obs, 7)
+        self.active0 = np.ones(na, bool) if active is None else np.array(active, bool)
         self.steps: list[StepRecord] = []
 
     @property
@@ -280,9 +355,17 @@ class StepRecorder:
         answer: Any,
         recovered: bool,
         prediction: np.ndarray | None = None,
+        obstacles_sent: np.ndarray | None = None,
+        obstacles_true: np.ndarray | None = None,
+        active: np.ndarray | None = None,
+        window: np.ndarray | None = None,
     ) -> StepRecord:
         """Record one step; `answer` is the solver's ``Solution`` or None (no answer: the step
-        flew the fallback plan). Arrays are copied."""
+        flew the fallback plan); `obstacles_sent` the (M, 7) rows sent, `obstacles_true` the
+        true rows and `active` the mask after the step (None: as before it), `window` the
+        reference window sent (None: none). Arrays are copied."""
+        still = self.obstacles_true0 if not self.steps else self.steps[-1].obstacles_true
+        mask = self.active0 if not self.steps else self.steps[-1].active
         r = answer
         step = StepRecord(
             x=np.array(x, dtype=float),
@@ -302,6 +385,10 @@ class StepRecorder:
             exit_status=r.exit_status if r is not None else NO_ANSWER,
             recovered=bool(recovered),
             prediction=prediction,
+            obstacles_sent=np.array(still if obstacles_sent is None else obstacles_sent, float),
+            obstacles_true=np.array(still if obstacles_true is None else obstacles_true, float),
+            active=np.array(mask if active is None else active, bool),
+            window=None if window is None else np.array(window, float),
         )
         self.steps.append(step)
         return step
@@ -317,6 +404,7 @@ class StepRecorder:
         crate: dict,
         wall_time_s: float,
         plant: dict,
+        events: list[dict] | None = None,
     ) -> SimLog:
         """The SimLog of the steps recorded; the log's `plant` (a copy of the plant's
         description) gains ``delays_s`` when any step flew with an input delay."""
@@ -362,7 +450,24 @@ class StepRecorder:
                 if self.disturbance
                 else None
             ),
+            **self._world(events),
         )
+
+    def _world(self, events: list[dict] | None) -> dict[str, Any]:
+        """The log's fields of the world the flight flew in (codegen.sim.world)."""
+        st, k, n_obs = self.steps, len(self.steps), self.obstacles_true0.shape[0]
+        windows = [s.window for s in st]
+        return {
+            "obstacles_true": np.stack([self.obstacles_true0, *(s.obstacles_true for s in st)]),
+            "obstacles_sent": np.asarray([s.obstacles_sent for s in st], float).reshape(
+                k, n_obs, 7
+            ),
+            "active": np.stack([self.active0, *(s.active for s in st)]),
+            "reference_window": (
+                np.asarray(windows, float) if k and all(w is not None for w in windows) else None
+            ),
+            "events": list(events or []),
+        }
 
 
 def run_dir(

@@ -35,7 +35,8 @@ from codegen.runtime.estimator import DisturbanceEstimator
 from codegen.sim.controllers import open_controller
 from codegen.sim.log import SimLog, StepRecorder
 from codegen.sim.plants import Plant, make_plant, with_plant
-from codegen.spec.layout import ND, NO, NU, NX, Layout
+from codegen.sim.world import ObstacleWorld, Roster, reference_window, sent_rows
+from codegen.spec.layout import ND, NU, NX, Layout
 from codegen.spec.models import ProblemSpec, ScenarioSpec
 from codegen.verify.metrics import predicted_states
 
@@ -110,12 +111,20 @@ class _Flight:
     rng: np.random.Generator
     plant: Plant
     estimator: DisturbanceEstimator | None
-    obstacles: np.ndarray  # (n, 5) nominal rows
+    obstacles: np.ndarray  # (n, 5) nominal rows at the start
+    world: ObstacleWorld  # the obstacles' true motion (codegen.sim.world)
+    roster: Roster  # who is in the swarm (the scenario's events)
+    x_true: np.ndarray  # (Na, 8) the true state the next step starts from
+    frozen: np.ndarray  # (Na, 8) where every agent out of the swarm is held
     x_meas: np.ndarray  # (Na, 8) the state the next step is sent
     u_prev: np.ndarray  # (Na, 3) the input applied last
     d_hat: np.ndarray  # (Na, 3) the disturbance estimate the next step is sent
     recorder: StepRecorder
     log_predictions: bool
+
+    @property
+    def hover(self) -> np.ndarray:
+        return np.array([self.spec.model.g, 0.0, 0.0])
 
 
 def _manifest(solver: Solver | str, crate_dir: Path | None) -> Manifest:
@@ -160,21 +169,12 @@ def _setup(
     flown.reset(x)
     x_meas = flown.measured(rng)
     hover = np.tile(np.array([spec.model.g, 0.0, 0.0]), (na, 1))
-    obstacles = np.asarray([c.as_param() for c in sc.obstacles], float).reshape(-1, NO)
+    world = ObstacleWorld(sc.obstacles, seed, ts)
+    obstacles = world.rows[:, :5]
     # The disturbance observer (estimator.enabled): updated from each new measurement, its
     # estimate goes into p's disturbance block; without it d = 0 (docs/model.md).
     estimator = DisturbanceEstimator(spec) if spec.estimator.enabled else None
-    recorder = StepRecorder(
-        ts,
-        x,
-        x_meas,
-        hover,
-        obstacles,
-        spec.horizon.N,
-        predictions=log_predictions,
-        disturbance=estimator is not None,
-    )
-    return _Flight(
+    fl = _Flight(
         spec=spec,
         scenario=sc,
         layout=lay,
@@ -186,22 +186,111 @@ def _setup(
         plant=flown,
         estimator=estimator,
         obstacles=obstacles,
+        world=world,
+        roster=Roster(sc.events, na, ts),
+        x_true=x.copy(),
+        frozen=x.copy(),
         x_meas=x_meas,
         u_prev=hover.copy(),
         d_hat=np.zeros((na, ND)),
-        recorder=recorder,
+        recorder=None,  # type: ignore[arg-type]  # set below, from the state after step 0's events
         log_predictions=log_predictions,
     )
+    _events(fl, 0)
+    fl.recorder = StepRecorder(
+        ts,
+        fl.x_true,
+        fl.x_meas,
+        hover,
+        obstacles,
+        spec.horizon.N,
+        predictions=log_predictions,
+        disturbance=estimator is not None,
+        obstacles_true=world.rows,
+        active=fl.roster.active,
+    )
+    return fl
+
+
+def _events(fl: _Flight, k: int) -> None:
+    """Apply the events falling on step k to the state step k starts from: a leaving agent
+    is held where it is (``frozen``); a joining one is placed at rest at its position (or
+    where it left) unless that is inside another active agent's separation cylinder or an
+    obstacle (:class:`codegen.sim.world.Roster`; refused, it stays out); its disturbance
+    estimate restarts, its previous input is hover. Agents out of the swarm are sent their
+    held state, exactly."""
+    for ev in fl.roster.due(k):
+        i = ev.agent
+        if ev.action == "leave":
+            if not fl.roster.leave(k, ev).refused:
+                fl.frozen[i] = fl.x_true[i]
+        else:
+            pos = fl.frozen[i, :3] if ev.position is None else np.asarray(ev.position, float)
+            rows = fl.world.rows
+            if not fl.roster.join(k, ev, pos, fl.x_true[:, :3], rows, fl.spec.separation).refused:
+                xi = np.zeros(NX)
+                xi[:3] = pos
+                fl.plant.place(i, xi)
+                fl.x_true[i] = xi
+                fl.x_meas[i] = xi
+                fl.u_prev[i] = fl.hover
+        fl.d_hat[i] = 0.0
+        if fl.estimator is not None:
+            fl.estimator.reset_agent(i)
+    out = ~fl.roster.active
+    fl.x_meas[out] = fl.frozen[out]
+
+
+def _references(fl: _Flight, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """x_ref (Na, 8) and, in a trajectory build, the (N+1, Na, 8) window sent at step k.
+
+    With ``scenario.trajectories`` the window holds every agent's trajectory at t + j Ts; a
+    set-point build is sent its row 0 (the point at t), a trajectory build row N as x_ref
+    (not read). Without trajectories x_ref is the set-point in force, and a trajectory build's
+    window repeats it. Agents out of the swarm get their held position at rest."""
+    sc, ts, n = fl.scenario, fl.spec.horizon.ts, fl.spec.horizon.N
+    na = fl.spec.agents
+    out = ~fl.roster.active
+    window: np.ndarray | None = None
+    if sc.trajectories:
+        window = reference_window(sc.trajectories, k * ts, n, ts)
+        x_ref = window[n].copy() if fl.layout.trajectory else window[0].copy()
+    else:
+        x_ref = np.zeros((na, NX))
+        x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
+        if fl.layout.trajectory:
+            window = np.repeat(x_ref[None], n + 1, axis=0)
+    if out.any():
+        rest = np.zeros((int(out.sum()), NX))
+        rest[:, :3] = fl.frozen[out, :3]
+        x_ref[out] = rest
+        if window is not None:
+            window[:, out] = rest
+    if not fl.layout.trajectory:
+        window = None
+    return x_ref, window
 
 
 def _step(fl: _Flight, ctl: Any, k: int) -> float:
-    """Fly step k: solve at the measured state, apply the first input for Ts, measure, update
-    the estimate, record. Returns the solve time the solver reported (ms)."""
+    """Fly step k: solve at the measured state, apply the first input for Ts, move the
+    obstacles, apply the next step's events, measure, update the estimate, record. Returns
+    the solve time the solver reported (ms)."""
     spec, sc, na, ts = fl.spec, fl.scenario, fl.spec.agents, fl.spec.horizon.ts
-    x_ref = np.zeros((na, NX))
-    x_ref[:, :3] = np.asarray(sc.reference_at(k * ts), float)
-    d_sent = fl.d_hat
-    p = fl.layout.pack_p(fl.x_meas, fl.u_prev, x_ref, fl.obstacles, d_sent)
+    x_ref, window = _references(fl, k)
+    d_sent = fl.d_hat.copy()
+    obs_true = fl.world.rows
+    obs_sent = sent_rows(obs_true, sc.obstacle_prediction)
+    active = fl.roster.active.copy()
+    inactive = (~active).astype(float)
+    p = fl.layout.pack_p(
+        fl.x_meas,
+        fl.u_prev,
+        x_ref,
+        obs_sent,
+        d_sent,
+        inactive=inactive,
+        reference_trajectory=window,
+    )
     t0 = time.perf_counter()
     try:
         step = ctl.solve_raw(p, step=k)
@@ -211,15 +300,29 @@ def _step(fl: _Flight, ctl: Any, k: int) -> float:
         ) from e
     rt_ms = (time.perf_counter() - t0) * 1e3
     u = np.asarray(step.u0, dtype=float).reshape(na, NU)
+    if not active.all():
+        u = u.copy()
+        u[~active] = fl.hover  # what the crate answers for them; they are not flown
     delay = sc.plant.delay + (rt_ms * 1e-3 if sc.plant.delay_solve else 0.0)
     x = fl.plant.step(u, ts, delay)
+    for i in np.flatnonzero(~active):
+        fl.plant.place(int(i), fl.frozen[i])
+        x[i] = fl.frozen[i]
+    fl.world.advance()
     x_before, fl.x_meas = fl.x_meas, fl.plant.measured(fl.rng)
+    fl.x_true = np.array(x, float)
+    if not active.all():
+        fl.x_meas[~active] = fl.frozen[~active]
     if fl.estimator is not None:
         fl.d_hat = fl.estimator.update(x_before, u, fl.x_meas)
+        for i in np.flatnonzero(~active):
+            fl.estimator.reset_agent(int(i))
+            fl.d_hat[i] = 0.0
     fl.u_prev = u
+    _events(fl, k + 1)
     r = step.solution
     rec = fl.recorder.record(
-        x=x,
+        x=fl.x_true,
         x_measured=fl.x_meas,
         u=u,
         x_ref=x_ref,
@@ -229,6 +332,10 @@ def _step(fl: _Flight, ctl: Any, k: int) -> float:
         answer=r,
         recovered=step.recovered,
         prediction=_plan_positions(spec, fl.layout, p, r) if fl.log_predictions else None,
+        obstacles_sent=obs_sent,
+        obstacles_true=fl.world.rows,
+        active=fl.roster.active,
+        window=window,
     )
     return rec.solve_time_ms
 
@@ -249,6 +356,7 @@ def _finish(fl: _Flight, transport: str, wall_time_s: float) -> SimLog:
         },
         wall_time_s=wall_time_s,
         plant=fl.plant.describe(),
+        events=[o.to_dict() for o in fl.roster.outcomes],
     )
 
 

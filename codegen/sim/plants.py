@@ -62,6 +62,10 @@ class Plant(Protocol):
     def measured(self, rng: np.random.Generator) -> np.ndarray:
         """What the controller sees of the current true state (Na, 8)."""
 
+    def place(self, agent: int, x: np.ndarray) -> None:
+        """Put one agent in state ``x`` (8,) now (an agent joining the swarm, or held where
+        it left: docs/simulation.md, "Events"); the others are untouched."""
+
     def describe(self) -> dict[str, Any]:
         """Everything a replay needs to rebuild this plant (JSON-ready), for the log."""
 
@@ -142,6 +146,9 @@ class ModelPlant:
     def reset(self, x0: np.ndarray) -> None:
         self.x = np.array(x0, float)
         self.u_prev, self.t = None, 0.0
+
+    def place(self, agent: int, x: np.ndarray) -> None:
+        self.x[agent] = np.asarray(x, float)
 
     def step(self, u: np.ndarray, ts: float, delay: float = 0.0) -> np.ndarray:
         u = np.asarray(u, float)
@@ -258,19 +265,26 @@ class RotorpyPlant:
         x0 = np.asarray(x0, float)
         self.vehicles, self.states = [], []
         for xi in x0:
-            st = {
-                "x": xi[:3].copy(),
-                "v": xi[3:6].copy(),
-                "q": attitude_quaternion(xi[6], xi[7]),
-                "w": np.zeros(3),
-                "wind": np.zeros(3),
-                "rotor_speeds": np.full(int(self.params["num_rotors"]), self.hover_speed),
-            }
+            st = self._initial_state(xi)
             self.vehicles.append(
                 self.Multirotor(self.params, initial_state=st, control_abstraction="cmd_ctatt")
             )
             self.states.append(st)
         self.u_prev, self.t = None, 0.0
+
+    def _initial_state(self, xi: np.ndarray) -> dict:
+        """rotorpy's state of a vehicle in model state ``xi`` at hover rotor speeds."""
+        return {
+            "x": xi[:3].copy(),
+            "v": xi[3:6].copy(),
+            "q": attitude_quaternion(xi[6], xi[7]),
+            "w": np.zeros(3),
+            "wind": np.zeros(3),
+            "rotor_speeds": np.full(int(self.params["num_rotors"]), self.hover_speed),
+        }
+
+    def place(self, agent: int, x: np.ndarray) -> None:
+        self.states[agent] = self._initial_state(np.asarray(x, float))
 
     def _control(self, u: np.ndarray) -> dict:
         return {"cmd_thrust": self.mass * float(u[0]), "cmd_q": attitude_quaternion(u[1], u[2])}
