@@ -423,17 +423,106 @@ def test_plots_of_a_changing_world(tmp_path):
 
 
 def test_crate_flies_a_changing_world(crates):
-    """A short real flight: a moving obstacle, an agent that leaves and joins, circles
-    tracked by a trajectory build. Needs the crate to honour the obstacle_velocity,
+    """A short real flight: a moving obstacle, agents that leave and join (one join refused),
+    circles tracked by a trajectory build. Needs the crate to honour the obstacle_velocity,
     inactive and reference_trajectory blocks (the lead's side of issue 29)."""
+    from codegen.runtime.client import read_manifest
+    from codegen.sim.controllers import open_controller
+
     over = (*WORLD, *CIRCLES, "reference.kind=trajectory", "solver.max_time_ms=null")
     spec, res = crates("formation.yaml", over)
-    log = simulate(spec, res.crate_dir, "stdin", steps=60)
-    assert np.all(np.isfinite(log.x))
-    held = log.active[:, 1] == 0
-    assert held.any()
-    # the crate answers hover for the agent out of the swarm
-    ks = np.flatnonzero(~log.active[:-1, 1])
-    np.testing.assert_allclose(log.u[ks, 1], np.tile([spec.model.g, 0, 0], (len(ks), 1)))
+    inner = open_controller(spec, "crate", transport="stdin", crate_dir=res.crate_dir)
+    answers = []
+
+    class Recording:  # the crate's transport, its answers kept
+        name = "recording"
+
+        def request(self, request, timeout=None, expect_answer=True):
+            a = inner.transport.request(request, timeout, expect_answer)
+            answers.append(a)
+            return a
+
+        def close(self):
+            inner.close()
+
+    sv = Solver(Recording(), manifest=read_manifest(res.crate_dir))
+    try:
+        log = simulate(spec, res.crate_dir, sv, steps=80)
+    finally:
+        sv.close()
+    assert np.all(np.isfinite(log.x)) and len(answers) == 80
+    lay = Layout.from_spec(spec)
+    hover = np.array([spec.model.g, 0.0, 0.0])
+    for k, a in enumerate(answers):  # the crate's own plan: hover for an agent that is out
+        plan = lay.z_to_inputs(np.asarray(a["solution"], float))  # (N, Na, 3)
+        for i in np.flatnonzero(~log.active[k]):
+            np.testing.assert_allclose(plan[:, i], np.tile(hover, (spec.horizon.N, 1)))
+    # agent 1 left and joined again (agent 3's join depends on where agent 0 has flown)
+    assert [e["refused"] for e in log.events[:3]] == [False, False, False]
+    assert log.active[19:21, 1].tolist() == [False, True]
     summ = summarize(log, spec)
     assert summ["separation"]["shortfall_m"] < 0.05
+    assert summ["obstacles"]["max_penetration_m"] == 0.0
+    err = np.linalg.norm(log.x[:, 0, :3] - summ_refs(log, spec)[:, 0, :3], axis=-1)
+    assert err[-1] < 0.5 * err[0]  # agent 0 (always in) closes on its circle
+
+
+def summ_refs(log, spec):
+    from codegen.report.summary import state_refs
+
+    return state_refs(log, spec)
+
+
+# --------------------------------------------------------------------------- the seams
+
+
+def test_a_bad_events_file_exits_2_naming_file_and_line(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    text = (PROBLEMS / "formation.yaml").read_text()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        text
+        + "  events:\n    - {t: 2.0, agent: 7, action: leave}\n"
+        + "  trajectories:\n    - {kind: circle, direction: 0}\n"
+    )
+    line = len(text.splitlines()) + 2
+    res = CliRunner().invoke(main, ["simulate", str(bad), "--out", str(tmp_path / "never")])
+    assert res.exit_code == 2, res.output
+    assert f"{bad}:{line}: scenario.events[0].agent: agent 7 does not exist" in res.output
+    assert f"{bad}:{line + 2}: scenario.trajectories[0].direction: must be 1 or -1" in res.output
+    assert "scenario.trajectories: 1 trajectories for 4 agents" in res.output
+    assert not (tmp_path / "never").exists()
+
+
+def test_estimator_resets_one_agent():
+    from codegen.runtime.estimator import DisturbanceEstimator
+
+    spec = load_problem(PROBLEMS / "formation.yaml", ["estimator.enabled=true"])
+    est = DisturbanceEstimator(spec)
+    x = np.zeros((4, 8))
+    u = np.tile([spec.model.g + 0.5, 0.0, 0.0], (4, 1))
+    for _ in range(5):
+        est.update(x, u, x)  # thrust unexplained by the motion: an offset
+    before = est.disturbance.copy()
+    est.reset_agent(2)
+    np.testing.assert_array_equal(est.disturbance[2], 0.0)
+    np.testing.assert_array_equal(est.variance[2], spec.estimator.initial_std**2)
+    np.testing.assert_array_equal(np.delete(est.disturbance, 2, 0), np.delete(before, 2, 0))
+    assert np.abs(before[2]).max() > 0
+    with pytest.raises(ValueError, match="agent"):
+        est.reset_agent(4)
+
+
+def test_model_plant_places_one_agent():
+    from codegen.sim.plants import ModelPlant, noise_vector
+
+    spec = load_problem(PROBLEMS / "formation.yaml")
+    plant = ModelPlant(spec.model, noise_vector(spec), np.random.default_rng(0))
+    plant.reset(np.zeros((4, 8)))
+    xi = np.array([1, 2, 3, 0, 0, 0, 0, 0], float)
+    plant.place(1, xi)
+    np.testing.assert_array_equal(plant.measured(np.random.default_rng(1))[1], xi)
+    np.testing.assert_array_equal(plant.x[0], 0.0)
