@@ -341,5 +341,47 @@ def test_replay_in_headless_chromium(tmp_path):
             proc.kill()
 
 
+def test_replay_moves_obstacles_in_headless_chromium(tmp_path):
+    """A changing world: the obstacle's mesh follows its true position, an agent out of the
+    swarm is not drawn, the readout counts the agents in the swarm."""
+    exe = _browser()
+    log = synthetic_log()
+    rows = np.zeros((K + 1, 1, 7))
+    rows[:, 0, :5] = log.obstacles[0]
+    rows[:, 0, 5] = -0.5
+    rows[:, 0, 0] += -0.5 * log.t  # moving along -x at 0.5 m/s
+    log.obstacles_true = rows
+    log.active = np.ones((K + 1, log.agents), bool)
+    log.active[10:, 3] = False
+    log.events = [{"step": 10, "message": "agent 3 left", "refused": False}]
+    page = write_replay(log, tmp_path / "run")
+    proc, port = _start(exe, tmp_path / "profile")
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+            target = next(t for t in json.load(r) if t["type"] == "page")
+        dt = DevTools(target["webSocketDebuggerUrl"])
+        for domain in ("Runtime", "Log", "Page"):
+            dt.call(f"{domain}.enable")
+        dt.call("Page.navigate", url=page.as_uri())
+        _wait(dt, "document.body && document.body.dataset.ready === '1'")
+        centre = rows[0, 0, :2]
+        mesh0 = np.array(dt.eval("cnmpcReplay.obstacles()"))[0]
+        dt.eval(f"cnmpcReplay.show({K})")
+        time.sleep(0.3)
+        mesh1 = np.array(dt.eval("cnmpcReplay.obstacles()"))[0]
+        np.testing.assert_allclose(mesh1 - mesh0, rows[K, 0, :2] - centre, atol=1e-3)
+        agents = dt.eval("cnmpcReplay.agents()")
+        assert agents[0][3] is None  # agent 3 out: not drawn
+        readout = dt.eval("document.getElementById('readout').textContent")
+        assert "in the swarm 3/4" in readout and "agent 3 left" in readout
+        assert dt.errors() == []
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 def log_pos(k: int) -> np.ndarray:
     return synthetic_log().x[k, :, :3]

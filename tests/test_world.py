@@ -526,3 +526,19 @@ def test_model_plant_places_one_agent():
     plant.place(1, xi)
     np.testing.assert_array_equal(plant.measured(np.random.default_rng(1))[1], xi)
     np.testing.assert_array_equal(plant.x[0], 0.0)
+
+
+def test_comparison_skips_agents_out_of_the_swarm():
+    from codegen.report.compare import comparison_rows, tracking_ratio
+
+    _, log, _ = _fly(WORLD, steps=40)
+    a = summarize(log)
+    b = json.loads(json.dumps(a))
+    b["tracking"][3]["mean_error_last_2s_m"] = None  # out all the last 2 s
+    rows = {q: (va, vb) for q, va, vb in comparison_rows(a, b)}
+    tails = [t["mean_error_last_2s_m"] for t in a["tracking"]]
+    assert rows["tail error (mean over agents, last 2 s) m"][1] == f"{np.mean(tails[:3]):.4f}"
+    assert math.isfinite(tracking_ratio(a, b))
+    for t in b["tracking"]:
+        t["mean_error_last_2s_m"] = None
+    assert math.isnan(tracking_ratio(a, b))

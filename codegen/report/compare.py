@@ -12,9 +12,18 @@ from codegen.runtime.client import CONVERGED, INFEASIBLE
 COMPARISON_MD = "comparison.md"
 
 
-def _tail_error(s: dict[str, Any]) -> float:
+def _tails(s: dict[str, Any]) -> list[float]:
+    """Every agent's mean position error over the last 2 s, m (not of an agent out of the
+    swarm all that time: docs/simulation.md, "Events")."""
+    return [
+        a["mean_error_last_2s_m"] for a in s["tracking"] if a["mean_error_last_2s_m"] is not None
+    ]
+
+
+def _tail_error(s: dict[str, Any]) -> float | None:
     """Mean over agents of the mean position error over the last 2 s, m."""
-    return float(np.mean([a["mean_error_last_2s_m"] for a in s["tracking"]]))
+    tails = _tails(s)
+    return float(np.mean(tails)) if tails else None
 
 
 def _status_share(s: dict[str, Any], status: str) -> float:
@@ -40,8 +49,8 @@ def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str
         ("tail error (mean over agents, last 2 s) m", mm(_tail_error(a)), mm(_tail_error(b))),
         (
             "worst agent tail error m",
-            mm(max(t["mean_error_last_2s_m"] for t in a["tracking"])),
-            mm(max(t["mean_error_last_2s_m"] for t in b["tracking"])),
+            mm(max(_tails(a), default=None)),
+            mm(max(_tails(b), default=None)),
         ),
         (
             "rate excess rad",
@@ -65,9 +74,12 @@ def comparison_rows(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str
 
 
 def tracking_ratio(a: dict[str, Any], b: dict[str, Any]) -> float:
-    """a's tail error over b's (the issue's paired tracking figure); inf if b's is 0."""
-    eb = _tail_error(b)
-    return _tail_error(a) / eb if eb > 0 else float("inf")
+    """a's tail error over b's (the issue's paired tracking figure); inf if b's is 0, NaN
+    when either has no agent in the swarm over the last 2 s."""
+    ea, eb = _tail_error(a), _tail_error(b)
+    if ea is None or eb is None:
+        return float("nan")
+    return ea / eb if eb > 0 else float("inf")
 
 
 def comparison_markdown(a: dict[str, Any], b: dict[str, Any], label_a: str, label_b: str) -> str:
