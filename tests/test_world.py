@@ -326,7 +326,7 @@ def test_still_prediction_sends_zero_velocities():
 def test_setpoint_build_is_sent_the_trajectory_point():
     spec, log, seen = _fly(CIRCLES, steps=10)
     lay = Layout.from_spec(spec)
-    assert not lay.trajectory and log.reference_window is None
+    assert not lay.trajectory and log.windows is None
     for k in (0, 3, 9):
         w = reference_window(spec.scenario.trajectories, k * TS, spec.horizon.N, TS)
         np.testing.assert_array_equal(lay.unpack_p(seen[k])["x_ref"], w[0])
@@ -339,13 +339,13 @@ def test_setpoint_build_is_sent_the_trajectory_point():
 def test_trajectory_build_is_sent_the_window():
     spec, log, seen = _fly((*CIRCLES, "reference.kind=trajectory"), steps=10)
     lay = Layout.from_spec(spec)
-    assert lay.trajectory and log.reference_window.shape == (10, 31, 4, 8)
+    assert lay.trajectory and log.windows.shape == (10, 31, 4, 8)
     for k in (0, 9):
         w = reference_window(spec.scenario.trajectories, k * TS, spec.horizon.N, TS)
         b = lay.unpack_p(seen[k])
         np.testing.assert_array_equal(b["reference_trajectory"], w)
         np.testing.assert_array_equal(b["x_ref"], w[-1])
-        np.testing.assert_array_equal(log.reference_window[k], w)
+        np.testing.assert_array_equal(log.windows[k], w)
 
 
 def test_trajectory_build_without_trajectories_repeats_the_setpoint():
@@ -374,7 +374,7 @@ def test_log_round_trip_and_parameters_rebuild_every_p(overrides, tmp_path):
 def test_old_logs_load_without_the_world_fields(tmp_path):
     spec, log, _ = _fly((), steps=5)
     d = log.to_dict()
-    for name in ("obstacles_true", "obstacles_sent", "active", "reference_window", "events"):
+    for name in ("obstacles_true", "obstacles_sent", "active", "windows", "events"):
         d.pop(name)
     old = SimLog.from_dict(d)
     assert old.obstacles_true is None and old.active is None and old.events == []

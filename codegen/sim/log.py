@@ -107,7 +107,7 @@ class SimLog:
     active: np.ndarray | None = None
     #: (K, N+1, Na, 8) the reference window step k was sent (a trajectory build's
     #: reference_trajectory block); None for a set-point build and in older logs.
-    reference_window: np.ndarray | None = None
+    windows: np.ndarray | None = None
     #: every scenario event that happened, in order (codegen.sim.world.EventOutcome.to_dict:
     #: step, t, agent, action, position, refused, message); [] in older logs.
     events: list[dict] = field(default_factory=list)
@@ -171,7 +171,7 @@ class SimLog:
             d = None if self.disturbance is None else self.disturbance[k]
             obs = self.obstacles if self.obstacles_sent is None else self.obstacles_sent[k]
             off = None if self.active is None else (~self.active[k].astype(bool)).astype(float)
-            win = None if self.reference_window is None else self.reference_window[k]
+            win = None if self.windows is None else self.windows[k]
             ps.append(
                 layout.pack_p(
                     x_sent[k],
@@ -220,7 +220,7 @@ class SimLog:
         world = {
             "obstacles_true": (k + 1, n_obs, 7),
             "obstacles_sent": (k, n_obs, 7),
-            "reference_window": (k, -1, na, NX),
+            "windows": (k, -1, na, NX),
         }
         for name, shape in world.items():
             if kw.get(name) is not None:
@@ -463,7 +463,7 @@ class StepRecorder:
                 k, n_obs, 7
             ),
             "active": np.stack([self.active0, *(s.active for s in st)]),
-            "reference_window": (
+            "windows": (
                 np.asarray(windows, float) if k and all(w is not None for w in windows) else None
             ),
             "events": list(events or []),
