@@ -140,7 +140,17 @@ def test_tracking_against_the_trajectory_point():
 
 def test_refused_joins_counted():
     log = _log()
-    log.refused_joins = [{"t": 1.0, "agent": 2}]  # type: ignore[attr-defined]
+    log.events = [  # as the loop records a refused join (codegen.sim.world.EventOutcome)
+        {
+            "step": 20,
+            "t": 1.0,
+            "agent": 2,
+            "action": "join",
+            "position": [0.0, 0.0, 1.0],
+            "refused": True,
+            "message": "join of agent 2 at t = 1.00 s refused: ...",
+        }
+    ]
     assert world_figures(log, log.spec())["refused_joins"] == 1
 
 

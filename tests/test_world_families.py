@@ -29,8 +29,8 @@ PROBLEMS = ROOT / "problems"
 SEEDS = range(20)
 
 #: sha256 of the random:SEED and swap:SEED scenario dicts (problems/random.yaml, Na 3, 4, 6,
-#: seeds 0-19, generator knobs of the later families dropped), computed at 1f63510, before the
-#: intruder and track families landed.
+#: seeds 0-19, generator knobs of the later families and the later scenario.obstacle_prediction
+#: key dropped), computed at 1f63510, before the intruder and track families landed.
 PINNED_RANDOM_SWAP = "aea25f5f15d27a7d4c13c0d7bb8ad1ca703dfb73bd0aa75713f965820c5e29af"
 
 
@@ -48,6 +48,7 @@ def test_random_and_swap_are_byte_identical(base):
                 d = generate(fam, seed, spec).to_dict()
                 for extra in ("intruder", "track"):
                     d["generator"].pop(extra)
+                assert d.pop("obstacle_prediction") == "velocity"
                 h.update(json.dumps(d, sort_keys=True).encode())
     assert h.hexdigest() == PINNED_RANDOM_SWAP
 

@@ -118,16 +118,27 @@ class SimLog:
         return [e for e in self.events if e.get("refused")]
 
     def active_mask(self) -> np.ndarray:
-        """(K+1, Na) bool: :attr:`active`, or all True for a log without it."""
+        """(K+1, Na) bool: :attr:`active`, or all True for a log without it (per-step rows,
+        K of them, are read with the last repeated for the state after the last step)."""
         if self.active is None:
             return np.ones(self.x.shape[:2], dtype=bool)
-        return np.asarray(self.active, dtype=bool)
+        act = np.asarray(self.active, dtype=bool)
+        if act.shape[0] == self.steps and self.steps:
+            act = np.concatenate([act, act[-1:]])
+        return act
 
     def obstacle_rows(self) -> np.ndarray:
         """(K+1, M, 7) the obstacles' true rows at every t[k]: :attr:`obstacles_true`, or
-        the nominal rows standing still for a log without it."""
+        the nominal rows standing still for a log without it (per-step rows, K of them, are
+        read with the last advanced one step at its velocity for the state after it)."""
         if self.obstacles_true is not None:
-            return self.obstacles_true
+            rows = np.asarray(self.obstacles_true, float)
+            rows = np.concatenate([rows, np.zeros((*rows.shape[:2], 7 - rows.shape[2]))], 2)
+            if rows.shape[0] == self.steps and self.steps:
+                last = rows[-1:].copy()
+                last[..., :2] += last[..., 5:7] * float(self.t[-1] - self.t[-2])
+                rows = np.concatenate([rows, last])
+            return rows
         rows = np.zeros((self.obstacles.shape[0], 7))
         rows[:, :5] = self.obstacles
         return np.repeat(rows[None], self.x.shape[0], axis=0)
