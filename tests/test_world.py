@@ -542,3 +542,11 @@ def test_comparison_skips_agents_out_of_the_swarm():
     for t in b["tracking"]:
         t["mean_error_last_2s_m"] = None
     assert math.isnan(tracking_ratio(a, b))
+
+
+def test_an_agent_out_holds_the_crates_hover():
+    """The input of an agent out of the swarm is the crate's hover: inputs.reference clamped
+    into the input box (as the client's Dimensions.hover)."""
+    spec, log, _ = _fly((*WORLD, "inputs.reference=[14.0, 0.0, 0.0]"), steps=15)
+    np.testing.assert_array_equal(log.u[10:15, 1], np.tile([13.5, 0.0, 0.0], (5, 1)))
+    np.testing.assert_array_equal(log.u[10:15, 0], np.tile([spec.model.g, 0.0, 0.02], (5, 1)))

@@ -124,7 +124,10 @@ class _Flight:
 
     @property
     def hover(self) -> np.ndarray:
-        return np.array([self.spec.model.g, 0.0, 0.0])
+        """The input of an agent out of the swarm: the crate's hover, the input reference
+        (hover (g, 0, 0) unless given) clamped to the input box."""
+        inp = self.spec.inputs
+        return np.clip(np.asarray(self.spec.u_ref, float), inp.min, inp.max)
 
 
 def _manifest(solver: Solver | str, crate_dir: Path | None) -> Manifest:
