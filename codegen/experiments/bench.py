@@ -226,7 +226,15 @@ def run_case(
         "grad_evaluations": _work(log.grad_evaluations),
         "separation_violation_m": s["separation"]["shortfall_m"],
         "obstacle_penetration_m": s["obstacles"]["max_penetration_m"],
-        "final_error_m": max(a["mean_error_last_2s_m"] for a in s["tracking"]),
+        # Agents out of the swarm over the whole last 2 s have no tail error (None).
+        "final_error_m": max(
+            (
+                a["mean_error_last_2s_m"]
+                for a in s["tracking"]
+                if a["mean_error_last_2s_m"] is not None
+            ),
+            default=None,
+        ),
         "build_s": build_s if not res.cached else res.manifest.data["build_seconds"],
         "c_size_bytes": res.manifest.data["c_size_bytes"],
         "exit_status": s["solver"]["exit_status"],

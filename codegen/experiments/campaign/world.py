@@ -128,8 +128,8 @@ def _clearance(log: SimLog, pos: np.ndarray, act: np.ndarray) -> tuple[float, fl
 
 def _tracking(log: SimLog, pos: np.ndarray, act: np.ndarray) -> dict[str, float]:
     """Tail errors (last 2 s; per agent over its active states, mean over agents of the
-    mean, max of the max) and, with trajectory windows, the mean error over every active
-    state after the first TRACKING_SKIP_S."""
+    mean, max of the max) and, with trajectory windows (or trajectories sent as x_ref), the
+    mean error over every active state after the first TRACKING_SKIP_S."""
     refs, windows = reference_positions(log)
     err = np.linalg.norm(pos - refs, axis=-1)  # (K+1, Na)
     t = np.asarray(log.t, float)
@@ -142,7 +142,10 @@ def _tracking(log: SimLog, pos: np.ndarray, act: np.ndarray) -> dict[str, float]
         "tail_error_max_m": float(np.max(maxes)) if maxes else nan,
         "tracking_error_mean_m": nan,
     }
-    if windows:
+    # A setpoint build flying trajectories was sent each step's point as x_ref: its error to
+    # x_ref is the tracking error too (the lag of a setpoint fed the moving point).
+    trajectories = bool((getattr(log, "scenario", None) or {}).get("trajectories"))
+    if windows or trajectories:
         after = (t >= t[0] + TRACKING_SKIP_S - 1e-9)[:, None] & act
         if after.any():
             out["tracking_error_mean_m"] = float(err[after].mean())
