@@ -45,7 +45,7 @@ def test_the_request_limit_by_size_takes_a_full_run_at_200_agents():
     multipliers at full precision with json.dumps' separators (16.9 MB at 200 agents; the
     old fixed default, 1 MiB, took a Run with multipliers only up to about 40 agents)."""
     lay = Layout(200, 30, 1)
-    assert (lay.n_z, lay.n_p, lay.n_f) == (18_000, 4_405, 627_000)
+    assert (lay.n_z, lay.n_p, lay.n_f) == (18_000, 4_607, 627_000)
     run = (
         f'{{"Run": {{"parameter": {numbers(lay.n_p)}, "initial_guess": {numbers(lay.n_z)}, '
         f'"initial_lagrange_multipliers": {numbers(lay.n_f)}, "initial_penalty": 1e6, '
