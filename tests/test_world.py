@@ -550,3 +550,55 @@ def test_an_agent_out_holds_the_crates_hover():
     spec, log, _ = _fly((*WORLD, "inputs.reference=[14.0, 0.0, 0.0]"), steps=15)
     np.testing.assert_array_equal(log.u[10:15, 1], np.tile([13.5, 0.0, 0.0], (5, 1)))
     np.testing.assert_array_equal(log.u[10:15, 0], np.tile([spec.model.g, 0.0, 0.02], (5, 1)))
+
+
+# --------------------------------------------------------------------------- noise of a swarm
+
+
+@pytest.mark.parametrize("mode", ["process", "measurement"])
+def test_agents_out_of_the_swarm_draw_no_noise_so_a_subset_meets_a_smaller_builds_noise(mode):
+    """A 9-agent plant flying slots 0, 3, 5, 8 gives those slots exactly the noise a 4-agent
+    plant draws with the same seed; with every agent in, the draws are today's."""
+    from codegen.sim.plants import ModelPlant, swarm_noise
+    from codegen.spec.models import ModelSpec
+
+    std = np.array([0.01] * 3 + [0.005] * 3 + [0.001] * 2)
+    rng = np.random.default_rng(4)
+    assert np.array_equal(
+        swarm_noise(rng, (9, 8), std, np.ones(9, bool)),
+        np.random.default_rng(4).standard_normal((9, 8)) * std,
+    )
+    slots = [0, 3, 5, 8]
+    mask = np.zeros(9, bool)
+    mask[slots] = True
+    hover = np.tile([9.82, 0.0, 0.0], (9, 1))
+    small = ModelPlant(ModelSpec(), std, np.random.default_rng(7), mode)
+    big = ModelPlant(ModelSpec(), std, np.random.default_rng(7), mode)
+    x0 = np.zeros((9, 8))
+    x0[:, 0] = np.arange(9)
+    small.reset(x0[slots])
+    big.reset(x0)
+    big.set_active(mask)
+    meas_rng_small, meas_rng_big = np.random.default_rng(8), np.random.default_rng(8)
+    for _ in range(5):
+        xs, xb = small.step(hover[:4], 0.05), big.step(hover, 0.05)
+        assert np.array_equal(xb[slots], xs)
+        ms, mb = small.measured(meas_rng_small), big.measured(meas_rng_big)
+        assert np.array_equal(mb[slots], ms)
+    out = ~mask
+    drift = ModelPlant(ModelSpec(), std, np.random.default_rng(7), mode)
+    drift.reset(x0)
+    for _ in range(5):
+        xn = drift.step(hover, 0.05)
+    assert np.array_equal(xb[out], xn[out]) == (mode == "measurement")  # no noise: Euler only
+
+
+def test_the_roster_knows_who_is_out_from_the_start():
+    events = (
+        EventSpec(0.0, 1, "leave"),
+        EventSpec(0.0, 3, "leave"),
+        EventSpec(0.0, 3, "join", (1.0, 1.0, 1.0)),
+        EventSpec(2.0, 0, "leave"),
+    )
+    out = Roster(events, 4, 0.05).out_at_start()
+    assert out.tolist() == [False, True, False, False]

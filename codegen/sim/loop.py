@@ -170,6 +170,8 @@ def _setup(
     x = np.zeros((na, NX))
     x[:, :3] = np.asarray(sc.start, float)
     flown.reset(x)
+    # Agents out of the swarm from t = 0 draw no noise, not even the first measurement's.
+    _tell_plant(flown, ~Roster(sc.events, na, ts).out_at_start())
     x_meas = flown.measured(rng)
     hover = np.tile(np.array([spec.model.g, 0.0, 0.0]), (na, 1))
     world = ObstacleWorld(sc.obstacles, seed, ts)
@@ -213,6 +215,14 @@ def _setup(
         active=fl.roster.active,
     )
     return fl
+
+
+def _tell_plant(plant: Plant, active: np.ndarray) -> None:
+    """Tell the plant who is in the swarm (a plant without ``set_active`` draws noise for
+    every agent)."""
+    set_active = getattr(plant, "set_active", None)
+    if set_active is not None:
+        set_active(active)
 
 
 def _events(fl: _Flight, k: int) -> None:
@@ -307,6 +317,7 @@ def _step(fl: _Flight, ctl: Any, k: int) -> float:
         u = u.copy()
         u[~active] = fl.hover  # what the crate answers for them; they are not flown
     delay = sc.plant.delay + (rt_ms * 1e-3 if sc.plant.delay_solve else 0.0)
+    _tell_plant(fl.plant, active)
     x = fl.plant.step(u, ts, delay)
     for i in np.flatnonzero(~active):
         fl.plant.place(int(i), fl.frozen[i])

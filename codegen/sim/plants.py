@@ -66,8 +66,26 @@ class Plant(Protocol):
         """Put one agent in state ``x`` (8,) now (an agent joining the swarm, or held where
         it left: docs/simulation.md, "Events"); the others are untouched."""
 
+    def set_active(self, active: np.ndarray) -> None:
+        """The agents in the swarm (Na bools): only they draw noise, in slot order, so a
+        crate built for more agents flying a subset meets the noise a build of that subset
+        meets with the same seed (docs/simulation.md, "Events")."""
+
     def describe(self) -> dict[str, Any]:
         """Everything a replay needs to rebuild this plant (JSON-ready), for the log."""
+
+
+def swarm_noise(
+    rng: np.random.Generator, shape: tuple[int, ...], std: np.ndarray, active: np.ndarray | None
+) -> np.ndarray:
+    """Gaussian noise of `shape` (Na, 8) with per-state `std`, drawn for the agents in the
+    swarm only, in slot order (rows of agents out are 0). With every agent in it (or None)
+    it is exactly ``rng.standard_normal(shape) * std``."""
+    if active is None or bool(np.all(active)):
+        return rng.standard_normal(shape) * std
+    w = np.zeros(shape)
+    w[active] = rng.standard_normal((int(np.count_nonzero(active)), *shape[1:])) * std
+    return w
 
 
 def noise_vector(spec: ProblemSpec) -> np.ndarray:
@@ -142,6 +160,7 @@ class ModelPlant:
         self.x = np.zeros((0, NX))
         self.u_prev: np.ndarray | None = None
         self.t = 0.0
+        self.active: np.ndarray | None = None
 
     def reset(self, x0: np.ndarray) -> None:
         self.x = np.array(x0, float)
@@ -149,6 +168,9 @@ class ModelPlant:
 
     def place(self, agent: int, x: np.ndarray) -> None:
         self.x[agent] = np.asarray(x, float)
+
+    def set_active(self, active: np.ndarray) -> None:
+        self.active = np.asarray(active, bool).copy()
 
     def step(self, u: np.ndarray, ts: float, delay: float = 0.0) -> np.ndarray:
         u = np.asarray(u, float)
@@ -160,13 +182,13 @@ class ModelPlant:
         else:
             x = _euler_wind(self.x, u, self.model, ts, w)
         if self.noise == "process":
-            x = x + self.rng.standard_normal(self.x.shape) * self.std
+            x = x + swarm_noise(self.rng, self.x.shape, self.std, self.active)
         self.x, self.u_prev, self.t = x, u.copy(), self.t + ts
         return self.x.copy()
 
     def measured(self, rng: np.random.Generator) -> np.ndarray:
         if self.noise == "measurement":
-            return self.x + rng.standard_normal(self.x.shape) * self.std
+            return self.x + swarm_noise(rng, self.x.shape, self.std, self.active)
         return self.x.copy()
 
     def describe(self) -> dict[str, Any]:
@@ -260,6 +282,7 @@ class RotorpyPlant:
         self.states: list[dict] = []
         self.u_prev: np.ndarray | None = None
         self.t = 0.0
+        self.active: np.ndarray | None = None
 
     def reset(self, x0: np.ndarray) -> None:
         x0 = np.asarray(x0, float)
@@ -285,6 +308,9 @@ class RotorpyPlant:
 
     def place(self, agent: int, x: np.ndarray) -> None:
         self.states[agent] = self._initial_state(np.asarray(x, float))
+
+    def set_active(self, active: np.ndarray) -> None:
+        self.active = np.asarray(active, bool).copy()
 
     def _control(self, u: np.ndarray) -> dict:
         return {"cmd_thrust": self.mass * float(u[0]), "cmd_q": attitude_quaternion(u[1], u[2])}
@@ -321,7 +347,9 @@ class RotorpyPlant:
 
     def _perturb(self) -> None:
         """Process noise: position and velocity offsets, a small roll/pitch rotation."""
-        for st in self.states:
+        for i, st in enumerate(self.states):
+            if self.active is not None and not self.active[i]:
+                continue  # out of the swarm: no draw (slot order, as a smaller build)
             w = self.rng.standard_normal(NX) * self.std
             st["x"] = st["x"] + w[:3]
             st["v"] = st["v"] + w[3:6]
@@ -335,7 +363,7 @@ class RotorpyPlant:
     def measured(self, rng: np.random.Generator) -> np.ndarray:
         x = self.true_state()
         if self.noise == "measurement":
-            return x + rng.standard_normal(x.shape) * self.std
+            return x + swarm_noise(rng, x.shape, self.std, self.active)
         return x
 
     def describe(self) -> dict[str, Any]:

@@ -191,6 +191,16 @@ class Roster:
         self.outcomes: list[EventOutcome] = []
         self._next = 0
 
+    def out_at_start(self) -> np.ndarray:
+        """(Na,) True for every agent whose events at step 0 leave it out of the swarm (as the
+        loop applies them before the first solve)."""
+        out = np.zeros(len(self.active), dtype=bool)
+        for ev in self.events:
+            if event_step(ev.t, self.ts) > 0:
+                break
+            out[ev.agent] = ev.action == "leave"
+        return out
+
     def due(self, k: int) -> list[EventSpec]:
         """The events falling on step k (they are consumed)."""
         out = []
