@@ -842,6 +842,48 @@ def view_cmd(run_dir: str, no_open: bool) -> None:
         webbrowser.open(path.resolve().as_uri())
 
 
+# --------------------------------------------------------------------------- export
+
+
+@main.command("export")
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "--format",
+    "fmt",
+    default="rosbag2",
+    show_default=True,
+    metavar="FORMAT",
+    help="rosbag2 (a ROS 2 bag; needs pip install 'cnmpc-gen[rosbag]').",
+)
+@click.option(
+    "--storage",
+    default="mcap",
+    show_default=True,
+    metavar="mcap|sqlite3",
+    help="The rosbag2 storage plugin.",
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(),
+    default=None,
+    help="The bag folder (default RUN_DIR/rosbag2); with several runs, the folder holding "
+    "one bag per run, named as its run folder.",
+)
+def export_cmd(paths: tuple[str, ...], fmt: str, storage: str, out: str | None) -> None:
+    """Export flights for Foxglove or RViz: every run folder (log.json) of PATHS, or a
+    campaign folder's kept logs, as a ROS 2 bag (docs/simulation.md)."""
+    from codegen.experiments.audit import find_runs
+    from codegen.report.rosbag import FORMATS, STORAGES, check_choice, export_runs
+
+    check_choice("format", fmt, FORMATS)  # ExportError (ValueError): exit 2
+    check_choice("storage", storage, STORAGES)
+    for res in export_runs(find_runs(paths), out, fmt, storage):
+        click.echo(
+            f"bag: {res.bag} ({res.messages} messages on {res.topics} topics, {res.seconds:.1f} s)"
+        )
+
+
 # --------------------------------------------------------------------------- audit
 
 

@@ -76,6 +76,16 @@ class IdentificationError(ValueError):
     """A flight log cannot identify the model: names the column, row or parameter to blame."""
 
 
+class ExportError(ValueError):
+    """A flight cannot be exported (``cnmpc-gen export``): names the run folder, format or
+    output to blame; nothing was written."""
+
+
+class MissingExtra(ValueError):
+    """An optional dependency is not installed; the message gives the install command
+    (``pip install 'cnmpc-gen[EXTRA]'``)."""
+
+
 # The client's own errors, imported last: importing the client runs codegen.runtime's
 # __init__, which imports the classes above from this module.
 from codegen.runtime.client.errors import (  # noqa: E402
@@ -89,10 +99,12 @@ from codegen.runtime.client.errors import (  # noqa: E402
 __all__ = [
     "BuildError",
     "CrossTargetError",
+    "ExportError",
     "FallbackExhaustedError",
     "IdentificationError",
     "InProcessError",
     "Issue",
+    "MissingExtra",
     "PlantUnavailable",
     "ProblemFileError",
     "ScenarioError",
