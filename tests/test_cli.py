@@ -108,6 +108,7 @@ def test_every_command_is_registered():
         "schema",
         "view",
         "serve",
+        "export",
     ):
         assert name in main.commands, name
 

@@ -285,6 +285,30 @@ def test_input_type_is_written_into_the_bag(run):
     assert all(f in schemas[INPUT_TYPE] for f in fields if f)
 
 
+def test_a_real_flight_exports(tmp_path):
+    """A short real closed loop (the exact IPOPT controller: no crate to build), flown and
+    exported through the command line, reads back equal to its log."""
+    run_dir = tmp_path / "f2"
+    fly = ["simulate", str(ROOT / "problems" / "formation.yaml"), "--controller", "ipopt"]
+    fly += ["--steps", "6", "--set", "agents=2", "--no-plots", "--log-predictions"]
+    res = CliRunner().invoke(main, [*fly, "--out", str(run_dir)])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["export", str(run_dir)])
+    assert res.exit_code == 0, res.output
+    log, msgs = SimLog.load(run_dir), read_mcap(run_dir / BAG_NAME)
+    assert log.predictions is not None and log.steps == 6
+    for i in range(2):
+        poses = msgs[f"/agent_{i}/pose"]
+        assert [_xyz(m.pose.position) for _, m in poses] == log.x[:, i, :3].tolist()
+        assert [m.thrust for _, m in msgs[f"/agent_{i}/input"]] == log.u[:, i, 0].tolist()
+        plans = [[_xyz(p.pose.position) for p in m.poses] for _, m in msgs[f"/agent_{i}/plan"]]
+        assert plans == log.predictions[:, :, i].tolist()
+    statuses = [m.status[0].message for _, m in msgs["/diagnostics"]]
+    assert statuses == log.exit_status
+    ref = msgs["/references"][0][1].markers[0]
+    assert _xyz(ref.pose.position) == list(log.x_ref[0, 0, :3])  # a set-point build
+
+
 def test_sqlite3_storage_readable_by_rosbags(tmp_path, run):
     log, _ = run
     bag = tmp_path / "flight"
