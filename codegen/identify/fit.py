@@ -19,6 +19,7 @@ and row).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,12 +27,11 @@ from typing import Any
 import numpy as np
 
 from codegen.errors import IdentificationError
-from codegen.identify.samples import Flight, read_csv, read_log
+from codegen.identify.samples import MIN_TRANSITIONS, Flight, read_csv, read_log
 from codegen.spec.layout import STATE_NAMES
-from codegen.spec.models import ModelSpec
+from codegen.spec.models import HorizonSpec, ModelSpec
 
 PARAMETERS = ("tau_phi", "tau_theta", "K_phi", "K_theta", "Ax", "Ay", "Az")
-MIN_TRANSITIONS = 20  # per fitted set
 COND_MAX = 1e6  # condition number of the column-scaled design matrix
 REL_STD_MAX = 0.2  # largest relative standard error of an identified parameter
 _EXCITATION = {"phi_ref": 1e-3, "theta_ref": 1e-3, "vx": 1e-2, "vy": 1e-2, "vz": 1e-2}
@@ -115,7 +115,7 @@ class IdentifiedModel:
         fig, axes = plt.subplots(len(names), 1, figsize=(8, 9), sharex=True)
         for ax, name in zip(axes, names, strict=True):
             j = STATE_NAMES.index(name)
-            ax.plot(fl.t[1:n], fl.x[1:n, j], "k-", lw=1, label="measured")
+            ax.plot(fl.t[1:n], fl.next_states[: n - 1, j], "k-", lw=1, label="measured")
             ax.plot(fl.t[1:n], pred[: n - 1, j], "r--", lw=1, label="predicted (one step)")
             ax.set_ylabel(name)
             ax.grid(alpha=0.3)
@@ -184,7 +184,7 @@ def _lstsq(
 def _stack(flights: list[Flight]) -> dict[str, np.ndarray]:
     """Transition arrays over all flights: x_k, x_{k+1}, u_k, dt_k."""
     xk = np.concatenate([f.x[:-1] for f in flights])
-    xn = np.concatenate([f.x[1:] for f in flights])
+    xn = np.concatenate([f.next_states for f in flights])
     uk = np.concatenate([f.u[:-1] for f in flights])
     dt = np.concatenate([np.diff(f.t) for f in flights])
     return {"xk": xk, "xn": xn, "uk": uk, "dt": dt}
@@ -278,26 +278,63 @@ def _predict(fl: Flight, m: ModelSpec, g: float) -> np.ndarray:
     return fl.x[:-1] + dt * continuous_np(fl.x[:-1], fl.u[:-1], m.replace(g=g))
 
 
+ULOG_SUFFIXES = (".ulg", ".ulog")
+
+
 def identify(
-    log_or_csv: str | Path, per_agent: bool = False, g: float | None = None
+    log_or_csv: str | Path | Sequence[str | Path],
+    per_agent: bool = False,
+    g: float | None = None,
+    *,
+    ts: float | None = None,
+    hover_thrust: float | None = None,
 ) -> IdentifiedModel:
     """Fit tau_phi, tau_theta, K_phi, K_theta and damping [Ax, Ay, Az] to a flight log: a CSV
-    with header :data:`COLUMNS` or a simulation's log.json (or its folder). ``per_agent``:
-    also one set per agent. ``g``: gravity (default: the log's, else 9.82; not fitted).
-    IdentificationError when the log is unusable or does not excite a parameter."""
-    p = Path(log_or_csv)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no such log")
-    if p.is_dir() or p.suffix.lower() == ".json":
-        flights, g_log = read_log(p)
+    with header :data:`COLUMNS`, a simulation's log.json (or its folder), or one or more PX4
+    ULogs (``.ulg``, one vehicle each: file i is agent i; :mod:`codegen.identify.ulog`),
+    resampled every ``ts`` s (default the horizon's 0.05) with ``hover_thrust`` (default
+    the log's). ``per_agent``: also one set per agent. ``g``: gravity (default: the log's,
+    else 9.82; not fitted). IdentificationError when the log is unusable or does not excite
+    a parameter."""
+    if isinstance(log_or_csv, str | Path):
+        paths = [Path(log_or_csv)]
     else:
-        flights, g_log = read_csv(p), ModelSpec().g
-    g = g_log if g is None else float(g)
+        paths = [Path(p) for p in log_or_csv]
+    if not paths:
+        raise IdentificationError("no log given")
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no such log")
+    ulogs = [p.suffix.lower() in ULOG_SUFFIXES for p in paths]
+    if any(ulogs):
+        if not all(ulogs):
+            others = ", ".join(str(p) for p, u in zip(paths, ulogs, strict=True) if not u)
+            raise IdentificationError(
+                f"{others}: several logs must all be ULogs (.ulg); give a CSV or log.json alone"
+            )
+        from codegen.identify.ulog import read_ulogs
+
+        g = ModelSpec().g if g is None else float(g)
+        step = HorizonSpec().ts if ts is None else float(ts)
+        if not step > 0:
+            raise IdentificationError(f"--ts must be > 0 s, got {step:g}")
+        flights = read_ulogs(paths, step, g, hover_thrust)
+    elif len(paths) > 1:
+        raise IdentificationError("one CSV or log.json at a time (several logs: ULogs only)")
+    elif paths[0].is_dir() or paths[0].suffix.lower() == ".json":
+        flights, g_log = read_log(paths[0])
+        g = g_log if g is None else float(g)
+    else:
+        flights = read_csv(paths[0])
+        g = ModelSpec().g if g is None else float(g)
     fit = fit_flights(flights, g)
     agents = None
     if per_agent:
-        agents = {f.agent: fit_flights([f], g, f" for agent {f.agent}") for f in flights}
-    return IdentifiedModel(fit, agents, str(p), g, flights)
+        by_agent: dict[int, list[Flight]] = {}
+        for f in flights:
+            by_agent.setdefault(f.agent, []).append(f)
+        agents = {a: fit_flights(fs, g, f" for agent {a}") for a, fs in sorted(by_agent.items())}
+    return IdentifiedModel(fit, agents, ", ".join(map(str, paths)), g, flights)
 
 
 def as_dict(m: IdentifiedModel) -> dict[str, Any]:

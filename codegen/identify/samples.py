@@ -20,6 +20,8 @@ from codegen.sim.log import LOG_NAME
 from codegen.spec.layout import INPUT_NAMES, STATE_NAMES
 from codegen.spec.models import ModelSpec
 
+#: the fewest transitions one parameter set is fitted to
+MIN_TRANSITIONS = 20
 #: the CSV header (one row per agent per sample; a row's input acts from t to the next sample)
 COLUMNS = ("t", "agent", *STATE_NAMES, *INPUT_NAMES)
 
@@ -28,13 +30,20 @@ COLUMNS = ("t", "agent", *STATE_NAMES, *INPUT_NAMES)
 class Flight:
     """One agent's samples: times (K+1,), measured states (K+1, 8), inputs (K+1, 3) (the last
     row's input is never used); ``rows`` maps a sample to its CSV data row (1-based) for
-    messages, or is empty for a log."""
+    messages, or is empty for a log. ``x_next`` (K, 8): the state at k+1 in the frame of
+    sample k when the frame turns between samples (a ULog's heading frame); None: x[1:]."""
 
     agent: int
     t: np.ndarray
     x: np.ndarray
     u: np.ndarray
     rows: list[int] = field(default_factory=list)
+    x_next: np.ndarray | None = None
+
+    @property
+    def next_states(self) -> np.ndarray:
+        """x_{k+1} of every transition k, in the frame of sample k (K, 8)."""
+        return self.x[1:] if self.x_next is None else self.x_next
 
 
 def read_csv(path: str | Path) -> list[Flight]:
@@ -153,4 +162,4 @@ def write_csv(path: str | Path, t: np.ndarray, x: np.ndarray, u: np.ndarray) -> 
     return out
 
 
-__all__ = ["COLUMNS", "Flight", "read_csv", "read_log", "write_csv"]
+__all__ = ["COLUMNS", "MIN_TRANSITIONS", "Flight", "read_csv", "read_log", "write_csv"]
