@@ -543,7 +543,7 @@ def _show_bench_row(case: BenchCase, row: dict) -> None:
 
 
 @main.command("identify")
-@click.argument("log", type=click.Path(exists=True))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option(
     "--out",
     "out",
@@ -566,12 +566,43 @@ def _show_bench_row(case: BenchCase, row: dict) -> None:
 @click.option(
     "--g", "g", type=float, default=None, help="Gravity, m/s^2 (default: the log's, else 9.82)."
 )
-def identify_cmd(log: str, out: str, per_agent: bool, figure: str | None, g: float | None) -> None:
-    """Fit tau_phi, tau_theta, K_phi, K_theta and damping to a flight LOG (a CSV with header
-    t,agent,px,py,pz,vx,vy,vz,phi,theta,T,phi_ref,theta_ref or a simulation's log.json)."""
+@click.option(
+    "--problem",
+    "problem",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="ULogs: resample at this problem's horizon.ts (and its model.g unless --g).",
+)
+@click.option("--ts", "ts", type=float, default=None, help="ULogs: sample time, s (default 0.05).")
+@click.option(
+    "--hover-thrust",
+    "hover_thrust",
+    type=float,
+    default=None,
+    help="ULogs: normalised hover thrust in (0, 1) (default: the log's "
+    "hover_thrust_estimate, else MPC_THR_HOVER).",
+)
+def identify_cmd(
+    logs: tuple[str, ...],
+    out: str,
+    per_agent: bool,
+    figure: str | None,
+    g: float | None,
+    problem: str | None,
+    ts: float | None,
+    hover_thrust: float | None,
+) -> None:
+    """Fit tau_phi, tau_theta, K_phi, K_theta and damping to a flight log: a CSV with header
+    t,agent,px,py,pz,vx,vy,vz,phi,theta,T,phi_ref,theta_ref, a simulation's log.json, or
+    PX4 ULogs FLIGHT.ulg [FLIGHT2.ulg ...] (one vehicle each; file i is agent i)."""
     from codegen.identify.fit import identify
 
-    model = identify(log, per_agent=per_agent, g=g)  # IdentificationError (ValueError): exit 2
+    if problem is not None:
+        spec = _load(problem, ())
+        ts = spec.horizon.ts if ts is None else ts
+        g = spec.model.g if g is None else g
+    # IdentificationError (ValueError): exit 2
+    model = identify(list(logs), per_agent=per_agent, g=g, ts=ts, hover_thrust=hover_thrust)
     path = model.write(out)
     click.echo(model.report())
     click.echo(f"model: {path}")
