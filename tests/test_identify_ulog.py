@@ -351,3 +351,8 @@ def test_identify_command_with_ulogs(ulog, tmp_path):
     assert "tau_phi" in out.read_text() and "agent 1 alone" in out.read_text() and png.is_file()
     r = CliRunner().invoke(main, [*args, "--hover-thrust", "1.5"])
     assert r.exit_code == 2 and "hover thrust 1.5 from --hover-thrust" in r.output
+
+
+def test_ts_sets_the_time_base(ulog):
+    (fl,) = read_ulog(ulog, 0, 0.1, G)
+    assert np.diff(fl.t) == pytest.approx(0.1) and len(fl.t) == 401 - 10  # 40 s, landed 1 s
