@@ -42,7 +42,7 @@ def test_manifest_has_what_tools_read(crates):
         "versions",
     ):
         assert key in m, key
-    n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5 + 2 * 3
+    n_p = 2 * 8 + 2 * 3 + 2 * 8 + 5 + 2 * 3 + 2 + 2  # ... | obstacle_velocity | inactive
     assert (m["agents"], m["horizon"], m["n_z"], m["n_p"]) == (2, 30, 180, n_p)
     assert m["n_f"] == 30 * 2 * 1 + 30 * 1 + 4 * 30 * 2
     assert [b["name"] for b in m["layout"]["p"]] == [
