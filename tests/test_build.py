@@ -51,7 +51,10 @@ def test_manifest_has_what_tools_read(crates):
         "x_ref",
         "obstacles",
         "disturbance",
+        "obstacle_velocity",
+        "inactive",
     ]
+    assert m["layout"]["reference"] == "setpoint"
     assert m["server"]["ip"] == "127.0.0.1" and m["server"]["port"] == 8333
     assert (res.crate_dir / m["server"]["binary"]).is_file()
     assert set(m["versions"]) == {"cnmpc-gen", "casadi", "rustc"}
