@@ -47,6 +47,10 @@ struct Data {
     sweep: bool,
     /// Inactive agents (p's inactive block): no term, inputs at hover.
     inactive: Vec<bool>,
+    /// Whether every agent is active (the pair scan then visits every pair).
+    all_active: bool,
+    /// (pair index, i, l) of the pairs of two active agents, in pair order.
+    pairs_on: Vec<(usize, usize, usize)>,
     /// Offset-free state targets (kernel `targets` of the reference and d) of every agent,
     /// TGT_STAGES x NA x NX (one stage, or j = 0..N with [`TRAJECTORY`]).
     x_tgt: Vec<f64>,
@@ -222,6 +226,8 @@ impl MpcProblem {
                     .collect(),
                 sweep: NA >= SWEEP_MIN_AGENTS,
                 inactive: vec![false; NA],
+                all_active: true,
+                pairs_on: Vec::with_capacity(NPAIRS),
                 x_tgt: vec![0.0; TGT_STAGES * NA * NX],
                 u_tgt: vec![0.0; TGT_STAGES * NA * NU],
                 coast: vec![0.0; NA * COAST_LEN],
@@ -328,6 +334,8 @@ impl MpcProblem {
                 );
             }
         }
+        self.hold_inactive_agents();
+        let d = &mut self.data;
         d.active.clear();
         for s in 0..M {
             if d.p[P_OBS + s * NO + 3] > 0.0 {
@@ -336,6 +344,37 @@ impl MpcProblem {
         }
         if ADAPTIVE_MARGINS {
             self.set_margin_data();
+        }
+    }
+
+    /// The rows of the inactive agents, fixed for the whole solve: states x0 held at every
+    /// stage, zero costs, co-states and rate shares; and the pairs of two active agents (what
+    /// the pair scan visits when an agent is out).
+    fn hold_inactive_agents(&mut self) {
+        let d = &mut self.data;
+        for i in (0..NA).filter(|&i| d.inactive[i]) {
+            let x0 = &d.p[P_X0 + i * NX..P_X0 + (i + 1) * NX];
+            for j in 0..=N {
+                self.xs[x_off(j, i)..x_off(j, i) + NX].copy_from_slice(x0);
+                self.pos[(j * NA + i) * 3..(j * NA + i) * 3 + 3].copy_from_slice(&x0[..3]);
+            }
+            self.stage_l[i * N..(i + 1) * N]
+                .iter_mut()
+                .for_each(|v| *v = 0.0);
+            self.rate_phi[i * N..(i + 1) * N]
+                .iter_mut()
+                .for_each(|v| *v = 0.0);
+            self.term_l[i] = 0.0;
+            self.lam[i * NX..(i + 1) * NX]
+                .iter_mut()
+                .for_each(|v| *v = 0.0);
+        }
+        d.all_active = !d.inactive.iter().any(|&off| off);
+        d.pairs_on.clear();
+        for (q, &(i, l)) in d.pair_agents.iter().enumerate() {
+            if !d.inactive[i] && !d.inactive[l] {
+                d.pairs_on.push((q, i, l));
+            }
         }
     }
 
@@ -404,31 +443,15 @@ impl MpcProblem {
             // gradient and F / y_new entries), disjoint from every other lane's.
             let lane = unsafe { &mut lanes.part(t, 1)[0] };
             for i in share(NA, lanes_n, t) {
+                if d.inactive[i] {
+                    // No term: its states (x0 held), costs, co-state and rate shares were
+                    // written once by `set_parameter`.
+                    continue;
+                }
                 let x0 = &d.p[P_X0 + i * NX..P_X0 + (i + 1) * NX];
                 unsafe { xs.part(x_off(0, i), NX) }.copy_from_slice(x0);
                 unsafe { pos.part(i * 3, 3) }.copy_from_slice(&x0[..3]);
                 let costs = unsafe { stage_l.part(i * N, N) };
-                if d.inactive[i] {
-                    // No term: x0 held, zero costs, zero co-state, zero rate shares.
-                    for j in 1..=N {
-                        unsafe { xs.part(x_off(j, i), NX) }.copy_from_slice(x0);
-                        unsafe { pos.part((j * NA + i) * 3, 3) }.copy_from_slice(&x0[..3]);
-                    }
-                    costs.iter_mut().for_each(|v| *v = 0.0);
-                    let t_i = unsafe { term_l.part(i, 1) };
-                    t_i[0] = 0.0;
-                    if seed {
-                        unsafe { lam.part(i * NX, NX) }
-                            .iter_mut()
-                            .for_each(|v| *v = 0.0);
-                    }
-                    if rate.is_some() {
-                        unsafe { rate_phi.part(i * N, N) }
-                            .iter_mut()
-                            .for_each(|v| *v = 0.0);
-                    }
-                    continue;
-                }
                 let trig_i = unsafe { trig.part(i * N * 4, N * 4) };
                 let dist = &d.p[P_DIST + i * ND..P_DIST + (i + 1) * ND];
                 let mut l = [0.0];
@@ -841,13 +864,17 @@ fn pair_terms(
             let (this, i, l) = lane.candidates[k];
             pair_term(d, lane, xj, j, this, i, l, y, c, out);
         }
-    } else {
+    } else if d.all_active {
         let mut this = 0;
         for i in 0..NA {
             for l in i + 1..NA {
                 pair_term(d, lane, xj, j, this, i, l, y, c, out);
                 this += 1;
             }
+        }
+    } else {
+        for &(this, i, l) in &d.pairs_on {
+            pair_term(d, lane, xj, j, this, i, l, y, c, out);
         }
     }
 }
