@@ -4,4 +4,4 @@ YAML problem -> validated spec -> CasADi kernels -> C -> a standalone Rust crate
 penalty method, TCP server) -> built with cargo, served or embedded.
 """
 
-__version__ = "0.6.0"
+__version__ = "0.7.0"
