@@ -83,3 +83,12 @@ def test_the_literal_counter_sees_a_second_copy():
         'def f():\n    """Converged."""\n    return g("Converged")\n'
     )
     assert _literals(tree, WIRE_NAMES) == Counter({"Converged": 2})
+
+
+def test_the_clients_parameter_blocks_are_the_layouts():
+    """The vendored client cannot import the layout: its list of the blocks it packs is
+    checked against codegen/spec/layout.py (every block, in the order of p)."""
+    from codegen.runtime.client.parameter import KNOWN_BLOCKS
+    from codegen.spec.layout import Layout
+
+    assert tuple(b.name for b in Layout(3, 5, 2, trajectory=True).p_blocks) == KNOWN_BLOCKS

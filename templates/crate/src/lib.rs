@@ -245,12 +245,9 @@ impl Solver {
                 self.y_warm[rate..rate + 4]
                     .iter_mut()
                     .for_each(|v| *v = 0.0);
-                for l in 0..NA {
-                    if l != i {
-                        let (a, b) = (i.min(l), i.max(l));
-                        let q = a * (2 * NA - a - 1) / 2 + (b - a - 1);
-                        self.y_warm[F_SEP + j * NPAIRS + q] = 0.0;
-                    }
+                for l in (0..NA).filter(|&l| l != i) {
+                    let q = mpc::pair_index(i.min(l), i.max(l));
+                    self.y_warm[F_SEP + j * NPAIRS + q] = 0.0;
                 }
             }
         }
@@ -420,11 +417,6 @@ pub mod params {
 mod tests {
     use super::*;
 
-    /// Index of pair (a, b), a < b, in the separation block of one step.
-    fn pair(a: usize, b: usize) -> usize {
-        a * (2 * NA - a - 1) / 2 + (b - a - 1)
-    }
-
     /// Whether every carried multiplier of agent `who`'s terms is zero and every other one
     /// is `other`.
     fn duals_forgotten(y: &[f64], who: usize, other: f64) -> bool {
@@ -435,7 +427,7 @@ mod tests {
                 ok &= y[F_OBS + (j * NA + i) * M..][..M].iter().all(|&v| mine(v));
                 ok &= y[F_RATE + (j * NA + i) * 4..][..4].iter().all(|&v| mine(v));
                 for l in i + 1..NA {
-                    let v = y[F_SEP + j * NPAIRS + pair(i, l)];
+                    let v = y[F_SEP + j * NPAIRS + mpc::pair_index(i, l)];
                     ok &= if i == who || l == who {
                         v == 0.0
                     } else {

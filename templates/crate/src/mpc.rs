@@ -163,7 +163,7 @@ const SWEEP_MIN_AGENTS: usize = 16;
 
 /// Index of pair (i, l), i < l, in the lexicographic order of the separation block.
 #[inline]
-fn pair_index(i: usize, l: usize) -> usize {
+pub(crate) fn pair_index(i: usize, l: usize) -> usize {
     i * (2 * NA - i - 1) / 2 + (l - i - 1)
 }
 
@@ -291,6 +291,7 @@ impl MpcProblem {
     pub fn set_parameter(&mut self, p: &[f64]) {
         let d = &mut self.data;
         d.p.copy_from_slice(p);
+        let mut flags_changed = false;
         for i in 0..NA {
             let off = d.p[P_INACTIVE + i] != 0.0;
             if off != d.inactive[i] {
@@ -306,6 +307,7 @@ impl MpcProblem {
                     }
                 }
                 d.inactive[i] = off;
+                flags_changed = true;
             }
             if off {
                 continue;
@@ -334,7 +336,7 @@ impl MpcProblem {
                 );
             }
         }
-        self.hold_inactive_agents();
+        self.hold_inactive_agents(flags_changed);
         let d = &mut self.data;
         d.active.clear();
         for s in 0..M {
@@ -348,9 +350,9 @@ impl MpcProblem {
     }
 
     /// The rows of the inactive agents, fixed for the whole solve: states x0 held at every
-    /// stage, zero costs, co-states and rate shares; and the pairs of two active agents (what
-    /// the pair scan visits when an agent is out).
-    fn hold_inactive_agents(&mut self) {
+    /// stage, zero costs, co-states and rate shares; and, when a flag changed (`flags_changed`),
+    /// the pairs of two active agents (what the pair scan visits when an agent is out).
+    fn hold_inactive_agents(&mut self, flags_changed: bool) {
         let d = &mut self.data;
         for i in (0..NA).filter(|&i| d.inactive[i]) {
             let x0 = &d.p[P_X0 + i * NX..P_X0 + (i + 1) * NX];
@@ -368,6 +370,9 @@ impl MpcProblem {
             self.lam[i * NX..(i + 1) * NX]
                 .iter_mut()
                 .for_each(|v| *v = 0.0);
+        }
+        if !flags_changed {
+            return;
         }
         d.all_active = !d.inactive.iter().any(|&off| off);
         d.pairs_on.clear();
